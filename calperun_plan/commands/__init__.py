@@ -1,0 +1,1 @@
+"""Subcommands of the ``calperun`` CLI, one module each (see :mod:`calperun_plan.cli`)."""

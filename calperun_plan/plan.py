@@ -1,0 +1,91 @@
+"""What every planner returns: a trajectory, the risk it claims, and how that risk was found."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from calperun_plan.trajectories import Trajectory
+
+#: Plan statuses: a plan that meets its budget, or the braking fallback taken when none does
+#: (or when a solver fails).
+STATUSES = ("ok", "fallback")
+
+
+@dataclass(frozen=True, eq=False)
+class Risk:
+    """Claimed probability of at least one collision along a trajectory.
+
+    Attributes
+    ----------
+    total : float
+        The claimed collision probability (an upper bound for ``bound="boole"``).
+    per_step : ndarray of shape (N,)
+        Risk attributed to each step k = 1..N.
+    detected : float
+        Part of ``total`` due to detected objects.
+    undetected : float
+        Part of ``total`` due to undetected objects.
+    bound : str
+        How the events were combined (e.g. "union", "boole", "allocation").
+    allocation : dict, optional
+        For optimising planners, the risk allocated to each (object, step) and to undetected
+        objects, as returned by the planner.
+    """
+
+    total: float
+    per_step: np.ndarray
+    detected: float
+    undetected: float
+    bound: str
+    allocation: dict | None = None
+
+    def __post_init__(self):
+        for name in ("total", "detected", "undetected"):
+            v = float(getattr(self, name))
+            if not (np.isfinite(v) and -1e-12 <= v <= 1 + 1e-12):
+                raise ValueError(f"{name} must be a probability in [0, 1], got {v}")
+            object.__setattr__(self, name, min(max(v, 0.0), 1.0))
+        per_step = np.asarray(self.per_step, dtype=float)
+        if per_step.ndim != 1 or not np.all(np.isfinite(per_step)):
+            raise ValueError(f"per_step must be a finite 1-D array, got {per_step!r}")
+        object.__setattr__(self, "per_step", per_step)
+
+
+@dataclass(frozen=True, eq=False)
+class Plan:
+    """A planner's decision.
+
+    Attributes
+    ----------
+    trajectory : Trajectory
+        The chosen trajectory (``.poses``).
+    risk : Risk
+        The risk the planner claims for it.
+    status : str
+        "ok" when the risk meets the budget, "fallback" for the braking fallback.
+    budget : float
+        The risk budget the plan was made under.
+    info : dict
+        Planner diagnostics (solver status, iterations, constraint violation, timing ...).
+    """
+
+    trajectory: Trajectory
+    risk: Risk
+    status: str
+    budget: float
+    info: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.status not in STATUSES:
+            raise ValueError(f"status must be one of {STATUSES}, got {self.status!r}")
+        if not isinstance(self.trajectory, Trajectory):
+            raise ValueError(f"trajectory must be a Trajectory, got {type(self.trajectory)}")
+        if not isinstance(self.risk, Risk):
+            raise ValueError(f"risk must be a Risk, got {type(self.risk)}")
+
+    @property
+    def progress(self) -> float:
+        """Forward progress of the chosen trajectory, metres."""
+        return self.trajectory.progress

@@ -1,0 +1,268 @@
+"""Ego footprints, trajectories, trajectory sets and the corridors they sweep.
+
+Poses are (x, y, heading) in the ego frame at t = 0 (x forward, y left, heading counter-clockwise
+from +x), in metres and radians; the pose is the centre of the ego's rectangular footprint.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import shapely
+from shapely.geometry import Polygon
+
+#: Sub-steps per trajectory step when sweeping the footprint. The swept area is the union of
+#: convex hulls of consecutive sub-step footprints; for the paper's sharpest turn (0.3 rad per
+#: 5 m step) the outer corner's arc departs from its hull chord by under 5 mm.
+SWEEP_SUBSTEPS = 8
+#: The union of hulls has many nearly collinear vertices; corridors are simplified to this
+#: tolerance (metres) and grown back by it, so the result still contains the exact sweep.
+CORRIDOR_TOLERANCE = 0.01
+
+
+@dataclass(frozen=True)
+class Footprint:
+    """Rectangular ego footprint centred on the pose.
+
+    Parameters
+    ----------
+    length : float, default=4.5
+        Along the heading, metres.
+    width : float, default=2.0
+        Across the heading, metres.
+    """
+
+    length: float = 4.5
+    width: float = 2.0
+
+    def __post_init__(self):
+        for name in ("length", "width"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and np.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a finite positive number, got {v!r}")
+
+    @property
+    def circumradius(self) -> float:
+        """Distance from the centre to a corner."""
+        return float(np.hypot(self.length / 2, self.width / 2))
+
+    def corners(self, poses) -> np.ndarray:
+        """Corner coordinates (..., 4, 2) of the footprint at each pose (..., 3)."""
+        poses = np.asarray(poses, dtype=float)
+        hl, hw = self.length / 2, self.width / 2
+        local = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]])
+        c, s = np.cos(poses[..., 2]), np.sin(poses[..., 2])
+        x = poses[..., None, 0] + c[..., None] * local[:, 0] - s[..., None] * local[:, 1]
+        y = poses[..., None, 1] + s[..., None] * local[:, 0] + c[..., None] * local[:, 1]
+        return np.stack([x, y], axis=-1)
+
+    def polygon(self, pose) -> Polygon:
+        """The footprint at one pose as a shapely polygon."""
+        return Polygon(self.corners(np.asarray(pose, dtype=float)))
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """Timed ego poses, one every ``dt`` seconds from t = 0.
+
+    Parameters
+    ----------
+    poses : array_like of shape (N + 1, 3)
+        (x, y, heading) at t = 0, dt, ..., N dt.
+    dt : float
+        Seconds between poses.
+    name : str, optional
+        Label for tables and plots.
+    braking : bool, default=False
+        Whether this is the set's emergency-braking trajectory (the planners' fallback).
+    """
+
+    poses: np.ndarray
+    dt: float
+    name: str = ""
+    braking: bool = False
+    _cache: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def __post_init__(self):
+        poses = np.asarray(self.poses, dtype=float)
+        if poses.ndim != 2 or poses.shape[1] != 3 or poses.shape[0] < 2:
+            raise ValueError(f"poses must have shape (N+1, 3) with N >= 1, got {poses.shape}")
+        if not np.all(np.isfinite(poses)):
+            raise ValueError("poses contain NaN or infinite values")
+        if not (np.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"dt must be a finite positive number, got {self.dt!r}")
+        poses.setflags(write=False)
+        object.__setattr__(self, "poses", poses)
+        object.__setattr__(self, "dt", float(self.dt))
+
+    @property
+    def n_steps(self) -> int:
+        """Number of steps N (poses minus one)."""
+        return len(self.poses) - 1
+
+    @property
+    def times(self) -> np.ndarray:
+        """Time of each pose, seconds."""
+        return np.arange(len(self.poses)) * self.dt
+
+    @property
+    def step_lengths(self) -> np.ndarray:
+        """Chord length of each step, metres (N,)."""
+        return np.hypot(*np.diff(self.poses[:, :2], axis=0).T)
+
+    @property
+    def arc_length(self) -> float:
+        """Distance travelled, metres (sum of step chords)."""
+        return float(self.step_lengths.sum())
+
+    @property
+    def progress(self) -> float:
+        """Forward progress: x of the final pose (ego frame at t = 0), metres."""
+        return float(self.poses[-1, 0])
+
+    def step_corridors(self, footprint: Footprint) -> list[Polygon]:
+        """Area swept by the footprint during each step k = 1..N (step k spans poses k-1, k)."""
+        key = ("steps", footprint)
+        if key not in self._cache:
+            self._cache[key] = [
+                _sweep(self.poses[k - 1], self.poses[k], footprint)
+                for k in range(1, self.n_steps + 1)
+            ]
+        return list(self._cache[key])
+
+    def corridor(self, footprint: Footprint) -> Polygon:
+        """Union of the step corridors: everything the footprint touches from t = 0 to N dt."""
+        key = ("union", footprint)
+        if key not in self._cache:
+            self._cache[key] = _simplify_outward(shapely.union_all(self.step_corridors(footprint)))
+        return self._cache[key]
+
+    def __repr__(self) -> str:
+        label = f"{self.name!r}, " if self.name else ""
+        return (f"Trajectory({label}N={self.n_steps}, dt={self.dt}, "
+                f"progress={self.progress:.1f} m{', braking' if self.braking else ''})")
+
+
+def _interpolate_step(p0: np.ndarray, p1: np.ndarray, fractions: np.ndarray) -> np.ndarray:
+    """Poses along a constant-curvature arc from p0 to p1 (heading linear in the fraction)."""
+    dtheta = p1[2] - p0[2]
+    chord = p1[:2] - p0[:2]
+    c = np.hypot(*chord)
+    half = dtheta / 2
+    # The chord of a constant-curvature arc at fraction f has direction start + f*dtheta/2 and
+    # length s * sin(f*half)/half; anchoring the final chord at p1 fixes start and s.
+    start = np.arctan2(chord[1], chord[0]) - half if c > 0 else p0[2]
+    if abs(half) < 1e-9:
+        lengths = fractions * c
+    else:
+        s = c * half / np.sin(half)
+        lengths = s * np.sin(fractions * half) / half
+    direction = start + fractions * half
+    x = p0[0] + lengths * np.cos(direction)
+    y = p0[1] + lengths * np.sin(direction)
+    return np.stack([x, y, p0[2] + fractions * dtheta], axis=1)
+
+
+def _sweep(p0, p1, footprint: Footprint) -> Polygon:
+    poses = _interpolate_step(p0, p1, np.linspace(0.0, 1.0, SWEEP_SUBSTEPS + 1))
+    corners = footprint.corners(poses)  # (S+1, 4, 2)
+    pairs = np.concatenate([corners[:-1], corners[1:]], axis=1)  # (S, 8, 2)
+    hulls = shapely.convex_hull(shapely.multipoints(pairs))
+    return _simplify_outward(shapely.union_all(hulls))
+
+
+def _simplify_outward(polygon):
+    """Fewer vertices, still a superset: Douglas-Peucker moves the boundary by at most the
+    tolerance, and growing by the tolerance (mitred corners) restores containment."""
+    simplified = shapely.simplify(polygon, CORRIDOR_TOLERANCE, preserve_topology=True)
+    return shapely.buffer(simplified, CORRIDOR_TOLERANCE, join_style="mitre")
+
+
+# ---------------------------------------------------------------------------------------------
+def constant_turn_poses(speed: float, turn_rate: float, steps: int, dt: float,
+                        start=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """Poses of constant speed and constant heading change per step (CTRV), (steps + 1, 3).
+
+    ``turn_rate`` is in radians per step, as in the method paper's trajectory set.
+    """
+    poses = np.zeros((steps + 1, 3))
+    poses[0] = start
+    s = speed * dt
+    for k in range(steps):
+        x, y, th = poses[k]
+        if abs(turn_rate) < 1e-12:
+            poses[k + 1] = (x + s * np.cos(th), y + s * np.sin(th), th)
+        else:
+            r = s / turn_rate
+            th1 = th + turn_rate
+            poses[k + 1] = (x + r * (np.sin(th1) - np.sin(th)), y - r * (np.cos(th1) - np.cos(th)),
+                            th1)
+    return poses
+
+
+def braking_poses(speed: float, deceleration: float, steps: int, dt: float) -> np.ndarray:
+    """Straight-line poses braking from ``speed`` at constant ``deceleration`` to a stop."""
+    t = np.arange(steps + 1) * dt
+    t_stop = speed / deceleration if deceleration > 0 else np.inf
+    tc = np.minimum(t, t_stop)
+    x = speed * tc - 0.5 * deceleration * tc**2
+    return np.stack([x, np.zeros_like(x), np.zeros_like(x)], axis=1)
+
+
+#: The method paper's per-step turn rates: -0.3 to 0.3 rad in steps of 0.025 (25 values).
+PAPER_TURN_RATES = tuple(np.round(np.arange(-12, 13) * 0.025, 10))
+
+
+def trajectory_set(speeds=(10.0,), turn_rates=PAPER_TURN_RATES, steps: int = 4,
+                   dt: float = 0.5, *, initial_speed: float | None = None,
+                   braking_deceleration: float = 6.0) -> list[Trajectory]:
+    """Constant-turn-rate trajectories for every (speed, turn rate), plus a braking one.
+
+    Parameters
+    ----------
+    speeds : sequence of float
+        Constant speeds, m/s (>= 0).
+    turn_rates : sequence of float
+        Heading change per step, radians.
+    steps : int, default=4
+    dt : float, default=0.5
+    initial_speed : float, optional
+        Speed the braking trajectory starts from (default: the largest speed).
+    braking_deceleration : float, default=6.0
+        m/s², a firm but not emergency-limit stop.
+
+    Returns
+    -------
+    list of Trajectory
+        The constant-turn trajectories in order of speed then turn rate, and last the braking
+        trajectory (``braking=True``).
+    """
+    speeds = np.atleast_1d(np.asarray(speeds, dtype=float))
+    turn_rates = np.atleast_1d(np.asarray(turn_rates, dtype=float))
+    if speeds.size == 0 or np.any(~np.isfinite(speeds)) or np.any(speeds < 0):
+        raise ValueError(f"speeds must be a non-empty set of finite values >= 0, got {speeds}")
+    if turn_rates.size == 0 or np.any(~np.isfinite(turn_rates)):
+        raise ValueError(f"turn_rates must be a non-empty set of finite values, got {turn_rates}")
+    if int(steps) != steps or steps < 1:
+        raise ValueError(f"steps must be a positive integer, got {steps!r}")
+    if not (np.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be a finite positive number, got {dt!r}")
+    if not (np.isfinite(braking_deceleration) and braking_deceleration > 0):
+        raise ValueError(f"braking_deceleration must be > 0, got {braking_deceleration!r}")
+    out = [
+        Trajectory(constant_turn_poses(v, w, int(steps), dt), dt, name=f"v={v:g} w={w:+.3f}")
+        for v in speeds
+        for w in turn_rates
+    ]
+    v0 = float(speeds.max()) if initial_speed is None else float(initial_speed)
+    out.append(Trajectory(braking_poses(v0, braking_deceleration, int(steps), dt), dt,
+                          name="braking", braking=True))
+    return out
+
+
+def paper_trajectories(include_braking: bool = True) -> list[Trajectory]:
+    """The method paper's 25 trajectories (4 steps of 0.5 s at 10 m/s, turn rates
+    -0.3..0.3 rad per step in steps of 0.025, mirrored about the x axis), plus a braking one."""
+    out = trajectory_set((10.0,), PAPER_TURN_RATES, steps=4, dt=0.5)
+    return out if include_braking else out[:-1]

@@ -1,0 +1,381 @@
+"""From a probabilistic BEV segmentation to detected objects (method paper §4.1, DESIGN §4).
+
+Pipeline per timestep:
+
+1. **Centres**: FIERY-style peak finding on a centre heatmap, or on the segmentation itself:
+   values below ``centre_threshold`` are discarded and a cell is a centre when it equals the
+   maximum of its 3×3 neighbourhood. The number of centres is the number of mixture components.
+2. **Location**: a Gaussian mixture fitted to stratified samples, where cell (i, j) contributes
+   ``round(m * p_ij)`` copies of its centre. Duplicating a point c times is the same as weighting
+   it by c, so :func:`fit_weighted_gmm` runs EM on the cells with integer weights. It mirrors
+   scikit-learn's ``GaussianMixture(covariance_type="full")`` step for step (k-means
+   initialisation, ``reg_covar``, ``tol`` on the change of the mean log-likelihood), so it
+   gives the same fit as ``GaussianMixture`` on the duplicated samples, at a fraction of the cost.
+3. **Mask and presence**: the cells whose centres lie inside a component's ``mask_mass``
+   iso-contour (Mahalanobis² <= chi²₂ quantile) form its mask; the presence score is the sum of
+   the probabilities in the mask divided by the expected object size in cells.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from perception._validation import finite_array, positive, probability
+from perception.detection import Detection
+from perception.grid import BEVGrid
+
+_EPS = np.finfo(np.float64).eps
+_LOG_2PI = np.log(2.0 * np.pi)
+
+
+def mahalanobis_threshold(mask_mass: float) -> float:
+    """Squared Mahalanobis radius of the 2-D Gaussian iso-contour holding ``mask_mass``.
+
+    For two degrees of freedom the chi-square quantile has the closed form ``-2 ln(1 - q)``
+    (9.21 for q = 0.99).
+    """
+    return -2.0 * np.log1p(-mask_mass)
+
+
+def find_centres(heatmap, threshold: float = 0.1, merge_plateaus: bool = True) -> np.ndarray:
+    """FIERY-style peak finding: cells >= ``threshold`` equal to their 3×3 neighbourhood max.
+
+    Parameters
+    ----------
+    heatmap : ndarray of shape (H, W)
+        Centre heatmap (or the segmentation itself).
+    threshold : float, default=0.1
+        Cells below this value are never centres.
+    merge_plateaus : bool, default=True
+        Max-pool suppression keeps every cell of a plateau of equal maxima (saturated outputs
+        at 1.0, or a symmetric blob centred between cells), which would split one object into
+        several components. With this flag, 8-connected tied peaks become one centre at their
+        centroid; set it to False for FIERY's exact behaviour.
+
+    Returns
+    -------
+    ndarray of float, shape (n, 2)
+        (row, col) of each centre, in row-major order of their first cell.
+    """
+    h = np.asarray(heatmap)
+    height, width = h.shape
+    cand = np.flatnonzero(h >= threshold)
+    if cand.size == 0:
+        return np.empty((0, 2))
+    rows, cols = np.divmod(cand, width)
+    # Clamping neighbours at the border repeats the cell itself, which acts like -inf padding.
+    r_nb = [np.clip(rows + d, 0, height - 1) for d in (-1, 0, 1)]
+    c_nb = [np.clip(cols + d, 0, width - 1) for d in (-1, 0, 1)]
+    neighbourhood = np.max([h[r, c] for r in r_nb for c in c_nb], axis=0)
+    keep = h[rows, cols] >= neighbourhood
+    peaks = np.stack([rows[keep], cols[keep]], axis=1).astype(float)
+    if not merge_plateaus or len(peaks) < 2:
+        return peaks
+    close = np.abs(peaks[:, None, :] - peaks[None, :, :]).max(axis=2) <= 1
+    if close.sum() == len(peaks):  # only the diagonal: no plateau
+        return peaks
+    return _merge_adjacent(peaks, close)
+
+
+def _merge_adjacent(peaks: np.ndarray, close: np.ndarray) -> np.ndarray:
+    """Replace each 8-connected group of peak cells by its centroid (union-find on few points)."""
+    parent = list(range(len(peaks)))
+
+    def root(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for i, j in zip(*np.nonzero(np.triu(close, 1))):
+        parent[root(j)] = root(i)
+    roots = np.array([root(i) for i in range(len(peaks))])
+    order = np.unique(roots, return_index=True)[1]
+    return np.stack([peaks[roots == roots[i]].mean(axis=0) for i in np.sort(order)])
+
+
+@dataclass(frozen=True)
+class GMMFit:
+    """Result of :func:`fit_weighted_gmm`, in the coordinates of the samples.
+
+    Attributes
+    ----------
+    weights : ndarray (K,)
+    means : ndarray (K, 2)
+    covariances : ndarray (K, 2, 2)
+    n_iter : int
+    converged : bool
+    lower_bound : float
+        Weighted mean log-likelihood per sample at the last E-step (scikit-learn's
+        ``lower_bound_``).
+    """
+
+    weights: np.ndarray
+    means: np.ndarray
+    covariances: np.ndarray
+    n_iter: int
+    converged: bool
+    lower_bound: float
+
+    def score(self, X, sample_weight=None) -> float:
+        """Weighted mean log-likelihood of ``X`` under the mixture (scikit-learn's ``score``)."""
+        X = np.asarray(X, dtype=float)
+        w = np.ones(len(X)) if sample_weight is None else np.asarray(sample_weight, dtype=float)
+        log_prob = _log_gaussians(X, self.means, self.covariances) + np.log(self.weights)
+        return float(np.dot(w, _logsumexp_rows(log_prob)) / w.sum())
+
+
+def _log_gaussians(X, means, covs) -> np.ndarray:
+    """log N(x_n | mean_k, cov_k) for all n, k with closed-form 2×2 algebra, shape (N, K)."""
+    a, b, c = covs[:, 0, 0], covs[:, 0, 1], covs[:, 1, 1]
+    det = a * c - b * b
+    d0 = X[:, 0, None] - means[None, :, 0]
+    d1 = X[:, 1, None] - means[None, :, 1]
+    maha = (c * d0 * d0 - 2.0 * b * d0 * d1 + a * d1 * d1) / det
+    return -_LOG_2PI - 0.5 * np.log(det) - 0.5 * maha
+
+
+def _logsumexp_rows(a: np.ndarray) -> np.ndarray:
+    top = a.max(axis=1)
+    return top + np.log(np.exp(a - top[:, None]).sum(axis=1))
+
+
+def _features(X: np.ndarray) -> np.ndarray:
+    """Quadratic features (x0², x0·x1, x1², x0, x1, 1) of each sample, shape (N, 6).
+
+    Both EM steps are linear in them: weighted moments are ``resp.T @ (w * F)`` and each
+    component's log-density is ``F @ coefficients``, one matrix product per step.
+    """
+    x0, x1 = X[:, 0], X[:, 1]
+    return np.stack([x0 * x0, x0 * x1, x1 * x1, x0, x1, np.ones_like(x0)], axis=1)
+
+
+def _moments_from_sums(sums: np.ndarray, reg_covar: float):
+    """Weights (unnormalised), means and covariances from feature sums (K, 6).
+
+    Matches scikit-learn's ``_estimate_gaussian_parameters`` (``nk + 10 * eps``).
+    """
+    nk = sums[:, 5] + 10 * _EPS
+    m0, m1 = sums[:, 3] / nk, sums[:, 4] / nk
+    covs = np.empty((len(nk), 2, 2))
+    covs[:, 0, 0] = sums[:, 0] / nk - m0 * m0 + reg_covar
+    covs[:, 0, 1] = covs[:, 1, 0] = sums[:, 1] / nk - m0 * m1
+    covs[:, 1, 1] = sums[:, 2] / nk - m1 * m1 + reg_covar
+    return nk, np.stack([m0, m1], axis=1), covs
+
+
+def _log_density_coefficients(weights, means, covs) -> np.ndarray:
+    """Coefficients C (6, K) with ``F @ C = log(weight_k) + log N(x | mean_k, cov_k)``."""
+    a, b, c = covs[:, 0, 0], covs[:, 0, 1], covs[:, 1, 1]
+    det = a * c - b * b
+    p00, p01, p11 = c / det, -b / det, a / det  # precision matrix
+    m0, m1 = means[:, 0], means[:, 1]
+    q0, q1 = p00 * m0 + p01 * m1, p01 * m0 + p11 * m1
+    const = np.log(weights) - _LOG_2PI - 0.5 * np.log(det) - 0.5 * (m0 * q0 + m1 * q1)
+    return np.stack([-0.5 * p00, -p01, -0.5 * p11, q0, q1, const])
+
+
+def _weighted_kmeans_labels(X, w, centres, max_iter=300):
+    """Lloyd's algorithm on weighted points from the given centres; returns hard labels.
+
+    An empty cluster keeps its centre.
+    """
+    k = len(centres)
+    centres = centres.copy()
+    wx = w[:, None] * X
+    labels = None
+    for _ in range(max_iter):
+        # argmin_k |x - c_k|² = argmin_k (|c_k|² - 2 x.c_k)
+        new = ((centres * centres).sum(axis=1) - 2.0 * (X @ centres.T)).argmin(axis=1)
+        if labels is not None and np.array_equal(new, labels):
+            break
+        labels = new
+        mass = np.bincount(labels, weights=w, minlength=k)
+        filled = mass > 0
+        sums = np.stack([np.bincount(labels, weights=wx[:, 0], minlength=k),
+                         np.bincount(labels, weights=wx[:, 1], minlength=k)], axis=1)
+        centres[filled] = sums[filled] / mass[filled, None]
+    return labels
+
+
+def fit_weighted_gmm(X, sample_weight, means_init, *, reg_covar: float = 1e-6,
+                     tol: float = 1e-3, max_iter: int = 100, resp_init=None) -> GMMFit:
+    """Full-covariance 2-D Gaussian mixture by EM on weighted samples.
+
+    Equivalent to ``sklearn.mixture.GaussianMixture(n_components=K, means_init=means_init,
+    reg_covar=reg_covar, tol=tol, max_iter=max_iter)`` fitted on ``X`` with each row repeated
+    ``sample_weight`` times, except that the k-means used for the initial weights and
+    covariances starts at ``means_init`` instead of k-means++ seeds (so the fit is deterministic).
+
+    Parameters
+    ----------
+    X : ndarray of shape (N, 2)
+    sample_weight : ndarray of shape (N,)
+        Non-negative multiplicities (need not be integers).
+    means_init : ndarray of shape (K, 2)
+    reg_covar, tol, max_iter : float, float, int
+        As in scikit-learn.
+    resp_init : ndarray of shape (N, K), optional
+        Initial responsibilities; overrides the k-means initialisation (used to reproduce a
+        scikit-learn run exactly in tests).
+
+    Returns
+    -------
+    GMMFit
+    """
+    X = np.asarray(X, dtype=float)
+    w = np.asarray(sample_weight, dtype=float)
+    means_init = np.asarray(means_init, dtype=float)
+    n_components = len(means_init)
+    # EM is translation invariant; centring keeps the moment formulas well conditioned.
+    total = w.sum()
+    shift = (w @ X) / total
+    Xc = X - shift
+    F = _features(Xc)
+    Fw = F * w[:, None]
+    if resp_init is None:
+        labels = _weighted_kmeans_labels(Xc, w, means_init - shift)
+        resp = np.zeros((len(X), n_components))
+        resp[np.arange(len(X)), labels] = 1.0
+    else:
+        resp = np.asarray(resp_init, dtype=float)
+    nk, _, covs = _moments_from_sums(resp.T @ Fw, reg_covar)
+    weights = nk / total
+    means = means_init - shift
+
+    lower_bound = -np.inf
+    converged = False
+    n_iter = 0
+    for n_iter in range(1, max_iter + 1):  # noqa: B007 - n_iter is reported after the loop
+        prev = lower_bound
+        log_prob = F @ _log_density_coefficients(weights, means, covs)
+        top = log_prob.max(axis=1, keepdims=True)
+        resp = np.exp(log_prob - top)
+        norm = resp.sum(axis=1, keepdims=True)
+        resp /= norm
+        log_norm = np.log(norm[:, 0]) + top[:, 0]
+        nk, means, covs = _moments_from_sums(resp.T @ Fw, reg_covar)
+        weights = nk / nk.sum()
+        lower_bound = float(np.dot(w, log_norm) / total)
+        if abs(lower_bound - prev) < tol:
+            converged = True
+            break
+    return GMMFit(weights, means + shift, covs, n_iter, converged, lower_bound)
+
+
+def stratified_samples(probs, samples_per_unit: float = 100):
+    """Cells and their sample counts ``round(m * p)`` for the location mixture.
+
+    Returns
+    -------
+    cells : ndarray of float, shape (N, 2)
+        (row, col) of cells with a count of at least one.
+    counts : ndarray of float, shape (N,)
+    """
+    p = np.asarray(probs)
+    # A prefilter below 0.5/m (with margin for float32 inputs), then exact counts in float64.
+    idx = np.flatnonzero(p > 0.5 / samples_per_unit * (1 - 1e-6))
+    counts = np.rint(p.ravel()[idx].astype(np.float64) * samples_per_unit)
+    keep = counts >= 1
+    idx, counts = idx[keep], counts[keep]
+    rows, cols = np.divmod(idx, p.shape[1])
+    return np.stack([rows, cols], axis=1).astype(np.float64), counts
+
+
+def gaussian_cell_mask(shape, mean, cov, threshold: float) -> np.ndarray:
+    """Bool mask of the cells whose centres satisfy Mahalanobis² <= ``threshold`` (cell units)."""
+    height, width = shape
+    mask = np.zeros(shape, dtype=bool)
+    half_r = np.sqrt(threshold * cov[0, 0])
+    half_c = np.sqrt(threshold * cov[1, 1])
+    r0 = max(int(np.ceil(mean[0] - half_r)), 0)
+    r1 = min(int(np.floor(mean[0] + half_r)), height - 1)
+    c0 = max(int(np.ceil(mean[1] - half_c)), 0)
+    c1 = min(int(np.floor(mean[1] + half_c)), width - 1)
+    if r0 > r1 or c0 > c1:
+        return mask
+    d0 = np.arange(r0, r1 + 1)[:, None] - mean[0]
+    d1 = np.arange(c0, c1 + 1)[None, :] - mean[1]
+    a, b, c = cov[0, 0], cov[0, 1], cov[1, 1]
+    maha = (c * d0 * d0 - 2.0 * b * d0 * d1 + a * d1 * d1) / (a * c - b * b)
+    mask[r0 : r1 + 1, c0 : c1 + 1] = maha <= threshold
+    return mask
+
+
+def detect_objects(grid: BEVGrid, t: int = 0, centres=None, *, centre_threshold: float = 0.1,
+                   samples_per_unit: float = 100, expected_size: float = 5.0,
+                   mask_mass: float = 0.99, tol: float = 1e-3, max_iter: int = 100,
+                   reg_covar: float = 1e-6) -> list[Detection]:
+    """Detect objects in one timestep of a BEV segmentation.
+
+    Parameters
+    ----------
+    grid : BEVGrid
+        The segmentation.
+    t : int, default=0
+        Timestep to detect in.
+    centres : array_like of shape (H, W) or (T, H, W), optional
+        Centre heatmap (e.g. FIERY's centerness). Without it, peaks of the segmentation are used.
+    centre_threshold : float, default=0.1
+        Peaks below this value are discarded.
+    samples_per_unit : float, default=100
+        m in ``round(m * p_ij)``: cells below 0.5/m contribute no sample.
+    expected_size : float, default=5.0
+        S_exp, the expected number of cells one object covers (pedestrians: 5).
+    mask_mass : float, default=0.99
+        Probability mass of the iso-contour that defines each detection's mask.
+    tol, max_iter, reg_covar : float, int, float
+        EM settings, scikit-learn's defaults.
+
+    Returns
+    -------
+    list of Detection
+        One per centre, with mean/cov in ego metres, raw presence and 99% mask. An all-zero grid
+        gives an empty list.
+    """
+    if not isinstance(grid, BEVGrid):
+        raise ValueError(f"grid must be a BEVGrid, got {type(grid).__name__}")
+    t = grid.check_t(t)
+    centre_threshold = positive(centre_threshold, "centre_threshold")
+    samples_per_unit = positive(samples_per_unit, "samples_per_unit")
+    expected_size = positive(expected_size, "expected_size")
+    mask_mass = probability(mask_mass, "mask_mass")
+    if not 0.0 < mask_mass < 1.0:
+        raise ValueError(f"mask_mass must lie in (0, 1), got {mask_mass}")
+    probs = grid.probs[t]
+    heat = probs if centres is None else _centre_frame(centres, grid, t)
+
+    peaks = find_centres(heat, centre_threshold)
+    if len(peaks) == 0:
+        return []
+    cells, counts = stratified_samples(probs, samples_per_unit)
+    if counts.size == 0:
+        return []
+    fit = fit_weighted_gmm(cells, counts, peaks, reg_covar=reg_covar, tol=tol,
+                           max_iter=max_iter)
+    threshold = mahalanobis_threshold(mask_mass)
+    means_m = grid.to_metric(fit.means)
+    covs_m = grid.cov_to_metric(fit.covariances)
+    detections = []
+    for k in range(len(peaks)):
+        mask = gaussian_cell_mask(grid.shape, fit.means[k], fit.covariances[k], threshold)
+        presence = float(probs[mask].sum(dtype=np.float64)) / expected_size
+        detections.append(Detection(mean=means_m[k], cov=covs_m[k], presence=presence,
+                                    mask=mask, t=t))
+    return detections
+
+
+def _centre_frame(centres, grid: BEVGrid, t: int) -> np.ndarray:
+    if isinstance(centres, BEVGrid):
+        centres = centres.probs
+    heat = finite_array(centres, "centres", ndim=(2, 3))
+    if heat.ndim == 2:
+        heat = heat[None]
+    if heat.shape != grid.probs.shape:
+        raise ValueError(
+            f"centres must match probs in shape ({grid.probs.shape}, or H×W for one frame), "
+            f"got {heat.shape}"
+        )
+    return heat[t]

@@ -1,0 +1,124 @@
+"""The object-based view: one detected object at one timestep.
+
+A :class:`Detection` carries the four kinds of object uncertainty of the method paper (§3):
+presence (``presence``), location (``mean``/``cov``, a Gaussian over the object's centre), shape
+(``extent``, a distribution over disc footprints) and trajectory (a detection at ``t > 0`` is the
+object's predicted location at that future timestep, so one object's trajectory is the sequence of
+its detections over ``t``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from perception._validation import finite_array, positive, real_number
+
+#: Default footprint radius of a pedestrian in metres: the median simulated and nuScenes
+#: pedestrian occupies about five 0.5 m cells, which a disc of this radius touches.
+PEDESTRIAN_RADIUS = 0.25
+
+
+@dataclass(frozen=True)
+class Extent:
+    """Shape uncertainty as a discrete distribution over disc footprints.
+
+    Parameters
+    ----------
+    radii : tuple of float
+        Candidate footprint radii in metres (>= 0).
+    weights : tuple of float, optional
+        Their probabilities (non-negative, summing to 1). Defaults to uniform.
+    """
+
+    radii: tuple[float, ...] = (PEDESTRIAN_RADIUS,)
+    weights: tuple[float, ...] | None = None
+
+    def __post_init__(self):
+        radii = finite_array(self.radii, "radii", ndim=1)
+        if radii.size == 0:
+            raise ValueError("radii must hold at least one radius")
+        if np.any(radii < 0):
+            raise ValueError(f"radii must be >= 0, got {radii.tolist()}")
+        if self.weights is None:
+            weights = np.full(radii.size, 1.0 / radii.size)
+        else:
+            weights = finite_array(self.weights, "weights", shape=(radii.size,))
+            if np.any(weights < 0) or not np.isclose(weights.sum(), 1.0, atol=1e-9):
+                raise ValueError(f"weights must be >= 0 and sum to 1, got {weights.tolist()}")
+        object.__setattr__(self, "radii", tuple(float(r) for r in radii))
+        object.__setattr__(self, "weights", tuple(float(w) for w in weights))
+
+    @classmethod
+    def disc(cls, radius: float = PEDESTRIAN_RADIUS) -> Extent:
+        """A certain disc footprint of the given radius."""
+        return cls((positive(radius, "radius", allow_zero=True),))
+
+
+@dataclass(frozen=True, eq=False)
+class Detection:
+    """A detected object at one timestep, in ego-frame metres.
+
+    Parameters
+    ----------
+    mean : array_like of shape (2,)
+        Mean (x, y) of the object's centre location Gaussian.
+    cov : array_like of shape (2, 2)
+        Covariance of the centre location, square metres; symmetric positive semi-definite.
+    presence : float
+        Raw presence score p_obj (mass inside the mask / S_exp). Unclipped, so it may exceed 1;
+        use :attr:`presence_probability` where a probability is needed.
+    mask : ndarray of bool, shape (H, W), optional
+        Grid cells inside the detection's 99% iso-contour (None for synthetic detections).
+    t : int, default=0
+        Timestep the detection belongs to (0 = now, t > 0 = predicted location).
+    extent : Extent, optional
+        Footprint distribution; None means "use the footprint radius given to the query".
+    """
+
+    mean: np.ndarray
+    cov: np.ndarray
+    presence: float
+    mask: np.ndarray | None = field(default=None, repr=False)
+    t: int = 0
+    extent: Extent | None = None
+
+    def __post_init__(self):
+        mean = finite_array(self.mean, "mean", shape=(2,))
+        cov = finite_array(self.cov, "cov", shape=(2, 2))
+        (a, b), (b2, c) = cov.tolist()
+        scale = max(1.0, abs(a), abs(c))
+        if abs(b - b2) > 1e-9 * scale:
+            raise ValueError(f"cov must be symmetric, got {cov.tolist()}")
+        if a < -1e-12 * scale or c < -1e-12 * scale or a * c - b * b2 < -1e-12 * scale**2:
+            raise ValueError(f"cov must be positive semi-definite, got {cov.tolist()}")
+        cov = 0.5 * (cov + cov.T)
+        presence = real_number(self.presence, "presence")
+        if presence < 0:
+            raise ValueError(f"presence must be >= 0, got {presence}")
+        if self.mask is not None:
+            mask = np.asarray(self.mask)
+            if mask.dtype != bool or mask.ndim != 2:
+                raise ValueError(f"mask must be a 2-D bool array, got {mask.dtype} {mask.shape}")
+            object.__setattr__(self, "mask", mask)
+        if isinstance(self.t, bool) or int(self.t) != self.t or self.t < 0:
+            raise ValueError(f"t must be a non-negative integer, got {self.t!r}")
+        if self.extent is not None and not isinstance(self.extent, Extent):
+            raise ValueError(f"extent must be an Extent, got {type(self.extent).__name__}")
+        object.__setattr__(self, "mean", mean)
+        object.__setattr__(self, "cov", cov)
+        object.__setattr__(self, "presence", presence)
+        object.__setattr__(self, "t", int(self.t))
+
+    @property
+    def presence_probability(self) -> float:
+        """Presence clipped to [0, 1], as the ROQ uses it (DESIGN §4)."""
+        return min(max(self.presence, 0.0), 1.0)
+
+    def __repr__(self) -> str:
+        sd = np.sqrt(np.diag(self.cov))
+        return (
+            f"Detection(t={self.t}, mean=({self.mean[0]:.2f}, {self.mean[1]:.2f}) m, "
+            f"sd=({sd[0]:.2f}, {sd[1]:.2f}) m, presence={self.presence:.3f})"
+        )

@@ -1,0 +1,242 @@
+"""`Perception`: one frame's perception result, the only thing a planner sees.
+
+It answers three questions per timestep t (0 = now, t > 0 = predicted):
+
+* ``objects(t)`` — the detected objects (location Gaussian, presence, mask, extent);
+* ``undetected(region, t)`` — the probability of objects the detector missed in a region;
+* ``occupancy(region, t)`` — the region occupancy query (ROQ), the probability the region is
+  not free.
+
+Build one from a BEV grid with :func:`perceive`, or directly from detections with
+:meth:`Perception.from_detections` (for planners tested on synthetic worlds).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from perception._validation import index, positive
+from perception.detect import detect_objects
+from perception.detection import PEDESTRIAN_RADIUS, Detection
+from perception.grid import BEVGrid
+from perception.occupancy import (
+    _check_detections,
+    _regions,
+    combine_occupancy,
+    overlap_matrix,
+    undetected_mass,
+)
+from perception.regions import RegionSet, cell_sums, prefix_sums
+
+
+class GridUndetected:
+    """Undetected-object probability read from a grid: mass outside detection masks / S_exp.
+
+    Parameters
+    ----------
+    grid : BEVGrid
+    detections_per_timestep : sequence of sequences of Detection
+        Detections whose masks are excluded, one list per timestep of ``grid``.
+    expected_size : float, default=5.0
+        S_exp in cells.
+    transform : callable, optional
+        Maps an array of raw (unclipped) p_uo values to probabilities, e.g. a fitted
+        calibration map. Without it the raw value is clipped to [0, 1].
+    """
+
+    def __init__(self, grid: BEVGrid, detections_per_timestep, expected_size: float = 5.0,
+                 transform: Callable[[np.ndarray], np.ndarray] | None = None):
+        self.grid = grid
+        self.detections_per_timestep = [list(d) for d in detections_per_timestep]
+        self.expected_size = positive(expected_size, "expected_size")
+        self.transform = transform
+        self._prefix: dict[int, np.ndarray] = {}
+
+    def raw(self, regions: RegionSet, t: int = 0) -> np.ndarray:
+        """Unclipped p_uo of each region at timestep ``t``."""
+        t = self.grid.check_t(t)
+        if t not in self._prefix:
+            free = undetected_mass(self.grid, self.detections_per_timestep[t], t)
+            self._prefix[t] = prefix_sums(free)
+        return cell_sums(self.grid, None, regions, prefix=self._prefix[t]) / self.expected_size
+
+    def many(self, regions: RegionSet, t: int = 0) -> np.ndarray:
+        """p_uo in [0, 1] for each region."""
+        raw = self.raw(regions, t)
+        if self.transform is None:
+            return np.minimum(raw, 1.0)
+        return np.asarray(self.transform(raw), dtype=float)
+
+    def __call__(self, region, t: int = 0) -> float:
+        return float(self.many(RegionSet(region), t)[0])
+
+
+@dataclass(frozen=True)
+class OccupancyQuery:
+    """Everything behind the ROQ of a batch of regions at one timestep.
+
+    Attributes
+    ----------
+    undetected : ndarray (M,)
+        p_uo of each region.
+    presence : ndarray (K,)
+        Clipped presence of each detected object.
+    overlap : ndarray (K, M)
+        Probability that object k's footprint meets region m.
+    """
+
+    undetected: np.ndarray
+    presence: np.ndarray
+    overlap: np.ndarray
+
+    @property
+    def detected(self) -> np.ndarray:
+        """Probability that some detected object occupies each region, (M,)."""
+        return 1.0 - np.prod(1.0 - self.presence[:, None] * self.overlap, axis=0)
+
+    @property
+    def occupancy(self) -> np.ndarray:
+        """The ROQ of each region, (M,)."""
+        return combine_occupancy(self.undetected, self.presence, self.overlap)
+
+
+class Perception:
+    """One frame's perception: detected objects per timestep and undetected-object mass.
+
+    Parameters
+    ----------
+    detections_per_timestep : sequence of sequences of Detection
+        Element t lists the detections at timestep t (each with ``d.t == t``).
+    undetected : callable, optional
+        ``(region, t) -> p_uo`` in [0, 1]; an object with a ``many(regions, t)`` method is
+        queried in batches. Default: no undetected objects (p_uo = 0).
+    dt : float, default=0.5
+        Seconds between timesteps.
+    footprint_radius : float, default=0.25
+        Disc footprint (metres) of detections that carry no ``extent``.
+    grid : BEVGrid, optional
+        The grid the detections came from, when there is one.
+    """
+
+    def __init__(self, detections_per_timestep, undetected=None, *, dt: float = 0.5,
+                 footprint_radius: float = PEDESTRIAN_RADIUS, grid: BEVGrid | None = None):
+        if isinstance(detections_per_timestep, Detection) or not isinstance(
+            detections_per_timestep, Sequence
+        ):
+            raise ValueError("detections_per_timestep must be a list of detection lists")
+        if len(detections_per_timestep) == 0:
+            raise ValueError("detections_per_timestep must hold at least one timestep")
+        per_t = []
+        for t, dets in enumerate(detections_per_timestep):
+            if isinstance(dets, Detection):
+                raise ValueError(
+                    f"detections_per_timestep[{t}] must be a list of Detection, got a Detection"
+                )
+            dets = _check_detections(dets)
+            for i, d in enumerate(dets):
+                if d.t != t:
+                    raise ValueError(
+                        f"detections_per_timestep[{t}][{i}] has t={d.t}, expected {t}"
+                    )
+            per_t.append(dets)
+        if undetected is not None and not callable(undetected):
+            raise ValueError("undetected must be a callable (region, t) -> probability")
+        self._detections = per_t
+        self._undetected = undetected
+        self.dt = positive(dt, "dt")
+        self.footprint_radius = positive(footprint_radius, "footprint_radius", allow_zero=True)
+        self.grid = grid
+
+    @classmethod
+    def from_detections(cls, detections_per_timestep, undetected=None, *, dt: float = 0.5,
+                        footprint_radius: float = PEDESTRIAN_RADIUS) -> Perception:
+        """A Perception from known detections, e.g. a synthetic world for planner tests."""
+        return cls(detections_per_timestep, undetected, dt=dt, footprint_radius=footprint_radius)
+
+    # ----------------------------------------------------------------------------------------
+    @property
+    def n_timesteps(self) -> int:
+        """Number of timesteps (current frame plus predictions)."""
+        return len(self._detections)
+
+    def check_t(self, t) -> int:
+        """Validate a timestep index, raising ``ValueError`` naming ``t``."""
+        return index(t, "t", self.n_timesteps)
+
+    def objects(self, t: int = 0) -> list[Detection]:
+        """Detected objects at timestep ``t``."""
+        return list(self._detections[self.check_t(t)])
+
+    def undetected(self, region, t: int = 0):
+        """Probability of undetected objects in ``region`` (a float, or an array for many)."""
+        regions, single = _regions(region)
+        p = self._undetected_many(regions, self.check_t(t))
+        return float(p[0]) if single else p
+
+    def occupancy(self, region, t: int = 0):
+        """Region occupancy query: probability that ``region`` is not free at timestep ``t``."""
+        regions, single = _regions(region)
+        p = self.query(regions, t).occupancy
+        return float(p[0]) if single else p
+
+    def query(self, region, t: int = 0) -> OccupancyQuery:
+        """The terms of the ROQ for a batch of regions (undetected, presence, overlap)."""
+        regions, _ = _regions(region)
+        t = self.check_t(t)
+        dets = self._detections[t]
+        presence = np.array([d.presence_probability for d in dets], dtype=float)
+        overlap = overlap_matrix(dets, regions, self.footprint_radius)
+        return OccupancyQuery(self._undetected_many(regions, t), presence, overlap)
+
+    def _undetected_many(self, regions: RegionSet, t: int) -> np.ndarray:
+        if self._undetected is None:
+            return np.zeros(len(regions))
+        if hasattr(self._undetected, "many"):
+            p = np.asarray(self._undetected.many(regions, t), dtype=float)
+        else:
+            p = np.array([self._undetected(g, t) for g in regions.geometries], dtype=float)
+        if p.shape != (len(regions),) or not np.all((p >= 0) & (p <= 1)):
+            raise ValueError(f"undetected returned values outside [0, 1] or of bad shape: {p}")
+        return p
+
+    def __repr__(self) -> str:
+        counts = [len(d) for d in self._detections]
+        return f"Perception(T={self.n_timesteps}, objects per timestep={counts}, dt={self.dt})"
+
+
+def perceive(grid, centres=None, *, centre_threshold: float = 0.1, samples_per_unit: float = 100,
+             expected_size: float = 5.0, mask_mass: float = 0.99, dt: float = 0.5,
+             footprint_radius: float = PEDESTRIAN_RADIUS, **em_settings) -> Perception:
+    """Uncalibrated perception of a BEV segmentation: detect every timestep, keep p_uo.
+
+    Parameters
+    ----------
+    grid : BEVGrid or array_like of shape (H, W) or (T, H, W)
+    centres : array_like, optional
+        Centre heatmap of the same shape as ``grid.probs``.
+    centre_threshold, samples_per_unit, expected_size, mask_mass :
+        As in :func:`perception.detect_objects`.
+    dt : float, default=0.5
+        Seconds between timesteps.
+    footprint_radius : float, default=0.25
+        Disc footprint of each detected object in metres.
+    **em_settings
+        ``tol``, ``max_iter``, ``reg_covar`` of the mixture fit.
+
+    Returns
+    -------
+    Perception
+    """
+    if not isinstance(grid, BEVGrid):
+        grid = BEVGrid(grid)
+    per_t = [
+        detect_objects(grid, t, centres, centre_threshold=centre_threshold,
+                       samples_per_unit=samples_per_unit, expected_size=expected_size,
+                       mask_mass=mask_mass, **em_settings)
+        for t in range(grid.n_timesteps)
+    ]
+    undetected = GridUndetected(grid, per_t, expected_size)
+    return Perception(per_t, undetected, dt=dt, footprint_radius=footprint_radius, grid=grid)

@@ -1,0 +1,178 @@
+"""Overlap, undetected-object probability and the region occupancy query (DESIGN §4).
+
+The ROQ of a region R is
+
+    p_occ(R) = 1 - (1 - p_uo(R)) * prod_k (1 - p_obj,k * p_overlap,k(R)),
+
+the probability that at least one object, detected or not, occupies R, treating the undetected
+mass and the detected objects as independent. ``p_overlap,k(R)`` is the probability that object k's
+footprint meets R: its centre (Gaussian) lies in R grown by the footprint (a disc, or a mixture
+of discs for shape uncertainty).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from perception._validation import positive, probability
+from perception.detection import Detection
+from perception.grid import BEVGrid
+from perception.regions import RegionSet, cell_sums, gaussian_mass
+
+
+def _regions(region) -> tuple[RegionSet, bool]:
+    """A RegionSet and whether the caller passed a single region (to return a scalar)."""
+    if isinstance(region, RegionSet):
+        return region, False
+    single = not isinstance(region, Sequence | np.ndarray) or (
+        isinstance(region, np.ndarray) and region.dtype != object
+    )
+    return RegionSet([region] if single else region), single
+
+
+def _check_detections(detections) -> list[Detection]:
+    detections = list(detections)
+    for i, d in enumerate(detections):
+        if not isinstance(d, Detection):
+            raise ValueError(f"detections[{i}] must be a Detection, got {type(d).__name__}")
+    return detections
+
+
+def overlap_matrix(detections: Sequence[Detection], regions: RegionSet,
+                   footprint_radius: float = 0.0) -> np.ndarray:
+    """p_overlap for every detection and region, shape (K, M).
+
+    A detection with an :class:`~perception.detection.Extent` uses its own radius distribution;
+    the others use ``footprint_radius``.
+    """
+    footprint_radius = positive(footprint_radius, "footprint_radius", allow_zero=True)
+    out = np.zeros((len(detections), len(regions)))
+    groups: dict[float, list[tuple[int, float]]] = {}
+    for i, d in enumerate(detections):
+        if d.extent is None:
+            groups.setdefault(footprint_radius, []).append((i, 1.0))
+        else:
+            for radius, weight in zip(d.extent.radii, d.extent.weights):
+                groups.setdefault(radius, []).append((i, weight))
+    for radius, members in groups.items():
+        idx = np.array([i for i, _ in members])
+        weight = np.array([w for _, w in members])
+        means = np.stack([detections[i].mean for i in idx])
+        covs = np.stack([detections[i].cov for i in idx])
+        mass = gaussian_mass(means, covs, regions.dilated(radius))
+        np.add.at(out, idx, weight[:, None] * mass)
+    return np.clip(out, 0.0, 1.0)
+
+
+def overlap_probability(detection: Detection, region, footprint_radius: float = 0.0) -> float:
+    """Probability that the object's footprint meets ``region``.
+
+    That is the probability that the centre, distributed as the detection's location Gaussian,
+    lies in ``region`` dilated by the footprint (a disc of ``footprint_radius`` metres, or the
+    detection's own :class:`~perception.detection.Extent` when it has one). Computed in closed
+    form (Owen's T), accurate to about 1e-9 in absolute terms.
+
+    Parameters
+    ----------
+    detection : Detection
+    region : shapely Polygon or MultiPolygon
+        In ego metres; may extend beyond the grid.
+    footprint_radius : float, default=0.0
+
+    Returns
+    -------
+    float in [0, 1]
+    """
+    (detection,) = _check_detections([detection])
+    regions, _ = _regions(region)
+    return float(overlap_matrix([detection], regions, footprint_radius)[0, 0])
+
+
+def undetected_mass(grid: BEVGrid, detections: Sequence[Detection], t: int = 0) -> np.ndarray:
+    """Probabilities of timestep ``t`` with every detection mask of that timestep zeroed."""
+    t = grid.check_t(t)
+    free = np.array(grid.probs[t], dtype=np.float64)
+    for i, d in enumerate(_check_detections(detections)):
+        if d.t != t:
+            continue
+        if d.mask is None or d.mask.shape != grid.shape:
+            raise ValueError(f"detections[{i}] needs a mask of shape {grid.shape}")
+        free[d.mask] = 0.0
+    return free
+
+
+def undetected_probability(grid: BEVGrid, detections: Sequence[Detection], region, t: int = 0,
+                           expected_size: float = 5.0, clip: bool = True):
+    """Probability of undetected objects in ``region`` at timestep ``t``.
+
+    ``p_uo(R) = sum of p_ij over cells of R outside every detection mask / S_exp`` (a cell is in
+    R when its centre is). Detections of other timesteps are ignored.
+
+    Parameters
+    ----------
+    grid : BEVGrid
+    detections : sequence of Detection
+        Those of timestep ``t`` must carry masks on this grid.
+    region : shapely geometry, sequence of geometries, or RegionSet
+    t : int, default=0
+    expected_size : float, default=5.0
+        S_exp in cells.
+    clip : bool, default=True
+        Clip to [0, 1] (the raw value is what calibration is fitted on).
+
+    Returns
+    -------
+    float, or ndarray of shape (M,) for several regions.
+    """
+    if not isinstance(grid, BEVGrid):
+        raise ValueError(f"grid must be a BEVGrid, got {type(grid).__name__}")
+    expected_size = positive(expected_size, "expected_size")
+    regions, single = _regions(region)
+    p = cell_sums(grid, undetected_mass(grid, detections, t), regions) / expected_size
+    if clip:
+        p = np.minimum(p, 1.0)
+    return float(p[0]) if single else p
+
+
+def combine_occupancy(p_undetected, presence, overlap) -> np.ndarray:
+    """The ROQ formula on arrays: p_uo (M,), clipped presence (K,), overlap (K, M) -> (M,)."""
+    p_free_detected = np.prod(1.0 - presence[:, None] * overlap, axis=0)
+    return 1.0 - (1.0 - p_undetected) * p_free_detected
+
+
+def region_occupancy(region, detections: Sequence[Detection], p_undetected,
+                     footprint_radius: float = 0.25):
+    """Region occupancy query: probability that ``region`` is not free.
+
+    Parameters
+    ----------
+    region : shapely geometry, sequence of geometries, or RegionSet
+    detections : sequence of Detection
+        Detected objects at the queried timestep; presence is clipped to [0, 1] here.
+    p_undetected : float or array_like of shape (M,)
+        Probability of undetected objects in each region, in [0, 1].
+    footprint_radius : float, default=0.25
+        Disc footprint radius (metres) for detections without an ``extent``.
+
+    Returns
+    -------
+    float, or ndarray of shape (M,) for several regions.
+    """
+    detections = _check_detections(detections)
+    regions, single = _regions(region)
+    p_uo = np.asarray(p_undetected, dtype=float)
+    if p_uo.ndim == 0:
+        p_uo = np.full(len(regions), probability(p_uo, "p_undetected"))
+    elif p_uo.shape != (len(regions),):
+        raise ValueError(
+            f"p_undetected must be a scalar or have one value per region ({len(regions)}), "
+            f"got shape {p_uo.shape}"
+        )
+    for v in p_uo:
+        probability(v, "p_undetected")
+    presence = np.array([d.presence_probability for d in detections])
+    overlap = overlap_matrix(detections, regions, footprint_radius)
+    p = combine_occupancy(p_uo, presence, overlap)
+    return float(p[0]) if single else p
