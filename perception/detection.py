@@ -75,6 +75,9 @@ class Detection:
         Timestep the detection belongs to (0 = now, t > 0 = predicted location).
     extent : Extent, optional
         Footprint distribution; None means "use the footprint radius given to the query".
+    track_id : int, optional
+        Identity of the object across timesteps: detections of one object at different t share
+        it (a trajectory). None when the detector gives no association.
     """
 
     mean: np.ndarray
@@ -83,6 +86,7 @@ class Detection:
     mask: np.ndarray | None = field(default=None, repr=False)
     t: int = 0
     extent: Extent | None = None
+    track_id: int | None = None
 
     def __post_init__(self):
         mean = finite_array(self.mean, "mean", shape=(2,))

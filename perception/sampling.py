@@ -1,0 +1,140 @@
+"""Sampling worlds from a Perception's own generative model (for Monte Carlo checks).
+
+The ROQ treats every detected object as an independent Bernoulli(presence) event with a Gaussian
+centre and a disc footprint, and undetected objects as independent of them. Sampling that model
+lets a planner's claimed risk be checked by simulation: draw many worlds, count collisions.
+
+Across timesteps, detections that share a ``track_id`` are coupled: one uniform draw decides
+presence at every timestep (present at t when u < p_t) and one standard normal vector moves the
+centre (x_t = mean_t + L_t z), so a track is one object moving along its predicted trajectory.
+Detections without a track id are sampled independently per timestep.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+
+from perception._validation import positive
+from perception.detection import PEDESTRIAN_RADIUS
+from perception.regions import RegionSet, as_region
+
+
+@dataclass(frozen=True)
+class SampledObjects:
+    """Detected objects of ``n_worlds`` sampled worlds at one timestep.
+
+    Attributes
+    ----------
+    present : ndarray of bool, shape (n_worlds, K)
+    centres : ndarray of shape (n_worlds, K, 2)
+    radii : ndarray of shape (n_worlds, K)
+        Footprint radius of each object (drawn from its extent distribution).
+    """
+
+    present: np.ndarray
+    centres: np.ndarray
+    radii: np.ndarray
+
+
+def sample_detected(perception, n_worlds: int, rng: np.random.Generator) -> list[SampledObjects]:
+    """Sample the detected objects of ``n_worlds`` worlds, one entry per timestep.
+
+    Parameters
+    ----------
+    perception : Perception
+    n_worlds : int
+    rng : numpy.random.Generator
+
+    Returns
+    -------
+    list of SampledObjects, one per timestep of ``perception``.
+    """
+    if int(n_worlds) != n_worlds or n_worlds < 1:
+        raise ValueError(f"n_worlds must be a positive integer, got {n_worlds!r}")
+    if not isinstance(rng, np.random.Generator):
+        raise ValueError("rng must be a numpy.random.Generator")
+    n_worlds = int(n_worlds)
+    shared: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def draws(track_id):
+        if track_id is None:
+            return rng.random(n_worlds), rng.standard_normal((n_worlds, 2))
+        if track_id not in shared:
+            shared[track_id] = (rng.random(n_worlds), rng.standard_normal((n_worlds, 2)))
+        return shared[track_id]
+
+    out = []
+    for t in range(perception.n_timesteps):
+        dets = perception.objects(t)
+        k = len(dets)
+        present = np.zeros((n_worlds, k), dtype=bool)
+        centres = np.zeros((n_worlds, k, 2))
+        radii = np.full((n_worlds, k), perception.footprint_radius)
+        for i, d in enumerate(dets):
+            u, z = draws(d.track_id)
+            present[:, i] = u < d.presence_probability
+            chol = np.linalg.cholesky(d.cov + 1e-12 * np.eye(2))
+            centres[:, i] = d.mean + z @ chol.T
+            if d.extent is not None:
+                radii[:, i] = rng.choice(d.extent.radii, size=n_worlds, p=d.extent.weights)
+        out.append(SampledObjects(present, centres, radii))
+    return out
+
+
+class PoissonUndetected:
+    """Undetected objects as a Poisson process of constant intensity over a support polygon.
+
+    The probability of an undetected object occupying region R is
+    ``1 - exp(-intensity * area((R grown by radius) ∩ support))``: the chance that at least one
+    centre falls where its disc footprint would meet R. Usable as the ``undetected`` argument of
+    :class:`~perception.interface.Perception` (static over timesteps), and sampled by
+    :meth:`sample` with exactly that law.
+
+    Parameters
+    ----------
+    support : shapely Polygon
+        Where undetected objects can be, ego metres.
+    intensity : float
+        Expected number of undetected objects per square metre of the support.
+    radius : float, default=0.25
+        Footprint radius of an undetected object, metres.
+    """
+
+    def __init__(self, support, intensity: float, radius: float = PEDESTRIAN_RADIUS):
+        self.support = as_region(support, "support")
+        self.intensity = positive(intensity, "intensity", allow_zero=True)
+        self.radius = positive(radius, "radius", allow_zero=True)
+
+    def many(self, regions: RegionSet, t: int = 0) -> np.ndarray:
+        """p_uo for each region of a RegionSet."""
+        grown = regions.dilated(self.radius).geometries
+        areas = shapely.area(shapely.intersection(np.array(grown, dtype=object), self.support))
+        return -np.expm1(-self.intensity * np.asarray(areas, dtype=float))
+
+    def __call__(self, region, t: int = 0) -> float:
+        return float(self.many(RegionSet(region), t)[0])
+
+    def sample(self, n_worlds: int, rng: np.random.Generator):
+        """Centres of the undetected objects of ``n_worlds`` worlds.
+
+        Returns
+        -------
+        centres : ndarray of shape (n, 2)
+            All sampled centres, concatenated over worlds.
+        world : ndarray of int, shape (n,)
+            The world each centre belongs to.
+        """
+        counts = rng.poisson(self.intensity * self.support.area, size=int(n_worlds))
+        total = int(counts.sum())
+        minx, miny, maxx, maxy = self.support.bounds
+        points = np.empty((0, 2))
+        # Rejection sampling from the bounding box: uniform over the support.
+        while len(points) < total:
+            need = total - len(points)
+            cand = rng.uniform((minx, miny), (maxx, maxy), size=(2 * need + 16, 2))
+            inside = shapely.contains_xy(self.support, cand[:, 0], cand[:, 1])
+            points = np.vstack([points, cand[inside][:need]])
+        return points, np.repeat(np.arange(int(n_worlds)), counts)
