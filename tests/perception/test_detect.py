@@ -1,0 +1,168 @@
+"""Detection: peak finding, weighted EM against scikit-learn, recovery of known objects."""
+
+import numpy as np
+import pytest
+from sklearn.mixture import GaussianMixture
+
+from perception import BEVGrid, detect_objects, find_centres, fit_weighted_gmm
+from perception.detect import mahalanobis_threshold, stratified_samples
+from perception.scenes.render import render_gaussian_blobs
+
+
+def blob_grid(means, sds, masses, rho=None, seed=None, background=0.0, specks=0):
+    """Gaussian blobs on a uniform background, plus isolated faint false-positive specks."""
+    means = np.asarray(means, float)
+    sds = np.asarray(sds, float)
+    rho = np.zeros(len(means)) if rho is None else np.asarray(rho, float)
+    covs = np.array([[[a * a, r * a * b], [r * a * b, b * b]] for (a, b), r in zip(sds, rho)])
+    probs = render_gaussian_blobs(means, covs, masses)
+    rng = np.random.default_rng(seed)
+    if background:
+        probs = probs + rng.uniform(0, background, probs.shape)
+    if specks:
+        idx = rng.integers(0, 200, (specks, 2))
+        probs[idx[:, 0], idx[:, 1]] = rng.uniform(0.005, 0.08, specks)
+    return probs, covs
+
+
+# ------------------------------------------------------------------------------- centres
+def test_find_centres_keeps_local_maxima_above_threshold():
+    h = np.zeros((8, 8))
+    h[2, 2] = 0.5
+    h[2, 3] = 0.4  # neighbour of a higher cell: suppressed
+    h[6, 6] = 0.2
+    h[0, 7] = 0.3  # on the border
+    h[5, 1] = 0.05  # below threshold
+    np.testing.assert_array_equal(find_centres(h, 0.1), [[0, 7], [2, 2], [6, 6]])
+
+
+def test_plateaus_merge_into_one_centre_unless_disabled():
+    h = np.zeros((6, 6))
+    h[2:4, 2:4] = 1.0  # a saturated 2x2 plateau
+    np.testing.assert_allclose(find_centres(h, 0.1), [[2.5, 2.5]])
+    assert len(find_centres(h, 0.1, merge_plateaus=False)) == 4
+
+
+# ------------------------------------------------------------------------------- EM vs sklearn
+GRIDS = [
+    # (means, sds, masses, rho); peaks stay below probability 1
+    ([[10.0, 2.0], [-15.0, 8.0]], [[0.6, 0.55], [0.8, 0.6]], [4.0, 4.5], [0.0, 0.3]),
+    ([[5.0, 0.3], [7.6, 0.9], [20.0, -12.0]], [[0.6, 0.65], [0.7, 0.6], [1.0, 0.6]],
+     [4.5, 3.5, 4.0], [0.2, -0.4, 0.0]),
+    ([[30.1, 30.2], [31.9, 29.7], [-40.3, 3.3], [0.6, -22.2]],
+     [[0.6, 0.6], [0.55, 0.7], [0.9, 0.5], [0.55, 0.55]], [4.5, 4.0, 2.5, 4.5],
+     [0.0, 0.1, 0.5, 0.0]),
+]
+
+
+@pytest.mark.parametrize("case", range(len(GRIDS)))
+def test_weighted_em_matches_sklearn_on_duplicated_samples(case):
+    # With means_init alone, scikit-learn still takes the initial weights and covariances from
+    # its own k-means (k-means++ seeds); on blob grids that k-means finds the blobs, as ours
+    # (seeded at the peaks) does, and the fits must agree. Background stays below 0.005, the
+    # cut of round(100 p), so only the blobs are sampled.
+    probs, _ = blob_grid(*GRIDS[case], seed=case, background=0.004)
+    cells, counts = stratified_samples(probs, 100)
+    peaks = find_centres(probs, 0.1)
+    duplicated = np.repeat(cells, counts.astype(int), axis=0)
+    assert len(duplicated) == counts.sum()
+
+    ours = fit_weighted_gmm(cells, counts, peaks)
+    ref = GaussianMixture(len(peaks), means_init=peaks, random_state=0).fit(duplicated)
+    order = [int(np.argmin(np.linalg.norm(ref.means_ - m, axis=1))) for m in ours.means]
+    np.testing.assert_allclose(ours.means, ref.means_[order], atol=0.05)
+    assert abs(ours.score(cells, counts) - ref.score(duplicated)) < 1e-3
+
+
+def test_weighted_em_reproduces_sklearn_iterates_from_identical_initialisation():
+    # Hand both the same full initialisation (sklearn then skips its k-means): every EM
+    # iterate must agree to rounding, whatever the number of iterations, here with isolated
+    # false-positive specks that k-means++ seeding would otherwise latch onto.
+    probs, _ = blob_grid(*GRIDS[1], seed=7, background=0.004, specks=25)
+    cells, counts = stratified_samples(probs, 100)
+    peaks = find_centres(probs, 0.1)
+    k = len(peaks)
+    labels = np.argmin(((cells[:, None] - peaks[None]) ** 2).sum(-1), axis=1)
+    resp = np.eye(k)[labels]
+    w = counts[:, None] * resp
+    nk = w.sum(0)
+    mu = (w.T @ cells) / nk[:, None]
+    covs = np.stack([((w[:, j, None] * (cells - mu[j])).T @ (cells - mu[j])) / nk[j]
+                     + 1e-6 * np.eye(2) for j in range(k)])
+    duplicated = np.repeat(cells, counts.astype(int), axis=0)
+    for max_iter in (1, 3, 50):
+        ours = fit_weighted_gmm(cells, counts, peaks, resp_init=resp, max_iter=max_iter, tol=0)
+        ref = GaussianMixture(k, weights_init=nk / nk.sum(), means_init=peaks,
+                              precisions_init=np.linalg.inv(covs), max_iter=max_iter,
+                              tol=0).fit(duplicated)
+        np.testing.assert_allclose(ours.means, ref.means_, atol=1e-8)
+        np.testing.assert_allclose(ours.covariances, ref.covariances_, atol=1e-8)
+        np.testing.assert_allclose(ours.weights, ref.weights_, atol=1e-10)
+
+
+# ------------------------------------------------------------------------------- recovery
+@pytest.mark.parametrize(
+    "means, sds, masses, rho",
+    [
+        # separated
+        ([[12.0, -3.0], [-20.0, 15.0], [35.0, 30.0]], [[0.6, 0.55], [0.8, 0.6], [0.55, 0.55]],
+         [4.5, 4.0, 3.0], [0.0, 0.3, 0.0]),
+        # touching: the sampled supports (p > 0.005, radius ~1.7 m) meet
+        ([[8.0, 1.0], [8.0, 4.2]], [[0.6, 0.55], [0.55, 0.55]], [4.5, 4.0], [0.0, -0.2]),
+        ([[20.0, -5.0], [22.9, -4.0]], [[0.6, 0.55], [0.55, 0.6]], [4.5, 3.0], [0.3, 0.0]),
+    ],
+)
+def test_detection_recovers_known_objects(means, sds, masses, rho):
+    probs, covs = blob_grid(means, sds, masses, rho)
+    grid = BEVGrid(probs)
+    dets = detect_objects(grid)
+    assert len(dets) == len(means)
+    for mean, cov, mass in zip(np.asarray(means), covs, masses):
+        d = min(dets, key=lambda d: np.linalg.norm(d.mean - mean))
+        assert np.linalg.norm(d.mean - mean) < 0.25
+        assert np.linalg.norm(d.cov - cov) / np.linalg.norm(cov) < 0.20
+        # Mass actually rendered for this blob alone.
+        alone = render_gaussian_blobs([mean], [cov], [mass]).sum()
+        assert abs(d.presence - alone / 5.0) < 0.05
+
+
+def test_masks_and_presence_follow_their_definitions():
+    probs, _ = blob_grid(*GRIDS[2], seed=3, background=0.004, specks=25)
+    grid = BEVGrid(probs)
+    dets = detect_objects(grid, mask_mass=0.99)
+    rows, cols = np.meshgrid(np.arange(200), np.arange(200), indexing="ij")
+    centres = grid.to_metric(np.stack([rows, cols], -1).astype(float))
+    k2 = -2 * np.log(0.01)
+    assert abs(mahalanobis_threshold(0.99) - k2) < 1e-12
+    for d in dets:
+        diff = centres - d.mean
+        maha = np.einsum("...i,ij,...j->...", diff, np.linalg.inv(d.cov), diff)
+        np.testing.assert_array_equal(d.mask, maha <= k2)
+        assert d.presence == pytest.approx(probs[maha <= k2].sum() / 5.0, rel=1e-12)
+
+
+def test_centre_heatmap_sets_the_components():
+    probs, _ = blob_grid([[10.0, 0.0], [11.5, 0.0]], [[0.6, 0.5], [0.6, 0.5]], [5.0, 5.0])
+    grid = BEVGrid(probs)
+    heat = np.zeros_like(probs)
+    heat[tuple(np.round(grid.to_cell([10.0, 0.0])).astype(int))] = 0.9
+    dets = detect_objects(grid, centres=heat)
+    assert len(dets) == 1
+    with pytest.raises(ValueError, match="centres must match probs"):
+        detect_objects(grid, centres=np.zeros((10, 10)))
+
+
+def test_all_zero_grid_has_no_detections():
+    assert detect_objects(BEVGrid(np.zeros((200, 200)))) == []
+
+
+def test_bad_arguments():
+    grid = BEVGrid(np.zeros((2, 50, 50)))
+    with pytest.raises(ValueError, match="t must be in"):
+        detect_objects(grid, t=2)
+    with pytest.raises(ValueError, match="grid must be a BEVGrid"):
+        detect_objects(np.zeros((50, 50)))
+    with pytest.raises(ValueError, match="mask_mass"):
+        detect_objects(grid, mask_mass=1.0)
+    with pytest.raises(ValueError, match="expected_size"):
+        detect_objects(grid, expected_size=-1)
