@@ -1,0 +1,178 @@
+"""Footprints, trajectory sets and corridors, checked against closed-form circle geometry."""
+
+import numpy as np
+import pytest
+import shapely
+from shapely.geometry import Polygon
+
+from calperun_plan.trajectories import (
+    CORRIDOR_TOLERANCE,
+    PAPER_TURN_RATES,
+    Footprint,
+    Trajectory,
+    braking_poses,
+    paper_trajectories,
+    trajectory_set,
+)
+
+
+def arc_pose(speed, turn_rate, dt, s):
+    """Pose after travelling for ``s`` steps (fractional) along a constant-turn arc from the
+    origin: a circle of radius r = speed*dt/turn_rate, written out independently of the code."""
+    if abs(turn_rate) < 1e-12:
+        return np.array([speed * dt * s, 0.0, 0.0])
+    r = speed * dt / turn_rate
+    th = turn_rate * s
+    return np.array([r * np.sin(th), r * (1 - np.cos(th)), th])
+
+
+def rectangle(pose, length, width):
+    x, y, th = pose
+    c, s = np.cos(th), np.sin(th)
+    local = [(length / 2, width / 2), (-length / 2, width / 2), (-length / 2, -width / 2),
+             (length / 2, -width / 2)]
+    return Polygon([(x + c * a - s * b, y + s * a + c * b) for a, b in local])
+
+
+# ---------------------------------------------------------------------------------------------
+def test_footprint_corners_match_rotated_rectangle():
+    fp = Footprint(4.0, 2.0)
+    pose = (1.0, -2.0, 0.7)
+    got = Polygon(fp.corners(np.array(pose)))
+    assert got.symmetric_difference(rectangle(pose, 4.0, 2.0)).area < 1e-12
+    assert fp.circumradius == pytest.approx(np.hypot(2.0, 1.0))
+
+
+@pytest.mark.parametrize("kw", [{"length": 0}, {"width": -1.0}, {"length": float("nan")},
+                                {"width": float("inf")}])
+def test_footprint_rejects_bad_sizes(kw):
+    name = next(iter(kw))
+    with pytest.raises(ValueError, match=name):
+        Footprint(**kw)
+
+
+def test_paper_set_geometry():
+    trajs = paper_trajectories()
+    assert len(trajs) == 26
+    assert [t.braking for t in trajs] == [False] * 25 + [True]
+    rates = np.array(PAPER_TURN_RATES)
+    # -0.3 .. 0.3 rad per step in steps of 0.025, symmetric about zero.
+    np.testing.assert_allclose(rates, np.linspace(-0.3, 0.3, 25), atol=1e-12)
+    for t, w in zip(trajs[:25], rates):
+        assert t.n_steps == 4 and t.dt == 0.5
+        # Every step is an arc of 5 m (10 m/s for 0.5 s), whose chord is 2 r sin(w/2).
+        chord = 5.0 if w == 0 else 2 * (5.0 / w) * np.sin(w / 2)
+        np.testing.assert_allclose(t.step_lengths, abs(chord), rtol=1e-12)
+        for k in range(5):
+            np.testing.assert_allclose(t.poses[k], arc_pose(10.0, w, 0.5, k), atol=1e-12)
+    # Mirrored: the trajectory of -w is the one of +w reflected in the x axis.
+    for i in range(12):
+        a, b = trajs[i].poses, trajs[24 - i].poses
+        np.testing.assert_allclose(a[:, 0], b[:, 0], atol=1e-12)
+        np.testing.assert_allclose(a[:, 1:], -b[:, 1:], atol=1e-12)
+    # The straight one reaches 20 m; the sharpest turn r sin(1.2) with r = 5/0.3.
+    assert trajs[12].progress == pytest.approx(20.0)
+    assert trajs[0].progress == pytest.approx(5 / 0.3 * np.sin(1.2))
+    without = paper_trajectories(include_braking=False)
+    assert len(without) == 25 and not any(t.braking for t in without)
+
+
+def test_braking_trajectory_is_constant_deceleration_to_a_stop():
+    trajs = trajectory_set(speeds=(8.0,), turn_rates=(0.0,), steps=6, dt=0.5,
+                           braking_deceleration=4.0)
+    brake = trajs[-1]
+    assert brake.braking and not trajs[0].braking
+    t = np.arange(7) * 0.5
+    # x(t) = v t - a t^2 / 2 until v/a = 2 s, then standing at v^2 / (2a) = 8 m.
+    expected = np.where(t < 2.0, 8 * t - 2 * t**2, 8.0)
+    np.testing.assert_allclose(brake.poses[:, 0], expected, atol=1e-12)
+    np.testing.assert_allclose(brake.poses[:, 1:], 0.0)
+    np.testing.assert_allclose(braking_poses(8.0, 4.0, 6, 0.5), brake.poses)
+    # Starts from the fastest speed unless told otherwise.
+    fast = trajectory_set(speeds=(5.0, 10.0), turn_rates=(0.1,), steps=2, dt=0.5)
+    assert fast[-1].poses[1, 0] == pytest.approx(10 * 0.5 - 0.5 * 6.0 * 0.25)
+    assert len(fast) == 3
+
+
+@pytest.mark.parametrize("index", [0, 3, 9, 12, 20, 24, 25])
+def test_corridor_contains_every_footprint_along_the_path(index):
+    fp = Footprint()
+    traj = paper_trajectories()[index]
+    corridor = traj.corridor(fp)
+    steps = traj.step_corridors(fp)
+    assert len(steps) == traj.n_steps
+    slack = 1e-9
+    for k in range(1, traj.n_steps + 1):
+        p0, p1 = traj.poses[k - 1], traj.poses[k]
+        for f in np.linspace(0.0, 1.0, 41):
+            if traj.braking:
+                # Straight line: interpolating x is exact.
+                pose = p0 + f * (p1 - p0)
+            else:
+                w = PAPER_TURN_RATES[index]
+                pose = arc_pose(10.0, w, 0.5, k - 1 + f)
+            box = rectangle(pose, fp.length, fp.width)
+            assert shapely.buffer(steps[k - 1], slack).covers(box), (k, f)
+            assert shapely.buffer(corridor, slack).covers(box), (k, f)
+
+
+def test_corridor_is_tight():
+    """The outward simplification adds at most a few tolerances around the exact sweep."""
+    fp = Footprint(4.5, 2.0)
+    straight = paper_trajectories()[12]
+    exact = shapely.box(-2.25, -1.0, 22.25, 1.0)
+    corridor = straight.corridor(fp)
+    assert corridor.covers(exact)
+    assert corridor.area - exact.area < 3 * CORRIDOR_TOLERANCE * exact.length
+    # A turning corridor: larger than the straight one's exact area but not by much more
+    # than the extra width swept by the turning corners.
+    turning = paper_trajectories()[0].corridor(fp)
+    assert exact.area < turning.area < 1.3 * exact.area
+
+
+def test_trajectory_properties():
+    poses = np.array([[0, 0, 0], [3, 4, 0.1], [6, 8, 0.2]], dtype=float)
+    traj = Trajectory(poses, 0.5, name="x")
+    assert traj.n_steps == 2
+    np.testing.assert_allclose(traj.times, [0, 0.5, 1.0])
+    np.testing.assert_allclose(traj.step_lengths, [5, 5])
+    assert traj.arc_length == pytest.approx(10)
+    assert traj.progress == pytest.approx(6)
+    with pytest.raises(ValueError):
+        traj.poses[0, 0] = 1.0  # read-only
+
+
+@pytest.mark.parametrize(
+    ("poses", "dt", "match"),
+    [
+        (np.full((5, 3), np.nan), 0.5, "poses"),
+        (np.array([[0, 0, 0], [1, np.inf, 0]]), 0.5, "poses"),
+        (np.zeros((5, 2)), 0.5, "poses"),
+        (np.zeros((1, 3)), 0.5, "poses"),
+        (np.zeros((3, 3)), 0.0, "dt"),
+        (np.zeros((3, 3)), float("nan"), "dt"),
+        (np.zeros((3, 3)), -0.5, "dt"),
+    ],
+)
+def test_trajectory_rejects_bad_input(poses, dt, match):
+    with pytest.raises(ValueError, match=match):
+        Trajectory(poses, dt)
+
+
+@pytest.mark.parametrize(
+    ("kw", "match"),
+    [
+        ({"speeds": ()}, "speeds"),
+        ({"speeds": (-1.0,)}, "speeds"),
+        ({"speeds": (np.nan,)}, "speeds"),
+        ({"turn_rates": ()}, "turn_rates"),
+        ({"turn_rates": (np.inf,)}, "turn_rates"),
+        ({"steps": 0}, "steps"),
+        ({"steps": 2.5}, "steps"),
+        ({"dt": 0.0}, "dt"),
+        ({"braking_deceleration": 0.0}, "braking_deceleration"),
+    ],
+)
+def test_trajectory_set_rejects_bad_input(kw, match):
+    with pytest.raises(ValueError, match=match):
+        trajectory_set(**kw)
