@@ -131,12 +131,27 @@ class Trajectory:
             ]
         return list(self._cache[key])
 
+    def prefix_corridors(self, footprint: Footprint) -> list[Polygon]:
+        """Area swept during steps 1..k, for k = 1..N; the last one is :meth:`corridor`.
+
+        Built incrementally, prefix k = simplified (prefix k-1 ∪ step k), so the prefixes are
+        nested (up to floating point): occupancy probabilities of consecutive prefixes never
+        decrease and their differences are first-collision probabilities per step. Each
+        simplification grows the boundary by at most ``CORRIDOR_TOLERANCE``, so prefix k lies
+        within (k + 1) tolerances of the exact sweep.
+        """
+        key = ("prefixes", footprint)
+        if key not in self._cache:
+            steps = self.step_corridors(footprint)
+            prefixes = [steps[0]]
+            for step in steps[1:]:
+                prefixes.append(_simplify_outward(shapely.union(prefixes[-1], step)))
+            self._cache[key] = prefixes
+        return list(self._cache[key])
+
     def corridor(self, footprint: Footprint) -> Polygon:
         """Union of the step corridors: everything the footprint touches from t = 0 to N dt."""
-        key = ("union", footprint)
-        if key not in self._cache:
-            self._cache[key] = _simplify_outward(shapely.union_all(self.step_corridors(footprint)))
-        return self._cache[key]
+        return self.prefix_corridors(footprint)[-1]
 
     def __repr__(self) -> str:
         label = f"{self.name!r}, " if self.name else ""
@@ -176,6 +191,11 @@ def _simplify_outward(polygon):
     """Fewer vertices, still a superset: Douglas-Peucker moves the boundary by at most the
     tolerance, and growing by the tolerance (mitred corners) restores containment."""
     simplified = shapely.simplify(polygon, CORRIDOR_TOLERANCE, preserve_topology=True)
+    # Dropping collinear vertices moves nothing; then a nanometre of growth (for floating
+    # point) is enough and repeated simplification does not inflate the corridor.
+    snug = shapely.buffer(simplified, 1e-9, join_style="mitre")
+    if snug.covers(polygon):
+        return snug
     return shapely.buffer(simplified, CORRIDOR_TOLERANCE, join_style="mitre")
 
 

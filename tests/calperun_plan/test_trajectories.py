@@ -176,3 +176,22 @@ def test_trajectory_rejects_bad_input(poses, dt, match):
 def test_trajectory_set_rejects_bad_input(kw, match):
     with pytest.raises(ValueError, match=match):
         trajectory_set(**kw)
+
+
+@pytest.mark.parametrize("index", [0, 7, 12, 25])
+def test_prefix_corridors_are_nested_and_end_in_the_corridor(index):
+    fp = Footprint()
+    traj = paper_trajectories()[index]
+    prefixes = traj.prefix_corridors(fp)
+    steps = traj.step_corridors(fp)
+    assert len(prefixes) == traj.n_steps
+    assert prefixes[-1] is traj.corridor(fp)
+    for k in range(traj.n_steps):
+        grown = shapely.buffer(prefixes[k], 1e-9)
+        for j in range(k + 1):
+            assert grown.covers(steps[j])
+        if k:
+            assert grown.covers(prefixes[k - 1])
+        # Not much more than the steps it covers.
+        exact = shapely.union_all(steps[: k + 1])
+        assert prefixes[k].area - exact.area < 5 * CORRIDOR_TOLERANCE * exact.length
