@@ -19,7 +19,7 @@ import numpy as np
 from perception._validation import positive, probability
 from perception.detection import Detection
 from perception.grid import BEVGrid
-from perception.regions import RegionSet, cell_sums, gaussian_mass
+from perception.regions import RegionSet, as_region, cell_sums, gaussian_mass
 
 
 def _regions(region) -> tuple[RegionSet, bool]:
@@ -29,7 +29,9 @@ def _regions(region) -> tuple[RegionSet, bool]:
     single = not isinstance(region, Sequence | np.ndarray) or (
         isinstance(region, np.ndarray) and region.dtype != object
     )
-    return RegionSet([region] if single else region), single
+    if single:
+        return RegionSet([as_region(region, "region")]), True
+    return RegionSet(region), False
 
 
 def _check_detections(detections) -> list[Detection]:

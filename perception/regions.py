@@ -18,7 +18,7 @@ from collections.abc import Sequence
 
 import numpy as np
 import shapely
-from scipy.special import owens_t
+from scipy.special import ndtr, owens_t
 from shapely.geometry import MultiPolygon, Polygon
 from shapely.geometry.base import BaseGeometry
 from shapely.geometry.polygon import orient
@@ -313,8 +313,10 @@ def _owens_t_edge_terms(a0, a1, b0, b1) -> np.ndarray:
     d0, d1 = b0 - a0, b1 - a1
     len2 = d0 * d0 + d1 * d1
     cross = a0 * b1 - a1 * b0
-    ta_l = a0 * d0 + a1 * d1  # position of a along the edge, times its length
-    tb_l = ta_l + len2
+    # Positions of a and b along the edge from the foot, times its length (each from its own
+    # end point: deriving tb from ta cancels catastrophically when b is next to the origin).
+    ta_l = a0 * d0 + a1 * d1
+    tb_l = b0 * d0 + b1 * d1
     foot_inside = (ta_l < 0) & (tb_l > 0)
     r2 = _OWENS_T_RANGE**2
     close = np.where(foot_inside, cross * cross < r2 * len2,
@@ -325,5 +327,23 @@ def _owens_t_edge_terms(a0, a1, b0, b1) -> np.ndarray:
     c, ll = cross[i], np.sqrt(len2[i])
     abs_c = np.abs(c)
     h = abs_c / ll
-    out[i] = np.sign(c) * (owens_t(h, tb_l[i] / abs_c) - owens_t(h, ta_l[i] / abs_c))
+    out[i] = np.sign(c) * (_owens_t(h, tb_l[i] / abs_c) - _owens_t(h, ta_l[i] / abs_c))
     return out
+
+
+def _owens_t(h: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """Owen's T(h, a) for h >= 0, accurate also for |a| >> 1 with small h.
+
+    scipy's ``owens_t`` loses about 1e-7 when h is tiny and |a| huge (a mean next to an edge
+    of a long segment). For |a| > 1 the identity
+    T(h, a) = [Phi(h) Q(a h) + Phi(a h) Q(h)] / 2 - T(a h, 1/a), with Q = 1 - Phi,
+    moves the work to |a| < 1, where it is accurate; T is odd in a.
+    """
+    abs_a = np.abs(a)
+    out = np.empty_like(h)
+    small = abs_a <= 1.0
+    out[small] = owens_t(h[small], abs_a[small])
+    hb, ab = h[~small], abs_a[~small]
+    ah = ab * hb
+    out[~small] = 0.5 * (ndtr(hb) * ndtr(-ah) + ndtr(ah) * ndtr(-hb)) - owens_t(ah, 1.0 / ab)
+    return np.sign(a) * out

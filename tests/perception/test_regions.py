@@ -1,0 +1,168 @@
+"""Region integrals: cell sums against shapely point tests, Gaussian masses against references."""
+
+import numpy as np
+import pytest
+import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.stats import multivariate_normal, norm
+from shapely.geometry import MultiPolygon, Point, Polygon, box
+
+from perception import BEVGrid, RegionSet
+from perception.regions import as_region, cell_masks, cell_sums, gaussian_mass
+
+GRID = BEVGrid(np.random.default_rng(0).random((200, 200)))
+XX, YY = np.meshgrid(GRID.row_x(), GRID.col_y(), indexing="ij")
+
+
+def star_polygon(rng, centre, r_min, r_max, n):
+    """A random simple (star-shaped, generally concave) polygon."""
+    angles = np.sort(rng.uniform(0, 2 * np.pi, n))
+    radii = rng.uniform(r_min, r_max, n)
+    return Polygon(np.c_[centre[0] + radii * np.cos(angles), centre[1] + radii * np.sin(angles)])
+
+
+REGIONS = [
+    box(0.1, -1.3, 20.2, 1.1),
+    Point(3.3, -2.1).buffer(8.7).difference(Point(4.1, -1.0).buffer(2.9)),  # with a hole
+    Polygon([(0.1, 0.1), (20.3, 1.1), (20.2, 2.3), (5.1, 0.7), (0.3, 8.2)]),  # concave
+    MultiPolygon([box(0.1, 0.1, 3.3, 3.2), box(10.1, 10.2, 14.3, 12.1)]),
+    box(-60.1, -5.2, 10.3, 3.1),  # partly outside the grid
+    box(30.2, -80.3, 90.1, 80.2),  # mostly outside
+    Polygon([(2.1, -0.03), (25.3, 0.41), (25.2, 0.52), (2.0, 0.13)]),  # thin sliver
+]
+
+
+def test_cell_masks_match_shapely_point_in_polygon():
+    masks = cell_masks(GRID, RegionSet(REGIONS))
+    for region, mask in zip(REGIONS, masks):
+        np.testing.assert_array_equal(mask, shapely.contains_xy(region, XX, YY))
+
+
+def test_cell_sums_match_masked_sums():
+    values = GRID.probs[0]
+    sums = cell_sums(GRID, values, RegionSet(REGIONS))
+    expected = [values[shapely.contains_xy(r, XX, YY)].sum() for r in REGIONS]
+    np.testing.assert_allclose(sums, expected, rtol=1e-10, atol=1e-9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31), n=st.integers(3, 25))
+def test_cell_masks_random_polygons(seed, n):
+    rng = np.random.default_rng(seed)
+    poly = star_polygon(rng, rng.uniform(-55, 55, 2), 0.2, rng.uniform(0.5, 30), n)
+    if not poly.is_valid or poly.area == 0:
+        return
+    mask = cell_masks(GRID, RegionSet(poly))[0]
+    np.testing.assert_array_equal(mask, shapely.contains_xy(poly, XX, YY))
+
+
+# ----------------------------------------------------------------------------- Gaussian mass
+def test_mass_of_boxes_under_axis_aligned_gaussians_has_closed_form():
+    means = np.array([[1.0, 0.5], [10.0, -3.0], [0.0, 0.0]])
+    sds = np.array([[0.63, 0.95], [2.0, 0.3], [0.05, 0.05]])
+    covs = np.array([np.diag(s**2) for s in sds])
+    boxes = [box(0, 0, 2, 1), box(-3, -3, 3, 3), box(5, 5, 6, 6), box(9.5, -3.1, 30, 0),
+             box(-0.01, -0.2, 0.02, 0.3), box(-100, -100, 100, 100)]
+    mass = gaussian_mass(means, covs, RegionSet(boxes))
+    for k in range(len(means)):
+        for m, b in enumerate(boxes):
+            x0, y0, x1, y1 = b.bounds
+            fx = norm.cdf(x1, means[k, 0], sds[k, 0]) - norm.cdf(x0, means[k, 0], sds[k, 0])
+            fy = norm.cdf(y1, means[k, 1], sds[k, 1]) - norm.cdf(y0, means[k, 1], sds[k, 1])
+            assert mass[k, m] == pytest.approx(fx * fy, abs=1e-9)
+
+
+@pytest.mark.parametrize("rho", [-0.8, 0.3, 0.95])
+def test_mass_of_quadrant_matches_bivariate_normal_cdf(rho):
+    mean = np.array([2.0, -1.0])
+    cov = np.array([[1.5, rho * np.sqrt(1.5 * 0.4)], [rho * np.sqrt(1.5 * 0.4), 0.4]])
+    corner = np.array([2.7, -1.3])
+    quadrant = box(-200, -200, *corner)
+    got = gaussian_mass(mean[None], cov[None], RegionSet(quadrant))[0, 0]
+    ref = multivariate_normal(mean, cov, abseps=1e-10, releps=1e-10).cdf(corner)
+    assert got == pytest.approx(ref, abs=1e-7)
+
+
+MC_N = 4_000_000
+
+
+@pytest.mark.parametrize("region", REGIONS[1:4] + REGIONS[6:], ids=["hole", "concave", "multi",
+                                                                    "sliver"])
+def test_mass_matches_monte_carlo(region):
+    # Tolerance: 4 standard errors of a 4e6-sample estimate (<= 1e-3 for any p).
+    rng = np.random.default_rng(1)
+    c = region.centroid
+    mean = np.array([c.x + 0.7, c.y - 0.4])
+    cov = np.array([[2.0, 0.9], [0.9, 1.1]])
+    got = gaussian_mass(mean[None], cov[None], RegionSet(region))[0, 0]
+    pts = rng.multivariate_normal(mean, cov, MC_N)
+    p = shapely.contains_xy(region, pts[:, 0], pts[:, 1]).mean()
+    assert abs(got - p) <= 4 * max(np.sqrt(p * (1 - p) / MC_N), 1 / MC_N)
+
+
+def test_mean_on_an_edge_or_vertex_is_not_ambiguous():
+    cov = np.diag([0.4, 0.9])
+    on_edge = 0.5 * (norm.cdf(50, 2.0, 0.9**0.5) - norm.cdf(0.5, 2.0, 0.9**0.5))
+    for mean, expected in [([1.0, 0.5], 0.25), ([1.0, 2.0], on_edge)]:
+        got = gaussian_mass(np.array([mean]), cov[None], RegionSet(box(1.0, 0.5, 50, 50)))
+        assert got[0, 0] == pytest.approx(expected, abs=1e-6)
+
+
+@pytest.mark.parametrize("h", [0.0, 1e-10, 1e-4, 0.3, 2.0, 6.0])
+@pytest.mark.parametrize("a", [-1e11, -40.0, -1.0, 0.2, 0.999, 1.001, 7.0, 1e6, 1e11])
+def test_owens_t_against_quadrature(h, a):
+    from scipy.integrate import quad
+
+    from perception.regions import _owens_t
+
+    # T(h, a) = 1/(2 pi) int_0^a exp(-h^2 (1 + x^2) / 2) / (1 + x^2) dx, integrated piecewise
+    # over decades of x so that quadrature resolves the cut-off near x ~ 1/h.
+    def f(x):
+        return np.exp(-h * h * (1 + x * x) / 2) / (1 + x * x)
+
+    edges = [0.0, 1.0] + [10.0**k for k in range(1, 12) if 10.0**k < abs(a)] + [abs(a)]
+    edges = sorted(set(e for e in edges if e <= abs(a)))
+    ref = sum(quad(f, lo, hi, epsabs=1e-16, epsrel=1e-13, limit=200)[0]
+              for lo, hi in zip(edges[:-1], edges[1:])) / (2 * np.pi) * np.sign(a)
+    assert _owens_t(np.array([h]), np.array([a]))[0] == pytest.approx(ref, abs=1e-12)
+
+
+def test_degenerate_covariance_is_a_point_mass():
+    got = gaussian_mass(np.array([[1.0, 1.0], [5.0, 5.0]]), np.zeros((2, 2, 2)),
+                        RegionSet(box(0, 0, 2, 2)))
+    np.testing.assert_allclose(got[:, 0], [1.0, 0.0], atol=1e-9)
+
+
+def test_dilation_contains_the_exact_minkowski_sum_and_is_tight():
+    region = Polygon([(0, 0), (4, 0), (4, 3), (2, 1), (0, 3)])
+    rs = RegionSet(region)
+    grown = rs.dilated(0.25).geometries[0]
+    exact = region.buffer(0.25, quad_segs=256)
+    assert grown.contains(exact.buffer(-1e-9))
+    assert grown.area - exact.area < 0.25 * (1 / np.cos(np.pi / 32) - 1) * grown.length
+    assert rs.dilated(0.25) is rs.dilated(0.25)  # cached
+
+
+@pytest.mark.parametrize(
+    "region, match",
+    [
+        (Polygon(), "region is empty"),
+        (Polygon([(0, 0), (1, 1), (1, 0), (0, 1)]), "region is invalid"),
+        (Point(0, 0), "must be a Polygon"),
+        (np.zeros((2, 2)), "shape"),
+        ([[0, 0], [1, np.nan], [1, 1]], "NaN"),
+    ],
+)
+def test_bad_regions_are_rejected(region, match):
+    with pytest.raises(ValueError, match=match):
+        as_region(region)
+
+
+def test_bad_region_sets_and_radii():
+    with pytest.raises(ValueError, match="regions must be a non-empty"):
+        RegionSet([])
+    with pytest.raises(ValueError, match=r"regions\[1\] is empty"):
+        RegionSet([box(0, 0, 1, 1), Polygon()])
+    with pytest.raises(ValueError, match="footprint_radius"):
+        RegionSet(box(0, 0, 1, 1)).dilated(-0.1)
