@@ -1,0 +1,220 @@
+"""Pixel-wise calibration of BEV segmentation probabilities by isotonic regression.
+
+One monotone map is applied to every cell (method paper §4.2). Isotonic regression is fitted on
+the *distinct* predicted values, each weighted by how many validation cells carry it and labelled
+with the fraction of those cells that were occupied. For isotonic regression this is exactly the
+fit on all cells (tied inputs are pooled into their weighted mean label before the pool-adjacent-
+violators pass either way), so tens of millions of cells cost one ``np.unique`` rather than a
+pass over every cell. :class:`PixelCounts` builds that histogram frame by frame.
+
+Isotonic outputs are floored at ``1 / n_val`` (n_val = number of validation cells): below the
+smallest frequency a validation set of that size can resolve, a 0 would be an unsupported
+certainty (Allikivi and Kull 2019).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from sklearn.isotonic import isotonic_regression
+
+from perception._validation import finite_array, probability_array
+
+
+class PixelCounts:
+    """Histogram of validation cells by distinct predicted value, built incrementally.
+
+    Examples
+    --------
+    >>> counts = PixelCounts()
+    >>> counts.add(np.array([0.1, 0.1, 0.5]), np.array([0, 1, 1]))
+    >>> counts.add(np.array([0.5]), np.array([0]))
+    >>> counts.values, counts.counts, counts.positives
+    (array([0.1, 0.5]), array([2., 2.]), array([1., 1.]))
+    """
+
+    #: Merge the pending chunks once they hold this many distinct values.
+    merge_threshold = 4_000_000
+
+    def __init__(self):
+        self._chunks: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._pending = 0
+
+    def add(self, p, y, sample_weight=None) -> None:
+        """Add cells: probabilities ``p`` and occupancy labels ``y`` (same shape, any ndim)."""
+        p = probability_array(p, "p")
+        y = np.asarray(y)
+        if y.dtype == bool:
+            y = y.astype(np.float64)
+        y = probability_array(y, "y")
+        if y.shape != p.shape:
+            raise ValueError(f"y must have the shape of p {p.shape}, got {y.shape}")
+        w = None
+        if sample_weight is not None:
+            w = finite_array(sample_weight, "sample_weight", shape=p.shape).ravel()
+            if np.any(w < 0):
+                raise ValueError("sample_weight must be non-negative")
+        values, inverse = np.unique(p.astype(np.float64).ravel(), return_inverse=True)
+        n = np.bincount(inverse, weights=w, minlength=values.size).astype(np.float64)
+        pos = np.bincount(inverse, weights=y.ravel() if w is None else w * y.ravel(),
+                          minlength=values.size)
+        self._chunks.append((values, n, pos))
+        self._pending += values.size
+        if self._pending > self.merge_threshold:
+            self._merge()
+
+    def _merge(self) -> None:
+        if len(self._chunks) <= 1:
+            return
+        values = np.concatenate([c[0] for c in self._chunks])
+        uniq, inverse = np.unique(values, return_inverse=True)
+        n = np.bincount(inverse, np.concatenate([c[1] for c in self._chunks]), uniq.size)
+        pos = np.bincount(inverse, np.concatenate([c[2] for c in self._chunks]), uniq.size)
+        self._chunks = [(uniq, n, pos)]
+        self._pending = uniq.size
+
+    def _merged(self):
+        self._merge()
+        if not self._chunks:
+            raise ValueError("no cells were added to these counts")
+        return self._chunks[0]
+
+    @property
+    def values(self) -> np.ndarray:
+        """Distinct predicted values, ascending."""
+        return self._merged()[0]
+
+    @property
+    def counts(self) -> np.ndarray:
+        """Number (total weight) of cells with each value."""
+        return self._merged()[1]
+
+    @property
+    def positives(self) -> np.ndarray:
+        """Number (weight) of occupied cells with each value."""
+        return self._merged()[2]
+
+    @property
+    def n_cells(self) -> float:
+        """Total number (weight) of cells added."""
+        return float(self.counts.sum())
+
+
+class PixelCalibrator:
+    """Isotonic pixel-wise calibration with outputs floored at ``1 / n_val``.
+
+    Parameters
+    ----------
+    floor : "auto" or float, default="auto"
+        Lower bound of the calibrated probabilities. "auto" is ``1 / n_val``, the number of
+        validation cells (the total ``sample_weight`` when weights are counts).
+
+    Attributes
+    ----------
+    x_thresholds_, y_thresholds_ : ndarray
+        Knots of the fitted piecewise-linear non-decreasing map (redundant knots inside flat
+        pieces removed); inputs outside the knots take the end values.
+    floor_ : float
+        The floor applied to every output.
+    n_val_ : float
+        Number (total weight) of validation cells.
+
+    References
+    ----------
+    Zadrozny and Elkan, "Transforming classifier scores into accurate multiclass probability
+    estimates", KDD 2002. Allikivi and Kull, "Non-parametric Bayesian isotonic calibration:
+    fighting over-confidence in binary classification", ECML PKDD 2019.
+    """
+
+    def __init__(self, floor="auto"):
+        self.floor = floor
+
+    def fit(self, p, y, sample_weight=None) -> PixelCalibrator:
+        """Fit on validation cells.
+
+        Parameters
+        ----------
+        p : array_like, any shape
+            Predicted cell probabilities in [0, 1].
+        y : array_like, same shape
+            Occupancy labels (bool, 0/1) or, for histogram input, fractions in [0, 1].
+        sample_weight : array_like, optional
+            Cell counts (or weights) of each entry.
+
+        Returns
+        -------
+        self
+        """
+        counts = PixelCounts()
+        counts.add(p, y, sample_weight)
+        return self.fit_counts(counts)
+
+    def fit_counts(self, counts: PixelCounts) -> PixelCalibrator:
+        """Fit on a :class:`PixelCounts` histogram (exactly the fit on the cells it counts)."""
+        if not isinstance(counts, PixelCounts):
+            raise ValueError(f"counts must be a PixelCounts, got {type(counts).__name__}")
+        values, n, pos = counts.values, counts.counts, counts.positives
+        keep = n > 0
+        values, n, pos = values[keep], n[keep], pos[keep]
+        if values.size == 0:
+            raise ValueError("sample_weight must have a positive sum")
+        n_val = float(n.sum())
+        if isinstance(self.floor, str):
+            if self.floor != "auto":
+                raise ValueError(f"floor must be 'auto' or a probability, got {self.floor!r}")
+            floor = 1.0 / n_val
+        else:
+            floor = float(self.floor)
+            if not 0.0 <= floor <= 1.0:
+                raise ValueError(f"floor must lie in [0, 1], got {self.floor}")
+        fitted = np.asarray(isotonic_regression(pos / n, sample_weight=n, increasing=True))
+        # Only the ends of each constant run matter to linear interpolation.
+        same_prev = np.r_[False, fitted[1:] == fitted[:-1]]
+        same_next = np.r_[fitted[:-1] == fitted[1:], False]
+        keep = ~(same_prev & same_next)
+        self.x_thresholds_ = values[keep]
+        self.y_thresholds_ = np.clip(fitted[keep], 0.0, 1.0)  # PAV means of [0, 1] labels
+        self.floor_ = floor
+        self.n_val_ = n_val
+        return self
+
+    def _check_fitted(self):
+        if not hasattr(self, "x_thresholds_"):
+            raise ValueError("this PixelCalibrator is not fitted yet; call fit first")
+
+    def predict(self, p) -> np.ndarray:
+        """Calibrated probabilities in [floor_, 1], same shape as ``p`` (float64)."""
+        self._check_fitted()
+        p = probability_array(p, "p")
+        out = np.interp(p.astype(np.float64, copy=False), self.x_thresholds_, self.y_thresholds_)
+        return np.maximum(out, self.floor_)
+
+    def to_dict(self) -> dict:
+        """Learned state as plain JSON types (floats survive JSON exactly via repr)."""
+        self._check_fitted()
+        return {"kind": "isotonic", "floor": self.floor if isinstance(self.floor, str)
+                else float(self.floor), "floor_value": self.floor_, "n_val": self.n_val_,
+                "x": self.x_thresholds_.tolist(), "y": self.y_thresholds_.tolist()}
+
+    @classmethod
+    def from_dict(cls, state: dict) -> PixelCalibrator:
+        """Rebuild a fitted calibrator from :meth:`to_dict` output."""
+        if not isinstance(state, dict) or state.get("kind") != "isotonic":
+            raise ValueError("state must be a dict written by PixelCalibrator.to_dict")
+        try:
+            cal = cls(floor=state["floor"])
+            x = finite_array(state["x"], "state['x']", ndim=1)
+            y = finite_array(state["y"], "state['y']", ndim=1)
+            floor_, n_val = float(state["floor_value"]), float(state["n_val"])
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"state is missing an isotonic field: {exc}") from exc
+        if x.shape != y.shape or x.size == 0 or np.any(np.diff(x) <= 0) or np.any(np.diff(y) < 0):
+            raise ValueError("state has invalid isotonic knots")
+        cal.x_thresholds_, cal.y_thresholds_ = x, y
+        cal.floor_, cal.n_val_ = floor_, n_val
+        return cal
+
+    def __repr__(self) -> str:
+        if hasattr(self, "x_thresholds_"):
+            return (f"PixelCalibrator(knots={self.x_thresholds_.size}, "
+                    f"floor={self.floor_:.3g}, n_val={self.n_val_:.0f})")
+        return f"PixelCalibrator(floor={self.floor!r})"
