@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -89,3 +91,34 @@ class Plan:
     def progress(self) -> float:
         """Forward progress of the chosen trajectory, metres."""
         return self.trajectory.progress
+
+
+# ---------------------------------------------------------------------------------------------
+# Planner registry: name -> callable(perception, risk_budget, **settings) -> Plan.
+#: Planners that register themselves when their module is imported; the registry imports the
+#: module on first use, so the CLI can list them without importing every solver.
+BUILTIN_PLANNERS = {"select": "calperun_plan.select"}
+_PLANNERS: dict[str, Callable[..., Plan]] = {}
+
+
+def register_planner(name: str, planner: Callable[..., Plan]) -> None:
+    """Make ``planner(perception, risk_budget, **settings) -> Plan`` available as ``name``."""
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"name must be a non-empty string, got {name!r}")
+    if not callable(planner):
+        raise ValueError(f"planner must be callable, got {type(planner).__name__}")
+    _PLANNERS[name] = planner
+
+
+def planner_names() -> list[str]:
+    """Names of every available planner (registered or built in)."""
+    return sorted(set(_PLANNERS) | set(BUILTIN_PLANNERS))
+
+
+def get_planner(name: str) -> Callable[..., Plan]:
+    """The planner registered as ``name`` (importing its module if it is a built-in one)."""
+    if name not in _PLANNERS and name in BUILTIN_PLANNERS:
+        importlib.import_module(BUILTIN_PLANNERS[name])
+    if name not in _PLANNERS:
+        raise ValueError(f"planner must be one of {planner_names()}, got {name!r}")
+    return _PLANNERS[name]

@@ -1,0 +1,188 @@
+"""Discrete planning: the best candidate trajectory whose risk meets the budget.
+
+Among the candidates whose claimed risk (``Risk.total``, see :mod:`calperun_plan.risk`) is at
+most the budget, pick the one with the best objective (the most forward progress by default);
+if none qualifies, fall back to the set's braking trajectory with ``status="fallback"`` and the
+risk it carries. Ties are broken by lower risk, then by candidate order, so the choice is
+deterministic.
+
+Monotonicity follows from the rule: a larger budget only adds candidates to the feasible set, so
+the chosen objective never gets worse; higher risks only remove candidates. (A fallback is not
+part of that order: if some candidate is slower than braking, a budget that admits only it gives
+less progress than the braking fallback of a smaller budget. The paper's set has no such
+candidate.)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from functools import lru_cache
+
+import numpy as np
+
+from calperun_plan.plan import Plan, register_planner
+from calperun_plan.risk import CorridorSet, candidate_risks, check_bound, risk_of
+from calperun_plan.trajectories import Footprint, Trajectory, paper_trajectories
+
+#: Objectives by name: each maps a trajectory to a cost to minimise.
+OBJECTIVES: dict[str, Callable[[Trajectory], float]] = {
+    "progress": lambda t: -t.progress,
+}
+
+
+def check_budget(risk_budget) -> float:
+    """A risk budget must be a real number strictly between 0 and 1."""
+    if isinstance(risk_budget, bool) or not isinstance(risk_budget, int | float | np.floating):
+        raise ValueError(f"risk_budget must be a number in (0, 1), got {risk_budget!r}")
+    b = float(risk_budget)
+    if not (np.isfinite(b) and 0.0 < b < 1.0):
+        raise ValueError(f"risk_budget must lie strictly between 0 and 1, got {risk_budget!r}")
+    return b
+
+
+def objective_costs(trajectories: Sequence[Trajectory], objective) -> np.ndarray:
+    """Cost (lower is better) of each trajectory under ``objective``.
+
+    Parameters
+    ----------
+    trajectories : sequence of Trajectory
+    objective : str, callable or array_like
+        A name in :data:`OBJECTIVES` ("progress": maximise forward progress), a callable
+        ``trajectory -> cost``, or one cost per trajectory.
+    """
+    if isinstance(objective, str):
+        if objective not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {sorted(OBJECTIVES)} or a callable, "
+                             f"got {objective!r}")
+        objective = OBJECTIVES[objective]
+    if callable(objective):
+        costs = np.array([float(objective(t)) for t in trajectories])
+    else:
+        costs = np.asarray(objective, dtype=float)
+        if costs.shape != (len(trajectories),):
+            raise ValueError(f"objective as costs must have one value per candidate "
+                             f"({len(trajectories)}), got shape {costs.shape}")
+    if not np.all(np.isfinite(costs)):
+        raise ValueError(f"objective costs must be finite, got {costs}")
+    return costs
+
+
+def select_index(risks, costs, risk_budget, fallback: int) -> tuple[int, str]:
+    """The decision rule on arrays: index of the chosen candidate and the plan status.
+
+    Parameters
+    ----------
+    risks : array_like (M,)
+        Claimed risk of each candidate, in [0, 1].
+    costs : array_like (M,)
+        Objective cost of each candidate (lower is better).
+    risk_budget : float
+        In (0, 1).
+    fallback : int
+        Index of the braking trajectory, taken with status "fallback" when no risk meets the
+        budget.
+
+    Returns
+    -------
+    index : int
+    status : {"ok", "fallback"}
+    """
+    b = check_budget(risk_budget)
+    risks = np.asarray(risks, dtype=float)
+    costs = np.asarray(costs, dtype=float)
+    if risks.ndim != 1 or risks.size == 0 or costs.shape != risks.shape:
+        raise ValueError(f"risks and costs must be non-empty 1-D arrays of one shape, got "
+                         f"{risks.shape} and {costs.shape}")
+    if not np.all(np.isfinite(risks) & (risks >= 0) & (risks <= 1)):
+        raise ValueError(f"risks must be probabilities in [0, 1], got {risks}")
+    if not (0 <= fallback < risks.size):
+        raise ValueError(f"fallback must index a candidate, got {fallback}")
+    feasible = np.flatnonzero(risks <= b)
+    if feasible.size == 0:
+        return int(fallback), "fallback"
+    # lexsort: last key is primary -> cost, then risk, then index.
+    order = np.lexsort((feasible, risks[feasible], costs[feasible]))
+    return int(feasible[order[0]]), "ok"
+
+
+def select_trajectory(perception, candidates, risk_budget, objective="progress", *,
+                      footprint: Footprint | None = None, bound: str = "union") -> Plan:
+    """Best candidate by ``objective`` among those with risk <= ``risk_budget``.
+
+    Parameters
+    ----------
+    perception : Perception
+    candidates : sequence of Trajectory or CorridorSet
+        Must include a braking trajectory (``braking=True``), the fallback. Pass a
+        :class:`~calperun_plan.risk.CorridorSet` to reuse the corridors across frames.
+    risk_budget : float
+        Allowed probability of at least one collision, strictly between 0 and 1.
+    objective : str, callable or array_like, default="progress"
+        See :func:`objective_costs`.
+    footprint : Footprint, optional
+        Ego footprint; ignored when ``candidates`` is a CorridorSet (which carries its own).
+    bound : {"union", "boole"}, default="union"
+        How the risk is computed (see :mod:`calperun_plan.risk`).
+
+    Returns
+    -------
+    Plan
+        ``status="ok"`` with the chosen trajectory and its risk, or ``status="fallback"`` with
+        the braking trajectory and the risk it carries (which exceeds the budget).
+        ``info`` holds ``index``, ``candidate_risks`` (every candidate's total),
+        ``feasible`` (mask), ``bound`` and ``planner``.
+
+    Raises
+    ------
+    ValueError
+        For a budget outside (0, 1), empty candidates, a non-Trajectory candidate, no braking
+        trajectory, mismatched dt or too few perception timesteps for ``bound="boole"``.
+    """
+    b = check_budget(risk_budget)
+    bound = check_bound(bound)
+    if isinstance(candidates, CorridorSet):
+        if footprint is not None and footprint != candidates.footprint:
+            raise ValueError("footprint differs from the CorridorSet's footprint")
+        corridors = candidates
+    else:
+        corridors = CorridorSet(candidates, footprint)
+    fallback = corridors.braking_index
+    if fallback is None:
+        raise ValueError("candidates must include a braking trajectory (braking=True) as the "
+                         "fallback")
+    costs = objective_costs(corridors.trajectories, objective)
+    table = candidate_risks(perception, corridors, bound)
+    index, status = select_index(table.total, costs, b, fallback)
+    risk = risk_of(perception, corridors, index, bound, table)
+    info = {"index": index, "candidate_risks": table.total.copy(),
+            "feasible": table.total <= b, "bound": bound, "planner": "select"}
+    return Plan(corridors.trajectories[index], risk, status, b, info)
+
+
+def paper_candidates(footprint: Footprint | None = None) -> CorridorSet:
+    """The paper's 25 trajectories plus braking, as a CorridorSet built once per footprint."""
+    return _paper_candidates(Footprint() if footprint is None else footprint)
+
+
+@lru_cache(maxsize=8)
+def _paper_candidates(footprint: Footprint) -> CorridorSet:
+    return CorridorSet(paper_trajectories(), footprint)
+
+
+def select_planner(perception, risk_budget, *, candidates=None, footprint=None,
+                   bound: str = "union", objective="progress", **unused) -> Plan:
+    """Planner-registry entry for :func:`select_trajectory` (default: the paper's set).
+
+    Keyword arguments other planners understand and this one does not are rejected, so a typo
+    does not pass silently.
+    """
+    if unused:
+        raise ValueError(f"the select planner does not take {sorted(unused)}")
+    if candidates is None:
+        candidates = paper_candidates(footprint)
+        footprint = None
+    return select_trajectory(perception, candidates, risk_budget, objective,
+                             footprint=footprint, bound=bound)
+
+
+register_planner("select", select_planner)
