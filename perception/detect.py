@@ -362,8 +362,7 @@ def detect_objects(grid: BEVGrid, t: int = 0, centres=None, *, centre_threshold:
     for k in range(len(peaks)):
         mask = gaussian_cell_mask(grid.shape, fit.means[k], fit.covariances[k], threshold)
         presence = float(probs[mask].sum(dtype=np.float64)) / expected_size
-        detections.append(Detection(mean=means_m[k], cov=covs_m[k], presence=presence,
-                                    mask=mask, t=t))
+        detections.append(Detection._from_fit(means_m[k], covs_m[k], presence, mask, t))
     return detections
 
 

@@ -115,6 +115,15 @@ class Detection:
         object.__setattr__(self, "presence", presence)
         object.__setattr__(self, "t", int(self.t))
 
+    @classmethod
+    def _from_fit(cls, mean, cov, presence, mask, t) -> Detection:
+        """Construct without re-validating values the detector computed itself (hot path)."""
+        d = object.__new__(cls)
+        for name, value in (("mean", mean), ("cov", cov), ("presence", float(presence)),
+                            ("mask", mask), ("t", int(t)), ("extent", None), ("track_id", None)):
+            object.__setattr__(d, name, value)
+        return d
+
     @property
     def presence_probability(self) -> float:
         """Presence clipped to [0, 1], as the ROQ uses it (DESIGN §4)."""

@@ -1,0 +1,184 @@
+"""Per-frame cost of perception: detect + presence + p_uo + ROQ of 25 trajectory corridors.
+
+Runs this library and a faithful reference of the method paper's implementation side by side in
+one process, on the same frames, on one core:
+
+* reference: scikit-learn ``GaussianMixture`` on duplicated samples (``round(100 p)`` copies of
+  each cell), per-cell pdf masks over the whole grid (cells inside the 99% iso-contour), presence
+  and p_uo by masked sums, and the ROQ overlap as the per-cell pdf mass inside each dilated
+  corridor. Frame-independent work (corridor rasters) is precomputed for it, as for us.
+* this library: ``perception.perceive`` + ``Perception.query`` on a prepared ``RegionSet``.
+
+Frames are 200×200 with 0-15 pedestrian-like blobs (blurred, some faint), a 1e-6..1e-3 background
+and a few false-positive specks. Two layouts: objects anywhere on the grid ("spread"), and objects
+concentrated in the 0-30 m fan the corridors sweep ("ahead", the worst case for the ROQ).
+
+Usage::
+
+    python benchmarks/perception.py            # full run (about two minutes)
+    python benchmarks/perception.py --quick    # a smoke run
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+# Run as a script, this file's folder comes first on sys.path and its name would shadow the
+# `perception` package; drop it.
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import time  # noqa: E402
+import warnings  # noqa: E402
+
+import numpy as np  # noqa: E402
+import shapely  # noqa: E402
+from scipy.stats import multivariate_normal  # noqa: E402
+from sklearn.mixture import GaussianMixture  # noqa: E402
+
+import perception  # noqa: E402
+from calperun_plan.trajectories import Footprint, paper_trajectories  # noqa: E402
+from perception.detect import find_centres, mahalanobis_threshold, stratified_samples  # noqa: E402
+from perception.scenes.render import render_gaussian_blobs  # noqa: E402
+
+
+def make_frame(rng, n_objects, layout):
+    if layout == "ahead":
+        means = np.column_stack([rng.uniform(2, 30, n_objects), rng.uniform(-9, 9, n_objects)])
+    else:
+        means = rng.uniform(-45, 45, (n_objects, 2))
+    sds = rng.uniform(0.5, 1.0, (n_objects, 2))
+    rho = rng.uniform(-0.5, 0.5, n_objects)
+    covs = np.array([[[a * a, r * a * b], [r * a * b, b * b]] for (a, b), r in zip(sds, rho)])
+    masses = rng.uniform(0.3, 4.0, n_objects)
+    probs = render_gaussian_blobs(means, covs, masses) if n_objects else np.zeros((200, 200))
+    probs += rng.uniform(1e-6, 1e-3, probs.shape)
+    specks = rng.integers(0, 200, (5, 2))
+    probs[specks[:, 0], specks[:, 1]] = rng.uniform(0.005, 0.05, 5)
+    return np.clip(probs, 0, 1)
+
+
+class Reference:
+    """The paper's method as its published code computes it, vectorised where that is free.
+
+    Duplicated samples, scikit-learn ``GaussianMixture`` (initial means at the centres), a
+    frozen ``scipy.stats.multivariate_normal`` evaluated on every cell of the grid per component
+    (masks = cells inside the 99% iso-contour; per-cell probability mass = pdf × cell area),
+    presence and p_uo as masked sums, and the ROQ overlap as the per-cell mass inside each
+    dilated corridor. Corridor rasters are precomputed (they do not depend on the frame).
+    """
+
+    def __init__(self, grid_shape, corridors, radius=0.25):
+        self.grid = perception.BEVGrid(np.zeros(grid_shape))
+        xx, yy = np.meshgrid(self.grid.row_x(), self.grid.col_y(), indexing="ij")
+        self.centres = np.stack([xx, yy], -1)
+        self.corridor_masks = np.array([shapely.contains_xy(c, xx, yy)
+                                        for c in corridors]).reshape(len(corridors), -1)
+        self.dilated_masks = np.array([shapely.contains_xy(c.buffer(radius), xx, yy)
+                                       for c in corridors]).reshape(len(corridors), -1)
+
+    def fit(self, probs):
+        """Gaussian mixture on duplicated samples; returns metric means and covariances."""
+        peaks = find_centres(probs, 0.1)
+        if len(peaks) == 0:
+            return np.empty((0, 2)), np.empty((0, 2, 2))
+        cells, counts = stratified_samples(probs, 100)
+        samples = np.repeat(cells, counts.astype(int), axis=0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            gmm = GaussianMixture(len(peaks), means_init=peaks, random_state=0).fit(samples)
+        return self.grid.to_metric(gmm.means_), self.grid.cov_to_metric(gmm.covariances_)
+
+    def run(self, probs):
+        """ROQ of each corridor, and the fitted Gaussians."""
+        means, covs = self.fit(probs)
+        union = np.zeros(probs.size, dtype=bool)
+        level = np.exp(-0.5 * mahalanobis_threshold(0.99))
+        presences, masses = [], []
+        for mean, cov in zip(means, covs):
+            rv = multivariate_normal(mean, cov)
+            pdf = rv.pdf(self.centres).ravel()
+            mask = pdf >= level * rv.pdf(mean)  # inside the 99% iso-contour
+            union |= mask
+            presences.append(min(probs.ravel()[mask].sum() / 5.0, 1.0))
+            masses.append(pdf * self.grid.cell_area)
+        p_uo = np.minimum(self.corridor_masks @ (probs.ravel() * ~union) / 5.0, 1.0)
+        p_free = 1.0 - p_uo
+        for presence, mass in zip(presences, masses):
+            p_free *= 1.0 - presence * np.minimum(self.dilated_masks @ mass, 1.0)
+        return 1.0 - p_free, means, covs
+
+
+def median_time(fn, frames, repeat=3):
+    best = []
+    for f in frames:
+        times = []
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            fn(f)
+            times.append(time.perf_counter() - t0)
+        best.append(min(times))
+    return float(np.median(best))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="few frames, for a smoke run")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    n_frames = 4 if args.quick else 30
+    rng = np.random.default_rng(args.seed)
+
+    corridors = [t.corridor(Footprint()) for t in paper_trajectories(include_braking=False)]
+    regions = perception.RegionSet(corridors)
+    regions.dilated(0.25)
+    ref = Reference((200, 200), corridors)
+
+    def ours(probs):
+        return perception.perceive(probs).query(regions).occupancy
+
+    def ours_on_fit(probs, means, covs):
+        """Our exact ROQ of the reference's own Gaussians: isolates the integration error."""
+        grid = perception.BEVGrid(probs)
+        k2 = mahalanobis_threshold(0.99)
+        fitted = []
+        for mean, cov in zip(means, covs):
+            diff = ref.centres - mean
+            inside = np.einsum("...i,ij,...j->...", diff, np.linalg.inv(cov), diff) <= k2
+            fitted.append(perception.Detection(mean, cov, probs[inside].sum() / 5.0,
+                                               mask=inside))
+        p_uo = perception.undetected_probability(grid, fitted, regions)
+        return perception.region_occupancy(regions, fitted, p_uo)
+
+    print(f"{'layout':>7} {'objects':>7} {'ours [ms]':>10} {'perceive':>9} {'query':>7} "
+          f"{'reference [ms]':>15} {'speed-up':>9} {'same fit':>9} {'max |dROQ|':>11}")
+    for layout in ("spread", "ahead"):
+        for n_obj in (0, 1, 5, 10, 15):
+            frames = [make_frame(rng, n_obj, layout) for _ in range(n_frames)]
+            perceptions = [perception.perceive(f) for f in frames]
+            t_ours = median_time(ours, frames)
+            t_perceive = median_time(perception.perceive, frames)
+            t_query = median_time(lambda p: p.query(regions).occupancy, perceptions)
+            t_ref = median_time(ref.run, frames, repeat=1)
+            agree, diffs = 0, [0.0]
+            for f, p in zip(frames, perceptions):
+                roq_ref, means, covs = ref.run(f)
+                ours_means = [d.mean for d in p.objects(0)]
+                agree += len(ours_means) == len(means) and all(
+                    np.min(np.linalg.norm(means - m, axis=1)) < 0.05 * 0.5 for m in ours_means)
+                diffs.append(np.abs(ours_on_fit(f, means, covs) - roq_ref).max())
+            print(f"{layout:>7} {n_obj:>7} {t_ours * 1e3:>10.3f} {t_perceive * 1e3:>9.3f} "
+                  f"{t_query * 1e3:>7.3f} {t_ref * 1e3:>15.1f} {t_ref / t_ours:>8.0f}x "
+                  f"{agree / len(frames):>9.0%} {max(diffs):>11.2e}")
+    print("\nsame fit: share of frames where both mixtures agree (means within 0.05 cells);")
+    print("max |dROQ|: our exact ROQ of the reference's own Gaussians minus its per-cell ROQ.")
+
+
+if __name__ == "__main__":
+    main()
