@@ -74,6 +74,7 @@ def test_weighted_em_matches_sklearn_on_duplicated_samples(case):
     assert abs(ours.score(cells, counts) - ref.score(duplicated)) < 1e-3
 
 
+@pytest.mark.filterwarnings("ignore::sklearn.exceptions.ConvergenceWarning")  # max_iter=1, 3
 def test_weighted_em_reproduces_sklearn_iterates_from_identical_initialisation():
     # Hand both the same full initialisation (sklearn then skips its k-means): every EM
     # iterate must agree to rounding, whatever the number of iterations, here with isolated
