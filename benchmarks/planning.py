@@ -1,0 +1,168 @@
+"""Per-frame cost of planning: risk of 25 candidate corridors + selection, against perception.
+
+On the same frames, one core, side by side:
+
+* ``perceive``: :func:`perception.perceive` on a T = 5 frame (detection, presence, p_uo at every
+  timestep): the cost planning is compared with.
+* ``ROQ query``: one batched :meth:`Perception.query` of the 26 union corridors at t = 0, the
+  part of the union selection that is perception's.
+* ``select union`` / ``select boole``: :func:`calperun_plan.select.select_trajectory` on the
+  paper's 25 trajectories + braking with a prepared :class:`CorridorSet` (corridors built once,
+  reused across frames, as a planner running on a vehicle would): one batched ROQ at t = 0
+  (union) or one per step (Boole), the decision, and the per-step split of the chosen plan.
+* ``naive union``: the same risks one trajectory at a time with corridors rebuilt every frame
+  (:func:`calperun_plan.risk.corridor_risk` per candidate), the baseline the batching is for.
+* ``cost map``: the method paper's baseline for uncal / pw-cal, the sum of segmentation
+  probabilities over each corridor's cells (25 prefix-sum cell sums).
+
+Frames are 200×200×5 with 0-15 pedestrian-like blobs walking at 0-1.7 m/s, mostly in the 0-30 m
+fan the corridors sweep, a 1e-6..1e-3 background and a few faint false positives.
+
+Usage::
+
+    python benchmarks/planning.py            # 40 frames (about a minute)
+    python benchmarks/planning.py --quick    # a smoke run
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+# Run as a script, this file's folder comes first on sys.path and the sibling benchmark named
+# like the `perception` package would shadow it; drop the folder.
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+import perception  # noqa: E402
+from calperun_plan.commands._table import format_table  # noqa: E402
+from calperun_plan.risk import CorridorSet, corridor_risk  # noqa: E402
+from calperun_plan.select import select_trajectory  # noqa: E402
+from calperun_plan.trajectories import Footprint, paper_trajectories  # noqa: E402
+from perception.regions import cell_sums, prefix_sums  # noqa: E402
+from perception.scenes.render import render_gaussian_blobs  # noqa: E402
+
+
+def make_frame(rng: np.random.Generator, n_objects: int, n_timesteps: int = 5,
+               dt: float = 0.5) -> np.ndarray:
+    """A (T, 200, 200) frame of walking pedestrian blobs whose spread grows with t."""
+    means = np.column_stack([rng.uniform(2, 30, n_objects), rng.uniform(-10, 10, n_objects)])
+    heading = rng.uniform(0, 2 * np.pi, n_objects)
+    speed = rng.uniform(0, 1.7, n_objects)
+    velocity = speed[:, None] * np.column_stack([np.cos(heading), np.sin(heading)])
+    sds = rng.uniform(0.5, 0.9, (n_objects, 2))
+    masses = rng.uniform(0.5, 4.0, n_objects)
+    frames = []
+    for t in range(n_timesteps):
+        grow = 1 + 0.25 * t
+        covs = np.array([np.diag((s * grow) ** 2) for s in sds])
+        p = render_gaussian_blobs(means + velocity * t * dt, covs, masses / grow**0.5) \
+            if n_objects else np.zeros((200, 200))
+        # Faint false positives and background noise.
+        specks = rng.uniform(-45, 45, (3, 2))
+        p = p + render_gaussian_blobs(specks, np.array([np.eye(2) * 0.3] * 3),
+                                      rng.uniform(0.05, 0.3, 3))
+        frames.append(p + rng.uniform(1e-6, 1e-3, p.shape))
+    return np.clip(np.array(frames), 0.0, 1.0)
+
+
+def timed(fn, repeat: int) -> float:
+    """Best-of-``repeat`` wall time of ``fn()`` in seconds (the least disturbed run)."""
+    best = np.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def measure_frame(probs: np.ndarray, corridors: CorridorSet, repeat: int) -> tuple[int, dict]:
+    """Number of detections at t = 0 and the time of each step on one frame."""
+    perc = perception.perceive(probs)
+    # Warm the per-frame caches that a first query fills (p_uo prefix sums).
+    select_trajectory(perc, corridors, 0.05)
+    select_trajectory(perc, corridors, 0.05, bound="boole")
+
+    def naive():
+        for t in paper_trajectories():  # new objects: no cached corridors
+            corridor_risk(perc, t, corridors.footprint)
+
+    def cost_map():
+        grid = perc.grid
+        return cell_sums(grid, None, corridors.union, prefix=prefix_sums(grid.probs[0]))
+
+    times = {
+        "perceive": timed(lambda: perception.perceive(probs), repeat),
+        "ROQ query": timed(lambda: perc.query(corridors.union, 0), repeat),
+        "select union": timed(lambda: select_trajectory(perc, corridors, 0.05), repeat),
+        "select boole": timed(lambda: select_trajectory(perc, corridors, 0.05, bound="boole"),
+                              repeat),
+        "naive union": timed(naive, max(1, repeat // 2)),
+        "cost map": timed(cost_map, repeat),
+    }
+    return len(perc.objects(0)), times
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=40)
+    parser.add_argument("--repeat", type=int, default=5)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--quick", action="store_true", help="5 frames, 2 repeats")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.frames, args.repeat = 5, 2
+
+    rng = np.random.default_rng(args.seed)
+    trajectories = paper_trajectories()
+    footprint = Footprint()
+    corridors = CorridorSet(trajectories, footprint)
+    t0 = time.perf_counter()
+    _ = corridors.union, corridors.steps
+    for i in range(len(corridors)):
+        corridors.prefixes(i)
+    build = time.perf_counter() - t0
+
+    names = ["perceive", "ROQ query", "select union", "select boole", "naive union", "cost map"]
+    times = {n: [] for n in names}
+    n_objects = []
+    for f in range(args.frames):
+        probs = make_frame(rng, int(rng.integers(0, 16)))
+        n, frame_times = measure_frame(probs, corridors, args.repeat)
+        n_objects.append(n)
+        for name, t in frame_times.items():
+            times[name].append(t)
+        print(f"\rframe {f + 1}/{args.frames}", end="", file=sys.stderr, flush=True)
+    print(file=sys.stderr)
+
+    base = np.array(times["perceive"])
+    rows = []
+    for n in names:
+        t = np.array(times[n])
+        rows.append((n, f"{1e3 * np.median(t):.3f}", f"{1e3 * np.percentile(t, 90):.3f}",
+                     f"{np.median(t / base):.4f}"))
+    print(f"{args.frames} frames of 200x200x5, {np.mean(n_objects):.1f} detections per frame "
+          f"on average (max {max(n_objects)}); {len(trajectories)} candidates; "
+          f"corridor set built once in {1e3 * build:.1f} ms")
+    print(format_table(["step", "median ms", "p90 ms", "ratio to perceive"], rows))
+    sel = np.array(times["select union"])
+    print()
+    for n in ("select union", "select boole"):
+        med = np.median(times[n])
+        print(f"{n}: median {1e3 * med:.3f} ms per frame (target < 1 ms: "
+              f"{'met' if med < 1e-3 else 'NOT met'})")
+    print(f"naive / batched = {np.median(np.array(times['naive union']) / sel):.1f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
