@@ -45,34 +45,11 @@ import numpy as np  # noqa: E402
 
 import perception  # noqa: E402
 from calperun_plan.commands._table import format_table  # noqa: E402
+from calperun_plan.commands.plan import walking_frame  # noqa: E402
 from calperun_plan.risk import CorridorSet, corridor_risk  # noqa: E402
 from calperun_plan.select import select_trajectory  # noqa: E402
 from calperun_plan.trajectories import Footprint, paper_trajectories  # noqa: E402
 from perception.regions import cell_sums, prefix_sums  # noqa: E402
-from perception.scenes.render import render_gaussian_blobs  # noqa: E402
-
-
-def make_frame(rng: np.random.Generator, n_objects: int, n_timesteps: int = 5,
-               dt: float = 0.5) -> np.ndarray:
-    """A (T, 200, 200) frame of walking pedestrian blobs whose spread grows with t."""
-    means = np.column_stack([rng.uniform(2, 30, n_objects), rng.uniform(-10, 10, n_objects)])
-    heading = rng.uniform(0, 2 * np.pi, n_objects)
-    speed = rng.uniform(0, 1.7, n_objects)
-    velocity = speed[:, None] * np.column_stack([np.cos(heading), np.sin(heading)])
-    sds = rng.uniform(0.5, 0.9, (n_objects, 2))
-    masses = rng.uniform(0.5, 4.0, n_objects)
-    frames = []
-    for t in range(n_timesteps):
-        grow = 1 + 0.25 * t
-        covs = np.array([np.diag((s * grow) ** 2) for s in sds])
-        p = render_gaussian_blobs(means + velocity * t * dt, covs, masses / grow**0.5) \
-            if n_objects else np.zeros((200, 200))
-        # Faint false positives and background noise.
-        specks = rng.uniform(-45, 45, (3, 2))
-        p = p + render_gaussian_blobs(specks, np.array([np.eye(2) * 0.3] * 3),
-                                      rng.uniform(0.05, 0.3, 3))
-        frames.append(p + rng.uniform(1e-6, 1e-3, p.shape))
-    return np.clip(np.array(frames), 0.0, 1.0)
 
 
 def timed(fn, repeat: int) -> float:
@@ -136,7 +113,7 @@ def main(argv=None) -> int:
     times = {n: [] for n in names}
     n_objects = []
     for f in range(args.frames):
-        probs = make_frame(rng, int(rng.integers(0, 16)))
+        probs = walking_frame(rng, int(rng.integers(0, 16)))
         n, frame_times = measure_frame(probs, corridors, args.repeat)
         n_objects.append(n)
         for name, t in frame_times.items():

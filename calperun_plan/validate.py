@@ -13,6 +13,11 @@ An object collides with a region when its disc footprint meets it:
 
 from __future__ import annotations
 
+import json
+import os
+import tempfile
+from pathlib import Path
+
 import numpy as np
 import shapely
 from scipy import stats
@@ -126,3 +131,35 @@ def simulate_collisions(perception, corridors: CorridorSet, n_worlds: int,
         for i, region in enumerate(regions.geometries):
             out[:, i, k - 1] = hits(region, k)
     return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Saving results: atomically (temp file in the target folder, then rename).
+def _atomic_write(path, write) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def save_figure(fig, path, dpi: int = 130) -> Path:
+    """Save a matplotlib figure atomically; the format follows the suffix (e.g. .png)."""
+    suffix = Path(path).suffix.lstrip(".") or "png"
+    return _atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format=suffix))
+
+
+def write_json(path, obj) -> Path:
+    """Write ``obj`` as JSON atomically."""
+    def write(tmp):
+        with open(tmp, "w", encoding="utf-8") as fh:
+            json.dump(obj, fh, indent=2, allow_nan=False)
+            fh.write("\n")
+    return _atomic_write(path, write)
