@@ -140,10 +140,12 @@ class CorridorSet:
             self._steps = [RegionSet([c[k] for c in per_traj]) for k in range(self.n_steps)]
         return self._steps
 
-    def prefixes(self, i: int):
-        """RegionSet of candidate ``i``'s nested prefix corridors (steps 1..k, k = 1..N)."""
+    def prefixes(self, i: int) -> RegionSet | None:
+        """RegionSet of candidate ``i``'s nested prefix corridors for k = 1..N-1 (the one for
+        k = N is the union corridor); None when N = 1."""
         if i not in self._prefixes:
-            self._prefixes[i] = RegionSet(self.trajectories[i].prefix_corridors(self.footprint))
+            prefixes = self.trajectories[i].prefix_corridors(self.footprint)[:-1]
+            self._prefixes[i] = RegionSet(prefixes) if prefixes else None
         return self._prefixes[i]
 
 
@@ -174,7 +176,7 @@ class RiskTable:
 def check_timing(perception, n_steps: int, dt: float, bound: str) -> None:
     """Check that a trajectory's dt matches the perception's and, for the time-indexed bound,
     that the perception predicts every timestep 1..N."""
-    if not np.isclose(dt, perception.dt, rtol=1e-9, atol=1e-12):
+    if abs(dt - perception.dt) > 1e-9 * max(abs(dt), abs(perception.dt)):
         raise ValueError(
             f"trajectory dt ({dt} s) must equal the perception's dt ({perception.dt} s)"
         )
@@ -242,10 +244,11 @@ def risk_of(perception, corridors: CorridorSet, i: int, bound: str = "union",
     if bound == "boole":
         per_step = table.per_step[i]
     else:
-        occ = perception.query(corridors.prefixes(i), 0).occupancy
+        prefixes = corridors.prefixes(i)
+        occ = np.zeros(0) if prefixes is None else perception.query(prefixes, 0).occupancy
         # The prefixes are nested, so occupancy is non-decreasing; the last prefix is the union
         # corridor, so the differences sum to the total. Negative differences are rounding.
-        diffs = np.diff(np.concatenate([[0.0], occ[:-1], [table.total[i]]]))
+        diffs = np.diff(np.concatenate([[0.0], occ, [table.total[i]]]))
         if np.any(diffs < -1e-9):
             raise ValueError(f"prefix corridor occupancy decreased: {occ}")
         per_step = np.maximum(diffs, 0.0)
