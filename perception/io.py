@@ -263,7 +263,8 @@ def write_dataset(path, frames: Iterable[Frame], metadata: dict | None = None, *
     path = Path(path)
     user_meta = _check_metadata(metadata)
     if path.exists() and not overwrite:
-        raise ValueError(f"path {str(path)!r} already exists (pass overwrite=True to replace it)")
+        raise ValueError(f"path {str(path)!r} already exists (replace it with overwrite=True, "
+                         "or --overwrite on the command line)")
     if not path.parent.is_dir():
         raise ValueError(f"path {str(path)!r}: parent directory does not exist")
     tmp = path.parent / f".{path.name}.partial-{uuid.uuid4().hex[:12]}"
