@@ -45,10 +45,12 @@ FORMAT_NAME = "calperun-dataset"
 #: Version of the on-disk layout described in this module's docstring.
 FORMAT_VERSION = 1
 
-_FRAME_ARRAYS = ("probs", "gt_occupancy")
 _RESERVED = {"format", "format_version", "complete", "n_frames", "n_timesteps", "grid", "dt",
              "sequences", "has_centres", "has_ego_poses"}
 _WRITE_BATCH = 16
+# Write every chunk, even one equal to the fill value (an all-False occupancy frame), so that a
+# missing chunk file always means a damaged store.
+_ARRAY_CONFIG = {"write_empty_chunks": True}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -203,10 +205,11 @@ def _per_timestep(values, name, counts, dtype, default) -> list[np.ndarray]:
 
 # ------------------------------------------------------------------------------------------------
 def _compressor():
-    from zarr.codecs import BloscCodec
+    from zarr.codecs import BloscCodec, Crc32cCodec
 
-    # lz4 with byte shuffle: fastest of the lossless options at a similar ratio to zstd.
-    return BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")
+    # lz4 with byte shuffle: fastest of the lossless options at a similar ratio to zstd. The
+    # checksum turns a damaged chunk into a read error instead of garbage numbers.
+    return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle"), Crc32cCodec()]
 
 
 def _check_metadata(metadata) -> dict:
@@ -317,12 +320,18 @@ class _Writer:
 
     def _create(self, frame: Frame) -> None:
         t, h, w = frame.probs.shape
-        kw = dict(shape=(0, t, h, w), chunks=(1, t, h, w), compressors=_compressor())
+        kw = dict(shape=(0, t, h, w), chunks=(1, t, h, w), compressors=_compressor(),
+                  config=_ARRAY_CONFIG)
         # NaN as fill value: a chunk that never got written reads as NaN and fails validation.
-        self.root.create_array("probs", dtype="float32", fill_value=np.nan, **kw)
-        self.root.create_array("gt_occupancy", dtype="bool", fill_value=False, **kw)
+        # Keep the array objects: their write_empty_chunks setting is not stored on disk.
+        self.arrays = {
+            "probs": self.root.create_array("probs", dtype="float32", fill_value=np.nan, **kw),
+            "gt_occupancy": self.root.create_array("gt_occupancy", dtype="bool",
+                                                   fill_value=False, **kw),
+        }
         if frame.centres is not None:
-            self.root.create_array("centres", dtype="float32", fill_value=np.nan, **kw)
+            self.arrays["centres"] = self.root.create_array("centres", dtype="float32",
+                                                            fill_value=np.nan, **kw)
 
     def add(self, frame: Frame, i: int) -> None:
         if not isinstance(frame, Frame):
@@ -350,9 +359,7 @@ class _Writer:
         if not self.batch:
             return
         a, b = self.n, self.n + len(self.batch)
-        names = ["probs", "gt_occupancy"] + (["centres"] if self.first.centres is not None else [])
-        for name in names:
-            arr = self.root[name]
+        for name, arr in self.arrays.items():
             arr.resize((b, *arr.shape[1:]))
             arr[a:b] = np.stack([getattr(f, name) for f in self.batch])
         self.n = b
@@ -378,7 +385,8 @@ class _Writer:
         for name, data in small.items():
             chunks = (max(min(len(data), 1 << 16), 1), *data.shape[1:])
             arr = self.root.create_array(name, shape=data.shape, chunks=chunks,
-                                         dtype=data.dtype, compressors=_compressor())
+                                         dtype=data.dtype, compressors=_compressor(),
+                                         config=_ARRAY_CONFIG)
             if data.size:
                 arr[...] = data
         attrs = {
@@ -509,8 +517,14 @@ class Dataset:
                              "(truncated store)")
         off = self._small["gt_offsets"][i * n_t: (i + 1) * n_t + 1]
         rows = [slice(int(off[t]), int(off[t + 1])) for t in range(n_t)]
-        s = self._small
-        poses = s["ego_poses"][i] if a["has_ego_poses"] else None
+        poses = self._small["ego_poses"][i] if a["has_ego_poses"] else None
+        try:
+            return self._frame(probs, occ, centres, rows, poses, i)
+        except ValueError as exc:
+            raise ValueError(f"dataset {str(self._path)!r}: frame {i} is invalid ({exc})") from exc
+
+    def _frame(self, probs, occ, centres, rows, poses, i) -> Frame:
+        a, s = self._attrs, self._small
         grid = a["grid"]
         return Frame(
             probs=probs, gt_occupancy=occ,

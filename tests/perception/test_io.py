@@ -1,0 +1,380 @@
+"""The logged dataset format: Frame validation, round trips, atomic writes, damaged stores."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+import zarr
+
+from perception.grid import BEVGrid
+from perception.io import (
+    FORMAT_VERSION,
+    Dataset,
+    Frame,
+    open_dataset,
+    split_by_sequence,
+    write_dataset,
+    write_model_outputs,
+)
+
+T, H, W = 3, 12, 16
+
+
+def make_frame(rng, sequence="seq-a", *, centres=True, poses=True, n_objects=(2, 0, 3)):
+    probs = rng.random((T, H, W)).astype(np.float32) ** 4
+    occ = rng.random((T, H, W)) < 0.05
+    objects = [rng.normal(0.0, 2.0, size=(n, 2)) for n in n_objects]
+    radii = [rng.uniform(0.2, 0.4, size=n) for n in n_objects]
+    ids = [rng.integers(0, 100, size=n) for n in n_objects]
+    return Frame(
+        probs=probs, gt_occupancy=occ, gt_objects=objects, sequence=sequence,
+        ego_speed=float(rng.uniform(3, 12)),
+        centres=rng.random((T, H, W)).astype(np.float32) if centres else None,
+        gt_radii=radii, gt_ids=ids,
+        ego_poses=rng.normal(size=(T, 3)) if poses else None,
+        resolution=0.5, origin=(5.5, 7.5), dt=0.5,
+    )
+
+
+def assert_same_frame(a: Frame, b: Frame):
+    np.testing.assert_array_equal(a.probs, b.probs)
+    np.testing.assert_array_equal(a.gt_occupancy, b.gt_occupancy)
+    assert (a.centres is None) == (b.centres is None)
+    if a.centres is not None:
+        np.testing.assert_array_equal(a.centres, b.centres)
+    assert len(a.gt_objects) == len(b.gt_objects)
+    for t in range(a.n_timesteps):
+        np.testing.assert_array_equal(a.gt_objects[t], b.gt_objects[t])
+        np.testing.assert_array_equal(a.gt_radii[t], b.gt_radii[t])
+        np.testing.assert_array_equal(a.gt_ids[t], b.gt_ids[t])
+    assert a.sequence == b.sequence
+    assert a.ego_speed == b.ego_speed
+    if a.ego_poses is None:
+        assert b.ego_poses is None
+    else:
+        np.testing.assert_array_equal(a.ego_poses, b.ego_poses)
+    assert (a.resolution, a.origin, a.dt) == (b.resolution, b.origin, b.dt)
+
+
+@pytest.fixture
+def frames():
+    rng = np.random.default_rng(0)
+    seqs = ["a", "a", "b", "b", "b", "c", "d", "d"]
+    return [make_frame(rng, s, n_objects=tuple(rng.integers(0, 4, size=T))) for s in seqs]
+
+
+# ---- Frame -------------------------------------------------------------------------------------
+def test_frame_defaults_and_grid():
+    rng = np.random.default_rng(1)
+    f = Frame(rng.random((T, H, W)), np.zeros((T, H, W), bool),
+              [np.zeros((0, 2)), [[1.0, 2.0]], np.zeros((0, 2))], "s", 5.0,
+              origin=(5.5, 7.5))
+    assert f.probs.dtype == np.float32
+    assert [len(r) for r in f.gt_radii] == [0, 1, 0]
+    assert f.gt_ids[1].tolist() == [-1]
+    g = f.grid()
+    assert isinstance(g, BEVGrid)
+    assert g.shape == (H, W) and g.n_timesteps == T
+    # the cell holding the ego origin (5.5, 7.5) sits between cells 5/6 and 7/8
+    np.testing.assert_allclose(g.to_metric([[5.5, 7.5]]), [[0.0, 0.0]])
+    assert f.centre_grid() is None
+
+
+@pytest.mark.parametrize("change, name", [
+    (dict(probs=np.full((T, H, W), 1.5)), "probs"),
+    (dict(probs=np.full((T, H, W), np.nan)), "probs"),
+    (dict(probs=np.zeros((H, W))), "probs"),
+    (dict(gt_occupancy=np.zeros((T, H, W))), "gt_occupancy"),
+    (dict(gt_occupancy=np.zeros((T, H, W + 1), bool)), "gt_occupancy"),
+    (dict(gt_objects=[np.zeros((0, 2))] * (T - 1)), "gt_objects"),
+    (dict(gt_objects=[np.zeros((1, 3))] * T), "gt_objects"),
+    (dict(gt_objects=[np.array([[np.inf, 0.0]])] * T), "gt_objects"),
+    (dict(gt_radii=[np.ones(2)] * T), "gt_radii"),
+    (dict(gt_ids=[np.array([0.5])] * T), "gt_ids"),
+    (dict(sequence=""), "sequence"),
+    (dict(sequence=3), "sequence"),
+    (dict(ego_speed=-1.0), "ego_speed"),
+    (dict(centres=np.full((T, H, W), 2.0)), "centres"),
+    (dict(ego_poses=np.zeros((T, 2))), "ego_poses"),
+    (dict(resolution=0.0), "resolution"),
+])
+def test_frame_rejects_bad_input_naming_the_argument(change, name):
+    base = dict(probs=np.zeros((T, H, W)), gt_occupancy=np.zeros((T, H, W), bool),
+                gt_objects=[np.zeros((1, 2))] * T, sequence="s", ego_speed=1.0)
+    base.update(change)
+    with pytest.raises(ValueError, match=name):
+        Frame(**base)
+
+
+# ---- round trip -----------------------------------------------------------------------------
+def test_round_trip_is_exact_and_lazy_views_work(tmp_path, frames):
+    meta = {"simulator": {"a": 1, "b": [1.5, 2.5]}, "seed": 7}
+    path = write_dataset(tmp_path / "d.zarr", iter(frames), meta)
+    ds = open_dataset(path)
+    assert len(ds) == len(frames)
+    for i, f in enumerate(frames):
+        assert_same_frame(ds[i], f)
+    assert_same_frame(ds[-1], frames[-1])
+    assert ds.sequences == [f.sequence for f in frames]
+    np.testing.assert_array_equal(ds.ego_speeds, [f.ego_speed for f in frames])
+    m = ds.metadata
+    assert m["format_version"] == FORMAT_VERSION
+    assert m["grid"] == {"shape": [H, W], "resolution": 0.5, "origin": [5.5, 7.5]}
+    assert m["dt"] == 0.5 and m["n_timesteps"] == T
+    assert m["simulator"] == meta["simulator"] and m["seed"] == 7
+
+    view = ds[2:6]
+    assert isinstance(view, Dataset) and len(view) == 4
+    assert view.sequences == [f.sequence for f in frames[2:6]]
+    assert_same_frame(view[1], frames[3])
+    sub = view[[3, 0]]
+    assert_same_frame(sub[0], frames[5])
+    assert_same_frame(sub[1], frames[2])
+    assert [f.sequence for f in ds[::3]] == [f.sequence for f in frames[::3]]
+    with pytest.raises(IndexError):
+        ds[len(frames)]
+    with pytest.raises(ValueError, match="key"):
+        ds["a"]
+
+
+def test_frames_without_optional_arrays(tmp_path):
+    rng = np.random.default_rng(2)
+    fs = [make_frame(rng, "x", centres=False, poses=False) for _ in range(3)]
+    ds = open_dataset(write_dataset(tmp_path / "d.zarr", fs))
+    for a, b in zip(ds, fs):
+        assert_same_frame(a, b)
+    assert ds.metadata["has_centres"] is False
+
+
+def test_store_is_chunked_by_frame_and_compressed(tmp_path):
+    rng = np.random.default_rng(3)
+    # Sparse probabilities compress well: the store must be far below the raw size.
+    fs = []
+    for _ in range(4):
+        f = make_frame(rng, "x")
+        f.probs[f.probs < 0.9] = 0.0
+        fs.append(f)
+    path = write_dataset(tmp_path / "d.zarr", fs)
+    root = zarr.open_group(path, mode="r")
+    assert root["probs"].chunks == (1, T, H, W)
+    assert root["gt_occupancy"].chunks == (1, T, H, W)
+    on_disk = sum(p.stat().st_size for p in (path / "probs").rglob("*") if p.is_file())
+    assert on_disk < 0.5 * root["probs"].nbytes
+
+
+def test_inconsistent_frames_and_bad_metadata_are_rejected(tmp_path, frames):
+    rng = np.random.default_rng(4)
+    odd = make_frame(rng, "z", centres=False)
+    with pytest.raises(ValueError, match=r"frames\[2\].*centres"):
+        write_dataset(tmp_path / "a.zarr", [frames[0], frames[1], odd])
+    with pytest.raises(ValueError, match=r"frames\[1\] must be a Frame"):
+        write_dataset(tmp_path / "b.zarr", [frames[0], "nope"])
+    with pytest.raises(ValueError, match="at least one"):
+        write_dataset(tmp_path / "c.zarr", [])
+    with pytest.raises(ValueError, match="reserved"):
+        write_dataset(tmp_path / "d.zarr", frames, {"format_version": 3})
+    with pytest.raises(ValueError, match="JSON"):
+        write_dataset(tmp_path / "e.zarr", frames, {"x": object()})
+    with pytest.raises(ValueError, match="JSON"):
+        write_dataset(tmp_path / "f.zarr", frames, {"x": float("nan")})
+    assert not any(tmp_path.iterdir())  # nothing left behind by the failures
+
+
+def test_existing_path_needs_overwrite(tmp_path, frames):
+    path = write_dataset(tmp_path / "d.zarr", frames[:2])
+    with pytest.raises(ValueError, match="already exists"):
+        write_dataset(path, frames[2:4])
+    write_dataset(path, frames[2:5], overwrite=True)
+    ds = open_dataset(path)
+    assert len(ds) == 3
+    assert_same_frame(ds[0], frames[2])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.zarr"]
+
+
+# ---- atomicity and damaged stores ----------------------------------------------------------
+def test_interrupted_write_leaves_no_store(tmp_path, frames):
+    def broken():
+        # more than one write batch before the failure
+        for i in range(40):
+            yield frames[i % len(frames)]
+        raise RuntimeError("model crashed")
+
+    path = tmp_path / "d.zarr"
+    with pytest.raises(RuntimeError, match="crashed"):
+        write_dataset(path, broken())
+    assert not path.exists()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_interrupted_overwrite_keeps_the_old_store(tmp_path, frames):
+    path = write_dataset(tmp_path / "d.zarr", frames[:2])
+
+    def broken():
+        yield frames[3]
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        write_dataset(path, broken(), overwrite=True)
+    ds = open_dataset(path)
+    assert len(ds) == 2
+    assert_same_frame(ds[1], frames[1])
+
+
+def _write_then(tmp_path, frames, damage):
+    path = write_dataset(tmp_path / "d.zarr", frames)
+    damage(path)
+    return path
+
+
+def _set_attr(path, key, value):
+    meta = json.loads((path / "zarr.json").read_text())
+    if value is None:
+        meta["attributes"].pop(key)
+    else:
+        meta["attributes"][key] = value
+    (path / "zarr.json").write_text(json.dumps(meta))
+
+
+@pytest.mark.parametrize("damage, message", [
+    (lambda p: _set_attr(p, "format_version", FORMAT_VERSION + 1), "format version"),
+    (lambda p: _set_attr(p, "format", "something-else"), "not a calperun-dataset"),
+    (lambda p: _set_attr(p, "complete", None), "incomplete"),
+    (lambda p: (p / "zarr.json").unlink(), "not a Zarr store"),
+    (lambda p: (p / "probs" / "c" / "3" / "0" / "0" / "0").unlink(), "chunks"),
+    (lambda p: zarr.open_array(p / "gt_occupancy", mode="r+").resize((5, T, H, W)),
+     "gt_occupancy.*shape"),
+    (lambda p: _set_attr(p, "n_frames", 9), "shape"),
+    (lambda p: os.rename(p / "gt_offsets", p / "renamed"), "gt_offsets"),
+])
+def test_damaged_stores_give_clear_errors(tmp_path, frames, damage, message):
+    path = _write_then(tmp_path, frames, damage)
+    with pytest.raises(ValueError, match=message) as info:
+        open_dataset(path)
+    assert str(path) in str(info.value)
+
+
+def test_corrupted_chunk_is_reported_when_read(tmp_path, frames):
+    path = write_dataset(tmp_path / "d.zarr", frames)
+    chunk = path / "probs" / "c" / "2" / "0" / "0" / "0"
+    chunk.write_bytes(chunk.read_bytes()[: len(chunk.read_bytes()) // 2])
+    ds = open_dataset(path)
+    assert_same_frame(ds[1], frames[1])
+    with pytest.raises(ValueError, match="frame 2"):
+        ds[2]
+
+
+def test_missing_directory_is_an_error(tmp_path):
+    with pytest.raises(ValueError, match="not a Zarr store"):
+        open_dataset(tmp_path / "absent.zarr")
+    with pytest.raises(ValueError, match="parent directory"):
+        write_dataset(tmp_path / "no" / "such" / "d.zarr", [])
+
+
+# ---- splits ------------------------------------------------------------------------------------
+def test_split_by_sequence_never_shares_a_sequence():
+    rng = np.random.default_rng(5)
+    sizes = rng.integers(20, 45, size=30)
+    seqs = [f"s{k}" for k, n in enumerate(sizes) for _ in range(n)]
+    val, test = split_by_sequence(seqs, (0.2, 0.8), seed=3)
+    assert len(val) + len(test) == len(seqs)
+    assert not set(val) & set(test)
+    assert {seqs[i] for i in val}.isdisjoint({seqs[i] for i in test})
+    # whole sequences only, so the share is off by at most one sequence's frames
+    assert abs(len(val) - 0.2 * len(seqs)) <= sizes.max()
+    again = split_by_sequence(seqs, (0.2, 0.8), seed=3)
+    assert all(np.array_equal(a, b) for a, b in zip(again, (val, test)))
+    other = split_by_sequence(seqs, (0.2, 0.8), seed=4)
+    assert not np.array_equal(other[0], val)
+    three = split_by_sequence(seqs, (0.5, 0.25, 0.25))
+    assert sum(len(p) for p in three) == len(seqs) and all(len(p) for p in three)
+
+
+def test_split_by_sequence_on_a_dataset(tmp_path, frames):
+    ds = open_dataset(write_dataset(tmp_path / "d.zarr", frames))
+    parts = split_by_sequence(ds, (0.5, 0.5), seed=0)
+    views = [ds[p] for p in parts]
+    assert set(views[0].sequences).isdisjoint(views[1].sequences)
+    assert sorted(views[0].sequences + views[1].sequences) == sorted(ds.sequences)
+
+
+@pytest.mark.parametrize("fractions", [(0.5, 0.6), (1.2, -0.2), (), (0.5, float("nan"))])
+def test_split_rejects_bad_fractions(fractions):
+    with pytest.raises(ValueError, match="fractions"):
+        split_by_sequence(["a", "b", "c"], fractions)
+
+
+def test_split_needs_enough_sequences():
+    with pytest.raises(ValueError, match="sequences"):
+        split_by_sequence(["a", "a"], (0.5, 0.5))
+
+
+# ---- user model outputs --------------------------------------------------------------------
+class FakeTensor:
+    """Stands in for a torch tensor on a GPU: only .detach().cpu().numpy() gives an array."""
+
+    def __init__(self, array):
+        self._array = np.asarray(array)
+        self.calls = []
+
+    def detach(self):
+        self.calls.append("detach")
+        return self
+
+    def cpu(self):
+        self.calls.append("cpu")
+        return self
+
+    def numpy(self):
+        self.calls.append("numpy")
+        return self._array
+
+    def __array__(self, *args, **kwargs):  # pragma: no cover - must not be needed
+        raise AssertionError("converted without detach/cpu")
+
+
+def test_write_model_outputs_from_tensors(tmp_path):
+    rng = np.random.default_rng(6)
+    n = 5
+    probs = rng.random((n, T, H, W)).astype(np.float32)
+    occ = rng.random((n, T, H, W)) < 0.1
+    objects = [[rng.normal(size=(k, 2)) for k in rng.integers(0, 3, size=T)] for _ in range(n)]
+    tensor = FakeTensor(probs)
+    path = write_model_outputs(tmp_path / "m.zarr", tensor, occ, objects,
+                               sequences=[0, 0, 1, 1, 2], ego_speeds=np.arange(n) + 1.0,
+                               centres=FakeTensor(probs[::-1].copy()), origin=(5.5, 7.5),
+                               metadata={"model": "mine"})
+    assert tensor.calls == ["detach", "cpu", "numpy"]
+    ds = open_dataset(path)
+    assert len(ds) == n and ds.sequences == ["0", "0", "1", "1", "2"]
+    assert ds.metadata["model"] == "mine"
+    for i in range(n):
+        f = ds[i]
+        np.testing.assert_array_equal(f.probs, probs[i])
+        np.testing.assert_array_equal(f.centres, probs[n - 1 - i])
+        np.testing.assert_array_equal(f.gt_occupancy, occ[i])
+        for t in range(T):
+            np.testing.assert_array_equal(f.gt_objects[t], objects[i][t])
+        assert f.ego_speed == i + 1.0
+
+
+def test_write_model_outputs_single_timestep_and_errors(tmp_path):
+    probs = np.zeros((2, H, W))
+    occ = np.zeros((2, H, W), bool)
+    path = write_model_outputs(tmp_path / "one.zarr", probs, occ,
+                               [np.zeros((0, 2)), np.ones((1, 2))], ["a", "b"], [1.0, 2.0])
+    ds = open_dataset(path)
+    assert ds.n_timesteps == 1
+    np.testing.assert_array_equal(ds[1].gt_objects[0], [[1.0, 1.0]])
+    with pytest.raises(ValueError, match="gt_occupancy"):
+        write_model_outputs(tmp_path / "x.zarr", probs, occ[:, :-1], [[]] * 2, ["a", "b"],
+                            [1.0, 2.0])
+    with pytest.raises(ValueError, match="sequences"):
+        write_model_outputs(tmp_path / "x.zarr", probs, occ, [np.zeros((0, 2))] * 2, ["a"],
+                            [1.0, 2.0])
+    with pytest.raises(ValueError, match="probs"):
+        write_model_outputs(tmp_path / "x.zarr", probs + 2.0, occ, [np.zeros((0, 2))] * 2,
+                            ["a", "b"], [1.0, 2.0])
+    assert not (tmp_path / "x.zarr").exists()
