@@ -27,6 +27,8 @@ FRAME_PERIOD = 0.4
 FRAME_STEP = 10
 
 _PACKAGED = Path(__file__).resolve().parents[1] / "data"
+# The full data set beside a source checkout: <checkout>/../shared/data/eth_ucy.
+_SHARED = Path(__file__).resolve().parents[3] / "shared" / "data" / "eth_ucy"
 _PACKAGED_PREFIX = "eth_ucy_"
 
 
@@ -94,9 +96,8 @@ class SceneTracks:
 
 def default_data_dir() -> Path:
     """The full ETH/UCY folder next to a source checkout if present, else the packaged sample."""
-    shared = Path(__file__).resolve().parents[3] / "shared" / "data" / "eth_ucy"
-    if shared.is_dir() and any(shared.glob("*.txt")):
-        return shared
+    if _SHARED.is_dir() and any(_SHARED.glob("*.txt")):
+        return _SHARED
     return _PACKAGED
 
 
