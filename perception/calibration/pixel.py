@@ -23,6 +23,11 @@ from perception._validation import finite_array, probability_array
 class PixelCounts:
     """Histogram of validation cells by distinct predicted value, built incrementally.
 
+    Cells with 0/1 labels and no weights are kept as two plain arrays of predictions (occupied
+    and free cells); everything is sorted and counted once, when the histogram is first read.
+    Sorting values alone is several times faster than ``np.unique(..., return_inverse=True)``,
+    which matters at tens of millions of cells, most of them distinct float32 values.
+
     Examples
     --------
     >>> counts = PixelCounts()
@@ -32,71 +37,95 @@ class PixelCounts:
     (array([0.1, 0.5]), array([2., 2.]), array([1., 1.]))
     """
 
-    #: Merge the pending chunks once they hold this many distinct values.
-    merge_threshold = 4_000_000
-
     def __init__(self):
-        self._chunks: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-        self._pending = 0
+        self._occupied: list[np.ndarray] = []
+        self._free: list[np.ndarray] = []
+        self._weighted: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._merged: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def add(self, p, y, sample_weight=None) -> None:
-        """Add cells: probabilities ``p`` and occupancy labels ``y`` (same shape, any ndim)."""
+        """Add cells: probabilities ``p`` and labels ``y`` (same shape, any ndim).
+
+        ``y`` holds occupancy labels (bool, 0/1) or, with ``sample_weight``, fractions in
+        [0, 1] (pre-aggregated cells).
+        """
         p = probability_array(p, "p")
         y = np.asarray(y)
-        if y.dtype == bool:
-            y = y.astype(np.float64)
-        y = probability_array(y, "y")
+        if y.dtype != bool:
+            y = probability_array(y, "y")
         if y.shape != p.shape:
             raise ValueError(f"y must have the shape of p {p.shape}, got {y.shape}")
-        w = None
-        if sample_weight is not None:
-            w = finite_array(sample_weight, "sample_weight", shape=p.shape).ravel()
-            if np.any(w < 0):
-                raise ValueError("sample_weight must be non-negative")
-        values, inverse = np.unique(p.astype(np.float64).ravel(), return_inverse=True)
-        n = np.bincount(inverse, weights=w, minlength=values.size).astype(np.float64)
-        pos = np.bincount(inverse, weights=y.ravel() if w is None else w * y.ravel(),
-                          minlength=values.size)
-        self._chunks.append((values, n, pos))
-        self._pending += values.size
-        if self._pending > self.merge_threshold:
-            self._merge()
+        p, y = p.ravel(), y.ravel()
+        binary = y.dtype == bool or bool(np.all((y == 0) | (y == 1)))
+        if sample_weight is None and binary:
+            hit = y.astype(bool)
+            self._occupied.append(p[hit].copy())
+            self._free.append(p[~hit].copy())
+        else:
+            if sample_weight is None:
+                w = np.ones(p.size)
+            else:
+                w = finite_array(sample_weight, "sample_weight").ravel()
+                if w.shape != p.shape:
+                    raise ValueError(f"sample_weight must have one weight per cell ({p.size})")
+                if np.any(w < 0):
+                    raise ValueError("sample_weight must be non-negative")
+            values, inverse = np.unique(p.astype(np.float64), return_inverse=True)
+            n = np.bincount(inverse, weights=w, minlength=values.size)
+            pos = np.bincount(inverse, weights=w * y.astype(np.float64), minlength=values.size)
+            self._weighted.append((values, n, pos))
+        self._merged = None
 
-    def _merge(self) -> None:
-        if len(self._chunks) <= 1:
-            return
-        values = np.concatenate([c[0] for c in self._chunks])
-        uniq, inverse = np.unique(values, return_inverse=True)
-        n = np.bincount(inverse, np.concatenate([c[1] for c in self._chunks]), uniq.size)
-        pos = np.bincount(inverse, np.concatenate([c[2] for c in self._chunks]), uniq.size)
-        self._chunks = [(uniq, n, pos)]
-        self._pending = uniq.size
-
-    def _merged(self):
-        self._merge()
-        if not self._chunks:
+    def _histogram(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self._merged is not None:
+            return self._merged
+        parts = []  # (sorted distinct values, counts, positives)
+        for arrays, positive in ((self._occupied, True), (self._free, False)):
+            if arrays:
+                v, n = _run_lengths(np.sort(np.concatenate(arrays)).astype(np.float64))
+                parts.append((v, n, n if positive else np.zeros_like(n)))
+        parts.extend(self._weighted)
+        if not parts:
             raise ValueError("no cells were added to these counts")
-        return self._chunks[0]
+        values = np.concatenate([q[0] for q in parts])
+        uniq, _ = _run_lengths(np.sort(values))
+        where = np.searchsorted(uniq, values)
+        n = np.bincount(where, np.concatenate([q[1] for q in parts]), uniq.size)
+        pos = np.bincount(where, np.concatenate([q[2] for q in parts]), uniq.size)
+        # Keep the merged histogram only: it replaces the raw chunks.
+        self._occupied, self._free = [], []
+        self._weighted = [(uniq, n, pos)]
+        self._merged = (uniq, n, pos)
+        return self._merged
 
     @property
     def values(self) -> np.ndarray:
         """Distinct predicted values, ascending."""
-        return self._merged()[0]
+        return self._histogram()[0]
 
     @property
     def counts(self) -> np.ndarray:
         """Number (total weight) of cells with each value."""
-        return self._merged()[1]
+        return self._histogram()[1]
 
     @property
     def positives(self) -> np.ndarray:
         """Number (weight) of occupied cells with each value."""
-        return self._merged()[2]
+        return self._histogram()[2]
 
     @property
     def n_cells(self) -> float:
         """Total number (weight) of cells added."""
         return float(self.counts.sum())
+
+
+def _run_lengths(sorted_values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distinct values of a sorted array and how often each occurs (float64 counts)."""
+    if sorted_values.size == 0:
+        return sorted_values, np.zeros(0)
+    starts = np.flatnonzero(np.r_[True, sorted_values[1:] != sorted_values[:-1]])
+    counts = np.diff(np.r_[starts, sorted_values.size]).astype(np.float64)
+    return sorted_values[starts], counts
 
 
 class PixelCalibrator:

@@ -38,9 +38,8 @@ def test_floor_is_one_over_the_number_of_validation_cells():
     assert cal.predict(np.array([0.0]))[0] == pytest.approx(1 / 40_000)
 
 
-def test_counts_built_frame_by_frame_equal_one_fit(monkeypatch):
+def test_counts_built_frame_by_frame_equal_one_fit():
     p, y = _cells(4, 60_000, np.float32)
-    monkeypatch.setattr(PixelCounts, "merge_threshold", 5_000)  # force intermediate merges
     counts = PixelCounts()
     for chunk in range(6):
         counts.add(p[chunk::6].reshape(-1, 100), y[chunk::6].reshape(-1, 100))
@@ -105,3 +104,18 @@ def test_tens_of_millions_of_cells():
     assert np.dot(fitted, counts.counts) == pytest.approx(total_pos, rel=1e-9)
     grid = np.linspace(0.01, 0.9, 30)
     np.testing.assert_allclose(cal.predict(grid), grid**1.3, atol=0.03)
+
+
+def test_mixed_binary_and_weighted_chunks():
+    p, y = _cells(9, 10_000)
+    counts = PixelCounts()
+    counts.add(p[:6000], y[:6000])
+    # the rest as a pre-aggregated histogram: distinct values, frequencies, counts
+    values, inverse = np.unique(p[6000:], return_inverse=True)
+    n = np.bincount(inverse).astype(float)
+    freq = np.bincount(inverse, weights=y[6000:]) / n
+    counts.add(values, freq, sample_weight=n)
+    a = PixelCalibrator().fit_counts(counts)
+    b = PixelCalibrator().fit(p, y)
+    np.testing.assert_allclose(a.predict(p), b.predict(p), atol=1e-12)
+    assert a.n_val_ == 10_000
