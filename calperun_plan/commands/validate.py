@@ -13,6 +13,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from calperun_plan.plan import planner_names
 from calperun_plan.risk import BOUNDS
 from calperun_plan.validate import DEFAULT_BUDGETS, METHODS
@@ -57,13 +59,17 @@ def prepare(args):
     if not 0 < args.calibration_fraction < 1:
         raise ValueError(f"--calibration-fraction must lie in (0, 1), "
                          f"got {args.calibration_fraction}")
-    fit_part, test = split_by_sequence(ds, (args.calibration_fraction,
-                                            1 - args.calibration_fraction), seed=args.seed)
+    needs_fit = not args.calibration and any(m != "uncal" for m in methods)
+    if needs_fit or len(set(ds.sequences)) > 1:
+        fit_part, test = split_by_sequence(ds, (args.calibration_fraction,
+                                                1 - args.calibration_fraction), seed=args.seed)
+    else:  # nothing to fit and a single sequence: every frame is a test frame
+        fit_part, test = np.zeros(0, dtype=np.int64), np.arange(len(ds))
     calibrator = None
     if args.calibration:
         calibrator = calibrator_class().load(args.calibration)
         notes.append(f"loaded calibration {args.calibration}")
-    elif any(m != "uncal" for m in methods):
+    elif needs_fit:
         corridors = paper_candidates()
         calibrator = calibrator_class()(list(corridors.union.geometries)).fit(ds, fit_part)
         saved = calibrator.save(out / "calibration.json")

@@ -1,0 +1,295 @@
+"""Validation against logged ground truth: labels, cost maps, metrics, sweeps, reports, CLI."""
+
+import json
+
+import numpy as np
+import pytest
+import shapely
+from scipy.stats import binomtest
+from shapely.geometry import Point, Polygon
+from sklearn.metrics import brier_score_loss, roc_auc_score
+
+import perception
+from calperun_plan.cli import main
+from calperun_plan.risk import CorridorSet, candidate_risks
+from calperun_plan.select import paper_candidates
+from calperun_plan.trajectories import paper_trajectories, trajectory_set
+from calperun_plan.validate import (
+    NLL_EPS,
+    PlanningEvaluation,
+    SweepResult,
+    clopper_pearson,
+    collision_labels,
+    cost_map_risk,
+    cost_map_sums,
+    evaluate_logs,
+)
+from perception.io import open_dataset
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    from perception.scenes.settings import SimulatorSettings
+    from perception.scenes.simulator import simulate_dataset
+
+    path = simulate_dataset(tmp_path_factory.mktemp("logs") / "ds", 12, seed=3,
+                            settings=SimulatorSettings(sequence_length=6))
+    return open_dataset(path)
+
+
+def rectangle(pose, length=4.5, width=2.0):
+    x, y, th = pose
+    c, s = np.cos(th), np.sin(th)
+    pts = [(length / 2, width / 2), (-length / 2, width / 2), (-length / 2, -width / 2),
+           (length / 2, -width / 2)]
+    return Polygon([(x + c * a - s * b, y + s * a + c * b) for a, b in pts])
+
+
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize(("k", "n"), [(0, 10), (3, 10), (10, 10), (1, 1000), (57, 400)])
+@pytest.mark.parametrize("confidence", [0.95, 0.99])
+def test_clopper_pearson_matches_scipy_exact_interval(k, n, confidence):
+    lo, hi = clopper_pearson(k, n, confidence)
+    ref = binomtest(k, n).proportion_ci(confidence_level=confidence, method="exact")
+    assert lo == pytest.approx(ref.low, abs=1e-12)
+    assert hi == pytest.approx(ref.high, abs=1e-12)
+    assert 0 <= lo <= k / n <= hi <= 1
+
+
+@pytest.mark.parametrize(("k", "n", "confidence"), [(-1, 5, 0.9), (6, 5, 0.9), (1, 0, 0.9),
+                                                    (1.5, 5, 0.9), (1, 5, 1.0)])
+def test_clopper_pearson_bad_input(k, n, confidence):
+    with pytest.raises(ValueError):
+        clopper_pearson(k, n, confidence)
+
+
+# ---------------------------------------------------------------------------------------------
+def test_collision_labels_hand_case():
+    straight, brake = trajectory_set((10.0,), (0.0,), steps=4, dt=0.5)
+    # A pedestrian standing at (9.5, 0) from t = 0 on; the straight ego's front bumper reaches
+    # it at pose 2 (x = 10: [7.75, 12.25]) and its rear has passed it at pose 3 ([12.75, 17.25],
+    # 3.25 m away); the braking ego's poses 2, 3, 4 (x = 7, 8.25, 8.33) reach 9.25, 10.5,
+    # 10.58: 0.25 m short (it just touches the disc at pose 2), then on it.
+    gt = [np.array([[9.5, 0.0]])] * 5
+    radii = [np.array([0.25])] * 5
+    labels = collision_labels([straight, brake], gt, radii)
+    np.testing.assert_array_equal(labels, [[False, True, False, False],
+                                           [False, True, True, True]])
+    # Pose 0 is not a step: a pedestrian touching the ego now only collides at steps it meets.
+    gt0 = [np.array([[2.3, 0.0]])] + [np.zeros((0, 2))] * 4
+    assert not collision_labels([straight], gt0, [np.array([0.25])] + [np.zeros(0)] * 4).any()
+
+
+def test_collision_labels_match_brute_force_geometry():
+    rng = np.random.default_rng(0)
+    trajs = paper_trajectories()
+    gt = [rng.uniform((-5, -15), (30, 15), (40, 2)) for _ in range(5)]
+    radii = [rng.uniform(0.2, 0.5, 40) for _ in range(5)]
+    labels = collision_labels(trajs, gt, radii)
+    expected = np.zeros_like(labels)
+    for m, t in enumerate(trajs):
+        for k in range(1, 5):
+            box = rectangle(t.poses[k])
+            expected[m, k - 1] = any(box.distance(Point(c)) <= r
+                                     for c, r in zip(gt[k], radii[k]))
+    np.testing.assert_array_equal(labels, expected)
+    assert 0 < labels.sum() < labels.size  # a mixed case
+
+
+def test_collision_labels_bad_input():
+    trajs = paper_trajectories()
+    gt = [np.zeros((1, 2))] * 4
+    with pytest.raises(ValueError, match="timestep"):
+        collision_labels(trajs, gt, [np.ones(1)] * 4)
+    with pytest.raises(ValueError, match="gt_radii"):
+        collision_labels(trajs, [np.zeros((2, 2))] * 5, [np.ones(1)] * 5)
+    with pytest.raises(ValueError, match="radii"):
+        collision_labels(trajs, [np.zeros((1, 2))] * 5, [np.zeros(1)] * 5)
+
+
+def test_cost_map_is_the_cell_sum_over_each_corridor():
+    rng = np.random.default_rng(1)
+    probs = rng.uniform(0, 0.02, (200, 200))
+    grid = perception.BEVGrid(probs)
+    cs = paper_candidates()
+    xs, ys = np.meshgrid(grid.row_x(), grid.col_y(), indexing="ij")
+    expected = np.array([probs[shapely.contains_xy(g, xs, ys)].sum()
+                         for g in cs.union.geometries])
+    np.testing.assert_allclose(cost_map_sums(grid, cs), expected, rtol=1e-10)
+    assert expected.max() > 1  # sums are no probabilities...
+    risk = cost_map_risk(grid, cs)
+    np.testing.assert_allclose(risk, np.minimum(expected, 1.0), rtol=1e-10)  # ...clipped ones
+
+
+# ---------------------------------------------------------------------------------------------
+def test_planning_metrics_match_scikit_learn():
+    rng = np.random.default_rng(2)
+    labels = rng.random((30, 26)) < 0.1
+    labels[0] = False  # one frame without collisions, one with only collisions
+    labels[1] = True
+    p = np.clip(labels * 0.3 + rng.random((30, 26)) * 0.5, 0, 1)
+    p[2, 0] = 0.0  # exact zeros are scored through the clip
+    ev = PlanningEvaluation({"a": p}, labels, np.arange(30))
+    (row,) = ev.metrics()
+    y = labels.astype(float)
+    q = np.clip(p, NLL_EPS, 1 - NLL_EPS)
+    nll = -np.mean(y * np.log(q) + (1 - y) * np.log(1 - q))
+    assert row["nll"] == pytest.approx(nll, rel=1e-12)
+    assert row["brier"] == pytest.approx(brier_score_loss(y.ravel(), p.ravel()), rel=1e-12)
+    mixed = [i for i in range(30) if 0 < labels[i].sum() < 26]
+    assert row["n_mixed_frames"] == len(mixed) and 0 not in mixed and 1 not in mixed
+    aucs = [roc_auc_score(labels[i], p[i]) for i in mixed]
+    assert row["auc_mixed"] == pytest.approx(np.mean(aucs), rel=1e-12)
+    ym, pm = y[mixed].ravel(), p[mixed].ravel()
+    assert row["brier_mixed"] == pytest.approx(brier_score_loss(ym, pm), rel=1e-12)
+    assert "NLL" in ev.table()
+    with pytest.raises(ValueError, match="probabilities"):
+        PlanningEvaluation({"bad": p + 1}, labels, np.arange(30)).metrics()
+
+
+def test_sweep_summary_counts_and_intervals():
+    budgets = np.array([0.01, 0.1])
+    collided = np.array([[1, 0, 0, 1, 0, 0, 0, 0], [0, 0, 0, 1, 0, 0, 0, 0]], dtype=bool)
+    fallback = np.array([[1, 1, 0, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 0, 0, 0]], dtype=bool)
+    claimed = np.array([[0.2, 0.3, 0.0, 0.01, 0.005, 0, 0, 0], [0.05] * 8])
+    progress = np.array([[8.0, 8.0, 20, 20, 20, 20, 20, 20], [20.0] * 8])
+    sweep = SweepResult(budgets, {"m": collided}, {"m": fallback}, {"m": claimed},
+                        {"m": progress}, confidence=0.95)
+    r0, r1 = sweep.summary()
+    assert (r0["n"], r0["collisions"], r0["n_ok"], r0["ok_collisions"]) == (8, 2, 6, 1)
+    ref = binomtest(2, 8).proportion_ci(0.95, "exact")
+    assert (r0["rate_lo"], r0["rate_hi"]) == pytest.approx((ref.low, ref.high))
+    assert r0["ok_rate"] == pytest.approx(1 / 6)
+    assert r0["fallback_rate"] == pytest.approx(0.25)
+    assert r0["mean_progress"] == pytest.approx(17.0)
+    # 1 in 6 ok plans: the 95% interval [0.004, 0.64] does not refute 0.01...
+    assert r0["ok_within_budget"]
+    # ...but 40 collisions in 100 ok plans refute a budget of 0.1.
+    many = SweepResult(np.array([0.1]), {"m": (np.arange(100) < 40)[None]},
+                       {"m": np.zeros((1, 100), bool)}, {"m": np.zeros((1, 100))},
+                       {"m": np.zeros((1, 100))})
+    assert not many.summary()[0]["ok_within_budget"]
+    assert "NO" in many.table()
+    assert r1["collisions"] == 1 and r1["fallback_rate"] == 0
+
+
+# ---------------------------------------------------------------------------------------------
+class ScaledCalibrator:
+    """A test double for a fitted PerceptionCalibrator: "pw-cal" squares the probabilities
+    (a monotone pixel map), "obj-cal" halves every presence; routes like the real one."""
+
+    def perceive(self, frame, method):
+        if method == "uncal":
+            return perception.perceive(frame.grid(), frame.centres, dt=frame.dt)
+        if method == "pw-cal":
+            return perception.perceive(frame.probs.astype(float) ** 2, frame.centres,
+                                       dt=frame.dt)
+        raw = perception.perceive(frame.grid(), frame.centres, dt=frame.dt)
+        per_t = [[perception.Detection(d.mean, d.cov, d.presence / 2, d.mask, d.t)
+                  for d in raw.objects(t)] for t in range(raw.n_timesteps)]
+        return perception.Perception(per_t, raw._undetected, dt=frame.dt, grid=raw.grid)
+
+
+def test_evaluate_logs_end_to_end(dataset, tmp_path):
+    cs = paper_candidates()
+    budgets = (0.01, 0.1, 0.5)
+    frames = np.arange(0, len(dataset), 2)
+    rep = evaluate_logs(dataset, frames, ScaledCalibrator(), budgets=budgets, progress=False)
+    ev, sweep = rep.evaluation, rep.sweep
+    assert list(ev.predictions) == [
+        "uncal cost map", "pw-cal cost map", "uncal ROQ union", "pw-cal ROQ union",
+        "obj-cal ROQ union", "uncal ROQ boole", "pw-cal ROQ boole", "obj-cal ROQ boole"]
+    cal = ScaledCalibrator()
+    for f, i in enumerate(frames):
+        frame = dataset[int(i)]
+        labels = collision_labels(cs, frame.gt_objects, frame.gt_radii).any(axis=1)
+        np.testing.assert_array_equal(ev.labels[f], labels)
+        for method in ("uncal", "obj-cal"):
+            perc = cal.perceive(frame, method)
+            for bound in ("union", "boole"):
+                np.testing.assert_allclose(ev.predictions[f"{method} ROQ {bound}"][f],
+                                           candidate_risks(perc, cs, bound).total, atol=1e-12)
+        np.testing.assert_allclose(ev.predictions["uncal cost map"][f],
+                                   cost_map_risk(frame.grid(), cs), atol=1e-9)
+    for p in ev.predictions.values():
+        assert np.all((p >= 0) & (p <= 1))
+    # Halving presences lowers every detected-object risk.
+    assert np.all(ev.predictions["obj-cal ROQ union"] <= ev.predictions["uncal ROQ union"]
+                  + 1e-12)
+    assert set(sweep.names) == {"uncal cost map", "pw-cal cost map", "uncal ROQ",
+                                "pw-cal ROQ", "obj-cal ROQ"}
+    for name in sweep.names:
+        ok = ~sweep.fallback[name]
+        limit = np.broadcast_to(np.array(budgets)[:, None], ok.shape)
+        assert np.all(sweep.claimed[name][ok] <= limit[ok] + 1e-12)
+        assert np.all(sweep.claimed[name][~ok] > limit[~ok])
+        # A larger budget never lowers a frame's progress (the paper's set).
+        assert np.all(np.diff(sweep.progress[name], axis=0) >= -1e-12)
+    rows = sweep.summary()
+    assert len(rows) == 5 * len(budgets)
+    for r in rows:
+        assert 0 <= r["rate_lo"] <= r["rate"] <= r["rate_hi"] <= 1
+    paths = rep.save(tmp_path / "out")
+    doc = json.loads(paths["json"].read_text())
+    assert doc["format"] == "calperun-plan-validation" and doc["format_version"] == 1
+    assert len(doc["table"]) == 8 and len(doc["sweep"]) == 15
+    with np.load(paths["npz"], allow_pickle=False) as z:
+        np.testing.assert_array_equal(z["labels"], ev.labels)
+        np.testing.assert_array_equal(z["sweep/collided/obj-cal ROQ"],
+                                      sweep.collided["obj-cal ROQ"])
+    for key in ("reliability", "reliability_boole", "sweep"):
+        assert paths[key].stat().st_size > 10_000
+    assert not list((tmp_path / "out").glob(".*tmp"))  # atomic writes leave no temp files
+
+
+def test_evaluate_logs_bad_input(dataset):
+    with pytest.raises(ValueError, match="calibrator"):
+        evaluate_logs(dataset, [0], None, methods=("obj-cal",), progress=False)
+    with pytest.raises(ValueError, match="methods"):
+        evaluate_logs(dataset, [0], None, methods=("magic",), progress=False)
+    with pytest.raises(ValueError, match="risk_budget"):
+        evaluate_logs(dataset, [0], None, methods=("uncal",), budgets=(0.0,), progress=False)
+    with pytest.raises(ValueError, match="frames"):
+        evaluate_logs(dataset, [len(dataset)], None, methods=("uncal",), progress=False)
+    with pytest.raises(ValueError, match="planner"):
+        evaluate_logs(dataset, [0], None, methods=("uncal",), planner="x", progress=False)
+    with pytest.raises(ValueError, match="braking"):
+        evaluate_logs(dataset, [0], None, methods=("uncal",), progress=False,
+                      candidates=CorridorSet(paper_trajectories(False)))
+
+
+# ---------------------------------------------------------------------------------------------
+def test_cli_plan_generated_frame(tmp_path, capsys):
+    assert main(["plan", "--seed", "2", "--budget", "0.1", "--plot",
+                 str(tmp_path / "p.png")]) == 0
+    out = capsys.readouterr().out
+    assert "braking" in out and "plan:" in out and "v=10 w=+0.000" in out
+    assert (tmp_path / "p.png").stat().st_size > 10_000
+    assert main(["plan", "--budget", "1.5", "--plot", ""]) == 2
+    assert "risk_budget" in capsys.readouterr().err
+
+
+def test_cli_plan_logged_frame(dataset, tmp_path, capsys):
+    assert main(["plan", "--dataset", str(dataset.path), "--frame", "3", "--bound", "boole",
+                 "--plot", ""]) == 0
+    assert "frame 3" in capsys.readouterr().out
+    assert main(["plan", "--dataset", str(dataset.path), "--frame", "99", "--plot", ""]) == 2
+    assert main(["plan", "--dataset", str(dataset.path), "--method", "obj-cal",
+                 "--plot", ""]) == 2
+    assert "--calibration" in capsys.readouterr().err
+
+
+def test_cli_sweep_and_validate(dataset, tmp_path, capsys):
+    args = ["--dataset", str(dataset.path), "--methods", "uncal", "--budgets", "0.05", "0.2",
+            "--calibration-fraction", "0.5"]
+    assert main(["sweep", *args, "--out", str(tmp_path / "s")]) == 0
+    out = capsys.readouterr().out
+    assert "uncal ROQ" in out and "uncal cost map" in out
+    doc = json.loads((tmp_path / "s" / "sweep.json").read_text())
+    assert len(doc["sweep"]) == 4
+    assert main(["validate", *args, "--out", str(tmp_path / "v")]) == 0
+    out = capsys.readouterr().out
+    assert "AUC" in out and "realized rate" in out
+    assert (tmp_path / "v" / "validation.json").is_file()
+    assert main(["validate", "--methods", "uncal", "--out", str(tmp_path / "x")]) == 2
+    assert "--dataset" in capsys.readouterr().err
