@@ -52,3 +52,117 @@ def render_gaussian_blobs(means, covs, masses, shape=(200, 200), resolution: flo
     if out.max() > 1.0:
         raise ValueError(f"rendered probabilities exceed 1 (max {out.max():.3f})")
     return out
+
+
+#: Patch half-sizes (cells) blobs are rounded up to, so that blobs of similar size are
+#: evaluated together in one vectorised step.
+PATCH_HALF_SIZES = (2, 4, 6, 9, 13, 19, 28, 40)
+
+
+def gaussian_patches(means_rc, covs_cells, shape, t: int = 0, *, n_sd: float = 4.0,
+                     max_half: int = 40):
+    """Gaussian blobs evaluated on square patches around their means, grouped by patch size.
+
+    Each blob is evaluated only on the cells within ``n_sd`` standard deviations (of its wider
+    axis) of its mean, rounded up to one of :data:`PATCH_HALF_SIZES` and capped at
+    ``max_half``, instead of on the whole grid.
+
+    Parameters
+    ----------
+    means_rc : ndarray (K, 2)
+        Fractional (row, col) cell coordinates of the means.
+    covs_cells : ndarray (K, 2, 2)
+        Covariances in cell units (row, col).
+    shape : tuple of int
+        Grid shape (H, W).
+    t : int, default=0
+        Timestep; flat indices address a (T, H, W) array at ``t``.
+    n_sd : float, default=4.0
+        Patch half-size in standard deviations.
+    max_half : int, default=40
+        Largest patch half-size in cells.
+
+    Yields
+    ------
+    sel : ndarray of int (n,)
+        Which blobs this group holds.
+    idx : ndarray of int (n, P, P)
+        Flat index ``t * H * W + row * W + col`` of each patch cell, -1 where off the grid.
+    density : ndarray (n, P, P)
+        The Gaussian pdf at the cell centres (cell units, so it sums to about 1 per blob).
+    peak_shape : ndarray (n, P, P)
+        ``exp(-maha² / 2)``: 1 at the mean.
+    """
+    h, w = shape
+    means_rc = np.asarray(means_rc, dtype=float).reshape(-1, 2)
+    covs_cells = np.asarray(covs_cells, dtype=float).reshape(-1, 2, 2)
+    if len(means_rc) == 0:
+        return
+    sd_max = np.sqrt(np.maximum(covs_cells[:, 0, 0], covs_cells[:, 1, 1]))
+    halves = np.clip(np.ceil(n_sd * sd_max), 1, max_half)
+    buckets = np.array(PATCH_HALF_SIZES)
+    pos = np.minimum(np.searchsorted(buckets, halves), len(buckets) - 1)
+    halves = np.minimum(np.maximum(buckets[pos], halves), max_half).astype(np.int64)
+    for half in np.unique(halves):
+        sel = np.flatnonzero(halves == half)
+        rc, c = means_rc[sel], covs_cells[sel]
+        a, b, d = c[:, 0, 0], c[:, 0, 1], c[:, 1, 1]
+        det = a * d - b * b
+        off = np.arange(-half, half + 1)
+        base = np.rint(rc).astype(np.int64)
+        rows = base[:, 0, None] + off
+        cols = base[:, 1, None] + off
+        d0 = (rows - rc[:, 0, None])[:, :, None]
+        d1 = (cols - rc[:, 1, None])[:, None, :]
+        maha = (d[:, None, None] * d0 * d0 - 2 * b[:, None, None] * d0 * d1
+                + a[:, None, None] * d1 * d1) / det[:, None, None]
+        peak_shape = np.exp(-0.5 * maha)
+        density = peak_shape / (2 * np.pi * np.sqrt(det))[:, None, None]
+        inside = (((rows >= 0) & (rows < h))[:, :, None]
+                  & ((cols >= 0) & (cols < w))[:, None, :])
+        idx = np.where(inside, t * h * w + rows[:, :, None] * w + cols[:, None, :], -1)
+        yield sel, idx, density, peak_shape
+
+
+def render_gaussian_intensity(means, covs, masses, shape=(200, 200), resolution: float = 0.5,
+                              origin=(99.5, 99.5), n_sd: float = 4.0) -> np.ndarray:
+    """Sum of Gaussian blobs like :func:`render_gaussian_blobs`, rendered on local patches.
+
+    The same ``masses[k] * pdf_k(cell centre) * cell_area`` per cell, but each blob only
+    within ``n_sd`` standard deviations of its mean (the rest, under 0.05% of its mass for
+    ``n_sd = 4``, is dropped), and with no bound at 1: the result is an intensity, which the
+    simulator turns into probabilities with ``1 - exp(-intensity)``.
+
+    Parameters
+    ----------
+    means : array_like (K, 2)
+        Blob centres in ego metres.
+    covs : array_like (K, 2, 2)
+        Blob covariances in square metres.
+    masses : array_like (K,)
+        Total mass of each blob, in cells (non-negative).
+    shape, resolution, origin :
+        Grid geometry (see :class:`perception.BEVGrid`).
+    n_sd : float, default=4.0
+        Patch half-size in standard deviations.
+
+    Returns
+    -------
+    ndarray of shape ``shape``
+    """
+    means = finite_array(means, "means").reshape(-1, 2)
+    covs = finite_array(covs, "covs").reshape(-1, 2, 2)
+    masses = finite_array(masses, "masses").reshape(-1)
+    if not len(means) == len(covs) == len(masses):
+        raise ValueError("means, covs and masses must have the same length")
+    if np.any(masses < 0):
+        raise ValueError("masses must be >= 0")
+    grid = BEVGrid(np.zeros((1, *shape)), resolution, origin)
+    size = shape[0] * shape[1]
+    out = np.zeros(size)
+    for sel, idx, density, _ in gaussian_patches(grid.to_cell(means),
+                                                 grid.cov_to_cells(covs), shape, n_sd=n_sd):
+        ok = idx >= 0
+        vals = density * masses[sel, None, None]
+        out += np.bincount(idx[ok], weights=vals[ok], minlength=size)
+    return out.reshape(shape)

@@ -37,6 +37,7 @@ from scipy.special import ndtr
 from perception.grid import BEVGrid
 from perception.io import Frame, write_dataset
 from perception.scenes.eth_ucy import SceneTracks, load_scenes
+from perception.scenes.render import gaussian_patches
 from perception.scenes.settings import KNOWN_SCENES, SimulatorSettings
 from perception.scenes.synthetic import random_walker_scene
 
@@ -539,41 +540,9 @@ class _Renderer:
         return probs, centres
 
     def _patches(self, t, means, covs, max_half: int = 40):
-        """Blobs on square patches, grouped by patch size.
-
-        Yields ``(sel, idx, dens, shape)`` per group: the blobs' positions ``sel`` in the
-        inputs, flat indices (n, P, P) into the (T, H, W) grid (-1 off the grid), pdf values
-        (cell units) and peak-1 shapes ``exp(-maha / 2)``.
-        """
         res = self.st.resolution
-        h, w = self.shape
-        rc_all = self.grid.to_cell(means)
-        c_all = np.asarray(covs) / res ** 2
-        sd_max = np.sqrt(np.maximum(c_all[:, 0, 0], c_all[:, 1, 1]))
-        halves = np.minimum(np.maximum(np.ceil(4.0 * sd_max), 1), max_half).astype(np.int64)
-        # Round patch sizes up to a few buckets so each group is one vectorised evaluation.
-        buckets = np.array([2, 4, 6, 9, 13, 19, 28, 40])
-        halves = np.minimum(buckets[np.searchsorted(buckets, halves)], max_half) \
-            if halves.size else halves
-        for half in np.unique(halves):
-            sel = np.flatnonzero(halves == half)
-            rc, c = rc_all[sel], c_all[sel]
-            a, b, d = c[:, 0, 0], c[:, 0, 1], c[:, 1, 1]
-            det = a * d - b * b
-            off = np.arange(-half, half + 1)
-            base = np.rint(rc).astype(np.int64)
-            rows = base[:, 0, None] + off
-            cols = base[:, 1, None] + off
-            d0 = (rows - rc[:, 0, None])[:, :, None]
-            d1 = (cols - rc[:, 1, None])[:, None, :]
-            maha = (d[:, None, None] * d0 * d0 - 2 * b[:, None, None] * d0 * d1
-                    + a[:, None, None] * d1 * d1) / det[:, None, None]
-            shape = np.exp(-0.5 * maha)
-            dens = shape / (2 * np.pi * np.sqrt(det))[:, None, None]
-            inside = (((rows >= 0) & (rows < h))[:, :, None]
-                      & ((cols >= 0) & (cols < w))[:, None, :])
-            idx = np.where(inside, t * h * w + rows[:, :, None] * w + cols[:, None, :], -1)
-            yield sel, idx, dens, shape
+        return gaussian_patches(self.grid.to_cell(means), np.asarray(covs) / res ** 2,
+                                self.shape, t, max_half=max_half)
 
 
 def _scatter(indices, values, size) -> np.ndarray:
