@@ -95,6 +95,12 @@ class Plan:
 
 # ---------------------------------------------------------------------------------------------
 # Planner registry: name -> callable(perception, risk_budget, **settings) -> Plan.
+#
+# The CLI (``calperun plan / sweep / validate --planner NAME``) and
+# :func:`calperun_plan.validate.evaluate_logs` call a planner as
+#     planner(perception, risk_budget, candidates=CorridorSet, bound="union" | "boole", **extra)
+# so every planner accepts ``candidates`` and ``bound`` (it may ignore them, e.g. an optimiser
+# that builds its own trajectory) and returns a Plan whose ``risk.total`` is what it claims.
 #: Planners that register themselves when their module is imported; the registry imports the
 #: module on first use, so the CLI can list them without importing every solver.
 BUILTIN_PLANNERS = {"select": "calperun_plan.select"}
