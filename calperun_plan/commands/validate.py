@@ -48,6 +48,7 @@ def prepare(args):
         from perception.scenes.simulator import simulate_dataset
 
         path = out / "dataset"
+        out.mkdir(parents=True, exist_ok=True)
         simulate_dataset(path, args.simulate, source=args.source, seed=args.seed,
                          progress=True, overwrite=True)
         notes.append(f"simulated {args.simulate} frames ({args.source}, seed {args.seed}) "

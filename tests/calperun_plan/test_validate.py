@@ -293,3 +293,8 @@ def test_cli_sweep_and_validate(dataset, tmp_path, capsys):
     assert (tmp_path / "v" / "validation.json").is_file()
     assert main(["validate", "--methods", "uncal", "--out", str(tmp_path / "x")]) == 2
     assert "--dataset" in capsys.readouterr().err
+    # A simulated log in a folder that does not exist yet.
+    assert main(["sweep", "--simulate", "6", "--methods", "uncal", "--budgets", "0.1",
+                 "--out", str(tmp_path / "new" / "sim")]) == 0
+    assert "test frames: 6 of 6" in capsys.readouterr().out
+    assert (tmp_path / "new" / "sim" / "sweep.png").is_file()
