@@ -8,7 +8,15 @@
 """
 
 from perception.calibration.beta import BetaCalibrator
+from perception.calibration.bundle import PerceptionCalibrator, default_region
 from perception.calibration.pixel import PixelCalibrator, PixelCounts
 from perception.calibration.quantile import QuantileCalibrator
 
-__all__ = ["BetaCalibrator", "PixelCalibrator", "PixelCounts", "QuantileCalibrator"]
+__all__ = [
+    "BetaCalibrator",
+    "PerceptionCalibrator",
+    "PixelCalibrator",
+    "PixelCounts",
+    "QuantileCalibrator",
+    "default_region",
+]

@@ -1,0 +1,506 @@
+"""`PerceptionCalibrator`: every calibration map of the method paper, fitted on logged frames.
+
+Three ways to turn a BEV segmentation into a :class:`~perception.Perception` (paper §5):
+
+* ``"uncal"`` — detect on the raw probabilities;
+* ``"pw-cal"`` — detect on pixel-wise calibrated probabilities (isotonic map);
+* ``"obj-cal"`` — detect on the raw probabilities, then calibrate each output: presence by beta
+  calibration, location by quantile remapping on the radial (distance) and tangential
+  (direction) axes, and the undetected-object probability of any region by beta calibration.
+
+Decisions (documented because the paper leaves them open):
+
+* **Per timestep.** Presence, location and undetected maps are fitted separately for each
+  timestep t (the current frame and each prediction horizon), because prediction blur and drift
+  grow with t. A timestep whose validation data cannot support a fit (one class only, or fewer
+  than ``min_samples`` samples) uses the map pooled over all timesteps; this is recorded in
+  :attr:`PerceptionCalibrator.fit_summary_` and warned about.
+* **Presence input.** Beta calibration needs inputs in [0, 1], so it maps the clipped presence
+  ``min(p_obj, 1)`` (the value the ROQ would otherwise use), as in the paper's algorithm.
+* **Undetected input.** Likewise ``min(p_uo, 1)``. The map is fitted on the regions of
+  ``undetected_regions`` (default: the paper's 10×20 m box ahead of the ego) in validation
+  frames where the region meets no detection mask, and applied to any queried region; fit it on
+  the region family you will query (e.g. the planner's corridors) for the map to be calibrated
+  there.
+* **Calibrated location Gaussians.** The remapped CDF of each axis is summarised by the closest
+  Gaussian in standardised units (shift m, scale s; see
+  :class:`~perception.calibration.QuantileCalibrator`), so a detection with mean μ and radial /
+  tangential standard deviations σ_r, σ_t becomes the Gaussian with mean
+  ``μ + m_r σ_r u + m_t σ_t v`` and covariance ``B S Bᵀ Σ B S Bᵀ`` (B = [u v], S = diag(s_r,
+  s_t)): each axis variance scaled by s², the correlation kept. The ROQ integrates that
+  Gaussian; the exact remapped CDF stays available through :meth:`location_cdf` for
+  evaluation.
+* Masks, the undetected mass and the objects' track ids are those of the raw detections.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import warnings
+from pathlib import Path
+
+import numpy as np
+import shapely
+from scipy.stats import norm
+from shapely.geometry import box, mapping, shape
+
+from perception._validation import positive
+from perception.calibration.beta import BetaCalibrator
+from perception.calibration.labels import axis_frame, axis_sds, label_timestep
+from perception.calibration.pixel import PixelCalibrator, PixelCounts
+from perception.calibration.quantile import QuantileCalibrator
+from perception.detection import PEDESTRIAN_RADIUS, Detection
+from perception.grid import BEVGrid
+from perception.interface import GridUndetected, Perception, perceive
+from perception.regions import RegionSet, as_region, cell_masks
+
+#: Name and version written into every saved calibration, checked when loading.
+FORMAT_NAME = "calperun-perception-calibration"
+FORMAT_VERSION = 1
+METHODS = ("uncal", "pw-cal", "obj-cal")
+AXES = ("distance", "direction")
+
+
+def default_region():
+    """The paper's safety-critical region: 20 m ahead of the ego, 10 m wide (x in [0, 20],
+    y in [-5, 5])."""
+    return box(0.0, -5.0, 20.0, 5.0)
+
+
+class CalibratedUndetected(GridUndetected):
+    """Undetected-object probability from a grid, passed through a per-timestep beta map.
+
+    Parameters
+    ----------
+    grid, detections_per_timestep, expected_size :
+        As in :class:`perception.GridUndetected`.
+    calibrators : sequence of BetaCalibrator
+        One per timestep; each maps ``min(raw p_uo, 1)`` to a probability.
+    """
+
+    def __init__(self, grid: BEVGrid, detections_per_timestep, expected_size: float,
+                 calibrators):
+        super().__init__(grid, detections_per_timestep, expected_size)
+        self.calibrators = list(calibrators)
+
+    def many(self, regions: RegionSet, t: int = 0) -> np.ndarray:
+        raw = self.raw(regions, t)
+        return self.calibrators[t].predict(np.minimum(raw, 1.0))
+
+
+class PerceptionCalibrator:
+    """Pixel, presence, location and undetected-object calibration of a BEV perception.
+
+    Parameters
+    ----------
+    undetected_regions : shapely geometry or sequence of them, optional
+        Region family the undetected-object map is fitted on. Default: :func:`default_region`.
+    expected_size : float, default=5.0
+        S_exp in cells (presence and p_uo).
+    centre_threshold, samples_per_unit, mask_mass :
+        Detection settings, as in :func:`perception.perceive`.
+    footprint_radius : float, default=0.25
+        Disc footprint of detected objects in the returned Perception.
+    min_samples : int, default=20
+        Fewest samples (detections, true positives or free regions) for a per-timestep fit;
+        below it the pooled map is used.
+    progress : bool, default=True
+        Show a progress bar over the validation frames.
+
+    Attributes
+    ----------
+    pixel_ : PixelCalibrator
+    presence_ : list of BetaCalibrator, one per timestep
+    location_ : list of dict, one per timestep, axis name -> QuantileCalibrator
+    undetected_ : list of BetaCalibrator, one per timestep
+    n_timesteps_ : int
+    fit_summary_ : dict
+        Sample counts per timestep and which timesteps fell back to pooled maps.
+    """
+
+    def __init__(self, undetected_regions=None, *, expected_size: float = 5.0,
+                 centre_threshold: float = 0.1, samples_per_unit: float = 100,
+                 mask_mass: float = 0.99, footprint_radius: float = PEDESTRIAN_RADIUS,
+                 min_samples: int = 20, progress: bool = True):
+        self.undetected_regions = undetected_regions
+        self.expected_size = expected_size
+        self.centre_threshold = centre_threshold
+        self.samples_per_unit = samples_per_unit
+        self.mask_mass = mask_mass
+        self.footprint_radius = footprint_radius
+        self.min_samples = min_samples
+        self.progress = progress
+
+    # ----------------------------------------------------------------------------------------
+    def _regions(self) -> RegionSet:
+        regions = self.undetected_regions
+        if regions is None:
+            regions = [default_region()]
+        elif isinstance(regions, RegionSet):
+            return regions
+        elif not isinstance(regions, list | tuple):
+            regions = [regions]
+        return RegionSet([as_region(r, "undetected_regions") for r in regions])
+
+    def _detect_settings(self) -> dict:
+        return {"centre_threshold": self.centre_threshold,
+                "samples_per_unit": self.samples_per_unit,
+                "expected_size": self.expected_size, "mask_mass": self.mask_mass,
+                "footprint_radius": self.footprint_radius}
+
+    def _check_settings(self):
+        positive(self.expected_size, "expected_size")
+        positive(self.footprint_radius, "footprint_radius", allow_zero=True)
+        if (isinstance(self.min_samples, bool) or int(self.min_samples) != self.min_samples
+                or self.min_samples < 2):
+            raise ValueError(f"min_samples must be an integer >= 2, got {self.min_samples!r}")
+
+    def fit(self, dataset, frames=None) -> PerceptionCalibrator:
+        """Fit every map on validation frames.
+
+        Parameters
+        ----------
+        dataset : Dataset or sequence of Frame
+            Logged frames (:func:`perception.io.open_dataset`, or a list of
+            :class:`perception.io.Frame`).
+        frames : array_like of int, optional
+            Positions of the validation frames in ``dataset`` (e.g. from
+            :func:`perception.io.split_by_sequence`). Default: every frame. Never pass test
+            frames here.
+
+        Returns
+        -------
+        self
+        """
+        from tqdm.auto import tqdm
+
+        self._check_settings()
+        regions = self._regions()
+        indices = np.arange(len(dataset)) if frames is None else np.asarray(frames)
+        if indices.ndim != 1 or indices.size == 0 or not np.issubdtype(indices.dtype, np.integer):
+            raise ValueError("frames must be a non-empty 1-D array of frame indices")
+        if indices.min() < 0 or indices.max() >= len(dataset):
+            raise ValueError(f"frames holds indices outside [0, {len(dataset) - 1}]")
+
+        counts = PixelCounts()
+        n_t = None
+        region_cells = None
+        per_t: list[dict[str, list]] = []
+        for i in tqdm(indices, desc="calibration frames", disable=not self.progress,
+                      leave=False):
+            frame = dataset[int(i)]
+            if n_t is None:
+                n_t = frame.n_timesteps
+                per_t = [{k: [] for k in ("p", "y", "qr", "qt", "u", "uy")} for _ in range(n_t)]
+            elif frame.n_timesteps != n_t:
+                raise ValueError(f"frame {int(i)} has {frame.n_timesteps} timesteps, "
+                                 f"the first had {n_t}")
+            counts.add(frame.probs, frame.gt_occupancy)
+            grid = frame.grid()
+            perc = perceive(grid, frame.centres, dt=frame.dt, **self._detect_settings())
+            if region_cells is None:
+                region_cells = cell_masks(grid, regions)
+            for t in range(n_t):
+                lab = label_timestep(grid, t, perc.objects(t), frame.gt_occupancy[t],
+                                     frame.gt_objects[t], regions, self.expected_size,
+                                     region_cells)
+                acc = per_t[t]
+                acc["p"].append(np.minimum(lab.presence_raw, 1.0))
+                acc["y"].append(lab.present)
+                acc["qr"].append(lab.q_distance[lab.present])
+                acc["qt"].append(lab.q_direction[lab.present])
+                acc["u"].append(np.minimum(lab.undetected_raw[lab.region_free], 1.0))
+                acc["uy"].append(lab.undetected[lab.region_free])
+
+        self.pixel_ = PixelCalibrator().fit_counts(counts)
+        data = [{k: np.concatenate(v) for k, v in acc.items()} for acc in per_t]
+        pooled = {k: np.concatenate([d[k] for d in data]) for k in data[0]}
+        summary = {"n_frames": int(indices.size), "n_cells": counts.n_cells, "timesteps": []}
+        fallbacks = []
+
+        def fit_binary(p, y, what, t):
+            usable = p.size >= self.min_samples and 0 < y.sum() < y.size
+            if usable:
+                return BetaCalibrator().fit(p, y), False
+            fallbacks.append(f"{what} at t={t}")
+            return None, True
+
+        self.presence_, self.location_, self.undetected_ = [], [], []
+        pooled_maps = {}
+        for t, d in enumerate(data):
+            entry = {"t": t, "detections": int(d["p"].size), "true_positives": int(d["y"].sum()),
+                     "free_regions": int(d["u"].size), "undetected_positives": int(d["uy"].sum())}
+            for what, (pk, yk) in {"presence": ("p", "y"), "undetected": ("u", "uy")}.items():
+                cal, fell = fit_binary(d[pk], d[yk].astype(float), what, t)
+                if fell:
+                    if what not in pooled_maps:
+                        pooled_maps[what] = _pooled_beta(pooled[pk], pooled[yk], what)
+                    cal = pooled_maps[what]
+                entry[f"{what}_pooled"] = fell
+                getattr(self, f"{what}_").append(cal)
+            loc = {}
+            for axis, key in zip(AXES, ("qr", "qt")):
+                if d[key].size >= self.min_samples:
+                    loc[axis] = QuantileCalibrator().fit(d[key])
+                    entry[f"location_{axis}_pooled"] = False
+                else:
+                    fallbacks.append(f"location {axis} at t={t}")
+                    if pooled[key].size < 2:
+                        raise ValueError("the validation frames hold fewer than two true "
+                                         "positive detections; cannot calibrate locations")
+                    loc[axis] = QuantileCalibrator().fit(pooled[key])
+                    entry[f"location_{axis}_pooled"] = True
+            self.location_.append(loc)
+            summary["timesteps"].append(entry)
+        if fallbacks:
+            warnings.warn("too little validation data for per-timestep maps, pooled maps used "
+                          f"for: {', '.join(fallbacks)}", stacklevel=2)
+        summary["pooled_fallbacks"] = fallbacks
+        self.n_timesteps_ = len(data)
+        self.fit_summary_ = summary
+        return self
+
+    # ----------------------------------------------------------------------------------------
+    def _check_fitted(self):
+        if not hasattr(self, "pixel_"):
+            raise ValueError("this PerceptionCalibrator is not fitted yet; call fit or load")
+
+    def calibrate_probs(self, probs) -> np.ndarray:
+        """Pixel-wise calibrated probabilities (same shape)."""
+        self._check_fitted()
+        return self.pixel_.predict(probs)
+
+    def calibrate_presence(self, presence, t: int = 0) -> np.ndarray:
+        """Calibrated presence probabilities of raw presence values at timestep ``t``."""
+        self._check_fitted()
+        p = np.asarray(presence, dtype=float)
+        if np.any(~np.isfinite(p)) or np.any(p < 0):
+            raise ValueError("presence must be finite and >= 0")
+        return self.presence_[self._t(t)].predict(np.minimum(p, 1.0))
+
+    def calibrate_undetected(self, raw, t: int = 0) -> np.ndarray:
+        """Calibrated p_uo of raw (unclipped) p_uo values at timestep ``t``."""
+        self._check_fitted()
+        r = np.asarray(raw, dtype=float)
+        if np.any(~np.isfinite(r)) or np.any(r < 0):
+            raise ValueError("raw must be finite and >= 0")
+        return self.undetected_[self._t(t)].predict(np.minimum(r, 1.0))
+
+    def _t(self, t) -> int:
+        if isinstance(t, bool) or int(t) != t or not 0 <= t < self.n_timesteps_:
+            raise ValueError(f"t must be an integer in [0, {self.n_timesteps_ - 1}], got {t!r}")
+        return int(t)
+
+    def calibrate_detection(self, detection: Detection) -> Detection:
+        """The obj-cal version of a raw detection: calibrated presence, rescaled Gaussian."""
+        self._check_fitted()
+        if not isinstance(detection, Detection):
+            raise ValueError(f"detection must be a Detection, got {type(detection).__name__}")
+        t = self._t(detection.t)
+        u, v = axis_frame(detection.mean)
+        sd_r, sd_t = axis_sds(detection)
+        loc = self.location_[t]
+        m_r, s_r = loc["distance"].shift_, loc["distance"].scale_
+        m_t, s_t = loc["direction"].shift_, loc["direction"].scale_
+        basis = np.column_stack([u, v])
+        scale = basis @ np.diag([s_r, s_t]) @ basis.T
+        cov = scale @ detection.cov @ scale.T
+        mean = detection.mean + m_r * sd_r * u + m_t * sd_t * v
+        presence = float(self.calibrate_presence(detection.presence, t))
+        return Detection(mean=mean, cov=cov, presence=presence, mask=detection.mask, t=t,
+                         extent=detection.extent, track_id=detection.track_id)
+
+    def location_cdf(self, detection: Detection, point, calibrated: bool = True) -> np.ndarray:
+        """CDF values of ``point`` under a raw detection's location, per axis.
+
+        Parameters
+        ----------
+        detection : Detection
+            A raw (uncalibrated) detection.
+        point : array_like (2,)
+            Ego-frame metres, e.g. the matched ground-truth centre.
+        calibrated : bool, default=True
+            Apply the full quantile remapping (else return the raw Gaussian CDF values).
+
+        Returns
+        -------
+        ndarray (2,)
+            (distance, direction) CDF values in [0, 1].
+        """
+        self._check_fitted()
+        t = self._t(detection.t)
+        u, v = axis_frame(detection.mean)
+        sd_r, sd_t = axis_sds(detection)
+        g = np.asarray(point, dtype=float) - detection.mean
+        q = norm.cdf([g @ u / sd_r, g @ v / sd_t])
+        if not calibrated:
+            return q
+        loc = self.location_[t]
+        return np.array([float(loc["distance"].predict(q[0])),
+                         float(loc["direction"].predict(q[1]))])
+
+    def perceive(self, frame_or_grid, method: str = "obj-cal", centres=None) -> Perception:
+        """Perception of one frame under the chosen method.
+
+        Parameters
+        ----------
+        frame_or_grid : Frame, BEVGrid or array_like (T, H, W)
+            A logged frame (its centre heatmap is used when present) or bare probabilities.
+        method : {"uncal", "pw-cal", "obj-cal"}, default="obj-cal"
+        centres : array_like, optional
+            Centre heatmap for a bare grid.
+
+        Returns
+        -------
+        Perception
+            Detections keep their 99% masks; under "obj-cal" they carry calibrated presence and
+            rescaled Gaussians, and ``undetected(region, t)`` is the calibrated p_uo.
+        """
+        self._check_fitted()
+        if method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+        dt = 0.5
+        if hasattr(frame_or_grid, "grid") and callable(frame_or_grid.grid):
+            grid = frame_or_grid.grid()
+            centres = frame_or_grid.centres if centres is None else centres
+            dt = frame_or_grid.dt
+        elif isinstance(frame_or_grid, BEVGrid):
+            grid = frame_or_grid
+        else:
+            grid = BEVGrid(frame_or_grid)
+        if grid.n_timesteps > self.n_timesteps_:
+            raise ValueError(f"frame_or_grid has {grid.n_timesteps} timesteps, the calibration "
+                             f"covers {self.n_timesteps_}")
+        settings = self._detect_settings()
+        if method == "pw-cal":
+            grid = BEVGrid(self.pixel_.predict(grid.probs), grid.resolution, grid.origin)
+        raw = perceive(grid, centres, dt=dt, **settings)
+        if method != "obj-cal":
+            return raw
+        return self.calibrate_perception(raw)
+
+    def calibrate_perception(self, raw: Perception) -> Perception:
+        """The obj-cal Perception of an uncalibrated one (as :func:`perception.perceive` gives).
+
+        Parameters
+        ----------
+        raw : Perception
+            Detections on raw probabilities, with masks, and the grid they came from.
+
+        Returns
+        -------
+        Perception
+            Calibrated detections (same masks and track ids) and calibrated undetected-object
+            probabilities.
+        """
+        self._check_fitted()
+        if not isinstance(raw, Perception) or raw.grid is None:
+            raise ValueError("raw must be a Perception made from a grid (perception.perceive)")
+        if raw.n_timesteps > self.n_timesteps_:
+            raise ValueError(f"raw has {raw.n_timesteps} timesteps, the calibration covers "
+                             f"{self.n_timesteps_}")
+        per_t = [raw.objects(t) for t in range(raw.n_timesteps)]
+        calibrated = [[self.calibrate_detection(d) for d in dets] for dets in per_t]
+        undetected = CalibratedUndetected(raw.grid, per_t, self.expected_size, self.undetected_)
+        return Perception(calibrated, undetected, dt=raw.dt,
+                          footprint_radius=self.footprint_radius, grid=raw.grid)
+
+    # ----------------------------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        """Settings and learned state as plain JSON types."""
+        self._check_fitted()
+        regions = self._regions()
+        return {
+            "format": FORMAT_NAME,
+            "format_version": FORMAT_VERSION,
+            "settings": {
+                "undetected_regions": [mapping(g) for g in regions.geometries],
+                "expected_size": float(self.expected_size),
+                "centre_threshold": float(self.centre_threshold),
+                "samples_per_unit": float(self.samples_per_unit),
+                "mask_mass": float(self.mask_mass),
+                "footprint_radius": float(self.footprint_radius),
+                "min_samples": int(self.min_samples),
+            },
+            "n_timesteps": self.n_timesteps_,
+            "pixel": self.pixel_.to_dict(),
+            "presence": [c.to_dict() for c in self.presence_],
+            "location": [{a: loc[a].to_dict() for a in AXES} for loc in self.location_],
+            "undetected": [c.to_dict() for c in self.undetected_],
+            "fit_summary": self.fit_summary_,
+        }
+
+    @classmethod
+    def from_dict(cls, state: dict) -> PerceptionCalibrator:
+        """Rebuild from :meth:`to_dict` output, checking the format and version."""
+        if not isinstance(state, dict) or state.get("format") != FORMAT_NAME:
+            raise ValueError(f"state is not a {FORMAT_NAME} document")
+        version = state.get("format_version")
+        if version != FORMAT_VERSION:
+            raise ValueError(f"unknown format_version {version!r} (this library reads "
+                             f"{FORMAT_VERSION})")
+        try:
+            s = state["settings"]
+            geoms = [shape(g) for g in s["undetected_regions"]]
+            cal = cls(geoms, expected_size=s["expected_size"],
+                      centre_threshold=s["centre_threshold"],
+                      samples_per_unit=s["samples_per_unit"], mask_mass=s["mask_mass"],
+                      footprint_radius=s["footprint_radius"], min_samples=s["min_samples"])
+            cal.n_timesteps_ = int(state["n_timesteps"])
+            cal.pixel_ = PixelCalibrator.from_dict(state["pixel"])
+            cal.presence_ = [BetaCalibrator.from_dict(c) for c in state["presence"]]
+            cal.undetected_ = [BetaCalibrator.from_dict(c) for c in state["undetected"]]
+            cal.location_ = [{a: QuantileCalibrator.from_dict(loc[a]) for a in AXES}
+                             for loc in state["location"]]
+            cal.fit_summary_ = state["fit_summary"]
+        except (KeyError, TypeError, shapely.errors.GeometryTypeError) as exc:
+            raise ValueError(f"state is missing or has a malformed field: {exc}") from exc
+        n = cal.n_timesteps_
+        if not (len(cal.presence_) == len(cal.undetected_) == len(cal.location_) == n):
+            raise ValueError("state has per-timestep maps of inconsistent lengths")
+        cal._check_settings()
+        return cal
+
+    def save(self, path) -> Path:
+        """Write the calibration as versioned JSON, atomically (temporary file + rename)."""
+        path = Path(path)
+        text = json.dumps(self.to_dict(), indent=1)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        try:
+            with os.fdopen(fd, "w", encoding="utf-8") as fh:
+                fh.write(text)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return path
+
+    @classmethod
+    def load(cls, path) -> PerceptionCalibrator:
+        """Read a calibration written by :meth:`save`."""
+        path = Path(path)
+        try:
+            state = json.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError as exc:
+            raise ValueError(f"path {str(path)!r} does not exist") from exc
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"path {str(path)!r} is not valid JSON: {exc}") from exc
+        return cls.from_dict(state)
+
+    def __repr__(self) -> str:
+        if hasattr(self, "pixel_"):
+            return f"PerceptionCalibrator(fitted, T={self.n_timesteps_})"
+        return "PerceptionCalibrator()"
+
+
+def _pooled_beta(p, y, what) -> BetaCalibrator:
+    y = np.asarray(y, dtype=float)
+    if p.size < 2 or not 0 < y.sum() < y.size:
+        raise ValueError(f"the validation frames hold no {what} samples of both classes; "
+                         f"cannot calibrate {what} (use more validation frames)")
+    return BetaCalibrator().fit(p, y)
