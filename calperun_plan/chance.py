@@ -1,0 +1,289 @@
+"""Chance constraints on Gaussian objects, reduced to deterministic constraints.
+
+The optimising planners (:mod:`calperun_plan.speed`, :mod:`calperun_plan.mpc`) bound the
+probability of at least one collision over the horizon by Boole's inequality over *events*, and
+each event by a halfspace of the object's location Gaussian:
+
+* An object at a planning step collides only if its centre lies in the ego footprint grown by the
+  object's radius. Any halfspace ``{x : d'x <= b}`` that contains that grown footprint turns the
+  collision into a one-dimensional Gaussian tail: ``P(collision) <= p_obj * Q((b - d'mean) /
+  sigma)`` with ``sigma = sqrt(d' cov d)`` and ``Q(y) = 1 - Phi(y)``. The planners choose the
+  halfspace (projected on the path, or on the direction at a linearisation point); containment
+  is what makes the bound valid, the choice only makes it tight or loose.
+* The tightening ``y`` (the distance to keep, in standard deviations) is the decision variable
+  and its risk ``Q(y)`` is charged to the budget: the allocation of risk over objects and steps
+  is part of the optimisation, not a fixed split.
+* Events that are *nested* count once. The perception's generative model
+  (:mod:`perception.sampling`) moves a tracked object with one standard normal vector ``z``
+  (``x_t = mean_t + L_t z``, ``L_t`` the Cholesky factor of ``cov_t``) and decides its presence
+  with one uniform draw. Halfspace events of one track whose directions in ``z`` coincide,
+  ``{u'z >= c_i}``, are nested, so their union is the one with the smallest ``c`` and costs
+  ``p_max * Q(min_i c_i)`` rather than the sum. A static object on a straight path is one event
+  over the whole horizon, which is what gives the closed-form stopping point.
+
+This module holds the pieces both planners share: the Gaussian tail and its inverse, a convex
+conservative piecewise-linear bound of the tail for convex programs, anchored convex majorants
+of monotone functions (for quantities such as the undetected-object risk of a corridor, known
+on a grid of stopping points), the detected objects per planning step, and the grouping of
+nested events.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Hashable
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import ndtr, ndtri
+
+#: Jitter added to a covariance before its Cholesky factor, as the world sampler does.
+COV_JITTER = 1e-12
+#: Two directions in z-space within this distance are treated as the same direction (nested
+#: events); anything farther apart is kept as separate events (Boole), which is always valid.
+DIRECTION_TOLERANCE = 1e-9
+
+
+def tail(y):
+    """Gaussian upper tail ``Q(y) = 1 - Phi(y)``, accurate for large ``y``."""
+    return ndtr(-np.asarray(y, dtype=float))
+
+
+def inverse_tail(x):
+    """``Q^{-1}(x) = Phi^{-1}(1 - x)``: the tightening (in standard deviations) for risk ``x``.
+
+    Computed as ``-Phi^{-1}(x)``, which keeps full precision for tiny ``x``.
+    """
+    x = np.asarray(x, dtype=float)
+    if np.any(~np.isfinite(x)) or np.any((x <= 0) | (x >= 1)):
+        raise ValueError(f"x must lie in (0, 1), got {x}")
+    return -ndtri(x)
+
+
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class TailBound:
+    """Convex, conservative piecewise-linear bound ``Q_hat(y) >= Q(y)`` on ``[0, y_max]``.
+
+    ``Q`` is convex and decreasing on ``y >= 0`` (``Q'' = y phi(y) >= 0``), so the chords between
+    breakpoints lie above it and their maximum is convex: ``r >= Q(y)`` becomes the linear
+    constraints ``r >= a_i + b_i y``, exact at the breakpoints. Outside ``[0, y_max]`` an extended
+    chord lies *below* ``Q``, so ``y`` must be constrained to that interval. Working in ``y``
+    rather than in the risk ``x = Q(y)`` keeps every slope in ``[-phi(0), 0]`` (well-conditioned
+    for interior-point solvers), and the loss in tightening is at most about
+    ``y * spacing**2 / 8`` standard deviations (see :attr:`max_tightening_loss`).
+
+    Parameters
+    ----------
+    y_max : float, default=7.0
+        Largest tightening (Q(7) = 1.3e-12): the smallest risk an event can be charged.
+    spacing : float, default=0.2
+        Distance between breakpoints, standard deviations.
+    """
+
+    y_max: float = 7.0
+    spacing: float = 0.2
+
+    def __post_init__(self):
+        if not (np.isfinite(self.y_max) and 0 < self.y_max <= 37):
+            raise ValueError(f"y_max must lie in (0, 37], got {self.y_max!r}")
+        if not (np.isfinite(self.spacing) and 0 < self.spacing <= self.y_max):
+            raise ValueError(f"spacing must lie in (0, y_max], got {self.spacing!r}")
+
+    @property
+    def breakpoints(self) -> np.ndarray:
+        """Breakpoints from 0 to ``y_max`` (the last interval may be shorter)."""
+        n = int(np.ceil(self.y_max / self.spacing - 1e-9))
+        return np.linspace(0.0, self.y_max, n + 1)
+
+    @property
+    def lines(self) -> tuple[np.ndarray, np.ndarray]:
+        """Intercepts ``a`` and slopes ``b`` of the chords, ``Q_hat(y) = max_i a_i + b_i y``."""
+        y = self.breakpoints
+        q = tail(y)
+        b = np.diff(q) / np.diff(y)
+        return q[:-1] - b * y[:-1], b
+
+    def chords(self, y_lo: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Chords over ``[y_lo, y_max]`` with as many pieces as over ``[0, y_max]`` (so finer):
+        intercepts and slopes of a bound that is conservative for ``y`` in that interval.
+
+        A planner that knows no event can use less tightening than ``y_lo`` (its risk would
+        exceed the budget) spends its pieces where they matter.
+        """
+        n = len(self.breakpoints) - 1
+        y_lo = float(np.clip(y_lo, 0.0, self.y_max * (1 - 1e-9)))
+        y = np.linspace(y_lo, self.y_max, n + 1)
+        q = tail(y)
+        b = np.diff(q) / np.diff(y)
+        return q[:-1] - b * y[:-1], b
+
+    def __call__(self, y):
+        """``Q_hat(y)`` for ``y`` in ``[0, y_max]``."""
+        y = np.asarray(y, dtype=float)
+        if np.any(y < -1e-12) or np.any(y > self.y_max + 1e-12):
+            raise ValueError(f"y must lie in [0, {self.y_max}], got {y}")
+        a, b = self.lines
+        return np.max(a + b * y[..., None], axis=-1)
+
+    @property
+    def min_risk(self) -> float:
+        """``Q(y_max)``, the least risk any event is charged."""
+        return float(tail(self.y_max))
+
+    @property
+    def max_tightening_loss(self) -> float:
+        """Largest ``y_hat - y`` over risks ``x`` in ``[Q(y_max), 1/2]``, where ``Q_hat(y_hat) = x =
+        Q(y)``: how many standard deviations the bound gives away against the exact tightening.
+
+        On each chord the loss is largest where the chord's value equals ``Q``'s at the point of
+        largest vertical gap; evaluated on a fine grid per interval.
+        """
+        y = self.breakpoints
+        a, b = self.lines
+        worst = 0.0
+        for i in range(len(b)):
+            yy = np.linspace(y[i], y[i + 1], 401)
+            x = a[i] + b[i] * yy  # chord value = Q_hat(yy)
+            worst = max(worst, float(np.max(yy - inverse_tail(x))))
+        return worst
+
+
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Majorant:
+    """Convex two-piece linear function ``value + max(left (s - anchor), right (s - anchor))``."""
+
+    anchor: float
+    value: float
+    left: float
+    right: float
+
+    def __call__(self, s):
+        d = np.asarray(s, dtype=float) - self.anchor
+        return self.value + np.maximum(self.left * d, self.right * d)
+
+
+def anchored_majorant(s, values, anchor: float) -> Majorant:
+    """Convex majorant, exact at ``anchor``, of the piecewise-linear function through
+    ``(s, values)``.
+
+    The slope to the left is the smallest chord slope from any knot left of the anchor to the
+    anchor, the slope to the right the largest chord slope from the anchor to any knot on its
+    right (raised to the left slope if smaller, for convexity). A line through the anchor lies
+    above a piecewise-linear function on an interval iff it lies above its knots, so the
+    majorant bounds the function on ``[s[0], s[-1]]``. Re-anchoring at each new solution is a
+    majorisation-minimisation step: the previous solution stays feasible, so the objective never
+    gets worse.
+
+    Parameters
+    ----------
+    s : array_like of shape (M,)
+        Increasing knots.
+    values : array_like of shape (M,)
+    anchor : float
+        Where the majorant touches the function; clipped into ``[s[0], s[-1]]``.
+
+    Returns
+    -------
+    Majorant
+    """
+    s = np.asarray(s, dtype=float)
+    v = np.asarray(values, dtype=float)
+    if s.ndim != 1 or v.shape != s.shape or len(s) < 2 or np.any(np.diff(s) <= 0):
+        raise ValueError("s must be increasing knots (M >= 2) and values of the same shape")
+    if not (np.all(np.isfinite(s)) and np.all(np.isfinite(v))):
+        raise ValueError("s and values must be finite")
+    a = float(np.clip(anchor, s[0], s[-1]))
+    va = float(np.interp(a, s, v))
+    lo, hi = s < a - 1e-12, s > a + 1e-12
+    left = float(np.min((va - v[lo]) / (a - s[lo]))) if lo.any() else 0.0
+    right = float(np.max((v[hi] - va) / (s[hi] - a))) if hi.any() else left
+    if not lo.any():
+        left = right
+    return Majorant(a, va, left, max(left, right))
+
+
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class ObjectStep:
+    """One detected object at one planning step.
+
+    Attributes
+    ----------
+    unit : hashable
+        The random object behind the detection: ``("track", id)`` for tracked detections (one
+        object over all timesteps), ``("detection", t, i)`` otherwise.
+    step : int
+        Planning step k = 1..N.
+    timestep : int
+        Perception timestep the detection comes from (``min(k, T - 1)``).
+    mean : ndarray (2,)
+    cov : ndarray (2, 2)
+    chol : ndarray (2, 2)
+        Cholesky factor of ``cov + COV_JITTER I``: how ``z`` moves the centre.
+    presence : float
+        Clipped presence probability.
+    radius : float
+        Footprint radius; the largest radius of the detection's extent distribution (the
+        collision region only grows with the radius, so this is conservative).
+    """
+
+    unit: Hashable
+    step: int
+    timestep: int
+    mean: np.ndarray
+    cov: np.ndarray
+    chol: np.ndarray
+    presence: float
+    radius: float
+
+
+def object_steps(perception, n_steps: int) -> tuple[list[ObjectStep], list[int]]:
+    """The detected objects at every planning step k = 1..N.
+
+    Step k uses the perception's timestep k. Beyond the last timestep ``T - 1`` the last
+    prediction is held (the objects are assumed to stay where they were last predicted); the
+    second return value lists the steps where that happened.
+    """
+    last = perception.n_timesteps - 1
+    out = []
+    for k in range(1, n_steps + 1):
+        t = min(k, last)
+        for i, d in enumerate(perception.objects(t)):
+            unit = ("track", d.track_id) if d.track_id is not None else ("detection", t, i)
+            radius = perception.footprint_radius if d.extent is None else max(d.extent.radii)
+            chol = np.linalg.cholesky(d.cov + COV_JITTER * np.eye(2))
+            out.append(ObjectStep(unit, k, t, d.mean, d.cov, chol, d.presence_probability,
+                                  float(radius)))
+    held = [k for k in range(1, n_steps + 1) if k > last]
+    return out, held
+
+
+def z_direction(chol: np.ndarray, d) -> tuple[float, np.ndarray]:
+    """Standard deviation ``sigma`` of ``d'x`` and the unit z-space direction ``u`` with
+    ``d'(x - mean) = sigma u'z``."""
+    g = chol.T @ np.asarray(d, dtype=float)
+    sigma = float(np.hypot(g[0], g[1]))
+    return sigma, g / sigma
+
+
+def direction_key(u) -> tuple:
+    """Hashable key of a z-space direction (rounded to ``DIRECTION_TOLERANCE``)."""
+    return tuple(np.round(np.asarray(u, dtype=float) / DIRECTION_TOLERANCE).astype(np.int64))
+
+
+def unit_label(unit) -> str:
+    """Readable name of an object unit for tables and allocations."""
+    if unit[0] == "track":
+        return f"track {unit[1]}"
+    return f"t{unit[1]}#{unit[2]}"
+
+
+def check_budget(risk_budget) -> float:
+    """Validate a risk budget: a finite number in (0, 1)."""
+    if isinstance(risk_budget, bool) or not isinstance(risk_budget, int | float | np.floating):
+        raise ValueError(f"risk_budget must be a number in (0, 1), got {risk_budget!r}")
+    b = float(risk_budget)
+    if not (np.isfinite(b) and 0.0 < b < 1.0):
+        raise ValueError(f"risk_budget must lie in (0, 1), got {risk_budget!r}")
+    return b
