@@ -60,9 +60,9 @@ def random_walker_scene(rng: np.random.Generator, n_steps: int, dt: float = 0.5,
     side = rng.integers(0, 4, size=n)
     u = rng.uniform(0, size, size=n)
     # Entry point and inward normal of each of the four edges.
-    start = np.select([side == 0, side == 1, side == 2, side == 3],
-                      [np.column_stack([u, np.zeros(n)]), np.column_stack([np.full(n, size), u]),
-                       np.column_stack([u, np.full(n, size)]), np.column_stack([np.zeros(n), u])])
+    start = np.empty((n, 2))
+    start[:, 0] = np.choose(side, [u, np.full(n, size), u, np.zeros(n)])
+    start[:, 1] = np.choose(side, [np.zeros(n), u, np.full(n, size), u])
     inward = np.array([np.pi / 2, np.pi, -np.pi / 2, 0.0])[side]
     heading0 = inward + rng.uniform(-np.pi / 3, np.pi / 3, size=n)
     speed = rng.uniform(*speed_range, size=n)
