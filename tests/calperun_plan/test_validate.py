@@ -298,3 +298,28 @@ def test_cli_sweep_and_validate(dataset, tmp_path, capsys):
                  "--out", str(tmp_path / "new" / "sim")]) == 0
     assert "test frames: 6 of 6" in capsys.readouterr().out
     assert (tmp_path / "new" / "sim" / "sweep.png").is_file()
+
+
+@pytest.mark.slow
+def test_full_pipeline_on_simulated_logs(tmp_path):
+    """Simulate, split by sequence, fit the real calibration on one part, validate on the other
+    (several minutes). The paper's Table-1 shape that holds by a wide margin here: the ROQ
+    predicts collisions far better (NLL) than the cost maps of the same probabilities."""
+    from calperun_plan.commands.validate import calibrator_class
+    from perception.io import split_by_sequence
+    from perception.scenes.simulator import simulate_dataset
+
+    ds = open_dataset(simulate_dataset(tmp_path / "ds", 480, seed=7))
+    fit_part, test = split_by_sequence(ds, (0.4, 0.6), seed=0)
+    cs = paper_candidates()
+    cal = calibrator_class()(list(cs.union.geometries), progress=False).fit(ds, fit_part)
+    rep = evaluate_logs(ds, test, cal, progress=False)
+    rows = {r["predictor"]: r for r in rep.evaluation.metrics()}
+    for method in ("uncal", "pw-cal"):
+        assert rows[f"{method} ROQ union"]["nll"] < rows[f"{method} cost map"]["nll"] / 2
+    for r in rep.sweep.summary():
+        assert 0 <= r["rate_lo"] <= r["rate"] <= r["rate_hi"] <= 1
+    for name in rep.sweep.names:
+        ok = ~rep.sweep.fallback[name]
+        limit = np.broadcast_to(rep.sweep.budgets[:, None], ok.shape)
+        assert np.all(rep.sweep.claimed[name][ok] <= limit[ok] + 1e-12)
