@@ -294,16 +294,16 @@ def test_pixel_probabilities_are_overestimated_in_the_upper_bins(frames):
         assert p[s].mean() > y[s].mean() + 0.03, lo
 
 
-def _true_positive_errors(frames, dets_per_frame, max_dist=None):
+def _true_positive_errors(frames, dets_per_frame, t=0, dist_range=(0.0, np.inf)):
     """Radial/tangential error of the nearest GT centre, and its PIT under each 1-D marginal."""
     q_r, q_t, e_r, e_t = [], [], [], []
     for f, dets in zip(frames, dets_per_frame):
-        gt = f.gt_objects[0]
+        gt = f.gt_objects[t]
         for d in dets:
-            if not len(gt) or not f.gt_occupancy[0][d.mask].any():
+            if not len(gt) or not f.gt_occupancy[t][d.mask].any():
                 continue
             dist = np.hypot(*d.mean)
-            if max_dist is not None and dist > max_dist:
+            if not dist_range[0] <= dist < dist_range[1]:
                 continue
             gap = np.hypot(*(gt - d.mean).T)
             j = int(np.argmin(gap))
@@ -329,6 +329,10 @@ def test_location_is_miscalibrated_on_the_distance_axis(frames, detections):
     assert tails > 0.15  # 0.10 if calibrated: the Gaussians are too narrow along the distance
     # errors are larger along the distance axis than across it
     assert np.median(np.abs(e_r)) > 1.3 * np.median(np.abs(e_t))
+    # and grow with distance
+    _, _, near, _ = _true_positive_errors(frames, detections[0], dist_range=(0, 15))
+    _, _, far, _ = _true_positive_errors(frames, detections[0], dist_range=(30, 50))
+    assert np.median(np.abs(far)) > 1.5 * np.median(np.abs(near))
 
 
 def test_detection_falls_with_distance(frames, detections):
@@ -373,11 +377,41 @@ def test_missed_pedestrians_leave_undetected_probability(frames, detections):
     assert 1e-3 < np.median(missed) < 0.1
 
 
-def test_future_timesteps_spread(detections):
+def test_future_timesteps_spread_and_drift(frames, detections):
     def spread(dets):
         return np.median([np.sqrt(np.linalg.det(d.cov)) for ds in dets for d in ds])
 
     assert spread(detections[4]) > 1.3 * spread(detections[0])
+    _, _, r0, t0 = _true_positive_errors(frames, detections[0], t=0)
+    _, _, r4, t4 = _true_positive_errors(frames, detections[4], t=4)
+    assert np.median(np.hypot(r4, t4)) > 1.2 * np.median(np.hypot(r0, t0))
+
+
+def test_segmentation_is_correlated_over_one_to_three_metres(frames):
+    # compare the method paper's Figure on cell correlation against distance
+    def corr(lag_m):
+        lag = int(round(lag_m / 0.5))
+        out = []
+        for f in frames[::8]:
+            p = f.probs[0].astype(float)
+            a = np.concatenate([p[:, :-lag].ravel(), p[:-lag, :].ravel()])
+            b = np.concatenate([p[:, lag:].ravel(), p[lag:, :].ravel()])
+            out.append(np.corrcoef(a, b)[0, 1])
+        return np.mean(out)
+
+    c = [corr(m) for m in (0.5, 1.0, 2.0, 3.0, 6.0)]
+    assert all(x > y for x, y in zip(c, c[1:]))  # decays with distance
+    assert c[1] > 0.3 and c[2] > 0.05  # still correlated at 1-2 m: blur wider than a cell
+    assert c[4] < 0.1  # and mostly gone beyond a few metres
+
+
+def test_occlusion_counts_nearer_pedestrians_in_the_same_direction():
+    from perception.scenes.simulator import _occluders
+
+    pts = np.array([[5.0, 0.0], [10.0, 0.1], [10.0, 3.0], [20.0, 0.0], [-10.0, 0.0]])
+    dist = np.hypot(*pts.T)
+    # shadow half-width asin(0.4 / d): the first covers bearings within 4.6 degrees
+    np.testing.assert_array_equal(_occluders(pts, dist, 0.4), [0, 1, 0, 2, 0])
 
 
 # ---- rendering -------------------------------------------------------------------------------
