@@ -83,6 +83,7 @@ class CorridorSet:
 
     def __init__(self, trajectories: Sequence[Trajectory], footprint: Footprint | None = None):
         if isinstance(trajectories, CorridorSet):
+            footprint = trajectories.footprint if footprint is None else footprint
             trajectories = trajectories.trajectories
         if isinstance(trajectories, Trajectory) or not isinstance(
             trajectories, Sequence | np.ndarray
