@@ -136,7 +136,7 @@ class SimulatorSettings:
     missed_spread_scale : float
         A missed object's faint blob is this much wider than a detected one's core.
     background_range : (float, float)
-        Background probabilities, log-uniform in this range (1e-6..1e-3).
+        Range of the background probabilities (1e-6..1e-3), spread over it on a log scale.
     background_correlation_length : float
         Correlation length of the background, metres.
     background_time_correlation : float

@@ -27,6 +27,7 @@ Randomness: frame i of sequence k depends only on ``(seed, k, i)``.
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -66,16 +67,26 @@ def simulate_frames(n_frames: int, source: str = "eth-ucy", seed: int = 0,
     data_dir : path-like, optional
         Folder of the ETH/UCY files (see :func:`perception.scenes.eth_ucy.default_data_dir`).
 
-    Yields
+    Returns
+    -------
+    iterator of perception.io.Frame
+
+    Raises
     ------
-    perception.io.Frame
+    ValueError
+        On a bad argument (raised by this call, before any frame is made).
     """
+    # Validate and load now, not at the first next() of a generator.
     n_frames, seed, settings = _check_args(n_frames, source, seed, settings)
     scenes = _scene_library(source, settings, data_dir)
+    return _frames(n_frames, source, seed, settings, scenes)
+
+
+def _frames(n_frames, source, seed, settings, scenes) -> Iterator[Frame]:
     length = settings.sequence_length
     for k in range(math.ceil(n_frames / length)):
         n = min(length, n_frames - k * length)
-        yield from simulate_sequence(k, n, source, seed, settings, scenes)
+        yield from _sequence_frames(k, n, source, seed, settings, scenes)
 
 
 def simulate_dataset(path, n_frames: int, source: str = "eth-ucy", seed: int = 0,
@@ -108,17 +119,22 @@ def simulate_dataset(path, n_frames: int, source: str = "eth-ucy", seed: int = 0
                          total=n_frames)
 
 
+def _integer(value, name: str, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
+        kind = "a positive" if minimum == 1 else "a non-negative"
+        raise ValueError(f"{name} must be {kind} integer, got {value!r}")
+    return int(value)
+
+
 def _check_args(n_frames, source, seed, settings):
-    if isinstance(n_frames, bool) or int(n_frames) != n_frames or n_frames < 1:
-        raise ValueError(f"n_frames must be a positive integer, got {n_frames!r}")
+    n_frames = _integer(n_frames, "n_frames", 1)
     if source not in SOURCES:
         raise ValueError(f"source must be one of {SOURCES}, got {source!r}")
-    if isinstance(seed, bool) or int(seed) != seed or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    seed = _integer(seed, "seed", 0)
     settings = SimulatorSettings() if settings is None else settings
     if not isinstance(settings, SimulatorSettings):
         raise ValueError(f"settings must be a SimulatorSettings, got {type(settings).__name__}")
-    return int(n_frames), int(seed), settings
+    return n_frames, seed, settings
 
 
 def _scene_library(source, settings, data_dir) -> list[SceneTracks] | None:
@@ -141,16 +157,15 @@ class _World:
     xy: np.ndarray       # (S, P, 2), row r is sequence time index r - 1 (row 0: before frame 0)
     ids: np.ndarray      # (P,)
     radii: np.ndarray    # (P,)
-    speed: float
-    curvature: float
+    speed: float         # m/s
+    curvature: float     # 1/m
     detect_latent: np.ndarray  # (P,) standard normal, persistent part of detection
+    dt: float            # seconds per time index
 
     def ego_pose(self, tau) -> tuple[np.ndarray, np.ndarray]:
         """World position (..., 2) and heading (...) of the ego at sequence time index ``tau``."""
         s = self.speed * np.asarray(tau, dtype=float) * self.dt
         return _path_point(s, self.curvature), self.curvature * s
-
-    dt: float = 0.5
 
 
 def _path_point(s, curvature):
@@ -257,14 +272,16 @@ def simulate_sequence(index: int, n_frames: int, source: str = "eth-ucy", seed: 
     perception.io.Frame
     """
     n_frames, seed, settings = _check_args(n_frames, source, seed, settings)
-    if isinstance(index, bool) or int(index) != index or index < 0:
-        raise ValueError(f"index must be a non-negative integer, got {index!r}")
+    index = _integer(index, "index", 0)
     if n_frames > settings.sequence_length:
         raise ValueError(f"n_frames must be <= settings.sequence_length "
                          f"({settings.sequence_length}), got {n_frames}")
     if source == "eth-ucy" and scenes is None:
         scenes = _scene_library(source, settings, data_dir)
-    index = int(index)
+    return _sequence_frames(index, n_frames, source, seed, settings, scenes)
+
+
+def _sequence_frames(index, n_frames, source, seed, settings, scenes) -> Iterator[Frame]:
     n_t = settings.n_timesteps
     # One row before frame 0 (for velocities), then frames and their future timesteps.
     n_rows = settings.sequence_length + n_t

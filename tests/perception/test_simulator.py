@@ -94,7 +94,7 @@ def test_bad_arguments(kwargs, name):
     args = dict(n_frames=2, source="eth-ucy", seed=0)
     args.update(kwargs)
     with pytest.raises(ValueError, match=name):
-        next(simulate_frames(**args))
+        simulate_frames(**args)  # raised by the call itself, before any frame
 
 
 def test_synthetic_source_needs_no_data_files(tmp_path):
