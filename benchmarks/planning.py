@@ -20,8 +20,9 @@ fan the corridors sweep, a 1e-6..1e-3 background and a few faint false positives
 
 Usage::
 
-    python benchmarks/planning.py            # 40 frames (about a minute)
+    python benchmarks/planning.py            # 40 generated frames (about a minute)
     python benchmarks/planning.py --quick    # a smoke run
+    python benchmarks/planning.py --dataset PATH   # frames of a logged (e.g. simulated) dataset
 """
 
 from __future__ import annotations
@@ -95,6 +96,8 @@ def main(argv=None) -> int:
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--quick", action="store_true", help="5 frames, 2 repeats")
+    parser.add_argument("--dataset", help="time on the first --frames frames of this logged "
+                                          "dataset instead of generated ones")
     args = parser.parse_args(argv)
     if args.quick:
         args.frames, args.repeat = 5, 2
@@ -112,8 +115,17 @@ def main(argv=None) -> int:
     names = ["perceive", "ROQ query", "select union", "select boole", "naive union", "cost map"]
     times = {n: [] for n in names}
     n_objects = []
+    source = None
+    if args.dataset:
+        from perception.io import open_dataset
+
+        source = open_dataset(args.dataset)
+        args.frames = min(args.frames, len(source))
     for f in range(args.frames):
-        probs = walking_frame(rng, int(rng.integers(0, 16)))
+        if source is None:
+            probs = walking_frame(rng, int(rng.integers(0, 16)))
+        else:
+            probs = source[f].probs.astype(np.float64)
         n, frame_times = measure_frame(probs, corridors, args.repeat)
         n_objects.append(n)
         for name, t in frame_times.items():
@@ -127,7 +139,8 @@ def main(argv=None) -> int:
         t = np.array(times[n])
         rows.append((n, f"{1e3 * np.median(t):.3f}", f"{1e3 * np.percentile(t, 90):.3f}",
                      f"{np.median(t / base):.4f}"))
-    print(f"{args.frames} frames of 200x200x5, {np.mean(n_objects):.1f} detections per frame "
+    kind = f"logged frames of {args.dataset}" if source is not None else "generated frames"
+    print(f"{args.frames} {kind} (200x200x5), {np.mean(n_objects):.1f} detections per frame "
           f"on average (max {max(n_objects)}); {len(trajectories)} candidates; "
           f"corridor set built once in {1e3 * build:.1f} ms")
     print(format_table(["step", "median ms", "p90 ms", "ratio to perceive"], rows))
