@@ -21,11 +21,10 @@ from calperun_plan.validate import DEFAULT_BUDGETS, METHODS
 
 
 def calibrator_class():
-    """:class:`perception.calibration.PerceptionCalibrator`."""
-    try:
-        from perception.calibration import PerceptionCalibrator
-    except ImportError:  # exported by the package once integrated; the module holds it
-        from perception.calibration.bundle import PerceptionCalibrator
+    """:class:`perception.calibration.PerceptionCalibrator` (imported on use: the calibration
+    stack is only needed when a method other than "uncal" is evaluated)."""
+    from perception.calibration import PerceptionCalibrator
+
     return PerceptionCalibrator
 
 
