@@ -15,8 +15,9 @@ import numpy as np
 
 from perception._validation import finite_array, positive, real_number
 
-#: Default footprint radius of a pedestrian in metres: the median simulated and nuScenes
-#: pedestrian occupies about five 0.5 m cells, which a disc of this radius touches.
+#: Default footprint radius of a pedestrian in metres (about half an adult's shoulder width).
+#: Such a disc touches four 0.5 m cells in most placements; pass the radius of your data where
+#: it differs (the simulator's pedestrians, 0.29-0.37 m, touch five, the S_exp of DESIGN §4).
 PEDESTRIAN_RADIUS = 0.25
 
 
