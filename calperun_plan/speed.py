@@ -152,6 +152,11 @@ class SpeedSettings:
         Comfort penalties on the sum of squared accelerations and jerks (times dt).
     max_iterations : int, default=4
         Majorisation-minimisation passes (re-anchoring the majorants at the solution).
+    terminal_braking : bool, default=True
+        The last step's ahead constraints also hold where the ego would stop braking at the
+        deceleration limit from its final speed, so that the plan does not end in a state
+        from which a collision just after the horizon is unavoidable. This is a constraint
+        only; the claimed risk covers steps 1..N.
     solver_tolerance : float, default=1e-8
         Clarabel's gap and feasibility tolerances.
     solver_max_iter : int, default=200
@@ -170,6 +175,7 @@ class SpeedSettings:
     acceleration_weight: float = 0.01
     jerk_weight: float = 0.001
     max_iterations: int = 4
+    terminal_braking: bool = True
     solver_tolerance: float = 1e-8
     solver_max_iter: int = 200
 
@@ -185,6 +191,8 @@ class SpeedSettings:
                 raise ValueError(f"settings.{name} must lie in [0, 1), got {v!r}")
         if not isinstance(self.tail, TailBound):
             raise ValueError("settings.tail must be a TailBound")
+        if not isinstance(self.terminal_braking, bool):
+            raise ValueError("settings.terminal_braking must be a bool")
         for name in ("path_spacing", "undetected_spacing", "slab_sigmas", "solver_tolerance"):
             _positive(getattr(self, name), f"settings.{name}")
         for name in ("progress_weight", "acceleration_weight", "jerk_weight"):
@@ -360,7 +368,8 @@ class _Frame:
         h = settings.path_spacing
         # Reachable arc range per step (speed limit only, then with the curvature limit).
         smin, smax = self._reach(np.full(n_steps, limits.speed))
-        self.path = ReferencePath(path_poses, smax[-1] + 2 * fp.length + 2 * h, h,
+        braking = limits.speed**2 / (2 * limits.deceleration)
+        self.path = ReferencePath(path_poses, smax[-1] + braking + 2 * fp.length + 2 * h, h,
                                   back=fp.length + 10.0)
         start = np.concatenate([[0.0], smin[:-1]])
         kappa = self.path.max_curvature(start, smax)
@@ -369,9 +378,10 @@ class _Frame:
         self.vlim = np.minimum(limits.speed, vlat)
         self.smin, self.smax = self._reach(self.vlim)
         self.reach = float(self.smax[-1])
-        # Profile grid [0, reach] and the footprint's corners along it.
-        m = max(int(np.ceil(self.reach / h)), 1)
-        self.grid = np.linspace(0.0, self.reach, m + 1)
+        # Profile grid [0, reach + braking distance] and the footprint's corners along it.
+        top = self.reach + float(self.vlim.max()) ** 2 / (2 * limits.deceleration) + 1.0
+        m = max(int(np.ceil(top / h)), 1)
+        self.grid = np.linspace(0.0, top, m + 1)
         self.grid_poses = self.path.pose(self.grid)
         self.corners = fp.corners(self.grid_poses)  # (M, 4, 2)
         kmax = float(self.path.curvature.max()) if len(self.path.curvature) else 0.0
@@ -424,7 +434,11 @@ class _Frame:
             lo = along.min(axis=1) - r - self.margin
             g = np.maximum.accumulate(hi)
             kk = o.step - 1
-            reach_idx = int(np.searchsorted(self.grid, self.smax[kk] - 1e-12))
+            reach = self.smax[kk]
+            if kk == self.n - 1 and self.settings.terminal_braking:
+                # The last step's constraints extend to the stop after the horizon.
+                reach += self.vlim[kk] ** 2 / (2 * self.limits.deceleration)
+            reach_idx = int(np.searchsorted(self.grid, reach - 1e-12))
             reach_idx = min(reach_idx, len(self.grid) - 1)
             p = o.presence
             pair = _Pair(o.unit, o.step, p, obj=o, tangent=t)
@@ -638,6 +652,7 @@ class _Program:
         self.y = cp.Variable(n_groups)
         self.r = cp.Variable(n_groups)
         self.u = cp.Variable(n_und)
+        self.b = cp.Variable(nonneg=True)  # braking distance from the last step's speed
         P = {}
         P["v0"] = cp.Parameter()
         P["vlim"] = cp.Parameter(n, nonneg=True)
@@ -647,6 +662,8 @@ class _Program:
         P["A_lo"] = cp.Parameter((n_pairs, n))
         P["A_hi"] = cp.Parameter((n_pairs, n))
         P["Sg"] = cp.Parameter((n_pairs, n_groups), nonneg=True)
+        P["B_lo"] = cp.Parameter(n_pairs, nonneg=True)
+        P["B_hi"] = cp.Parameter(n_pairs, nonneg=True)
         P["c_lo"] = cp.Parameter(n_pairs)
         P["c_hi"] = cp.Parameter(n_pairs)
         P["pg"] = cp.Parameter(n_groups, nonneg=True)
@@ -680,8 +697,9 @@ class _Program:
             >= np.ones((n_groups, 1)) @ cp.reshape(P["la"], (1, n_lines), order="C")
             + cp.reshape(y, (n_groups, 1), order="C") @ cp.reshape(P["lb"], (1, n_lines),
                                                                    order="C"),
-            P["A_lo"] @ s + P["Sg"] @ y + P["c_lo"] <= 0,
-            P["A_hi"] @ s + P["Sg"] @ y + P["c_hi"] <= 0,
+            P["A_lo"] @ s + P["B_lo"] * self.b + P["Sg"] @ y + P["c_lo"] <= 0,
+            P["A_hi"] @ s + P["B_hi"] * self.b + P["Sg"] @ y + P["c_hi"] <= 0,
+            2 * P["dec"] * self.b >= cp.square(v[n - 1]),
             u >= P["U_lo"] @ s + P["cu_lo"],
             u >= P["U_hi"] @ s + P["cu_hi"],
             P["pg"] @ r + cp.sum(u) <= P["budget"],
@@ -1050,6 +1068,7 @@ def _fill_majorants(frame, values, shape, groups, pairs, anchors, u_anchor, scal
     P, G, U = shape
     A_lo, A_hi = np.zeros((P, n)), np.zeros((P, n))
     c_lo, c_hi = np.full(P, -1.0), np.full(P, -1.0)  # padding rows: -1 <= 0
+    B_lo, B_hi = np.zeros(P), np.zeros(P)
     exact = True
     row = 0
     for members in groups:
@@ -1058,6 +1077,11 @@ def _fill_majorants(frame, values, shape, groups, pairs, anchors, u_anchor, scal
             k = p.step - 1
             m = anchored_majorant(frame.grid, p.g_grid, anchors[i])
             A_lo[row, k], A_hi[row, k] = m.left, m.right
+            if k == n - 1 and frame.settings.terminal_braking:
+                # The last step's ahead constraints hold at the point where the ego would
+                # stop braking from its final speed (safety beyond the horizon; G and its
+                # majorant are nondecreasing, so this implies the step's own constraint).
+                B_lo[row], B_hi[row] = m.left, m.right
             c_lo[row] = m.value - m.left * m.anchor - p.offset
             c_hi[row] = m.value - m.right * m.anchor - p.offset
             exact = exact and _is_exact(m, frame.grid, p.g_grid)
@@ -1073,7 +1097,8 @@ def _fill_majorants(frame, values, shape, groups, pairs, anchors, u_anchor, scal
             cu_lo[j] = (m.value - m.left * m.anchor) / scale
             cu_hi[j] = (m.value - m.right * m.anchor) / scale
             exact = exact and _is_exact(m, und["knots"], und["values"][t])
-    values.update(A_lo=A_lo, A_hi=A_hi, c_lo=c_lo, c_hi=c_hi, U_lo=U_lo, U_hi=U_hi,
+    values.update(A_lo=A_lo, A_hi=A_hi, B_lo=B_lo, B_hi=B_hi, c_lo=c_lo, c_hi=c_hi,
+                  U_lo=U_lo, U_hi=U_hi,
                   cu_lo=cu_lo, cu_hi=cu_hi)
     return exact
 

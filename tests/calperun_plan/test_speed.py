@@ -268,6 +268,20 @@ def test_undetected_risk_is_charged_for_the_corridor_actually_swept():
     assert s_exact - 2 * 0.25 <= fine.info["arc_positions"][-1] <= s_exact + 1e-6
 
 
+def test_terminal_braking_keeps_a_stop_before_the_object_beyond_the_horizon():
+    per_t = [[Detection([30.0, 0.0], np.diag([1e-4, 1e-4]), 1.0, t=t, track_id=0)]
+             for t in range(5)]
+    perc = Perception(per_t, dt=0.5, footprint_radius=RADIUS)
+    plan = optimize_speed(perc, straight(4), 0.01)
+    s, v = plan.info["arc_positions"][-1], plan.info["speeds"][-1]
+    assert plan.status == "ok"
+    assert s + v**2 / (2 * 6.0) + FOOT.length / 2 + RADIUS <= 30.0 + 1e-4
+    free = optimize_speed(perc, straight(4), 0.01,
+                          settings=SpeedSettings(terminal_braking=False))
+    s_free, v_free = free.info["arc_positions"][-1], free.info["speeds"][-1]
+    assert s_free + v_free**2 / (2 * 6.0) + FOOT.length / 2 + RADIUS > 30.0 + 0.1
+
+
 def test_held_predictions_are_reported():
     plan = optimize_speed(static_object(n_timesteps=5), straight(), 0.05, horizon=20)
     assert plan.info["held_steps"] == list(range(5, 21))

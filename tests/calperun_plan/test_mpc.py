@@ -1,0 +1,226 @@
+"""Nonlinear MPC: closed form, Monte Carlo against the generative model, limits, fallbacks."""
+
+import copy
+
+import numpy as np
+import pytest
+from scipy import stats
+
+import calperun_plan.mpc as mpc_module
+from calperun_plan.mpc import MPCLimits, MPCSettings, MPCWeights, SolverOptions, plan_mpc
+from calperun_plan.trajectories import Footprint, Trajectory, constant_turn_poses
+from perception import Detection, Perception
+from tests.calperun_plan.test_speed import (
+    RADIUS,
+    clopper_pearson_lower,
+    sampled_collisions,
+    static_object,
+    street,
+)
+
+FOOT = Footprint()
+START = np.array([0.0, 0.0, 0.0, 10.0])
+
+
+def reference(turn=0.0, n_steps=20):
+    return Trajectory(constant_turn_poses(10.0, turn, n_steps, 0.5), 0.5)
+
+
+def check_plan(plan):
+    r = plan.risk
+    for v in (r.total, r.detected, r.undetected):
+        assert 0.0 <= v <= 1.0
+    assert np.all((r.per_step >= -1e-12) & (r.per_step <= 1.0))
+    assert r.per_step.sum() == pytest.approx(r.total, abs=1e-9)
+    a = r.allocation
+    assert a["delta"].shape == (len(a["units"]), plan.trajectory.n_steps)
+    assert a["delta"].sum() == pytest.approx(r.detected, abs=1e-9)
+    if plan.status == "ok":
+        assert r.total <= plan.budget * (1 + 1e-9)
+        assert plan.info["violation"] <= 1e-3 or r.total <= plan.budget
+
+
+@pytest.mark.parametrize("budget", [1e-3, 0.05, 0.2])
+def test_static_gaussian_object_closed_form_stopping_point(budget):
+    # As for the speed profile: the largest admissible stop is mu - L/2 - r - sd Q^{-1}(b/p).
+    # The MPC's footprint support is smoothed from above by eps = 0.05 (|a| -> sqrt(a² +
+    # eps²)), which costs at most (W/2) eps = 0.05 m here.
+    mu, sd, p = 40.0, 1.0, 0.8
+    plan = plan_mpc(static_object(mu, sd, presence=p), START, reference(), budget)
+    exact = mu - FOOT.length / 2 - RADIUS - sd * stats.norm.isf(budget / p)
+    x_final = plan.trajectory.poses[-1, 0]
+    assert plan.status == "ok"
+    assert x_final == pytest.approx(exact, rel=0.01)
+    assert exact - 0.1 <= x_final <= exact + 1e-4
+    assert abs(plan.trajectory.poses[-1, 1]) < 0.05  # stays in lane
+    assert plan.info["states"][3, -1] == pytest.approx(0.0, abs=0.05)  # stopped
+    check_plan(plan)
+    # The claim is a bound for the planned poses: at least the straight-ahead tail at the
+    # final position, and close to it (the chosen halfspace direction and small heading
+    # deviations can only add).
+    straight_ahead = p * stats.norm.sf((mu - 2.5 - x_final) / sd)
+    assert straight_ahead * (1 - 1e-6) <= plan.risk.total <= 1.1 * straight_ahead
+
+
+def test_realized_collision_rate_within_budget_monte_carlo():
+    perc, und = street()
+    rng = np.random.default_rng(7)
+    n = 20_000
+    for turn, budgets in ((0.0, (0.01, 0.05, 0.2)), (0.04, (0.05,))):
+        for budget in budgets:
+            plan = plan_mpc(perc, START, reference(turn), budget)
+            assert plan.status == "ok", plan.info.get("fallback_reason")
+            check_plan(plan)
+            hits = sampled_collisions(perc, plan.trajectory, n, rng, und)
+            k = int(hits.sum())
+            lower = clopper_pearson_lower(k, n)
+            assert lower <= budget, (turn, budget, k / n)
+            assert lower <= plan.risk.total, (turn, budget, plan.risk.total, k / n)
+            if turn == 0.0:
+                assert k / n >= 0.4 * plan.risk.total  # not vacuous on the straight road
+
+
+def test_larger_budget_never_less_progress_on_a_static_object():
+    perc = static_object(mu=40.0, sd=1.5, presence=0.6)
+    progress = [plan_mpc(perc, START, reference(), b).trajectory.progress
+                for b in (1e-6, 1e-3, 0.01, 0.05, 0.2, 0.5)]
+    assert np.all(np.diff(progress) >= -1e-3), progress
+
+
+def test_tiny_budget_stops_short_of_the_object():
+    perc = static_object(mu=40.0, sd=1.0, presence=0.9)
+    plan = plan_mpc(perc, START, reference(), 1e-9)
+    assert plan.status == "ok" and plan.risk.total <= 1e-9
+    front = plan.trajectory.poses[:, 0] + FOOT.length / 2 + RADIUS
+    assert np.all(40.0 - front >= 5.5)  # Q^{-1}(1e-9 / 0.9) = 6.0 sd of 1 m
+
+
+def test_no_objects_reaches_the_speed_limit():
+    perc = Perception([[] for _ in range(21)], dt=0.5)
+    settings = MPCSettings(limits=MPCLimits(speed=8.0))
+    plan = plan_mpc(perc, [0.0, 0.0, 0.0, 0.0], reference(), 0.01, settings=settings)
+    v = plan.info["states"][3]
+    assert plan.status == "ok"
+    assert v.max() <= 8.0 + 1e-6
+    assert v[-1] == pytest.approx(8.0, abs=0.05)
+    assert np.all(np.diff(v) <= 2.5 * 0.5 + 1e-6)  # acceleration limit
+    assert plan.risk.total == 0.0
+
+
+def test_follows_a_curved_reference_within_the_lateral_limit():
+    perc = Perception([[] for _ in range(21)], dt=0.5)
+    ref = reference(turn=0.1)  # radius 50 m
+    plan = plan_mpc(perc, START, ref, 0.05)
+    xy = plan.trajectory.poses[:, :2]
+    dist = np.abs(np.hypot(xy[:, 0], xy[:, 1] - 50.0) - 50.0)
+    assert dist.max() <= 0.2
+    u = plan.info["controls"]
+    assert np.all(np.abs(u[1]) <= 0.5 + 1e-9)
+
+
+def test_passes_a_pedestrian_beside_the_lane_without_stopping():
+    per_t = [[Detection([30.0, 3.0], np.diag([0.1, 0.04]), 0.95, t=t, track_id=0)]
+             for t in range(21)]
+    perc = Perception(per_t, dt=0.5, footprint_radius=RADIUS)
+    plan = plan_mpc(perc, START, reference(), 0.01)
+    assert plan.status == "ok"
+    assert plan.trajectory.progress > 90.0
+    assert plan.risk.total <= 0.01
+
+
+def test_warm_start_in_closed_loop():
+    # Receding horizon on a static object: each call starts from the previous plan's second
+    # state and is warm-started from it; the plans stay consistent and within budget.
+    perc = static_object(mu=40.0, sd=1.0, presence=0.8)
+    state, plan = START.copy(), None
+    finals = []
+    for _ in range(4):
+        plan = plan_mpc(perc, state, reference(n_steps=40), 0.05, warm_start=plan)
+        assert plan.status == "ok"
+        check_plan(plan)
+        finals.append(plan.trajectory.poses[-1, 0])
+        state = plan.info["states"][:, 1]
+    assert plan.info["warm_started"]
+    np.testing.assert_allclose(finals, finals[0], atol=0.05)  # same stopping point
+
+
+def test_terminal_braking_keeps_a_stop_before_the_object_beyond_the_horizon():
+    # Four steps only: the object (certain position, 30 m ahead) is out of reach within the
+    # horizon, but the final state must still be able to stop before it.
+    per_t = [[Detection([30.0, 0.0], np.diag([1e-4, 1e-4]), 1.0, t=t, track_id=0)]
+             for t in range(5)]
+    perc = Perception(per_t, dt=0.5, footprint_radius=RADIUS)
+    plan = plan_mpc(perc, START, reference(n_steps=4), 0.01)
+    x, v = plan.trajectory.poses[-1, 0], plan.info["states"][3, -1]
+    assert plan.status == "ok"
+    assert x + v**2 / (2 * 6.0) + FOOT.length / 2 + RADIUS <= 30.0 + 1e-3
+    free = plan_mpc(perc, START, reference(n_steps=4), 0.01,
+                    settings=MPCSettings(terminal_braking=False))
+    x_free, v_free = free.trajectory.poses[-1, 0], free.info["states"][3, -1]
+    assert x_free + v_free**2 / (2 * 6.0) + FOOT.length / 2 + RADIUS > 30.0 + 0.1
+
+
+def test_infeasible_budget_gives_a_braking_fallback():
+    per_t = [[Detection([4.0, 0.0], np.diag([0.04, 0.04]), 1.0, t=t, track_id=0)]
+             for t in range(21)]
+    plan = plan_mpc(Perception(per_t, dt=0.5), START, reference(), 0.01)
+    assert plan.status == "fallback"
+    assert plan.trajectory.braking
+    x = plan.trajectory.poses[:, 0]
+    np.testing.assert_allclose(x[:3], [0.0, 4.25, 7.0])  # 6 m/s² from 10 m/s
+    assert plan.risk.total > 0.01
+    check_plan(plan)
+
+
+def test_solver_exception_gives_a_fallback(monkeypatch):
+    real = mpc_module._program
+
+    def raising(**kwargs):
+        raise RuntimeError("injected ipopt failure")
+
+    def patched(*args, **kwargs):
+        prog = copy.copy(real(*args, **kwargs))
+        prog.cold = prog.warm = raising
+        return prog
+
+    monkeypatch.setattr(mpc_module, "_program", patched)
+    plan = plan_mpc(static_object(), START, reference(), 0.05)
+    assert plan.status == "fallback"
+    assert "injected" in plan.info["solver_status"]
+    check_plan(plan)
+
+
+def test_iteration_limit_gives_a_fallback_not_an_exception():
+    settings = MPCSettings(solver=SolverOptions(max_iter=1))
+    plan = plan_mpc(static_object(), START, reference(), 0.05, settings=settings)
+    assert plan.status in ("ok", "fallback")
+    if plan.status == "fallback":
+        assert plan.trajectory.braking
+
+
+def test_bad_arguments():
+    perc = static_object()
+    with pytest.raises(ValueError, match="risk_budget"):
+        plan_mpc(perc, START, reference(), 1.0)
+    with pytest.raises(ValueError, match="state"):
+        plan_mpc(perc, [0.0, np.nan, 0.0, 1.0], reference(), 0.1)
+    with pytest.raises(ValueError, match="state"):
+        plan_mpc(perc, [0.0, 0.0, 1.0], reference(), 0.1)
+    with pytest.raises(ValueError, match="speed"):
+        plan_mpc(perc, [0.0, 0.0, 0.0, -1.0], reference(), 0.1)
+    with pytest.raises(ValueError, match="reference"):
+        plan_mpc(perc, START, reference().poses, 0.1)
+    with pytest.raises(ValueError, match="dt"):
+        plan_mpc(perc, START, reference(), 0.1, dt=0.25)
+    with pytest.raises(ValueError, match="horizon"):
+        plan_mpc(perc, START, reference(), 0.1, horizon=-2)
+    with pytest.raises(ValueError, match="warm_start"):
+        plan_mpc(perc, START, reference(), 0.1, warm_start={"X": 1})
+    with pytest.raises(ValueError, match="limits.steering"):
+        MPCLimits(steering=0.0)
+    with pytest.raises(ValueError, match="weights.slack"):
+        MPCWeights(slack=-1.0)
+    with pytest.raises(ValueError, match="settings.undetected"):
+        MPCSettings(undetected="never")
+    with pytest.raises(ValueError, match="solver.max_iter"):
+        SolverOptions(max_iter=1.5)
