@@ -17,7 +17,7 @@ from collections.abc import Mapping
 
 import numpy as np
 from matplotlib.figure import Figure
-from matplotlib.ticker import NullFormatter
+from matplotlib.ticker import NullLocator
 
 from perception.metrics import (
     ReliabilityBins,
@@ -105,14 +105,14 @@ def plot_reliability(bins: ReliabilityBins, ax_diagram, ax_hist, *, log: bool = 
         ax_diagram.fill(poly_x, poly_y, facecolor=_BAR, alpha=0.55, edgecolor=_BAR, lw=0.8,
                         label="bins (tilted roof)" if k == 0 else None)
     shown = freq > 0 if log else np.ones(freq.size, dtype=bool)
-    ax_diagram.plot(mean_p[shown], freq[shown], "o", color=_MARK, ms=4, zorder=3,
+    ax_diagram.plot(mean_p[shown], freq[shown], "o", color=_MARK, ms=4, zorder=6,
                     label="bin mean (p, frequency)")
     if label_ece:
-        ax_diagram.plot([], [], " ", label=f"ECE = {bins.ece:.4f} ({bins.strategy}, "
+        ax_diagram.plot([], [], " ", label=f"ECE = {bins.ece:.3g} ({bins.strategy}, "
                                            f"{len(bins.weight)} bins)")
     ax_diagram.set_ylabel("observed frequency")
     ax_diagram.set_ylim(lo, hi)
-    ax_diagram.legend(loc="upper left", fontsize=7, frameon=False)
+    ax_diagram.legend(loc="upper left", fontsize=7, framealpha=0.85, edgecolor="none")
     if title:
         ax_diagram.set_title(title, fontsize=9)
 
@@ -120,17 +120,21 @@ def plot_reliability(bins: ReliabilityBins, ax_diagram, ax_hist, *, log: bool = 
                 edgecolor=_BAR)
     ax_hist.set_yscale("log")
     # Whole decades, major labels only: readable even when counts vary little.
-    ax_hist.set_ylim(10 ** np.floor(np.log10(weight.min())), 10 ** np.ceil(np.log10(
+    ax_hist.set_ylim(10 ** np.floor(np.log10(weight.min() / 2)), 10 ** np.ceil(np.log10(
         weight.max() * 1.01)))
-    ax_hist.yaxis.set_minor_formatter(NullFormatter())
     ax_hist.set_ylabel("count")
     ax_hist.set_xlabel("predicted probability")
     for ax in (ax_diagram, ax_hist):
-        ax.set_xlim(lo, hi)
         if log:
             ax.set_xscale("log")
+        ax.set_xlim(lo, hi)
     if log:
         ax_diagram.set_yscale("log")
+        ax_diagram.set_ylim(lo, hi)
+    # Decades only: unlabelled minor ticks cost most of the drawing time on log axes.
+    for axis in (ax_hist.yaxis, *((ax_diagram.xaxis, ax_diagram.yaxis, ax_hist.xaxis)
+                                  if log else ())):
+        axis.set_minor_locator(NullLocator())
     ax_diagram.tick_params(labelbottom=False)
 
 
@@ -157,8 +161,11 @@ def reliability_diagrams(panels: Mapping[str, tuple], *, n_bins: int = 10,
     if not isinstance(panels, Mapping) or len(panels) == 0:
         raise ValueError("panels must be a non-empty mapping of title -> (p, y)")
     n = len(panels)
-    fig = Figure(figsize=(3.6 * n, 4.4), layout="constrained")
-    grid = fig.add_gridspec(2, n, height_ratios=[3, 1])
+    # Fixed margins instead of a layout engine: constrained layout dominated the drawing time.
+    fig = Figure(figsize=(3.6 * n, 4.6))
+    grid = fig.add_gridspec(2, n, height_ratios=[3, 1], left=0.09 / n ** 0.5 + 0.03,
+                            right=0.98, bottom=0.1, top=0.88 if suptitle else 0.93,
+                            wspace=0.32, hspace=0.08)
     for i, (title, data) in enumerate(panels.items()):
         if isinstance(data, ReliabilityBins):
             bins = data
@@ -209,7 +216,7 @@ def plot_quantile_calibration(curves: Mapping[str, np.ndarray], ax, *,
     ax.set_aspect("equal")
     ax.set_xlabel("expected confidence level")
     ax.set_ylabel("observed confidence level")
-    ax.legend(loc="upper left", fontsize=7, frameon=False)
+    ax.legend(loc="upper left", fontsize=7, framealpha=0.85, edgecolor="none")
     if title:
         ax.set_title(title, fontsize=9)
 
@@ -230,8 +237,10 @@ def location_calibration_plot(distance: Mapping[str, np.ndarray],
     -------
     matplotlib.figure.Figure
     """
-    fig = Figure(figsize=(9.0, 4.6), layout="constrained")
-    ax_dir, ax_dist = fig.subplots(1, 2)
+    fig = Figure(figsize=(9.0, 4.8))
+    ax_dir, ax_dist = fig.subplots(1, 2, gridspec_kw={"left": 0.07, "right": 0.98,
+                                                      "bottom": 0.1, "top": 0.88,
+                                                      "wspace": 0.2})
     plot_quantile_calibration(direction, ax_dir, title="direction (tangential) error")
     plot_quantile_calibration(distance, ax_dist, title="distance (radial) error")
     if suptitle:

@@ -8,7 +8,7 @@
 """
 
 from perception.calibration.beta import BetaCalibrator
-from perception.calibration.bundle import PerceptionCalibrator, default_region
+from perception.calibration.bundle import PerceptionCalibrator, default_region, region_tiles
 from perception.calibration.pixel import PixelCalibrator, PixelCounts
 from perception.calibration.quantile import QuantileCalibrator
 
@@ -19,4 +19,5 @@ __all__ = [
     "PixelCounts",
     "QuantileCalibrator",
     "default_region",
+    "region_tiles",
 ]

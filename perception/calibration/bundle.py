@@ -19,9 +19,11 @@ Decisions (documented because the paper leaves them open):
   ``min(p_obj, 1)`` (the value the ROQ would otherwise use), as in the paper's algorithm.
 * **Undetected input.** Likewise ``min(p_uo, 1)``. The map is fitted on the regions of
   ``undetected_regions`` (default: the paper's 10×20 m box ahead of the ego) in validation
-  frames where the region meets no detection mask, and applied to any queried region; fit it on
-  the region family you will query (e.g. the planner's corridors) for the map to be calibrated
-  there.
+  frames where the region meets no detection mask (``undetected_fit="free"``, the paper's
+  choice; "all" fits on every region), and applied to any queried region; fit it on the region
+  family you will query (e.g. the planner's corridors) for the map to be calibrated there.
+  :func:`region_tiles` gives copies of the paper's box tiling the grid: missed objects in one
+  box ahead are rare (about one frame in a hundred), the tiles hold many more.
 * **Calibrated location Gaussians.** The remapped CDF of each axis is summarised by the closest
   Gaussian in standardised units (shift m, scale s; see
   :class:`~perception.calibration.QuantileCalibrator`), so a detection with mean μ and radial /
@@ -69,6 +71,34 @@ def default_region():
     return box(0.0, -5.0, 20.0, 5.0)
 
 
+def region_tiles(extent=(-50.0, 50.0, -50.0, 50.0), length: float = 20.0,
+                 width: float = 10.0) -> list:
+    """Copies of the 10×20 m box tiling a grid: every lattice box lying wholly inside it.
+
+    The lattice is anchored on :func:`default_region` (x from 0 in steps of ``length``, y from
+    -5 in steps of ``width``), so the paper's box is one of the tiles.
+
+    Parameters
+    ----------
+    extent : (x_min, x_max, y_min, y_max), default=(-50, 50, -50, 50)
+        Metric bounds, e.g. :attr:`perception.BEVGrid.extent`.
+    length, width : float, default=20, 10
+        Tile size along x and y, metres.
+
+    Returns
+    -------
+    list of shapely Polygon
+    """
+    x_min, x_max, y_min, y_max = (float(v) for v in extent)
+    length, width = positive(length, "length"), positive(width, "width")
+    y_anchor = -width / 2
+    xs = np.arange(np.ceil(x_min / length), np.floor(x_max / length)) * length
+    ys = y_anchor + np.arange(np.ceil((y_min - y_anchor) / width),
+                              np.floor((y_max - y_anchor) / width)) * width
+    return [box(x, y, x + length, y + width) for x in xs for y in ys
+            if x + length <= x_max + 1e-9 and y + width <= y_max + 1e-9]
+
+
 class CalibratedUndetected(GridUndetected):
     """Undetected-object probability from a grid, passed through a per-timestep beta map.
 
@@ -106,6 +136,16 @@ class PerceptionCalibrator:
     min_samples : int, default=20
         Fewest samples (detections, true positives or free regions) for a per-timestep fit;
         below it the pooled map is used.
+    undetected_fit : {"free", "all"}, default="free"
+        Regions the undetected map is fitted on: those meeting no detection mask (the
+        paper's choice), or all of them. Near detections, blur outside the 99% masks raises
+        the raw p_uo without any missed object, so a map fitted on free regions overstates
+        p_uo in regions that touch detections; "all" calibrates it over every region of the
+        family instead.
+    min_class_samples : int, default=10
+        Fewest samples of the rarer class (e.g. undetected-object positives) for a
+        per-timestep beta fit; below it the pooled map is used. A pooled fit needs both
+        classes.
     progress : bool, default=True
         Show a progress bar over the validation frames.
 
@@ -123,14 +163,17 @@ class PerceptionCalibrator:
     def __init__(self, undetected_regions=None, *, expected_size: float = 5.0,
                  centre_threshold: float = 0.1, samples_per_unit: float = 100,
                  mask_mass: float = 0.99, footprint_radius: float = PEDESTRIAN_RADIUS,
-                 min_samples: int = 20, progress: bool = True):
+                 undetected_fit: str = "free", min_samples: int = 20,
+                 min_class_samples: int = 10, progress: bool = True):
         self.undetected_regions = undetected_regions
         self.expected_size = expected_size
         self.centre_threshold = centre_threshold
         self.samples_per_unit = samples_per_unit
         self.mask_mass = mask_mass
         self.footprint_radius = footprint_radius
+        self.undetected_fit = undetected_fit
         self.min_samples = min_samples
+        self.min_class_samples = min_class_samples
         self.progress = progress
 
     # ----------------------------------------------------------------------------------------
@@ -153,9 +196,17 @@ class PerceptionCalibrator:
     def _check_settings(self):
         positive(self.expected_size, "expected_size")
         positive(self.footprint_radius, "footprint_radius", allow_zero=True)
+        if self.undetected_fit not in ("free", "all"):
+            raise ValueError(f"undetected_fit must be 'free' or 'all', "
+                             f"got {self.undetected_fit!r}")
         if (isinstance(self.min_samples, bool) or int(self.min_samples) != self.min_samples
                 or self.min_samples < 2):
             raise ValueError(f"min_samples must be an integer >= 2, got {self.min_samples!r}")
+        if (isinstance(self.min_class_samples, bool)
+                or int(self.min_class_samples) != self.min_class_samples
+                or self.min_class_samples < 1):
+            raise ValueError("min_class_samples must be an integer >= 1, "
+                             f"got {self.min_class_samples!r}")
 
     def fit(self, dataset, frames=None) -> PerceptionCalibrator:
         """Fit every map on validation frames.
@@ -211,8 +262,9 @@ class PerceptionCalibrator:
                 acc["y"].append(lab.present)
                 acc["qr"].append(lab.q_distance[lab.present])
                 acc["qt"].append(lab.q_direction[lab.present])
-                acc["u"].append(np.minimum(lab.undetected_raw[lab.region_free], 1.0))
-                acc["uy"].append(lab.undetected[lab.region_free])
+                use = lab.region_free if self.undetected_fit == "free" else slice(None)
+                acc["u"].append(np.minimum(lab.undetected_raw[use], 1.0))
+                acc["uy"].append(lab.undetected[use])
 
         self.pixel_ = PixelCalibrator().fit_counts(counts)
         data = [{k: np.concatenate(v) for k, v in acc.items()} for acc in per_t]
@@ -221,7 +273,8 @@ class PerceptionCalibrator:
         fallbacks = []
 
         def fit_binary(p, y, what, t):
-            usable = p.size >= self.min_samples and 0 < y.sum() < y.size
+            minority = min(y.sum(), y.size - y.sum())
+            usable = p.size >= self.min_samples and minority >= self.min_class_samples
             if usable:
                 return BetaCalibrator().fit(p, y), False
             fallbacks.append(f"{what} at t={t}")
@@ -230,8 +283,9 @@ class PerceptionCalibrator:
         self.presence_, self.location_, self.undetected_ = [], [], []
         pooled_maps = {}
         for t, d in enumerate(data):
-            entry = {"t": t, "detections": int(d["p"].size), "true_positives": int(d["y"].sum()),
-                     "free_regions": int(d["u"].size), "undetected_positives": int(d["uy"].sum())}
+            entry = {"t": t, "detections": int(d["p"].size),
+                     "true_positives": int(d["y"].sum()), "undetected_regions": int(d["u"].size),
+                     "undetected_positives": int(d["uy"].sum())}
             for what, (pk, yk) in {"presence": ("p", "y"), "undetected": ("u", "uy")}.items():
                 cal, fell = fit_binary(d[pk], d[yk].astype(float), what, t)
                 if fell:
@@ -422,7 +476,9 @@ class PerceptionCalibrator:
                 "samples_per_unit": float(self.samples_per_unit),
                 "mask_mass": float(self.mask_mass),
                 "footprint_radius": float(self.footprint_radius),
+                "undetected_fit": self.undetected_fit,
                 "min_samples": int(self.min_samples),
+                "min_class_samples": int(self.min_class_samples),
             },
             "n_timesteps": self.n_timesteps_,
             "pixel": self.pixel_.to_dict(),
@@ -447,7 +503,9 @@ class PerceptionCalibrator:
             cal = cls(geoms, expected_size=s["expected_size"],
                       centre_threshold=s["centre_threshold"],
                       samples_per_unit=s["samples_per_unit"], mask_mass=s["mask_mass"],
-                      footprint_radius=s["footprint_radius"], min_samples=s["min_samples"])
+                      footprint_radius=s["footprint_radius"],
+                      undetected_fit=s["undetected_fit"], min_samples=s["min_samples"],
+                      min_class_samples=s["min_class_samples"])
             cal.n_timesteps_ = int(state["n_timesteps"])
             cal.pixel_ = PixelCalibrator.from_dict(state["pixel"])
             cal.presence_ = [BetaCalibrator.from_dict(c) for c in state["presence"]]
@@ -501,6 +559,7 @@ class PerceptionCalibrator:
 def _pooled_beta(p, y, what) -> BetaCalibrator:
     y = np.asarray(y, dtype=float)
     if p.size < 2 or not 0 < y.sum() < y.size:
-        raise ValueError(f"the validation frames hold no {what} samples of both classes; "
-                         f"cannot calibrate {what} (use more validation frames)")
+        raise ValueError(f"the validation frames hold no {what} samples of both classes "
+                         f"({int(y.sum())} positives of {y.size}); cannot calibrate {what} "
+                         "(use more validation frames or a larger region family)")
     return BetaCalibrator().fit(p, y)

@@ -9,7 +9,9 @@ pass over every cell. :class:`PixelCounts` builds that histogram frame by frame.
 
 Isotonic outputs are floored at ``1 / n_val`` (n_val = number of validation cells): below the
 smallest frequency a validation set of that size can resolve, a 0 would be an unsupported
-certainty (Allikivi and Kull 2019).
+certainty (Allikivi and Kull 2019). By the same argument they are capped at ``1 - 1 / n_val``
+by default: the top block of the isotonic fit is often all positives, and a calibrated 1 makes
+the NLL of any test cell that turns out free infinite.
 """
 
 from __future__ import annotations
@@ -136,14 +138,16 @@ class PixelCalibrator:
     floor : "auto" or float, default="auto"
         Lower bound of the calibrated probabilities. "auto" is ``1 / n_val``, the number of
         validation cells (the total ``sample_weight`` when weights are counts).
+    ceiling : "auto", float or None, default="auto"
+        Upper bound: "auto" is ``1 - floor_``; None leaves the isotonic values (up to 1).
 
     Attributes
     ----------
     x_thresholds_, y_thresholds_ : ndarray
         Knots of the fitted piecewise-linear non-decreasing map (redundant knots inside flat
         pieces removed); inputs outside the knots take the end values.
-    floor_ : float
-        The floor applied to every output.
+    floor_, ceiling_ : float
+        The bounds applied to every output.
     n_val_ : float
         Number (total weight) of validation cells.
 
@@ -154,8 +158,9 @@ class PixelCalibrator:
     fighting over-confidence in binary classification", ECML PKDD 2019.
     """
 
-    def __init__(self, floor="auto"):
+    def __init__(self, floor="auto", ceiling="auto"):
         self.floor = floor
+        self.ceiling = ceiling
 
     def fit(self, p, y, sample_weight=None) -> PixelCalibrator:
         """Fit on validation cells.
@@ -195,6 +200,17 @@ class PixelCalibrator:
             floor = float(self.floor)
             if not 0.0 <= floor <= 1.0:
                 raise ValueError(f"floor must lie in [0, 1], got {self.floor}")
+        if self.ceiling is None:
+            ceiling = 1.0
+        elif isinstance(self.ceiling, str):
+            if self.ceiling != "auto":
+                raise ValueError(f"ceiling must be 'auto', None or a probability, "
+                                 f"got {self.ceiling!r}")
+            ceiling = 1.0 - floor
+        else:
+            ceiling = float(self.ceiling)
+        if not floor <= ceiling <= 1.0:
+            raise ValueError(f"ceiling must lie in [floor, 1] = [{floor}, 1], got {ceiling}")
         fitted = np.asarray(isotonic_regression(pos / n, sample_weight=n, increasing=True))
         # Only the ends of each constant run matter to linear interpolation.
         same_prev = np.r_[False, fitted[1:] == fitted[:-1]]
@@ -203,6 +219,7 @@ class PixelCalibrator:
         self.x_thresholds_ = values[keep]
         self.y_thresholds_ = np.clip(fitted[keep], 0.0, 1.0)  # PAV means of [0, 1] labels
         self.floor_ = floor
+        self.ceiling_ = ceiling
         self.n_val_ = n_val
         return self
 
@@ -211,17 +228,21 @@ class PixelCalibrator:
             raise ValueError("this PixelCalibrator is not fitted yet; call fit first")
 
     def predict(self, p) -> np.ndarray:
-        """Calibrated probabilities in [floor_, 1], same shape as ``p`` (float64)."""
+        """Calibrated probabilities in [floor_, ceiling_], same shape as ``p`` (float64)."""
         self._check_fitted()
         p = probability_array(p, "p")
         out = np.interp(p.astype(np.float64, copy=False), self.x_thresholds_, self.y_thresholds_)
-        return np.maximum(out, self.floor_)
+        return np.clip(out, self.floor_, self.ceiling_)
 
     def to_dict(self) -> dict:
         """Learned state as plain JSON types (floats survive JSON exactly via repr)."""
         self._check_fitted()
-        return {"kind": "isotonic", "floor": self.floor if isinstance(self.floor, str)
-                else float(self.floor), "floor_value": self.floor_, "n_val": self.n_val_,
+        def setting(v):
+            return v if v is None or isinstance(v, str) else float(v)
+
+        return {"kind": "isotonic", "floor": setting(self.floor),
+                "ceiling": setting(self.ceiling), "floor_value": self.floor_,
+                "ceiling_value": self.ceiling_, "n_val": self.n_val_,
                 "x": self.x_thresholds_.tolist(), "y": self.y_thresholds_.tolist()}
 
     @classmethod
@@ -230,16 +251,19 @@ class PixelCalibrator:
         if not isinstance(state, dict) or state.get("kind") != "isotonic":
             raise ValueError("state must be a dict written by PixelCalibrator.to_dict")
         try:
-            cal = cls(floor=state["floor"])
+            cal = cls(floor=state["floor"], ceiling=state["ceiling"])
             x = finite_array(state["x"], "state['x']", ndim=1)
             y = finite_array(state["y"], "state['y']", ndim=1)
             floor_, n_val = float(state["floor_value"]), float(state["n_val"])
+            ceiling_ = float(state["ceiling_value"])
         except (KeyError, TypeError) as exc:
             raise ValueError(f"state is missing an isotonic field: {exc}") from exc
         if x.shape != y.shape or x.size == 0 or np.any(np.diff(x) <= 0) or np.any(np.diff(y) < 0):
             raise ValueError("state has invalid isotonic knots")
         cal.x_thresholds_, cal.y_thresholds_ = x, y
-        cal.floor_, cal.n_val_ = floor_, n_val
+        if not 0.0 <= floor_ <= ceiling_ <= 1.0:
+            raise ValueError("state has invalid isotonic bounds")
+        cal.floor_, cal.ceiling_, cal.n_val_ = floor_, ceiling_, n_val
         return cal
 
     def __repr__(self) -> str:

@@ -29,13 +29,19 @@ def test_equals_sklearn_isotonic_on_every_cell(seed, n, decimals):
 
 def test_floor_is_one_over_the_number_of_validation_cells():
     p, y = _cells(3, 40_000)
+    y[np.argmax(p)] = True  # the top isotonic block is all positives: a raw fit gives 1
     ref = IsotonicRegression(out_of_bounds="clip").fit(p, y)
     cal = PixelCalibrator().fit(p, y)
     assert cal.floor_ == pytest.approx(1 / 40_000) and cal.n_val_ == 40_000
+    assert cal.ceiling_ == pytest.approx(1 - 1 / 40_000)
     query = np.linspace(0, 1, 1001)
-    np.testing.assert_allclose(cal.predict(query), np.maximum(ref.predict(query), 1 / 40_000),
+    np.testing.assert_allclose(cal.predict(query),
+                               np.clip(ref.predict(query), 1 / 40_000, 1 - 1 / 40_000),
                                atol=1e-12)
-    assert cal.predict(np.array([0.0]))[0] == pytest.approx(1 / 40_000)
+    assert ref.predict([1.0])[0] == 1.0
+    assert cal.predict(np.array([0.0, 1.0])) == pytest.approx([1 / 40_000, 1 - 1 / 40_000])
+    uncapped = PixelCalibrator(ceiling=None).fit(p, y)
+    assert uncapped.predict(np.array([1.0]))[0] == 1.0
 
 
 def test_counts_built_frame_by_frame_equal_one_fit():
@@ -81,6 +87,8 @@ def test_errors():
         PixelCalibrator().predict([0.2])
     with pytest.raises(ValueError, match="floor"):
         PixelCalibrator(floor=2.0).fit([0.1, 0.2], [0, 1])
+    with pytest.raises(ValueError, match="ceiling"):
+        PixelCalibrator(floor=0.3, ceiling=0.2).fit([0.1, 0.2], [0, 1])
     with pytest.raises(ValueError, match="p must lie in"):
         PixelCalibrator().fit([0.1, 1.2], [0, 1])
     with pytest.raises(ValueError, match="y must have the shape"):

@@ -1,0 +1,510 @@
+"""The paper's comparison of uncalibrated, pixel-wise and object-wise calibrated perception.
+
+:func:`evaluate` splits a logged dataset by sequence, fits a
+:class:`~perception.calibration.PerceptionCalibrator` on the validation part only, and judges the
+three methods on the test part:
+
+* pixels: ECE and NLL of cell probabilities before and after pixel-wise calibration (at t = 0
+  and the last timestep; one isotonic map is fitted on the cells of every timestep);
+* presence: ECE of uncal / pw-cal / obj-cal presence at t = 0 and the last timestep;
+* location: regression calibration (miscalibration area, largest gap to the diagonal) of the
+  distance and direction axes, for the raw Gaussians, the pixel-calibrated ones, the full
+  quantile remapping and its Gaussian summary;
+* undetected objects: ECE of p_uo in the paper's 10×20 m region ahead of the ego (all test
+  frames, and the frames where no detection mask meets the region).
+
+It writes ``report.md`` (the tables), ``metrics.json`` (every number, versioned), the figures
+as PNG and the fitted ``calibration.json`` into an output folder. Computing
+(:func:`collect_statistics`, :func:`summarise`) is separate from drawing (:func:`make_figures`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from perception.calibration.bundle import (
+    METHODS,
+    PerceptionCalibrator,
+    default_region,
+    region_tiles,
+)
+from perception.calibration.labels import label_timestep
+from perception.calibration.pixel import PixelCounts
+from perception.grid import BEVGrid
+from perception.interface import perceive
+from perception.metrics import (
+    auc,
+    brier,
+    ece,
+    max_calibration_deviation,
+    miscalibration_area,
+    nll,
+)
+from perception.regions import RegionSet, as_region, cell_masks
+
+#: Name and version of ``metrics.json``.
+METRICS_FORMAT = "calperun-evaluation"
+METRICS_VERSION = 1
+#: Location variants: raw Gaussians of uncal / pw-cal detections, the full quantile remapping
+#: and its Gaussian summary (what the ROQ integrates).
+LOCATION_VARIANTS = ("uncal", "pw-cal", "obj-cal", "obj-cal (Gaussian)")
+AXES = ("distance", "direction")
+
+
+@dataclass
+class TestStatistics:
+    """Everything measured on the test frames, per method and timestep.
+
+    Attributes
+    ----------
+    timesteps : tuple of int
+        The evaluated timesteps (t = 0 and the last).
+    pixels : dict t -> PixelCounts
+        Histogram of raw test cell probabilities with their occupancy.
+    presence : dict (method, t) -> (p, y)
+    location : dict (variant, t, axis) -> q
+        CDF values of the matched ground-truth centre.
+    undetected : dict (family, method, t) -> (p, y, free)
+        p_uo of each region of the family ("box": the evaluation region; "tiles": its copies
+        tiling the grid), its label, and whether the region met no detection mask.
+    n_frames : int
+    pixel_frames : int
+        Test frames whose cells entered ``pixels``.
+    """
+
+    timesteps: tuple[int, ...]
+    pixels: dict = field(default_factory=dict)
+    presence: dict = field(default_factory=dict)
+    location: dict = field(default_factory=dict)
+    undetected: dict = field(default_factory=dict)
+    n_frames: int = 0
+    pixel_frames: int = 0
+
+
+def _append(store: dict, key, *values):
+    lists = store.setdefault(key, tuple([] for _ in values))
+    for acc, v in zip(lists, values):
+        acc.append(np.atleast_1d(np.asarray(v)))
+
+
+def collect_statistics(dataset, frames, calibrator: PerceptionCalibrator, region=None, *,
+                       tiles: bool = True, max_pixel_frames: int | None = 400,
+                       progress: bool = True) -> TestStatistics:
+    """Run the three methods on test frames and gather predictions with their labels.
+
+    Parameters
+    ----------
+    dataset : Dataset or sequence of Frame
+    frames : array_like of int
+        Test frame positions (never the frames the calibrator was fitted on).
+    calibrator : PerceptionCalibrator
+        Fitted.
+    region : shapely geometry, optional
+        Region of the undetected-object evaluation. Default: the paper's 10×20 m box ahead.
+    tiles : bool, default=True
+        Also evaluate undetected objects on every copy of the 10×20 m box tiling the grid
+        (:func:`perception.calibration.region_tiles`): many more regions, so many more
+        missed objects to judge the calibration by.
+    max_pixel_frames : int or None, default=400
+        Pixel metrics use at most this many test frames, evenly spaced (every test frame when
+        None); each adds 2 × H × W cells to an exact histogram.
+    progress : bool, default=True
+
+    Returns
+    -------
+    TestStatistics
+    """
+    from tqdm.auto import tqdm
+
+    if not isinstance(calibrator, PerceptionCalibrator):
+        raise ValueError("calibrator must be a PerceptionCalibrator")
+    calibrator._check_fitted()
+    box_region = as_region(default_region() if region is None else region, "region")
+    indices = np.asarray(frames)
+    if indices.ndim != 1 or indices.size == 0 or not np.issubdtype(indices.dtype, np.integer):
+        raise ValueError("frames must be a non-empty 1-D array of frame indices")
+    if indices.min() < 0 or indices.max() >= len(dataset):
+        raise ValueError(f"frames holds indices outside [0, {len(dataset) - 1}]")
+    settings = calibrator._detect_settings()
+    stats = None
+    families: dict[str, tuple[RegionSet, np.ndarray]] = {}
+    pixel_every = 1
+    if max_pixel_frames is not None:
+        pixel_every = max(1, int(np.ceil(indices.size / max(int(max_pixel_frames), 1))))
+    for k, i in enumerate(tqdm(indices, desc="test frames", disable=not progress,
+                               leave=False)):
+        frame = dataset[int(i)]
+        if stats is None:
+            last = frame.n_timesteps - 1
+            stats = TestStatistics(timesteps=(0,) if last == 0 else (0, last))
+            stats.pixels = {t: PixelCounts() for t in stats.timesteps}
+        grid = frame.grid()
+        if not families:
+            sets = {"box": RegionSet([box_region])}
+            if tiles:
+                sets["tiles"] = RegionSet(region_tiles(grid.extent))
+            families = {name: (rs, cell_masks(grid, rs)) for name, rs in sets.items()}
+        raw = perceive(grid, frame.centres, dt=frame.dt, **settings)
+        pw_grid = BEVGrid(calibrator.calibrate_probs(grid.probs), grid.resolution, grid.origin)
+        pw = perceive(pw_grid, frame.centres, dt=frame.dt, **settings)
+        for t in stats.timesteps:
+            if k % pixel_every == 0:
+                stats.pixels[t].add(frame.probs[t], frame.gt_occupancy[t])
+            args = (frame.gt_occupancy[t], frame.gt_objects[t])
+            lab = label_timestep(grid, t, raw.objects(t), *args)
+            lab_pw = label_timestep(pw_grid, t, pw.objects(t), *args)
+            tp, tp_pw = lab.present, lab_pw.present
+            _append(stats.presence, ("uncal", t), np.minimum(lab.presence_raw, 1.0), tp)
+            _append(stats.presence, ("pw-cal", t), np.minimum(lab_pw.presence_raw, 1.0), tp_pw)
+            _append(stats.presence, ("obj-cal", t),
+                    calibrator.calibrate_presence(lab.presence_raw, t), tp)
+            loc = calibrator.location_[t]
+            for axis, q, z, q_pw in ((AXES[0], lab.q_distance, lab.z_distance,
+                                      lab_pw.q_distance),
+                                     (AXES[1], lab.q_direction, lab.z_direction,
+                                      lab_pw.q_direction)):
+                _append(stats.location, ("uncal", t, axis), q[tp])
+                _append(stats.location, ("pw-cal", t, axis), q_pw[tp_pw])
+                _append(stats.location, ("obj-cal", t, axis), loc[axis].predict(q[tp]))
+                _append(stats.location, ("obj-cal (Gaussian)", t, axis),
+                        loc[axis].gaussian_cdf(z[tp]))
+            for name, (rs, cells) in families.items():
+                extra = (rs, calibrator.expected_size, cells)
+                u = label_timestep(grid, t, raw.objects(t), *args, *extra)
+                u_pw = label_timestep(pw_grid, t, pw.objects(t), *args, *extra)
+                _append(stats.undetected, (name, "uncal", t), np.minimum(u.undetected_raw, 1.0),
+                        u.undetected, u.region_free)
+                _append(stats.undetected, (name, "pw-cal", t),
+                        np.minimum(u_pw.undetected_raw, 1.0), u_pw.undetected, u_pw.region_free)
+                _append(stats.undetected, (name, "obj-cal", t),
+                        calibrator.calibrate_undetected(u.undetected_raw, t), u.undetected,
+                        u.region_free)
+        stats.n_frames += 1
+    stats.pixel_frames = len(range(0, indices.size, pixel_every))
+    for store in (stats.presence, stats.location, stats.undetected):
+        for key, lists in store.items():
+            arrays = tuple(np.concatenate(v) for v in lists)
+            store[key] = arrays[0] if len(arrays) == 1 else arrays
+    return stats
+
+
+# ------------------------------------------------------------------------------------------------
+def _binary_metrics(p, y, n_bins) -> dict:
+    out = {"n": int(p.size), "positives": int(np.sum(y)),
+           "mean_predicted": float(p.mean()) if p.size else float("nan"),
+           "frequency": float(np.mean(y)) if p.size else float("nan")}
+    if p.size == 0:
+        return out
+    out["ece_width"] = ece(p, y, n_bins, "width")
+    out["ece_size"] = ece(p, y, n_bins, "size")
+    out["nll"] = nll(p, y)
+    out["brier"] = brier(p, y)
+    if 0 < np.sum(y) < y.size:
+        out["auc"] = auc(p, y)
+    return out
+
+
+def summarise(stats: TestStatistics, calibrator: PerceptionCalibrator, *, n_bins: int = 10,
+              pixel_bins: int = 15) -> dict:
+    """Every metric of the comparison as a JSON-ready dict."""
+    pixels = {}
+    for t, counts in stats.pixels.items():
+        v, n, pos = counts.values, counts.counts, counts.positives
+        freq = pos / n
+        cal = calibrator.pixel_.predict(v)
+        pixels[str(t)] = {
+            "n_cells": float(n.sum()), "occupied": float(pos.sum()),
+            "uncal": {"ece_width": ece(v, freq, pixel_bins, "width", n),
+                      "ece_size": ece(v, freq, pixel_bins, "size", n), "nll": nll(v, freq, n),
+                      "brier": brier(v, freq, n), "mean_predicted": float(np.dot(v, n) / n.sum())},
+            "pw-cal": {"ece_width": ece(cal, freq, pixel_bins, "width", n),
+                       "ece_size": ece(cal, freq, pixel_bins, "size", n),
+                       "nll": nll(cal, freq, n), "brier": brier(cal, freq, n),
+                       "mean_predicted": float(np.dot(cal, n) / n.sum())},
+        }
+    presence = {m: {str(t): _binary_metrics(*stats.presence[(m, t)], n_bins)
+                    for t in stats.timesteps}
+                for m in METHODS}
+    location = {}
+    for variant in LOCATION_VARIANTS:
+        location[variant] = {}
+        for t in stats.timesteps:
+            location[variant][str(t)] = {}
+            for axis in AXES:
+                q = stats.location[(variant, t, axis)]
+                location[variant][str(t)][axis] = (
+                    {"n": int(q.size), "area": miscalibration_area(q),
+                     "max_gap": max_calibration_deviation(q)} if q.size else {"n": 0})
+    undetected = {}
+    for family in sorted({key[0] for key in stats.undetected}):
+        undetected[family] = {}
+        for m in METHODS:
+            undetected[family][m] = {}
+            for t in stats.timesteps:
+                p, y, free = stats.undetected[(family, m, t)]
+                undetected[family][m][str(t)] = {
+                    "all": _binary_metrics(p, y, n_bins),
+                    "free": _binary_metrics(p[free], y[free], n_bins)}
+    return {
+        "format": METRICS_FORMAT, "format_version": METRICS_VERSION,
+        "n_test_frames": stats.n_frames, "n_pixel_frames": stats.pixel_frames,
+        "timesteps": list(stats.timesteps),
+        "n_bins": n_bins, "pixel_bins": pixel_bins,
+        "fit_summary": calibrator.fit_summary_,
+        "pixels": pixels, "presence": presence, "location": location,
+        "undetected": undetected,
+    }
+
+
+# ------------------------------------------------------------------------------------------------
+def make_figures(stats: TestStatistics, calibrator: PerceptionCalibrator, *, n_bins: int = 10,
+                 pixel_bins: int = 15) -> dict:
+    """The comparison's figures, name -> matplotlib Figure (nothing saved)."""
+    from perception.plots import location_calibration_plot, reliability_diagrams
+
+    figs = {}
+    for t, counts in stats.pixels.items():
+        v, n, pos = counts.values, counts.counts, counts.positives
+        freq, cal = pos / n, calibrator.pixel_.predict(v)
+        figs[f"pixels_t{t}_width"] = reliability_diagrams(
+            {"uncal": (v, freq, n), "pw-cal": (cal, freq, n)}, n_bins=pixel_bins,
+            strategy="width", suptitle=f"Cell probabilities, t = {t}, equal-width bins")
+        figs[f"pixels_t{t}_size"] = reliability_diagrams(
+            {"uncal": (v, freq, n), "pw-cal": (cal, freq, n)}, n_bins=pixel_bins,
+            strategy="size", log=True,
+            suptitle=f"Cell probabilities, t = {t}, equal-size bins (log axes)")
+    for t in stats.timesteps:
+        figs[f"presence_t{t}"] = reliability_diagrams(
+            {m: stats.presence[(m, t)] for m in METHODS}, n_bins=n_bins,
+            suptitle=f"Object presence, t = {t}")
+        for family, what in (("box", "the 10×20 m region ahead"),
+                             ("tiles", "10×20 m tiles over the grid")):
+            if (family, "uncal", t) not in stats.undetected:
+                continue
+            panels = {}
+            for m in METHODS:
+                p, y, free = stats.undetected[(family, m, t)]
+                panels[m] = (p[free], y[free])
+            if min(len(v[0]) for v in panels.values()) == 0:
+                continue
+            figs[f"undetected_{family}_t{t}"] = reliability_diagrams(
+                panels, n_bins=n_bins, strategy="size", log=True,
+                suptitle=f"Undetected objects in {what}, regions free of detection masks, "
+                         f"t = {t} (equal-size bins)")
+        curves = {axis: {v: stats.location[(v, t, axis)] for v in LOCATION_VARIANTS
+                         if stats.location[(v, t, axis)].size}
+                  for axis in AXES}
+        if curves["distance"] and curves["direction"]:
+            figs[f"location_t{t}"] = location_calibration_plot(
+                curves["distance"], curves["direction"],
+                suptitle=f"Object location, t = {t} (true positives)")
+    return figs
+
+
+# ------------------------------------------------------------------------------------------------
+def _markdown_table(headers, rows) -> str:
+    def cell(v):
+        if isinstance(v, float):
+            return "–" if np.isnan(v) else f"{v:.4g}"
+        return str(v)
+
+    lines = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
+    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def report_tables(metrics: dict) -> dict[str, tuple[list[str], list[list]]]:
+    """The report's tables: title -> (headers, rows)."""
+    ts = [str(t) for t in metrics["timesteps"]]
+    nan = float("nan")
+    tables = {}
+    rows = []
+    for t in ts:
+        px = metrics["pixels"][t]
+        for m in ("uncal", "pw-cal"):
+            rows.append([t, m, px[m]["ece_width"], px[m]["ece_size"], px[m]["nll"],
+                         px[m]["brier"], px[m]["mean_predicted"], px["occupied"] / px["n_cells"],
+                         int(px["n_cells"])])
+    tables[f"Pixel-wise calibration (cells of {metrics['n_pixel_frames']} test frames)"] = (
+        ["t", "method", f"ECE width ({metrics['pixel_bins']})",
+         f"ECE size ({metrics['pixel_bins']})", "NLL", "Brier", "mean p", "occupied share",
+         "cells"], rows)
+    rows = []
+    for t in ts:
+        for m in METHODS:
+            r = metrics["presence"][m][t]
+            rows.append([t, m, r.get("ece_width", nan), r.get("ece_size", nan), r.get("nll", nan),
+                         r.get("brier", nan), r.get("auc", nan), r["mean_predicted"],
+                         r["frequency"], r["n"]])
+    tables["Object presence"] = (
+        ["t", "method", f"ECE width ({metrics['n_bins']})", f"ECE size ({metrics['n_bins']})",
+         "NLL", "Brier", "AUC", "mean p", "frequency", "detections"], rows)
+    rows = []
+    for t in ts:
+        for v in LOCATION_VARIANTS:
+            r = metrics["location"][v][t]
+            rows.append([t, v, r["distance"].get("area", nan), r["distance"].get("max_gap", nan),
+                         r["direction"].get("area", nan), r["direction"].get("max_gap", nan),
+                         r["distance"]["n"]])
+    tables["Object location (regression calibration of true positives)"] = (
+        ["t", "method", "distance area", "distance max gap", "direction area",
+         "direction max gap", "true positives"], rows)
+    for family, title in (("box", "Undetected objects in the 10×20 m region ahead"),
+                          ("tiles", "Undetected objects in 10×20 m tiles over the grid")):
+        if family not in metrics["undetected"]:
+            continue
+        rows = []
+        for t in ts:
+            for subset in ("free", "all"):
+                for m in METHODS:
+                    r = metrics["undetected"][family][m][t][subset]
+                    rows.append([t, subset, m, r.get("ece_width", nan), r.get("ece_size", nan),
+                                 r.get("nll", nan), r.get("brier", nan), r.get("auc", nan),
+                                 r["mean_predicted"], r["frequency"], r["positives"], r["n"]])
+        tables[title] = (
+            ["t", "regions", "method", f"ECE width ({metrics['n_bins']})",
+             f"ECE size ({metrics['n_bins']})", "NLL", "Brier", "AUC", "mean p", "frequency",
+             "positives", "n"], rows)
+    return tables
+
+
+def _report_text(metrics: dict, figures: list[str], notes: list[str]) -> str:
+    parts = ["# Calibration report", ""]
+    parts += [f"- {n}" for n in notes]
+    fs = metrics["fit_summary"]
+    parts += [f"- calibration fitted on {fs['n_frames']} validation frames "
+              f"({int(fs['n_cells'])} cells); evaluated on {metrics['n_test_frames']} test "
+              "frames of other sequences",
+              "- presence, location and undetected maps are fitted per timestep"
+              + (f"; pooled maps used for: {', '.join(fs['pooled_fallbacks'])}"
+                 if fs["pooled_fallbacks"] else ""),
+              "- ECE: equal-width or equal-size bins; location: area between the regression "
+              "calibration curve and the diagonal, and its largest vertical gap", ""]
+    for title, (headers, rows) in report_tables(metrics).items():
+        parts += [f"## {title}", "", _markdown_table(headers, rows), ""]
+    parts += ["## Figures", ""]
+    parts += [f"![{name}]({name}.png)" for name in figures]
+    return "\n".join(parts) + "\n"
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _save_figure(fig, path: Path) -> None:
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    _atomic_write(path, buf.getvalue())
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Result of :func:`evaluate`.
+
+    Attributes
+    ----------
+    metrics : dict
+        Everything in ``metrics.json``.
+    calibrator : PerceptionCalibrator
+    validation_frames, test_frames : ndarray of int
+    files : dict of str to Path
+        What was written (report, metrics, calibration, figures).
+    """
+
+    metrics: dict
+    calibrator: PerceptionCalibrator
+    validation_frames: np.ndarray
+    test_frames: np.ndarray
+    files: dict
+
+
+def evaluate(dataset, out_dir, *, calibrator: PerceptionCalibrator | None = None,
+             validation_fraction: float = 0.2, seed: int = 0, region=None, n_bins: int = 10,
+             pixel_bins: int = 15, tiles: bool = True, max_pixel_frames: int | None = 400,
+             progress: bool = True) -> Evaluation:
+    """The paper's calibration comparison on a logged dataset; writes the report.
+
+    Parameters
+    ----------
+    dataset : Dataset or sequence of Frame
+        Logged frames (:func:`perception.io.open_dataset`), at least two sequences.
+    out_dir : path-like
+        Folder for ``report.md``, ``metrics.json``, ``calibration.json`` and the PNG figures.
+    calibrator : PerceptionCalibrator, optional
+        An unfitted calibrator to use the settings of. It is fitted on the validation frames
+        here. Default: default settings, with the undetected map fitted on the copies of the
+        10×20 m box tiling the grid (:func:`perception.calibration.region_tiles`), because
+        missed objects in the one box ahead are too rare to fit a map on.
+    validation_fraction : float, default=0.2
+        Share of frames used for calibration; whole sequences go to one side
+        (:func:`perception.io.split_by_sequence`).
+    seed : int, default=0
+        Seed of the split.
+    region : shapely geometry, optional
+        Undetected-object region (default: the paper's 10×20 m box ahead of the ego). The
+        undetected map is fitted on the calibrator's own region family.
+    n_bins, pixel_bins : int, default=10, 15
+        ECE bins for objects/regions and for cells.
+    tiles, max_pixel_frames :
+        As in :func:`collect_statistics`.
+    progress : bool, default=True
+        Progress bars.
+
+    Returns
+    -------
+    Evaluation
+    """
+    from perception.io import split_by_sequence
+
+    if not 0 < validation_fraction < 1:
+        raise ValueError(f"validation_fraction must lie in (0, 1), got {validation_fraction}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    sequences = (dataset.sequences if hasattr(dataset, "sequences")
+                 else [f.sequence for f in dataset])
+    val, test = split_by_sequence(sequences, (validation_fraction, 1 - validation_fraction),
+                                  seed=seed)
+    if calibrator is None:
+        calibrator = PerceptionCalibrator(region_tiles(dataset[int(val[0])].grid().extent),
+                                          progress=progress)
+    elif not isinstance(calibrator, PerceptionCalibrator):
+        raise ValueError("calibrator must be a PerceptionCalibrator")
+    calibrator.fit(dataset, val)
+    files = {"calibration": calibrator.save(out / "calibration.json")}
+
+    stats = collect_statistics(dataset, test, calibrator, region, tiles=tiles,
+                               max_pixel_frames=max_pixel_frames, progress=progress)
+    metrics = summarise(stats, calibrator, n_bins=n_bins, pixel_bins=pixel_bins)
+    metrics["split"] = {"seed": seed, "validation_fraction": validation_fraction,
+                        "validation_frames": int(len(val)), "test_frames": int(len(test)),
+                        "validation_sequences": len({sequences[i] for i in val}),
+                        "test_sequences": len({sequences[i] for i in test})}
+    figures = make_figures(stats, calibrator, n_bins=n_bins, pixel_bins=pixel_bins)
+    for name, fig in figures.items():
+        files[name] = out / f"{name}.png"
+        _save_figure(fig, files[name])
+    files["metrics"] = out / "metrics.json"
+    _atomic_write(files["metrics"], json.dumps(metrics, indent=1).encode())
+    notes = [f"split by sequence (seed {seed}): {len(val)} validation frames in "
+             f"{metrics['split']['validation_sequences']} sequences, {len(test)} test frames in "
+             f"{metrics['split']['test_sequences']} sequences"]
+    files["report"] = out / "report.md"
+    _atomic_write(files["report"], _report_text(metrics, list(figures), notes).encode())
+    return Evaluation(metrics, calibrator, val, test, files)
