@@ -49,7 +49,7 @@ Horizon and timing follow :func:`calperun_plan.speed.optimize_speed`: ``dt`` mus
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import casadi as ca
 import numpy as np
@@ -1036,3 +1036,52 @@ def _make_plan(problem: _Problem, pairs, poses, groups, detected, und, per_step,
     info["risk_violation"] = max(0.0, total - problem.budget)
     return Plan(traj, risk, status, problem.budget, info)
 
+
+
+# ---------------------------------------------------------------------------------------------
+def mpc_planner(perception, risk_budget, *, candidates=None, bound: str = "union",
+                reference: Trajectory | None = None, state=None,
+                settings: MPCSettings | None = None, **unused) -> Plan:
+    """Planner-registry entry for :func:`plan_mpc`.
+
+    Follows ``reference`` (default: the straightest trajectory of ``candidates``, or a straight
+    10 m/s path) from ``state`` (default: at the reference's start with its first step's
+    speed) over the candidates' number of steps. ``bound`` maps to the undetected-object
+    charge as for the speed planner ("union" -> static, "boole" -> per step). Other keyword
+    arguments are rejected.
+    """
+    from calperun_plan.speed import straightest
+
+    if unused:
+        raise ValueError(f"the mpc planner does not take {sorted(unused)}")
+    if bound not in ("union", "boole"):
+        raise ValueError(f"bound must be 'union' or 'boole', got {bound!r}")
+    horizon = None
+    if candidates is not None:
+        horizon = candidates.n_steps
+        if reference is None:
+            reference = straightest(candidates)
+        if settings is None:
+            settings = MPCSettings(vehicle=Vehicle(footprint=candidates.footprint))
+    if reference is None:
+        dt = perception.dt
+        n = max(perception.n_timesteps - 1, 1)
+        reference = Trajectory(
+            np.column_stack([10.0 * dt * np.arange(n + 1), np.zeros((n + 1, 2))]), dt)
+    if settings is None:
+        settings = MPCSettings()
+    if bound == "boole" and settings.undetected == "static":
+        settings = replace(settings, undetected="per_step")
+    if state is None:
+        p0 = reference.poses[0]
+        state = (p0[0], p0[1], p0[2], float(reference.step_lengths[0] / reference.dt))
+    return plan_mpc(perception, state, reference, risk_budget, horizon, settings=settings)
+
+
+def _register():
+    from calperun_plan.plan import register_planner
+
+    register_planner("mpc", mpc_planner)
+
+
+_register()

@@ -103,7 +103,8 @@ class Plan:
 # that builds its own trajectory) and returns a Plan whose ``risk.total`` is what it claims.
 #: Planners that register themselves when their module is imported; the registry imports the
 #: module on first use, so the CLI can list them without importing every solver.
-BUILTIN_PLANNERS = {"select": "calperun_plan.select"}
+BUILTIN_PLANNERS = {"select": "calperun_plan.select", "speed": "calperun_plan.speed",
+                    "mpc": "calperun_plan.mpc"}
 _PLANNERS: dict[str, Callable[..., Plan]] = {}
 
 

@@ -57,7 +57,7 @@ Horizon and timing: step k is compared with the perception's timestep k, so ``dt
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cvxpy as cp
 import numpy as np
@@ -1164,3 +1164,56 @@ def _make_plan(frame, evaluator, s, budget, status, info, allocated) -> Plan:
     info.update(arc_positions=s, speeds=v, accelerations=a, speed_limits=frame.vlim,
                 violation=viol, risk_violation=max(0.0, total - budget))
     return Plan(traj, risk, status, budget, info)
+
+
+# ---------------------------------------------------------------------------------------------
+def straightest(candidates) -> Trajectory:
+    """The non-braking candidate whose heading changes least (the lane), for planners that
+    follow one path of a candidate set."""
+    pool = [t for t in candidates.trajectories if not t.braking] or list(candidates.trajectories)
+    return min(pool, key=lambda t: (abs(float(t.poses[-1, 2] - t.poses[0, 2])), -t.progress))
+
+
+def speed_planner(perception, risk_budget, *, candidates=None, bound: str = "union",
+                  path=None, limits: SpeedLimits | None = None,
+                  settings: SpeedSettings | None = None, initial_speed: float | None = None,
+                  **unused) -> Plan:
+    """Planner-registry entry for :func:`optimize_speed`.
+
+    Follows ``path`` (default: the straightest trajectory of ``candidates``, or a straight
+    10 m/s path) over the candidates' number of steps, with their footprint. ``bound`` picks
+    how undetected objects are charged when no ``settings`` are given: "union" (static world)
+    -> ``undetected="static"``, "boole" (time-indexed) -> ``"per_step"``; detected objects are
+    always time-indexed. Other keyword arguments are rejected.
+    """
+    if unused:
+        raise ValueError(f"the speed planner does not take {sorted(unused)}")
+    if bound not in ("union", "boole"):
+        raise ValueError(f"bound must be 'union' or 'boole', got {bound!r}")
+    horizon = None
+    if candidates is not None:
+        horizon = candidates.n_steps
+        if path is None:
+            path = straightest(candidates)
+        if settings is None:
+            settings = SpeedSettings(footprint=candidates.footprint)
+    if path is None:
+        dt = perception.dt
+        n = max(perception.n_timesteps - 1, 1)
+        path = Trajectory(np.column_stack([10.0 * dt * np.arange(n + 1), np.zeros((n + 1, 2))]),
+                          dt)
+    if settings is None:
+        settings = SpeedSettings()
+    if bound == "boole" and settings.undetected == "static":
+        settings = replace(settings, undetected="per_step")
+    return optimize_speed(perception, path, risk_budget, horizon, limits=limits,
+                          initial_speed=initial_speed, settings=settings)
+
+
+def _register():
+    from calperun_plan.plan import register_planner
+
+    register_planner("speed", speed_planner)
+
+
+_register()

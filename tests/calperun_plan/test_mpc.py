@@ -224,3 +224,17 @@ def test_bad_arguments():
         MPCSettings(undetected="never")
     with pytest.raises(ValueError, match="solver.max_iter"):
         SolverOptions(max_iter=1.5)
+
+
+def test_registry_entry_follows_the_straightest_candidate():
+    from calperun_plan.plan import get_planner
+    from calperun_plan.select import paper_candidates
+
+    cs = paper_candidates()
+    perc = static_object(mu=16.0, n_timesteps=5)
+    plan = get_planner("mpc")(perc, 0.05, candidates=cs, bound="union")
+    assert plan.status == "ok" and plan.trajectory.n_steps == cs.n_steps
+    assert np.all(np.abs(plan.trajectory.poses[:, 1]) < 0.05)
+    assert plan.risk.total <= 0.05
+    with pytest.raises(ValueError, match="does not take"):
+        get_planner("mpc")(perc, 0.05, candidates=cs, objective="progress")

@@ -362,3 +362,20 @@ def test_reference_path_follows_arcs_and_extends_straight():
     np.testing.assert_allclose(t[0], [1.0, 0.0], atol=0.01)
     with pytest.raises(ValueError, match="NaN"):
         ReferencePath([[0, 0, np.nan]], 10.0)
+
+
+def test_registry_entry_follows_the_straightest_candidate():
+    from calperun_plan.plan import get_planner, planner_names
+    from calperun_plan.select import paper_candidates
+
+    assert {"select", "speed", "mpc"} <= set(planner_names())
+    cs = paper_candidates()
+    perc = static_object(mu=16.0, n_timesteps=5)
+    plan = get_planner("speed")(perc, 0.05, candidates=cs, bound="union")
+    assert plan.trajectory.n_steps == cs.n_steps
+    direct = optimize_speed(perc, cs[12], 0.05, horizon=4)  # w = 0: the straight one
+    np.testing.assert_allclose(plan.trajectory.poses, direct.trajectory.poses, atol=1e-6)
+    boole = get_planner("speed")(perc, 0.05, candidates=cs, bound="boole")
+    assert boole.status == "ok"
+    with pytest.raises(ValueError, match="does not take"):
+        get_planner("speed")(perc, 0.05, candidates=cs, objective="progress")
