@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import ndimage
 
 from perception._validation import finite_array, positive, probability
 from perception.detection import Detection
@@ -284,6 +285,43 @@ def stratified_samples(probs, samples_per_unit: float = 100):
     return np.stack([rows, cols], axis=1).astype(np.float64), counts
 
 
+#: Which sampled cells the mixture is fitted on (see :func:`detect_objects`).
+SUPPORTS = ("connected", "all")
+
+
+def connected_to_centres(cells: np.ndarray, shape, centres: np.ndarray) -> np.ndarray:
+    """Which sampled cells are 8-connected, through sampled cells, to a cell next to a centre.
+
+    Parameters
+    ----------
+    cells : ndarray of shape (N, 2)
+        (row, col) of the sampled cells.
+    shape : tuple
+        Grid shape (H, W).
+    centres : ndarray of shape (K, 2)
+        Fractional (row, col) of the centres; the cells within one cell of each count as seeds
+        (a centre from a separate heatmap need not sit on a sampled cell).
+
+    Returns
+    -------
+    ndarray of bool, shape (N,)
+    """
+    rows, cols = cells[:, 0].astype(np.int64), cells[:, 1].astype(np.int64)
+    r0, c0 = rows.min(), cols.min()
+    sampled = np.zeros((rows.max() - r0 + 1, cols.max() - c0 + 1), dtype=bool)
+    sampled[rows - r0, cols - c0] = True
+    labels, _ = ndimage.label(sampled, structure=np.ones((3, 3), dtype=bool))
+    seeds = []
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            sr = np.rint(centres[:, 0]).astype(np.int64) + dr - r0
+            sc = np.rint(centres[:, 1]).astype(np.int64) + dc - c0
+            ok = (sr >= 0) & (sr < sampled.shape[0]) & (sc >= 0) & (sc < sampled.shape[1])
+            seeds.append(labels[sr[ok], sc[ok]])
+    keep = np.unique(np.concatenate(seeds))
+    return np.isin(labels[rows - r0, cols - c0], keep[keep > 0])
+
+
 def gaussian_cell_mask(shape, mean, cov, threshold: float) -> np.ndarray:
     """Bool mask of the cells whose centres satisfy Mahalanobis² <= ``threshold`` (cell units)."""
     height, width = shape
@@ -306,8 +344,8 @@ def gaussian_cell_mask(shape, mean, cov, threshold: float) -> np.ndarray:
 
 def detect_objects(grid: BEVGrid, t: int = 0, centres=None, *, centre_threshold: float = 0.1,
                    samples_per_unit: float = 100, expected_size: float = 5.0,
-                   mask_mass: float = 0.99, tol: float = 1e-3, max_iter: int = 100,
-                   reg_covar: float = 1e-6) -> list[Detection]:
+                   mask_mass: float = 0.99, support: str = "connected", tol: float = 1e-3,
+                   max_iter: int = 100, reg_covar: float = 1e-6) -> list[Detection]:
     """Detect objects in one timestep of a BEV segmentation.
 
     Parameters
@@ -326,6 +364,14 @@ def detect_objects(grid: BEVGrid, t: int = 0, centres=None, *, centre_threshold:
         S_exp, the expected number of cells one object covers (pedestrians: 5).
     mask_mass : float, default=0.99
         Probability mass of the iso-contour that defines each detection's mask.
+    support : {"connected", "all"}, default="connected"
+        Sampled cells the mixture is fitted on. "all" is the method paper's choice: every cell
+        with ``round(m p) >= 1``. Faint blobs with no centre of their own (a missed object's
+        trace, a future blob spreading out) then get absorbed by some component and inflate
+        it (on the simulator's default frames, 6% of detections at t = 0 and 41% at t = 4 had
+        a standard deviation above 3 m). "connected" keeps only the cells 8-connected, through
+        sampled cells, to a centre; the rest stays outside every mask and counts towards the
+        undetected probability, where it belongs.
     tol, max_iter, reg_covar : float, int, float
         EM settings, scikit-learn's defaults.
 
@@ -344,6 +390,8 @@ def detect_objects(grid: BEVGrid, t: int = 0, centres=None, *, centre_threshold:
     mask_mass = probability(mask_mass, "mask_mass")
     if not 0.0 < mask_mass < 1.0:
         raise ValueError(f"mask_mass must lie in (0, 1), got {mask_mass}")
+    if support not in SUPPORTS:
+        raise ValueError(f"support must be one of {SUPPORTS}, got {support!r}")
     probs = grid.probs[t]
     heat = probs if centres is None else _centre_frame(centres, grid, t)
 
@@ -351,6 +399,9 @@ def detect_objects(grid: BEVGrid, t: int = 0, centres=None, *, centre_threshold:
     if len(peaks) == 0:
         return []
     cells, counts = stratified_samples(probs, samples_per_unit)
+    if counts.size and support == "connected":
+        keep = connected_to_centres(cells, grid.shape, peaks)
+        cells, counts = cells[keep], counts[keep]
     if counts.size == 0:
         return []
     fit = fit_weighted_gmm(cells, counts, peaks, reg_covar=reg_covar, tol=tol,

@@ -208,8 +208,9 @@ class Perception:
 
 
 def perceive(grid, centres=None, *, centre_threshold: float = 0.1, samples_per_unit: float = 100,
-             expected_size: float = 5.0, mask_mass: float = 0.99, dt: float = 0.5,
-             footprint_radius: float = PEDESTRIAN_RADIUS, **em_settings) -> Perception:
+             expected_size: float = 5.0, mask_mass: float = 0.99, support: str = "connected",
+             dt: float = 0.5, footprint_radius: float = PEDESTRIAN_RADIUS,
+             **em_settings) -> Perception:
     """Uncalibrated perception of a BEV segmentation: detect every timestep, keep p_uo.
 
     Parameters
@@ -217,7 +218,7 @@ def perceive(grid, centres=None, *, centre_threshold: float = 0.1, samples_per_u
     grid : BEVGrid or array_like of shape (H, W) or (T, H, W)
     centres : array_like, optional
         Centre heatmap of the same shape as ``grid.probs``.
-    centre_threshold, samples_per_unit, expected_size, mask_mass :
+    centre_threshold, samples_per_unit, expected_size, mask_mass, support :
         As in :func:`perception.detect_objects`.
     dt : float, default=0.5
         Seconds between timesteps.
@@ -235,7 +236,7 @@ def perceive(grid, centres=None, *, centre_threshold: float = 0.1, samples_per_u
     per_t = [
         detect_objects(grid, t, centres, centre_threshold=centre_threshold,
                        samples_per_unit=samples_per_unit, expected_size=expected_size,
-                       mask_mass=mask_mass, **em_settings)
+                       mask_mass=mask_mass, support=support, **em_settings)
         for t in range(grid.n_timesteps)
     ]
     undetected = GridUndetected(grid, per_t, expected_size)

@@ -167,3 +167,27 @@ def test_bad_arguments():
         detect_objects(grid, mask_mass=1.0)
     with pytest.raises(ValueError, match="expected_size"):
         detect_objects(grid, expected_size=-1)
+
+
+def test_connected_support_leaves_faint_blobs_without_centre_to_undetected_mass():
+    # A clear pedestrian and, 12 m away, a faint trace (peak 0.04 < 0.1: no centre of its own).
+    probs, covs = blob_grid([[10.0, 0.0], [10.0, 12.0]], [[0.6, 0.55], [0.9, 0.9]], [4.5, 0.8])
+    grid = BEVGrid(probs)
+    (paper,) = detect_objects(grid, support="all")
+    (ours,) = detect_objects(grid, support="connected")
+    # The paper's sampling drags the component towards the trace and inflates it ...
+    assert np.sqrt(paper.cov[1, 1]) > 3.0
+    # ... connected support recovers the pedestrian as if the trace were absent.
+    (alone,) = detect_objects(BEVGrid(blob_grid([[10.0, 0.0]], [[0.6, 0.55]], [4.5])[0]))
+    np.testing.assert_allclose(ours.mean, alone.mean, atol=1e-6)
+    np.testing.assert_allclose(ours.cov, alone.cov, atol=1e-6)
+    # The trace stays outside the mask, so it counts as undetected mass.
+    from shapely.geometry import Point
+
+    from perception import undetected_probability
+
+    trace = Point(10.0, 12.0).buffer(4.0)
+    p_uo = undetected_probability(grid, [ours], trace, clip=False)
+    assert p_uo == pytest.approx(0.8 / 5.0, rel=0.02)
+    with pytest.raises(ValueError, match="support"):
+        detect_objects(grid, support="nearby")
