@@ -19,6 +19,9 @@ SWEEP_SUBSTEPS = 8
 #: The union of hulls has many nearly collinear vertices; corridors are simplified to this
 #: tolerance (metres) and grown back by it, so the result still contains the exact sweep.
 CORRIDOR_TOLERANCE = 0.01
+#: Concave notches narrower than this (metres) are filled: they are artefacts of the union of
+#: hulls, not features of a swept rectangle.
+NOTCH_WIDTH = 0.1
 
 
 @dataclass(frozen=True)
@@ -188,8 +191,19 @@ def _sweep(p0, p1, footprint: Footprint) -> Polygon:
 
 
 def _simplify_outward(polygon):
-    """Fewer vertices, still a superset: Douglas-Peucker moves the boundary by at most the
-    tolerance, and growing by the tolerance (mitred corners) restores containment."""
+    """Fewer vertices, still a superset.
+
+    First a closing (grow, then shrink, by ``NOTCH_WIDTH``/2 with mitred corners) fills the
+    hairline notches left where the outlines of overlapping hulls cross; it only adds area.
+    Then Douglas-Peucker moves the boundary by at most the tolerance, and growing by the
+    tolerance (mitred corners) restores containment.
+    """
+    half = NOTCH_WIDTH / 2
+    closed = shapely.buffer(shapely.buffer(polygon, half, join_style="mitre", mitre_limit=50.0),
+                            -half, join_style="mitre", mitre_limit=50.0)
+    if not closed.covers(polygon):
+        closed = shapely.union(closed, polygon)
+    polygon = closed
     simplified = shapely.simplify(polygon, CORRIDOR_TOLERANCE, preserve_topology=True)
     # Dropping collinear vertices moves nothing; then a nanometre of growth (for floating
     # point) is enough and repeated simplification does not inflate the corridor.

@@ -122,9 +122,11 @@ class RegionSet:
     def dilated(self, radius: float) -> RegionSet:
         """The regions grown by a disc of ``radius`` metres (cached per radius).
 
-        The arcs are approximated by polygons that *circumscribe* the exact Minkowski sum, so
-        the dilated region always contains the exact one (never under-estimates overlap); the
-        excess is below ``radius * (1/cos(pi/32) - 1)``, 0.5% of the radius.
+        Straight parts of the boundary are offset exactly; each round corner is replaced by the
+        polygon that *circumscribes* its arc (tangent lines at least every pi/16 of turning,
+        ``DILATION_QUAD_SEGS`` per quarter turn), so the result contains the exact Minkowski
+        sum and exceeds it by at most ``radius * (1/cos(pi/32) - 1)`` (0.5% of the radius),
+        near corners only. Building it costs a few milliseconds per polygon: reuse the set.
         """
         radius = float(radius)
         if radius < 0 or not np.isfinite(radius):
@@ -132,11 +134,46 @@ class RegionSet:
         if radius == 0.0:
             return self
         if radius not in self._dilated:
-            grow = radius / np.cos(np.pi / (4 * DILATION_QUAD_SEGS))
-            grown = shapely.buffer(np.array(self.geometries, dtype=object), grow,
-                                   quad_segs=DILATION_QUAD_SEGS)
-            self._dilated[radius] = RegionSet(list(grown))
+            grown = [_dilate(g, radius) for g in self.geometries]
+            self._dilated[radius] = RegionSet(grown)
         return self._dilated[radius]
+
+
+def _dilate(geom: BaseGeometry, radius: float) -> BaseGeometry:
+    """The decomposition P ⊕ B = P ∪ (outer half-band of every edge) ∪ (fan at every convex
+    vertex), each band an exact rectangle and each fan the polygon circumscribing its arc.
+
+    Points outside P within ``radius`` of the boundary are within it of an edge (its outer
+    band) or of a convex vertex (its fan); near a concave vertex the bands already cover them.
+    """
+    edges = _oriented_edges(geom)  # region on the left of every edge
+    d = edges[:, 2:] - edges[:, :2]
+    length = np.hypot(d[:, 0], d[:, 1])
+    edges, d, length = edges[length > 0], d[length > 0], length[length > 0]
+    outward = np.stack([d[:, 1], -d[:, 0]], axis=1) / length[:, None]
+    p, q = edges[:, :2], edges[:, 2:]
+    pieces = list(shapely.polygons(np.stack([p, q, q + radius * outward, p + radius * outward],
+                                            axis=1)))
+    # Edge i ends where edge nxt[i] starts (same ring).
+    starts = {tuple(pt): i for i, pt in enumerate(p)}
+    step = np.pi / (2 * DILATION_QUAD_SEGS)
+    for i, end in enumerate(q):
+        j = starts.get(tuple(end))
+        if j is None:
+            continue
+        turn = np.arctan2(d[i, 0] * d[j, 1] - d[i, 1] * d[j, 0], d[i] @ d[j])
+        if turn <= 0:  # concave or straight: the bands cover it
+            continue
+        m = int(np.ceil(turn / step))
+        delta = turn / m
+        theta0 = np.arctan2(outward[i, 1], outward[i, 0])
+        mids = theta0 + (np.arange(m) + 0.5) * delta
+        apexes = end + radius / np.cos(delta / 2) * np.stack([np.cos(mids), np.sin(mids)], 1)
+        fan = np.vstack([end, end + radius * outward[i], apexes, end + radius * outward[j]])
+        pieces.append(Polygon(fan))
+    grown = shapely.union_all([geom, *pieces])
+    # Drop the collinear points where bands meet fans (moves the boundary by < 1e-10 m).
+    return shapely.simplify(grown, 1e-10, preserve_topology=True)
 
 
 def _crossings(grid, regions: RegionSet):

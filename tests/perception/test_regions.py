@@ -134,14 +134,36 @@ def test_degenerate_covariance_is_a_point_mass():
     np.testing.assert_allclose(got[:, 0], [1.0, 0.0], atol=1e-9)
 
 
-def test_dilation_contains_the_exact_minkowski_sum_and_is_tight():
-    region = Polygon([(0, 0), (4, 0), (4, 3), (2, 1), (0, 3)])
+@pytest.mark.parametrize(
+    "region",
+    [
+        Polygon([(0, 0), (4, 0), (4, 3), (2, 1), (0, 3)]),  # concave
+        Point(0, 0).buffer(3).difference(box(-1, -1, 1, 1)),  # square hole
+        MultiPolygon([box(0, 0, 1, 1), box(1.3, 0, 2.3, 1)]),  # parts that merge when grown
+        Polygon([(0, 0), (10, 0.2), (10, 0.25), (0, 0.05)]),  # thin sliver, sharp corners
+    ],
+    ids=["concave", "hole", "merging", "sliver"],
+)
+def test_dilation_contains_the_exact_minkowski_sum_and_is_tight(region):
+    r = 0.25
     rs = RegionSet(region)
-    grown = rs.dilated(0.25).geometries[0]
-    exact = region.buffer(0.25, quad_segs=256)
-    assert grown.contains(exact.buffer(-1e-9))
-    assert grown.area - exact.area < 0.25 * (1 / np.cos(np.pi / 32) - 1) * grown.length
-    assert rs.dilated(0.25) is rs.dilated(0.25)  # cached
+    grown = rs.dilated(r).geometries[0]
+    exact = region.buffer(r, quad_segs=512)  # inscribed, within 1e-6 m of the exact sum
+    assert grown.contains(exact.buffer(-1e-6))
+    # Straight offsets are exact; only corners bulge, by at most r (1/cos(pi/32) - 1).
+    bound = r * (1 / np.cos(np.pi / 32) - 1)
+    assert shapely.hausdorff_distance(grown.boundary, exact.boundary, densify=0.01) < bound + 1e-6
+    assert grown.area - exact.area < bound * exact.length
+    assert rs.dilated(r) is rs.dilated(r)  # cached
+
+
+def test_dilated_straight_edges_are_exact_for_overlap():
+    # A box far from its corners: the Gaussian sees only a straight edge, so the dilated mass
+    # equals the closed form of the box grown by r exactly.
+    r, sd = 0.3, 0.2
+    mass = gaussian_mass(np.array([[5.0, 1.0]]), np.array([np.eye(2) * sd**2]),
+                         RegionSet(box(0, -10, 10, 0.8)).dilated(r))[0, 0]
+    assert mass == pytest.approx(norm.cdf(0.8 + r, 1.0, sd), abs=1e-9)
 
 
 @pytest.mark.parametrize(
