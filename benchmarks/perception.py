@@ -7,7 +7,9 @@ one process, on the same frames, on one core:
   each cell), per-cell pdf masks over the whole grid (cells inside the 99% iso-contour), presence
   and p_uo by masked sums, and the ROQ overlap as the per-cell pdf mass inside each dilated
   corridor. Frame-independent work (corridor rasters) is precomputed for it, as for us.
-* this library: ``perception.perceive`` + ``Perception.query`` on a prepared ``RegionSet``.
+* this library: ``perception.perceive`` + ``Perception.query`` on a prepared ``RegionSet``
+  (default settings: the mixture is fitted on cells connected to a centre; the fit comparison
+  uses ``support="all"``, the paper's sampling).
 
 Frames are 200×200 with 0-15 pedestrian-like blobs (blurred, some faint), a 1e-6..1e-3 background
 and a few false-positive specks. Two layouts: objects anywhere on the grid ("spread"), and objects
@@ -167,9 +169,11 @@ def main(argv=None):
             t_query = median_time(lambda p: p.query(regions).occupancy, perceptions)
             t_ref = median_time(ref.run, frames, repeat=1)
             agree, diffs = 0, [0.0]
-            for f, p in zip(frames, perceptions):
+            for f in frames:
                 roq_ref, means, covs = ref.run(f)
-                ours_means = [d.mean for d in p.objects(0)]
+                # Same sampling as the reference (the paper's): every sampled cell.
+                paper_dets = perception.detect_objects(perception.BEVGrid(f), support="all")
+                ours_means = [d.mean for d in paper_dets]
                 agree += len(ours_means) == len(means) and all(
                     np.min(np.linalg.norm(means - m, axis=1)) < 0.05 * 0.5 for m in ours_means)
                 diffs.append(np.abs(ours_on_fit(f, means, covs) - roq_ref).max())
