@@ -62,6 +62,7 @@ from dataclasses import dataclass, field, replace
 import cvxpy as cp
 import numpy as np
 import shapely
+from scipy import sparse
 from shapely.geometry import LineString
 
 from calperun_plan.chance import (
@@ -644,10 +645,18 @@ def _ahead_groups(pairs):
 
 # ---------------------------------------------------------------------------------------------
 class _Program:
-    """The parametrised convex program (compiled once per size, re-solved with new data)."""
+    """The parametrised convex program (compiled once per size, re-solved with new data).
 
-    def __init__(self, n, dt, n_pairs, n_groups, n_und, tail_bound: TailBound):
-        self.shape = (n, n_pairs, n_groups, n_und)
+    Constraint rows have a fixed sparse layout: row ``k * G + g`` holds group g's ahead
+    constraint at step k (if it has one there; otherwise the row's coefficients are zero), so
+    it touches only ``s_k``, ``y_g`` and the braking distance ``b``. The parameters are
+    coefficient vectors on that layout (DPP: compiled once, re-solved by updating them), which
+    keeps the solver's matrices as sparse as the problem.
+    """
+
+    def __init__(self, n, dt, n_groups, n_und, tail_bound: TailBound):
+        self.shape = (n, n_groups, n_und)
+        n_rows = n * n_groups
         self.s = cp.Variable(n)
         self.y = cp.Variable(n_groups)
         self.r = cp.Variable(n_groups)
@@ -659,35 +668,36 @@ class _Program:
         P["acc"] = cp.Parameter(nonneg=True)
         P["dec"] = cp.Parameter(nonneg=True)
         P["jerk"] = cp.Parameter(nonneg=True)
-        P["A_lo"] = cp.Parameter((n_pairs, n))
-        P["A_hi"] = cp.Parameter((n_pairs, n))
-        P["Sg"] = cp.Parameter((n_pairs, n_groups), nonneg=True)
-        P["B_lo"] = cp.Parameter(n_pairs, nonneg=True)
-        P["B_hi"] = cp.Parameter(n_pairs, nonneg=True)
-        P["c_lo"] = cp.Parameter(n_pairs)
-        P["c_hi"] = cp.Parameter(n_pairs)
+        for side in ("lo", "hi"):
+            P[f"a_{side}"] = cp.Parameter(n_rows)  # majorant slope on s_k
+            P[f"B_{side}"] = cp.Parameter(n_rows, nonneg=True)  # ... on b (last step)
+            P[f"c_{side}"] = cp.Parameter(n_rows)
+            P[f"m_{side}"] = cp.Parameter(n_und)  # undetected majorant slope
+            P[f"cu_{side}"] = cp.Parameter(n_und)
+        P["sig"] = cp.Parameter(n_rows, nonneg=True)
         P["pg"] = cp.Parameter(n_groups, nonneg=True)
         P["budget"] = cp.Parameter()
-        P["U_lo"] = cp.Parameter((n_und, n))
-        P["U_hi"] = cp.Parameter((n_und, n))
-        P["cu_lo"] = cp.Parameter(n_und)
-        P["cu_hi"] = cp.Parameter(n_und)
         P["w_all"] = cp.Parameter(nonneg=True)
         P["w_acc"] = cp.Parameter(nonneg=True)
         P["w_jerk"] = cp.Parameter(nonneg=True)
+        n_lines = len(tail_bound.breakpoints) - 1
+        P["la"] = cp.Parameter(n_lines)
+        P["lb"] = cp.Parameter(n_lines)
+        P["ylo"] = cp.Parameter(nonneg=True)
         self.params = P
-        s, y, r, u = self.s, self.y, self.r, self.u
+        s, y, r, u, b = self.s, self.y, self.r, self.u, self.b
         diff = np.eye(n) - np.eye(n, k=-1)
         v = (diff @ s) / dt
         # Accelerations as variables so that the comfort terms stay DPP (weight x convex).
         acc = cp.Variable(n)
         self.acc = acc
+        # Fixed selections: s_k and y_g for every row (k, g).
+        s_rows = sparse.kron(sparse.eye(n), np.ones((n_groups, 1))).tocsr() @ s
+        y_rows = sparse.kron(np.ones((n, 1)), sparse.eye(n_groups)).tocsr() @ y
+        # Undetected charge: of s_N (static) or of each s_k (per step).
+        s_und = s[n - 1:] if n_und == 1 else s
         # Risks are in units of the budget (r, u and the lines scaled by 1 / budget), so the
         # solver's absolute tolerances are relative to the budget however small it is.
-        n_lines = len(tail_bound.breakpoints) - 1
-        P["la"] = cp.Parameter(n_lines)
-        P["lb"] = cp.Parameter(n_lines)
-        P["ylo"] = cp.Parameter(nonneg=True)
         cons = [
             acc[0] == (v[0] - P["v0"]) / dt,
             v >= 0, v <= P["vlim"],
@@ -697,13 +707,13 @@ class _Program:
             >= np.ones((n_groups, 1)) @ cp.reshape(P["la"], (1, n_lines), order="C")
             + cp.reshape(y, (n_groups, 1), order="C") @ cp.reshape(P["lb"], (1, n_lines),
                                                                    order="C"),
-            P["A_lo"] @ s + P["B_lo"] * self.b + P["Sg"] @ y + P["c_lo"] <= 0,
-            P["A_hi"] @ s + P["B_hi"] * self.b + P["Sg"] @ y + P["c_hi"] <= 0,
-            2 * P["dec"] * self.b >= cp.square(v[n - 1]),
-            u >= P["U_lo"] @ s + P["cu_lo"],
-            u >= P["U_hi"] @ s + P["cu_hi"],
+            2 * P["dec"] * b >= cp.square(v[n - 1]),
             P["pg"] @ r + cp.sum(u) <= P["budget"],
         ]
+        for side in ("lo", "hi"):
+            cons.append(cp.multiply(P[f"a_{side}"], s_rows) + P[f"B_{side}"] * b
+                        + cp.multiply(P["sig"], y_rows) + P[f"c_{side}"] <= 0)
+            cons.append(u >= cp.multiply(P[f"m_{side}"], s_und) + P[f"cu_{side}"])
         comfort = P["w_acc"] * cp.sum_squares(acc) * dt
         if n > 1:
             cons.append(acc[1:] == (v[1:] - v[:-1]) / dt)
@@ -724,12 +734,12 @@ class _Program:
 _PROGRAMS: dict = {}
 
 
-def _program(n, dt, n_pairs, n_groups, n_und, tail_bound) -> _Program:
-    key = (n, round(dt, 12), n_pairs, n_groups, n_und, tail_bound)
+def _program(n, dt, n_groups, n_und, tail_bound) -> _Program:
+    key = (n, round(dt, 12), n_groups, n_und, tail_bound)
     if key not in _PROGRAMS:
         if len(_PROGRAMS) >= 32:
             _PROGRAMS.pop(next(iter(_PROGRAMS)))
-        _PROGRAMS[key] = _Program(n, dt, n_pairs, n_groups, n_und, tail_bound)
+        _PROGRAMS[key] = _Program(n, dt, n_groups, n_und, tail_bound)
     return _PROGRAMS[key]
 
 
@@ -882,6 +892,8 @@ def optimize_speed(perception, path, risk_budget, horizon: int | None = None,
         alt = _solve(frame, budget, alt_info)
         info["iterations"] += alt_info["iterations"]
         info["solve_time"] += alt_info["solve_time"]
+        info["solve_wall_time"] = info.get("solve_wall_time", 0.0) + alt_info.get(
+            "solve_wall_time", 0.0)
         if alt is not None and (result is None or alt[2] > result[2] + 1e-9):
             result = alt
             for key in ("solver_status", "mm_iterations", "constant_risk"):
@@ -955,9 +967,9 @@ def _solve(frame: _Frame, budget: float, info: dict):
     groups = _ahead_groups(pairs)
     ahead = [i for g in groups for i in g]
     und = frame.undetected
-    n_und = 0 if und is None else len(und["timesteps"])
-    shape = (_capacity(len(ahead), 8), _capacity(len(groups), 4), max(n_und, 1))
-    prog = _program(n, frame.dt, shape[0], shape[1], shape[2], st.tail)
+    n_und = 1 if und is None else len(und["timesteps"])
+    shape = (_capacity(len(groups), 4), n_und)
+    prog = _program(n, frame.dt, shape[0], shape[1], st.tail)
     info.update(solver="CLARABEL", solver_status=None, iterations=0, solve_time=0.0,
                 mm_iterations=0, constant_risk=const_spend)
     # A relative margin of 1e-6 keeps the solver's feasibility tolerance on the safe side.
@@ -994,11 +1006,14 @@ def _solve(frame: _Frame, budget: float, info: dict):
     while it < st.max_iterations:
         it += 1
         exact = _fill_majorants(frame, values, shape, groups, pairs, anchors, u_anchor, budget)
+        t0 = time.perf_counter()
         try:
             problem = prog.solve(values, st.solver_tolerance, st.solver_max_iter)
             status = problem.status
         except (cp.error.SolverError, ArithmeticError, ValueError) as exc:
             status = f"error: {exc}"
+        # Wall time of the cvxpy call (parameter update, canonicalisation, clarabel).
+        info["solve_wall_time"] = info.get("solve_wall_time", 0.0) + time.perf_counter() - t0
         info["mm_iterations"] = it
         info["solver_status"] = status
         stats = getattr(prog.problem, "solver_stats", None)
@@ -1038,24 +1053,23 @@ def _solve(frame: _Frame, budget: float, info: dict):
 
 
 def _static_values(frame, shape, groups, pairs, budget, budget_left):
-    P, G, U = shape
+    G, _ = shape
+    n = frame.n
     lim, st = frame.limits, frame.settings
     jerk = 1e6 if lim.jerk is None else lim.jerk
-    Sg = np.zeros((P, G))
+    sig = np.zeros(n * G)
     pg = np.zeros(G)
-    row = 0
     for g, members in enumerate(groups):
         pg[g] = max(pairs[i].presence for i in members)
         for i in members:
-            Sg[row, g] = pairs[i].sigma
-            row += 1
+            sig[(pairs[i].step - 1) * G + g] = pairs[i].sigma
     # No group can afford less tightening than Q^{-1}(budget / p): its risk alone would exceed
     # the budget. The tail bound's pieces are spread over [that, y_max].
     p_max = float(pg.max()) if len(groups) else 1.0
     y_lo = float(inverse_tail(min(0.5, budget / max(p_max, 1e-12))))
     la, lb = st.tail.chords(y_lo)
     return {"v0": frame.v0, "vlim": frame.vlim, "acc": lim.acceleration,
-            "dec": lim.deceleration, "jerk": jerk, "Sg": Sg, "pg": pg,
+            "dec": lim.deceleration, "jerk": jerk, "sig": sig, "pg": pg,
             "budget": budget_left / budget, "la": la / budget, "lb": lb / budget,
             "ylo": min(y_lo, st.tail.y_max), "w_all": st.progress_weight,
             "w_acc": st.acceleration_weight, "w_jerk": st.jerk_weight}
@@ -1065,18 +1079,19 @@ def _fill_majorants(frame, values, shape, groups, pairs, anchors, u_anchor, scal
     """Write the majorant rows for the current anchors; True if all majorants are exact.
     Undetected risks are divided by ``scale`` (the budget)."""
     n = frame.n
-    P, G, U = shape
-    A_lo, A_hi = np.zeros((P, n)), np.zeros((P, n))
-    c_lo, c_hi = np.full(P, -1.0), np.full(P, -1.0)  # padding rows: -1 <= 0
-    B_lo, B_hi = np.zeros(P), np.zeros(P)
+    G, U = shape
+    rows = n * G
+    a_lo, a_hi = np.zeros(rows), np.zeros(rows)
+    c_lo, c_hi = np.full(rows, -1.0), np.full(rows, -1.0)  # empty rows: -1 <= 0
+    B_lo, B_hi = np.zeros(rows), np.zeros(rows)
     exact = True
-    row = 0
-    for members in groups:
+    for g, members in enumerate(groups):
         for i in members:
             p = pairs[i]
             k = p.step - 1
+            row = k * G + g
             m = anchored_majorant(frame.grid, p.g_grid, anchors[i])
-            A_lo[row, k], A_hi[row, k] = m.left, m.right
+            a_lo[row], a_hi[row] = m.left, m.right
             if k == n - 1 and frame.settings.terminal_braking:
                 # The last step's ahead constraints hold at the point where the ego would
                 # stop braking from its final speed (safety beyond the horizon; G and its
@@ -1085,21 +1100,19 @@ def _fill_majorants(frame, values, shape, groups, pairs, anchors, u_anchor, scal
             c_lo[row] = m.value - m.left * m.anchor - p.offset
             c_hi[row] = m.value - m.right * m.anchor - p.offset
             exact = exact and _is_exact(m, frame.grid, p.g_grid)
-            row += 1
-    U_lo, U_hi = np.zeros((U, n)), np.zeros((U, n))
+    m_lo, m_hi = np.zeros(U), np.zeros(U)
     cu_lo, cu_hi = np.zeros(U), np.zeros(U)
     und = frame.undetected
     if und is not None:
         for j, t in enumerate(und["timesteps"]):
             k = n - 1 if len(und["timesteps"]) == 1 else j
             m = anchored_majorant(und["knots"], und["values"][t], u_anchor[k])
-            U_lo[j, k], U_hi[j, k] = m.left / scale, m.right / scale
+            m_lo[j], m_hi[j] = m.left / scale, m.right / scale
             cu_lo[j] = (m.value - m.left * m.anchor) / scale
             cu_hi[j] = (m.value - m.right * m.anchor) / scale
             exact = exact and _is_exact(m, und["knots"], und["values"][t])
-    values.update(A_lo=A_lo, A_hi=A_hi, B_lo=B_lo, B_hi=B_hi, c_lo=c_lo, c_hi=c_hi,
-                  U_lo=U_lo, U_hi=U_hi,
-                  cu_lo=cu_lo, cu_hi=cu_hi)
+    values.update(a_lo=a_lo, a_hi=a_hi, B_lo=B_lo, B_hi=B_hi, c_lo=c_lo, c_hi=c_hi,
+                  m_lo=m_lo, m_hi=m_hi, cu_lo=cu_lo, cu_hi=cu_hi)
     return exact
 
 
