@@ -53,6 +53,7 @@ from dataclasses import dataclass, field, replace
 
 import casadi as ca
 import numpy as np
+import shapely
 from shapely.geometry import LineString
 
 from calperun_plan.chance import (
@@ -76,6 +77,7 @@ from calperun_plan.speed import (
     _horizon,
     _positive,
     optimize_speed,
+    stop_corridors,
 )
 from calperun_plan.trajectories import Footprint, Trajectory
 
@@ -216,9 +218,10 @@ class MPCSettings:
     support_smoothing : float, default=0.05
         ``|a|`` in the footprint support is replaced by ``sqrt(a² + eps²) >= |a|``.
     undetected_spacing : float, default=1.0
-    undetected_points : int, default=60
+    undetected_points : int, default=25
         Stopping points of the undetected-risk tube, as in
-        :class:`~calperun_plan.speed.SpeedSettings`.
+        :class:`~calperun_plan.speed.SpeedSettings` (fewer: inside the NLP the tube only
+        steers; the claim is the plan's exact corridor).
     """
 
     vehicle: Vehicle = field(default_factory=Vehicle)
@@ -233,7 +236,7 @@ class MPCSettings:
     violation_tolerance: float = 1e-3
     support_smoothing: float = 0.05
     undetected_spacing: float = 1.0
-    undetected_points: int = 60
+    undetected_points: int = 25
 
     def __post_init__(self):
         for name, cls in (("vehicle", Vehicle), ("limits", MPCLimits), ("weights", MPCWeights),
@@ -492,8 +495,7 @@ class _Problem:
         around = LineString(pts).buffer(wide.circumradius + 0.5)
         if all(float(perception.undetected(around, t)) == 0.0 for t in timesteps):
             return None
-        traj = Trajectory(self.path.pose(stops), 1.0)
-        regions = [wide.polygon(traj.poses[0])] + traj.prefix_corridors(wide)
+        _, regions = stop_corridors(self.path.pose(stops), wide)
         values = {t: np.maximum.accumulate(np.asarray(perception.undetected(regions, t)))
                   for t in timesteps}
         return {"knots": stops - step, "values": values, "timesteps": timesteps}
@@ -582,19 +584,22 @@ class _Problem:
         cap = self.settings.clear_fraction * self.budget
         order = sorted(range(len(pairs)), key=lambda i: pairs[i].obj.presence
                        * float(tail(pairs[i].clear_c)))
-        groups: dict = {}
+        # Identical events (a static object's steps) count once: per event, the largest
+        # presence times the tail of the smallest threshold (as _clear_cost computes).
+        events: dict = {}
         spent = 0.0
         for i in order:
             p = pairs[i]
             if not np.isfinite(p.clear_c):
                 continue
-            key = (p.obj.unit, "clear")
-            members = groups.get(key, [])
-            old = _clear_cost([pairs[j] for j in members])
-            new = _clear_cost([pairs[j] for j in members] + [p])
+            key = _event_key(p)
+            pmax, cmin = events.get(key, (0.0, np.inf))
+            old = pmax * float(tail(cmin)) if pmax > 0 else 0.0
+            pmax, cmin = max(pmax, p.obj.presence), min(cmin, p.clear_c)
+            new = pmax * float(tail(cmin))
             if spent + new - old <= cap:
                 spent += new - old
-                groups[key] = members + [i]
+                events[key] = (pmax, cmin)
                 p.mode = "clear"
 
     def fallback_poses(self):
@@ -622,6 +627,11 @@ def _margins(cands, poses, o, footprint, eps) -> np.ndarray:
     return out / sig
 
 
+def _event_key(p) -> tuple:
+    """Clear events of one object that are the same event: same detection values."""
+    return (p.obj.unit, tuple(np.round(p.obj.mean, 9)), tuple(np.round(p.obj.cov.ravel(), 12)))
+
+
 def _clear_cost(members) -> float:
     """Nested clear events of one object: the direction differs per step unless the object
     is static, so they are added (Boole) except for identical ones."""
@@ -629,8 +639,7 @@ def _clear_cost(members) -> float:
         return 0.0
     by_event: dict = {}
     for p in members:
-        key = (tuple(np.round(p.obj.mean, 9)), tuple(np.round(p.obj.cov.ravel(), 12)))
-        by_event.setdefault(key, []).append(p)
+        by_event.setdefault(_event_key(p), []).append(p)
     total = 0.0
     for group in by_event.values():
         total += max(p.obj.presence for p in group) * float(tail(min(p.clear_c for p in group)))
@@ -680,14 +689,23 @@ def _claimed(problem: _Problem, pairs, poses):
     und_total, und_steps = 0.0, np.zeros(n)
     if problem.tube is not None:
         traj = Trajectory(poses, problem.dt)
+        steps = traj.step_corridors(fp)
         if problem.settings.undetected == "static":
-            regions = [fp.polygon(poses[0])] + traj.prefix_corridors(fp)
-            u = np.maximum.accumulate(np.asarray(problem.perception.undetected(regions, 0)))
-            und_total = float(u[-1])
-            und_steps = np.diff(u)
-            und_steps[0] += u[0]
+            # The union of the step corridors contains the area swept from pose 0 to N: one
+            # query. Its split over steps follows the tube's risk at each step's progress
+            # (first contact), scaled to the total.
+            und_total = float(problem.perception.undetected(shapely.union_all(steps), 0))
+            xi, _, _, _ = problem.path.project(poses[:, :2])
+            knots = np.maximum.accumulate(np.interp(np.maximum.accumulate(xi),
+                                                    problem.tube["knots"],
+                                                    problem.tube["values"][0]))
+            shares = np.diff(knots)
+            shares[0] += knots[0]
+            total_knots = float(shares.sum())
+            und_steps = (shares * (und_total / total_knots) if total_knots > 0
+                         else np.eye(1, n)[0] * und_total)
         else:
-            for k, region in enumerate(traj.step_corridors(fp), start=1):
+            for k, region in enumerate(steps, start=1):
                 t = min(k, problem.perception.n_timesteps - 1)
                 und_steps[k - 1] = float(problem.perception.undetected(region, t))
             und_total = float(und_steps.sum())

@@ -78,6 +78,7 @@ from calperun_plan.chance import (
 )
 from calperun_plan.plan import Plan, Risk
 from calperun_plan.trajectories import Footprint, Trajectory
+from perception.regions import RegionSet
 
 UNDETECTED_MODES = ("static", "per_step")
 #: Constant events, in the order they are preferred at equal cost.
@@ -417,23 +418,28 @@ class _Frame:
             return []
         means = np.stack([o.mean for o in objs])
         _, q, tangent, normal = self.path.project(means)
+        eta_all = np.einsum("ij,ij->i", normal, means - q)
+        normal = normal * np.where(eta_all < 0, -1.0, 1.0)[:, None]  # towards the object
         slab = self.settings.slab_sigmas
+        radii = np.array([o.radius for o in objs])
+        # Footprint corners along each object's tangent and normal, for every grid pose:
+        # (K, M, 4), relative to the object's projection q.
+        along = (np.einsum("mcd,kd->kmc", self.corners, tangent)
+                 - np.einsum("kd,kd->k", q, tangent)[:, None, None])
+        across = (np.einsum("mcd,kd->kmc", self.corners, normal)
+                  - np.einsum("kd,kd->k", q, normal)[:, None, None])
+        hi_all = along.max(axis=2) + (radii + self.margin)[:, None]
+        lo_all = along.min(axis=2) - (radii + self.margin)[:, None]
+        across_max = across.max(axis=2) + (radii + self.margin)[:, None]
+        g_all = np.maximum.accumulate(hi_all, axis=1)
         pairs = []
         for i, o in enumerate(objs):
             t, n = tangent[i], normal[i]
-            eta = float(n @ (o.mean - q[i]))
-            if eta < 0:
-                n, eta = -n, -eta
+            eta = abs(float(eta_all[i]))
             sig_t, u_t = z_direction(o.chol, t)
             sig_n, u_n = z_direction(o.chol, n)
             off_t = float(t @ (o.mean - q[i]))
-            rel = self.corners - q[i]  # (M, 4, 2)
-            along = rel @ t
-            across = rel @ n
-            r = o.radius
-            hi = along.max(axis=1) + r + self.margin
-            lo = along.min(axis=1) - r - self.margin
-            g = np.maximum.accumulate(hi)
+            hi, lo, g = hi_all[i], lo_all[i], g_all[i]
             kk = o.step - 1
             reach = self.smax[kk]
             if kk == self.n - 1 and self.settings.terminal_braking:
@@ -458,7 +464,7 @@ class _Frame:
             lat_terms = [(("slab-",) + direction_key(-u_t), slab), (("slab+",) + direction_key(u_t),
                                                                     slab)]
             if window.any():
-                lmax = across[: reach_idx + 1][window].max() + r + self.margin
+                lmax = across_max[i, : reach_idx + 1][window].max()
                 lat_terms.append((("lateral",) + direction_key(-u_n), (eta - lmax) / sig_n))
             options["lateral"] = lat_terms
             best, best_cost = None, np.inf
@@ -581,11 +587,10 @@ class _Frame:
         reachable = LineString(pts).buffer(fp.circumradius + 0.1)
         if all(float(perception.undetected(reachable, t)) == 0.0 for t in set(timesteps)):
             return None
-        traj = Trajectory(self.path.pose(stops), 1.0)
-        regions = [fp.polygon(traj.poses[0])] + traj.prefix_corridors(fp)
+        regions, region_set = stop_corridors(self.path.pose(stops), fp)
         values = {}
         for t in sorted(set(timesteps)):
-            u = np.asarray(perception.undetected(regions, t), dtype=float)
+            u = np.asarray(perception.undetected(region_set, t), dtype=float)
             values[t] = np.maximum.accumulate(u)  # nested corridors: monotone up to rounding
         # Between stopping points the risk is at most the next point's: knots shifted by one
         # spacing give a piecewise-linear function above it.
@@ -621,6 +626,27 @@ def _group_cost(members, mode) -> float:
     n_terms = len(members[0].terms)
     cost = pmax * sum(float(tail(min(p.terms[j][1] for p in members))) for j in range(n_terms))
     return min(cost, 1.0)
+
+
+_CORRIDORS: dict = {}
+
+
+def stop_corridors(poses: np.ndarray, footprint: Footprint):
+    """Corridors swept from the first pose to each pose (the footprint at the first pose
+    first), as polygons and as a :class:`perception.RegionSet`.
+
+    Cached on the poses and footprint: successive frames planned along the same path reuse
+    the geometry and the RegionSet's dilations by object footprints (the costly part of an
+    undetected-object query); only the perception's answer is new.
+    """
+    key = (np.round(poses, 9).tobytes(), footprint)
+    if key not in _CORRIDORS:
+        if len(_CORRIDORS) >= 32:
+            _CORRIDORS.pop(next(iter(_CORRIDORS)))
+        traj = Trajectory(poses, 1.0)
+        regions = [footprint.polygon(poses[0])] + traj.prefix_corridors(footprint)
+        _CORRIDORS[key] = (regions, RegionSet(regions))
+    return _CORRIDORS[key]
 
 
 def _constant_groups(pairs):

@@ -1,0 +1,157 @@
+"""Solve times of the optimising planners: convex speed profile and warm-started MPC, N = 20.
+
+One core (BLAS / OpenMP threads pinned to 1 before numpy, cvxpy and casadi load). Scenes are
+synthetic streets in a fixed world frame: 3-6 tracked pedestrians (standing on the lane,
+crossing it, walking beside it) with growing prediction uncertainty, a few untracked
+low-presence detections, and a Poisson field of undetected pedestrians over the road; dt =
+0.5 s, N = 20 steps (10 s), budget 0.05, straight or gently curved reference.
+
+* ``speed``: :func:`calperun_plan.speed.optimize_speed` from the same start on each scene.
+  Reported: the cvxpy call (parameter update + canonicalisation + clarabel, summed over the
+  majorisation passes; the program is compiled once per size and re-solved with new
+  parameters, DPP), clarabel's own solve time, and the whole call (building the events from
+  the perception, the undetected-risk corridors, solving, exact re-evaluation).
+* ``mpc warm``: :func:`calperun_plan.mpc.plan_mpc` in closed loop: each step the world moves on
+  by dt, the ego starts from the previous plan's second state and the solver is warm-started
+  from the previous plan (primal and dual). Reported: ipopt's wall time (all passes of the
+  call) and the whole call. The first (cold) step of every run is reported separately as
+  ``mpc cold``.
+
+Usage::
+
+    python benchmarks/planning_optimizers.py           # 10 scenes x 12 closed-loop steps
+    python benchmarks/planning_optimizers.py --quick   # a smoke run
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+# Run as a script, this file's folder comes first on sys.path and the sibling benchmark named
+# like the `perception` package would shadow it; drop the folder.
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+
+import numpy as np  # noqa: E402
+from shapely.geometry import box  # noqa: E402
+
+from calperun_plan.commands._table import format_table  # noqa: E402
+from calperun_plan.mpc import plan_mpc  # noqa: E402
+from calperun_plan.speed import optimize_speed  # noqa: E402
+from calperun_plan.trajectories import Trajectory, constant_turn_poses  # noqa: E402
+from perception import Detection, Perception  # noqa: E402
+from perception.sampling import PoissonUndetected  # noqa: E402
+
+N, DT, BUDGET = 20, 0.5, 0.05
+
+
+def scene(rng: np.random.Generator):
+    """A world: pedestrians as (start, velocity, covariance, presence) and an undetected
+    field."""
+    peds = []
+    for _ in range(int(rng.integers(3, 7))):
+        kind = rng.choice(["standing", "crossing", "beside"])
+        if kind == "standing":
+            start, vel = [rng.uniform(25, 60), rng.uniform(-1, 1)], [0.0, 0.0]
+        elif kind == "crossing":
+            side = rng.choice([-1.0, 1.0])
+            start, vel = [rng.uniform(15, 50), 6.0 * side], [0.0, -side * rng.uniform(0.5, 1.5)]
+        else:
+            start, vel = [rng.uniform(5, 60), rng.choice([-1, 1]) * rng.uniform(3, 5)], \
+                [rng.uniform(-1.5, 1.5), 0.0]
+        sd = rng.uniform(0.2, 0.8, 2)
+        peds.append((np.array(start), np.array(vel), np.diag(sd**2), rng.uniform(0.5, 1.0)))
+    und = PoissonUndetected(box(-10, -5, 120, 5), 2e-5)
+    return peds, und
+
+
+def perception_at(peds, und, step: int, rng: np.random.Generator) -> Perception:
+    """The perception after ``step`` steps of the world: predictions for timesteps 0..N."""
+    per_t = []
+    for t in range(N + 1):
+        tt = (step + t) * DT
+        dets = [Detection(start + vel * tt, cov * (1 + 0.05 * t), p, t=t, track_id=i)
+                for i, (start, vel, cov, p) in enumerate(peds)]
+        if t in (2, 5):
+            dets.append(Detection([rng.uniform(10, 40), rng.uniform(-3, 3)],
+                                  np.diag([0.5, 0.5]), 0.05, t=t))
+        per_t.append(dets)
+    return Perception(per_t, und, dt=DT)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenes", type=int, default=10)
+    parser.add_argument("--steps", type=int, default=12, help="closed-loop MPC steps")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--quick", action="store_true", help="2 scenes, 4 steps")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.scenes, args.steps = 2, 4
+    rng = np.random.default_rng(args.seed)
+    rows = {"speed cvxpy call": [], "speed clarabel": [], "speed whole call": [],
+            "mpc cold ipopt": [], "mpc cold whole call": [],
+            "mpc warm ipopt": [], "mpc warm whole call": []}
+    iters = {"speed": [], "mpc cold": [], "mpc warm": []}
+    status = {"speed": [], "mpc": []}
+    # Compile the programs once (not timed: a planner on a vehicle compiles at start-up).
+    peds, und = scene(np.random.default_rng(12345))
+    warm_perc = perception_at(peds, und, 0, rng)
+    ref = Trajectory(constant_turn_poses(10.0, 0.0, 2 * N, DT), DT)
+    optimize_speed(warm_perc, ref, BUDGET, N)
+    plan_mpc(warm_perc, [0, 0, 0, 10.0], ref, BUDGET, N)
+    for _ in range(args.scenes):
+        peds, und = scene(rng)
+        turn = float(rng.choice([0.0, 0.02]))
+        ref = Trajectory(constant_turn_poses(10.0, turn, 2 * N, DT), DT)
+        perc = perception_at(peds, und, 0, rng)
+        t0 = time.perf_counter()
+        plan = optimize_speed(perc, ref, BUDGET, N)
+        rows["speed whole call"].append(time.perf_counter() - t0)
+        rows["speed cvxpy call"].append(plan.info["solve_wall_time"])
+        rows["speed clarabel"].append(plan.info["solve_time"])
+        iters["speed"].append(plan.info["iterations"])
+        status["speed"].append(plan.status)
+        state, prev = np.array([0.0, 0.0, 0.0, 10.0]), None
+        for step in range(args.steps):
+            perc = perception_at(peds, und, step, rng)
+            t0 = time.perf_counter()
+            plan = plan_mpc(perc, state, ref, BUDGET, N, warm_start=prev)
+            wall = time.perf_counter() - t0
+            key = "mpc warm" if plan.info.get("warm_started") else "mpc cold"
+            rows[f"{key} ipopt"].append(plan.info["solve_time"])
+            rows[f"{key} whole call"].append(wall)
+            iters[key].append(plan.info["iterations"])
+            status["mpc"].append(plan.status)
+            if plan.status != "ok":
+                state, prev = state, None  # braking fallback: start cold next step
+                continue
+            state, prev = plan.info["states"][:, 1], plan
+    table = []
+    for name, values in rows.items():
+        v = np.array(values) * 1e3
+        if v.size:
+            table.append([name, v.size, float(np.median(v)), float(np.percentile(v, 90)),
+                          float(v.max())])
+    print(f"N = {N}, dt = {DT} s, budget = {BUDGET}, one core "
+          f"(OMP_NUM_THREADS={os.environ['OMP_NUM_THREADS']})\n")
+    print(format_table(["timing", "calls", "median ms", "p90 ms", "max ms"], table, ".1f"))
+    print()
+    for key, values in iters.items():
+        if values:
+            print(f"{key}: median solver iterations {np.median(values):.0f}")
+    for key, values in status.items():
+        print(f"{key}: {values.count('ok')} ok / {len(values)} plans")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
