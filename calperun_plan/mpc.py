@@ -11,8 +11,10 @@ step (k-1 and k), so it contains their convex hull, the area swept in the step:
 
     n'(p_j - m) >= supp(n, theta_j) + r + sigma y,    j = k-1, k,
 
-where ``n`` is the unit direction from the object's mean ``m`` to the ego's position at the
-linearisation point (the previous solution), ``supp(n, theta) = L/2 |n'h| + W/2 |n'h_perp|``
+where ``n`` is a unit direction chosen at the linearisation point (the previous solution, or
+for a cold start the convex speed profile along the reference under the same budget): among
+the directions from ``m`` to the step's poses, the path's tangent and normal and rotations,
+the one with the largest standardised margin there. ``supp(n, theta) = L/2 |n'h| + W/2 |n'h_perp|``
 is how far the rectangular footprint reaches towards the object (``|.|`` smoothed from above,
 so the constraint is conservative), ``sigma = sqrt(n' cov n)`` and ``y`` the tightening in
 standard deviations. Its risk is ``p_obj Q(y)``; the tightenings are decision variables and
@@ -23,19 +25,30 @@ gets one direction for the whole horizon, so it is a single event). Objects that
 any footprint the ego can reach in a step (checked with a halfspace around the reachable disc)
 are charged that small risk as a constant instead, within ``clear_fraction`` of the budget.
 
+**Cost.** The MPC maximises progress along the reference path (final and mean), keeps close
+to the path (lateral offset, heading) and penalises inputs and their rates; the speed limit
+caps the speed (tracking the reference's speed is available as a weight, off by default). The
+last step's chance constraints also hold where the ego would stop braking at the limit
+(``terminal_braking``, not part of the claim).
+
 **Soft constraints, verification, fallback.** The chance constraints carry non-negative slacks
 penalised in the cost; ``plan.info["violation"]`` is the largest slack used (metres). After the
 solve the claimed risk is re-evaluated exactly for the planned poses (true ``Q``, unsmoothed
 footprint support, the undetected-object risk of the plan's own corridor). The plan is "ok" if
-that claim meets the budget, otherwise (or when ipopt fails) the plan is straight braking at
-the deceleration limit with ``status="fallback"`` and the risk it carries.
+that claim meets the budget. Otherwise the solve is repeated (up to ``passes``): re-linearised
+at its solution when slack was used, under a budget lowered by the excess when the NLP's own
+estimate was low, from the cold start when a warm start failed. If no pass verifies (or ipopt
+fails), the plan is straight braking at the deceleration limit with ``status="fallback"`` and
+the risk it carries.
 
 **Undetected objects.** ``"static"``: ``p_uo`` at timestep 0 of the corridor the plan sweeps;
 ``"per_step"``: the sum over steps of ``p_uo`` of step k's corridor at timestep k. Inside the
 NLP the static charge is a convex majorant (anchored at the linearisation point) of ``p_uo`` of
-a tube along the reference path (footprint widened by the lateral-deviation limit) as a
-function of the progress along the path; the per-step charge uses the tube's value at each
-step's reach (a constant). Either way the final claim is the exact value of the plan's corridor.
+the corridor swept along the reference path, as a function of the progress along it; the
+per-step charge uses that corridor's value at each step's reach (a constant). These only steer
+the NLP (the ego may leave the path by up to the lateral-deviation limit): the final claim is
+the exact value of the plan's own corridor (the union of its step corridors), and a claim
+above the budget sends the NLP round again under a lowered budget.
 
 **Warm start.** The returned plan's ``info["warm_start"]`` holds the solution; passing the plan
 as ``warm_start`` to the next call shifts it by one step and starts ipopt from it (primal and
@@ -434,12 +447,11 @@ class _Pair:
 
 
 def _static_units(objs) -> set:
-    """Tracked objects whose every detection is identical (a standing object)."""
+    """Objects whose every detection is identical over their steps: a standing tracked
+    object, or a detection held beyond the perception's horizon."""
     first: dict = {}
     moving: set = set()
     for o in objs:
-        if o.unit[0] != "track":
-            continue
         if o.unit not in first:
             first[o.unit] = o
         elif not (np.allclose(o.mean, first[o.unit].mean, atol=1e-9)
@@ -742,8 +754,12 @@ def plan_mpc(perception, state, reference, risk_budget, horizon: int | None = No
     Plan
         ``trajectory`` (the planned poses), ``risk`` (claimed, re-evaluated exactly, with the
         allocation: ``units``, ``delta`` units × N, ``modes``, ``undetected``, ``allocated``,
-        ``groups``), ``status`` ("ok" or "fallback"), ``info`` (solver status, iterations,
-        solve time, ``violation`` = the largest slack, states, controls, ``warm_start``).
+        ``groups``), ``status`` ("ok" or "fallback"), ``info``: ``solver_status``,
+        ``iterations`` and ``solve_time`` (ipopt, summed over passes), ``passes``,
+        ``warm_started``, ``violation`` (largest slack, metres), ``risk_violation``,
+        ``states`` (4 × N+1), ``controls`` (2 × N), ``setup_time``, ``total_time``,
+        ``held_steps``, ``warm_start`` (for the next call) and, for a fallback,
+        ``fallback_reason``.
 
     Raises
     ------

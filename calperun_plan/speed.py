@@ -11,22 +11,26 @@ the object's location Gaussian that contains the ego footprint (grown by the obj
 wherever the ego can be; events of one tracked object with the same direction in its standard
 normal coordinates are nested and count once. Each object-step gets one of these halfspaces:
 
-* ``ahead``: ``t'(x - q) <= G(s_k)``, ``q`` the object's projection on the path, ``t`` the
-  path's tangent there, and ``G(s)`` the farthest any point of the grown footprint gets along
-  ``t`` while the ego drives from 0 to ``s`` (computed exactly from the footprint's corners on a
-  fine grid of the path). Its chance constraint is ``G(s_k) - t'(m - q) + sigma_t y <= 0``
-  with risk ``p * Q(y)``: the tightening ``y`` is a decision variable, so the optimiser
-  allocates risk over objects and steps. On a straight path ``G(s) = s - xi + L/2 + r`` and the
+* ``ahead``: ``d'(x - m) <= G(s_k)``, where ``d`` is the path's tangent ``t`` at the object's
+  projection on the path (or ``t`` rotated by up to ±75°, whichever lets the ego get farthest;
+  see ``_ahead_directions``), and ``G(s)`` the farthest any point of the grown footprint gets
+  along ``d`` while the ego drives from 0 to ``s`` (computed exactly from the footprint's
+  corners on a fine grid of the path, so the halfspace contains every footprint up to ``s``
+  on any path). Its chance constraint is ``G(s_k) + sigma_d y <= 0`` with risk ``p * Q(y)``:
+  the tightening ``y`` is a decision variable, so the optimiser allocates risk over objects
+  and steps. On a straight path with ``d = t``, ``G(s) = s - mu_proj + L/2 + r`` and the
   constraint reads ``s_k <= mu_proj - L/2 - r - sigma_proj y``.
 * constant events that do not depend on the speed profile, charged to the budget as fixed
   risk: ``lateral`` (the object is beside the swept tube: a slab of +-6.5 sd along ``t``
   and the ego's largest extent towards the object within it), ``behind`` (behind every
   footprint the ego can reach), ``out_of_reach`` (beyond the farthest reachable footprint), and
-  ``ignored`` (charged its whole presence probability: an object whose presence is below the
-  risk it would otherwise need is ignored only through the allocation). The cheapest constant
-  event of each object-step is used when the events of its group together cost at most
-  ``clear_fraction`` of the budget (cheapest groups first); every other object-step gets an
-  ``ahead`` constraint.
+  ``ignored`` (charged its whole presence probability). Constant events are admitted cheapest
+  first while together they cost at most ``clear_fraction`` of the budget; every other
+  object-step gets an ``ahead`` constraint. Objects of low presence are also tried *ignored*
+  as a whole (a second solve, the plan with more progress is kept): an object whose presence
+  is below the risk it would otherwise need is ignored only through the allocation.
+* ``terminal_braking``: the last step's ahead constraints also hold at the point where the
+  ego would stop braking at the deceleration limit (a constraint, not part of the claim).
 
 Convexity: ``Q`` is convex and decreasing for ``y >= 0``, and the risks enter through the convex,
 conservative piecewise-linear bound :class:`~calperun_plan.chance.TailBound` (chords above
@@ -865,8 +869,12 @@ def optimize_speed(perception, path, risk_budget, horizon: int | None = None,
         allocation: ``units``, ``delta`` (units × N risk per object and step, a nested group's
         risk at its binding step), ``modes``, ``undetected``, ``allocated`` (what the optimiser
         charged with the piecewise-linear tail bound), ``groups``), ``status`` ("ok", or
-        "fallback" for the braking profile), and ``info`` (solver status, iterations, solve
-        time, constraint violation, speeds, accelerations, ...).
+        "fallback" for the braking profile), and ``info``: ``solver_status``, ``iterations``
+        (clarabel's, summed over passes), ``solve_time`` (clarabel's), ``solve_wall_time``
+        (the cvxpy calls), ``setup_time``, ``total_time``, ``mm_iterations``, ``violation``
+        (largest kinematic constraint violation), ``risk_violation`` (claim above budget),
+        ``arc_positions``, ``speeds``, ``accelerations``, ``speed_limits``, ``held_steps``,
+        ``modes`` and, for a fallback, ``fallback_reason``.
 
     Raises
     ------
