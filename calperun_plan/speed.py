@@ -101,6 +101,9 @@ class SpeedLimits:
         Largest acceleration, m/s².
     deceleration : float, default=6.0
         Largest braking deceleration (positive), m/s²; also the fallback's.
+
+    The profile's speeds are step means, ``v_k = (s_k - s_{k-1}) / dt``; accelerations are
+    their differences over dt (over dt / 2 from the current speed to the first step's mean).
     jerk : float or None, default=15.0
         Largest change of acceleration between steps, m/s³ (None: unlimited). The first step's
         acceleration is not tied to the (unknown) current one.
@@ -409,8 +412,9 @@ class _Frame:
         smin, smax = np.zeros(self.n), np.zeros(self.n)
         a, b = 0.0, 0.0
         for k in range(self.n):
-            vmax = min(vlim[k], vmax + lim.acceleration * dt)
-            vmin = max(0.0, vmin - lim.deceleration * dt)
+            h = dt / 2 if k == 0 else dt  # mean speeds: the first is half a step away
+            vmax = min(vlim[k], vmax + lim.acceleration * h)
+            vmin = max(0.0, vmin - lim.deceleration * h)
             a, b = a + vmin * dt, b + max(vmax, vmin) * dt
             smin[k], smax[k] = a, b
         return smin, smax
@@ -729,7 +733,9 @@ class _Program:
         # Risks are in units of the budget (r, u and the lines scaled by 1 / budget), so the
         # solver's absolute tolerances are relative to the budget however small it is.
         cons = [
-            acc[0] == (v[0] - P["v0"]) / dt,
+            # v_k is step k's mean speed; from the current (instantaneous) speed v0 the
+            # first step's mean is reached in half a step.
+            acc[0] == (v[0] - P["v0"]) / (dt / 2),
             v >= 0, v <= P["vlim"],
             acc <= P["acc"], acc >= -P["dec"],
             y >= P["ylo"], y <= tail_bound.y_max,
@@ -1155,12 +1161,10 @@ def _is_exact(m, knots, vals) -> bool:
 
 
 def _braking_profile(frame: _Frame) -> np.ndarray:
-    v, s, out = frame.v0, 0.0, np.zeros(frame.n)
-    for k in range(frame.n):
-        v = max(0.0, v - frame.limits.deceleration * frame.dt)
-        s += v * frame.dt
-        out[k] = s
-    return out
+    """Arc positions of braking at the deceleration limit to a stop (exact kinematics)."""
+    dec = frame.limits.deceleration
+    t = np.minimum(np.arange(1, frame.n + 1) * frame.dt, frame.v0 / dec)
+    return frame.v0 * t - 0.5 * dec * t**2
 
 
 def _make_plan(frame, evaluator, s, budget, status, info, allocated) -> Plan:
@@ -1201,7 +1205,8 @@ def _make_plan(frame, evaluator, s, budget, status, info, allocated) -> Plan:
                             "modes": modes, "undetected": und_total,
                             "allocated": allocated, "groups": group_info})
     v = np.diff(s_all) / frame.dt
-    a = np.diff(np.concatenate([[frame.v0], v])) / frame.dt
+    a = np.diff(np.concatenate([[frame.v0], v])) / np.concatenate(
+        [[frame.dt / 2], np.full(n - 1, frame.dt)])
     lim = frame.limits
     viol = max(0.0, float(np.max(v - frame.vlim)), float(np.max(-v)),
                float(np.max(a - lim.acceleration)), float(np.max(-a - lim.deceleration)))

@@ -205,18 +205,21 @@ def test_no_objects_reaches_the_speed_limit():
     v = plan.info["speeds"]
     assert plan.status == "ok"
     assert v[-1] == pytest.approx(12.0, abs=1e-4)
-    # Fastest possible: v_k = min(12, 2 * 0.5 k).
-    best = np.cumsum(np.minimum(12.0, 1.0 * np.arange(1, 21)) * 0.5)[-1]
+    # Fastest possible from standing: step means v_k = min(12, 2 (k - 1/2) 0.5), i.e. constant
+    # acceleration at the limit until the speed limit.
+    best = np.cumsum(np.minimum(12.0, 1.0 * (np.arange(1, 21) - 0.5)) * 0.5)[-1]
     assert plan.info["arc_positions"][-1] == pytest.approx(best, rel=0.005)
     assert np.all(v <= 12.0 + 1e-6)
-    assert np.all(np.abs(np.diff(np.concatenate([[0.0], v]))) / 0.5 <= 2.0 + 1e-5)
+    assert np.all(np.abs(plan.info["accelerations"]) <= 2.0 + 1e-5)
     assert plan.risk.total == 0.0
 
 
 def test_lateral_acceleration_caps_speed_on_a_curve():
     perc = Perception([[] for _ in range(21)], dt=0.5)
     path = Trajectory(constant_turn_poses(10.0, 0.2, 20, 0.5), 0.5)  # kappa = 0.04 / m
-    plan = optimize_speed(perc, path, 0.05, limits=SpeedLimits(lateral_acceleration=2.0))
+    plan = optimize_speed(perc, path, 0.05, limits=SpeedLimits(lateral_acceleration=2.0),
+                          initial_speed=5.0)
+    assert plan.status == "ok"
     vmax = np.sqrt(2.0 / 0.04)
     assert np.all(plan.info["speeds"] <= vmax + 1e-5)
     assert plan.info["speeds"][-1] == pytest.approx(vmax, abs=1e-3)
@@ -295,8 +298,9 @@ def test_object_under_the_nose_gives_a_braking_fallback():
     plan = optimize_speed(perc, straight(), 0.01)
     assert plan.status == "fallback"
     assert plan.trajectory.braking
-    v = plan.info["speeds"]
-    np.testing.assert_allclose(v[:2], [7.0, 4.0])  # 6 m/s² from 10 m/s
+    # Braking at 6 m/s² from 10 m/s: s(t) = 10 t - 3 t², stopped after 5/3 s at 8.33 m.
+    t = np.minimum(0.5 * np.arange(1, 21), 10 / 6)
+    np.testing.assert_allclose(plan.info["arc_positions"], 10 * t - 3 * t**2, atol=1e-9)
     assert plan.risk.total > 0.01  # the risk it carries, honestly reported
     assert "fallback_reason" in plan.info
 
