@@ -27,8 +27,9 @@ class PixelCounts:
 
     Cells with 0/1 labels and no weights are kept as two plain arrays of predictions (occupied
     and free cells); everything is sorted and counted once, when the histogram is first read.
-    Sorting values alone is several times faster than ``np.unique(..., return_inverse=True)``,
-    which matters at tens of millions of cells, most of them distinct float32 values.
+    A plain sort of the values needs no index array, unlike ``np.unique(...,
+    return_inverse=True)``; at tens of millions of cells, most of them distinct float32 values,
+    that is the bulk of the work.
 
     Examples
     --------
