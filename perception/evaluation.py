@@ -375,6 +375,7 @@ def report_tables(metrics: dict) -> dict[str, tuple[list[str], list[list]]]:
 
 
 def _report_text(metrics: dict, figures: list[str], notes: list[str]) -> str:
+    """The markdown report: notes, every table of :func:`report_tables`, the figures."""
     parts = ["# Calibration report", ""]
     parts += [f"- {n}" for n in notes]
     fs = metrics["fit_summary"]
@@ -385,7 +386,11 @@ def _report_text(metrics: dict, figures: list[str], notes: list[str]) -> str:
               + (f"; pooled maps used for: {', '.join(fs['pooled_fallbacks'])}"
                  if fs["pooled_fallbacks"] else ""),
               "- ECE: equal-width or equal-size bins; location: area between the regression "
-              "calibration curve and the diagonal, and its largest vertical gap", ""]
+              "calibration curve and the diagonal, and its largest vertical gap",
+              "- undetected objects: 'free' rows are the regions that meet no detection mask "
+              "(the population the paper fits the map on), 'all' rows every region; where "
+              "positives are few, ECE mostly measures the mean prediction (see the positives "
+              "column)", ""]
     for title, (headers, rows) in report_tables(metrics).items():
         parts += [f"## {title}", "", _markdown_table(headers, rows), ""]
     parts += ["## Figures", ""]
@@ -504,7 +509,10 @@ def evaluate(dataset, out_dir, *, calibrator: PerceptionCalibrator | None = None
     _atomic_write(files["metrics"], json.dumps(metrics, indent=1).encode())
     notes = [f"split by sequence (seed {seed}): {len(val)} validation frames in "
              f"{metrics['split']['validation_sequences']} sequences, {len(test)} test frames in "
-             f"{metrics['split']['test_sequences']} sequences"]
+             f"{metrics['split']['test_sequences']} sequences",
+             f"undetected map fitted on a family of {len(calibrator._regions())} regions, "
+             + ("using those free of detection masks" if calibrator.undetected_fit == "free"
+                else "using all of them")]
     files["report"] = out / "report.md"
     _atomic_write(files["report"], _report_text(metrics, list(figures), notes).encode())
     return Evaluation(metrics, calibrator, val, test, files)
