@@ -38,8 +38,11 @@ footprint support, the undetected-object risk of the plan's own corridor). The p
 that claim meets the budget. Otherwise the solve is repeated (up to ``passes``): re-linearised
 at its solution when slack was used, under a budget lowered by the excess when the NLP's own
 estimate was low, from the cold start when a warm start failed. If no pass verifies (or ipopt
-fails), the plan is straight braking at the deceleration limit with ``status="fallback"`` and
-the risk it carries.
+fails), the plan is the convex speed profile along the reference under the same budget
+(:func:`~calperun_plan.speed.optimize_speed`, with its own verified claim;
+``info["source"] = "speed profile"``, ``info["mpc_failure"]`` says why) when that meets the
+budget, else straight braking at the deceleration limit with ``status="fallback"`` and the
+risk it carries.
 
 **Undetected objects.** ``"static"``: ``p_uo`` at timestep 0 of the corridor the plan sweeps;
 ``"per_step"``: the sum over steps of ``p_uo`` of step k's corridor at timestep k. Inside the
@@ -468,6 +471,7 @@ class _Problem:
         self.perception, self.state, self.n, self.dt = perception, state, n, dt
         self.budget, self.settings = budget, settings
         self.internal_budget = budget  # what the NLP plans under (lowered after a miss)
+        self.guide: Plan | None = None  # the convex speed profile of a cold start
         lim, fp = settings.limits, settings.vehicle.footprint
         v0 = state[3]
         # Reachable distance per step (speed and acceleration limits only).
@@ -788,8 +792,8 @@ def plan_mpc(perception, state, reference, risk_budget, horizon: int | None = No
         raise ValueError("warm_start must be a Plan returned by plan_mpc")
 
     problem = _Problem(perception, state, reference, n, dt, budget, settings)
-    info = {"planner": "mpc", "held_steps": problem.held, "iterations": 0, "solve_time": 0.0,
-            "solver": "ipopt", "setup_time": 0.0}
+    info = {"planner": "mpc", "source": "mpc", "held_steps": problem.held, "iterations": 0,
+            "solve_time": 0.0, "solver": "ipopt", "setup_time": 0.0}
     prev = None if warm_start is None else warm_start.info.get("warm_start")
     if prev is not None and prev.get("n") != n:
         prev = None
@@ -842,6 +846,19 @@ def plan_mpc(perception, state, reference, risk_budget, horizon: int | None = No
         for key in ("iterations", "solve_time", "passes", "solver_status"):
             plan.info[key] = info.get(key)
     if plan is None:
+        # No NLP solution verified. The convex speed profile along the reference under the
+        # same budget (the cold start's guide) is a verified plan too: use it when it meets
+        # the budget, else brake.
+        if problem.guide is None:
+            _initial_guess(problem, None)
+        guide = problem.guide
+        if guide.status == "ok" and guide.risk.total <= budget:
+            info["source"] = "speed profile"
+            info["mpc_failure"] = info.pop("fallback_reason", info.get("solver_status"))
+            merged = dict(guide.info)
+            merged.update(info)
+            plan = Plan(guide.trajectory, guide.risk, "ok", budget, merged)
+    if plan is None:
         poses = problem.fallback_poses()
         pairs = problem.pairs(poses)  # directions from each object to the braking poses
         groups, detected, und, per_step = _claimed(problem, pairs, poses)
@@ -888,6 +905,7 @@ def _initial_guess(problem: _Problem, prev):
     path[:, :2] += problem.state[:2] - path[0, :2]  # from the ego's position
     guide = optimize_speed(problem.perception, path, problem.budget, n, dt, speed_limits,
                            initial_speed=start_v, settings=speed_settings)
+    problem.guide = guide
     poses = guide.trajectory.poses.copy()
     poses[0] = problem.state[:3]
     speeds = np.concatenate([[problem.state[3]], guide.info["speeds"]])
@@ -962,16 +980,19 @@ def _solve_once(problem: _Problem, pairs, start, lam, info):
         col[i] = c
         pair_par[:6, c] = [*p.direction, *p.obj.mean, p.obj.radius, p.sigma]
     lbg, ubg = prog.lbg.copy(), prog.ubg.copy()
-    p_max = 0.0
+    # No group can afford less tightening than Q^{-1}(budget / p): its risk alone would
+    # exceed the budget; every slot of a run gets its run's bound.
+    y_lower = np.zeros(prog.n_pairs)
     for run in runs:
         weight = max(pairs[i].obj.presence for i in run)
-        p_max = max(p_max, weight)
         pair_par[6, col[run[0]]] = weight
+        bound = min(float(inverse_tail(min(0.5, budget / max(weight, 1e-300)))), st.y_max)
+        for i in run:
+            y_lower[col[i]] = bound
         for a in run[1:]:  # chain: y at this step equals y at the step before
             row = prog.chain_start + col[a] - slots
             lbg[row] = ubg[row] = 0.0
     const = _clear_constant(pairs)
-    y_lo = min(float(inverse_tail(min(0.5, budget / max(p_max, 1e-12)))), st.y_max)
     val, left, right, a = problem.undetected_majorant(float(proj_xi[-1]))
     budget_left = problem.internal_budget * (1 - 1e-6) - const
     if budget_left <= 0:
@@ -982,9 +1003,6 @@ def _solve_once(problem: _Problem, pairs, start, lam, info):
                              pair_par.T.ravel(), scal])
     lim = st.limits
     big = np.inf
-    used = np.zeros(prog.n_pairs, dtype=bool)
-    used[list(col.values())] = True
-    y_lower = np.where(used, y_lo, 0.0)
     lbx = np.concatenate([
         np.tile([-big, -big, -big, 0.0], n + 1), np.tile([-lim.deceleration, -lim.steering], n),
         y_lower, np.zeros(prog.n_pairs), [0.0]])
@@ -1025,6 +1043,8 @@ def _solve_once(problem: _Problem, pairs, start, lam, info):
         info["solver_status"] = "non-finite solution"
         return None
     X, U, Y, E, UU = prog.split(z)
+    # ipopt meets bounds to its tolerance (1e-8); a speed of -1e-9 is a stopped ego.
+    X[3] = np.where((X[3] < 0) & (X[3] > -1e-6), 0.0, X[3])
     allocated = const + float(pair_par[6] @ tail(np.clip(Y, 0, st.y_max))) + budget * float(UU[0])
     violation = float(E.max()) if E.size else 0.0
     new_start = {"X": X, "U": U, "rest": np.concatenate([Y, E, UU]),

@@ -717,7 +717,7 @@ class _Program:
         n_lines = len(tail_bound.breakpoints) - 1
         P["la"] = cp.Parameter(n_lines)
         P["lb"] = cp.Parameter(n_lines)
-        P["ylo"] = cp.Parameter(nonneg=True)
+        P["ylo"] = cp.Parameter(n_groups, nonneg=True)
         self.params = P
         s, y, r, u, b = self.s, self.y, self.r, self.u, self.b
         diff = np.eye(n) - np.eye(n, k=-1)
@@ -1103,15 +1103,18 @@ def _static_values(frame, shape, groups, pairs, budget, budget_left):
         pg[g] = max(pairs[i].presence for i in members)
         for i in members:
             sig[(pairs[i].step - 1) * G + g] = pairs[i].sigma
-    # No group can afford less tightening than Q^{-1}(budget / p): its risk alone would exceed
-    # the budget. The tail bound's pieces are spread over [that, y_max].
-    p_max = float(pg.max()) if len(groups) else 1.0
-    y_lo = float(inverse_tail(min(0.5, budget / max(p_max, 1e-12))))
-    la, lb = st.tail.chords(y_lo)
+    # No group can afford less tightening than Q^{-1}(budget / p_g): its risk alone would
+    # exceed the budget. Each group is bounded below by its own value, and the tail bound's
+    # pieces are spread over [the smallest of them, y_max].
+    ylo = np.zeros(G)
+    for g in range(len(groups)):
+        ylo[g] = min(float(inverse_tail(min(0.5, budget / max(pg[g], 1e-300)))),
+                     st.tail.y_max)
+    la, lb = st.tail.chords(float(ylo[:len(groups)].min()) if len(groups) else 0.0)
     return {"v0": frame.v0, "vlim": frame.vlim, "acc": lim.acceleration,
             "dec": lim.deceleration, "jerk": jerk, "sig": sig, "pg": pg,
             "budget": budget_left / budget, "la": la / budget, "lb": lb / budget,
-            "ylo": min(y_lo, st.tail.y_max), "w_all": st.progress_weight,
+            "ylo": ylo, "w_all": st.progress_weight,
             "w_acc": st.acceleration_weight, "w_jerk": st.jerk_weight}
 
 

@@ -49,7 +49,7 @@ def test_static_gaussian_object_closed_form_stopping_point(budget):
     plan = plan_mpc(static_object(mu, sd, presence=p), START, reference(), budget)
     exact = mu - FOOT.length / 2 - RADIUS - sd * stats.norm.isf(budget / p)
     x_final = plan.trajectory.poses[-1, 0]
-    assert plan.status == "ok"
+    assert plan.status == "ok" and plan.info["source"] == "mpc"
     assert x_final == pytest.approx(exact, rel=0.01)
     assert exact - 0.1 <= x_final <= exact + 1e-4
     assert abs(plan.trajectory.poses[-1, 1]) < 0.05  # stays in lane
@@ -70,6 +70,7 @@ def test_realized_collision_rate_within_budget_monte_carlo():
         for budget in budgets:
             plan = plan_mpc(perc, START, reference(turn), budget)
             assert plan.status == "ok", plan.info.get("fallback_reason")
+            assert plan.info["source"] == "mpc", plan.info.get("mpc_failure")
             check_plan(plan)
             hits = sampled_collisions(perc, plan.trajectory, n, rng, und)
             k = int(hits.sum())
@@ -184,8 +185,24 @@ def test_solver_exception_gives_a_fallback(monkeypatch):
         return prog
 
     monkeypatch.setattr(mpc_module, "_program", patched)
+    # The convex speed profile along the reference (the cold start's guide) meets the budget
+    # and is used instead, saying so.
     plan = plan_mpc(static_object(), START, reference(), 0.05)
-    assert plan.status == "fallback"
+    assert plan.status == "ok"
+    assert plan.info["source"] == "speed profile"
+    assert "injected" in plan.info["mpc_failure"]
+    assert plan.risk.total <= 0.05
+    # With that failing too, the braking fallback.
+    import cvxpy as cp
+
+    import calperun_plan.speed as speed_module
+
+    def broken(self, values, tol, max_iter):
+        raise cp.error.SolverError("injected clarabel failure")
+
+    monkeypatch.setattr(speed_module._Program, "solve", broken)
+    plan = plan_mpc(static_object(), START, reference(), 0.05)
+    assert plan.status == "fallback" and plan.trajectory.braking
     assert "injected" in plan.info["solver_status"]
     check_plan(plan)
 
