@@ -950,7 +950,7 @@ def optimize_speed(perception, path, risk_budget, horizon: int | None = None,
     else:
         s, allocated, _ = result
         plan = _make_plan(frame, evaluator, s, budget, "ok", info, allocated)
-        if plan.risk.total > budget + 1e-9:
+        if plan.risk.total > budget * (1 + 1e-9):
             info["fallback_reason"] = (f"claimed risk {plan.risk.total:.3g} exceeds the budget "
                                        "after the final re-evaluation")
             plan = _make_plan(frame, evaluator, _braking_profile(frame), budget, "fallback",
