@@ -110,8 +110,13 @@ def test_tens_of_millions_of_cells():
     assert cal.n_val_ == 40_000_000
     fitted = np.interp(counts.values, cal.x_thresholds_, cal.y_thresholds_)
     assert np.dot(fitted, counts.counts) == pytest.approx(total_pos, rel=1e-9)
-    grid = np.linspace(0.01, 0.9, 30)
-    np.testing.assert_allclose(cal.predict(grid), grid**1.3, atol=0.03)
+    # Against the truth p^1.3 where the data are dense: with >= 20 000 cells within ±0.02 the
+    # binomial noise of a block is below 0.004, so 0.02 is a 5-sigma bound.
+    grid = np.linspace(0.01, 0.9, 60)
+    near = np.array([counts.counts[np.abs(counts.values - g) <= 0.02].sum() for g in grid])
+    dense = grid[near >= 20_000]
+    assert dense.size >= 30
+    np.testing.assert_allclose(cal.predict(dense), dense**1.3, atol=0.02)
 
 
 def test_mixed_binary_and_weighted_chunks():
