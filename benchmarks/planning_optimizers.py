@@ -7,10 +7,11 @@ low-presence detections, and a Poisson field of undetected pedestrians over the 
 0.5 s, N = 20 steps (10 s), budget 0.05, straight or gently curved reference.
 
 * ``speed``: :func:`calperun_plan.speed.optimize_speed` from the same start on each scene.
-  Reported: the cvxpy call (parameter update + canonicalisation + clarabel, summed over the
-  majorisation passes; the program is compiled once per size and re-solved with new
-  parameters, DPP), clarabel's own solve time, and the whole call (building the events from
-  the perception, the undetected-risk corridors, solving, exact re-evaluation).
+  Reported: one cvxpy solve (parameter update + canonicalisation + clarabel; the program is
+  compiled once per size and re-solved with new parameters, DPP) and all of a call's solves
+  (majorisation passes and the try with low-presence objects ignored), clarabel's own solve
+  time (all solves), and the whole call (building the events from the perception, the
+  undetected-risk corridors, solving, exact re-evaluation).
 * ``mpc warm``: :func:`calperun_plan.mpc.plan_mpc` in closed loop: each step the world moves on
   by dt, the ego starts from the previous plan's second state and the solver is warm-started
   from the previous plan (primal and dual). Reported: ipopt's wall time (all passes of the
@@ -97,7 +98,8 @@ def main(argv=None) -> int:
     if args.quick:
         args.scenes, args.steps = 2, 4
     rng = np.random.default_rng(args.seed)
-    rows = {"speed cvxpy call": [], "speed clarabel": [], "speed whole call": [],
+    rows = {"speed cvxpy, one solve": [], "speed cvxpy, all solves": [], "speed clarabel": [],
+            "speed whole call": [],
             "mpc cold ipopt": [], "mpc cold whole call": [],
             "mpc warm ipopt": [], "mpc warm whole call": []}
     iters = {"speed": [], "mpc cold": [], "mpc warm": []}
@@ -116,7 +118,9 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         plan = optimize_speed(perc, ref, BUDGET, N)
         rows["speed whole call"].append(time.perf_counter() - t0)
-        rows["speed cvxpy call"].append(plan.info["solve_wall_time"])
+        rows["speed cvxpy, all solves"].append(plan.info["solve_wall_time"])
+        rows["speed cvxpy, one solve"].append(plan.info["solve_wall_time"]
+                                             / max(plan.info.get("solves", 1), 1))
         rows["speed clarabel"].append(plan.info["solve_time"])
         iters["speed"].append(plan.info["iterations"])
         status["speed"].append(plan.status)

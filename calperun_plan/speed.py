@@ -877,7 +877,8 @@ def optimize_speed(perception, path, risk_budget, horizon: int | None = None,
         charged with the piecewise-linear tail bound), ``groups``), ``status`` ("ok", or
         "fallback" for the braking profile), and ``info``: ``solver_status``, ``iterations``
         (clarabel's, summed over passes), ``solve_time`` (clarabel's), ``solve_wall_time``
-        (the cvxpy calls), ``setup_time``, ``total_time``, ``mm_iterations``, ``violation``
+        (the cvxpy calls), ``solves`` (their number), ``setup_time``, ``total_time``,
+        ``mm_iterations``, ``violation``
         (largest kinematic constraint violation), ``risk_violation`` (claim above budget),
         ``arc_positions``, ``speeds``, ``accelerations``, ``speed_limits``, ``held_steps``,
         ``modes`` and, for a fallback, ``fallback_reason``.
@@ -934,6 +935,7 @@ def optimize_speed(perception, path, risk_budget, horizon: int | None = None,
         info["solve_time"] += alt_info["solve_time"]
         info["solve_wall_time"] = info.get("solve_wall_time", 0.0) + alt_info.get(
             "solve_wall_time", 0.0)
+        info["solves"] = info.get("solves", 0) + alt_info.get("solves", 0)
         if alt is not None and (result is None or alt[2] > result[2] + 1e-9):
             result = alt
             for key in ("solver_status", "mm_iterations", "constant_risk"):
@@ -1054,6 +1056,7 @@ def _solve(frame: _Frame, budget: float, info: dict):
             status = f"error: {exc}"
         # Wall time of the cvxpy call (parameter update, canonicalisation, clarabel).
         info["solve_wall_time"] = info.get("solve_wall_time", 0.0) + time.perf_counter() - t0
+        info["solves"] = info.get("solves", 0) + 1
         info["mm_iterations"] = it
         info["solver_status"] = status
         stats = getattr(prog.problem, "solver_stats", None)
