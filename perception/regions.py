@@ -14,6 +14,7 @@ queried against every frame.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import numpy as np
@@ -134,9 +135,15 @@ class RegionSet:
         if radius == 0.0:
             return self
         if radius not in self._dilated:
-            grown = [_dilate(g, radius) for g in self.geometries]
+            grown = [_dilate_cached(shapely.to_wkb(g), radius) for g in self.geometries]
             self._dilated[radius] = RegionSet(grown)
         return self._dilated[radius]
+
+
+@functools.lru_cache(maxsize=1024)
+def _dilate_cached(wkb: bytes, radius: float) -> BaseGeometry:
+    """:func:`_dilate` memoised on the exact geometry, for regions queried again and again."""
+    return _dilate(shapely.from_wkb(wkb), radius)
 
 
 def _dilate(geom: BaseGeometry, radius: float) -> BaseGeometry:
