@@ -247,12 +247,14 @@ def risk_of(perception, corridors: CorridorSet, i: int, bound: str = "union",
     else:
         prefixes = corridors.prefixes(i)
         occ = np.zeros(0) if prefixes is None else perception.query(prefixes, 0).occupancy
-        # The prefixes are nested, so occupancy is non-decreasing; the last prefix is the union
-        # corridor, so the differences sum to the total. Negative differences are rounding.
-        diffs = np.diff(np.concatenate([[0.0], occ, [table.total[i]]]))
-        if np.any(diffs < -1e-9):
-            raise ValueError(f"prefix corridor occupancy decreased: {occ}")
-        per_step = np.maximum(diffs, 0.0)
+        # The prefixes are nested, so their exact occupancy is non-decreasing and the last
+        # prefix is the union corridor. Dilating corners by circumscribed polygons can break
+        # that order by a hair (the polygons of nested regions are not nested); the running
+        # maximum attributes such a hair to the earlier step, so per_step is >= 0 and sums
+        # to the total exactly.
+        total = float(table.total[i])
+        levels = np.minimum(np.maximum.accumulate(np.concatenate([[0.0], occ])), total)
+        per_step = np.diff(np.concatenate([levels, [total]]))
     return Risk(total=float(table.total[i]), per_step=per_step,
                 detected=float(table.detected[i]), undetected=float(table.undetected[i]),
                 bound=bound)
