@@ -131,8 +131,11 @@ class PerceptionCalibrator:
         S_exp in cells (presence and p_uo).
     centre_threshold, samples_per_unit, mask_mass :
         Detection settings, as in :func:`perception.perceive`.
-    footprint_radius : float, default=0.25
-        Disc footprint of detected objects in the returned Perception.
+    footprint_radius : float, optional
+        Disc footprint (metres) of detected objects in the returned Perceptions, a shape prior
+        used by every method's ROQ. Default None: learned in :meth:`fit` as the mean radius of
+        the ground-truth objects of the validation frames (0.25 m if they hold none), so the
+        ROQ's footprint matches the footprint the collision labels use.
     min_samples : int, default=20
         Fewest samples (detections, true positives or free regions) for a per-timestep fit;
         below it the pooled map is used.
@@ -162,7 +165,7 @@ class PerceptionCalibrator:
 
     def __init__(self, undetected_regions=None, *, expected_size: float = 5.0,
                  centre_threshold: float = 0.1, samples_per_unit: float = 100,
-                 mask_mass: float = 0.99, footprint_radius: float = PEDESTRIAN_RADIUS,
+                 mask_mass: float = 0.99, footprint_radius: float | None = None,
                  undetected_fit: str = "free", min_samples: int = 20,
                  min_class_samples: int = 10, progress: bool = True):
         self.undetected_regions = undetected_regions
@@ -191,11 +194,18 @@ class PerceptionCalibrator:
         return {"centre_threshold": self.centre_threshold,
                 "samples_per_unit": self.samples_per_unit,
                 "expected_size": self.expected_size, "mask_mass": self.mask_mass,
-                "footprint_radius": self.footprint_radius}
+                "footprint_radius": self._footprint()}
+
+    def _footprint(self) -> float:
+        """The footprint radius in use: learned after fit, else the setting or the default."""
+        if hasattr(self, "footprint_radius_"):
+            return self.footprint_radius_
+        return PEDESTRIAN_RADIUS if self.footprint_radius is None else self.footprint_radius
 
     def _check_settings(self):
         positive(self.expected_size, "expected_size")
-        positive(self.footprint_radius, "footprint_radius", allow_zero=True)
+        if self.footprint_radius is not None:
+            positive(self.footprint_radius, "footprint_radius", allow_zero=True)
         if self.undetected_fit not in ("free", "all"):
             raise ValueError(f"undetected_fit must be 'free' or 'all', "
                              f"got {self.undetected_fit!r}")
@@ -239,6 +249,7 @@ class PerceptionCalibrator:
         n_t = None
         region_cells = None
         per_t: list[dict[str, list]] = []
+        gt_radii = []
         for i in tqdm(indices, desc="calibration frames", disable=not self.progress,
                       leave=False):
             frame = dataset[int(i)]
@@ -249,6 +260,8 @@ class PerceptionCalibrator:
                 raise ValueError(f"frame {int(i)} has {frame.n_timesteps} timesteps, "
                                  f"the first had {n_t}")
             counts.add(frame.probs, frame.gt_occupancy)
+            if frame.gt_radii is not None:
+                gt_radii.extend(np.concatenate([np.ravel(r) for r in frame.gt_radii]).tolist())
             grid = frame.grid()
             perc = perceive(grid, frame.centres, dt=frame.dt, **self._detect_settings())
             if region_cells is None:
@@ -267,6 +280,10 @@ class PerceptionCalibrator:
                 acc["uy"].append(lab.undetected[use])
 
         self.pixel_ = PixelCalibrator().fit_counts(counts)
+        if self.footprint_radius is not None:
+            self.footprint_radius_ = float(self.footprint_radius)
+        else:
+            self.footprint_radius_ = float(np.mean(gt_radii)) if gt_radii else PEDESTRIAN_RADIUS
         data = [{k: np.concatenate(v) for k, v in acc.items()} for acc in per_t]
         pooled = {k: np.concatenate([d[k] for d in data]) for k in data[0]}
         summary = {"n_frames": int(indices.size), "n_cells": counts.n_cells, "timesteps": []}
@@ -459,7 +476,7 @@ class PerceptionCalibrator:
         calibrated = [[self.calibrate_detection(d) for d in dets] for dets in per_t]
         undetected = CalibratedUndetected(raw.grid, per_t, self.expected_size, self.undetected_)
         return Perception(calibrated, undetected, dt=raw.dt,
-                          footprint_radius=self.footprint_radius, grid=raw.grid)
+                          footprint_radius=self.footprint_radius_, grid=raw.grid)
 
     # ----------------------------------------------------------------------------------------
     def to_dict(self) -> dict:
@@ -475,12 +492,14 @@ class PerceptionCalibrator:
                 "centre_threshold": float(self.centre_threshold),
                 "samples_per_unit": float(self.samples_per_unit),
                 "mask_mass": float(self.mask_mass),
-                "footprint_radius": float(self.footprint_radius),
+                "footprint_radius": (None if self.footprint_radius is None
+                                     else float(self.footprint_radius)),
                 "undetected_fit": self.undetected_fit,
                 "min_samples": int(self.min_samples),
                 "min_class_samples": int(self.min_class_samples),
             },
             "n_timesteps": self.n_timesteps_,
+            "footprint_radius": self.footprint_radius_,
             "pixel": self.pixel_.to_dict(),
             "presence": [c.to_dict() for c in self.presence_],
             "location": [{a: loc[a].to_dict() for a in AXES} for loc in self.location_],
@@ -507,6 +526,7 @@ class PerceptionCalibrator:
                       undetected_fit=s["undetected_fit"], min_samples=s["min_samples"],
                       min_class_samples=s["min_class_samples"])
             cal.n_timesteps_ = int(state["n_timesteps"])
+            cal.footprint_radius_ = float(state["footprint_radius"])
             cal.pixel_ = PixelCalibrator.from_dict(state["pixel"])
             cal.presence_ = [BetaCalibrator.from_dict(c) for c in state["presence"]]
             cal.undetected_ = [BetaCalibrator.from_dict(c) for c in state["undetected"]]

@@ -201,3 +201,17 @@ def test_errors(frames, fitted):
         PerceptionCalibrator(progress=False).fit(frames, [100])
     with pytest.raises(ValueError, match="min_samples"):
         PerceptionCalibrator(min_samples=1).fit(frames, [0])
+
+
+def test_footprint_radius_is_learned_from_validation_ground_truth(frames, fitted):
+    radii = np.concatenate([np.concatenate([np.ravel(r) for r in frames[i].gt_radii])
+                            for i in range(30)])
+    assert fitted.footprint_radius_ == pytest.approx(radii.mean(), rel=1e-12)
+    for method in ("uncal", "pw-cal", "obj-cal"):
+        assert fitted.perceive(frames[40], method).footprint_radius == fitted.footprint_radius_
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        fixed = PerceptionCalibrator(TILES, footprint_radius=0.2, progress=False).fit(
+            frames, np.arange(10))
+    assert fixed.footprint_radius_ == 0.2
+    assert fixed.perceive(frames[40]).footprint_radius == 0.2
