@@ -13,9 +13,6 @@ An object collides with a region when its disc footprint meets it:
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,6 +21,7 @@ import shapely
 from scipy import stats
 
 from calperun_plan.risk import CorridorSet, candidate_risks, check_bound
+from perception.atomic import atomic_write, save_figure, write_json
 
 
 def clopper_pearson(k, n, confidence: float = 0.99) -> tuple[np.ndarray, np.ndarray]:
@@ -132,38 +130,6 @@ def simulate_collisions(perception, corridors: CorridorSet, n_worlds: int,
         for i, region in enumerate(regions.geometries):
             out[:, i, k - 1] = hits(region, k)
     return out
-
-
-# ---------------------------------------------------------------------------------------------
-# Saving results: atomically (temp file in the target folder, then rename).
-def _atomic_write(path, write) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
-
-
-def save_figure(fig, path, dpi: int = 130) -> Path:
-    """Save a matplotlib figure atomically; the format follows the suffix (e.g. .png)."""
-    suffix = Path(path).suffix.lstrip(".") or "png"
-    return _atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format=suffix))
-
-
-def write_json(path, obj) -> Path:
-    """Write ``obj`` as JSON atomically."""
-    def write(tmp):
-        with open(tmp, "w", encoding="utf-8") as fh:
-            json.dump(obj, fh, indent=2, allow_nan=False)
-            fh.write("\n")
-    return _atomic_write(path, write)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -506,12 +472,8 @@ class ValidationReport:
         for kind in ("collided", "fallback", "claimed", "progress"):
             for name, v in getattr(self.sweep, kind).items():
                 arrays[f"sweep/{kind}/{name}"] = v
-
-        def write_npz(tmp):
-            with open(tmp, "wb") as fh:
-                np.savez_compressed(fh, **arrays)
-
-        out["npz"] = _atomic_write(directory / "validation.npz", write_npz)
+        out["npz"] = atomic_write(directory / "validation.npz",
+                                  lambda fh: np.savez_compressed(fh, **arrays))
         names = list(self.evaluation.predictions)
         for key, group in (("reliability", [n for n in names if not n.endswith("boole")]),
                            ("reliability_boole", [n for n in names if n.endswith("boole")])):

@@ -20,14 +20,12 @@ as PNG and the fitted ``calibration.json`` into an output folder. Computing
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from perception.atomic import atomic_write_text, save_figure, write_json
 from perception.calibration.bundle import (
     METHODS,
     PerceptionCalibrator,
@@ -398,27 +396,6 @@ def _report_text(metrics: dict, figures: list[str], notes: list[str]) -> str:
     return "\n".join(parts) + "\n"
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def _save_figure(fig, path: Path) -> None:
-    import io
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    _atomic_write(path, buf.getvalue())
-
-
 @dataclass(frozen=True)
 class Evaluation:
     """Result of :func:`evaluate`.
@@ -504,15 +481,14 @@ def evaluate(dataset, out_dir, *, calibrator: PerceptionCalibrator | None = None
     figures = make_figures(stats, calibrator, n_bins=n_bins, pixel_bins=pixel_bins)
     for name, fig in figures.items():
         files[name] = out / f"{name}.png"
-        _save_figure(fig, files[name])
-    files["metrics"] = out / "metrics.json"
-    _atomic_write(files["metrics"], json.dumps(metrics, indent=1).encode())
+        save_figure(fig, files[name], dpi=110)
+    files["metrics"] = write_json(out / "metrics.json", metrics, indent=1, allow_nan=True)
     notes = [f"split by sequence (seed {seed}): {len(val)} validation frames in "
              f"{metrics['split']['validation_sequences']} sequences, {len(test)} test frames in "
              f"{metrics['split']['test_sequences']} sequences",
              f"undetected map fitted on a family of {len(calibrator._regions())} regions, "
              + ("using those free of detection masks" if calibrator.undetected_fit == "free"
                 else "using all of them")]
-    files["report"] = out / "report.md"
-    _atomic_write(files["report"], _report_text(metrics, list(figures), notes).encode())
+    files["report"] = atomic_write_text(out / "report.md",
+                                        _report_text(metrics, list(figures), notes))
     return Evaluation(metrics, calibrator, val, test, files)

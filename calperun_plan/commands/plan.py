@@ -199,7 +199,7 @@ def load_perception(args):
 
 
 def run(args) -> int:
-    from calperun_plan.validate import save_figure
+    from perception.atomic import save_figure
 
     perc, title = load_perception(args)
     report = plan_frame(perc, planner=args.planner, budget=args.budget, bound=args.bound)

@@ -15,13 +15,8 @@ from calperun_plan.commands.validate import add_arguments, evaluate
 
 
 def run(args) -> int:
-    from calperun_plan.validate import (
-        REPORT_FORMAT,
-        REPORT_VERSION,
-        json_safe,
-        save_figure,
-        write_json,
-    )
+    from calperun_plan.validate import REPORT_FORMAT, REPORT_VERSION, json_safe
+    from perception.atomic import save_figure, write_json
 
     report = evaluate(args)
     sweep = report.sweep

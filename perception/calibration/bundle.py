@@ -38,8 +38,6 @@ Decisions (documented because the paper leaves them open):
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import warnings
 from pathlib import Path
 
@@ -49,6 +47,7 @@ from scipy.stats import norm
 from shapely.geometry import box, mapping, shape
 
 from perception._validation import positive
+from perception.atomic import write_json
 from perception.calibration.beta import BetaCalibrator
 from perception.calibration.labels import axis_frame, axis_sds, label_timestep
 from perception.calibration.pixel import PixelCalibrator, PixelCounts
@@ -543,20 +542,7 @@ class PerceptionCalibrator:
 
     def save(self, path) -> Path:
         """Write the calibration as versioned JSON, atomically (temporary file + rename)."""
-        path = Path(path)
-        text = json.dumps(self.to_dict(), indent=1)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as fh:
-                fh.write(text)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return path
+        return write_json(path, self.to_dict(), indent=1, allow_nan=True)
 
     @classmethod
     def load(cls, path) -> PerceptionCalibrator:
