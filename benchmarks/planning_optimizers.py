@@ -44,12 +44,12 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 import numpy as np  # noqa: E402
 from shapely.geometry import box  # noqa: E402
 
-from calperun_plan.commands._table import format_table  # noqa: E402
 from calperun_plan.mpc import plan_mpc  # noqa: E402
 from calperun_plan.speed import optimize_speed  # noqa: E402
 from calperun_plan.trajectories import Trajectory, constant_turn_poses  # noqa: E402
 from perception import Detection, Perception  # noqa: E402
 from perception.sampling import PoissonUndetected  # noqa: E402
+from perception.tables import format_table  # noqa: E402
 
 N, DT, BUDGET = 20, 0.5, 0.05
 

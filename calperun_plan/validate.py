@@ -292,7 +292,7 @@ class PlanningEvaluation:
 
     def table(self) -> str:
         """The metrics as a text table."""
-        from calperun_plan.commands._table import format_table
+        from perception.tables import format_table
 
         keys = ["nll", "brier", "nll_mixed", "brier_mixed", "auc_mixed", "mean_prediction"]
         rows = [[r["predictor"], *(float(r[k]) for k in keys)] for r in self.metrics()]
@@ -381,7 +381,7 @@ class SweepResult:
 
     def table(self) -> str:
         """The summary as a text table."""
-        from calperun_plan.commands._table import format_table
+        from perception.tables import format_table
 
         pct = int(round(100 * self.confidence))
         rows = []

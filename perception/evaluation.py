@@ -45,6 +45,7 @@ from perception.metrics import (
     nll,
 )
 from perception.regions import RegionSet, as_region, cell_masks
+from perception.tables import format_table
 
 #: Name and version of ``metrics.json``.
 METRICS_FORMAT = "calperun-evaluation"
@@ -306,17 +307,6 @@ def make_figures(stats: TestStatistics, calibrator: PerceptionCalibrator, *, n_b
 
 
 # ------------------------------------------------------------------------------------------------
-def _markdown_table(headers, rows) -> str:
-    def cell(v):
-        if isinstance(v, float):
-            return "–" if np.isnan(v) else f"{v:.4g}"
-        return str(v)
-
-    lines = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
-    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in rows]
-    return "\n".join(lines)
-
-
 def report_tables(metrics: dict) -> dict[str, tuple[list[str], list[list]]]:
     """The report's tables: title -> (headers, rows)."""
     ts = [str(t) for t in metrics["timesteps"]]
@@ -390,7 +380,7 @@ def _report_text(metrics: dict, figures: list[str], notes: list[str]) -> str:
               "positives are few, ECE mostly measures the mean prediction (see the positives "
               "column)", ""]
     for title, (headers, rows) in report_tables(metrics).items():
-        parts += [f"## {title}", "", _markdown_table(headers, rows), ""]
+        parts += [f"## {title}", "", format_table(headers, rows, markdown=True), ""]
     parts += ["## Figures", ""]
     parts += [f"![{name}]({name}.png)" for name in figures]
     return "\n".join(parts) + "\n"

@@ -7,7 +7,7 @@ uncal / pw-cal / obj-cal on the test part and writes ``report.md``, ``metrics.js
 
 from __future__ import annotations
 
-from calperun_plan.commands._table import format_table
+from perception.tables import format_table
 
 
 def run(args) -> int:

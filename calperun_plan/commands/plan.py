@@ -13,10 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from calperun_plan.commands._table import format_table
 from calperun_plan.plan import Plan, get_planner, planner_names
 from calperun_plan.risk import BOUNDS, CorridorSet, corridor_risks
 from calperun_plan.select import paper_candidates
+from perception.tables import format_table
 
 METHODS = ("uncal", "pw-cal", "obj-cal")
 
