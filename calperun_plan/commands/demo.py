@@ -1,53 +1,38 @@
-"""``calperun demo``: the pipeline on one generated frame (detection, presence, p_uo, ROQ)."""
+"""``calperun demo``: the whole pipeline on the embedded data (see :mod:`calperun_plan.demo`)."""
 
 from __future__ import annotations
 
-import numpy as np
-
-from calperun_plan.commands._table import format_table
-from calperun_plan.trajectories import Footprint, paper_trajectories
-
-
-def generated_frame(seed: int = 0, n_objects: int = 8) -> np.ndarray:
-    """A 200×200 BEV frame: Gaussian pedestrian blobs of varied confidence on a faint background."""
-    from perception.scenes.render import render_gaussian_blobs
-
-    rng = np.random.default_rng(seed)
-    means = np.column_stack([rng.uniform(2, 30, n_objects), rng.uniform(-10, 10, n_objects)])
-    sds = rng.uniform(0.3, 0.8, (n_objects, 2))
-    covs = np.array([np.diag(s**2) for s in sds])
-    masses = rng.uniform(0.5, 5.0, n_objects)
-    probs = render_gaussian_blobs(means, covs, masses)
-    return np.clip(probs + rng.uniform(1e-6, 1e-3, probs.shape), 0.0, 1.0)
+import dataclasses
 
 
 def run(args) -> int:
-    import perception
+    from calperun_plan.demo import QUICK, DemoSettings, run_demo
 
-    probs = generated_frame(args.seed)
-    perc = perception.perceive(probs)
-    rows = [
-        (i, f"{d.mean[0]:.2f}", f"{d.mean[1]:.2f}", f"{np.sqrt(d.cov[0, 0]):.2f}",
-         f"{np.sqrt(d.cov[1, 1]):.2f}", d.presence, int(d.mask.sum()))
-        for i, d in enumerate(perc.objects(0))
-    ]
-    print(f"Detected objects (seed {args.seed})")
-    print(format_table(["#", "x [m]", "y [m]", "sd x", "sd y", "presence", "mask cells"], rows))
-
-    trajectories = paper_trajectories(include_braking=False)
-    footprint = Footprint()
-    regions = perception.RegionSet([t.corridor(footprint) for t in trajectories])
-    query = perc.query(regions)
-    rows = [
-        (t.name, float(query.undetected[i]), float(query.detected[i]), float(query.occupancy[i]))
-        for i, t in enumerate(trajectories)
-    ]
-    print("\nRegion occupancy of the 25 trajectory corridors (uncalibrated)")
-    print(format_table(["trajectory", "p_undetected", "p_detected", "ROQ"], rows))
+    base = QUICK if args.quick else DemoSettings()
+    changes = {k: v for k, v in (("n_frames", args.frames), ("seed", args.seed),
+                                 ("planner", args.planner), ("bound", args.bound))
+               if v is not None}
+    settings = dataclasses.replace(base, **changes)
+    result = run_demo(args.out, settings, progress=not args.no_progress)
+    total = sum(result.timings.values())
+    print(f"\nDone in {total:.0f} s. Report: {result.files['report']}")
     return 0
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("demo", help="run the pipeline on generated data and print tables")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p = subparsers.add_parser(
+        "demo", help="simulate, calibrate, evaluate, plan and validate on embedded data",
+        description="Run the whole pipeline on data simulated from the packaged pedestrian "
+                    "tracks: calibration tables, the Table-1 planning comparison, a risk "
+                    "budget sweep validated against the logged ground truth; writes "
+                    "report.md, figures and the fitted calibrations.")
+    p.add_argument("--out", default="demo-output", help="output folder (default demo-output)")
+    p.add_argument("--quick", action="store_true", help="a small run (about a minute)")
+    p.add_argument("--frames", type=int, help="frames to simulate (default 700, quick 160)")
+    p.add_argument("--seed", type=int, help="seed of simulation and split (default 0)")
+    p.add_argument("--planner", choices=("select", "speed", "mpc"),
+                   help="planner of the sweep (default select)")
+    p.add_argument("--bound", choices=("union", "boole"),
+                   help="risk bound of the planner (default boole)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)

@@ -94,6 +94,11 @@ class SceneTracks:
         return (~np.isnan(self.xy[..., 0])).sum(axis=1)
 
 
+def packaged_data_dir() -> Path:
+    """The small ETH/UCY sample shipped with the package (works without a source checkout)."""
+    return _PACKAGED
+
+
 def default_data_dir() -> Path:
     """The full ETH/UCY folder next to a source checkout if present, else the packaged sample."""
     if _SHARED.is_dir() and any(_SHARED.glob("*.txt")):

@@ -1,0 +1,323 @@
+"""The whole pipeline on embedded data, end to end: what ``calperun demo`` runs.
+
+1. **Simulate** a logged dataset from the real pedestrian tracks packaged with the library
+   (ETH/UCY sample; no network, no files outside the package).
+2. **Calibrate and evaluate perception**: split by sequence, fit every calibrator on the
+   validation drives only, and compare uncalibrated, pixel-wise and object-wise calibrated
+   uncertainty on the test drives (the method paper's calibration tables).
+3. **Plan and validate**: on the test drives, the Table-1 comparison (predicted collision
+   probability of the 25 candidate trajectories against the logged collisions) and a risk
+   budget sweep, whose plans are judged against the logged ground truth.
+4. **Report**: ``report.md`` with every table, the figures (PNG) and the fitted calibrations
+   (JSON) in one folder.
+
+The same seed gives the same numbers.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+#: Budgets of the risk sweep.
+BUDGETS = (0.001, 0.01, 0.05, 0.1, 0.2)
+
+
+@dataclass(frozen=True)
+class DemoSettings:
+    """Size and seed of a demo run.
+
+    Attributes
+    ----------
+    n_frames : int
+        Frames to simulate.
+    sequence_length : int
+        Frames per drive. Calibration is judged on drives it never saw, and its maps are only as
+        good as the number of validation drives, so the demo uses short drives (5 s) to have
+        many of them.
+    validation_fraction : float
+        Share of the frames (whole drives) the calibrators are fitted on.
+    seed : int
+        Seed of the simulation and of the split.
+    budgets : tuple of float
+        Risk budgets of the sweep.
+    bound : {"union", "boole"}
+        How the planner turns region occupancy into trajectory risk. Default "boole": the
+        logged pedestrians walk, and only the time-indexed bound covers an object that moves
+        into the corridor (the union bound judges the world as it stands at t = 0).
+    planner : str
+        ``"select"`` (discrete set), ``"speed"`` or ``"mpc"``.
+    """
+
+    n_frames: int = 700
+    sequence_length: int = 10
+    validation_fraction: float = 0.3
+    seed: int = 0
+    budgets: tuple = BUDGETS
+    bound: str = "boole"
+    planner: str = "select"
+
+
+#: A small run for a first look and for CI (about a minute on two cores).
+QUICK = DemoSettings(n_frames=160, sequence_length=8)
+
+
+@dataclass
+class DemoResult:
+    """What a demo run produced.
+
+    Attributes
+    ----------
+    out_dir : Path
+    calibration : perception.evaluation.Evaluation
+        The calibration comparison (metrics, calibrator, validation/test frames, files).
+    planning : calperun_plan.validate.ValidationReport
+        The Table-1 analogue and the risk sweep.
+    files : dict of str to Path
+        Everything written, by name.
+    timings : dict of str to float
+        Seconds per stage.
+    """
+
+    out_dir: Path
+    calibration: object
+    planning: object
+    files: dict = field(default_factory=dict)
+    timings: dict = field(default_factory=dict)
+
+
+def run_demo(out_dir, settings: DemoSettings = DemoSettings(), *, progress: bool = True,
+             echo: Callable[[str], None] = print) -> DemoResult:
+    """Run the pipeline and write the report into ``out_dir``.
+
+    Parameters
+    ----------
+    out_dir : path-like
+        Output folder (created; files of an earlier run are replaced).
+    settings : DemoSettings
+    progress : bool, default=True
+        Progress bars.
+    echo : callable, default=print
+        Where stage headers and summary tables go.
+
+    Returns
+    -------
+    DemoResult
+    """
+    import warnings
+
+    from calperun_plan.commands._table import format_table
+    from calperun_plan.select import paper_candidates
+    from calperun_plan.validate import evaluate_logs
+    from perception.atomic import atomic_write_text
+    from perception.calibration import PerceptionCalibrator, region_tiles
+    from perception.evaluation import evaluate
+    from perception.io import open_dataset
+    from perception.scenes import SimulatorSettings, simulate_dataset
+    from perception.scenes.eth_ucy import packaged_data_dir
+
+    _check(settings)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    timings = {}
+
+    # 1. Simulate ------------------------------------------------------------------------
+    echo(f"[1/4] Simulating {settings.n_frames} frames over the packaged ETH/UCY tracks "
+         f"(seed {settings.seed})")
+    start = time.perf_counter()
+    sim = SimulatorSettings(sequence_length=settings.sequence_length)
+    path = simulate_dataset(out / "dataset", settings.n_frames, source="eth-ucy",
+                            seed=settings.seed, settings=sim, data_dir=packaged_data_dir(),
+                            progress=progress, overwrite=True)
+    ds = open_dataset(path)
+    timings["simulate"] = time.perf_counter() - start
+    n_seq = len(set(ds.sequences))
+    echo(f"      {len(ds)} frames in {n_seq} drives -> {path}")
+
+    # 2. Calibrate and evaluate ------------------------------------------------------------
+    echo("[2/4] Fitting the calibrators on the validation drives and comparing uncal / "
+         "pw-cal / obj-cal on the test drives")
+    start = time.perf_counter()
+    candidates = paper_candidates()
+    # One calibration serves the evaluation and the planner. Its undetected-object map is
+    # fitted on the 10x20 m tiles of the grid (missed objects in one box ahead are too rare to
+    # fit on) and on the candidates' corridors (the regions the planner asks about), over all
+    # of them: the planner also asks about regions that touch detections.
+    calibrator = PerceptionCalibrator(
+        region_tiles(ds[0].grid().extent) + list(candidates.union.geometries),
+        undetected_fit="all", progress=progress)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        calibration = evaluate(ds, out / "calibration", calibrator=calibrator,
+                               validation_fraction=settings.validation_fraction,
+                               seed=settings.seed, progress=progress)
+    timings["calibrate"] = time.perf_counter() - start
+    split = calibration.metrics["split"]
+    echo(f"      validation: {split['validation_frames']} frames in "
+         f"{split['validation_sequences']} drives; test: {split['test_frames']} frames in "
+         f"{split['test_sequences']} drives")
+    for w in caught:
+        echo(f"      note: {w.message}")
+    echo(format_table(*_calibration_summary(calibration.metrics), floatfmt=".4f"))
+
+    # 3. Plan and validate -------------------------------------------------------------------
+    echo(f"[3/4] Planning the test frames ({settings.planner} planner, {settings.bound} bound) "
+         "and checking every plan against the logged ground truth")
+    start = time.perf_counter()
+    planning = evaluate_logs(ds, calibration.test_frames, calibration.calibrator,
+                             budgets=tuple(settings.budgets), bound=settings.bound,
+                             planner=settings.planner, candidates=candidates,
+                             progress=progress)
+    timings["plan"] = time.perf_counter() - start
+    ev = planning.evaluation
+    echo(f"      {len(ev.frames)} frames x {ev.labels.shape[1]} candidates, logged collision "
+         f"rate {ev.labels.mean():.4f}, {int(ev.mixed.sum())} frames with both outcomes")
+    echo(ev.table())
+    echo(format_table(*_sweep_summary(planning.sweep.summary(), planning.sweep.confidence)))
+
+    # 4. Report ----------------------------------------------------------------------------
+    echo("[4/4] Writing the report")
+    start = time.perf_counter()
+    files = {f"planning_{k}": v for k, v in planning.save(out / "planning").items()}
+    files.update({f"calibration_{k}": v for k, v in calibration.files.items()})
+    files["report"] = out / "report.md"
+    timings["report"] = time.perf_counter() - start
+    atomic_write_text(files["report"], _report(settings, ds, calibration, planning, files, out,
+                                               timings))
+    echo(f"      {files['report']}")
+    return DemoResult(out, calibration, planning, files, timings)
+
+
+def _check(settings: DemoSettings) -> None:
+    if not isinstance(settings, DemoSettings):
+        raise ValueError(f"settings must be a DemoSettings, got {type(settings).__name__}")
+    if int(settings.n_frames) != settings.n_frames or settings.n_frames < 20:
+        raise ValueError(f"n_frames must be an integer >= 20, got {settings.n_frames!r}")
+    if not 0 < settings.validation_fraction < 1:
+        raise ValueError("validation_fraction must lie in (0, 1), "
+                         f"got {settings.validation_fraction!r}")
+    if settings.n_frames // settings.sequence_length < 4:
+        raise ValueError("need at least 4 drives (n_frames / sequence_length) to split "
+                         "validation and test by drive")
+    for b in settings.budgets:
+        if not 0 < b < 1:
+            raise ValueError(f"budgets must lie in (0, 1), got {b!r}")
+
+
+# ---------------------------------------------------------------------------------------------
+def _calibration_summary(metrics: dict):
+    """Headers and rows of the terminal summary of the calibration comparison."""
+    ts = [str(t) for t in metrics["timesteps"]]
+    first, last = ts[0], ts[-1]
+    rows = []
+    for m in ("uncal", "pw-cal", "obj-cal"):
+        pres = [metrics["presence"][m][t].get("ece_width", math.nan) for t in (first, last)]
+        loc = metrics["location"].get(m, {}).get(first)
+        gap = (max(loc["distance"]["max_gap"], loc["direction"]["max_gap"]) if loc
+               else math.nan)
+        und = metrics["undetected"].get("tiles", metrics["undetected"].get("box"))
+        u = und[m][first]["free"].get("ece_width", math.nan) if und else math.nan
+        px = (metrics["pixels"][first][m]["ece_width"] if m in metrics["pixels"][first]
+              else math.nan)
+        rows.append([m, px, pres[0], pres[1], gap, u])
+    headers = ["method", "pixel ECE", f"presence ECE t={first}", f"presence ECE t={last}",
+               f"location max gap t={first}", f"undetected ECE t={first}"]
+    return headers, rows
+
+
+def _sweep_summary(summary: list[dict], confidence: float):
+    pct = int(round(100 * confidence))
+    rows = [[r["method"], f"{r['budget']:g}", r["fallback_rate"], r["mean_progress"],
+             f"{r['ok_rate']:.4f} [{r['ok_rate_lo']:.4f}, {r['ok_rate_hi']:.4f}]",
+             "yes" if r["ok_within_budget"] else "NO"]
+            for r in summary if r["method"].endswith("ROQ")]
+    return (["method", "budget", "fallback", "progress [m]",
+             f"collision rate of ok plans [{pct}% CP]", "within budget"], rows)
+
+
+def _markdown(headers, rows, floatfmt=".4g") -> str:
+    def cell(v):
+        if isinstance(v, float):
+            return "–" if math.isnan(v) else format(v, floatfmt)
+        return str(v)
+
+    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+    lines += ["| " + " | ".join(cell(v) for v in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _report(settings, ds, calibration, planning, files, out, timings) -> str:
+    from perception.evaluation import report_tables
+
+    rel = {k: Path(v).relative_to(out).as_posix() for k, v in files.items()}
+    split = calibration.metrics["split"]
+    lines = [
+        "# calperun-plan demo report",
+        "",
+        "Produced by `calperun demo` with "
+        + ", ".join(f"{k}={v}" for k, v in asdict(settings).items()) + ".",
+        "",
+        "## Data",
+        "",
+        f"{len(ds)} simulated frames in {len(set(ds.sequences))} drives of "
+        f"{settings.sequence_length} frames, over the ETH/UCY pedestrian tracks packaged with "
+        f"the library. Split by drive: {split['validation_frames']} validation frames "
+        f"({split['validation_sequences']} drives) to fit every calibration, "
+        f"{split['test_frames']} test frames ({split['test_sequences']} drives) for every "
+        "number below. Dataset: `dataset/`.",
+        "",
+        "## 1. Calibration of perception uncertainty",
+        "",
+        "uncal: extracted from the raw segmentation; pw-cal: from pixel-wise (isotonic) "
+        "calibrated probabilities; obj-cal: object-wise calibration (beta calibration of "
+        "presence and undetected probability, quantile remapping of location).",
+        "",
+    ]
+    for title, (headers, rows) in report_tables(calibration.metrics).items():
+        lines += [f"### {title}", "", _markdown(headers, rows), ""]
+    figs = [k for k in rel if k.startswith("calibration_") and rel[k].endswith(".png")]
+    lines += ["Figures: " + ", ".join(f"[{k[len('calibration_'):]}]({rel[k]})" for k in figs),
+              "", f"Calibration: [{rel['calibration_calibration']}]"
+              f"({rel['calibration_calibration']}); full report: "
+              f"[{rel['calibration_report']}]({rel['calibration_report']}).", ""]
+
+    ev = planning.evaluation
+    rows = [[r["predictor"], r["nll"], r["brier"], r["nll_mixed"], r["brier_mixed"],
+             r["auc_mixed"], r["mean_prediction"]] for r in ev.metrics()]
+    lines += [
+        "## 2. Trajectory collision probability (Table-1 analogue)",
+        "",
+        f"{len(ev.frames)} test frames × {ev.labels.shape[1]} candidate trajectories (the "
+        "paper's 25 plus braking); label: the ego footprint meets a logged pedestrian at the "
+        f"same timestep (rate {ev.labels.mean():.4f}). 'mixed' metrics use the "
+        f"{int(ev.mixed.sum())} frames where some candidates collide and some do not.",
+        "",
+        _markdown(["predictor", "NLL", "Brier", "NLL (mixed)", "Brier (mixed)", "AUC (mixed)",
+                   "mean p"], rows),
+        "",
+        f"![reliability]({rel['planning_reliability']})",
+        "",
+        "## 3. Risk-budget sweep, validated against the logged ground truth",
+        "",
+        f"Each test frame planned under each budget ({planning.settings['planner']} planner, "
+        f"{planning.settings['bound']} bound). A plan is *ok* when it claims risk <= budget; "
+        "otherwise the planner brakes (fallback). The promise checked: among ok plans the "
+        "logged collision rate is at most the budget (Clopper-Pearson interval).",
+        "",
+    ]
+    rows = [[r["method"], f"{r['budget']:g}", r["n_ok"], r["ok_mean_claimed"], r["ok_rate"],
+             f"[{r['ok_rate_lo']:.4f}, {r['ok_rate_hi']:.4f}]",
+             "yes" if r["ok_within_budget"] else "**no**", r["fallback_rate"],
+             r["mean_progress"], r["rate"]] for r in planning.sweep.summary()]
+    lines += [_markdown(["method", "budget", "ok plans", "mean claimed (ok)",
+                         "collision rate (ok)", f"{int(100 * planning.sweep.confidence)}% CP",
+                         "within budget", "fallback", "progress [m]",
+                         "collision rate (all plans)"], rows),
+              "", f"![sweep]({rel['planning_sweep']})", "",
+              "## Run time", "",
+              _markdown(["stage", "seconds"], [[k, v] for k, v in timings.items()],
+                        floatfmt=".1f"), ""]
+    return "\n".join(lines)
