@@ -20,6 +20,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from calperun_plan.chance import check_budget
 from calperun_plan.plan import Plan, register_planner
 from calperun_plan.risk import CorridorSet, candidate_risks, check_bound, risk_of
 from calperun_plan.trajectories import Footprint, Trajectory, paper_trajectories
@@ -28,16 +29,6 @@ from calperun_plan.trajectories import Footprint, Trajectory, paper_trajectories
 OBJECTIVES: dict[str, Callable[[Trajectory], float]] = {
     "progress": lambda t: -t.progress,
 }
-
-
-def check_budget(risk_budget) -> float:
-    """A risk budget must be a real number strictly between 0 and 1."""
-    if isinstance(risk_budget, bool) or not isinstance(risk_budget, int | float | np.floating):
-        raise ValueError(f"risk_budget must be a number in (0, 1), got {risk_budget!r}")
-    b = float(risk_budget)
-    if not (np.isfinite(b) and 0.0 < b < 1.0):
-        raise ValueError(f"risk_budget must lie strictly between 0 and 1, got {risk_budget!r}")
-    return b
 
 
 def objective_costs(trajectories: Sequence[Trajectory], objective) -> np.ndarray:

@@ -534,8 +534,9 @@ def evaluate_logs(dataset, frames=None, calibrator=None, *, methods=METHODS,
     """
     from tqdm.auto import tqdm
 
+    from calperun_plan.chance import check_budget
     from calperun_plan.plan import get_planner
-    from calperun_plan.select import check_budget, objective_costs, paper_candidates, select_index
+    from calperun_plan.select import objective_costs, paper_candidates, select_index
 
     methods = _check_methods(methods, calibrator)
     bound = check_bound(bound)
