@@ -65,7 +65,7 @@ Horizon and timing follow :func:`calperun_plan.speed.optimize_speed`: ``dt`` mus
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
@@ -84,6 +84,7 @@ from calperun_plan.chance import (
     z_direction,
 )
 from calperun_plan.plan import Plan, Risk
+from calperun_plan.risk import check_bound
 from calperun_plan.speed import (
     ReferencePath,
     SpeedLimits,
@@ -93,7 +94,9 @@ from calperun_plan.speed import (
     _horizon,
     _positive,
     optimize_speed,
+    registry_path,
     stop_corridors,
+    undetected_for_bound,
 )
 from calperun_plan.trajectories import Footprint, Trajectory
 
@@ -1104,28 +1107,14 @@ def mpc_planner(perception, risk_budget, *, candidates=None, bound: str = "union
     charge as for the speed planner ("union" -> static, "boole" -> per step). Other keyword
     arguments are rejected.
     """
-    from calperun_plan.speed import straightest
-
     if unused:
         raise ValueError(f"the mpc planner does not take {sorted(unused)}")
-    if bound not in ("union", "boole"):
-        raise ValueError(f"bound must be 'union' or 'boole', got {bound!r}")
-    horizon = None
-    if candidates is not None:
-        horizon = candidates.n_steps
-        if reference is None:
-            reference = straightest(candidates)
-        if settings is None:
-            settings = MPCSettings(vehicle=Vehicle(footprint=candidates.footprint))
-    if reference is None:
-        dt = perception.dt
-        n = max(perception.n_timesteps - 1, 1)
-        reference = Trajectory(
-            np.column_stack([10.0 * dt * np.arange(n + 1), np.zeros((n + 1, 2))]), dt)
+    check_bound(bound)
+    reference, horizon = registry_path(perception, candidates, reference)
     if settings is None:
-        settings = MPCSettings()
-    if bound == "boole" and settings.undetected == "static":
-        settings = replace(settings, undetected="per_step")
+        settings = (MPCSettings() if candidates is None
+                    else MPCSettings(vehicle=Vehicle(footprint=candidates.footprint)))
+    settings = undetected_for_bound(settings, bound)
     if state is None:
         p0 = reference.poses[0]
         state = (p0[0], p0[1], p0[2], float(reference.step_lengths[0] / reference.dt))

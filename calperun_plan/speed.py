@@ -81,6 +81,7 @@ from calperun_plan.chance import (
     z_direction,
 )
 from calperun_plan.plan import Plan, Risk
+from calperun_plan.risk import check_bound
 from calperun_plan.trajectories import Footprint, Trajectory
 from perception.regions import RegionSet
 
@@ -1232,6 +1233,34 @@ def straightest(candidates) -> Trajectory:
     return min(pool, key=lambda t: (abs(float(t.poses[-1, 2] - t.poses[0, 2])), -t.progress))
 
 
+def registry_path(perception, candidates=None, path=None) -> tuple[Trajectory, int | None]:
+    """The path a registry planner follows and its horizon.
+
+    ``path`` if given, else the :func:`straightest` of ``candidates``, else a straight 10 m/s
+    path over the perception's timesteps; the horizon is the candidates' number of steps
+    (None without candidates: the planner takes the path's).
+    """
+    horizon = None
+    if candidates is not None:
+        horizon = candidates.n_steps
+        if path is None:
+            path = straightest(candidates)
+    if path is None:
+        dt = perception.dt
+        n = max(perception.n_timesteps - 1, 1)
+        path = Trajectory(np.column_stack([10.0 * dt * np.arange(n + 1), np.zeros((n + 1, 2))]),
+                          dt)
+    return path, horizon
+
+
+def undetected_for_bound(settings, bound: str):
+    """``settings`` with the undetected-object charge a registry ``bound`` asks for: "boole"
+    (time-indexed events) turns the static charge into the per-step one."""
+    if check_bound(bound) == "boole" and settings.undetected == "static":
+        return replace(settings, undetected="per_step")
+    return settings
+
+
 def speed_planner(perception, risk_budget, *, candidates=None, bound: str = "union",
                   path=None, limits: SpeedLimits | None = None,
                   settings: SpeedSettings | None = None, initial_speed: float | None = None,
@@ -1246,24 +1275,12 @@ def speed_planner(perception, risk_budget, *, candidates=None, bound: str = "uni
     """
     if unused:
         raise ValueError(f"the speed planner does not take {sorted(unused)}")
-    if bound not in ("union", "boole"):
-        raise ValueError(f"bound must be 'union' or 'boole', got {bound!r}")
-    horizon = None
-    if candidates is not None:
-        horizon = candidates.n_steps
-        if path is None:
-            path = straightest(candidates)
-        if settings is None:
-            settings = SpeedSettings(footprint=candidates.footprint)
-    if path is None:
-        dt = perception.dt
-        n = max(perception.n_timesteps - 1, 1)
-        path = Trajectory(np.column_stack([10.0 * dt * np.arange(n + 1), np.zeros((n + 1, 2))]),
-                          dt)
+    check_bound(bound)
+    path, horizon = registry_path(perception, candidates, path)
     if settings is None:
-        settings = SpeedSettings()
-    if bound == "boole" and settings.undetected == "static":
-        settings = replace(settings, undetected="per_step")
+        settings = (SpeedSettings() if candidates is None
+                    else SpeedSettings(footprint=candidates.footprint))
+    settings = undetected_for_bound(settings, bound)
     return optimize_speed(perception, path, risk_budget, horizon, limits=limits,
                           initial_speed=initial_speed, settings=settings)
 

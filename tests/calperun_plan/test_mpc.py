@@ -255,3 +255,5 @@ def test_registry_entry_follows_the_straightest_candidate():
     assert plan.risk.total <= 0.05
     with pytest.raises(ValueError, match="does not take"):
         get_planner("mpc")(perc, 0.05, candidates=cs, objective="progress")
+    with pytest.raises(ValueError, match="bound must be one of"):
+        get_planner("mpc")(perc, 0.05, candidates=cs, bound="max")

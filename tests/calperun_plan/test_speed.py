@@ -383,3 +383,24 @@ def test_registry_entry_follows_the_straightest_candidate():
     assert boole.status == "ok"
     with pytest.raises(ValueError, match="does not take"):
         get_planner("speed")(perc, 0.05, candidates=cs, objective="progress")
+    with pytest.raises(ValueError, match="bound must be one of"):
+        get_planner("speed")(perc, 0.05, candidates=cs, bound="max")
+
+
+def test_registry_path_defaults_and_the_bound_charge():
+    from calperun_plan.select import paper_candidates
+    from calperun_plan.speed import registry_path, undetected_for_bound
+
+    perc = static_object(mu=16.0, n_timesteps=5)
+    cs = paper_candidates()
+    path, horizon = registry_path(perc, cs)
+    assert path is cs[12] and horizon == cs.n_steps  # w = 0: the straight one
+    given = cs[3]
+    assert registry_path(perc, cs, given) == (given, cs.n_steps)
+    path, horizon = registry_path(perc)
+    assert horizon is None and path.dt == perc.dt and path.n_steps == 4
+    np.testing.assert_allclose(path.poses[:, 0], 10.0 * perc.dt * np.arange(5))
+    assert undetected_for_bound(SpeedSettings(), "boole").undetected == "per_step"
+    assert undetected_for_bound(SpeedSettings(), "union").undetected == "static"
+    per_step = SpeedSettings(undetected="per_step")
+    assert undetected_for_bound(per_step, "union") is per_step
