@@ -92,13 +92,13 @@ from calperun_plan.speed import (
     _capacity,
     _check_dt,
     _horizon,
-    _positive,
     optimize_speed,
     registry_path,
     stop_corridors,
     undetected_for_bound,
 )
 from calperun_plan.trajectories import Footprint, Trajectory
+from perception._validation import positive
 
 UNDETECTED_MODES = ("static", "per_step")
 
@@ -119,7 +119,7 @@ class Vehicle:
     footprint: Footprint = field(default_factory=Footprint)
 
     def __post_init__(self):
-        _positive(self.wheelbase, "vehicle.wheelbase")
+        positive(self.wheelbase, "vehicle.wheelbase")
         if not isinstance(self.footprint, Footprint):
             raise ValueError("vehicle.footprint must be a Footprint")
 
@@ -155,7 +155,7 @@ class MPCLimits:
     def __post_init__(self):
         for name in ("speed", "acceleration", "deceleration", "steering", "steering_rate",
                      "lateral_acceleration", "lateral_deviation"):
-            _positive(getattr(self, name), f"limits.{name}")
+            positive(getattr(self, name), f"limits.{name}")
 
 
 @dataclass(frozen=True)
@@ -186,7 +186,7 @@ class MPCWeights:
         for name in ("lateral", "heading", "speed", "progress", "progress_all", "acceleration",
                      "steering",
                      "acceleration_rate", "steering_rate", "slack"):
-            _positive(getattr(self, name), f"weights.{name}", allow_zero=True)
+            positive(getattr(self, name), f"weights.{name}", allow_zero=True)
 
 
 @dataclass(frozen=True)
@@ -209,7 +209,7 @@ class SolverOptions:
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"solver.{name} must be a non-negative integer, got {v!r}")
         for name in ("tol", "acceptable_tol", "max_cpu_time"):
-            _positive(getattr(self, name), f"solver.{name}")
+            positive(getattr(self, name), f"solver.{name}")
 
 
 @dataclass(frozen=True)
@@ -274,11 +274,11 @@ class MPCSettings:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"settings.{name} must be a positive integer, got {v!r}")
-        _positive(self.support_smoothing, "settings.support_smoothing")
-        _positive(self.violation_tolerance, "settings.violation_tolerance")
+        positive(self.support_smoothing, "settings.support_smoothing")
+        positive(self.violation_tolerance, "settings.violation_tolerance")
         if not isinstance(self.terminal_braking, bool):
             raise ValueError("settings.terminal_braking must be a bool")
-        _positive(self.undetected_spacing, "settings.undetected_spacing")
+        positive(self.undetected_spacing, "settings.undetected_spacing")
 
 
 # ---------------------------------------------------------------------------------------------

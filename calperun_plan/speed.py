@@ -83,6 +83,7 @@ from calperun_plan.chance import (
 from calperun_plan.plan import Plan, Risk
 from calperun_plan.risk import check_bound
 from calperun_plan.trajectories import Footprint, Trajectory
+from perception._validation import positive
 from perception.regions import RegionSet
 
 UNDETECTED_MODES = ("static", "per_step")
@@ -121,9 +122,9 @@ class SpeedLimits:
 
     def __post_init__(self):
         for name in ("speed", "acceleration", "deceleration", "lateral_acceleration"):
-            _positive(getattr(self, name), f"limits.{name}")
+            positive(getattr(self, name), f"limits.{name}")
         if self.jerk is not None:
-            _positive(self.jerk, "limits.jerk")
+            positive(self.jerk, "limits.jerk")
 
 
 @dataclass(frozen=True)
@@ -204,21 +205,13 @@ class SpeedSettings:
         if not isinstance(self.terminal_braking, bool):
             raise ValueError("settings.terminal_braking must be a bool")
         for name in ("path_spacing", "undetected_spacing", "slab_sigmas", "solver_tolerance"):
-            _positive(getattr(self, name), f"settings.{name}")
+            positive(getattr(self, name), f"settings.{name}")
         for name in ("progress_weight", "acceleration_weight", "jerk_weight"):
-            _positive(getattr(self, name), f"settings.{name}", allow_zero=True)
+            positive(getattr(self, name), f"settings.{name}", allow_zero=True)
         for name in ("max_iterations", "solver_max_iter", "undetected_points"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"settings.{name} must be a positive integer, got {v!r}")
-
-
-def _positive(v, name, allow_zero=False):
-    ok = isinstance(v, int | float | np.floating) and not isinstance(v, bool) and np.isfinite(v)
-    if not ok or v < 0 or (v == 0 and not allow_zero):
-        raise ValueError(f"{name} must be a finite number {'>=' if allow_zero else '>'} 0, "
-                         f"got {v!r}")
-    return float(v)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -915,7 +908,7 @@ def optimize_speed(perception, path, risk_budget, horizon: int | None = None,
         if default_v0 is None:
             raise ValueError("initial_speed is required when path is a pose array")
         initial_speed = default_v0
-    v0 = _positive(initial_speed, "initial_speed", allow_zero=True)
+    v0 = positive(initial_speed, "initial_speed", allow_zero=True)
 
     frame = _Frame(perception, poses, n_steps, dt, v0, limits, settings, budget)
     evaluator = _Evaluator(frame, perception)
@@ -986,7 +979,7 @@ def _horizon(horizon, perception, path_steps) -> int:
 def _check_dt(dt, perception) -> float:
     if dt is None:
         return float(perception.dt)
-    dt = _positive(dt, "dt")
+    dt = positive(dt, "dt")
     if not np.isclose(dt, perception.dt, rtol=1e-9, atol=1e-12):
         raise ValueError(f"dt ({dt} s) must equal the perception's dt ({perception.dt} s): "
                          "step k is compared with the perception's timestep k")

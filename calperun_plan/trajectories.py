@@ -12,6 +12,8 @@ import numpy as np
 import shapely
 from shapely.geometry import Polygon
 
+from perception._validation import positive
+
 #: Sub-steps per trajectory step when sweeping the footprint. The swept area is the union of
 #: convex hulls of consecutive sub-step footprints; for the paper's sharpest turn (0.3 rad per
 #: 5 m step) the outer corner's arc departs from its hull chord by under 5 mm.
@@ -41,9 +43,7 @@ class Footprint:
 
     def __post_init__(self):
         for name in ("length", "width"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and np.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a finite positive number, got {v!r}")
+            positive(getattr(self, name), name)
 
     @property
     def circumradius(self) -> float:
@@ -93,11 +93,10 @@ class Trajectory:
             raise ValueError(f"poses must have shape (N+1, 3) with N >= 1, got {poses.shape}")
         if not np.all(np.isfinite(poses)):
             raise ValueError("poses contain NaN or infinite values")
-        if not (np.isfinite(self.dt) and self.dt > 0):
-            raise ValueError(f"dt must be a finite positive number, got {self.dt!r}")
+        dt = positive(self.dt, "dt")
         poses.setflags(write=False)
         object.__setattr__(self, "poses", poses)
-        object.__setattr__(self, "dt", float(self.dt))
+        object.__setattr__(self, "dt", dt)
 
     @property
     def n_steps(self) -> int:
@@ -280,10 +279,8 @@ def trajectory_set(speeds=(10.0,), turn_rates=PAPER_TURN_RATES, steps: int = 4,
         raise ValueError(f"turn_rates must be a non-empty set of finite values, got {turn_rates}")
     if int(steps) != steps or steps < 1:
         raise ValueError(f"steps must be a positive integer, got {steps!r}")
-    if not (np.isfinite(dt) and dt > 0):
-        raise ValueError(f"dt must be a finite positive number, got {dt!r}")
-    if not (np.isfinite(braking_deceleration) and braking_deceleration > 0):
-        raise ValueError(f"braking_deceleration must be > 0, got {braking_deceleration!r}")
+    dt = positive(dt, "dt")
+    braking_deceleration = positive(braking_deceleration, "braking_deceleration")
     out = [
         Trajectory(constant_turn_poses(v, w, int(steps), dt), dt, name=f"v={v:g} w={w:+.3f}")
         for v in speeds

@@ -12,6 +12,8 @@ import json
 import math
 from dataclasses import dataclass, field, fields
 
+from perception._validation import positive
+
 Pair = tuple[float, float]
 
 #: The ETH/UCY scenes the simulator knows by name (those of the full data set).
@@ -240,7 +242,7 @@ class SimulatorSettings:
             elif isinstance(f.default, tuple):
                 object.__setattr__(self, f.name, self._check_pair(f.name, value))
             else:
-                object.__setattr__(self, f.name, self._check_number(f.name, value))
+                object.__setattr__(self, f.name, positive(value, f.name, allow_zero=True))
         unit = ("straight_fraction", "detect_probability", "occlusion_factor",
                 "detection_persistence", "halo_fraction", "outlier_probability",
                 "ghost_fraction", "background_time_correlation")
@@ -261,8 +263,7 @@ class SimulatorSettings:
                           "missed_spread_scale", "background_correlation_length", "centre_sd",
                           "fp_confidence", "outlier_scale")
         for name in positive_names:
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+            positive(getattr(self, name), name)
         if self.pedestrian_radius[0] <= 0:
             raise ValueError(f"pedestrian_radius must be > 0, got {self.pedestrian_radius}")
         if self.ego_speed_range[0] < 0:
@@ -270,22 +271,11 @@ class SimulatorSettings:
         if self.sidewalk_spacing[0] <= 0 or self.crossing_spacing[0] <= 0:
             raise ValueError("sidewalk_spacing and crossing_spacing must be > 0")
 
-    @staticmethod
-    def _check_number(name, value) -> float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ValueError(f"{name} must be a number, got {value!r}")
-        value = float(value)
-        if not math.isfinite(value):
-            raise ValueError(f"{name} must be finite, got {value}")
-        if value < 0:
-            raise ValueError(f"{name} must be >= 0, got {value}")
-        return value
-
     @classmethod
     def _check_pair(cls, name, value) -> Pair:
         if not isinstance(value, tuple | list) or len(value) != 2:
             raise ValueError(f"{name} must be a pair of numbers, got {value!r}")
-        lo, hi = (cls._check_number(name, v) for v in value)
+        lo, hi = (positive(v, name, allow_zero=True) for v in value)
         if lo > hi and name != "origin":
             raise ValueError(f"{name} must be (low, high) with low <= high, got {(lo, hi)}")
         return (lo, hi)

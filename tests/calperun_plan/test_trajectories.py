@@ -44,7 +44,7 @@ def test_footprint_corners_match_rotated_rectangle():
 
 
 @pytest.mark.parametrize("kw", [{"length": 0}, {"width": -1.0}, {"length": float("nan")},
-                                {"width": float("inf")}])
+                                {"width": float("inf")}, {"length": "4.5"}])
 def test_footprint_rejects_bad_sizes(kw):
     name = next(iter(kw))
     with pytest.raises(ValueError, match=name):
@@ -152,6 +152,7 @@ def test_trajectory_properties():
         (np.zeros((3, 3)), 0.0, "dt"),
         (np.zeros((3, 3)), float("nan"), "dt"),
         (np.zeros((3, 3)), -0.5, "dt"),
+        (np.zeros((3, 3)), "0.5", "dt"),
     ],
 )
 def test_trajectory_rejects_bad_input(poses, dt, match):
@@ -171,6 +172,8 @@ def test_trajectory_rejects_bad_input(poses, dt, match):
         ({"steps": 2.5}, "steps"),
         ({"dt": 0.0}, "dt"),
         ({"braking_deceleration": 0.0}, "braking_deceleration"),
+        ({"dt": None}, "dt"),
+        ({"braking_deceleration": "6"}, "braking_deceleration"),
     ],
 )
 def test_trajectory_set_rejects_bad_input(kw, match):
