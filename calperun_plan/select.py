@@ -22,7 +22,7 @@ import numpy as np
 
 from calperun_plan.chance import check_budget
 from calperun_plan.plan import Plan, register_planner
-from calperun_plan.risk import CorridorSet, candidate_risks, check_bound, risk_of
+from calperun_plan.risk import CorridorSet, RiskTable, candidate_risks, check_bound, risk_of
 from calperun_plan.trajectories import Footprint, Trajectory, paper_trajectories
 
 #: Objectives by name: each maps a trajectory to a cost to minimise.
@@ -97,7 +97,8 @@ def select_index(risks, costs, risk_budget, fallback: int) -> tuple[int, str]:
 
 
 def select_trajectory(perception, candidates, risk_budget, objective="progress", *,
-                      footprint: Footprint | None = None, bound: str = "union") -> Plan:
+                      footprint: Footprint | None = None, bound: str = "union",
+                      table: RiskTable | None = None) -> Plan:
     """Best candidate by ``objective`` among those with risk <= ``risk_budget``.
 
     Parameters
@@ -114,6 +115,9 @@ def select_trajectory(perception, candidates, risk_budget, objective="progress",
         Ego footprint; ignored when ``candidates`` is a CorridorSet (which carries its own).
     bound : {"union", "boole"}, default="union"
         How the risk is computed (see :mod:`calperun_plan.risk`).
+    table : RiskTable, optional
+        :func:`~calperun_plan.risk.candidate_risks` of this perception, candidates and bound,
+        when the caller has it already (e.g. to plan one frame under several budgets).
 
     Returns
     -------
@@ -142,7 +146,10 @@ def select_trajectory(perception, candidates, risk_budget, objective="progress",
         raise ValueError("candidates must include a braking trajectory (braking=True) as the "
                          "fallback")
     costs = objective_costs(corridors.trajectories, objective)
-    table = candidate_risks(perception, corridors, bound)
+    if table is None:
+        table = candidate_risks(perception, corridors, bound)
+    elif len(table.total) != len(corridors):
+        raise ValueError(f"table has {len(table.total)} candidates, expected {len(corridors)}")
     index, status = select_index(table.total, costs, b, fallback)
     risk = risk_of(perception, corridors, index, bound, table)
     info = {"index": index, "candidate_risks": table.total.copy(),

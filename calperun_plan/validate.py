@@ -20,7 +20,7 @@ import numpy as np
 import shapely
 from scipy import stats
 
-from calperun_plan.risk import CorridorSet, candidate_risks, check_bound
+from calperun_plan.risk import BOUNDS, CorridorSet, candidate_risks, check_bound
 from perception.atomic import atomic_write, save_figure, write_json
 
 
@@ -224,12 +224,24 @@ def _check_methods(methods, calibrator) -> tuple[str, ...]:
     return methods
 
 
-def _perceive(frame, method, calibrator):
+def _perceive_all(frame, methods, calibrator) -> dict:
+    """Each method's Perception of one frame; obj-cal calibrates the uncal detections instead
+    of detecting again (both detect on the raw probabilities)."""
     import perception
 
     if calibrator is None:
-        return perception.perceive(frame.grid(), frame.centres, dt=frame.dt)
-    return calibrator.perceive(frame, method)
+        return {"uncal": perception.perceive(frame.grid(), frame.centres, dt=frame.dt)}
+    out = {}
+    raw = None
+    reuse = hasattr(calibrator, "calibrate_perception")
+    for method in methods:
+        if reuse and method in ("uncal", "obj-cal"):
+            if raw is None:
+                raw = calibrator.perceive(frame, "uncal")
+            out[method] = raw if method == "uncal" else calibrator.calibrate_perception(raw)
+        else:
+            out[method] = calibrator.perceive(frame, method)
+    return out
 
 
 @dataclass
@@ -536,7 +548,12 @@ def evaluate_logs(dataset, frames=None, calibrator=None, *, methods=METHODS,
 
     from calperun_plan.chance import check_budget
     from calperun_plan.plan import get_planner
-    from calperun_plan.select import objective_costs, paper_candidates, select_index
+    from calperun_plan.select import (
+        objective_costs,
+        paper_candidates,
+        select_index,
+        select_trajectory,
+    )
 
     methods = _check_methods(methods, calibrator)
     bound = check_bound(bound)
@@ -585,10 +602,12 @@ def evaluate_logs(dataset, frames=None, calibrator=None, *, methods=METHODS,
                              f"need {cs.n_steps + 1}")
         per_step = collision_labels(cs, frame.gt_objects, frame.gt_radii)
         labels[f] = per_step.any(axis=1)
+        perceptions = _perceive_all(frame, methods, calibrator)
         for method in methods:
-            perc = _perceive(frame, method, calibrator)
-            for b_name in ("union", "boole"):
-                predict(f"{method} ROQ {b_name}", f, candidate_risks(perc, cs, b_name).total)
+            perc = perceptions[method]
+            tables = {b_name: candidate_risks(perc, cs, b_name) for b_name in BOUNDS}
+            for b_name, table in tables.items():
+                predict(f"{method} ROQ {b_name}", f, table.total)
             if cost_maps and method in ("uncal", "pw-cal"):
                 risk = cost_map_risk(perc.grid, cs)
                 predict(f"{method} cost map", f, risk)
@@ -597,7 +616,11 @@ def evaluate_logs(dataset, frames=None, calibrator=None, *, methods=METHODS,
                     record(f"{method} cost map", f, b, labels[f, j], status == "fallback",
                            risk[j], cs.trajectories[j].progress)
             for b, budget in enumerate(budgets):
-                plan = plan_fn(perc, budget, candidates=cs, bound=bound, **planner_settings)
+                if planner == "select" and not planner_settings:
+                    # The risks do not depend on the budget: reuse this frame's table.
+                    plan = select_trajectory(perc, cs, budget, bound=bound, table=tables[bound])
+                else:
+                    plan = plan_fn(perc, budget, candidates=cs, bound=bound, **planner_settings)
                 j = position.get(id(plan.trajectory))
                 if j is None:  # a planner that builds its own trajectory
                     hit = collision_labels([plan.trajectory], frame.gt_objects,
