@@ -25,14 +25,14 @@ paper's comparison from the same dataset.
 
 Run::
 
-    python examples/calibrate_your_model.py            # 320 frames, about 2 minutes
-    python examples/calibrate_your_model.py --quick    # 60 frames, about 15 s
+    python examples/calibrate_your_model.py            # 320 frames, about 40 s
+    python examples/calibrate_your_model.py --quick    # 60 frames, about 10 s
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import math
 import sys
 import tempfile
 import warnings
@@ -41,12 +41,14 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
+from perception.atomic import save_figure, write_json
 from perception.calibration import PerceptionCalibrator, region_tiles
 from perception.evaluation import collect_statistics, summarise
 from perception.io import open_dataset, split_by_sequence, write_model_outputs
 from perception.metrics import brier, ece, miscalibration_area, nll
 from perception.plots import reliability_diagrams
 from perception.scenes import SimulatorSettings, simulate_frames
+from perception.tables import format_table
 
 NAME = "calibrate_your_model"
 METHODS = ("uncal", "pw-cal", "obj-cal")
@@ -86,14 +88,13 @@ def default_out() -> Path:
     return out
 
 
-def table(headers, rows) -> str:
-    """A right-aligned plain-text table (floats with 4 decimals)."""
-    cells = [[f"{v:.4f}" if isinstance(v, float) else str(v) for v in r] for r in rows]
-    widths = [max([len(h)] + [len(r[i]) for r in cells]) for i, h in enumerate(headers)]
-    lines = ["  ".join(h.rjust(w) for h, w in zip(headers, widths)),
-             "  ".join("-" * w for w in widths)]
-    lines += ["  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in cells]
-    return "\n".join(lines)
+def without_nan(value):
+    """``value`` with every NaN (an undefined metric) replaced by None, since JSON has no NaN."""
+    if isinstance(value, dict):
+        return {k: without_nan(v) for k, v in value.items()}
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
 
 
 # ------------------------------------------------------------------------------------------------
@@ -206,8 +207,9 @@ def main(argv=None) -> int:
                          row["detections"]])
     print("\nPresence calibration on the test frames (a detection is a true positive when its "
           "99% mask covers a ground-truth cell)")
-    print(table(["t", "method", "ECE (10 bins)", "ECE (equal size)", "NLL", "Brier",
-                 "mean presence", "true-positive share", "detections"], rows))
+    print(format_table(["t", "method", "ECE (10 bins)", "ECE (equal size)", "NLL", "Brier",
+                        "mean presence", "true-positive share", "detections"], rows,
+                       floatfmt=".4f"))
     for t in stats.timesteps:
         before = report["presence"][f"uncal t={t}"]["ece"]
         after = report["presence"][f"obj-cal t={t}"]["ece"]
@@ -232,16 +234,16 @@ def main(argv=None) -> int:
              "undetected_ece_uncal", "undetected_ece_obj_cal"], rows[-1][1:]))
     print("\nThe other maps (before -> after): pixel ECE (15 bins); location miscalibration "
           "area per axis; undetected-object ECE on tiles free of detections")
-    print(table(["t", "pixel uncal", "pixel pw-cal", "distance uncal", "distance obj-cal",
-                 "direction uncal", "direction obj-cal", "undetected uncal",
-                 "undetected obj-cal"], rows))
+    print(format_table(["t", "pixel uncal", "pixel pw-cal", "distance uncal",
+                        "distance obj-cal", "direction uncal", "direction obj-cal",
+                        "undetected uncal", "undetected obj-cal"], rows, floatfmt=".4f"))
 
     # A reliability diagram per method: bars on the diagonal are calibrated.
     last = stats.timesteps[-1]
     fig = reliability_diagrams({m: stats.presence[(m, 0)] for m in METHODS}, n_bins=10,
                                suptitle=f"Presence on {len(test)} test frames, t = 0")
-    fig.savefig(args.out / "presence_reliability.png", dpi=110)
-    (args.out / "calibration_report.json").write_text(json.dumps(report, indent=1))
+    save_figure(fig, args.out / "presence_reliability.png", dpi=110)
+    write_json(args.out / "calibration_report.json", without_nan(report))
     print(f"\nwrote {saved}, {args.out / 'calibration_report.json'} and "
           f"{args.out / 'presence_reliability.png'} (t = 0; the maps cover t = 0..{last})")
     return 0

@@ -24,15 +24,14 @@ plan) and, when it fitted one, ``calibration.json``.
 
 Run::
 
-    python examples/quickstart.py                 # about 30 s (fits a calibration first)
-    python examples/quickstart.py --quick         # a few seconds
+    python examples/quickstart.py                 # about 40 s (fits a calibration first)
+    python examples/quickstart.py --quick         # about 10 s
     python examples/quickstart.py --calibration my_calibration.json --budget 0.01
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import warnings
@@ -42,9 +41,11 @@ import numpy as np
 
 import perception
 from calperun_plan import CorridorSet, paper_trajectories, select_trajectory
+from perception.atomic import save_figure, write_json
 from perception.calibration import PerceptionCalibrator, region_tiles
 from perception.io import open_dataset
 from perception.scenes import SimulatorSettings, simulate_frames
+from perception.tables import format_table
 
 NAME = "quickstart"
 
@@ -101,16 +102,6 @@ def default_out() -> Path:
     if (repo / "pyproject.toml").is_file() and Path.cwd().resolve().is_relative_to(repo):
         out = Path(tempfile.gettempdir()) / "calperun-examples" / f"{NAME}-output"
     return out
-
-
-def table(headers, rows) -> str:
-    """A right-aligned plain-text table (floats with 4 decimals)."""
-    cells = [[f"{v:.4f}" if isinstance(v, float) else str(v) for v in r] for r in rows]
-    widths = [max([len(h)] + [len(r[i]) for r in cells]) for i, h in enumerate(headers)]
-    lines = ["  ".join(h.rjust(w) for h, w in zip(headers, widths)),
-             "  ".join("-" * w for w in widths)]
-    lines += ["  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in cells]
-    return "\n".join(lines)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -236,8 +227,7 @@ def draw(frame, raw, perc, corridors, roq, plan, out_path: Path):
     ax_roq.set_ylabel("ROQ of the corridor (collision probability)")
     ax_roq.set_title("region occupancy of the 25 corridors", fontsize=9)
     ax_roq.legend(fontsize=7)
-    fig.savefig(out_path, dpi=110)
-    return out_path
+    return save_figure(fig, out_path, dpi=110)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -271,8 +261,8 @@ def main(argv=None) -> int:
              f"{r.presence:.3f}", float(r.presence_probability), float(c.presence_probability),
              f"{np.sqrt(np.linalg.eigvalsh(c.cov).max()):.2f}"]
             for i, (r, c) in enumerate(dets)]
-    print(table(["#", "x [m]", "y [m]", "dist [m]", "raw score", "presence uncal",
-                 "presence obj-cal", "largest sd obj-cal [m]"], rows))
+    print(format_table(["#", "x [m]", "y [m]", "dist [m]", "raw score", "presence uncal",
+                        "presence obj-cal", "largest sd obj-cal [m]"], rows, floatfmt=".4f"))
 
     # 4. The ROQ of every candidate's corridor (everything the ego footprint sweeps in 2 s),
     #    against the objects as perceived now; query() also returns the two parts.
@@ -283,8 +273,8 @@ def main(argv=None) -> int:
     rows = [[t.name, float(q_raw.occupancy[i]), float(q_cal.detected[i]),
              float(q_cal.undetected[i]), float(q_cal.occupancy[i])]
             for i, t in enumerate(corridors.trajectories)]
-    print(table(["candidate", "ROQ uncal", "obj-cal detected", "obj-cal undetected",
-                 "ROQ obj-cal"], rows))
+    print(format_table(["candidate", "ROQ uncal", "obj-cal detected", "obj-cal undetected",
+                        "ROQ obj-cal"], rows, floatfmt=".4f"))
 
     # 5. Plan: the most progress among candidates whose claimed risk meets the budget.
     plan = select_trajectory(perc, corridors, args.budget)
@@ -321,7 +311,8 @@ def main(argv=None) -> int:
         "plan_uncal": {"trajectory": plan_raw.trajectory.name, "status": plan_raw.status,
                        "risk": plan_raw.risk.total},
     }
-    (args.out / "quickstart.json").write_text(json.dumps(summary, indent=1))
+    # (write_json and save_figure write atomically: a temporary file, then a rename.)
+    write_json(args.out / "quickstart.json", summary)
     fig_path = draw(frame, raw, perc, corridors, q_cal.occupancy, plan,
                     args.out / "quickstart.png")
     print(f"\nwrote {args.out / 'quickstart.json'} and {fig_path}")

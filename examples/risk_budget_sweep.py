@@ -26,15 +26,14 @@ Writes into ``--out``: ``dataset.zarr`` (when simulated), ``calibration.json`` (
 
 Run::
 
-    python examples/risk_budget_sweep.py                     # 800 frames, about 3 minutes
-    python examples/risk_budget_sweep.py --planner mpc       # nonlinear MPC, about 8 minutes
-    python examples/risk_budget_sweep.py --quick             # 60 frames, about 15 s
+    python examples/risk_budget_sweep.py                     # 800 frames, about 2 minutes
+    python examples/risk_budget_sweep.py --planner mpc       # nonlinear MPC, about 10 minutes
+    python examples/risk_budget_sweep.py --quick             # 60 frames, about 10 s
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import warnings
@@ -45,7 +44,8 @@ from tqdm.auto import tqdm
 
 import perception
 from calperun_plan import CorridorSet, get_planner, paper_trajectories, planner_names
-from calperun_plan.validate import SweepResult, collision_labels, json_safe, save_figure
+from calperun_plan.validate import SweepResult, collision_labels, json_safe
+from perception.atomic import save_figure, write_json
 from perception.calibration import PerceptionCalibrator, region_tiles
 from perception.io import open_dataset, split_by_sequence
 from perception.scenes import SimulatorSettings, simulate_dataset
@@ -230,7 +230,7 @@ def main(argv=None) -> int:
                         "calibration_frames": int(len(fit_part)),
                         "confidence": args.confidence, "dataset": str(ds.path)},
            "sweep": json_safe(sweep.summary())}
-    (args.out / "sweep.json").write_text(json.dumps(doc, indent=1))
+    write_json(args.out / "sweep.json", doc)
     fig_path = save_figure(sweep.figure(), args.out / "sweep.png")
     print(f"\nwrote {args.out / 'sweep.json'} and {fig_path}")
     return 0

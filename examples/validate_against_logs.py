@@ -29,7 +29,7 @@ Writes into ``--out``: ``dataset.zarr`` (when simulated), ``calibration.json`` (
 
 Run::
 
-    python examples/validate_against_logs.py            # 800 frames, about 2 minutes
+    python examples/validate_against_logs.py            # 800 frames, about 2.5 minutes
     python examples/validate_against_logs.py --quick    # 60 frames, about 15 s
     python examples/validate_against_logs.py --dataset my_model.zarr --calibration cal.json
 """
@@ -37,7 +37,6 @@ Run::
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import warnings
@@ -53,12 +52,13 @@ from calperun_plan.validate import (
     collision_labels,
     cost_map_risk,
     json_safe,
-    save_figure,
 )
+from perception.atomic import save_figure, write_json
 from perception.calibration import PerceptionCalibrator, region_tiles
 from perception.io import open_dataset, split_by_sequence
 from perception.metrics import auc
 from perception.scenes import SimulatorSettings, simulate_dataset
+from perception.tables import format_table
 
 NAME = "validate_against_logs"
 METHODS = ("uncal", "pw-cal", "obj-cal")
@@ -116,16 +116,6 @@ def default_out() -> Path:
     if (repo / "pyproject.toml").is_file() and Path.cwd().resolve().is_relative_to(repo):
         out = Path(tempfile.gettempdir()) / "calperun-examples" / f"{NAME}-output"
     return out
-
-
-def table(headers, rows) -> str:
-    """A right-aligned plain-text table (floats with 4 decimals)."""
-    cells = [[f"{v:.4f}" if isinstance(v, float) else str(v) for v in r] for r in rows]
-    widths = [max([len(h)] + [len(r[i]) for r in cells]) for i, h in enumerate(headers)]
-    lines = ["  ".join(h.rjust(w) for h, w in zip(headers, widths)),
-             "  ".join("-" * w for w in widths)]
-    lines += ["  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in cells]
-    return "\n".join(lines)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -213,8 +203,8 @@ def main(argv=None) -> int:
     print(f"\nPredicted collision probability vs logged collisions: {len(test)} frames x "
           f"{len(corridors)} candidates; {labels.mean():.4f} of them collide; "
           f"{int(ev.mixed.sum())} frames have both colliding and safe candidates")
-    print(table(["predictor", "NLL", "Brier", "AUC (pooled)", "AUC (per frame)", "mean p"],
-                rows))
+    print(format_table(["predictor", "NLL", "Brier", "AUC (pooled)", "AUC (per frame)",
+                        "mean p"], rows, floatfmt=".4f"))
     print(f"(observed collision rate {labels.mean():.4f}: a calibrated predictor's mean p is "
           "close to it; lower NLL and Brier are better, higher AUC is better)")
 
@@ -227,7 +217,7 @@ def main(argv=None) -> int:
     doc = {"test_frames": int(len(test)), "candidates": len(corridors),
            "collision_rate": float(labels.mean()), "mixed_frames": int(ev.mixed.sum()),
            "table": json_safe(doc_rows)}
-    (args.out / "validation_table.json").write_text(json.dumps(doc, indent=1))
+    write_json(args.out / "validation_table.json", doc)
     print(f"\nwrote {args.out / 'validation_table.json'}, {figs['reliability']} and "
           f"{figs['reliability_boole']}")
     return 0

@@ -32,9 +32,11 @@ def is_probability(v) -> bool:
 
 
 # ------------------------------------------------------------------------------------------------
-def test_quickstart(tmp_path, capsys):
+def test_quickstart(tmp_path, capsys, monkeypatch):
     from perception.calibration import PerceptionCalibrator
 
+    # As on a machine without the full track files: the simulator uses the packaged sample.
+    monkeypatch.setattr("perception.scenes.eth_ucy._SHARED", tmp_path / "no-track-files")
     example = load("quickstart")
     assert example.main(["--quick", "--out", str(tmp_path / "fit")]) == 0
     printed = capsys.readouterr().out
@@ -102,7 +104,7 @@ def test_calibrate_your_model(tmp_path, capsys):
     assert_png(tmp_path / "presence_reliability.png")
 
 
-@pytest.mark.parametrize("planner", ["select", "speed"])
+@pytest.mark.parametrize("planner", ["select", pytest.param("speed", marks=pytest.mark.slow)])
 def test_risk_budget_sweep(tmp_path, capsys, planner):
     args = ["--quick", "--out", str(tmp_path), "--planner", planner]
     if planner != "select":  # the optimiser is slower: fewer frames, one method
