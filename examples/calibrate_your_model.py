@@ -196,6 +196,8 @@ def main(argv=None) -> int:
     for t in stats.timesteps:
         for method in METHODS:
             p, y = stats.presence[(method, t)]
+            # (The log loss is taken on p kept 1e-6 away from 0 and 1: an uncalibrated
+            # presence of exactly 1 on a false positive would make it infinite.)
             row = {"ece": ece(p, y, n_bins=10, strategy="width"),
                    "ece_equal_size": ece(p, y, n_bins=10, strategy="size"),
                    "nll": nll(np.clip(p, 1e-6, 1 - 1e-6), y), "brier": brier(p, y),
@@ -239,13 +241,12 @@ def main(argv=None) -> int:
                         "undetected uncal", "undetected obj-cal"], rows, floatfmt=".4f"))
 
     # A reliability diagram per method: bars on the diagonal are calibrated.
-    last = stats.timesteps[-1]
     fig = reliability_diagrams({m: stats.presence[(m, 0)] for m in METHODS}, n_bins=10,
                                suptitle=f"Presence on {len(test)} test frames, t = 0")
     save_figure(fig, args.out / "presence_reliability.png", dpi=110)
     write_json(args.out / "calibration_report.json", without_nan(report))
     print(f"\nwrote {saved}, {args.out / 'calibration_report.json'} and "
-          f"{args.out / 'presence_reliability.png'} (t = 0; the maps cover t = 0..{last})")
+          f"{args.out / 'presence_reliability.png'}")
     return 0
 
 

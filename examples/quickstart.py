@@ -160,13 +160,26 @@ def get_calibration(args, frame, dataset, corridors: CorridorSet) -> tuple:
     # deployed planner would read from disk.
     path = calibrator.save(args.out / "calibration.json")
     loaded = PerceptionCalibrator.load(path)
-    probe = np.linspace(0.0, 1.0, 11)
-    assert np.allclose(loaded.calibrate_presence(probe), calibrator.calibrate_presence(probe))
+    same = same_maps(calibrator, loaded)
     pooled = calibrator.fit_summary_["pooled_fallbacks"]
-    note = f"fitted on {source}, saved to {path} and loaded back (identical maps)"
+    note = (f"fitted on {source}, saved to {path} and loaded back "
+            f"({'identical maps' if same else 'THE LOADED MAPS DIFFER'})")
     if pooled:
         note += f"\n  pooled over timesteps (too little data per timestep): {', '.join(pooled)}"
     return loaded, note
+
+
+def same_maps(a: PerceptionCalibrator, b: PerceptionCalibrator) -> bool:
+    """Whether two calibrations map probe values identically (pixel, presence and undetected
+    maps at every timestep)."""
+    probe = np.linspace(0.0, 1.0, 201)
+    if a.n_timesteps_ != b.n_timesteps_:
+        return False
+    checks = [(a.calibrate_probs(probe), b.calibrate_probs(probe))]
+    for t in range(a.n_timesteps_):
+        checks.append((a.calibrate_presence(probe, t), b.calibrate_presence(probe, t)))
+        checks.append((a.calibrate_undetected(probe, t), b.calibrate_undetected(probe, t)))
+    return all(np.array_equal(x, y) for x, y in checks)
 
 
 # ------------------------------------------------------------------------------------------------

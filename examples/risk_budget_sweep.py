@@ -219,6 +219,8 @@ def main(argv=None) -> int:
     # How to read it: "realized rate" counts every plan, braking fallbacks included; the
     # promise concerns the "ok" plans, whose claimed risk met the budget. "ok <= budget" is NO
     # when the whole confidence interval of their collision rate lies above the budget.
+    print("(realized rate: every plan, braking fallbacks included; ok plans: those whose claimed "
+          "risk met the budget, which the budget is a promise about)")
     for row in sweep.summary():
         if not row["ok_within_budget"]:
             print(f"  {row['method']} at budget {row['budget']:g}: ok plans collided at "

@@ -41,6 +41,7 @@ def test_quickstart(tmp_path, capsys, monkeypatch):
     assert example.main(["--quick", "--out", str(tmp_path / "fit")]) == 0
     printed = capsys.readouterr().out
     assert "Detected objects at t = 0" in printed and "Plan under budget 0.05" in printed
+    assert "loaded back (identical maps)" in printed
 
     # The calibration was saved and loads back.
     saved = tmp_path / "fit" / "calibration.json"
