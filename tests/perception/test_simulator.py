@@ -476,3 +476,18 @@ def test_cli_simulate(tmp_path, capsys):
     settings.write_text(json.dumps({"warp": 1}))
     assert cli_main(argv + ["--settings", str(settings), "--overwrite"]) == 2
     assert "unknown" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("option, value, message", [
+    ("--frames", "0", "expected a positive integer, got 0"),
+    ("--frames", "a", "expected a positive integer, got 'a'"),
+    ("--seed", "-1", "expected a non-negative integer, got -1"),
+    ("--seed", "1.5", "expected a non-negative integer, got '1.5'"),
+])
+def test_cli_simulate_rejects_bad_counts(tmp_path, capsys, option, value, message):
+    with pytest.raises(SystemExit) as exc:
+        cli_main(["simulate", option, value, "--out", str(tmp_path / "x.zarr")])
+    assert exc.value.code == 2
+    assert f"argument {option}: {message}" in capsys.readouterr().err
+    assert not (tmp_path / "x.zarr").exists()
+
