@@ -35,11 +35,7 @@ def render_gaussian_blobs(means, covs, masses, shape=(200, 200), resolution: flo
     ValueError
         If a cell would exceed probability 1 (reduce the mass or widen the blob).
     """
-    means = finite_array(means, "means").reshape(-1, 2)
-    covs = finite_array(covs, "covs").reshape(-1, 2, 2)
-    masses = finite_array(masses, "masses").reshape(-1)
-    if not len(means) == len(covs) == len(masses):
-        raise ValueError("means, covs and masses must have the same length")
+    means, covs, masses = _blobs(means, covs, masses)
     grid = BEVGrid(np.zeros((1, *shape)), resolution, origin)
     xx, yy = np.meshgrid(grid.row_x(), grid.col_y(), indexing="ij")
     out = np.zeros(shape)
@@ -52,6 +48,16 @@ def render_gaussian_blobs(means, covs, masses, shape=(200, 200), resolution: flo
     if out.max() > 1.0:
         raise ValueError(f"rendered probabilities exceed 1 (max {out.max():.3f})")
     return out
+
+
+def _blobs(means, covs, masses):
+    """Blob means (K, 2), covariances (K, 2, 2) and masses (K,), checked."""
+    means = finite_array(means, "means").reshape(-1, 2)
+    covs = finite_array(covs, "covs").reshape(-1, 2, 2)
+    masses = finite_array(masses, "masses").reshape(-1)
+    if not len(means) == len(covs) == len(masses):
+        raise ValueError("means, covs and masses must have the same length")
+    return means, covs, masses
 
 
 #: Patch half-sizes (cells) blobs are rounded up to, so that blobs of similar size are
@@ -150,11 +156,7 @@ def render_gaussian_intensity(means, covs, masses, shape=(200, 200), resolution:
     -------
     ndarray of shape ``shape``
     """
-    means = finite_array(means, "means").reshape(-1, 2)
-    covs = finite_array(covs, "covs").reshape(-1, 2, 2)
-    masses = finite_array(masses, "masses").reshape(-1)
-    if not len(means) == len(covs) == len(masses):
-        raise ValueError("means, covs and masses must have the same length")
+    means, covs, masses = _blobs(means, covs, masses)
     if np.any(masses < 0):
         raise ValueError("masses must be >= 0")
     grid = BEVGrid(np.zeros((1, *shape)), resolution, origin)

@@ -491,3 +491,14 @@ def test_cli_simulate_rejects_bad_counts(tmp_path, capsys, option, value, messag
     assert f"argument {option}: {message}" in capsys.readouterr().err
     assert not (tmp_path / "x.zarr").exists()
 
+
+@pytest.mark.parametrize("render", [render_gaussian_blobs, render_gaussian_intensity])
+@pytest.mark.parametrize("means, covs, masses, message", [
+    ([[1.0, 2.0]], [np.eye(2)] * 2, [1.0], "same length"),
+    ([[np.nan, 2.0]], [np.eye(2)], [1.0], "means contains NaN"),
+    ([[1.0, 2.0]], [[[np.inf, 0.0], [0.0, 1.0]]], [1.0], "covs contains NaN"),
+    ([[1.0, 2.0]], [np.eye(2)], ["a"], "masses must be a numeric array"),
+])
+def test_renderers_check_their_blobs_alike(render, means, covs, masses, message):
+    with pytest.raises(ValueError, match=message):
+        render(means, covs, masses)
