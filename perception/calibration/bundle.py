@@ -345,18 +345,14 @@ class PerceptionCalibrator:
     def calibrate_presence(self, presence, t: int = 0) -> np.ndarray:
         """Calibrated presence probabilities of raw presence values at timestep ``t``."""
         self._check_fitted()
-        p = np.asarray(presence, dtype=float)
-        if np.any(~np.isfinite(p)) or np.any(p < 0):
-            raise ValueError("presence must be finite and >= 0")
-        return self.presence_[self._t(t)].predict(np.minimum(p, 1.0))
+        p = _clipped_raw(presence, "presence")
+        return self.presence_[self._t(t)].predict(p)
 
     def calibrate_undetected(self, raw, t: int = 0) -> np.ndarray:
         """Calibrated p_uo of raw (unclipped) p_uo values at timestep ``t``."""
         self._check_fitted()
-        r = np.asarray(raw, dtype=float)
-        if np.any(~np.isfinite(r)) or np.any(r < 0):
-            raise ValueError("raw must be finite and >= 0")
-        return self.undetected_[self._t(t)].predict(np.minimum(r, 1.0))
+        r = _clipped_raw(raw, "raw")
+        return self.undetected_[self._t(t)].predict(r)
 
     def _t(self, t) -> int:
         if isinstance(t, bool) or int(t) != t or not 0 <= t < self.n_timesteps_:
@@ -560,6 +556,15 @@ class PerceptionCalibrator:
         if hasattr(self, "pixel_"):
             return f"PerceptionCalibrator(fitted, T={self.n_timesteps_})"
         return "PerceptionCalibrator()"
+
+
+def _clipped_raw(values, name: str) -> np.ndarray:
+    """Raw presence or p_uo values (finite, >= 0, possibly above 1: DESIGN §4) clipped to 1,
+    as the beta maps take them."""
+    r = np.asarray(values, dtype=float)
+    if np.any(~np.isfinite(r)) or np.any(r < 0):
+        raise ValueError(f"{name} must be finite and >= 0")
+    return np.minimum(r, 1.0)
 
 
 def _pooled_beta(p, y, what) -> BetaCalibrator:

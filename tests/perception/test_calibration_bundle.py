@@ -203,6 +203,19 @@ def test_errors(frames, fitted):
         PerceptionCalibrator(min_samples=1).fit(frames, [0])
 
 
+def test_raw_presence_and_undetected_values_are_checked_and_clipped_alike(fitted):
+    for method, name in ((fitted.calibrate_presence, "presence"),
+                         (fitted.calibrate_undetected, "raw")):
+        for bad in (-0.1, np.nan, [0.2, np.inf]):
+            with pytest.raises(ValueError, match=f"{name} must be finite and >= 0"):
+                method(bad)
+        got = method([0.0, 0.4, 1.0, 2.5], t=1)
+        assert got.shape == (4,) and got[3] == got[2]
+        assert np.all((got >= 0) & (got <= 1))
+        with pytest.raises(ValueError, match="t must be an integer"):
+            method(0.5, t=99)
+
+
 def test_footprint_radius_is_learned_from_validation_ground_truth(frames, fitted):
     radii = np.concatenate([np.concatenate([np.ravel(r) for r in frames[i].gt_radii])
                             for i in range(30)])
