@@ -194,8 +194,9 @@ def _simplify_outward(polygon):
 
     First a closing (grow, then shrink, by ``NOTCH_WIDTH``/2 with mitred corners) fills the
     hairline notches left where the outlines of overlapping hulls cross; it only adds area.
-    Then Douglas-Peucker moves the boundary by at most the tolerance, and growing by the
-    tolerance (mitred corners) restores containment.
+    Then Douglas-Peucker moves the boundary by about the tolerance, and growing by the
+    tolerance (mitred corners) restores containment; where GEOS's topology-preserving
+    simplification has moved a vertex farther, the growth is by that distance.
     """
     half = NOTCH_WIDTH / 2
     closed = shapely.buffer(shapely.buffer(polygon, half, join_style="mitre", mitre_limit=50.0),
@@ -209,7 +210,12 @@ def _simplify_outward(polygon):
     snug = shapely.buffer(simplified, 1e-9, join_style="mitre")
     if snug.covers(polygon):
         return snug
-    return shapely.buffer(simplified, CORRIDOR_TOLERANCE, join_style="mitre")
+    grown = shapely.buffer(simplified, CORRIDOR_TOLERANCE, join_style="mitre")
+    if grown.covers(polygon):
+        return grown
+    vertices = shapely.points(shapely.get_coordinates(polygon))
+    reach = float(np.max(shapely.distance(simplified, vertices)))
+    return shapely.buffer(simplified, reach + 1e-9, join_style="mitre")
 
 
 # ---------------------------------------------------------------------------------------------

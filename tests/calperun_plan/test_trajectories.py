@@ -10,6 +10,7 @@ from calperun_plan.trajectories import (
     PAPER_TURN_RATES,
     Footprint,
     Trajectory,
+    _simplify_outward,
     braking_poses,
     paper_trajectories,
     trajectory_set,
@@ -198,3 +199,18 @@ def test_prefix_corridors_are_nested_and_end_in_the_corridor(index):
         # Not much more than the steps it covers.
         exact = shapely.union_all(steps[: k + 1])
         assert prefixes[k].area - exact.area < 5 * CORRIDOR_TOLERANCE * exact.length
+
+
+def creeping_turn(n_steps):
+    """Poses of a footprint turning on the spot while creeping forward 0.1 mm per step."""
+    k = np.arange(n_steps + 1)
+    return np.column_stack([k * 1e-4, np.zeros(n_steps + 1), k * 1e-3])
+
+
+def test_simplification_contains_its_input_where_geos_oversteps_the_tolerance():
+    # GEOS's topology-preserving simplification of this union moves one vertex about 1.08 cm,
+    # past the 1 cm tolerance: growing back by the tolerance alone left a sliver uncovered.
+    union = shapely.union_all(Trajectory(creeping_turn(13), 0.5).step_corridors(Footprint()))
+    simplified = _simplify_outward(union)
+    assert shapely.buffer(simplified, 1e-9).covers(union)
+    assert simplified.area - union.area < 2 * CORRIDOR_TOLERANCE * union.length
