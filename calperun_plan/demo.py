@@ -111,9 +111,8 @@ def run_demo(out_dir, settings: DemoSettings = DemoSettings(), *, progress: bool
 
     from calperun_plan.commands._table import format_table
     from calperun_plan.select import paper_candidates
-    from calperun_plan.validate import evaluate_logs
+    from calperun_plan.validate import evaluate_logs, planning_calibrator
     from perception.atomic import atomic_write_text
-    from perception.calibration import PerceptionCalibrator, region_tiles
     from perception.evaluation import evaluate
     from perception.io import open_dataset
     from perception.scenes import SimulatorSettings, simulate_dataset
@@ -146,9 +145,7 @@ def run_demo(out_dir, settings: DemoSettings = DemoSettings(), *, progress: bool
     # fitted on the 10x20 m tiles of the grid (missed objects in one box ahead are too rare to
     # fit on) and on the candidates' corridors (the regions the planner asks about), over all
     # of them: the planner also asks about regions that touch detections.
-    calibrator = PerceptionCalibrator(
-        region_tiles(ds[0].grid().extent) + list(candidates.union.geometries),
-        undetected_fit="all", progress=progress)
+    calibrator = planning_calibrator(candidates, ds[0].grid().extent, progress=progress)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         calibration = evaluate(ds, out / "calibration", calibrator=calibrator,

@@ -224,6 +224,37 @@ def _check_methods(methods, calibrator) -> tuple[str, ...]:
     return methods
 
 
+def planning_calibrator(candidates: CorridorSet | None = None,
+                        extent=(-50.0, 50.0, -50.0, 50.0), **settings):
+    """An unfitted :class:`~perception.calibration.PerceptionCalibrator` for planning.
+
+    Its undetected-object map is fitted on the 10×20 m tiles of the grid and on the candidates'
+    corridors, over all of them (``undetected_fit="all"``). The corridors are the regions the
+    planner asks about, but missed pedestrians inside them are rare and the 26 overlapping
+    corridors count one missed pedestrian many times, so a map fitted on corridors alone rests
+    on few distinct events (and cannot be fitted at all on a few dozen frames); the tiles add
+    many independent regions of similar size. "all" rather than the paper's mask-free regions:
+    the planner also asks about regions that touch detections, where blur outside the masks
+    raises the raw value.
+
+    Parameters
+    ----------
+    candidates : CorridorSet, optional
+        Default: the paper's 25 trajectories plus braking.
+    extent : (x_min, x_max, y_min, y_max), default=(-50, 50, -50, 50)
+        Metric bounds of the grid the tiles cover (:attr:`perception.BEVGrid.extent`).
+    **settings
+        Other :class:`~perception.calibration.PerceptionCalibrator` settings.
+    """
+    from calperun_plan.select import paper_candidates
+    from perception.calibration import PerceptionCalibrator, region_tiles
+
+    cs = paper_candidates() if candidates is None else candidates
+    regions = region_tiles(extent) + list(cs.union.geometries)
+    settings.setdefault("undetected_fit", "all")
+    return PerceptionCalibrator(regions, **settings)
+
+
 def _perceive_all(frame, methods, calibrator) -> dict:
     """Each method's Perception of one frame; obj-cal calibrates the uncal detections instead
     of detecting again (both detect on the raw probabilities)."""

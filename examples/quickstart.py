@@ -41,8 +41,9 @@ import numpy as np
 
 import perception
 from calperun_plan import CorridorSet, paper_trajectories, select_trajectory
+from calperun_plan.validate import planning_calibrator
 from perception.atomic import save_figure, write_json
-from perception.calibration import PerceptionCalibrator, region_tiles
+from perception.calibration import PerceptionCalibrator
 from perception.io import open_dataset
 from perception.scenes import SimulatorSettings, simulate_frames
 from perception.tables import format_table
@@ -142,14 +143,10 @@ def get_calibration(args, frame, dataset, corridors: CorridorSet) -> tuple:
                                           settings=settings))
         source = f"{len(fit_frames)} simulated frames (seed {args.seed + 1})"
 
-    # The undetected-object map is fitted on the regions it will be asked about: the
-    # candidates' corridors. A missed pedestrian inside them is rare (a few per hundred
-    # frames), so the tiny --quick calibration adds the 10x20 m tiles over the grid to have
-    # some positives at all; its undetected probabilities are only a smoke test.
-    regions = list(corridors.union.geometries)
-    if args.quick:
-        regions += region_tiles(frame.grid().extent)
-    calibrator = PerceptionCalibrator(regions)
+    # The planner's calibration: its undetected-object map is fitted on the corridors the
+    # planner asks about and on 10x20 m tiles over the grid (missed pedestrians inside the
+    # corridors alone are too rare to fit a map on); see planning_calibrator.
+    calibrator = planning_calibrator(corridors, frame.grid().extent)
     with warnings.catch_warnings():
         # With few frames some per-timestep maps fall back to the pooled map; it is reported
         # below instead of as a warning.

@@ -44,9 +44,9 @@ from tqdm.auto import tqdm
 
 import perception
 from calperun_plan import CorridorSet, get_planner, paper_trajectories, planner_names
-from calperun_plan.validate import SweepResult, collision_labels, json_safe
+from calperun_plan.validate import SweepResult, collision_labels, json_safe, planning_calibrator
 from perception.atomic import save_figure, write_json
-from perception.calibration import PerceptionCalibrator, region_tiles
+from perception.calibration import PerceptionCalibrator
 from perception.io import open_dataset, split_by_sequence
 from perception.scenes import SimulatorSettings, simulate_dataset
 
@@ -150,13 +150,10 @@ def get_calibrator(args, ds, fit_part, corridors: CorridorSet):
         return PerceptionCalibrator.load(args.calibration)
     if args.methods == ["uncal"]:
         return None
-    # The undetected-object map is fitted on the corridors the planner will query. A missed
-    # pedestrian inside them is rare (a few per hundred frames), so the tiny --quick run adds
-    # the 10x20 m tiles over the grid to have some at all (its numbers are a smoke test).
-    regions = list(corridors.union.geometries)
-    if args.quick:
-        regions += region_tiles(ds[0].grid().extent)
-    calibrator = PerceptionCalibrator(regions)
+    # The planner's calibration: its undetected-object map is fitted on the corridors the
+    # planner queries and on 10x20 m tiles over the grid (missed pedestrians inside the
+    # corridors alone are too rare to fit a map on); see planning_calibrator.
+    calibrator = planning_calibrator(corridors, ds[0].grid().extent)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="too little validation data")
         calibrator.fit(ds, fit_part)

@@ -52,9 +52,10 @@ from calperun_plan.validate import (
     collision_labels,
     cost_map_risk,
     json_safe,
+    planning_calibrator,
 )
 from perception.atomic import save_figure, write_json
-from perception.calibration import PerceptionCalibrator, region_tiles
+from perception.calibration import PerceptionCalibrator
 from perception.io import open_dataset, split_by_sequence
 from perception.metrics import auc
 from perception.scenes import SimulatorSettings, simulate_dataset
@@ -141,13 +142,10 @@ def get_calibrator(args, ds, fit_part, corridors: CorridorSet) -> PerceptionCali
     if args.calibration is not None:
         print(f"calibration: loaded {args.calibration}")
         return PerceptionCalibrator.load(args.calibration)
-    # The undetected-object map is fitted on the corridors whose ROQ is judged here. Missed
-    # pedestrians inside them are rare, so the tiny --quick run adds the 10x20 m tiles over
-    # the grid to have some at all (its numbers are a smoke test).
-    regions = list(corridors.union.geometries)
-    if args.quick:
-        regions += region_tiles(ds[0].grid().extent)
-    calibrator = PerceptionCalibrator(regions)
+    # The planner's calibration: its undetected-object map is fitted on the corridors whose
+    # ROQ is judged here and on 10x20 m tiles over the grid (missed pedestrians inside the
+    # corridors alone are too rare to fit a map on); see planning_calibrator.
+    calibrator = planning_calibrator(corridors, ds[0].grid().extent)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="too little validation data")
         calibrator.fit(ds, fit_part)

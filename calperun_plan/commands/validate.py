@@ -3,7 +3,8 @@
 Steps: open a logged dataset (``--dataset``) or simulate one (``--simulate N``, written under
 ``--out``); split it by sequence into calibration and test frames; fit the perception
 calibration on the calibration frames (its undetected-object map on the candidates' own
-corridors, the region family the planner queries) or load one (``--calibration``); then, on the
+corridors, the region family the planner queries, and on 10x20 m tiles over the grid: see
+:func:`calperun_plan.validate.planning_calibrator`) or load one (``--calibration``); then, on the
 test frames only, evaluate every candidate's predicted collision probability against the
 logged labels and plan each frame under every budget with each perception method. Tables are
 printed; ``validation.json``, ``validation.npz`` and the figures are written under ``--out``.
@@ -37,6 +38,7 @@ def prepare(args):
     str describing what was done)
     """
     from calperun_plan.select import paper_candidates
+    from calperun_plan.validate import planning_calibrator
     from perception.io import open_dataset, split_by_sequence
 
     notes = []
@@ -70,8 +72,8 @@ def prepare(args):
         calibrator = calibrator_class().load(args.calibration)
         notes.append(f"loaded calibration {args.calibration}")
     elif needs_fit:
-        corridors = paper_candidates()
-        calibrator = calibrator_class()(list(corridors.union.geometries)).fit(ds, fit_part)
+        calibrator = planning_calibrator(paper_candidates(), ds[0].grid().extent)
+        calibrator.fit(ds, fit_part)
         saved = calibrator.save(out / "calibration.json")
         notes.append(f"fitted calibration on {len(fit_part)} frames "
                      f"({len(set(ds.sequences[i] for i in fit_part))} sequences), saved {saved}")
