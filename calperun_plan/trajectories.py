@@ -24,6 +24,11 @@ CORRIDOR_TOLERANCE = 0.01
 #: Concave notches narrower than this (metres) are filled: they are artefacts of the union of
 #: hulls, not features of a swept rectangle.
 NOTCH_WIDTH = 0.1
+#: Prefix corridors are the corridor clipped to the steps swept so far, each grown by this
+#: margin (metres, bevelled corners). It exceeds the corridor's own distance from the exact
+#: sweep (the tolerance, up to √2 of it at mitred corners), so the clip cuts across the
+#: corridor ahead of the last step swept and leaves its sides alone.
+PREFIX_MARGIN = 2 * CORRIDOR_TOLERANCE
 
 
 @dataclass(frozen=True)
@@ -136,19 +141,26 @@ class Trajectory:
     def prefix_corridors(self, footprint: Footprint) -> list[Polygon]:
         """Area swept during steps 1..k, for k = 1..N; the last one is :meth:`corridor`.
 
-        Built incrementally, prefix k = simplified (prefix k-1 ∪ step k), so the prefixes are
-        nested (up to floating point): occupancy probabilities of consecutive prefixes never
-        decrease and their differences are first-collision probabilities per step. Each
-        simplification grows the boundary by at most ``CORRIDOR_TOLERANCE``, so prefix k lies
-        within (k + 1) tolerances of the exact sweep.
+        The corridor is the union of the step corridors, simplified once; prefix k < N is the
+        corridor clipped to steps 1..k, each grown by :data:`PREFIX_MARGIN`. The clipping
+        regions grow with k, so the prefixes are nested (up to floating point): occupancy
+        probabilities of consecutive prefixes never decrease and their differences are
+        first-collision probabilities per step. Each prefix contains its steps; before the
+        last, it lies within ``PREFIX_MARGIN`` of them, however many steps there are. (No
+        prefix is simplified again from the one before: that grew each by up to a tolerance
+        per step, tens of centimetres over the speed planner's stopping points.)
         """
         key = ("prefixes", footprint)
         if key not in self._cache:
             steps = self.step_corridors(footprint)
-            prefixes = [steps[0]]
-            for step in steps[1:]:
-                prefixes.append(_simplify_outward(shapely.union(prefixes[-1], step)))
-            self._cache[key] = prefixes
+            corridor = (steps[0] if len(steps) == 1
+                        else _simplify_outward(shapely.union_all(steps)))
+            prefixes, reach = [], None
+            for step in steps[:-1]:
+                grown = shapely.buffer(step, PREFIX_MARGIN, join_style="bevel")
+                reach = grown if reach is None else shapely.union(reach, grown)
+                prefixes.append(shapely.intersection(corridor, reach))
+            self._cache[key] = prefixes + [corridor]
         return list(self._cache[key])
 
     def corridor(self, footprint: Footprint) -> Polygon:

@@ -214,3 +214,36 @@ def test_simplification_contains_its_input_where_geos_oversteps_the_tolerance():
     simplified = _simplify_outward(union)
     assert shapely.buffer(simplified, 1e-9).covers(union)
     assert simplified.area - union.area < 2 * CORRIDOR_TOLERANCE * union.length
+
+
+def gentle_curve(n_steps, spacing=1.0, curvature=0.02):
+    """Poses every ``spacing`` metres along a circle (the speed planner's stopping points)."""
+    th = curvature * spacing * np.arange(n_steps + 1)
+    return np.column_stack([np.sin(th) / curvature, (1 - np.cos(th)) / curvature, th])
+
+
+@pytest.mark.parametrize("poses", [gentle_curve(60), gentle_curve(30, spacing=0.01),
+                                   creeping_turn(20)], ids=["curve", "short-steps", "creep"])
+def test_prefix_corridors_do_not_inflate_with_the_number_of_steps(poses):
+    from calperun_plan.trajectories import PREFIX_MARGIN
+
+    fp = Footprint()
+    traj = Trajectory(poses, 1.0)
+    steps = traj.step_corridors(fp)
+    prefixes = traj.prefix_corridors(fp)
+    exact = steps[0]
+    for k, prefix in enumerate(prefixes):
+        if k:
+            exact = shapely.union(exact, steps[k])
+            assert shapely.buffer(prefix, 1e-9).covers(prefixes[k - 1])
+        assert shapely.buffer(prefix, 1e-9).covers(exact)
+        # Farthest reach of the prefix outside the exact sweep of its steps: the margin of the
+        # clip before the last step, the corridor's simplification at the last.
+        outline = shapely.segmentize(prefix.exterior, 0.02)
+        reach = shapely.distance(shapely.points(shapely.get_coordinates(outline)), exact).max()
+        if k < len(prefixes) - 1:
+            assert reach <= PREFIX_MARGIN + 1e-9
+            assert prefix.area - exact.area < PREFIX_MARGIN * exact.length
+        else:
+            assert reach < 3 * CORRIDOR_TOLERANCE
+            assert prefix.area - exact.area < 1.5 * CORRIDOR_TOLERANCE * exact.length
