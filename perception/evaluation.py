@@ -27,6 +27,7 @@ import numpy as np
 
 from perception.atomic import atomic_write_text, save_figure, write_json
 from perception.calibration.bundle import (
+    AXES,
     METHODS,
     PerceptionCalibrator,
     default_region,
@@ -53,7 +54,6 @@ METRICS_VERSION = 1
 #: Location variants: raw Gaussians of uncal / pw-cal detections, the full quantile remapping
 #: and its Gaussian summary (what the ROQ integrates).
 LOCATION_VARIANTS = ("uncal", "pw-cal", "obj-cal", "obj-cal (Gaussian)")
-AXES = ("distance", "direction")
 
 
 @dataclass

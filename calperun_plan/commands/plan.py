@@ -16,9 +16,8 @@ import numpy as np
 from calperun_plan.plan import Plan, get_planner, planner_names
 from calperun_plan.risk import BOUNDS, CorridorSet, corridor_risks
 from calperun_plan.select import paper_candidates
+from calperun_plan.validate import METHODS
 from perception.tables import format_table
-
-METHODS = ("uncal", "pw-cal", "obj-cal")
 
 
 def walking_frame(rng: np.random.Generator, n_objects: int, n_timesteps: int = 5,
