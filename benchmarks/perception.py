@@ -104,7 +104,7 @@ class Reference:
         level = np.exp(-0.5 * mahalanobis_threshold(0.99))
         presences, masses = [], []
         for mean, cov in zip(means, covs):
-            rv = multivariate_normal(mean, cov)
+            rv = multivariate_normal(mean, cov, allow_singular=True)  # one-cell components
             pdf = rv.pdf(self.centres).ravel()
             mask = pdf >= level * rv.pdf(mean)  # inside the 99% iso-contour
             union |= mask

@@ -109,7 +109,6 @@ def run_demo(out_dir, settings: DemoSettings = DemoSettings(), *, progress: bool
     """
     import warnings
 
-    from calperun_plan.commands._table import format_table
     from calperun_plan.select import paper_candidates
     from calperun_plan.validate import evaluate_logs, planning_calibrator
     from perception.atomic import atomic_write_text
@@ -117,6 +116,7 @@ def run_demo(out_dir, settings: DemoSettings = DemoSettings(), *, progress: bool
     from perception.io import open_dataset
     from perception.scenes import SimulatorSettings, simulate_dataset
     from perception.scenes.eth_ucy import packaged_data_dir
+    from perception.tables import format_table
 
     _check(settings)
     out = Path(out_dir)
@@ -236,14 +236,9 @@ def _sweep_summary(summary: list[dict], confidence: float):
 
 
 def _markdown(headers, rows, floatfmt=".4g") -> str:
-    def cell(v):
-        if isinstance(v, float):
-            return "–" if math.isnan(v) else format(v, floatfmt)
-        return str(v)
+    from perception.tables import format_table
 
-    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
-    lines += ["| " + " | ".join(cell(v) for v in r) + " |" for r in rows]
-    return "\n".join(lines)
+    return format_table(headers, rows, floatfmt, markdown=True)
 
 
 def _report(settings, ds, calibration, planning, files, out, timings) -> str:
