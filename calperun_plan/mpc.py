@@ -65,7 +65,7 @@ Horizon and timing follow :func:`calperun_plan.speed.optimize_speed`: ``dt`` mus
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import casadi as ca
 import numpy as np
@@ -153,9 +153,8 @@ class MPCLimits:
     lateral_deviation: float = 2.0
 
     def __post_init__(self):
-        for name in ("speed", "acceleration", "deceleration", "steering", "steering_rate",
-                     "lateral_acceleration", "lateral_deviation"):
-            positive(getattr(self, name), f"limits.{name}")
+        for f in fields(self):
+            positive(getattr(self, f.name), f"limits.{f.name}")
 
 
 @dataclass(frozen=True)
@@ -183,10 +182,8 @@ class MPCWeights:
     slack: float = 1e4
 
     def __post_init__(self):
-        for name in ("lateral", "heading", "speed", "progress", "progress_all", "acceleration",
-                     "steering",
-                     "acceleration_rate", "steering_rate", "slack"):
-            positive(getattr(self, name), f"weights.{name}", allow_zero=True)
+        for f in fields(self):
+            positive(getattr(self, f.name), f"weights.{f.name}", allow_zero=True)
 
 
 @dataclass(frozen=True)
