@@ -124,23 +124,12 @@ class GMMFit:
         """Weighted mean log-likelihood of ``X`` under the mixture (scikit-learn's ``score``)."""
         X = np.asarray(X, dtype=float)
         w = np.ones(len(X)) if sample_weight is None else np.asarray(sample_weight, dtype=float)
-        log_prob = _log_gaussians(X, self.means, self.covariances) + np.log(self.weights)
-        return float(np.dot(w, _logsumexp_rows(log_prob)) / w.sum())
-
-
-def _log_gaussians(X, means, covs) -> np.ndarray:
-    """log N(x_n | mean_k, cov_k) for all n, k with closed-form 2×2 algebra, shape (N, K)."""
-    a, b, c = covs[:, 0, 0], covs[:, 0, 1], covs[:, 1, 1]
-    det = a * c - b * b
-    d0 = X[:, 0, None] - means[None, :, 0]
-    d1 = X[:, 1, None] - means[None, :, 1]
-    maha = (c * d0 * d0 - 2.0 * b * d0 * d1 + a * d1 * d1) / det
-    return -_LOG_2PI - 0.5 * np.log(det) - 0.5 * maha
-
-
-def _logsumexp_rows(a: np.ndarray) -> np.ndarray:
-    top = a.max(axis=1)
-    return top + np.log(np.exp(a - top[:, None]).sum(axis=1))
+        shift = (w @ X) / w.sum()  # centred, as in the fit, for well-conditioned features
+        coeffs = _log_density_coefficients(self.weights, self.means - shift, self.covariances)
+        log_prob = _features(X - shift) @ coeffs
+        top = log_prob.max(axis=1)
+        log_norm = top + np.log(np.exp(log_prob - top[:, None]).sum(axis=1))
+        return float(np.dot(w, log_norm) / w.sum())
 
 
 def _features(X: np.ndarray) -> np.ndarray:
