@@ -264,9 +264,8 @@ def _perceive_all(frame, methods, calibrator) -> dict:
         return {"uncal": perception.perceive(frame.grid(), frame.centres, dt=frame.dt)}
     out = {}
     raw = None
-    reuse = hasattr(calibrator, "calibrate_perception")
     for method in methods:
-        if reuse and method in ("uncal", "obj-cal"):
+        if method in ("uncal", "obj-cal"):
             if raw is None:
                 raw = calibrator.perceive(frame, "uncal")
             out[method] = raw if method == "uncal" else calibrator.calibrate_perception(raw)

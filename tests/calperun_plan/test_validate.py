@@ -184,10 +184,13 @@ class ScaledCalibrator:
         if method == "pw-cal":
             return perception.perceive(frame.probs.astype(float) ** 2, frame.centres,
                                        dt=frame.dt)
-        raw = perception.perceive(frame.grid(), frame.centres, dt=frame.dt)
+        return self.calibrate_perception(
+            perception.perceive(frame.grid(), frame.centres, dt=frame.dt))
+
+    def calibrate_perception(self, raw):
         per_t = [[perception.Detection(d.mean, d.cov, d.presence / 2, d.mask, d.t)
                   for d in raw.objects(t)] for t in range(raw.n_timesteps)]
-        return perception.Perception(per_t, raw._undetected, dt=frame.dt, grid=raw.grid)
+        return perception.Perception(per_t, raw._undetected, dt=raw.dt, grid=raw.grid)
 
 
 def test_evaluate_logs_end_to_end(dataset, tmp_path):
