@@ -98,7 +98,7 @@ from calperun_plan.speed import (
     undetected_for_bound,
 )
 from calperun_plan.trajectories import Footprint, Trajectory
-from perception._validation import positive
+from perception.validation import positive
 
 UNDETECTED_MODES = ("static", "per_step")
 

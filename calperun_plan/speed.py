@@ -83,8 +83,8 @@ from calperun_plan.chance import (
 from calperun_plan.plan import Plan, Risk
 from calperun_plan.risk import check_bound
 from calperun_plan.trajectories import Footprint, Trajectory
-from perception._validation import positive
 from perception.regions import RegionSet
+from perception.validation import positive
 
 UNDETECTED_MODES = ("static", "per_step")
 #: Constant events, in the order they are preferred at equal cost.

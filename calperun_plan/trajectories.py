@@ -12,7 +12,7 @@ import numpy as np
 import shapely
 from shapely.geometry import Polygon
 
-from perception._validation import positive
+from perception.validation import positive
 
 #: Sub-steps per trajectory step when sweeping the footprint. The swept area is the union of
 #: convex hulls of consecutive sub-step footprints; for the paper's sharpest turn (0.3 rad per

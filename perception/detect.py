@@ -23,9 +23,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from perception._validation import finite_array, positive, probability
 from perception.detection import Detection
 from perception.grid import BEVGrid
+from perception.validation import finite_array, positive, probability
 
 _EPS = np.finfo(np.float64).eps
 _LOG_2PI = np.log(2.0 * np.pi)

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from perception._validation import finite_array, positive, real_number
+from perception.validation import finite_array, positive, real_number
 
 #: Default footprint radius of a pedestrian in metres (about half an adult's shoulder width).
 #: Such a disc touches four 0.5 m cells in most placements; pass the radius of your data where

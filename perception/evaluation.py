@@ -47,6 +47,7 @@ from perception.metrics import (
 )
 from perception.regions import RegionSet, as_region, cell_masks
 from perception.tables import format_table
+from perception.validation import check_fitted
 
 #: Name and version of ``metrics.json``.
 METRICS_FORMAT = "calperun-evaluation"
@@ -122,8 +123,9 @@ def collect_statistics(dataset, frames, calibrator: PerceptionCalibrator, region
     from tqdm.auto import tqdm
 
     if not isinstance(calibrator, PerceptionCalibrator):
-        raise ValueError("calibrator must be a PerceptionCalibrator")
-    calibrator._check_fitted()
+        raise TypeError("calibrator must be a PerceptionCalibrator, got "
+                        f"{type(calibrator).__name__}")
+    check_fitted(calibrator, "pixel_")
     box_region = as_region(default_region() if region is None else region, "region")
     indices = np.asarray(frames)
     if indices.ndim != 1 or indices.size == 0 or not np.issubdtype(indices.dtype, np.integer):

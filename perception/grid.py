@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from perception._validation import finite_array, index, positive, probability_array
+from perception.validation import finite_array, index, positive, probability_array
 
 
 class BEVGrid:

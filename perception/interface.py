@@ -18,7 +18,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from perception._validation import index, positive
 from perception.detect import detect_objects
 from perception.detection import PEDESTRIAN_RADIUS, Detection
 from perception.grid import BEVGrid
@@ -30,6 +29,7 @@ from perception.occupancy import (
     undetected_mass,
 )
 from perception.regions import RegionSet, cell_sums, prefix_sums
+from perception.validation import index, positive
 
 
 class GridUndetected:

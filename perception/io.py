@@ -36,9 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
-from perception._validation import finite_array, positive, probability_array
 from perception.detection import PEDESTRIAN_RADIUS
 from perception.grid import BEVGrid
+from perception.validation import finite_array, positive, probability_array
 
 #: Name written into every store, checked on reading.
 FORMAT_NAME = "calperun-dataset"

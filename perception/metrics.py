@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import xlogy
 
-from perception._validation import finite_array, probability_array
+from perception.validation import finite_array, probability_array
 
 STRATEGIES = ("width", "size")
 

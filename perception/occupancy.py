@@ -16,10 +16,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from perception._validation import positive, probability
 from perception.detection import Detection
 from perception.grid import BEVGrid
 from perception.regions import RegionSet, as_region, cell_sums, gaussian_mass
+from perception.validation import positive, probability
 
 
 def _regions(region) -> tuple[RegionSet, bool]:

@@ -17,9 +17,9 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 
-from perception._validation import positive
 from perception.detection import PEDESTRIAN_RADIUS
 from perception.regions import RegionSet, as_region
+from perception.validation import positive
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.special import expit
 
-from perception._validation import finite_array, probability_array
+from perception.validation import check_fitted, finite_array, probability_array
 
 _EPS = np.finfo(np.float64).eps
 #: Ridge on a and b relative to the total sample weight. Negligible on data whose classes
@@ -154,13 +154,9 @@ class BetaCalibrator:
         _, a, b, c = best
         return a, b, c
 
-    def _check_fitted(self):
-        if not hasattr(self, "c_"):
-            raise ValueError("this BetaCalibrator is not fitted yet; call fit first")
-
     def decision_function(self, p) -> np.ndarray:
         """The calibrated log-odds ``c + a ln p - b ln(1 - p)``, p moved into [eps, 1 - eps]."""
-        self._check_fitted()
+        check_fitted(self, "c_")
         p = probability_array(p, "p").astype(np.float64, copy=False)
         X = _features(p.ravel())
         z = np.full(p.size, self.c_)
@@ -178,7 +174,7 @@ class BetaCalibrator:
     # serialisation ------------------------------------------------------------------------
     def to_dict(self) -> dict:
         """Learned state as plain JSON types."""
-        self._check_fitted()
+        check_fitted(self, "c_")
         return {"kind": "beta", "a": self.a_, "b": self.b_, "c": self.c_,
                 "n_samples": self.n_samples_}
 

@@ -46,7 +46,6 @@ import shapely
 from scipy.stats import norm
 from shapely.geometry import box, mapping, shape
 
-from perception._validation import positive
 from perception.atomic import write_json
 from perception.calibration.beta import BetaCalibrator
 from perception.calibration.labels import axis_frame, axis_sds, label_timestep
@@ -56,6 +55,7 @@ from perception.detection import PEDESTRIAN_RADIUS, Detection
 from perception.grid import BEVGrid
 from perception.interface import GridUndetected, Perception, perceive
 from perception.regions import RegionSet, as_region, cell_masks
+from perception.validation import check_fitted, positive
 
 #: Name and version written into every saved calibration, checked when loading.
 FORMAT_NAME = "calperun-perception-calibration"
@@ -333,24 +333,20 @@ class PerceptionCalibrator:
         return self
 
     # ----------------------------------------------------------------------------------------
-    def _check_fitted(self):
-        if not hasattr(self, "pixel_"):
-            raise ValueError("this PerceptionCalibrator is not fitted yet; call fit or load")
-
     def calibrate_probs(self, probs) -> np.ndarray:
         """Pixel-wise calibrated probabilities (same shape)."""
-        self._check_fitted()
+        check_fitted(self, "pixel_")
         return self.pixel_.predict(probs)
 
     def calibrate_presence(self, presence, t: int = 0) -> np.ndarray:
         """Calibrated presence probabilities of raw presence values at timestep ``t``."""
-        self._check_fitted()
+        check_fitted(self, "pixel_")
         p = _clipped_raw(presence, "presence")
         return self.presence_[self._t(t)].predict(p)
 
     def calibrate_undetected(self, raw, t: int = 0) -> np.ndarray:
         """Calibrated p_uo of raw (unclipped) p_uo values at timestep ``t``."""
-        self._check_fitted()
+        check_fitted(self, "pixel_")
         r = _clipped_raw(raw, "raw")
         return self.undetected_[self._t(t)].predict(r)
 
@@ -361,7 +357,7 @@ class PerceptionCalibrator:
 
     def calibrate_detection(self, detection: Detection) -> Detection:
         """The obj-cal version of a raw detection: calibrated presence, rescaled Gaussian."""
-        self._check_fitted()
+        check_fitted(self, "pixel_")
         if not isinstance(detection, Detection):
             raise ValueError(f"detection must be a Detection, got {type(detection).__name__}")
         t = self._t(detection.t)
@@ -395,7 +391,7 @@ class PerceptionCalibrator:
         ndarray (2,)
             (distance, direction) CDF values in [0, 1].
         """
-        self._check_fitted()
+        check_fitted(self, "pixel_")
         t = self._t(detection.t)
         u, v = axis_frame(detection.mean)
         sd_r, sd_t = axis_sds(detection)
@@ -424,7 +420,7 @@ class PerceptionCalibrator:
             Detections keep their 99% masks; under "obj-cal" they carry calibrated presence and
             rescaled Gaussians, and ``undetected(region, t)`` is the calibrated p_uo.
         """
-        self._check_fitted()
+        check_fitted(self, "pixel_")
         if method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {method!r}")
         dt = 0.5
@@ -461,7 +457,7 @@ class PerceptionCalibrator:
             Calibrated detections (same masks and track ids) and calibrated undetected-object
             probabilities.
         """
-        self._check_fitted()
+        check_fitted(self, "pixel_")
         if not isinstance(raw, Perception) or raw.grid is None:
             raise ValueError("raw must be a Perception made from a grid (perception.perceive)")
         if raw.n_timesteps > self.n_timesteps_:
@@ -476,7 +472,7 @@ class PerceptionCalibrator:
     # ----------------------------------------------------------------------------------------
     def to_dict(self) -> dict:
         """Settings and learned state as plain JSON types."""
-        self._check_fitted()
+        check_fitted(self, "pixel_")
         regions = self._regions()
         return {
             "format": FORMAT_NAME,

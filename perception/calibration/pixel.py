@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 from sklearn.isotonic import isotonic_regression
 
-from perception._validation import finite_array, probability_array
+from perception.validation import check_fitted, finite_array, probability_array
 
 
 class PixelCounts:
@@ -224,20 +224,16 @@ class PixelCalibrator:
         self.n_val_ = n_val
         return self
 
-    def _check_fitted(self):
-        if not hasattr(self, "x_thresholds_"):
-            raise ValueError("this PixelCalibrator is not fitted yet; call fit first")
-
     def predict(self, p) -> np.ndarray:
         """Calibrated probabilities in [floor_, ceiling_], same shape as ``p`` (float64)."""
-        self._check_fitted()
+        check_fitted(self, "x_thresholds_")
         p = probability_array(p, "p")
         out = np.interp(p.astype(np.float64, copy=False), self.x_thresholds_, self.y_thresholds_)
         return np.clip(out, self.floor_, self.ceiling_)
 
     def to_dict(self) -> dict:
         """Learned state as plain JSON types (floats survive JSON exactly via repr)."""
-        self._check_fitted()
+        check_fitted(self, "x_thresholds_")
         def setting(v):
             return v if v is None or isinstance(v, str) else float(v)
 

@@ -21,7 +21,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.stats import norm
 
-from perception._validation import finite_array, probability_array
+from perception.validation import check_fitted, finite_array, probability_array
 
 #: Probability levels (midpoints of 1000 equal pieces) on which the Gaussian summary is fitted.
 _LEVELS = (np.arange(1000) + 0.5) / 1000
@@ -99,13 +99,9 @@ class QuantileCalibrator:
         fit = least_squares(residual, [med, np.log(max(s0, 1e-3))], xtol=1e-12, ftol=1e-12)
         return float(fit.x[0]), float(np.exp(fit.x[1]))
 
-    def _check_fitted(self):
-        if not hasattr(self, "x_knots_"):
-            raise ValueError("this QuantileCalibrator is not fitted yet; call fit first")
-
     def predict(self, q) -> np.ndarray:
         """Recalibrated CDF values ``R(q)`` in [0, 1], same shape as ``q``."""
-        self._check_fitted()
+        check_fitted(self, "x_knots_")
         q = probability_array(q, "q").astype(np.float64, copy=False)
         return np.interp(q, self.x_knots_, self.y_knots_)
 
@@ -116,13 +112,13 @@ class QuantileCalibrator:
 
     def gaussian_cdf(self, z) -> np.ndarray:
         """The Gaussian summary's CDF of a standardised error: ``Φ((z - shift_) / scale_)``."""
-        self._check_fitted()
+        check_fitted(self, "x_knots_")
         z = finite_array(z, "z")
         return norm.cdf((z - self.shift_) / self.scale_)
 
     def to_dict(self) -> dict:
         """Learned state as plain JSON types."""
-        self._check_fitted()
+        check_fitted(self, "x_knots_")
         return {"kind": "quantile", "max_knots": int(self.max_knots),
                 "n_samples": self.n_samples_, "x": self.x_knots_.tolist(),
                 "y": self.y_knots_.tolist(), "shift": self.shift_, "scale": self.scale_}

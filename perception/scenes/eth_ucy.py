@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from perception._validation import positive
+from perception.validation import positive
 
 #: Seconds between rows of the original files.
 FRAME_PERIOD = 0.4

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from perception._validation import finite_array
 from perception.grid import BEVGrid
+from perception.validation import finite_array
 
 
 def render_gaussian_blobs(means, covs, masses, shape=(200, 200), resolution: float = 0.5,

@@ -12,7 +12,7 @@ import json
 import math
 from dataclasses import dataclass, field, fields
 
-from perception._validation import positive
+from perception.validation import positive
 
 Pair = tuple[float, float]
 

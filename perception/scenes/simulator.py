@@ -27,7 +27,6 @@ Randomness: frame i of sequence k depends only on ``(seed, k, i)``.
 from __future__ import annotations
 
 import math
-import numbers
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,6 +40,7 @@ from perception.scenes.eth_ucy import SceneTracks, load_scenes
 from perception.scenes.render import gaussian_patches
 from perception.scenes.settings import KNOWN_SCENES, SimulatorSettings
 from perception.scenes.synthetic import random_walker_scene
+from perception.validation import integer
 
 #: Scene sources :func:`simulate_frames` accepts.
 SOURCES = ("eth-ucy", "synthetic")
@@ -119,18 +119,11 @@ def simulate_dataset(path, n_frames: int, source: str = "eth-ucy", seed: int = 0
                          total=n_frames)
 
 
-def _integer(value, name: str, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
-        kind = "a positive" if minimum == 1 else "a non-negative"
-        raise ValueError(f"{name} must be {kind} integer, got {value!r}")
-    return int(value)
-
-
 def _check_args(n_frames, source, seed, settings):
-    n_frames = _integer(n_frames, "n_frames", 1)
+    n_frames = integer(n_frames, "n_frames", minimum=1)
     if source not in SOURCES:
         raise ValueError(f"source must be one of {SOURCES}, got {source!r}")
-    seed = _integer(seed, "seed", 0)
+    seed = integer(seed, "seed", minimum=0)
     settings = SimulatorSettings() if settings is None else settings
     if not isinstance(settings, SimulatorSettings):
         raise ValueError(f"settings must be a SimulatorSettings, got {type(settings).__name__}")
@@ -272,7 +265,7 @@ def simulate_sequence(index: int, n_frames: int, source: str = "eth-ucy", seed: 
     perception.io.Frame
     """
     n_frames, seed, settings = _check_args(n_frames, source, seed, settings)
-    index = _integer(index, "index", 0)
+    index = integer(index, "index", minimum=0)
     if n_frames > settings.sequence_length:
         raise ValueError(f"n_frames must be <= settings.sequence_length "
                          f"({settings.sequence_length}), got {n_frames}")

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from perception._validation import positive
 from perception.scenes.eth_ucy import SceneTracks
+from perception.validation import positive
 
 
 def random_walker_scene(rng: np.random.Generator, n_steps: int, dt: float = 0.5, *,

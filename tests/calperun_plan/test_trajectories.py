@@ -48,7 +48,7 @@ def test_footprint_corners_match_rotated_rectangle():
                                 {"width": float("inf")}, {"length": "4.5"}])
 def test_footprint_rejects_bad_sizes(kw):
     name = next(iter(kw))
-    with pytest.raises(ValueError, match=name):
+    with pytest.raises((ValueError, TypeError), match=name):
         Footprint(**kw)
 
 
@@ -157,7 +157,7 @@ def test_trajectory_properties():
     ],
 )
 def test_trajectory_rejects_bad_input(poses, dt, match):
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises((ValueError, TypeError), match=match):
         Trajectory(poses, dt)
 
 
@@ -178,7 +178,7 @@ def test_trajectory_rejects_bad_input(poses, dt, match):
     ],
 )
 def test_trajectory_set_rejects_bad_input(kw, match):
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises((ValueError, TypeError), match=match):
         trajectory_set(**kw)
 
 

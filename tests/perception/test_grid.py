@@ -63,5 +63,5 @@ def test_bad_geometry_and_timestep():
     grid = BEVGrid(np.zeros((2, 4, 4)))
     with pytest.raises(ValueError, match=r"t must be in \[0, 1\]"):
         grid.frame(2)
-    with pytest.raises(ValueError, match="t must be an integer"):
+    with pytest.raises(TypeError, match="t must be an integer"):
         grid.frame(0.5)

@@ -93,7 +93,7 @@ def test_a_sequence_does_not_depend_on_how_many_frames_follow():
 def test_bad_arguments(kwargs, name):
     args = dict(n_frames=2, source="eth-ucy", seed=0)
     args.update(kwargs)
-    with pytest.raises(ValueError, match=name):
+    with pytest.raises((ValueError, TypeError), match=name):
         simulate_frames(**args)  # raised by the call itself, before any frame
 
 
@@ -131,7 +131,7 @@ def test_settings_round_trip_through_json():
     (dict(false_positive_rate="3"), "false_positive_rate"),
 ])
 def test_settings_reject_bad_values_naming_the_field(change, name):
-    with pytest.raises(ValueError, match=name):
+    with pytest.raises((ValueError, TypeError), match=name):
         SimulatorSettings(**change)
 
 
@@ -500,5 +500,5 @@ def test_cli_simulate_rejects_bad_counts(tmp_path, capsys, option, value, messag
     ([[1.0, 2.0]], [np.eye(2)], ["a"], "masses must be a numeric array"),
 ])
 def test_renderers_check_their_blobs_alike(render, means, covs, masses, message):
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises((ValueError, TypeError), match=message):
         render(means, covs, masses)

@@ -1,7 +1,10 @@
-"""Argument checks shared by the perception package.
+"""Argument checks shared by both packages (``perception`` and ``calperun_plan``).
 
-Every public function validates at its boundary and raises a ``ValueError`` that names the
-offending argument, so a user never meets an ``IndexError`` deep inside the numerics.
+Every public function validates at its boundary and raises an error that names the offending
+argument, so a user never meets an ``IndexError`` deep inside the numerics. As in scikit-learn,
+a value of the wrong *type* raises ``TypeError`` and a wrong *value* raises ``ValueError``; an
+estimator used before ``fit`` raises :class:`NotFittedError` (both a ``ValueError`` and an
+``AttributeError``).
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ def finite_array(value, name: str, *, ndim: int | tuple[int, ...] | None = None,
     try:
         arr = np.asarray(value, dtype=dtype)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} must be a numeric array, got {type(value).__name__}") from exc
+        raise TypeError(f"{name} must be a numeric array, got {type(value).__name__}") from exc
     if ndim is not None:
         allowed = (ndim,) if isinstance(ndim, int) else ndim
         if arr.ndim not in allowed:
@@ -65,7 +68,7 @@ def real_number(value, name: str) -> float:
     """Return ``value`` as a finite float."""
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         if not (isinstance(value, np.ndarray) and value.ndim == 0):
-            raise ValueError(f"{name} must be a real number, got {type(value).__name__}")
+            raise TypeError(f"{name} must be a real number, got {type(value).__name__}")
     x = float(value)
     if not np.isfinite(x):
         raise ValueError(f"{name} must be finite, got {x}")
@@ -81,11 +84,61 @@ def positive(value, name: str, *, allow_zero: bool = False) -> float:
     return x
 
 
+def integer(value, name: str, *, minimum: int | None = None, maximum: int | None = None) -> int:
+    """Return ``value`` as a Python int within ``[minimum, maximum]`` (either bound optional).
+
+    ``bool`` is refused (it is an ``int`` subclass, but ``True`` frames or steps are a mistake).
+    """
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be an integer, got {type(value).__name__}")
+    i = int(value)
+    if minimum is not None and i < minimum:
+        kind = {0: "a non-negative integer", 1: "a positive integer"}.get(
+            minimum, f"an integer >= {minimum}")
+        raise ValueError(f"{name} must be {kind}, got {i}")
+    if maximum is not None and i > maximum:
+        raise ValueError(f"{name} must be an integer <= {maximum}, got {i}")
+    return i
+
+
 def index(value, name: str, size: int) -> int:
     """Return ``value`` as an integer index in ``range(size)``."""
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise ValueError(f"{name} must be an integer, got {type(value).__name__}")
+        raise TypeError(f"{name} must be an integer, got {type(value).__name__}")
     i = int(value)
     if not 0 <= i < size:
         raise ValueError(f"{name} must be in [0, {size - 1}], got {i}")
     return i
+
+
+def frame_indices(frames, n_frames: int, name: str = "frames") -> np.ndarray:
+    """Return ``frames`` (``None`` meaning all) as a 1-D int64 array of indices into a dataset.
+
+    Raises ``ValueError`` for indices outside ``range(n_frames)`` and ``TypeError`` for
+    non-integer entries, so a wrong frame list never surfaces as an ``IndexError`` in a store.
+    """
+    if frames is None:
+        return np.arange(n_frames, dtype=np.int64)
+    arr = np.asarray(frames)
+    if arr.ndim == 0:
+        arr = arr.reshape(1)
+    if arr.ndim != 1:
+        raise ValueError(f"{name} must be a 1-D sequence of frame indices, got shape {arr.shape}")
+    if arr.size and (arr.dtype == bool or not np.issubdtype(arr.dtype, np.integer)):
+        raise TypeError(f"{name} must hold integer frame indices, got dtype {arr.dtype}")
+    arr = arr.astype(np.int64)
+    if arr.size and (arr.min() < 0 or arr.max() >= n_frames):
+        raise ValueError(f"{name} must lie in [0, {n_frames - 1}], got values in "
+                         f"[{arr.min()}, {arr.max()}]")
+    return arr
+
+
+class NotFittedError(ValueError, AttributeError):
+    """An estimator was used before ``fit`` (or ``load``), like scikit-learn's error."""
+
+
+def check_fitted(estimator, attribute: str) -> None:
+    """Raise :class:`NotFittedError` unless ``estimator`` has the fitted ``attribute``."""
+    if not hasattr(estimator, attribute):
+        name = type(estimator).__name__
+        raise NotFittedError(f"this {name} is not fitted yet; call fit first")
