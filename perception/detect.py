@@ -25,7 +25,7 @@ from scipy import ndimage
 
 from perception.detection import Detection
 from perception.grid import BEVGrid
-from perception.validation import finite_array, positive, probability
+from perception.validation import finite_array, integer, positive, probability
 
 _EPS = np.finfo(np.float64).eps
 _LOG_2PI = np.log(2.0 * np.pi)
@@ -38,6 +38,13 @@ def mahalanobis_threshold(mask_mass: float) -> float:
     (9.21 for q = 0.99).
     """
     return -2.0 * np.log1p(-mask_mass)
+
+
+def _em_settings(tol, max_iter, reg_covar) -> tuple[float, int, float]:
+    """Check the EM settings as scikit-learn does: ``tol >= 0``, ``max_iter >= 1``,
+    ``reg_covar >= 0``, each finite."""
+    return (positive(tol, "tol", allow_zero=True), integer(max_iter, "max_iter", minimum=1),
+            positive(reg_covar, "reg_covar", allow_zero=True))
 
 
 def find_centres(heatmap, threshold: float = 0.1, merge_plateaus: bool = True) -> np.ndarray:
@@ -74,27 +81,31 @@ def find_centres(heatmap, threshold: float = 0.1, merge_plateaus: bool = True) -
     peaks = np.stack([rows[keep], cols[keep]], axis=1).astype(float)
     if not merge_plateaus or len(peaks) < 2:
         return peaks
-    close = np.abs(peaks[:, None, :] - peaks[None, :, :]).max(axis=2) <= 1
-    if close.sum() == len(peaks):  # only the diagonal: no plateau
+    return _merge_adjacent(peaks)
+
+
+def _merge_adjacent(peaks: np.ndarray) -> np.ndarray:
+    """Replace each 8-connected group of peak cells by its centroid.
+
+    Two adjacent peaks are always tied (each is >= the other), so the groups are the plateaus
+    of equal maxima. Labelling the peak cells on their bounding box and averaging per label
+    costs memory linear in the grid, even when every cell is a peak (a saturated or flat grid).
+    """
+    rows, cols = peaks[:, 0].astype(np.int64), peaks[:, 1].astype(np.int64)
+    r0, c0 = rows.min(), cols.min()
+    on = np.zeros((rows.max() - r0 + 1, cols.max() - c0 + 1), dtype=bool)
+    on[rows - r0, cols - c0] = True
+    labels, n = ndimage.label(on, structure=np.ones((3, 3), dtype=bool))
+    if n == len(peaks):  # every peak on its own: no plateau
         return peaks
-    return _merge_adjacent(peaks, close)
-
-
-def _merge_adjacent(peaks: np.ndarray, close: np.ndarray) -> np.ndarray:
-    """Replace each 8-connected group of peak cells by its centroid (union-find on few points)."""
-    parent = list(range(len(peaks)))
-
-    def root(i):
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
-    for i, j in zip(*np.nonzero(np.triu(close, 1))):
-        parent[root(j)] = root(i)
-    roots = np.array([root(i) for i in range(len(peaks))])
-    order = np.unique(roots, return_index=True)[1]
-    return np.stack([peaks[roots == roots[i]].mean(axis=0) for i in np.sort(order)])
+    lab = labels[rows - r0, cols - c0] - 1
+    size = np.bincount(lab, minlength=n)
+    centroids = np.stack([np.bincount(lab, weights=peaks[:, 0], minlength=n),
+                          np.bincount(lab, weights=peaks[:, 1], minlength=n)], axis=1)
+    centroids /= size[:, None]
+    # Peaks come in row-major order; keep the groups in the order of their first cell.
+    first = np.unique(lab, return_index=True)[1]
+    return centroids[lab[np.sort(first)]]
 
 
 @dataclass(frozen=True)
@@ -206,7 +217,8 @@ def fit_weighted_gmm(X, sample_weight, means_init, *, reg_covar: float = 1e-6,
         Non-negative multiplicities (need not be integers).
     means_init : ndarray of shape (K, 2)
     reg_covar, tol, max_iter : float, float, int
-        As in scikit-learn.
+        As in scikit-learn: ``reg_covar >= 0``, ``tol >= 0`` (on the change of the mean
+        log-likelihood), ``max_iter >= 1``.
     resp_init : ndarray of shape (N, K), optional
         Initial responsibilities; overrides the k-means initialisation (used to reproduce a
         scikit-learn run exactly in tests).
@@ -214,11 +226,25 @@ def fit_weighted_gmm(X, sample_weight, means_init, *, reg_covar: float = 1e-6,
     Returns
     -------
     GMMFit
+
+    Raises
+    ------
+    ValueError
+        For a bad setting (each named), or when a component's covariance is singular (possible
+        only with ``reg_covar = 0``).
+    TypeError
+        For a non-integer ``max_iter`` or non-numeric settings.
     """
-    X = np.asarray(X, dtype=float)
-    w = np.asarray(sample_weight, dtype=float)
-    means_init = np.asarray(means_init, dtype=float)
+    tol, max_iter, reg_covar = _em_settings(tol, max_iter, reg_covar)
+    X = finite_array(X, "X", shape=(None, 2))
+    w = finite_array(sample_weight, "sample_weight", shape=(len(X),))
+    means_init = finite_array(means_init, "means_init", shape=(None, 2))
     n_components = len(means_init)
+    if len(X) == 0 or n_components == 0:
+        raise ValueError(f"X and means_init must hold at least one row, got {len(X)} samples "
+                         f"and {n_components} initial means")
+    if np.any(w < 0) or not w.sum() > 0:
+        raise ValueError("sample_weight must be non-negative with a positive sum")
     # EM is translation invariant; centring keeps the moment formulas well conditioned.
     total = w.sum()
     shift = (w @ X) / total
@@ -230,8 +256,9 @@ def fit_weighted_gmm(X, sample_weight, means_init, *, reg_covar: float = 1e-6,
         resp = np.zeros((len(X), n_components))
         resp[np.arange(len(X)), labels] = 1.0
     else:
-        resp = np.asarray(resp_init, dtype=float)
+        resp = finite_array(resp_init, "resp_init", shape=(len(X), n_components))
     nk, _, covs = _moments_from_sums(resp.T @ Fw, reg_covar)
+    _check_covariances(covs)
     weights = nk / total
     means = means_init - shift
 
@@ -247,12 +274,23 @@ def fit_weighted_gmm(X, sample_weight, means_init, *, reg_covar: float = 1e-6,
         resp /= norm
         log_norm = np.log(norm[:, 0]) + top[:, 0]
         nk, means, covs = _moments_from_sums(resp.T @ Fw, reg_covar)
+        _check_covariances(covs)
         weights = nk / nk.sum()
         lower_bound = float(np.dot(w, log_norm) / total)
         if abs(lower_bound - prev) < tol:
             converged = True
             break
     return GMMFit(weights, means + shift, covs, n_iter, converged, lower_bound)
+
+
+def _check_covariances(covs: np.ndarray) -> None:
+    """Refuse a component whose covariance is not positive definite (scikit-learn's
+    "ill-defined empirical covariance"): with ``reg_covar = 0`` a component on a single cell
+    or a line of cells has none, and its density would be NaN."""
+    det = covs[:, 0, 0] * covs[:, 1, 1] - covs[:, 0, 1] ** 2
+    if not (np.all(covs[:, 0, 0] > 0) and np.all(det > 0)):
+        raise ValueError("the mixture fit failed: some component has an ill-defined (singular) "
+                         "covariance; increase reg_covar")
 
 
 def stratified_samples(probs, samples_per_unit: float = 100):
@@ -362,7 +400,8 @@ def detect_objects(grid: BEVGrid, t: int = 0, centres=None, *, centre_threshold:
         sampled cells, to a centre; the rest stays outside every mask and counts towards the
         undetected probability, where it belongs.
     tol, max_iter, reg_covar : float, int, float
-        EM settings, scikit-learn's defaults.
+        EM settings, scikit-learn's defaults: ``tol >= 0``, an integer ``max_iter >= 1``,
+        ``reg_covar >= 0``.
 
     Returns
     -------
@@ -381,6 +420,7 @@ def detect_objects(grid: BEVGrid, t: int = 0, centres=None, *, centre_threshold:
         raise ValueError(f"mask_mass must lie in (0, 1), got {mask_mass}")
     if support not in SUPPORTS:
         raise ValueError(f"support must be one of {SUPPORTS}, got {support!r}")
+    tol, max_iter, reg_covar = _em_settings(tol, max_iter, reg_covar)
     probs = grid.probs[t]
     heat = probs if centres is None else _centre_frame(centres, grid, t)
 

@@ -43,6 +43,68 @@ def test_plateaus_merge_into_one_centre_unless_disabled():
     assert len(find_centres(h, 0.1, merge_plateaus=False)) == 4
 
 
+def _pairwise_plateau_centres(h, threshold):
+    """Reference plateau rule: union-find over every pair of peaks within one cell (O(n²))."""
+    peaks = find_centres(h, threshold, merge_plateaus=False)
+    parent = list(range(len(peaks)))
+
+    def root(i):
+        while parent[i] != i:
+            i = parent[i]
+        return i
+
+    for i in range(len(peaks)):
+        for j in range(i + 1, len(peaks)):
+            if np.abs(peaks[i] - peaks[j]).max() <= 1:
+                parent[root(j)] = root(i)
+    groups = {}
+    for i in range(len(peaks)):
+        groups.setdefault(root(i), []).append(peaks[i])
+    return np.array([np.mean(g, axis=0) for g in groups.values()]).reshape(-1, 2)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_plateau_merging_matches_the_pairwise_rule(seed):
+    # Few distinct levels give many ties: plateaus of every shape, touching the border too.
+    rng = np.random.default_rng(seed)
+    h = rng.integers(0, 4, (40, 30)) / 3.0
+    got = find_centres(h, 0.1)
+    want = _pairwise_plateau_centres(h, 0.1)
+    np.testing.assert_array_equal(got, want)  # same centroids, same order
+
+
+def test_saturated_grid_is_one_centre_in_linear_memory():
+    # Every one of the 10^6 cells is a peak; pairwise merging would need ~8 TB.
+    np.testing.assert_array_equal(find_centres(np.ones((1000, 1000))), [[499.5, 499.5]])
+    h = np.zeros((50, 60))
+    h[5:8, 10:14] = 1.0  # 3x4 plateau
+    h[30, 40:43] = 0.7  # 1x3 plateau
+    h[45, 2] = 0.4  # single peak
+    np.testing.assert_allclose(find_centres(h), [[6.0, 11.5], [30.0, 41.0], [45.0, 2.0]])
+
+
+@pytest.mark.parametrize("value, n_t", [(1.0, 1), (0.5, 3)])
+def test_flat_grid_is_one_object_with_the_closed_form_fit(value, n_t):
+    from shapely.geometry import box
+
+    from perception import perceive
+
+    per = perceive(np.full((n_t, 200, 200), value))
+    for t in range(n_t):
+        (d,) = per.objects(t)
+        # Plateau rule: one centre at the centroid of the grid, the ego origin.
+        np.testing.assert_allclose(d.mean, [0.0, 0.0], atol=1e-9)
+        # One component on uniform samples over 200 cells per axis: the discrete uniform
+        # variance (n² - 1) / 12 plus reg_covar, in cells, times resolution².
+        var = ((200**2 - 1) / 12 + 1e-6) * 0.25
+        np.testing.assert_allclose(d.cov, np.diag([var, var]), rtol=1e-9, atol=1e-9)
+        # The 99% mask reaches the far corner (Mahalanobis² 5.94 < 9.21): every cell is in it,
+        # so presence = mass / S_exp and nothing is left undetected.
+        assert d.mask.all()
+        assert d.presence == pytest.approx(value * 200 * 200 / 5.0, rel=1e-12)
+        assert per.undetected(box(-50, -50, 50, 50), t) == 0.0
+
+
 # ------------------------------------------------------------------------------- EM vs sklearn
 GRIDS = [
     # (means, sds, masses, rho); peaks stay below probability 1
@@ -191,3 +253,53 @@ def test_connected_support_leaves_faint_blobs_without_centre_to_undetected_mass(
     assert p_uo == pytest.approx(0.8 / 5.0, rel=0.02)
     with pytest.raises(ValueError, match="support"):
         detect_objects(grid, support="nearby")
+
+
+@pytest.mark.parametrize(
+    "kwargs, error, name",
+    [
+        ({"reg_covar": -1e-6}, ValueError, "reg_covar"),
+        ({"reg_covar": np.inf}, ValueError, "reg_covar"),
+        ({"reg_covar": "small"}, TypeError, "reg_covar"),
+        ({"tol": np.nan}, ValueError, "tol"),
+        ({"tol": -1.0}, ValueError, "tol"),
+        ({"tol": None}, TypeError, "tol"),
+        ({"max_iter": 0}, ValueError, "max_iter"),
+        ({"max_iter": -5}, ValueError, "max_iter"),
+        ({"max_iter": 2.5}, TypeError, "max_iter"),
+        ({"max_iter": True}, TypeError, "max_iter"),
+    ],
+)
+def test_bad_em_settings_are_refused_by_name(kwargs, error, name):
+    probs, _ = blob_grid([[10.0, 2.0]], [[0.6, 0.55]], [4.0])
+    grid = BEVGrid(probs)
+    with pytest.raises(error, match=name):
+        detect_objects(grid, **kwargs)
+    # Refused even when the grid holds nothing to fit.
+    with pytest.raises(error, match=name):
+        detect_objects(BEVGrid(np.zeros((20, 20))), **kwargs)
+    cells, counts = stratified_samples(probs)
+    with pytest.raises(error, match=name):
+        fit_weighted_gmm(cells, counts, find_centres(probs), **kwargs)
+
+
+def test_zero_reg_covar_on_a_single_cell_is_a_clear_error():
+    # One sampled cell has zero empirical covariance: scikit-learn refuses it too.
+    probs = np.zeros((20, 20))
+    probs[10, 10] = 0.9
+    with pytest.raises(ValueError, match="reg_covar"):
+        detect_objects(BEVGrid(probs), reg_covar=0.0)
+    (d,) = detect_objects(BEVGrid(probs))  # the default regularisation keeps it finite
+    np.testing.assert_allclose(d.cov, np.eye(2) * 1e-6 * 0.25)
+
+
+def test_fit_weighted_gmm_checks_its_arrays():
+    X = np.array([[0.0, 0.0], [1.0, 1.0]])
+    with pytest.raises(ValueError, match="X"):
+        fit_weighted_gmm(X[:, :1], [1, 1], [[0.0, 0.0]])
+    with pytest.raises(ValueError, match="sample_weight"):
+        fit_weighted_gmm(X, [1, 1, 1], [[0.0, 0.0]])
+    with pytest.raises(ValueError, match="sample_weight"):
+        fit_weighted_gmm(X, [1, -1], [[0.0, 0.0]])
+    with pytest.raises(ValueError, match="means_init"):
+        fit_weighted_gmm(X, [1, 1], [[np.nan, 0.0]])
