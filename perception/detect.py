@@ -24,7 +24,7 @@ import numpy as np
 from scipy import ndimage
 
 from perception.detection import Detection
-from perception.grid import BEVGrid
+from perception.grid import BEVGrid, as_numpy
 from perception.validation import finite_array, integer, positive, probability
 
 _EPS = np.finfo(np.float64).eps
@@ -381,7 +381,7 @@ def detect_objects(grid: BEVGrid, t: int = 0, centres=None, *, centre_threshold:
         The segmentation.
     t : int, default=0
         Timestep to detect in.
-    centres : array_like of shape (H, W) or (T, H, W), optional
+    centres : array_like or torch.Tensor of shape (H, W) or (T, H, W), optional
         Centre heatmap (e.g. FIERY's centerness). Without it, peaks of the segmentation are used.
     centre_threshold : float, default=0.1
         Peaks below this value are discarded.
@@ -449,7 +449,7 @@ def detect_objects(grid: BEVGrid, t: int = 0, centres=None, *, centre_threshold:
 def _centre_frame(centres, grid: BEVGrid, t: int) -> np.ndarray:
     if isinstance(centres, BEVGrid):
         centres = centres.probs
-    heat = finite_array(centres, "centres", ndim=(2, 3))
+    heat = finite_array(as_numpy(centres, "centres"), "centres", ndim=(2, 3))
     if heat.ndim == 2:
         heat = heat[None]
     if heat.shape != grid.probs.shape:

@@ -14,15 +14,88 @@ import numpy as np
 
 from perception.validation import finite_array, index, positive, probability_array
 
+#: Largest magnitude allowed for a metric coordinate of the grid: squares of distances (and
+#: covariances in m²) must stay finite.
+_MAX_METRES = 1e150
+_MIN_RESOLUTION = float(np.sqrt(np.finfo(np.float64).tiny))
+
+
+def as_numpy(value, name: str):
+    """``value`` as a numpy array when it is a torch tensor, else ``value`` unchanged.
+
+    A tensor (CPU or CUDA, with or without grad) is detached and copied to host memory once;
+    float32 and float64 are kept, float16 and bfloat16 become float32 (numpy has no bfloat16,
+    and the detection arithmetic needs more than 11 bits). torch is imported only when the
+    object's type comes from a torch module, so it stays an optional dependency.
+
+    Raises
+    ------
+    TypeError
+        If the tensor cannot be converted (complex, meta or otherwise not host-copyable),
+        naming ``name``.
+    """
+    if not type(value).__module__.startswith("torch"):
+        return value
+    import torch
+
+    if not isinstance(value, torch.Tensor):
+        return value
+    try:
+        t = value.detach()
+        if t.layout != torch.strided:
+            t = t.to_dense()
+        if t.is_complex():
+            raise TypeError(f"{name} must hold real probabilities, got a {t.dtype} tensor")
+        t = t.cpu()  # copy the narrow dtype, widen on the host
+        if t.dtype in (torch.float16, torch.bfloat16):
+            t = t.to(torch.float32)
+        return t.numpy(force=True)
+    except (RuntimeError, NotImplementedError) as exc:
+        raise TypeError(f"{name} could not be converted from a torch tensor "
+                        f"({value.dtype}, {value.device}): {exc}") from exc
+
+
+def grid_probabilities(value, name: str = "probs") -> np.ndarray:
+    """Check and convert a (T, H, W) or (H, W) grid of probabilities.
+
+    Real floating dtypes are kept (float16 widened to float32, wider than float64 narrowed to
+    float64), integers become float64; bool, complex, object and other dtypes raise
+    ``TypeError``. Values must be finite and in [0, 1] (``ValueError``). Returns a
+    ``(T, H, W)`` array, a view of ``value`` where no conversion was needed.
+    """
+    value = as_numpy(value, name)
+    try:
+        arr = np.asarray(value)
+    except (TypeError, ValueError, RuntimeError) as exc:  # incl. a failing __array__
+        raise TypeError(f"{name} must be an array of probabilities, got "
+                        f"{type(value).__name__}: {exc}") from exc
+    kind = arr.dtype.kind
+    if kind not in "fiu":
+        raise TypeError(f"{name} must hold real floating-point probabilities, "
+                        f"got dtype {arr.dtype}")
+    if kind == "f" and arr.dtype.itemsize < 4:
+        arr = arr.astype(np.float32)
+    elif kind == "f" and arr.dtype.itemsize > 8:
+        arr = arr.astype(np.float64)
+    arr = probability_array(arr, name, ndim=(2, 3))
+    if arr.ndim == 2:
+        arr = arr[None]
+    if 0 in arr.shape:
+        raise ValueError(f"{name} must not be empty, got shape {arr.shape}")
+    return arr
+
 
 class BEVGrid:
     """Probabilistic BEV segmentation with its metric geometry.
 
     Parameters
     ----------
-    probs : array_like of shape (H, W) or (T, H, W)
+    probs : array_like or torch.Tensor of shape (H, W) or (T, H, W)
         Per-cell probability that an object overlaps the cell, for the current frame (t = 0)
-        and optionally future timesteps. Values must be finite and in [0, 1].
+        and optionally future timesteps. Values must be finite and in [0, 1]. A torch tensor
+        (any device, with or without grad) is converted to numpy once, see :func:`as_numpy`;
+        float16 becomes float32, integers float64, and bool, complex or object dtypes raise
+        ``TypeError``.
     resolution : float, default=0.5
         Cell side in metres.
     origin : tuple of float, default=(99.5, 99.5)
@@ -42,14 +115,16 @@ class BEVGrid:
     """
 
     def __init__(self, probs, resolution: float = 0.5, origin=(99.5, 99.5)):
-        arr = probability_array(probs, "probs", ndim=(2, 3))
-        if arr.ndim == 2:
-            arr = arr[None]
-        if 0 in arr.shape:
-            raise ValueError(f"probs must not be empty, got shape {arr.shape}")
-        self.probs = arr
+        self.probs = grid_probabilities(probs, "probs")
         self.resolution = positive(resolution, "resolution")
         self.origin = tuple(finite_array(origin, "origin", shape=(2,)).tolist())
+        # Metric coordinates, cell areas and covariances in m² must stay finite and nonzero.
+        if self.resolution < _MIN_RESOLUTION:
+            raise ValueError(f"resolution must be >= {_MIN_RESOLUTION:.3g} (its square, the "
+                             f"cell area, must be a normal float64), got {self.resolution}")
+        if not max(abs(v) for v in self.extent) <= _MAX_METRES:
+            raise ValueError(f"resolution={self.resolution} and origin={self.origin} put the "
+                             f"grid's extent beyond +-{_MAX_METRES:g} m")
 
     # ----------------------------------------------------------------------------------------
     @property

@@ -47,7 +47,6 @@ def test_covariance_units():
         (np.zeros(4), "probs must have ndim"),
         (np.zeros((2, 2, 2, 2)), "probs must have ndim"),
         (np.zeros((0, 4)), "probs must not be empty"),
-        (np.zeros((4, 4), dtype=bool), "probs must hold floating-point"),
     ],
 )
 def test_bad_probabilities_are_rejected(probs, match):
@@ -55,9 +54,30 @@ def test_bad_probabilities_are_rejected(probs, match):
         BEVGrid(probs)
 
 
+@pytest.mark.parametrize("dtype", [bool, complex, object, "U3", "datetime64[s]"])
+def test_non_real_dtypes_are_type_errors(dtype):
+    with pytest.raises(TypeError, match="probs must hold real floating-point"):
+        BEVGrid(np.zeros((4, 4), dtype=dtype))
+
+
+def test_narrow_and_integer_dtypes_are_widened():
+    h = np.linspace(0, 1, 16).reshape(4, 4)
+    assert BEVGrid(h.astype(np.float16)).probs.dtype == np.float32
+    np.testing.assert_array_equal(BEVGrid(h.astype(np.float16)).probs[0],
+                                  h.astype(np.float16).astype(np.float32))
+    assert BEVGrid(h.astype(np.float32)).probs.dtype == np.float32
+    assert BEVGrid(np.eye(4, dtype=np.uint8)).probs.dtype == np.float64
+    with pytest.raises(ValueError, match=r"probs must lie in \[0, 1\]"):
+        BEVGrid(np.full((4, 4), 2, dtype=np.int16))
+
+
 def test_bad_geometry_and_timestep():
     with pytest.raises(ValueError, match="resolution"):
         BEVGrid(np.zeros((4, 4)), resolution=0.0)
+    # Extents beyond 1e150 m (squares overflow) and cell areas below the normal range.
+    for resolution, origin in ((1e300, (1.5, 1.5)), (1.0, (1e200, 0.0)), (1e-200, (1.5, 1.5))):
+        with pytest.raises(ValueError, match="resolution"):
+            BEVGrid(np.zeros((4, 4)), resolution=resolution, origin=origin)
     with pytest.raises(ValueError, match="origin"):
         BEVGrid(np.zeros((4, 4)), origin=(1.0, np.nan))
     grid = BEVGrid(np.zeros((2, 4, 4)))
