@@ -20,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.special import expit
 
+from perception.calibration import state as st
 from perception.validation import check_fitted, finite_array, probability_array
 
 _EPS = np.finfo(np.float64).eps
@@ -121,7 +122,14 @@ class BetaCalibrator:
         Raises
         ------
         ValueError
-            If ``y`` holds a single class, or inputs are malformed.
+            If ``y`` holds a single class (all 0, all 1, or a single sample), or inputs are
+            malformed.
+
+        Notes
+        -----
+        A constant ``p`` (or one whose values all fall below eps or above 1 - eps) says
+        nothing about the slopes: the fit is then ``a = b = 0`` and ``c`` the log-odds of the
+        weighted base rate of ``y``, so every prediction is that base rate.
         """
         p, y, w = _check_fit_inputs(p, y, sample_weight)
         if np.dot(w, y) <= 0 or np.dot(w, 1.0 - y) <= 0:
@@ -179,19 +187,18 @@ class BetaCalibrator:
                 "n_samples": self.n_samples_}
 
     @classmethod
-    def from_dict(cls, state: dict) -> BetaCalibrator:
-        """Rebuild a fitted calibrator from :meth:`to_dict` output."""
-        if not isinstance(state, dict) or state.get("kind") != "beta":
-            raise ValueError("state must be a dict written by BetaCalibrator.to_dict")
+    def from_dict(cls, state: dict, name: str = "state") -> BetaCalibrator:
+        """Rebuild a fitted calibrator from :meth:`to_dict` output.
+
+        Every field is checked (a, b >= 0 and c finite, an integer n_samples >= 1); a bad
+        one raises ``ValueError`` naming it as a path under ``name``.
+        """
+        st.kind(state, name, "beta", "BetaCalibrator.to_dict")
         cal = cls()
-        try:
-            a, b, c = (float(state[k]) for k in ("a", "b", "c"))
-            n = int(state["n_samples"])
-        except (KeyError, TypeError, ValueError) as exc:
-            raise ValueError(f"state is missing or has a bad beta parameter: {exc}") from exc
-        if not (np.isfinite([a, b, c]).all() and a >= 0 and b >= 0):
-            raise ValueError(f"state has invalid beta parameters a={a}, b={b}, c={c}")
-        cal.a_, cal.b_, cal.c_, cal.n_samples_ = a, b, c, n
+        cal.a_ = st.real(state, "a", name, minimum=0.0)
+        cal.b_ = st.real(state, "b", name, minimum=0.0)
+        cal.c_ = st.real(state, "c", name)
+        cal.n_samples_ = st.whole(state, "n_samples", name, minimum=1)
         return cal
 
     def __repr__(self) -> str:

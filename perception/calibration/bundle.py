@@ -47,10 +47,11 @@ from scipy.stats import norm
 from shapely.geometry import box, mapping, shape
 
 from perception.atomic import write_json
+from perception.calibration import state as st
 from perception.calibration.beta import BetaCalibrator
 from perception.calibration.labels import axis_frame, axis_sds, label_timestep
 from perception.calibration.pixel import PixelCalibrator, PixelCounts
-from perception.calibration.quantile import QuantileCalibrator
+from perception.calibration.quantile import QuantileCalibrator, remappable
 from perception.detection import PEDESTRIAN_RADIUS, Detection
 from perception.grid import BEVGrid
 from perception.interface import GridUndetected, Perception, perceive
@@ -312,14 +313,17 @@ class PerceptionCalibrator:
                 getattr(self, f"{what}_").append(cal)
             loc = {}
             for axis, key in zip(AXES, ("qr", "qt")):
-                if d[key].size >= self.min_samples:
+                # Too few or degenerate (e.g. all equal) CDF values: use the pooled map.
+                if d[key].size >= self.min_samples and remappable(d[key]):
                     loc[axis] = QuantileCalibrator().fit(d[key])
                     entry[f"location_{axis}_pooled"] = False
                 else:
                     fallbacks.append(f"location {axis} at t={t}")
-                    if pooled[key].size < 2:
+                    if pooled[key].size < 2 or not remappable(pooled[key]):
                         raise ValueError("the validation frames hold fewer than two true "
-                                         "positive detections; cannot calibrate locations")
+                                         "positive detections with distinct location CDF "
+                                         f"values on the {axis} axis; cannot calibrate "
+                                         "locations")
                     loc[axis] = QuantileCalibrator().fit(pooled[key])
                     entry[f"location_{axis}_pooled"] = True
             self.location_.append(loc)
@@ -500,52 +504,115 @@ class PerceptionCalibrator:
 
     @classmethod
     def from_dict(cls, state: dict) -> PerceptionCalibrator:
-        """Rebuild from :meth:`to_dict` output, checking the format and version."""
+        """Rebuild from :meth:`to_dict` output, checking the format, the version and every field.
+
+        Raises
+        ------
+        ValueError
+            For an unknown format or version, or a missing, non-finite, out-of-range or
+            wrongly typed field, or per-timestep lists of the wrong length; the message names
+            the field as a path, e.g. ``state['location'][1]['distance']['shift']``.
+        """
+        name = "state"
         if not isinstance(state, dict) or state.get("format") != FORMAT_NAME:
-            raise ValueError(f"state is not a {FORMAT_NAME} document")
+            raise ValueError(f"state is not a {FORMAT_NAME} document (its 'format' field "
+                             f"must be {FORMAT_NAME!r})")
         version = state.get("format_version")
-        if version != FORMAT_VERSION:
+        if isinstance(version, bool) or version != FORMAT_VERSION:
             raise ValueError(f"unknown format_version {version!r} (this library reads "
                              f"{FORMAT_VERSION})")
-        try:
-            s = state["settings"]
-            geoms = [shape(g) for g in s["undetected_regions"]]
-            cal = cls(geoms, expected_size=s["expected_size"],
-                      centre_threshold=s["centre_threshold"],
-                      samples_per_unit=s["samples_per_unit"], mask_mass=s["mask_mass"],
-                      footprint_radius=s["footprint_radius"],
-                      undetected_fit=s["undetected_fit"], min_samples=s["min_samples"],
-                      min_class_samples=s["min_class_samples"])
-            cal.n_timesteps_ = int(state["n_timesteps"])
-            cal.footprint_radius_ = float(state["footprint_radius"])
-            cal.pixel_ = PixelCalibrator.from_dict(state["pixel"])
-            cal.presence_ = [BetaCalibrator.from_dict(c) for c in state["presence"]]
-            cal.undetected_ = [BetaCalibrator.from_dict(c) for c in state["undetected"]]
-            cal.location_ = [{a: QuantileCalibrator.from_dict(loc[a]) for a in AXES}
-                             for loc in state["location"]]
-            cal.fit_summary_ = state["fit_summary"]
-        except (KeyError, TypeError, shapely.errors.GeometryTypeError) as exc:
-            raise ValueError(f"state is missing or has a malformed field: {exc}") from exc
-        n = cal.n_timesteps_
-        if not (len(cal.presence_) == len(cal.undetected_) == len(cal.location_) == n):
-            raise ValueError("state has per-timestep maps of inconsistent lengths")
+        sname = st.where(name, "settings")
+        s = st.obj(st.field(state, "settings", name), sname)
+        rname = st.where(sname, "undetected_regions")
+        geoms = [_geometry(g, f"{rname}[{i}]")
+                 for i, g in enumerate(st.seq(st.field(s, "undetected_regions", sname), rname))]
+        if not geoms:
+            raise ValueError(f"{rname} must hold at least one region")
+        cal = cls(geoms,
+                  expected_size=st.real(s, "expected_size", sname, minimum=0.0, strict=True),
+                  centre_threshold=st.real(s, "centre_threshold", sname, minimum=0.0,
+                                           strict=True),
+                  samples_per_unit=st.real(s, "samples_per_unit", sname, minimum=0.0,
+                                           strict=True),
+                  mask_mass=st.real(s, "mask_mass", sname, minimum=0.0, strict=True,
+                                    maximum=np.nextafter(1.0, 0.0)),
+                  footprint_radius=st.real(s, "footprint_radius", sname, minimum=0.0,
+                                           optional=True),
+                  undetected_fit=st.choice(s, "undetected_fit", sname, ("free", "all")),
+                  min_samples=st.whole(s, "min_samples", sname, minimum=2),
+                  min_class_samples=st.whole(s, "min_class_samples", sname, minimum=1))
+        n = cal.n_timesteps_ = st.whole(state, "n_timesteps", name, minimum=1)
+        cal.footprint_radius_ = st.real(state, "footprint_radius", name, minimum=0.0)
+        cal.pixel_ = PixelCalibrator.from_dict(st.field(state, "pixel", name),
+                                               st.where(name, "pixel"))
+        for what in ("presence", "undetected"):
+            path = st.where(name, what)
+            maps = st.seq(st.field(state, what, name), path, n)
+            setattr(cal, f"{what}_", [BetaCalibrator.from_dict(c, f"{path}[{t}]")
+                                      for t, c in enumerate(maps)])
+        path = st.where(name, "location")
+        cal.location_ = []
+        for t, loc in enumerate(st.seq(st.field(state, "location", name), path, n)):
+            cal.location_.append({a: QuantileCalibrator.from_dict(
+                st.field(loc, a, f"{path}[{t}]"), st.where(f"{path}[{t}]", a)) for a in AXES})
+        cal.fit_summary_ = st.obj(st.field(state, "fit_summary", name),
+                                  st.where(name, "fit_summary"))
         cal._check_settings()
         return cal
 
     def save(self, path) -> Path:
-        """Write the calibration as versioned JSON, atomically (temporary file + rename)."""
-        return write_json(path, self.to_dict(), indent=1, allow_nan=True)
+        """Write the calibration as versioned JSON, atomically (temporary file + rename).
+
+        The state is checked as :meth:`load` will check it, so a file that cannot be read back
+        is never written.
+
+        Raises
+        ------
+        ValueError
+            Naming ``path`` when it is a folder, a special file (a device, a FIFO), lies under
+            a regular file, or cannot be written (permissions, full disk); the ``OSError`` is
+            chained as the cause.
+        """
+        state = self.to_dict()
+        self.from_dict(state)
+        path = Path(path)
+        _check_target(path)
+        try:
+            return write_json(path, state, indent=1)
+        except OSError as exc:
+            raise ValueError(f"cannot write the calibration to path {str(path)!r}: "
+                             f"{exc.strerror or exc}") from exc
 
     @classmethod
     def load(cls, path) -> PerceptionCalibrator:
-        """Read a calibration written by :meth:`save`."""
+        """Read a calibration written by :meth:`save`, checking every field.
+
+        Raises
+        ------
+        ValueError
+            Naming ``path`` when it does not exist, is not a regular file (a folder, a device,
+            a FIFO), cannot be read, or is not UTF-8 JSON; naming the field for bad content
+            (see :meth:`from_dict`).
+        """
         path = Path(path)
         try:
-            state = json.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError as exc:
-            raise ValueError(f"path {str(path)!r} does not exist") from exc
+            if not path.exists():
+                raise ValueError(f"path {str(path)!r} does not exist")
+            if not path.is_file():  # never open a FIFO or a device: a read could block
+                raise ValueError(f"path {str(path)!r} is not a regular file")
+            text = path.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ValueError(f"cannot read the calibration at path {str(path)!r}: "
+                             f"{exc.strerror or exc}") from exc
+        except UnicodeDecodeError as exc:
+            raise ValueError(f"path {str(path)!r} is not UTF-8 text: {exc}") from exc
+        try:
+            state = json.loads(text)
         except json.JSONDecodeError as exc:
             raise ValueError(f"path {str(path)!r} is not valid JSON: {exc}") from exc
+        except RecursionError as exc:
+            raise ValueError(f"path {str(path)!r} is nested too deeply to be a "
+                             "calibration") from exc
         return cls.from_dict(state)
 
     def __repr__(self) -> str:
@@ -570,3 +637,28 @@ def _pooled_beta(p, y, what) -> BetaCalibrator:
                          f"({int(y.sum())} positives of {y.size}); cannot calibrate {what} "
                          "(use more validation frames or a larger region family)")
     return BetaCalibrator().fit(p, y)
+
+
+def _geometry(value, name: str):
+    """A region read back from GeoJSON, checked as :func:`perception.regions.as_region` does."""
+    try:
+        geom = shape(value)
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError,
+            shapely.errors.GeometryTypeError, shapely.errors.ShapelyError) as exc:
+        raise ValueError(f"{name} is not a GeoJSON polygon: {exc!r}") from exc
+    return as_region(geom, name)
+
+
+def _check_target(path: Path) -> None:
+    """Refuse to write over a folder or a special file, or under a regular file."""
+    if path.is_dir():
+        raise ValueError(f"path {str(path)!r} is a folder, not a file")
+    if path.exists() and not path.is_file():
+        raise ValueError(f"path {str(path)!r} is a special file (device, FIFO or socket); "
+                         "refusing to replace it")
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ValueError(f"path {str(path)!r} lies under {str(parent)!r}, "
+                                 "which is not a folder")
+            break

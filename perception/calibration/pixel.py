@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 from sklearn.isotonic import isotonic_regression
 
+from perception.calibration import state as st
 from perception.validation import check_fitted, finite_array, probability_array
 
 
@@ -178,6 +179,14 @@ class PixelCalibrator:
         Returns
         -------
         self
+
+        Notes
+        -----
+        Degenerate data have a closed-form answer: with every label 0 every output is
+        ``floor_``, with every label 1 it is ``ceiling_``, and with one distinct ``p`` it is
+        the (weighted) base rate of ``y`` within ``[floor_, ceiling_]``. Fewer than two cells
+        under ``floor="auto"`` raise ``ValueError`` (the floor 1 / n_val would exceed the
+        ceiling).
         """
         counts = PixelCounts()
         counts.add(p, y, sample_weight)
@@ -191,11 +200,16 @@ class PixelCalibrator:
         keep = n > 0
         values, n, pos = values[keep], n[keep], pos[keep]
         if values.size == 0:
-            raise ValueError("sample_weight must have a positive sum")
+            raise ValueError("the calibration cells are empty: p holds no cell, or "
+                             "sample_weight has no positive entry")
         n_val = float(n.sum())
         if isinstance(self.floor, str):
             if self.floor != "auto":
                 raise ValueError(f"floor must be 'auto' or a probability, got {self.floor!r}")
+            if n_val < 2:
+                # 1/n_val >= 1 - 1/n_val: no probability is left between floor and ceiling.
+                raise ValueError(f"floor='auto' (1 / n_val) needs at least two validation "
+                                 f"cells (total sample_weight >= 2), got n_val={n_val:g}")
             floor = 1.0 / n_val
         else:
             floor = float(self.floor)
@@ -243,24 +257,29 @@ class PixelCalibrator:
                 "x": self.x_thresholds_.tolist(), "y": self.y_thresholds_.tolist()}
 
     @classmethod
-    def from_dict(cls, state: dict) -> PixelCalibrator:
-        """Rebuild a fitted calibrator from :meth:`to_dict` output."""
-        if not isinstance(state, dict) or state.get("kind") != "isotonic":
-            raise ValueError("state must be a dict written by PixelCalibrator.to_dict")
-        try:
-            cal = cls(floor=state["floor"], ceiling=state["ceiling"])
-            x = finite_array(state["x"], "state['x']", ndim=1)
-            y = finite_array(state["y"], "state['y']", ndim=1)
-            floor_, n_val = float(state["floor_value"]), float(state["n_val"])
-            ceiling_ = float(state["ceiling_value"])
-        except (KeyError, TypeError) as exc:
-            raise ValueError(f"state is missing an isotonic field: {exc}") from exc
-        if x.shape != y.shape or x.size == 0 or np.any(np.diff(x) <= 0) or np.any(np.diff(y) < 0):
-            raise ValueError("state has invalid isotonic knots")
+    def from_dict(cls, state: dict, name: str = "state") -> PixelCalibrator:
+        """Rebuild a fitted calibrator from :meth:`to_dict` output.
+
+        Every field is checked: settings "auto" (or None for the ceiling) or a probability,
+        knots in [0, 1] (x strictly increasing, y non-decreasing), 0 <= floor_value <=
+        ceiling_value <= 1 and n_val > 0. A bad one raises ``ValueError`` naming it as a path
+        under ``name``.
+        """
+        st.kind(state, name, "isotonic", "PixelCalibrator.to_dict")
+        floor = _setting(state, "floor", name, allow_none=False)
+        ceiling = _setting(state, "ceiling", name, allow_none=True)
+        cal = cls(floor=floor, ceiling=ceiling)
+        x = st.probabilities(state, "x", name)
+        y = st.probabilities(state, "y", name)
+        if x.shape != y.shape:
+            raise ValueError(f"{name}['x'] and {name}['y'] must hold the same number of knots, "
+                             f"got {x.size} and {y.size}")
+        st.increasing(x, st.where(name, "x"), strict=True)
+        st.increasing(y, st.where(name, "y"), strict=False)
         cal.x_thresholds_, cal.y_thresholds_ = x, y
-        if not 0.0 <= floor_ <= ceiling_ <= 1.0:
-            raise ValueError("state has invalid isotonic bounds")
-        cal.floor_, cal.ceiling_, cal.n_val_ = floor_, ceiling_, n_val
+        cal.floor_ = st.real(state, "floor_value", name, minimum=0.0, maximum=1.0)
+        cal.ceiling_ = st.real(state, "ceiling_value", name, minimum=cal.floor_, maximum=1.0)
+        cal.n_val_ = st.real(state, "n_val", name, minimum=0.0, strict=True)
         return cal
 
     def __repr__(self) -> str:
@@ -268,3 +287,14 @@ class PixelCalibrator:
             return (f"PixelCalibrator(knots={self.x_thresholds_.size}, "
                     f"floor={self.floor_:.3g}, n_val={self.n_val_:.0f})")
         return f"PixelCalibrator(floor={self.floor!r})"
+
+
+def _setting(state, key: str, name: str, *, allow_none: bool):
+    """A floor/ceiling setting read back from a state: "auto", a probability (or None)."""
+    value = st.field(state, key, name)
+    if value == "auto" or (value is None and allow_none):
+        return value
+    if isinstance(value, str) or value is None:
+        options = '"auto", None or a probability' if allow_none else '"auto" or a probability'
+        raise ValueError(f"{st.where(name, key)} must be {options}, got {value!r}")
+    return st.real(state, key, name, minimum=0.0, maximum=1.0)

@@ -21,10 +21,17 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.stats import norm
 
+from perception.calibration import state as st
 from perception.validation import check_fitted, finite_array, probability_array
 
 #: Probability levels (midpoints of 1000 equal pieces) on which the Gaussian summary is fitted.
 _LEVELS = (np.arange(1000) + 0.5) / 1000
+
+
+def remappable(q) -> bool:
+    """Whether CDF values ``q`` (in [0, 1]) can be fitted: two distinct values inside (0, 1)."""
+    x = np.unique(np.asarray(q, dtype=np.float64))
+    return np.count_nonzero((x > 0.0) & (x < 1.0)) >= 2
 
 
 class QuantileCalibrator:
@@ -60,11 +67,20 @@ class QuantileCalibrator:
         Parameters
         ----------
         q : array_like of shape (n,)
-            Predicted CDF at the observed value, in [0, 1]; at least two values.
+            Predicted CDF at the observed value, in [0, 1], with at least two distinct values
+            strictly between 0 and 1.
 
         Returns
         -------
         self
+
+        Raises
+        ------
+        ValueError
+            If ``q`` is malformed, or degenerate: a single value, a constant, or values only at
+            0 and 1 (standardised errors all beyond about ±8 where Φ rounds to 0 or 1). The
+            piecewise-linear map through such knots would spread a point mass over [0, 1]
+            (with every q = 1 it would even be the identity), so no map is a right answer.
         """
         if (isinstance(self.max_knots, bool) or int(self.max_knots) != self.max_knots
                 or self.max_knots < 2):
@@ -74,6 +90,10 @@ class QuantileCalibrator:
             raise ValueError(f"q must be 1-D with at least two values, got shape {q.shape}")
         qs = np.sort(q)
         x = np.unique(qs)
+        if not remappable(x):
+            raise ValueError(f"q must hold at least two distinct values strictly between 0 and "
+                             f"1 to define a remapping, got {x.size} distinct value(s) "
+                             f"{x[:4].tolist()}")
         if x.size > self.max_knots:
             x = np.unique(np.quantile(qs, np.linspace(0.0, 1.0, int(self.max_knots))))
         y = np.searchsorted(qs, x, side="right") / qs.size
@@ -97,7 +117,10 @@ class QuantileCalibrator:
         lo, med, hi = np.interp([0.25, 0.5, 0.75], target, z)
         s0 = (hi - lo) / (2 * norm.ppf(0.75)) if hi > lo else 1.0
         fit = least_squares(residual, [med, np.log(max(s0, 1e-3))], xtol=1e-12, ftol=1e-12)
-        return float(fit.x[0]), float(np.exp(fit.x[1]))
+        shift, scale = float(fit.x[0]), float(np.exp(fit.x[1]))
+        if not (np.isfinite(shift) and 0.0 < scale < np.inf):
+            raise ValueError(f"q has no Gaussian summary (shift={shift}, scale={scale})")
+        return shift, scale
 
     def predict(self, q) -> np.ndarray:
         """Recalibrated CDF values ``R(q)`` in [0, 1], same shape as ``q``."""
@@ -124,23 +147,29 @@ class QuantileCalibrator:
                 "y": self.y_knots_.tolist(), "shift": self.shift_, "scale": self.scale_}
 
     @classmethod
-    def from_dict(cls, state: dict) -> QuantileCalibrator:
-        """Rebuild a fitted calibrator from :meth:`to_dict` output."""
-        if not isinstance(state, dict) or state.get("kind") != "quantile":
-            raise ValueError("state must be a dict written by QuantileCalibrator.to_dict")
-        try:
-            cal = cls(max_knots=int(state["max_knots"]))
-            x = finite_array(state["x"], "state['x']", ndim=1)
-            y = finite_array(state["y"], "state['y']", ndim=1)
-            shift, scale = float(state["shift"]), float(state["scale"])
-            n = int(state["n_samples"])
-        except (KeyError, TypeError) as exc:
-            raise ValueError(f"state is missing a quantile field: {exc}") from exc
-        if (x.shape != y.shape or x.size < 2 or np.any(np.diff(x) <= 0) or np.any(np.diff(y) < 0)
-                or x[0] != 0 or x[-1] != 1 or y[0] < 0 or y[-1] != 1 or not scale > 0):
-            raise ValueError("state has invalid quantile knots or Gaussian summary")
+    def from_dict(cls, state: dict, name: str = "state") -> QuantileCalibrator:
+        """Rebuild a fitted calibrator from :meth:`to_dict` output.
+
+        Every field is checked: knots in [0, 1], x strictly increasing from 0 to 1, y
+        non-decreasing to 1, a finite shift, a finite scale > 0, integer counts. A bad one
+        raises ``ValueError`` naming it as a path under ``name``.
+        """
+        st.kind(state, name, "quantile", "QuantileCalibrator.to_dict")
+        cal = cls(max_knots=st.whole(state, "max_knots", name, minimum=2))
+        x = st.probabilities(state, "x", name)
+        y = st.probabilities(state, "y", name)
+        if x.shape != y.shape or x.size < 2:
+            raise ValueError(f"{name}['x'] and {name}['y'] must hold the same number (>= 2) "
+                             f"of knots, got {x.size} and {y.size}")
+        st.increasing(x, st.where(name, "x"), strict=True)
+        st.increasing(y, st.where(name, "y"), strict=False)
+        if x[0] != 0.0 or x[-1] != 1.0 or y[-1] != 1.0:
+            raise ValueError(f"{name}['x'] must run from 0 to 1 and {name}['y'] end at 1, got "
+                             f"x in [{x[0]}, {x[-1]}], y ending at {y[-1]}")
         cal.x_knots_, cal.y_knots_ = x, y
-        cal.shift_, cal.scale_, cal.n_samples_ = shift, scale, n
+        cal.shift_ = st.real(state, "shift", name)
+        cal.scale_ = st.real(state, "scale", name, minimum=0.0, strict=True)
+        cal.n_samples_ = st.whole(state, "n_samples", name, minimum=2)
         return cal
 
     def __repr__(self) -> str:

@@ -228,3 +228,75 @@ def test_footprint_radius_is_learned_from_validation_ground_truth(frames, fitted
             frames, np.arange(10))
     assert fixed.footprint_radius_ == 0.2
     assert fixed.perceive(frames[40]).footprint_radius == 0.2
+
+
+def test_non_finite_parameters_in_an_edited_file_are_refused_at_load(tmp_path, fitted):
+    # Python's json writes and reads the non-standard NaN / Infinity literals: a hand edit
+    # (or another writer) can put them anywhere.
+    path = fitted.save(tmp_path / "cal.json")
+    text = path.read_text()
+    for field, key in (("shift", '"shift": '), ("scale", '"scale": '), ("c", '"c": ')):
+        for literal in ("NaN", "Infinity", "-Infinity"):
+            start = text.index(key) + len(key)
+            end = start + len(text[start:].split(",")[0].split("\n")[0])
+            path.write_text(text[:start] + literal + text[end:])
+            with pytest.raises(ValueError, match=rf"\['{field}'\] must be "):
+                PerceptionCalibrator.load(path)
+    path.write_text(text)
+    assert PerceptionCalibrator.load(path).to_dict() == fitted.to_dict()
+
+
+def test_save_refuses_a_state_it_could_not_load(tmp_path, fitted):
+    import copy
+
+    broken = copy.deepcopy(fitted)
+    broken.location_[0] = dict(broken.location_[0])
+    broken.location_[0]["distance"] = copy.deepcopy(broken.location_[0]["distance"])
+    broken.location_[0]["distance"].shift_ = float("nan")
+    with pytest.raises(ValueError, match=r"state\['location'\]\[0\]\['distance'\]\['shift'\]"):
+        broken.save(tmp_path / "cal.json")
+    assert not (tmp_path / "cal.json").exists()
+
+
+def test_save_and_load_name_the_path_for_folders_files_and_special_files(tmp_path, fitted):
+    import os
+
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    regular = tmp_path / "regular.json"
+    regular.write_text("{}")
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    null_link = tmp_path / "null.json"
+    null_link.symlink_to(os.devnull)  # replacing the link would leave the device alone
+    for target, why in ((folder, "is a folder"), (regular / "cal.json", "not a folder"),
+                        (fifo, "special file"), (null_link, "special file")):
+        with pytest.raises(ValueError, match=why) as info:
+            fitted.save(target)
+        assert str(target) in str(info.value)
+        assert not isinstance(info.value, OSError)
+    assert null_link.is_symlink() and fifo.is_fifo()
+    assert sorted(p.name for p in folder.iterdir()) == []  # no temporary file left
+    for target, why in ((folder, "not a regular file"), (fifo, "not a regular file"),
+                        (os.devnull, "not a regular file"), (null_link, "not a regular file"),
+                        (regular / "cal.json", "does not exist|cannot read")):
+        with pytest.raises(ValueError, match=why) as info:
+            PerceptionCalibrator.load(target)
+        assert str(target) in str(info.value)
+    binary = tmp_path / "binary.json"
+    binary.write_bytes(b"\xff\xfe\x00garbage")
+    with pytest.raises(ValueError, match="not UTF-8"):
+        PerceptionCalibrator.load(binary)
+
+
+def test_unwritable_folder_is_a_value_error_naming_the_path(tmp_path, fitted, monkeypatch):
+    import perception.calibration.bundle as bundle
+
+    def refuse(*args, **kwargs):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(bundle, "write_json", refuse)
+    target = tmp_path / "cal.json"
+    with pytest.raises(ValueError, match="Permission denied") as info:
+        fitted.save(target)
+    assert str(target) in str(info.value) and isinstance(info.value.__cause__, OSError)
