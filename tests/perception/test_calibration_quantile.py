@@ -76,3 +76,26 @@ def test_round_trip_and_errors():
         QuantileCalibrator().fit([0.5, 1.5])
     with pytest.raises(ValueError, match="max_knots"):
         QuantileCalibrator(max_knots=1).fit([0.1, 0.2])
+
+
+def test_degenerate_cdf_values_are_refused_not_mapped_to_the_identity():
+    # All q = 1 (every error beyond +8 sd) used to give knots (0, 0), (1, 1): the identity
+    # map, i.e. "perfectly calibrated". Constant or only-0/1 values define no remapping.
+    for q in (np.ones(50), np.zeros(50), np.full(50, 0.4), np.r_[np.zeros(5), np.ones(5)],
+              np.r_[np.full(5, 0.4), np.ones(5)]):
+        with pytest.raises(ValueError, match="q must hold at least two distinct values"):
+            QuantileCalibrator().fit(q)
+    cal = QuantileCalibrator().fit(np.r_[np.full(5, 0.4), np.full(5, 0.6), np.ones(5)])
+    np.testing.assert_allclose(cal.predict([0.4, 0.6, 1.0]), [1 / 3, 2 / 3, 1.0])
+
+
+def test_from_dict_names_each_bad_field():
+    state = QuantileCalibrator().fit(np.random.default_rng(5).uniform(size=40)).to_dict()
+    for key, value in (("shift", float("nan")), ("scale", float("inf")), ("scale", 0.0),
+                       ("shift", "0.1"), ("n_samples", 1.5), ("max_knots", True)):
+        bad = dict(state, **{key: value})
+        with pytest.raises(ValueError, match=rf"state\['{key}'\]"):
+            QuantileCalibrator.from_dict(bad)
+    bad = dict(state, x=[*state["x"][:-1], float("nan")])
+    with pytest.raises(ValueError, match=r"state\['x'\]\[\d+\]"):
+        QuantileCalibrator.from_dict(bad)
