@@ -178,7 +178,21 @@ def _log_density_coefficients(weights, means, covs) -> np.ndarray:
     return np.stack([-0.5 * p00, -p01, -0.5 * p11, q0, q1, const])
 
 
-def _weighted_kmeans_labels(X, w, centres, max_iter=300):
+#: Most entries of one (samples × components) block in the EM and k-means steps. A grid with
+#: thousands of peaks (noise) would otherwise need N × K arrays of gigabytes.
+_BLOCK = 1 << 22
+
+
+def _row_chunks(n: int, k: int) -> list[slice]:
+    """Row slices whose (rows × k) blocks stay under ``_BLOCK`` entries (one slice if small,
+    so ordinary grids take exactly the unblocked arithmetic)."""
+    if n * k <= _BLOCK:
+        return [slice(None)]
+    step = max(1, _BLOCK // k)
+    return [slice(i, min(i + step, n)) for i in range(0, n, step)]
+
+
+def _weighted_kmeans_labels(X, w, centres, max_iter=300, chunks=(slice(None),)):
     """Lloyd's algorithm on weighted points from the given centres; returns hard labels.
 
     An empty cluster keeps its centre.
@@ -189,7 +203,9 @@ def _weighted_kmeans_labels(X, w, centres, max_iter=300):
     labels = None
     for _ in range(max_iter):
         # argmin_k |x - c_k|² = argmin_k (|c_k|² - 2 x.c_k)
-        new = ((centres * centres).sum(axis=1) - 2.0 * (X @ centres.T)).argmin(axis=1)
+        sq = (centres * centres).sum(axis=1)
+        new = np.concatenate([(sq - 2.0 * (X[rows] @ centres.T)).argmin(axis=1)
+                              for rows in chunks])
         if labels is not None and np.array_equal(new, labels):
             break
         labels = new
@@ -234,6 +250,12 @@ def fit_weighted_gmm(X, sample_weight, means_init, *, reg_covar: float = 1e-6,
         only with ``reg_covar = 0``).
     TypeError
         For a non-integer ``max_iter`` or non-numeric settings.
+
+    Notes
+    -----
+    Each step costs O(N K) time; memory stays O(N + K) plus one block of at most 2²² sample ×
+    component entries, so even a noise grid with thousands of peaks fits in memory (slowly:
+    about a minute for the 1141 peaks of a 100×100 uniform-noise grid on one core).
     """
     tol, max_iter, reg_covar = _em_settings(tol, max_iter, reg_covar)
     X = finite_array(X, "X", shape=(None, 2))
@@ -251,13 +273,18 @@ def fit_weighted_gmm(X, sample_weight, means_init, *, reg_covar: float = 1e-6,
     Xc = X - shift
     F = _features(Xc)
     Fw = F * w[:, None]
+    chunks = _row_chunks(len(X), n_components)
     if resp_init is None:
-        labels = _weighted_kmeans_labels(Xc, w, means_init - shift)
-        resp = np.zeros((len(X), n_components))
-        resp[np.arange(len(X)), labels] = 1.0
+        labels = _weighted_kmeans_labels(Xc, w, means_init - shift, chunks=chunks)
+        sums = np.zeros((n_components, 6))
+        for rows in chunks:
+            resp = np.zeros((len(labels[rows]), n_components))
+            resp[np.arange(len(resp)), labels[rows]] = 1.0
+            sums += resp.T @ Fw[rows]
     else:
         resp = finite_array(resp_init, "resp_init", shape=(len(X), n_components))
-    nk, _, covs = _moments_from_sums(resp.T @ Fw, reg_covar)
+        sums = resp.T @ Fw
+    nk, _, covs = _moments_from_sums(sums, reg_covar)
     _check_covariances(covs)
     weights = nk / total
     means = means_init - shift
@@ -267,16 +294,22 @@ def fit_weighted_gmm(X, sample_weight, means_init, *, reg_covar: float = 1e-6,
     n_iter = 0
     for n_iter in range(1, max_iter + 1):  # noqa: B007 - n_iter is reported after the loop
         prev = lower_bound
-        log_prob = F @ _log_density_coefficients(weights, means, covs)
-        top = log_prob.max(axis=1, keepdims=True)
-        resp = np.exp(log_prob - top)
-        norm = resp.sum(axis=1, keepdims=True)
-        resp /= norm
-        log_norm = np.log(norm[:, 0]) + top[:, 0]
-        nk, means, covs = _moments_from_sums(resp.T @ Fw, reg_covar)
+        coeffs = _log_density_coefficients(weights, means, covs)
+        sums = np.zeros((n_components, 6))
+        log_likelihood = 0.0
+        for rows in chunks:
+            log_prob = F[rows] @ coeffs
+            top = log_prob.max(axis=1, keepdims=True)
+            resp = np.exp(log_prob - top)
+            norm = resp.sum(axis=1, keepdims=True)
+            resp /= norm
+            log_norm = np.log(norm[:, 0]) + top[:, 0]
+            sums += resp.T @ Fw[rows]
+            log_likelihood += np.dot(w[rows], log_norm)
+        nk, means, covs = _moments_from_sums(sums, reg_covar)
         _check_covariances(covs)
         weights = nk / nk.sum()
-        lower_bound = float(np.dot(w, log_norm) / total)
+        lower_bound = float(log_likelihood / total)
         if abs(lower_bound - prev) < tol:
             converged = True
             break

@@ -303,3 +303,23 @@ def test_fit_weighted_gmm_checks_its_arrays():
         fit_weighted_gmm(X, [1, -1], [[0.0, 0.0]])
     with pytest.raises(ValueError, match="means_init"):
         fit_weighted_gmm(X, [1, 1], [[np.nan, 0.0]])
+
+
+def test_blocked_em_equals_the_one_block_fit(monkeypatch):
+    # Grids with thousands of peaks (noise) are fitted in row blocks to bound memory; the
+    # blocks must give the fit of one block up to summation order.
+    import perception.detect as detect
+
+    probs, _ = blob_grid(GRIDS[2][0], GRIDS[2][1], GRIDS[2][2], GRIDS[2][3], seed=3,
+                         specks=30)
+    grid = BEVGrid(probs)
+    whole = detect_objects(grid, support="all")
+    assert len(whole) >= 4
+    monkeypatch.setattr(detect, "_BLOCK", 40)
+    cells, _ = stratified_samples(probs)
+    assert len(detect._row_chunks(len(cells), len(whole))) > 10
+    blocked = detect_objects(grid, support="all")
+    for a, b in zip(whole, blocked, strict=True):
+        np.testing.assert_allclose(b.mean, a.mean, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(b.cov, a.cov, rtol=1e-9, atol=1e-9)
+        assert b.presence == pytest.approx(a.presence, rel=1e-9)
