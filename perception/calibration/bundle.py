@@ -338,7 +338,7 @@ class PerceptionCalibrator:
 
     # ----------------------------------------------------------------------------------------
     def calibrate_probs(self, probs) -> np.ndarray:
-        """Pixel-wise calibrated probabilities (same shape)."""
+        """Pixel-wise calibrated probabilities (same shape); ``probs`` may be a torch tensor."""
         check_fitted(self, "pixel_")
         return self.pixel_.predict(probs)
 

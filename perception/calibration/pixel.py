@@ -20,6 +20,7 @@ import numpy as np
 from sklearn.isotonic import isotonic_regression
 
 from perception.calibration import state as st
+from perception.grid import as_numpy
 from perception.validation import check_fitted, finite_array, probability_array
 
 
@@ -239,9 +240,13 @@ class PixelCalibrator:
         return self
 
     def predict(self, p) -> np.ndarray:
-        """Calibrated probabilities in [floor_, ceiling_], same shape as ``p`` (float64)."""
+        """Calibrated probabilities in [floor_, ceiling_], same shape as ``p`` (float64).
+
+        ``p`` may be a torch tensor (a model's output grid), converted as
+        :func:`perception.grid.as_numpy` does.
+        """
         check_fitted(self, "x_thresholds_")
-        p = probability_array(p, "p")
+        p = probability_array(as_numpy(p, "p"), "p")
         out = np.interp(p.astype(np.float64, copy=False), self.x_thresholds_, self.y_thresholds_)
         return np.clip(out, self.floor_, self.ceiling_)
 

@@ -300,3 +300,16 @@ def test_unwritable_folder_is_a_value_error_naming_the_path(tmp_path, fitted, mo
     with pytest.raises(ValueError, match="Permission denied") as info:
         fitted.save(target)
     assert str(target) in str(info.value) and isinstance(info.value.__cause__, OSError)
+
+
+def test_perceive_takes_a_torch_tensor_grid(frames, fitted):
+    torch = pytest.importorskip("torch")
+    probs = np.asarray(frames[50].probs)
+    tensor = torch.tensor(probs, requires_grad=True)
+    for method in ("uncal", "pw-cal", "obj-cal"):
+        a, b = fitted.perceive(probs, method), fitted.perceive(tensor, method)
+        for t in range(a.n_timesteps):
+            for da, db in zip(a.objects(t), b.objects(t), strict=True):
+                np.testing.assert_array_equal(da.mean, db.mean)
+                assert da.presence == db.presence
+    np.testing.assert_array_equal(fitted.calibrate_probs(tensor), fitted.calibrate_probs(probs))

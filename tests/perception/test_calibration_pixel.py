@@ -132,3 +132,15 @@ def test_mixed_binary_and_weighted_chunks():
     b = PixelCalibrator().fit(p, y)
     np.testing.assert_allclose(a.predict(p), b.predict(p), atol=1e-12)
     assert a.n_val_ == 10_000
+
+
+def test_predict_takes_torch_tensors_like_their_numpy_values():
+    torch = pytest.importorskip("torch")
+    p, y = _cells(7, 5_000)
+    cal = PixelCalibrator().fit(p, y)
+    grid = np.random.default_rng(8).uniform(size=(2, 30, 30))
+    for dtype in (torch.float16, torch.bfloat16, torch.float32, torch.float64):
+        tensor = torch.tensor(grid, dtype=dtype, requires_grad=True)
+        host = tensor.detach().to(torch.float64 if dtype == torch.float64
+                                  else torch.float32).numpy()
+        np.testing.assert_array_equal(cal.predict(tensor), cal.predict(host))
