@@ -265,8 +265,12 @@ def fit_weighted_gmm(X, sample_weight, means_init, *, reg_covar: float = 1e-6,
     if len(X) == 0 or n_components == 0:
         raise ValueError(f"X and means_init must hold at least one row, got {len(X)} samples "
                          f"and {n_components} initial means")
-    if np.any(w < 0) or not w.sum() > 0:
+    if np.any(w < 0) or not w.max() > 0:
         raise ValueError("sample_weight must be non-negative with a positive sum")
+    if w.max() > 2.0**500:
+        # EM depends on relative weights only; an exact power-of-two rescale keeps the
+        # weighted moments finite (samples_per_unit near the float maximum).
+        w = np.ldexp(w, -int(np.frexp(w.max())[1]))
     # EM is translation invariant; centring keeps the moment formulas well conditioned.
     total = w.sum()
     shift = (w @ X) / total

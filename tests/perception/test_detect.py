@@ -323,3 +323,13 @@ def test_blocked_em_equals_the_one_block_fit(monkeypatch):
         np.testing.assert_allclose(b.mean, a.mean, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(b.cov, a.cov, rtol=1e-9, atol=1e-9)
         assert b.presence == pytest.approx(a.presence, rel=1e-9)
+
+
+def test_huge_sample_counts_fit_like_large_ones():
+    probs, _ = blob_grid([[10.0, 2.0]], [[0.6, 0.55]], [4.0])
+    (ref,) = detect_objects(BEVGrid(probs), samples_per_unit=1e12)
+    for m in (1e300, 1e308):
+        (d,) = detect_objects(BEVGrid(probs), samples_per_unit=m)
+        np.testing.assert_allclose(d.mean, ref.mean, rtol=1e-9)
+        np.testing.assert_allclose(d.cov, ref.cov, rtol=1e-6, atol=1e-12)
+        assert d.presence == ref.presence
