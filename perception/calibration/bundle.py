@@ -38,6 +38,7 @@ Decisions (documented because the paper leaves them open):
 from __future__ import annotations
 
 import json
+import os
 import warnings
 from pathlib import Path
 
@@ -56,7 +57,7 @@ from perception.detection import PEDESTRIAN_RADIUS, Detection
 from perception.grid import BEVGrid
 from perception.interface import GridUndetected, Perception, perceive
 from perception.regions import RegionSet, as_region, cell_masks
-from perception.validation import check_fitted, positive
+from perception.validation import check_fitted, index, positive
 
 #: Name and version written into every saved calibration, checked when loading.
 FORMAT_NAME = "calperun-perception-calibration"
@@ -355,9 +356,8 @@ class PerceptionCalibrator:
         return self.undetected_[self._t(t)].predict(r)
 
     def _t(self, t) -> int:
-        if isinstance(t, bool) or int(t) != t or not 0 <= t < self.n_timesteps_:
-            raise ValueError(f"t must be an integer in [0, {self.n_timesteps_ - 1}], got {t!r}")
-        return int(t)
+        """A timestep index: TypeError for a non-integer, ValueError outside the calibration."""
+        return index(t, "t", self.n_timesteps_)
 
     def calibrate_detection(self, detection: Detection) -> Detection:
         """The obj-cal version of a raw detection: calibrated presence, rescaled Gaussian."""
@@ -575,7 +575,7 @@ class PerceptionCalibrator:
         """
         state = self.to_dict()
         self.from_dict(state)
-        path = Path(path)
+        path = _as_path(path)
         _check_target(path)
         try:
             return write_json(path, state, indent=1)
@@ -594,7 +594,7 @@ class PerceptionCalibrator:
             a FIFO), cannot be read, or is not UTF-8 JSON; naming the field for bad content
             (see :meth:`from_dict`).
         """
-        path = Path(path)
+        path = _as_path(path)
         try:
             if not path.exists():
                 raise ValueError(f"path {str(path)!r} does not exist")
@@ -662,3 +662,9 @@ def _check_target(path: Path) -> None:
                 raise ValueError(f"path {str(path)!r} lies under {str(parent)!r}, "
                                  "which is not a folder")
             break
+
+
+def _as_path(path) -> Path:
+    if not isinstance(path, str | os.PathLike):
+        raise TypeError(f"path must be a str or os.PathLike, got {type(path).__name__}")
+    return Path(path)

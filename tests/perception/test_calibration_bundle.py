@@ -212,8 +212,14 @@ def test_raw_presence_and_undetected_values_are_checked_and_clipped_alike(fitted
         got = method([0.0, 0.4, 1.0, 2.5], t=1)
         assert got.shape == (4,) and got[3] == got[2]
         assert np.all((got >= 0) & (got <= 1))
-        with pytest.raises(ValueError, match="t must be an integer"):
+        with pytest.raises(ValueError, match=r"t must be in \[0, 4\]"):
             method(0.5, t=99)
+        with pytest.raises(TypeError, match="t must be an integer"):
+            method(0.5, t=0.5)
+        with pytest.raises(TypeError, match="t must be an integer"):
+            method(0.5, t=np.nan)
+    with pytest.raises(TypeError, match="path must be"):
+        PerceptionCalibrator.load(5)
 
 
 def test_footprint_radius_is_learned_from_validation_ground_truth(frames, fitted):
