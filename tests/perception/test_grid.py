@@ -85,3 +85,14 @@ def test_bad_geometry_and_timestep():
         grid.frame(2)
     with pytest.raises(TypeError, match="t must be an integer"):
         grid.frame(0.5)
+
+
+def test_torch_stays_optional():
+    # torch is imported only when a tensor is passed, never by importing the package.
+    import subprocess
+    import sys
+
+    code = ("import sys, numpy as np, perception, perception.calibration\n"
+            "perception.perceive(np.eye(8))\n"
+            "assert 'torch' not in sys.modules, 'torch was imported'\n")
+    subprocess.run([sys.executable, "-c", code], check=True)
