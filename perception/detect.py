@@ -25,7 +25,7 @@ from scipy import ndimage
 
 from perception.detection import Detection
 from perception.grid import BEVGrid, as_numpy
-from perception.validation import finite_array, integer, positive, probability
+from perception.validation import finite_array, integer, positive, probability, real_number
 
 _EPS = np.finfo(np.float64).eps
 _LOG_2PI = np.log(2.0 * np.pi)
@@ -52,8 +52,8 @@ def find_centres(heatmap, threshold: float = 0.1, merge_plateaus: bool = True) -
 
     Parameters
     ----------
-    heatmap : ndarray of shape (H, W)
-        Centre heatmap (or the segmentation itself).
+    heatmap : array_like or torch.Tensor of shape (H, W)
+        Centre heatmap (or the segmentation itself): finite real values.
     threshold : float, default=0.1
         Cells below this value are never centres.
     merge_plateaus : bool, default=True
@@ -67,7 +67,11 @@ def find_centres(heatmap, threshold: float = 0.1, merge_plateaus: bool = True) -
     ndarray of float, shape (n, 2)
         (row, col) of each centre, in row-major order of their first cell.
     """
-    h = np.asarray(heatmap)
+    h = np.asarray(as_numpy(heatmap, "heatmap"))
+    if h.dtype.kind not in "fiu":
+        raise TypeError(f"heatmap must hold real numbers, got dtype {h.dtype}")
+    h = finite_array(h, "heatmap", ndim=2, dtype=None)
+    threshold = real_number(threshold, "threshold")
     height, width = h.shape
     cand = np.flatnonzero(h >= threshold)
     if cand.size == 0:

@@ -333,3 +333,17 @@ def test_huge_sample_counts_fit_like_large_ones():
         np.testing.assert_allclose(d.mean, ref.mean, rtol=1e-9)
         np.testing.assert_allclose(d.cov, ref.cov, rtol=1e-6, atol=1e-12)
         assert d.presence == ref.presence
+
+
+def test_find_centres_checks_its_heatmap():
+    for bad, error in ((np.zeros(5), ValueError), (np.zeros((2, 2, 2)), ValueError),
+                       (np.full((3, 3), np.nan), ValueError),
+                       (np.zeros((3, 3), dtype=complex), TypeError),
+                       (np.zeros((3, 3), dtype=bool), TypeError)):
+        with pytest.raises(error, match="heatmap"):
+            find_centres(bad)
+    with pytest.raises(ValueError, match="threshold"):
+        find_centres(np.zeros((3, 3)), np.nan)
+    h = np.zeros((5, 5), dtype=np.float32)
+    h[2, 2] = 0.5
+    np.testing.assert_array_equal(find_centres(h), [[2.0, 2.0]])
