@@ -24,8 +24,8 @@ import numpy as np
 from scipy import ndimage
 
 from perception.detection import Detection
-from perception.grid import BEVGrid
-from perception.validation import finite_array, positive, probability
+from perception.grid import BEVGrid, as_numpy
+from perception.validation import finite_array, integer, positive, probability, real_number
 
 _EPS = np.finfo(np.float64).eps
 _LOG_2PI = np.log(2.0 * np.pi)
@@ -40,13 +40,20 @@ def mahalanobis_threshold(mask_mass: float) -> float:
     return -2.0 * np.log1p(-mask_mass)
 
 
+def _em_settings(tol, max_iter, reg_covar) -> tuple[float, int, float]:
+    """Check the EM settings as scikit-learn does: ``tol >= 0``, ``max_iter >= 1``,
+    ``reg_covar >= 0``, each finite."""
+    return (positive(tol, "tol", allow_zero=True), integer(max_iter, "max_iter", minimum=1),
+            positive(reg_covar, "reg_covar", allow_zero=True))
+
+
 def find_centres(heatmap, threshold: float = 0.1, merge_plateaus: bool = True) -> np.ndarray:
     """FIERY-style peak finding: cells >= ``threshold`` equal to their 3×3 neighbourhood max.
 
     Parameters
     ----------
-    heatmap : ndarray of shape (H, W)
-        Centre heatmap (or the segmentation itself).
+    heatmap : array_like or torch.Tensor of shape (H, W)
+        Centre heatmap (or the segmentation itself): finite real values.
     threshold : float, default=0.1
         Cells below this value are never centres.
     merge_plateaus : bool, default=True
@@ -60,7 +67,11 @@ def find_centres(heatmap, threshold: float = 0.1, merge_plateaus: bool = True) -
     ndarray of float, shape (n, 2)
         (row, col) of each centre, in row-major order of their first cell.
     """
-    h = np.asarray(heatmap)
+    h = np.asarray(as_numpy(heatmap, "heatmap"))
+    if h.dtype.kind not in "fiu":
+        raise TypeError(f"heatmap must hold real numbers, got dtype {h.dtype}")
+    h = finite_array(h, "heatmap", ndim=2, dtype=None)
+    threshold = real_number(threshold, "threshold")
     height, width = h.shape
     cand = np.flatnonzero(h >= threshold)
     if cand.size == 0:
@@ -74,27 +85,31 @@ def find_centres(heatmap, threshold: float = 0.1, merge_plateaus: bool = True) -
     peaks = np.stack([rows[keep], cols[keep]], axis=1).astype(float)
     if not merge_plateaus or len(peaks) < 2:
         return peaks
-    close = np.abs(peaks[:, None, :] - peaks[None, :, :]).max(axis=2) <= 1
-    if close.sum() == len(peaks):  # only the diagonal: no plateau
+    return _merge_adjacent(peaks)
+
+
+def _merge_adjacent(peaks: np.ndarray) -> np.ndarray:
+    """Replace each 8-connected group of peak cells by its centroid.
+
+    Two adjacent peaks are always tied (each is >= the other), so the groups are the plateaus
+    of equal maxima. Labelling the peak cells on their bounding box and averaging per label
+    costs memory linear in the grid, even when every cell is a peak (a saturated or flat grid).
+    """
+    rows, cols = peaks[:, 0].astype(np.int64), peaks[:, 1].astype(np.int64)
+    r0, c0 = rows.min(), cols.min()
+    on = np.zeros((rows.max() - r0 + 1, cols.max() - c0 + 1), dtype=bool)
+    on[rows - r0, cols - c0] = True
+    labels, n = ndimage.label(on, structure=np.ones((3, 3), dtype=bool))
+    if n == len(peaks):  # every peak on its own: no plateau
         return peaks
-    return _merge_adjacent(peaks, close)
-
-
-def _merge_adjacent(peaks: np.ndarray, close: np.ndarray) -> np.ndarray:
-    """Replace each 8-connected group of peak cells by its centroid (union-find on few points)."""
-    parent = list(range(len(peaks)))
-
-    def root(i):
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
-    for i, j in zip(*np.nonzero(np.triu(close, 1))):
-        parent[root(j)] = root(i)
-    roots = np.array([root(i) for i in range(len(peaks))])
-    order = np.unique(roots, return_index=True)[1]
-    return np.stack([peaks[roots == roots[i]].mean(axis=0) for i in np.sort(order)])
+    lab = labels[rows - r0, cols - c0] - 1
+    size = np.bincount(lab, minlength=n)
+    centroids = np.stack([np.bincount(lab, weights=peaks[:, 0], minlength=n),
+                          np.bincount(lab, weights=peaks[:, 1], minlength=n)], axis=1)
+    centroids /= size[:, None]
+    # Peaks come in row-major order; keep the groups in the order of their first cell.
+    first = np.unique(lab, return_index=True)[1]
+    return centroids[lab[np.sort(first)]]
 
 
 @dataclass(frozen=True)
@@ -167,7 +182,21 @@ def _log_density_coefficients(weights, means, covs) -> np.ndarray:
     return np.stack([-0.5 * p00, -p01, -0.5 * p11, q0, q1, const])
 
 
-def _weighted_kmeans_labels(X, w, centres, max_iter=300):
+#: Most entries of one (samples × components) block in the EM and k-means steps. A grid with
+#: thousands of peaks (noise) would otherwise need N × K arrays of gigabytes.
+_BLOCK = 1 << 22
+
+
+def _row_chunks(n: int, k: int) -> list[slice]:
+    """Row slices whose (rows × k) blocks stay under ``_BLOCK`` entries (one slice if small,
+    so ordinary grids take exactly the unblocked arithmetic)."""
+    if n * k <= _BLOCK:
+        return [slice(None)]
+    step = max(1, _BLOCK // k)
+    return [slice(i, min(i + step, n)) for i in range(0, n, step)]
+
+
+def _weighted_kmeans_labels(X, w, centres, max_iter=300, chunks=(slice(None),)):
     """Lloyd's algorithm on weighted points from the given centres; returns hard labels.
 
     An empty cluster keeps its centre.
@@ -178,7 +207,9 @@ def _weighted_kmeans_labels(X, w, centres, max_iter=300):
     labels = None
     for _ in range(max_iter):
         # argmin_k |x - c_k|² = argmin_k (|c_k|² - 2 x.c_k)
-        new = ((centres * centres).sum(axis=1) - 2.0 * (X @ centres.T)).argmin(axis=1)
+        sq = (centres * centres).sum(axis=1)
+        new = np.concatenate([(sq - 2.0 * (X[rows] @ centres.T)).argmin(axis=1)
+                              for rows in chunks])
         if labels is not None and np.array_equal(new, labels):
             break
         labels = new
@@ -206,7 +237,8 @@ def fit_weighted_gmm(X, sample_weight, means_init, *, reg_covar: float = 1e-6,
         Non-negative multiplicities (need not be integers).
     means_init : ndarray of shape (K, 2)
     reg_covar, tol, max_iter : float, float, int
-        As in scikit-learn.
+        As in scikit-learn: ``reg_covar >= 0``, ``tol >= 0`` (on the change of the mean
+        log-likelihood), ``max_iter >= 1``.
     resp_init : ndarray of shape (N, K), optional
         Initial responsibilities; overrides the k-means initialisation (used to reproduce a
         scikit-learn run exactly in tests).
@@ -214,24 +246,54 @@ def fit_weighted_gmm(X, sample_weight, means_init, *, reg_covar: float = 1e-6,
     Returns
     -------
     GMMFit
+
+    Raises
+    ------
+    ValueError
+        For a bad setting (each named), or when a component's covariance is singular (possible
+        only with ``reg_covar = 0``).
+    TypeError
+        For a non-integer ``max_iter`` or non-numeric settings.
+
+    Notes
+    -----
+    Each step costs O(N K) time; memory stays O(N + K) plus one block of at most 2²² sample ×
+    component entries, so even a noise grid with thousands of peaks fits in memory (slowly:
+    about a minute for the 1141 peaks of a 100×100 uniform-noise grid on one core).
     """
-    X = np.asarray(X, dtype=float)
-    w = np.asarray(sample_weight, dtype=float)
-    means_init = np.asarray(means_init, dtype=float)
+    tol, max_iter, reg_covar = _em_settings(tol, max_iter, reg_covar)
+    X = finite_array(X, "X", shape=(None, 2))
+    w = finite_array(sample_weight, "sample_weight", shape=(len(X),))
+    means_init = finite_array(means_init, "means_init", shape=(None, 2))
     n_components = len(means_init)
+    if len(X) == 0 or n_components == 0:
+        raise ValueError(f"X and means_init must hold at least one row, got {len(X)} samples "
+                         f"and {n_components} initial means")
+    if np.any(w < 0) or not w.max() > 0:
+        raise ValueError("sample_weight must be non-negative with a positive sum")
+    if w.max() > 2.0**500:
+        # EM depends on relative weights only; an exact power-of-two rescale keeps the
+        # weighted moments finite (samples_per_unit near the float maximum).
+        w = np.ldexp(w, -int(np.frexp(w.max())[1]))
     # EM is translation invariant; centring keeps the moment formulas well conditioned.
     total = w.sum()
     shift = (w @ X) / total
     Xc = X - shift
     F = _features(Xc)
     Fw = F * w[:, None]
+    chunks = _row_chunks(len(X), n_components)
     if resp_init is None:
-        labels = _weighted_kmeans_labels(Xc, w, means_init - shift)
-        resp = np.zeros((len(X), n_components))
-        resp[np.arange(len(X)), labels] = 1.0
+        labels = _weighted_kmeans_labels(Xc, w, means_init - shift, chunks=chunks)
+        sums = np.zeros((n_components, 6))
+        for rows in chunks:
+            resp = np.zeros((len(labels[rows]), n_components))
+            resp[np.arange(len(resp)), labels[rows]] = 1.0
+            sums += resp.T @ Fw[rows]
     else:
-        resp = np.asarray(resp_init, dtype=float)
-    nk, _, covs = _moments_from_sums(resp.T @ Fw, reg_covar)
+        resp = finite_array(resp_init, "resp_init", shape=(len(X), n_components))
+        sums = resp.T @ Fw
+    nk, _, covs = _moments_from_sums(sums, reg_covar)
+    _check_covariances(covs)
     weights = nk / total
     means = means_init - shift
 
@@ -240,19 +302,36 @@ def fit_weighted_gmm(X, sample_weight, means_init, *, reg_covar: float = 1e-6,
     n_iter = 0
     for n_iter in range(1, max_iter + 1):  # noqa: B007 - n_iter is reported after the loop
         prev = lower_bound
-        log_prob = F @ _log_density_coefficients(weights, means, covs)
-        top = log_prob.max(axis=1, keepdims=True)
-        resp = np.exp(log_prob - top)
-        norm = resp.sum(axis=1, keepdims=True)
-        resp /= norm
-        log_norm = np.log(norm[:, 0]) + top[:, 0]
-        nk, means, covs = _moments_from_sums(resp.T @ Fw, reg_covar)
+        coeffs = _log_density_coefficients(weights, means, covs)
+        sums = np.zeros((n_components, 6))
+        log_likelihood = 0.0
+        for rows in chunks:
+            log_prob = F[rows] @ coeffs
+            top = log_prob.max(axis=1, keepdims=True)
+            resp = np.exp(log_prob - top)
+            norm = resp.sum(axis=1, keepdims=True)
+            resp /= norm
+            log_norm = np.log(norm[:, 0]) + top[:, 0]
+            sums += resp.T @ Fw[rows]
+            log_likelihood += np.dot(w[rows], log_norm)
+        nk, means, covs = _moments_from_sums(sums, reg_covar)
+        _check_covariances(covs)
         weights = nk / nk.sum()
-        lower_bound = float(np.dot(w, log_norm) / total)
+        lower_bound = float(log_likelihood / total)
         if abs(lower_bound - prev) < tol:
             converged = True
             break
     return GMMFit(weights, means + shift, covs, n_iter, converged, lower_bound)
+
+
+def _check_covariances(covs: np.ndarray) -> None:
+    """Refuse a component whose covariance is not positive definite (scikit-learn's
+    "ill-defined empirical covariance"): with ``reg_covar = 0`` a component on a single cell
+    or a line of cells has none, and its density would be NaN."""
+    det = covs[:, 0, 0] * covs[:, 1, 1] - covs[:, 0, 1] ** 2
+    if not (np.all(covs[:, 0, 0] > 0) and np.all(det > 0)):
+        raise ValueError("the mixture fit failed: some component has an ill-defined (singular) "
+                         "covariance; increase reg_covar")
 
 
 def stratified_samples(probs, samples_per_unit: float = 100):
@@ -343,7 +422,7 @@ def detect_objects(grid: BEVGrid, t: int = 0, centres=None, *, centre_threshold:
         The segmentation.
     t : int, default=0
         Timestep to detect in.
-    centres : array_like of shape (H, W) or (T, H, W), optional
+    centres : array_like or torch.Tensor of shape (H, W) or (T, H, W), optional
         Centre heatmap (e.g. FIERY's centerness). Without it, peaks of the segmentation are used.
     centre_threshold : float, default=0.1
         Peaks below this value are discarded.
@@ -362,7 +441,8 @@ def detect_objects(grid: BEVGrid, t: int = 0, centres=None, *, centre_threshold:
         sampled cells, to a centre; the rest stays outside every mask and counts towards the
         undetected probability, where it belongs.
     tol, max_iter, reg_covar : float, int, float
-        EM settings, scikit-learn's defaults.
+        EM settings, scikit-learn's defaults: ``tol >= 0``, an integer ``max_iter >= 1``,
+        ``reg_covar >= 0``.
 
     Returns
     -------
@@ -381,6 +461,7 @@ def detect_objects(grid: BEVGrid, t: int = 0, centres=None, *, centre_threshold:
         raise ValueError(f"mask_mass must lie in (0, 1), got {mask_mass}")
     if support not in SUPPORTS:
         raise ValueError(f"support must be one of {SUPPORTS}, got {support!r}")
+    tol, max_iter, reg_covar = _em_settings(tol, max_iter, reg_covar)
     probs = grid.probs[t]
     heat = probs if centres is None else _centre_frame(centres, grid, t)
 
@@ -409,7 +490,7 @@ def detect_objects(grid: BEVGrid, t: int = 0, centres=None, *, centre_threshold:
 def _centre_frame(centres, grid: BEVGrid, t: int) -> np.ndarray:
     if isinstance(centres, BEVGrid):
         centres = centres.probs
-    heat = finite_array(centres, "centres", ndim=(2, 3))
+    heat = finite_array(as_numpy(centres, "centres"), "centres", ndim=(2, 3))
     if heat.ndim == 2:
         heat = heat[None]
     if heat.shape != grid.probs.shape:
