@@ -1,0 +1,242 @@
+"""Per-frame work over a logged dataset, serially or on a Dask cluster, merged in frame order.
+
+The heavy commands (evaluation of calibration, validation of plans, risk sweeps) do the same thing
+to every frame of a store and then combine the per-frame results. :func:`map_frames` is that loop,
+once for both packages: without a client it runs in this process, frame by frame; with a
+``distributed.Client`` it splits the frames into chunks, sends each chunk to a worker as one task
+that opens the store *by its path* and returns the chunk's compact per-frame results (never frame
+arrays through the scheduler), and returns the results in the order of ``frames`` whatever order the
+tasks finished in. So a run on any number of workers, with any chunk size, returns the same list as
+the serial run, provided ``task`` is a deterministic function of the frame.
+
+Faults: a worker that dies mid-run has its tasks re-run on another worker by the scheduler (the
+result is the same, since tasks are pure); a task that raises stops the run with
+:class:`FrameTaskError` naming the frame and the original error, and cancels the tasks not yet run.
+
+Clusters (see :func:`dask_client`): ``workers=N`` starts a local cluster of N single-threaded
+worker processes bound to 127.0.0.1 and shuts it down on exit (also on Ctrl-C);
+``scheduler=ADDRESS`` connects to a running scheduler (``dask scheduler`` on one machine,
+``dask worker ADDRESS`` on each). Every worker must be able to open the store at the same path:
+on several machines, a shared file system mounted at the same place.
+
+dask and distributed are imported only when a client is used (``pip install
+'calperun-plan[dask]'``); the serial path never imports them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from perception.validation import frame_indices, integer
+
+__all__ = ["FrameTaskError", "chunk_frames", "dask_client", "map_frames"]
+
+
+class FrameTaskError(RuntimeError):
+    """The per-frame task raised on one frame; ``frame`` is its index in the store."""
+
+    def __init__(self, frame: int, message: str):
+        super().__init__(f"frame {frame}: {message}")
+        self.frame = frame
+        self.message = message
+
+    def __reduce__(self):  # travels back from a worker intact
+        return type(self), (self.frame, self.message)
+
+
+def chunk_frames(frames: Sequence[int], chunk_size: int | None) -> list[np.ndarray]:
+    """Split ``frames`` into consecutive chunks of ``chunk_size`` (``None``: one chunk)."""
+    frames = np.asarray(frames, dtype=np.int64)
+    if chunk_size is None or frames.size == 0:
+        return [frames]
+    size = integer(chunk_size, "chunk_size", minimum=1)
+    return [frames[i:i + size] for i in range(0, frames.size, size)]
+
+
+# One opened store per worker process: opening reads the small arrays of the whole store, which
+# should happen once per worker, not once per task. The key includes the folder's inode and time,
+# so a store rewritten at the same path (an atomic replace is a new folder) is opened afresh.
+_OPENED: dict[tuple, object] = {}
+
+
+def _open(path: str):
+    st = os.stat(path)
+    key = (path, st.st_ino, st.st_mtime_ns)
+    ds = _OPENED.get(key)
+    if ds is None:
+        from perception.io import open_dataset
+
+        _OPENED.clear()
+        ds = _OPENED[key] = open_dataset(path)
+    return ds
+
+
+def _run_chunk(task: Callable, path: str, chunk: np.ndarray) -> list:
+    """Run ``task(dataset, i)`` for each frame ``i`` of ``chunk`` (the body of one Dask task)."""
+    dataset = _open(path)
+    out = []
+    for i in chunk:
+        try:
+            out.append(task(dataset, int(i)))
+        except Exception as exc:  # re-raised with the frame that failed
+            raise FrameTaskError(int(i), f"{type(exc).__name__}: {exc}") from exc
+    return out
+
+
+def _store_path(dataset) -> str:
+    path = getattr(dataset, "path", None)
+    if path is None:
+        if not isinstance(dataset, str | os.PathLike):
+            raise TypeError("dataset must be a Dataset (perception.io.open_dataset) or the path "
+                            f"of a store, got {type(dataset).__name__}")
+        path = dataset
+    return os.fspath(Path(path).resolve())
+
+
+def map_frames(task: Callable, dataset, frames=None, *, client=None,
+               chunk_size: int | None = None, progress: bool | None = None,
+               desc: str = "frames") -> list:
+    """Apply ``task(dataset, i)`` to every frame index ``i`` and return the results in order.
+
+    Parameters
+    ----------
+    task : callable
+        ``task(dataset, i) -> result`` for one frame index ``i`` of the whole store. With a client
+        it must be picklable (a module-level function or a ``functools.partial`` of one) and its
+        result small (statistics, not frame arrays).
+    dataset : perception.io.Dataset or path-like
+        The store. Workers open it again by its path, so the path must be readable from every
+        worker.
+    frames : sequence of int, optional
+        Positions of the frames in ``dataset`` (all when omitted). ``task`` always receives the
+        whole store and the frame's index in it, so a view (``ds[10:20]``) and the store give
+        the same results for the same frames.
+    client : distributed.Client, optional
+        Run on this cluster; ``None`` runs serially in this process.
+    chunk_size : int, optional
+        Frames per task with a client. Default: about four tasks per worker.
+    progress : bool, optional
+        Show a progress bar; default: only when stderr is a terminal.
+    desc : str
+        Label of the progress bar.
+
+    Returns
+    -------
+    list
+        ``[task(store, i) for i in store_indices]``, in the order of ``frames``.
+
+    Raises
+    ------
+    FrameTaskError
+        If ``task`` raised on a frame (serially or on a worker); names the frame.
+    """
+    from tqdm.auto import tqdm
+
+    if not callable(task):
+        raise TypeError(f"task must be callable, got {type(task).__name__}")
+    show = sys.stderr.isatty() if progress is None else bool(progress)
+    path = _store_path(dataset)
+    if not hasattr(dataset, "indices"):
+        dataset = _open(path)
+    store_frames = dataset.indices[frame_indices(frames, len(dataset))]
+    if client is None:
+        # In-process: a view whose frames are the store's first ones indexes like the store.
+        whole = np.array_equal(dataset.indices, np.arange(len(dataset)))
+        store = dataset if whole else _open(path)
+        return [_serial_one(task, store, int(i))
+                for i in tqdm(store_frames, desc=desc, disable=not show)]
+
+    frames = store_frames
+    if chunk_size is None:
+        n_workers = max(len(client.scheduler_info().get("workers", {})), 1)
+        chunk_size = max(1, -(-frames.size // (4 * n_workers)))
+    chunks = chunk_frames(frames, chunk_size)
+    return _gather_in_order(client, task, path, chunks, show, desc, frames.size)
+
+
+def _serial_one(task, dataset, i):
+    try:
+        return task(dataset, i)
+    except Exception as exc:
+        raise FrameTaskError(i, f"{type(exc).__name__}: {exc}") from exc
+
+
+def _gather_in_order(client, task, path, chunks, show, desc, n_frames) -> list:
+    from distributed import as_completed
+    from tqdm.auto import tqdm
+
+    # pure=False: identical chunks of two runs must not be served from the scheduler's memory of
+    # an earlier run with a different task body.
+    futures = [client.submit(_run_chunk, task, path, chunk, pure=False, retries=0)
+               for chunk in chunks]
+    position = {f.key: k for k, f in enumerate(futures)}
+    results: list = [None] * len(futures)
+    bar = tqdm(total=n_frames, desc=desc, disable=not show)
+    try:
+        for future in as_completed(futures):
+            k = position[future.key]
+            if future.status == "error":
+                exc = future.exception()
+                raise exc if isinstance(exc, FrameTaskError) else FrameTaskError(
+                    int(chunks[k][0]), f"{type(exc).__name__}: {exc}")
+            results[k] = future.result()
+            bar.update(len(chunks[k]))
+    finally:
+        bar.close()
+        for future in futures:
+            if not future.done():
+                future.cancel()
+    return [r for chunk in results for r in chunk]
+
+
+@contextlib.contextmanager
+def dask_client(workers: int | None = None, scheduler: str | None = None, *,
+                timeout: float = 30.0):
+    """A ``distributed.Client`` for ``map_frames``, or ``None`` when neither option is given.
+
+    Parameters
+    ----------
+    workers : int, optional
+        Start a local cluster of this many worker processes (one thread each, bound to
+        127.0.0.1, no dashboard); it is shut down when the block exits, also on Ctrl-C.
+    scheduler : str, optional
+        Address of a running scheduler, e.g. ``tcp://10.0.0.5:8786``.
+    timeout : float
+        Seconds to wait for the scheduler.
+
+    Yields
+    ------
+    distributed.Client or None
+    """
+    if workers is not None and scheduler is not None:
+        raise ValueError("give workers or scheduler, not both")
+    if workers is None and scheduler is None:
+        yield None
+        return
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError as exc:  # the extra is optional
+        raise ValueError("a Dask cluster needs the dask extra: pip install "
+                         "'calperun-plan[dask]'") from exc
+    if scheduler is not None:
+        if not isinstance(scheduler, str) or not scheduler:
+            raise TypeError(f"scheduler must be an address string, got {scheduler!r}")
+        try:
+            client = Client(scheduler, timeout=timeout)
+        except OSError as exc:
+            raise ValueError(f"scheduler {scheduler!r} could not be reached: {exc}") from exc
+        try:
+            yield client
+        finally:
+            client.close()
+        return
+    n = integer(workers, "workers", minimum=1)
+    with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None) as cluster, Client(cluster) as client:
+        yield client

@@ -1,0 +1,152 @@
+"""map_frames: serial and Dask runs return the same per-frame results in frame order.
+
+Clusters are bound to 127.0.0.1, time-limited and shut down by the fixtures.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from perception.io import open_dataset
+from perception.parallel import FrameTaskError, chunk_frames, dask_client, map_frames
+from perception.scenes import SimulatorSettings, simulate_dataset
+
+distributed = pytest.importorskip("distributed")
+cloudpickle = pytest.importorskip("cloudpickle")
+
+# The tasks below live in this test module, which worker processes cannot import: send them by
+# value.
+cloudpickle.register_pickle_by_value(sys.modules[__name__])
+
+N_FRAMES = 12
+
+
+def frame_summary(dataset, i):
+    """A deterministic per-frame statistic read from the store (what real tasks return)."""
+    frame = dataset[i]
+    return i, float(np.asarray(frame.probs, dtype=np.float64).sum()), frame.sequence
+
+
+def slow_summary(dataset, i):
+    time.sleep(0.15)
+    return frame_summary(dataset, i)
+
+
+def fails_on_five(dataset, i):
+    if i == 5:
+        raise ArithmeticError("bad frame")
+    return frame_summary(dataset, i)
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    path = tmp_path_factory.mktemp("parallel") / "ds.zarr"
+    simulate_dataset(path, N_FRAMES, seed=3, settings=SimulatorSettings(sequence_length=4))
+    return open_dataset(path)
+
+
+@pytest.fixture(scope="module")
+def client():
+    with dask_client(workers=2) as c:
+        c.wait_for_workers(2, timeout=60)
+        yield c
+
+
+def reference(store, indices):
+    # The independent reference: the plain loop over the store.
+    return [frame_summary(store, int(i)) for i in indices]
+
+
+def test_serial_run_is_the_plain_loop_and_views_keep_store_indices(store):
+    assert map_frames(frame_summary, store) == reference(store, range(N_FRAMES))
+    assert map_frames(frame_summary, store, [7, 2]) == reference(store, [7, 2])
+    view = store[3:8]
+    assert map_frames(frame_summary, view) == reference(store, range(3, 8))
+    assert map_frames(frame_summary, str(store.path), [1]) == reference(store, [1])
+
+
+@pytest.mark.parametrize("chunk_size", [1, 7, N_FRAMES, None])
+def test_local_cluster_equals_serial_for_any_chunk_size(store, client, chunk_size):
+    got = map_frames(frame_summary, store, client=client, chunk_size=chunk_size)
+    assert got == reference(store, range(N_FRAMES))
+    got = map_frames(frame_summary, store[2:9], [4, 0, 3], client=client, chunk_size=chunk_size)
+    assert got == reference(store, [6, 2, 5])
+
+
+def test_task_error_names_the_frame_serially_and_on_a_cluster(store, client):
+    for kwargs in ({}, {"client": client, "chunk_size": 2}):
+        with pytest.raises(FrameTaskError, match="frame 5: ArithmeticError: bad frame") as info:
+            map_frames(fails_on_five, store, **kwargs)
+        assert info.value.frame == 5
+
+
+def test_bad_arguments(store):
+    with pytest.raises(TypeError, match="task must be callable"):
+        map_frames(None, store)
+    with pytest.raises(TypeError, match="dataset must be a Dataset"):
+        map_frames(frame_summary, 3)
+    with pytest.raises(ValueError, match=r"frames must lie in \[0, 11\]"):
+        map_frames(frame_summary, store, [12])
+    with pytest.raises(ValueError, match="chunk_size must be a positive integer"):
+        chunk_frames([1, 2], 0)
+    with pytest.raises(ValueError, match="not both"), dask_client(workers=1, scheduler="x"):
+        pass
+    with pytest.raises(ValueError, match="workers must be a positive integer"), dask_client(
+            workers=0):
+        pass
+
+
+def test_a_killed_worker_changes_nothing(store):
+    with dask_client(workers=2) as c:
+        c.wait_for_workers(2, timeout=60)
+        pids = list(c.run(os.getpid).values())
+        killer = threading.Timer(0.6, os.kill, (pids[0], signal.SIGKILL))
+        killer.start()
+        try:
+            got = map_frames(slow_summary, store, client=c, chunk_size=2)
+        finally:
+            killer.cancel()
+        assert got == reference(store, range(N_FRAMES))
+        # The kill really happened during the run (the nanny started a new process).
+        assert pids[0] not in c.run(os.getpid).values()
+
+
+def _start(args, **kwargs):
+    return subprocess.Popen([sys.executable, "-m", "distributed.cli." + args[0], *args[1:]],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, **kwargs)
+
+
+def test_external_scheduler_and_workers_as_processes(store, tmp_path):
+    scheduler_file = tmp_path / "scheduler.json"
+    procs = [_start(["dask_scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                     "--scheduler-file", str(scheduler_file)])]
+    try:
+        deadline = time.monotonic() + 60
+        while not scheduler_file.exists():
+            assert time.monotonic() < deadline, "scheduler did not start"
+            time.sleep(0.2)
+        time.sleep(0.2)
+        address = json.loads(scheduler_file.read_text())["address"]
+        assert address.startswith("tcp://127.0.0.1:")
+        for _ in range(2):
+            procs.append(_start(["dask_worker", address, "--nthreads", "1", "--host",
+                                 "127.0.0.1", "--no-dashboard", "--nworkers", "1"]))
+        with dask_client(scheduler=address) as c:
+            c.wait_for_workers(2, timeout=60)
+            got = map_frames(frame_summary, store, client=c, chunk_size=3)
+        assert got == reference(store, range(N_FRAMES))
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
