@@ -142,7 +142,7 @@ def test_moving_objects_heading_and_size_order(tables, name):
 def test_classes_and_visibility_filter(tables):
     gt = frame_gt(tables, "scene-turn", 0)
     names = {tok.split("-", 3)[-1] for tok in gt.boxes[0].tokens}
-    assert names == {"ped-stand", "ped-walk", "car"}        # no barrier, hidden one dropped
+    assert names == {"ped-stand", "ped-walk", "ped-missed", "car"}   # no barrier nor hidden
     assert gt.dropped_visibility == {"pedestrian": N_FUTURE + 1}
     kept = frame_gt(tables, "scene-turn", 0, drop_visibility=())
     assert tiny.instance_token("scene-turn", "ped-hidden") in kept.boxes[0].tokens
@@ -194,7 +194,7 @@ def test_ground_truth_occupancy_in_the_store(store, scene):
         for t in range(N_FUTURE + 1):
             expected = tiny.shapely_raster(tiny.class_polygons(scene, k, t))
             np.testing.assert_array_equal(frame.gt_occupancy[t], expected)
-            assert expected.sum() >= 8   # two pedestrians, a few cells each
+            assert expected.sum() >= 12   # three pedestrians, a few cells each
 
 
 def test_vehicle_store_and_centre_rule(release, tmp_path):
@@ -223,7 +223,7 @@ def test_store_frames_poses_ids_and_summary(store):
     assert sorted(set(ds.sequences)) == sorted(tiny.SCENES)
     assert ds.n_timesteps == N_FUTURE + 1
     tokens = ds.metadata["instance_tokens"]
-    assert len(tokens) == summary.instances == 4     # two pedestrians per scene
+    assert len(tokens) == summary.instances == 6     # three pedestrians per scene
     for scene in tiny.SCENES:
         for k in (1, 6):
             frame = ds[frame_index(ds, scene, k)]
@@ -232,9 +232,9 @@ def test_store_frames_poses_ids_and_summary(store):
                 atol=1e-9)
             for t in range(N_FUTURE + 1):
                 by_token = {tokens[i]: c for i, c in zip(frame.gt_ids[t], frame.gt_objects[t])}
-                assert set(by_token) == {tiny.instance_token(scene, "ped-stand"),
-                                         tiny.instance_token(scene, "ped-walk")}
-                for name in ("ped-stand", "ped-walk"):
+                names = ("ped-stand", "ped-walk", "ped-missed")
+                assert set(by_token) == {tiny.instance_token(scene, n) for n in names}
+                for name in names:
                     x, y, _ = tiny.object_truth(scene, name, k, t)
                     np.testing.assert_allclose(by_token[tiny.instance_token(scene, name)],
                                                [x, y], atol=1e-9)
@@ -251,11 +251,21 @@ def test_fiery_layout_round_trip_through_the_store(release, store):
             token = tiny.sample_token(scene, k)
             frame = ds[frame_index(ds, scene, k)]
             np.testing.assert_allclose(frame.probs, convert_layout(truth[token]), atol=1e-5)
-            # the object cells (p > 0.5 away from the false blob) are the ground truth's
+            # the detected pedestrians' cells (p > 0.5, less the false blob) and the missed one's
+            # faint cells are exactly the ground truth: the FIERY layout met the store's
             hot = frame.probs > 0.5
+            faint = (frame.probs > 0.04) & (frame.probs < 0.06)
             for t in range(N_FUTURE + 1):
-                np.testing.assert_array_equal(hot[t] & frame.gt_occupancy[t],
-                                              frame.gt_occupancy[t])
+                assert hot[t].sum() > 8 and faint[t].sum() >= 4
+                np.testing.assert_array_equal(frame.gt_occupancy[t],
+                                              (hot[t] & ~fp_blob_mask()) | faint[t])
+
+
+def fp_blob_mask():
+    """The false-positive blob of the prediction files, in this library's layout."""
+    m = np.zeros((200, 200), dtype=bool)
+    m[120:122, 60:62] = True
+    return convert_layout(m)
 
 
 def test_convert_layout_maps_fiery_cells_to_metres():

@@ -2,9 +2,10 @@
 
 Two scenes of 12 keyframes (2 Hz). Scene "scene-turn": the ego drives a circular arc (5 m/s, yaw
 rate 0.1 rad/s) with a little pitch and roll; scene "scene-straight": it drives straight along
-world +y at 8 m/s. Each scene has a standing pedestrian, a walking pedestrian, a car, a barrier
-(no class) and one pedestrian of visibility "1" (dropped by default). Every sample also has a
-CAM_FRONT sample data whose ego pose is 3 m off, so reading the wrong channel shows.
+world +y at 8 m/s. Each scene has a standing pedestrian, a walking pedestrian, one the model
+misses, a car, a barrier (no class) and one pedestrian of visibility "1" (dropped by default).
+Every sample also has a CAM_FRONT sample data whose ego pose is 3 m off, so reading the wrong
+channel shows.
 
 Model outputs are written in FIERY's layout by :func:`write_predictions`, rasterised here with
 shapely in FIERY's own coordinates (cell [i, j] centred at x = (i - 99.5) / 2, y = (j - 99.5) / 2),
@@ -55,6 +56,8 @@ SCENES = {
                          lambda t: math.atan2(0.5, -1.0)),
             "ped-hidden": ("human.pedestrian.adult", "1", SIZE_PED,
                            lambda t: (105.0, 198.0), lambda t: 0.0),
+            "ped-missed": ("human.pedestrian.adult", "2", SIZE_PED,
+                           lambda t: (95.0 + 0.8 * t, 215.0), lambda t: 0.0),
             "car": ("vehicle.car", "3", SIZE_CAR,
                     lambda t: (90.0 + 6.0 * t, 195.0 + 2.0 * t),
                     lambda t: math.atan2(2.0, 6.0) + 0.05 * t),
@@ -71,6 +74,8 @@ SCENES = {
                          lambda t: (505.0, 510.0 - 1.0 * t), lambda t: -math.pi / 2),
             "ped-hidden": ("human.pedestrian.adult", "1", SIZE_PED,
                            lambda t: (498.0, 530.0), lambda t: 0.0),
+            "ped-missed": ("human.pedestrian.adult", "2", SIZE_PED,
+                           lambda t: (512.0, 515.0 + 0.5 * t), lambda t: 0.5),
             "car": ("vehicle.car", "4", SIZE_CAR,
                     lambda t: (503.0, 530.0), lambda t: 0.0),
             "barrier": ("movable_object.barrier", "4", (2.0, 0.5, 1.0),
@@ -235,10 +240,13 @@ def shapely_raster(polygons, rule="overlap", layout="calperun", shape=(N_CELLS, 
     return out
 
 
-def class_polygons(scene, k, t, cls="pedestrian", visible_only=True):
-    """Footprints (present-frame) of one class's objects at keyframe k + t."""
+def class_polygons(scene, k, t, cls="pedestrian", visible_only=True, missed=True):
+    """Footprints (present-frame) of one class's objects at keyframe k + t (with the one the
+    model misses unless ``missed`` is False)."""
     polys = []
     for name, (cat, vis, size, _pos, _head) in SCENES[scene]["objects"].items():
+        if name == "ped-missed" and not missed:
+            continue
         is_cls = cat.startswith("human.pedestrian.") if cls == "pedestrian" \
             else cat.startswith("vehicle.")
         if not is_cls or (visible_only and vis == "1"):
@@ -253,7 +261,8 @@ def write_predictions(folder, n_future=4, *, kinds=("probs", "logits", "pt"), to
     """One FIERY-layout file per frame's t = 0 sample, cycling through ``kinds``.
 
     The probabilities are 0.7 on the shapely raster (overlap rule) of the visible pedestrians
-    of each timestep, in FIERY's coordinates, plus a faint background and one false blob.
+    of each timestep, in FIERY's coordinates, except "ped-missed" (0.05: below detection), plus
+    a faint background and one false blob.
     Returns {token: probabilities (S, H, W) in FIERY layout}.
     """
     folder.mkdir(parents=True, exist_ok=True)
@@ -267,8 +276,9 @@ def write_predictions(folder, n_future=4, *, kinds=("probs", "logits", "pt"), to
                 continue
             probs = np.empty((n_future + 1, N_CELLS, N_CELLS))
             for t in range(n_future + 1):
-                occ = shapely_raster(class_polygons(scene, k, t), layout="fiery")
-                p = 0.001 + 0.002 * rng.random((N_CELLS, N_CELLS)) + 0.7 * occ
+                occ = shapely_raster(class_polygons(scene, k, t, missed=False), layout="fiery")
+                faint = shapely_raster(class_polygons(scene, k, t), layout="fiery") & ~occ
+                p = 0.001 + 0.002 * rng.random((N_CELLS, N_CELLS)) + 0.7 * occ + 0.05 * faint
                 p[120:122, 60:62] = 0.3 + 0.1 * t   # a false positive blob
                 probs[t] = p
             kind = kinds[n % len(kinds)]
