@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from perception.nuscenes.tables import NuScenesTables, quaternion_yaw
+from perception.nuscenes.tables import NuScenesTables
 
 #: Category-name prefixes of each class (a category belongs to the first class it matches).
 DEFAULT_CLASSES: dict[str, tuple[str, ...]] = {
@@ -180,10 +180,10 @@ def class_of(category: str, classes: Mapping[str, tuple[str, ...]] = DEFAULT_CLA
     return None
 
 
-def pose_xy_yaw(pose: dict) -> tuple[np.ndarray, float]:
-    """Ground-plane position (x, y) and yaw of a nuScenes pose record (ego pose or box)."""
+def pose_xy_yaw(tables: NuScenesTables, table: str, pose: dict) -> tuple[np.ndarray, float]:
+    """Ground-plane position (x, y) and yaw of a record of ``table`` (ego pose or box)."""
     t = np.asarray(pose["translation"], dtype=float).reshape(3)
-    return t[:2].copy(), quaternion_yaw(pose["rotation"])
+    return t[:2].copy(), tables.yaw(table, pose)
 
 
 def to_ego(points, ego_xy, ego_yaw: float) -> np.ndarray:
@@ -252,12 +252,12 @@ def keyframe_ground_truth(tables: NuScenesTables, scene: dict, samples: list[dic
     window = samples[k: k + n_future + 1]
     ego_data = [tables.ego_sample_data(s) for s in window]
     poses = [tables.ego_pose(sd) for sd in ego_data]
-    xy0, yaw0 = pose_xy_yaw(poses[0])
+    xy0, yaw0 = pose_xy_yaw(tables, "ego_pose", poses[0])
     t0 = float(poses[0]["timestamp"])
     ego_poses = np.zeros((len(window), 3))
     boxes, dropped = [], Counter()
     for t, (sample, pose) in enumerate(zip(window, poses)):
-        xy, yaw = pose_xy_yaw(pose)
+        xy, yaw = pose_xy_yaw(tables, "ego_pose", pose)
         ego_poses[t, :2] = to_ego(xy, xy0, yaw0)
         ego_poses[t, 2] = wrap_angle(yaw - yaw0)
         rows = []
@@ -270,7 +270,7 @@ def keyframe_ground_truth(tables: NuScenesTables, scene: dict, samples: list[dic
             if vis in drop:
                 dropped[cls] += 1
                 continue
-            bxy, byaw = pose_xy_yaw(ann)
+            bxy, byaw = pose_xy_yaw(tables, "sample_annotation", ann)
             width, length = float(ann["size"][0]), float(ann["size"][1])
             rows.append((to_ego(bxy, xy0, yaw0), wrap_angle(byaw - yaw0), length, width,
                          ann["instance_token"], cls, category, vis))

@@ -69,6 +69,9 @@ class IngestSummary:
         Ground-truth object rows written (over all timesteps).
     instances : int
         Distinct instance tokens (ids) in the store.
+    keyframe_gaps : tuple of float or None
+        (min, median, max) seconds between consecutive keyframes of the frames written; the
+        store's ``dt`` is the nominal 0.5 s.
     """
 
     path: Path | None
@@ -79,6 +82,7 @@ class IngestSummary:
     dropped_visibility: int = 0
     objects: int = 0
     instances: int = 0
+    keyframe_gaps: tuple | None = None
 
     def lines(self) -> list[str]:
         """The summary as printable lines."""
@@ -88,6 +92,9 @@ class IngestSummary:
                    + "".join(f"\n  {n} {reason}" for reason, n in sorted(self.skipped.items())))
         out.append(f"ground-truth objects: {self.objects} rows, {self.instances} instances; "
                    f"{self.dropped_visibility} annotations dropped by the visibility filter")
+        if self.keyframe_gaps is not None:
+            lo, mid, hi = self.keyframe_gaps
+            out.append(f"keyframe spacing: median {mid:.3f} s, range [{lo:.3f}, {hi:.3f}] s")
         if self.path is not None:
             out.append(f"wrote {self.path}")
         return out
@@ -238,11 +245,17 @@ def ingest_nuscenes(dataroot, version: str, predictions, out, *,
 
     # pass 1 (JSON only, cheap): ground truth, prediction files and instance ids, so that the
     # store's metadata is complete before any frame is written
+    from tqdm.auto import tqdm
+
     todo: list[tuple[KeyframeGroundTruth, Path]] = []
-    summary.keyframes = sum(len(tables.scene_samples(s)) for s in chosen)
-    for gt, _ in nuscenes_ground_truth(tables, n_future, classes=prefixes,
-                                       drop_visibility=drop_visibility,
-                                       scenes=[s["name"] for s in chosen], skipped=skipped):
+    lengths = [len(tables.scene_samples(s)) for s in chosen]
+    summary.keyframes = sum(lengths)
+    truth = nuscenes_ground_truth(tables, n_future, classes=prefixes,
+                                  drop_visibility=drop_visibility,
+                                  scenes=[s["name"] for s in chosen], skipped=skipped)
+    bar = tqdm(truth, total=sum(max(n - n_future, 0) for n in lengths), unit="keyframe",
+               desc="ground truth", disable=not progress)
+    for gt, _ in bar:
         token = gt.sample_tokens[0]
         try:
             path = prediction_path(pred_dir, token)
@@ -270,6 +283,9 @@ def ingest_nuscenes(dataroot, version: str, predictions, out, *,
             summary.objects += len(kept)
         per_frame.append(rows)
     summary.dropped_visibility = sum(gt.dropped_visibility.get(cls, 0) for gt, _ in todo)
+    gaps = np.concatenate([np.diff(gt.times) for gt, _ in todo])
+    if gaps.size:
+        summary.keyframe_gaps = (float(gaps.min()), float(np.median(gaps)), float(gaps.max()))
     summary.instances = len(ids)
 
     metadata = {

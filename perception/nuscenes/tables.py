@@ -26,28 +26,34 @@ OPTIONAL_TABLES = ("attribute", "log", "map")
 EGO_CHANNEL = "LIDAR_TOP"
 
 
-def quaternion_yaw(q) -> float:
-    """Yaw (rotation about z, radians in (-pi, pi]) of a scalar-first (w, x, y, z) quaternion.
+def quaternion_yaw(q):
+    """Yaw (rotation about z, radians in [-pi, pi]) of scalar-first (w, x, y, z) quaternions.
 
     The yaw is the heading of the rotated x axis projected onto the ground plane, i.e. the first
     angle of the intrinsic z-y-x Euler decomposition (what pyquaternion calls ``yaw``).
 
     Parameters
     ----------
-    q : array_like of shape (4,)
-        Quaternion (w, x, y, z); it need not be exactly unit length.
+    q : array_like of shape (4,) or (n, 4)
+        Quaternions (w, x, y, z); they need not be exactly unit length.
 
     Returns
     -------
-    float
+    float or ndarray of shape (n,)
     """
-    w, x, y, z = (float(v) for v in np.asarray(q, dtype=float).reshape(4))
+    arr = np.asarray(q, dtype=float)
+    if arr.shape[-1:] != (4,) or arr.ndim > 2:
+        raise ValueError(f"q must have shape (4,) or (n, 4), got {arr.shape}")
+    quats = arr.reshape(-1, 4)
+    if len(quats) == 0:
+        return np.zeros(0)
     try:
-        rot = Rotation.from_quat([w, x, y, z], scalar_first=True)
+        rot = Rotation.from_quat(quats, scalar_first=True)
     except TypeError:  # scipy < 1.14 has no scalar_first: reorder to (x, y, z, w)
-        rot = Rotation.from_quat([x, y, z, w])
+        rot = Rotation.from_quat(quats[:, [1, 2, 3, 0]])
     m = rot.as_matrix()
-    return float(np.arctan2(m[1, 0], m[0, 0]))
+    yaw = np.arctan2(m[:, 1, 0], m[:, 0, 0])
+    return float(yaw[0]) if arr.ndim == 1 else yaw
 
 
 class NuScenesTables:
@@ -94,6 +100,7 @@ class NuScenesTables:
             self.tables[name] = _read_table(path, name)
         self.by_token = {name: {r["token"]: r for r in records}
                          for name, records in self.tables.items()}
+        self._yaws: dict[str, dict[str, float]] = {}
         self._index()
 
     # ----------------------------------------------------------------------------------------
@@ -124,6 +131,22 @@ class NuScenesTables:
         except (KeyError, TypeError):
             raise ValueError(f"{referrer} record {record.get('token')!r} refers to {table} "
                              f"token {token!r}, which is not in {table}.json") from None
+
+    def yaw(self, table: str, record: dict) -> float:
+        """Yaw of a record's ``rotation`` (``ego_pose`` or ``sample_annotation``).
+
+        The yaws of a whole table are computed in one vectorised call on first use.
+        """
+        if table not in self._yaws:
+            records = self.tables[table]
+            try:
+                quats = np.array([r["rotation"] for r in records], dtype=float).reshape(-1, 4)
+            except (KeyError, TypeError, ValueError) as exc:
+                raise ValueError(f"table {table!r}: every record needs a 'rotation' of four "
+                                 f"numbers ({exc!r})") from exc
+            yaws = quaternion_yaw(quats) if len(quats) else np.zeros(0)
+            self._yaws[table] = dict(zip((r["token"] for r in records), yaws.tolist()))
+        return self._yaws[table][record["token"]]
 
     def get(self, table: str, token: str) -> dict:
         """The record of ``table`` with ``token`` (``ValueError`` naming both if absent)."""

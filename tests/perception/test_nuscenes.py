@@ -72,6 +72,14 @@ def test_quaternion_yaw_is_scalar_first_and_ignores_pitch_roll(yaw):
     # read as x y z w the same four numbers would give another angle
     w, x, y, z = tiny.quat_wxyz(yaw)
     assert quaternion_yaw([w, x, y, z]) != pytest.approx(quaternion_yaw([x, y, z, w]), abs=1e-3)
+    # vectorised and scale-free
+    many = quaternion_yaw(3.0 * np.array([tiny.quat_wxyz(yaw), tiny.quat_wxyz(yaw / 2, 0.1)]))
+    np.testing.assert_allclose(many, [yaw, yaw / 2], atol=1e-12)
+
+
+def test_quaternion_yaw_bad_shape():
+    with pytest.raises(ValueError, match="q must have shape"):
+        quaternion_yaw([1.0, 0.0, 0.0])
 
 
 def test_tables_pick_the_lidar_keyframe_and_order_samples(tables):
@@ -220,6 +228,7 @@ def test_store_frames_poses_ids_and_summary(store):
     assert summary.scenes == 2 and summary.keyframes == 2 * tiny.N_KEYFRAMES
     assert summary.skipped == {"fewer future keyframes in the scene than --future": 2 * N_FUTURE}
     assert summary.dropped_visibility == 2 * (tiny.N_KEYFRAMES - N_FUTURE) * (N_FUTURE + 1)
+    assert summary.keyframe_gaps == pytest.approx((0.5, 0.5, 0.5))
     assert sorted(set(ds.sequences)) == sorted(tiny.SCENES)
     assert ds.n_timesteps == N_FUTURE + 1
     tokens = ds.metadata["instance_tokens"]
