@@ -248,7 +248,7 @@ def keyframe_ground_truth(tables: NuScenesTables, scene: dict, samples: list[dic
     if not 0 <= k or k + n_future >= len(samples):
         raise ValueError(f"keyframe {k} of scene {scene.get('name')!r} does not have "
                          f"{n_future} future keyframes ({len(samples)} keyframes)")
-    drop = set(drop_visibility)
+    drop = {str(v) for v in drop_visibility}   # tokens are strings: 1 means "1"
     window = samples[k: k + n_future + 1]
     ego_data = [tables.ego_sample_data(s) for s in window]
     poses = [tables.ego_pose(sd) for sd in ego_data]

@@ -211,9 +211,10 @@ def ingest_nuscenes(dataroot, version: str, predictions, out, *,
     ValueError
         For a missing version folder or table, a missing (with ``missing="error"``) or
         malformed prediction file (naming the sample token and the expected shapes), an unknown
-        class or scene, no frame to write, or an existing ``out`` without ``overwrite``.
+        class, scene or visibility token, no frame to write, or an existing ``out`` without
+        ``overwrite`` (checked first).
     TypeError
-        If ``classes`` is not a sequence of str.
+        If ``classes`` or ``drop_visibility`` is a str instead of a sequence of them.
     """
     prefixes = dict(DEFAULT_CLASSES if class_prefixes is None else class_prefixes)
     if isinstance(classes, str) or not all(isinstance(c, str) for c in classes):
@@ -237,8 +238,19 @@ def ingest_nuscenes(dataroot, version: str, predictions, out, *,
     pred_dir = Path(predictions)
     if not pred_dir.is_dir():
         raise ValueError(f"predictions folder {str(pred_dir)!r} does not exist")
+    if Path(out).exists() and not overwrite:   # before the JSON pass, not after it
+        raise ValueError(f"path {str(out)!r} already exists (replace it with overwrite=True, "
+                         "or --overwrite on the command line)")
 
     tables = NuScenesTables(dataroot, version)
+    if isinstance(drop_visibility, str):
+        raise TypeError(f"drop_visibility must be a sequence of visibility tokens, got "
+                        f"{drop_visibility!r}")
+    drop_visibility = tuple(str(v) for v in drop_visibility)
+    unknown = sorted(set(drop_visibility) - set(tables.by_token["visibility"]))
+    if unknown:
+        raise ValueError(f"drop_visibility: tokens {unknown} are not in visibility.json "
+                         f"(tokens: {sorted(tables.by_token['visibility'])})")
     chosen = select_scenes(tables, scenes)
     summary = IngestSummary(path=None, scenes=len(chosen))
     skipped: Counter = Counter()
@@ -312,9 +324,10 @@ def ingest_nuscenes(dataroot, version: str, predictions, out, *,
             if (want_centres and heat is None) or (inferred and heat is not None
                                                    and not want_centres):
                 has = "has no" if heat is None else "has an"
+                why = "unlike the files before it" if inferred else "but centres=True"
                 raise ValueError(f"sample {token!r}: {str(path)!r} {has} 'instance_center' "
-                                 "unlike the files before it; give every file one or none, or "
-                                 "pass centres=False / --no-centres to ignore them")
+                                 f"{why}; give every file one or none, or pass centres=False "
+                                 "/ --no-centres to ignore them")
             occupancy = np.stack([rasterise_boxes(mine, (h, w), resolution, origin, raster)
                                   for mine, _ in rows])
             yield Frame(

@@ -155,6 +155,9 @@ def test_classes_and_visibility_filter(tables):
     kept = frame_gt(tables, "scene-turn", 0, drop_visibility=())
     assert tiny.instance_token("scene-turn", "ped-hidden") in kept.boxes[0].tokens
     assert kept.dropped_visibility == {}
+    # tokens given as integers mean the same tokens (never a filter that silently drops nothing)
+    as_int = frame_gt(tables, "scene-turn", 0, drop_visibility=(1, 2))
+    assert as_int.dropped_visibility == {"pedestrian": 2 * (N_FUTURE + 1)}   # hidden, missed
     cls = dict(zip(gt.boxes[0].tokens, gt.boxes[0].classes))
     assert cls[tiny.instance_token("scene-turn", "car")] == "vehicle"
     assert cls[tiny.instance_token("scene-turn", "ped-walk")] == "pedestrian"
@@ -391,6 +394,8 @@ def test_missing_tables_and_folders(release, tmp_path):
     ({"radius": "big"}, ValueError, "radius"),
     ({"missing": "ignore"}, ValueError, "missing"),
     ({"scenes": ["scene-x"]}, ValueError, "scene-x"),
+    ({"drop_visibility": (5,)}, ValueError, "drop_visibility"),
+    ({"drop_visibility": "1"}, TypeError, "drop_visibility"),
 ])
 def test_bad_arguments(release, tmp_path, kwargs, exc, match):
     root, preds, _ = release
