@@ -59,6 +59,8 @@ def test_ingest_prints_the_summary(release, tmp_path, capsys):
     assert ingest(release, out, "--overwrite") == 0
 
 
+# two scenes are too few for per-timestep maps: the pooled-maps warning is expected here
+@pytest.mark.filterwarnings("ignore:too little validation data")
 def test_evaluate_and_validate_read_the_store(store, tmp_path, capsys):
     ds = open_dataset(store)
     assert main(["evaluate", "--data", str(store), "--out", str(tmp_path / "eval"),
