@@ -2,6 +2,9 @@
 
 Poses are (x, y, heading) in the ego frame at t = 0 (x forward, y left, heading counter-clockwise
 from +x), in metres and radians; the pose is the centre of the ego's rectangular footprint.
+Headings may be given wrapped to any 2π range: between consecutive poses the ego turns by the
+shorter way round (:func:`heading_change`), so a heading that jumps from +π to -π is a small turn,
+not a spin.
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ import numpy as np
 import shapely
 from shapely.geometry import Polygon
 
-from perception.validation import positive
+from perception.validation import integer, positive
 
 #: Sub-steps per trajectory step when sweeping the footprint. The swept area is the union of
 #: convex hulls of consecutive sub-step footprints; for the paper's sharpest turn (0.3 rad per
@@ -173,9 +176,22 @@ class Trajectory:
                 f"progress={self.progress:.1f} m{', braking' if self.braking else ''})")
 
 
+def heading_change(h0, h1):
+    """Signed turn from heading ``h0`` to ``h1`` the shorter way round, in [-π, π) radians.
+
+    Headings are angles modulo 2π: 3.1 -> -3.1 rad is a turn of +0.083 rad, not -6.2 rad.
+    """
+    d = np.asarray(h1, dtype=float) - np.asarray(h0, dtype=float)
+    return (d + np.pi) % (2 * np.pi) - np.pi
+
+
 def _interpolate_step(p0: np.ndarray, p1: np.ndarray, fractions: np.ndarray) -> np.ndarray:
-    """Poses along a constant-curvature arc from p0 to p1 (heading linear in the fraction)."""
-    dtheta = p1[2] - p0[2]
+    """Poses along a constant-curvature arc from p0 to p1 (heading linear in the fraction).
+
+    The heading change is unwrapped (:func:`heading_change`): a step never turns by π or more,
+    so poses logged with headings wrapped at ±π sweep the same corridor as unwrapped ones.
+    """
+    dtheta = float(heading_change(p0[2], p1[2]))
     chord = p1[:2] - p0[:2]
     c = np.hypot(*chord)
     half = dtheta / 2
@@ -252,13 +268,64 @@ def constant_turn_poses(speed: float, turn_rate: float, steps: int, dt: float,
     return poses
 
 
-def braking_poses(speed: float, deceleration: float, steps: int, dt: float) -> np.ndarray:
-    """Straight-line poses braking from ``speed`` at constant ``deceleration`` to a stop."""
-    t = np.arange(steps + 1) * dt
-    t_stop = speed / deceleration if deceleration > 0 else np.inf
-    tc = np.minimum(t, t_stop)
-    x = speed * tc - 0.5 * deceleration * tc**2
-    return np.stack([x, np.zeros_like(x), np.zeros_like(x)], axis=1)
+def braking_distances(speed, deceleration, times) -> np.ndarray:
+    """Distance travelled at each time when braking at constant deceleration to a stop.
+
+    ``s(t) = v tc - a tc² / 2`` with ``tc = min(t, v / a)``: the ego slows down until it stands
+    and then stays. This is the one braking law of the package; every planner's fallback uses it
+    (along its own path).
+
+    Parameters
+    ----------
+    speed : float
+        Initial speed v, m/s, >= 0. The trajectories here drive forward (the candidate sets'
+        speeds are >= 0, as is the speed planner's initial speed), so a negative (reversing)
+        speed is refused: braking it "forward" would start away from the ego, and mirroring it
+        backwards would claim a corridor behind the ego that no other candidate models.
+    deceleration : float
+        a > 0, m/s².
+    times : array_like
+        Times >= 0, seconds.
+
+    Returns
+    -------
+    ndarray
+        Distance along the heading at each time (same shape as ``times``), non-decreasing in
+        time, 0 at t = 0 and at most ``v² / (2a)``.
+
+    Raises
+    ------
+    TypeError
+        For a non-numeric speed or deceleration.
+    ValueError
+        For a negative or non-finite speed, a deceleration <= 0, or negative or non-finite
+        times.
+    """
+    v = positive(speed, "speed", allow_zero=True)
+    a = positive(deceleration, "deceleration")
+    t = np.asarray(times, dtype=float)
+    if not np.all(np.isfinite(t)) or np.any(t < 0):
+        raise ValueError(f"times must be finite and >= 0, got {t}")
+    tc = np.minimum(t, v / a)
+    # Written as tc (v - a tc / 2): both factors are >= 0 for tc <= v / a, so s >= 0 exactly.
+    return tc * (v - 0.5 * a * tc)
+
+
+def braking_poses(speed, deceleration, steps, dt, start=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """Straight-line poses (steps + 1, 3) braking from ``speed`` at ``deceleration`` to a stop.
+
+    The ego keeps the heading of ``start`` (default the origin, heading +x); pose 0 is
+    ``start``. See :func:`braking_distances` for the law and why negative speeds are refused.
+    """
+    steps = integer(steps, "steps", minimum=1)
+    dt = positive(dt, "dt")
+    start = np.asarray(start, dtype=float)
+    if start.shape != (3,) or not np.all(np.isfinite(start)):
+        raise ValueError(f"start must be a finite pose (x, y, heading), got {start}")
+    s = braking_distances(speed, deceleration, np.arange(steps + 1) * dt)
+    th = start[2]
+    return np.stack([start[0] + s * np.cos(th), start[1] + s * np.sin(th),
+                     np.full_like(s, th)], axis=1)
 
 
 #: The method paper's per-step turn rates: -0.3 to 0.3 rad in steps of 0.025 (25 values).
@@ -279,7 +346,7 @@ def trajectory_set(speeds=(10.0,), turn_rates=PAPER_TURN_RATES, steps: int = 4,
     steps : int, default=4
     dt : float, default=0.5
     initial_speed : float, optional
-        Speed the braking trajectory starts from (default: the largest speed).
+        Speed the braking trajectory starts from, >= 0 (default: the largest speed).
     braking_deceleration : float, default=6.0
         m/s², a firm but not emergency-limit stop.
 
@@ -295,17 +362,17 @@ def trajectory_set(speeds=(10.0,), turn_rates=PAPER_TURN_RATES, steps: int = 4,
         raise ValueError(f"speeds must be a non-empty set of finite values >= 0, got {speeds}")
     if turn_rates.size == 0 or np.any(~np.isfinite(turn_rates)):
         raise ValueError(f"turn_rates must be a non-empty set of finite values, got {turn_rates}")
-    if int(steps) != steps or steps < 1:
-        raise ValueError(f"steps must be a positive integer, got {steps!r}")
+    steps = integer(steps, "steps", minimum=1)
     dt = positive(dt, "dt")
     braking_deceleration = positive(braking_deceleration, "braking_deceleration")
     out = [
-        Trajectory(constant_turn_poses(v, w, int(steps), dt), dt, name=f"v={v:g} w={w:+.3f}")
+        Trajectory(constant_turn_poses(v, w, steps, dt), dt, name=f"v={v:g} w={w:+.3f}")
         for v in speeds
         for w in turn_rates
     ]
-    v0 = float(speeds.max()) if initial_speed is None else float(initial_speed)
-    out.append(Trajectory(braking_poses(v0, braking_deceleration, int(steps), dt), dt,
+    v0 = (float(speeds.max()) if initial_speed is None
+          else positive(initial_speed, "initial_speed", allow_zero=True))
+    out.append(Trajectory(braking_poses(v0, braking_deceleration, steps, dt), dt,
                           name="braking", braking=True))
     return out
 

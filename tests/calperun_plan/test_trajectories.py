@@ -247,3 +247,101 @@ def test_prefix_corridors_do_not_inflate_with_the_number_of_steps(poses):
         else:
             assert reach < 3 * CORRIDOR_TOLERANCE
             assert prefix.area - exact.area < 1.5 * CORRIDOR_TOLERANCE * exact.length
+
+
+# ---------------------------------------------------------------------------------------------
+# Headings wrapped at ±π
+def wrap(h):
+    """Headings wrapped to (-π, π], as a logger writes them."""
+    return np.angle(np.exp(1j * np.asarray(h)))
+
+
+def rotate_poses(poses, angle):
+    c, s = np.cos(angle), np.sin(angle)
+    x, y = poses[:, 0], poses[:, 1]
+    return np.stack([c * x - s * y, s * x + c * y, poses[:, 2] + angle], axis=1)
+
+
+@pytest.mark.parametrize("turn", [0.0, 0.2, -0.3])
+def test_heading_across_pi_sweeps_the_same_corridor(turn):
+    from calperun_plan.trajectories import constant_turn_poses
+
+    fp = Footprint()
+    base = constant_turn_poses(10.0, turn, 4, 0.5)  # heading 0 .. 4 turn, far from ±π
+    # Rotate so that the heading crosses ±π mid-trajectory, then wrap it as a log would.
+    angle = np.pi - 2 * turn - 0.05
+    crossing = rotate_poses(base, angle)
+    crossing[:, 2] = wrap(crossing[:, 2])
+    assert np.any(np.abs(np.diff(crossing[:, 2])) > np.pi) or turn == 0.0
+    ref = Trajectory(base, 0.5).corridor(fp)
+    got = Trajectory(crossing, 0.5).corridor(fp)
+    back = shapely.affinity.rotate(got, -angle, origin=(0, 0), use_radians=True)
+    # A spin at the wrap sweeps a disc tens of metres across. Both corridors lie outside the
+    # exact sweep by at most about the simplification tolerance (√2 of it at mitred corners),
+    # so they differ by a few tolerances in distance and a perimeter's strip of it in area.
+    assert abs(got.area - ref.area) <= ref.length * CORRIDOR_TOLERANCE
+    assert back.hausdorff_distance(ref) <= 3 * CORRIDOR_TOLERANCE
+
+
+def test_heading_change_is_the_shorter_turn():
+    from calperun_plan.trajectories import heading_change
+
+    np.testing.assert_allclose(heading_change(3.1, -3.1), 2 * np.pi - 6.2, atol=1e-12)
+    np.testing.assert_allclose(heading_change(-3.1, 3.1), -(2 * np.pi - 6.2), atol=1e-12)
+    np.testing.assert_allclose(heading_change(0.0, 0.3 + 4 * np.pi), 0.3, atol=1e-12)
+    np.testing.assert_allclose(heading_change(1.0, 0.2), -0.8, atol=1e-12)
+
+
+def test_step_corridor_of_a_wrapped_step_is_one_car_wide():
+    # One step straight along -x, its headings logged as +π and -π.
+    fp = Footprint()
+    poses = np.array([[0.0, 0.0, np.pi], [-5.0, 0.0, -np.pi]])
+    step = Trajectory(poses, 0.5).step_corridors(fp)[0]
+    exact = shapely.geometry.box(-5.0 - 2.25, -1.0, 2.25, 1.0)
+    assert step.symmetric_difference(exact).area < 0.05
+
+
+# ---------------------------------------------------------------------------------------------
+# Braking
+@pytest.mark.parametrize(("v", "a", "dt"), [(8.0, 4.0, 0.5), (0.0, 6.0, 0.5), (10.0, 6.0, 0.3),
+                                            (3.0, 9.0, 1.0)])
+def test_braking_starts_at_the_origin_and_stops_at_v2_over_2a(v, a, dt):
+    from calperun_plan.trajectories import braking_distances
+
+    poses = braking_poses(v, a, 8, dt)
+    np.testing.assert_array_equal(poses[0], [0.0, 0.0, 0.0])
+    # Independent: integrate the speed v(t) = max(v - a t, 0) by fine trapezoids.
+    fine = np.linspace(0, 8 * dt, 80001)
+    speed = np.maximum(v - a * fine, 0.0)
+    dist = np.concatenate([[0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.diff(fine))])
+    np.testing.assert_allclose(poses[:, 0], dist[::10000], atol=1e-6)
+    assert np.all(np.diff(poses[:, 0]) >= 0)
+    assert poses[-1, 0] == pytest.approx(v * v / (2 * a))  # stopped within 8 steps here
+    np.testing.assert_array_equal(braking_distances(v, a, np.arange(9) * dt), poses[:, 0])
+
+
+def test_braking_follows_the_start_heading():
+    poses = braking_poses(8.0, 4.0, 4, 0.5, start=(1.0, 2.0, np.pi / 2))
+    np.testing.assert_allclose(poses[:, 0], 1.0, atol=1e-12)
+    np.testing.assert_allclose(poses[:, 1], 2.0 + np.array([0, 3.5, 6, 7.5, 8]), atol=1e-12)
+    np.testing.assert_allclose(poses[:, 2], np.pi / 2)
+
+
+@pytest.mark.parametrize(
+    ("call", "error", "match"),
+    [
+        (lambda: braking_poses(-1.0, 6.0, 4, 0.5), ValueError, "speed"),
+        (lambda: braking_poses(float("nan"), 6.0, 4, 0.5), ValueError, "speed"),
+        (lambda: braking_poses("8", 6.0, 4, 0.5), TypeError, "speed"),
+        (lambda: braking_poses(8.0, 0.0, 4, 0.5), ValueError, "deceleration"),
+        (lambda: braking_poses(8.0, -6.0, 4, 0.5), ValueError, "deceleration"),
+        (lambda: braking_poses(8.0, 6.0, 0, 0.5), ValueError, "steps"),
+        (lambda: braking_poses(8.0, 6.0, 4, 0.0), ValueError, "dt"),
+        (lambda: braking_poses(8.0, 6.0, 4, 0.5, start=(0, 0)), ValueError, "start"),
+        (lambda: trajectory_set(initial_speed=-2.0), ValueError, "initial_speed"),
+        (lambda: trajectory_set(initial_speed="fast"), TypeError, "initial_speed"),
+    ],
+)
+def test_braking_rejects_bad_input(call, error, match):
+    with pytest.raises(error, match=match):
+        call()
