@@ -261,11 +261,23 @@ def test_mismatched_dt_is_rejected():
 
 
 def test_boole_needs_every_predicted_timestep():
-    perc, _ = make_world(n_timesteps=3)
-    with pytest.raises(ValueError, match="n_timesteps"):
-        corridor_risk(perc, straight(steps=4), bound="boole")
-    # The static bound only needs t = 0.
-    assert 0 <= corridor_risk(perc, straight(steps=4), bound="union").total <= 1
+    # Step k's corridor is checked against timestep k, so N steps need timesteps 0..N: one
+    # fewer is refused (naming the numbers), exactly N + 1 is used up to its last timestep.
+    for n_timesteps in (3, 4):
+        perc, _ = make_world(n_timesteps=n_timesteps)
+        with pytest.raises(ValueError, match=rf"0\.\.4 .*n_timesteps is {n_timesteps}"):
+            corridor_risk(perc, straight(steps=4), bound="boole")
+    # A certain point pedestrian far to the side until t = 3, then at t = 4 on the road where
+    # step 4 sweeps (x in [15, 20] m, footprint 4.5 m long): only the last timestep sees it.
+    away = [Detection([10.0, 30.0], np.zeros((2, 2)), 1.0, t=t, track_id=0) for t in range(4)]
+    last = Detection([18.0, 0.0], np.zeros((2, 2)), 1.0, t=4, track_id=0)
+    perc = Perception([[d] for d in away] + [[last]], dt=0.5, footprint_radius=RADIUS)
+    boole = corridor_risk(perc, straight(steps=4), bound="boole")
+    np.testing.assert_allclose(boole.per_step, [0.0, 0.0, 0.0, 1.0], atol=1e-12)
+    assert boole.total == pytest.approx(1.0)
+    # The static bound only needs t = 0, where the pedestrian is out of the way.
+    assert corridor_risk(perc, straight(steps=4), bound="union").total == pytest.approx(0.0)
+    assert corridor_risk(make_world(n_timesteps=1)[0], straight(steps=4)).total > 0
 
 
 @pytest.mark.parametrize(
