@@ -83,9 +83,10 @@ class Plan:
         if self.status not in STATUSES:
             raise ValueError(f"status must be one of {STATUSES}, got {self.status!r}")
         if not isinstance(self.trajectory, Trajectory):
-            raise ValueError(f"trajectory must be a Trajectory, got {type(self.trajectory)}")
+            raise TypeError(f"trajectory must be a Trajectory, got "
+                            f"{type(self.trajectory).__name__}")
         if not isinstance(self.risk, Risk):
-            raise ValueError(f"risk must be a Risk, got {type(self.risk)}")
+            raise TypeError(f"risk must be a Risk, got {type(self.risk).__name__}")
 
     @property
     def progress(self) -> float:

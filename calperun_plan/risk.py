@@ -47,6 +47,7 @@ import numpy as np
 from calperun_plan.plan import Risk
 from calperun_plan.trajectories import Footprint, Trajectory
 from perception.regions import RegionSet
+from perception.validation import index, integer, positive
 
 #: The ways per-step occupancy is combined into a trajectory risk (see the module docstring).
 BOUNDS = ("union", "boole")
@@ -54,9 +55,21 @@ BOUNDS = ("union", "boole")
 
 def check_bound(bound) -> str:
     """Validate a ``bound`` name."""
+    if not isinstance(bound, str):
+        raise TypeError(f"bound must be one of {BOUNDS}, got {type(bound).__name__}")
     if bound not in BOUNDS:
         raise ValueError(f"bound must be one of {BOUNDS}, got {bound!r}")
     return bound
+
+
+def check_perception(perception, name: str = "perception"):
+    """Check that ``perception`` is a Perception, or anything with ``query(regions, t)``, ``dt``
+    and ``n_timesteps`` (the planners' only boundary with perception); TypeError otherwise."""
+    missing = [a for a in ("query", "dt", "n_timesteps") if not hasattr(perception, a)]
+    if missing or not callable(perception.query):
+        raise TypeError(f"{name} must be a Perception (with query, dt and n_timesteps), got "
+                        f"{type(perception).__name__}")
+    return perception
 
 
 class CorridorSet:
@@ -85,19 +98,20 @@ class CorridorSet:
         if isinstance(trajectories, CorridorSet):
             footprint = trajectories.footprint if footprint is None else footprint
             trajectories = trajectories.trajectories
-        if isinstance(trajectories, Trajectory) or not isinstance(
+        if isinstance(trajectories, Trajectory | str) or not isinstance(
             trajectories, Sequence | np.ndarray
         ):
-            raise ValueError("candidates must be a sequence of Trajectory")
+            raise TypeError(f"candidates must be a sequence of Trajectory, got "
+                            f"{type(trajectories).__name__}")
         trajectories = tuple(trajectories)
         if len(trajectories) == 0:
             raise ValueError("candidates must hold at least one trajectory")
         for i, t in enumerate(trajectories):
             if not isinstance(t, Trajectory):
-                raise ValueError(f"candidates[{i}] must be a Trajectory, got {type(t).__name__}")
+                raise TypeError(f"candidates[{i}] must be a Trajectory, got {type(t).__name__}")
         footprint = Footprint() if footprint is None else footprint
         if not isinstance(footprint, Footprint):
-            raise ValueError(f"footprint must be a Footprint, got {type(footprint).__name__}")
+            raise TypeError(f"footprint must be a Footprint, got {type(footprint).__name__}")
         dts = {t.dt for t in trajectories}
         if len(dts) != 1:
             raise ValueError(f"candidates must share one dt, got {sorted(dts)}")
@@ -176,7 +190,20 @@ class RiskTable:
 
 def check_timing(perception, n_steps: int, dt: float, bound: str) -> None:
     """Check that a trajectory's dt matches the perception's and, for the time-indexed bound,
-    that the perception predicts every timestep 1..N."""
+    that the perception predicts every timestep 1..N.
+
+    Raises
+    ------
+    TypeError
+        For a non-Perception or non-numeric ``n_steps`` / ``dt``.
+    ValueError
+        For ``n_steps < 1``, ``dt <= 0``, an unknown bound, dt differing from the perception's,
+        or (``bound="boole"``) fewer than N + 1 perception timesteps.
+    """
+    check_perception(perception)
+    n_steps = integer(n_steps, "n_steps", minimum=1)
+    dt = positive(dt, "dt")
+    bound = check_bound(bound)
     if abs(dt - perception.dt) > 1e-9 * max(abs(dt), abs(perception.dt)):
         raise ValueError(
             f"trajectory dt ({dt} s) must equal the perception's dt ({perception.dt} s)"
@@ -209,8 +236,9 @@ def candidate_risks(perception, corridors: CorridorSet, bound: str = "union") ->
     RiskTable
     """
     bound = check_bound(bound)
+    check_perception(perception)
     if not isinstance(corridors, CorridorSet):
-        raise ValueError(f"corridors must be a CorridorSet, got {type(corridors).__name__}")
+        raise TypeError(f"corridors must be a CorridorSet, got {type(corridors).__name__}")
     check_timing(perception, corridors.n_steps, corridors.dt, bound)
     if bound == "union":
         q = perception.query(corridors.union, 0)
@@ -230,6 +258,17 @@ def candidate_risks(perception, corridors: CorridorSet, bound: str = "union") ->
                      np.minimum(und.sum(axis=1), 1.0), bound, per_step)
 
 
+def check_table(table, corridors: CorridorSet, bound: str) -> RiskTable:
+    """Check that ``table`` is a RiskTable of ``corridors``' candidates under ``bound``."""
+    if not isinstance(table, RiskTable):
+        raise TypeError(f"table must be a RiskTable, got {type(table).__name__}")
+    if len(table.total) != len(corridors):
+        raise ValueError(f"table has {len(table.total)} candidates, expected {len(corridors)}")
+    if table.bound != bound:
+        raise ValueError(f"table was computed with bound={table.bound!r}, not {bound!r}")
+    return table
+
+
 def risk_of(perception, corridors: CorridorSet, i: int, bound: str = "union",
             table: RiskTable | None = None) -> Risk:
     """The full :class:`Risk` (with ``per_step``) of candidate ``i``.
@@ -242,6 +281,9 @@ def risk_of(perception, corridors: CorridorSet, i: int, bound: str = "union",
     bound = check_bound(bound)
     if table is None:
         table = candidate_risks(perception, corridors, bound)
+    else:
+        check_table(table, corridors, bound)
+    i = index(i, "i", len(corridors))
     if bound == "boole":
         per_step = table.per_step[i]
     else:
@@ -281,11 +323,13 @@ def corridor_risk(perception, trajectory: Trajectory, footprint: Footprint | Non
 
     Raises
     ------
+    TypeError
+        For a non-Perception, a non-Trajectory or a footprint that is no Footprint.
     ValueError
-        For an unknown bound, a non-Trajectory, or mismatched dt / timesteps.
+        For an unknown bound, or mismatched dt / timesteps.
     """
     if not isinstance(trajectory, Trajectory):
-        raise ValueError(f"trajectory must be a Trajectory, got {type(trajectory).__name__}")
+        raise TypeError(f"trajectory must be a Trajectory, got {type(trajectory).__name__}")
     corridors = CorridorSet([trajectory], footprint)
     return risk_of(perception, corridors, 0, bound)
 

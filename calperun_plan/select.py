@@ -22,8 +22,17 @@ import numpy as np
 
 from calperun_plan.chance import check_budget
 from calperun_plan.plan import Plan, register_planner
-from calperun_plan.risk import CorridorSet, RiskTable, candidate_risks, check_bound, risk_of
+from calperun_plan.risk import (
+    CorridorSet,
+    RiskTable,
+    candidate_risks,
+    check_bound,
+    check_perception,
+    check_table,
+    risk_of,
+)
 from calperun_plan.trajectories import Footprint, Trajectory, paper_trajectories
+from perception.validation import index, real_number
 
 #: Objectives by name: each maps a trajectory to a cost to minimise.
 OBJECTIVES: dict[str, Callable[[Trajectory], float]] = {
@@ -58,6 +67,12 @@ def objective_costs(trajectories: Sequence[Trajectory], objective) -> np.ndarray
     return costs
 
 
+def budget_value(risk_budget, name: str = "risk_budget") -> float:
+    """A risk budget as a float in (0, 1): TypeError for a non-number (a string, None, a bool),
+    ValueError for NaN, infinities and values outside the open interval."""
+    return check_budget(real_number(risk_budget, name))
+
+
 def select_index(risks, costs, risk_budget, fallback: int) -> tuple[int, str]:
     """The decision rule on arrays: index of the chosen candidate and the plan status.
 
@@ -78,7 +93,7 @@ def select_index(risks, costs, risk_budget, fallback: int) -> tuple[int, str]:
     index : int
     status : {"ok", "fallback"}
     """
-    b = check_budget(risk_budget)
+    b = budget_value(risk_budget)
     risks = np.asarray(risks, dtype=float)
     costs = np.asarray(costs, dtype=float)
     if risks.ndim != 1 or risks.size == 0 or costs.shape != risks.shape:
@@ -86,8 +101,7 @@ def select_index(risks, costs, risk_budget, fallback: int) -> tuple[int, str]:
                          f"{risks.shape} and {costs.shape}")
     if not np.all(np.isfinite(risks) & (risks >= 0) & (risks <= 1)):
         raise ValueError(f"risks must be probabilities in [0, 1], got {risks}")
-    if not (0 <= fallback < risks.size):
-        raise ValueError(f"fallback must index a candidate, got {fallback}")
+    fallback = index(fallback, "fallback", risks.size)
     feasible = np.flatnonzero(risks <= b)
     if feasible.size == 0:
         return int(fallback), "fallback"
@@ -129,12 +143,16 @@ def select_trajectory(perception, candidates, risk_budget, objective="progress",
 
     Raises
     ------
+    TypeError
+        For a budget that is no number, a non-Perception, candidates that are no sequence of
+        Trajectory, or a footprint or table of the wrong type.
     ValueError
-        For a budget outside (0, 1), empty candidates, a non-Trajectory candidate, no braking
-        trajectory, mismatched dt or too few perception timesteps for ``bound="boole"``.
+        For a budget outside (0, 1), empty candidates, no braking trajectory, mismatched dt or
+        too few perception timesteps for ``bound="boole"``.
     """
-    b = check_budget(risk_budget)
+    b = budget_value(risk_budget)
     bound = check_bound(bound)
+    check_perception(perception)
     if isinstance(candidates, CorridorSet):
         if footprint is not None and footprint != candidates.footprint:
             raise ValueError("footprint differs from the CorridorSet's footprint")
@@ -148,8 +166,8 @@ def select_trajectory(perception, candidates, risk_budget, objective="progress",
     costs = objective_costs(corridors.trajectories, objective)
     if table is None:
         table = candidate_risks(perception, corridors, bound)
-    elif len(table.total) != len(corridors):
-        raise ValueError(f"table has {len(table.total)} candidates, expected {len(corridors)}")
+    else:
+        check_table(table, corridors, bound)
     index, status = select_index(table.total, costs, b, fallback)
     risk = risk_of(perception, corridors, index, bound, table)
     info = {"index": index, "candidate_risks": table.total.copy(),

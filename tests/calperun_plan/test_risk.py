@@ -281,21 +281,21 @@ def test_boole_needs_every_predicted_timestep():
 
 
 @pytest.mark.parametrize(
-    ("call", "match"),
+    ("call", "error", "match"),
     [
-        (lambda p: corridor_risk(p, straight(), bound="max"), "bound"),
-        (lambda p: corridor_risk(p, np.zeros((5, 3))), "trajectory"),
-        (lambda p: candidate_risks(p, [straight()]), "corridors"),
-        (lambda p: CorridorSet([]), "candidates"),
-        (lambda p: CorridorSet([straight(), np.zeros((5, 3))]), r"candidates\[1\]"),
-        (lambda p: CorridorSet([straight(steps=4), straight(steps=3)]), "steps"),
-        (lambda p: CorridorSet([straight(dt=0.5), straight(dt=0.25)]), "dt"),
-        (lambda p: CorridorSet([straight()], footprint=(4.5, 2.0)), "footprint"),
+        (lambda p: corridor_risk(p, straight(), bound="max"), ValueError, "bound"),
+        (lambda p: corridor_risk(p, np.zeros((5, 3))), TypeError, "trajectory"),
+        (lambda p: candidate_risks(p, [straight()]), TypeError, "corridors"),
+        (lambda p: CorridorSet([]), ValueError, "candidates"),
+        (lambda p: CorridorSet([straight(), np.zeros((5, 3))]), TypeError, r"candidates\[1\]"),
+        (lambda p: CorridorSet([straight(steps=4), straight(steps=3)]), ValueError, "steps"),
+        (lambda p: CorridorSet([straight(dt=0.5), straight(dt=0.25)]), ValueError, "dt"),
+        (lambda p: CorridorSet([straight()], footprint=(4.5, 2.0)), TypeError, "footprint"),
     ],
 )
-def test_bad_input(call, match):
+def test_bad_input(call, error, match):
     perc, _ = make_world()
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(error, match=match):
         call(perc)
 
 

@@ -194,10 +194,15 @@ def test_decision_rule_properties(risks, data):
 
 # ---------------------------------------------------------------------------------------------
 # Bad input
-@pytest.mark.parametrize("budget", [0, 0.0, 1, 1.0, -0.1, 1.5, float("nan"), float("inf"),
-                                    "0.1", None, True])
+@pytest.mark.parametrize("budget", [0, 0.0, 1, 1.0, -0.1, 1.5, float("nan"), float("inf")])
 def test_budget_outside_open_unit_interval(budget):
     with pytest.raises(ValueError, match="risk_budget"):
+        select_trajectory(Perception([[]], dt=0.5), paper_trajectories(), budget)
+
+
+@pytest.mark.parametrize("budget", ["0.1", None, True, [0.1]])
+def test_budget_of_the_wrong_type(budget):
+    with pytest.raises(TypeError, match="risk_budget"):
         select_trajectory(Perception([[]], dt=0.5), paper_trajectories(), budget)
 
 
@@ -211,7 +216,7 @@ def test_candidates_with_nan_poses():
     bad[1, 0] = np.nan
     with pytest.raises(ValueError, match="poses"):
         select_trajectory(Perception([[]], dt=0.5), [Trajectory(bad, 0.5)], 0.1)
-    with pytest.raises(ValueError, match=r"candidates\[1\]"):
+    with pytest.raises(TypeError, match=r"candidates\[1\]"):
         select_trajectory(Perception([[]], dt=0.5), [paper_trajectories()[0], bad], 0.1)
 
 
