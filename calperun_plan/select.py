@@ -21,6 +21,7 @@ from functools import lru_cache
 import numpy as np
 
 from calperun_plan.chance import check_budget
+from calperun_plan.conformal import check_guarantee
 from calperun_plan.plan import Plan, register_planner
 from calperun_plan.risk import (
     CorridorSet,
@@ -112,7 +113,7 @@ def select_index(risks, costs, risk_budget, fallback: int) -> tuple[int, str]:
 
 def select_trajectory(perception, candidates, risk_budget, objective="progress", *,
                       footprint: Footprint | None = None, bound: str = "union",
-                      table: RiskTable | None = None) -> Plan:
+                      table: RiskTable | None = None, guarantee=None) -> Plan:
     """Best candidate by ``objective`` among those with risk <= ``risk_budget``.
 
     Parameters
@@ -132,14 +133,22 @@ def select_trajectory(perception, candidates, risk_budget, objective="progress",
     table : RiskTable, optional
         :func:`~calperun_plan.risk.candidate_risks` of this perception, candidates and bound,
         when the caller has it already (e.g. to plan one frame under several budgets).
+    guarantee : RiskGuarantee, optional
+        A distribution-free budget map fitted on calibration frames
+        (:mod:`calperun_plan.conformal`): candidates are then held to the certified internal
+        budget for ``risk_budget`` (at most ``risk_budget``), and a budget the calibration
+        could not certify brakes (status "fallback"), with the reason in ``info``.
 
     Returns
     -------
     Plan
         ``status="ok"`` with the chosen trajectory and its risk, or ``status="fallback"`` with
-        the braking trajectory and the risk it carries (which exceeds the budget).
+        the braking trajectory and the risk it carries (which exceeds the budget, or, with a
+        guarantee, was not certified). ``budget`` is the requested ``risk_budget``.
         ``info`` holds ``index``, ``candidate_risks`` (every candidate's total),
-        ``feasible`` (mask), ``bound`` and ``planner``.
+        ``feasible`` (mask), ``bound``, ``planner`` and ``internal_budget`` (the budget the
+        candidates were held to; None when a guarantee certifies none), and with a guarantee
+        ``guarantee`` (why that internal budget).
 
     Raises
     ------
@@ -168,10 +177,20 @@ def select_trajectory(perception, candidates, risk_budget, objective="progress",
         table = candidate_risks(perception, corridors, bound)
     else:
         check_table(table, corridors, bound)
-    index, status = select_index(table.total, costs, b, fallback)
+    internal, reason = b, None
+    if guarantee is not None:
+        internal, reason = check_guarantee(guarantee, corridors, bound).internal_budget(b)
+    if internal is None:
+        index, status = fallback, "fallback"
+        feasible = np.zeros(len(corridors), dtype=bool)
+    else:
+        index, status = select_index(table.total, costs, internal, fallback)
+        feasible = table.total <= internal
     risk = risk_of(perception, corridors, index, bound, table)
-    info = {"index": index, "candidate_risks": table.total.copy(),
-            "feasible": table.total <= b, "bound": bound, "planner": "select"}
+    info = {"index": index, "candidate_risks": table.total.copy(), "feasible": feasible,
+            "bound": bound, "planner": "select", "internal_budget": internal}
+    if guarantee is not None:
+        info["guarantee"] = reason
     return Plan(corridors.trajectories[index], risk, status, b, info)
 
 
@@ -186,7 +205,8 @@ def _paper_candidates(footprint: Footprint) -> CorridorSet:
 
 
 def select_planner(perception, risk_budget, *, candidates=None, footprint=None,
-                   bound: str = "union", objective="progress", **unused) -> Plan:
+                   bound: str = "union", objective="progress", guarantee=None,
+                   **unused) -> Plan:
     """Planner-registry entry for :func:`select_trajectory` (default: the paper's set).
 
     Keyword arguments other planners understand and this one does not are rejected, so a typo
@@ -198,7 +218,7 @@ def select_planner(perception, risk_budget, *, candidates=None, footprint=None,
         candidates = paper_candidates(footprint)
         footprint = None
     return select_trajectory(perception, candidates, risk_budget, objective,
-                             footprint=footprint, bound=bound)
+                             footprint=footprint, bound=bound, guarantee=guarantee)
 
 
 register_planner("select", select_planner)
