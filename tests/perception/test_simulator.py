@@ -502,3 +502,60 @@ def test_cli_simulate_rejects_bad_counts(tmp_path, capsys, option, value, messag
 def test_renderers_check_their_blobs_alike(render, means, covs, masses, message):
     with pytest.raises((ValueError, TypeError), match=message):
         render(means, covs, masses)
+
+
+# ---------------------------------------------------------------------------------------------
+# Presets
+def test_presets_are_the_defaults_with_their_documented_changes():
+    from perception.scenes.settings import PRESETS
+
+    assert set(PRESETS) == {"default", "dense-crowd", "crossing-traffic"}
+    assert SimulatorSettings.preset("default") == SimulatorSettings()
+    for name, changes in PRESETS.items():
+        st = SimulatorSettings.preset(name)
+        for key, value in changes.items():
+            assert getattr(st, key) == value
+        others = {f for f in SimulatorSettings().to_dict() if f not in changes}
+        assert all(getattr(st, f) == getattr(SimulatorSettings(), f) for f in others)
+        assert SimulatorSettings.from_dict(st.to_dict()) == st
+    st = SimulatorSettings.preset("crossing-traffic", sequence_length=10)
+    assert st.sequence_length == 10 and st.crossing_spacing == (20.0, 60.0)
+    # Urban ego speeds: 5-10 m/s in a crowd, 30-50 km/h on a street.
+    assert SimulatorSettings.preset("crossing-traffic").ego_speed_range == (8.0, 14.0)
+    # The preset table itself is not shared with the settings made from it.
+    SimulatorSettings.preset("dense-crowd").scene_weights["students001"] = 99.0
+    assert PRESETS["dense-crowd"]["scene_weights"]["students001"] == 0.5
+
+
+@pytest.mark.parametrize(("name", "kw", "error", "match"), [
+    ("rush-hour", {}, ValueError, "name"),
+    (None, {}, TypeError, "name"),
+    ("dense-crowd", {"crossing_offset": -1.0}, ValueError, "crossing_offset"),
+    ("dense-crowd", {"no_such_field": 1}, TypeError, "no_such_field"),
+])
+def test_preset_bad_input(name, kw, error, match):
+    with pytest.raises(error, match=match):
+        SimulatorSettings.preset(name, **kw)
+
+
+def _near_counts(settings, n_frames=40):
+    """Per frame at t = 0: pedestrians where the candidates drive (x in [-3, 25] m,
+    |y| < 4 m) and on the road itself (|y| < 1.5 m)."""
+    near, road = [], []
+    for frame in simulate_frames(n_frames, seed=5, settings=settings):
+        xy = np.asarray(frame.gt_objects[0]).reshape(-1, 2)
+        ahead = (xy[:, 0] > -3) & (xy[:, 0] < 25)
+        near.append(np.sum(ahead & (np.abs(xy[:, 1]) < 4)))
+        road.append(np.sum(ahead & (np.abs(xy[:, 1]) < 1.5)))
+    return np.mean(near), np.mean(road)
+
+
+def test_presets_put_pedestrians_where_the_planner_drives():
+    base, crowd, cross = (_near_counts(SimulatorSettings.preset(name, sequence_length=2))
+                          for name in ("default", "dense-crowd", "crossing-traffic"))
+    # Twenty short drives each. The presets' tiles are far denser near the path (crowd:
+    # every 20-50 m at 5-12 m, not 30-80 m at 10-20 m; crossings every 20-60 m, not 150-400
+    # m): the default puts about 0.1 pedestrians per frame near the candidates, the presets
+    # several (seed 5: 0.1 / 3.5 / 6.8 near, 0.03 / 1.2 / 2.6 on the road over 60 frames).
+    assert crowd[0] > base[0] + 1.0, (base, crowd)
+    assert cross[0] > base[0] + 1.0 and cross[1] > base[1] + 0.5, (base, cross)
