@@ -15,18 +15,19 @@ and ``r(λ) = P(collision | ok(λ))`` the collision rate of ok plans (a collisio
 a ground-truth pedestrian, see :func:`calperun_plan.validate.collision_labels`). Fix a grid
 λ_1 < ... < λ_m of internal budgets *before* looking at the calibration frames.
 
-* Hypotheses. For the requested Δ, ``H_j: r(λ_j) > Δ`` for each grid point λ_j <= Δ.
+* Hypotheses. For the requested Δ, ``H_j: r(λ_j) > Δ`` for each grid point
+  ``start * Δ <= λ_j <= Δ``.
 * p-values. Of the n_j calibration frames whose plan is ok at λ_j, k_j collide. If the frames
   are exchangeable (i.i.d. draws of one scene distribution, test frames included), then given
   n_j the k_j collisions are Bin(n_j, r(λ_j)): each ok frame collides independently with
   probability r(λ_j). So ``p_j = P(Bin(n_j, Δ) <= k_j)`` is a valid p-value for H_j: under
   H_j, k_j is stochastically at least Bin(n_j, Δ), hence ``P(p_j <= δ | n_j) <= δ``, and so
   unconditionally. (n_j = 0 gives p_j = 1: no evidence.)
-* Fixed-sequence testing (Learn-then-Test, Angelopoulos et al. 2021). Test H_j for the grid
-  points from ``start * Δ`` up to Δ (``start`` = 0.1 by default, fixed in advance: the
-  strictest budgets leave too few frames ok to count) in order from strict to loose, at level
-  δ each, and stop at the first p_j > δ. The certified
-  budget is the loosest λ_j rejected before stopping. For any true null to be rejected, the
+* Fixed-sequence testing (Learn-then-Test, Angelopoulos et al. 2021). Test the H_j in order
+  from strict to loose, at level δ each, and stop at the first p_j > δ; the certified budget
+  λ̂(Δ) is the loosest λ_j rejected before stopping. (``start`` = 0.1 by default, fixed in
+  advance: the strictest budgets leave too few frames ok to count, and a sequence begun there
+  would stop at once.) For any true null to be rejected, the
   first true null in the (fixed) order must be, which happens with probability at most δ:
   family-wise error <= δ. This needs no monotonicity of r(λ) in λ, and no independence between
   the p-values of different λ (they share the frames).

@@ -7,6 +7,8 @@ import math
 import numpy as np
 import pytest
 import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from calperun_plan.conformal import (
     CalibrationOutcomes,
@@ -99,6 +101,44 @@ def test_family_wise_error_is_at_most_delta_without_monotonicity():
     assert wrong / draws <= DELTA + 3 * se, wrong
     assert certified / draws > 0.9  # and it is not vacuous: 0.03 and 0.07 are certifiable
     assert naive_wrong / draws > 2 * DELTA, (wrong, naive_wrong)
+
+
+def reference_fixed_sequence(grid, ok, collided, budget, delta, start):
+    """Learn-then-Test written out plainly: exact binomial sums, a loop that stops at the first
+    p-value above delta."""
+    best = None
+    for j, lam in enumerate(grid):
+        if not start * budget * (1 - 1e-12) <= lam <= budget * (1 + 1e-12):
+            continue
+        n = int(ok[:, j].sum())
+        k = int((ok[:, j] & collided[:, j]).sum())
+        p = sum(math.comb(n, i) * budget**i * (1 - budget) ** (n - i) for i in range(k + 1))
+        if p > delta:
+            break
+        best = lam
+    return best
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 120), st.lists(st.floats(0.0, 0.4), min_size=6, max_size=6),
+       st.lists(st.floats(0.05, 1.0), min_size=6, max_size=6),
+       st.sampled_from([0.06, 0.1, 0.2, 0.3]), st.sampled_from([0.05, 0.1, 0.3]),
+       st.sampled_from([0.1, 0.5, 1.0]), st.integers(0, 2**16))
+def test_fit_matches_a_plain_reference(n, rates, shares, budget, delta, start, seed):
+    grid = np.array([0.01, 0.03, 0.06, 0.1, 0.2, 0.3])
+    rng = np.random.default_rng(seed)
+    ok = rng.random((n, 1)) < np.array(shares)
+    collided = rng.random((n, 6)) < np.array(rates)
+    g = fit_guarantee(CalibrationOutcomes(grid, ok, collided), (budget,), delta, start=start)
+    want = reference_fixed_sequence(grid, ok, collided, budget, delta, start)
+    if want is None:
+        assert not g.certified[0] and g.internal_budget(budget)[0] is None
+        assert g.frames_needed[0] >= min_ok_plans(budget, delta)
+    else:
+        assert g.internal[0] == want and g.internal_budget(budget)[0] == want
+        assert want <= budget and g.p_values[0] <= delta
+    back = RiskGuarantee.from_dict(json.loads(json.dumps(g.to_dict())))
+    assert back.internal_budget(budget) == g.internal_budget(budget)
 
 
 # ---------------------------------------------------------------------------------------------
