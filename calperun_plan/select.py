@@ -154,10 +154,11 @@ def select_trajectory(perception, candidates, risk_budget, objective="progress",
     ------
     TypeError
         For a budget that is no number, a non-Perception, candidates that are no sequence of
-        Trajectory, or a footprint or table of the wrong type.
+        Trajectory, or a footprint, table or guarantee of the wrong type.
     ValueError
-        For a budget outside (0, 1), empty candidates, no braking trajectory, mismatched dt or
-        too few perception timesteps for ``bound="boole"``.
+        For a budget outside (0, 1), empty candidates, no braking trajectory, mismatched dt,
+        too few perception timesteps for ``bound="boole"``, a table of another bound or size,
+        or a guarantee fitted with another bound or candidate set.
     """
     b = budget_value(risk_budget)
     bound = check_bound(bound)
