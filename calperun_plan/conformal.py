@@ -44,13 +44,20 @@ perception's own claim (risk <= λ̂ <= Δ). For a requested budget between the 
 map uses the certified λ̂ of the largest fitted Δ' below it (whose guarantee, rate <= Δ' <= Δ,
 covers it).
 
-Assumptions, stated plainly: calibration and test frames are exchangeable (same scenes, ego
-speeds, perception model, calibrator, candidate set, footprint and bound; frames of one drive
-are correlated, so split by sequence, e.g. :func:`perception.io.split_by_sequence`, and treat
-the guarantee as approximate across correlated frames); the calibration frames are disjoint from
-the test frames; the grid is fixed before the calibration outcomes are seen. The guarantee is
-on the *rate* r(λ̂) (a property of the scene distribution), not on the fraction in any one
-finite test set, which fluctuates around it.
+Frames of one drive share pedestrians, so they are not independent: counted as independent
+trials, they over-state the evidence (on simulated drives of 10 frames, certified budgets were
+then exceeded on held-out drives far more often than δ). When the outcomes carry each frame's
+drive (``groups``; :func:`calibration_outcomes` records ``frame.sequence``), the fit takes drives
+as the exchangeable units instead: one loss in [0, 1] per drive and the Hoeffding-Bentkus
+p-value of their mean (see :func:`fit_guarantee`), the same fixed sequence, and certifying Δ
+needs at least ``ln δ / ln(1 - Δ)`` *drives* planned ok throughout without a collision.
+
+Assumptions, stated plainly: the calibration and test units (frames, or drives with groups) are
+exchangeable (same scenes, ego speeds, perception model, calibrator, candidate set, footprint
+and bound); calibration and test are disjoint (split by drive, e.g.
+:func:`perception.io.split_by_sequence`); the grid and ``start`` are fixed before the
+calibration outcomes are seen. The guarantee is on the *rate* r(λ̂) (a property of the scene
+distribution), not on the fraction in any one finite test set, which fluctuates around it.
 
 References
 ----------
@@ -106,6 +113,22 @@ def binomial_p_value(collisions, n_ok, budget) -> np.ndarray:
     return np.where(n > 0, stats.binom.cdf(k, n, budget), 1.0)
 
 
+def hoeffding_bentkus_p_value(mean, n, budget) -> np.ndarray:
+    """p-value of ``H: E[Z] > budget`` from the mean of n i.i.d. losses Z in [0, 1] (Bates et al.
+    2021): ``min(exp(-n h(min(mean, budget), budget)), e P(Bin(n, budget) <= ceil(n mean)))``
+    with ``h(a, b) = a ln(a/b) + (1-a) ln((1-a)/(1-b))``, capped at 1."""
+    m = np.asarray(mean, dtype=float)
+    b = float(budget)
+    a = np.minimum(m, b)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        h = (np.where(a > 0, a * np.log(a / b), 0.0)
+             + np.where(a < 1, (1 - a) * np.log((1 - a) / (1 - b)), 0.0))
+    hoeffding = np.exp(-n * h)
+    # The count is rounded to 9 decimals first so that n * mean = 3 stays 3 in floating point.
+    bentkus = np.e * stats.binom.cdf(np.ceil(np.round(n * m, 9)), n, b)
+    return np.minimum(1.0, np.minimum(hoeffding, bentkus))
+
+
 def min_ok_plans(budget, delta) -> int:
     """Fewest ok plans, none colliding, that certify ``budget`` at ``delta``: the smallest n
     with ``(1 - budget)^n <= delta``."""
@@ -136,6 +159,10 @@ class CalibrationOutcomes:
         Its forward progress, metres (for reporting what the guarantee costs).
     frames : array_like of int (F,), optional
         Dataset positions of the frames (to check disjointness from test frames).
+    groups : array_like (F,), optional
+        The drive (sequence) of each frame. Frames of one drive share pedestrians and are not
+        exchangeable with each other; with groups, :func:`fit_guarantee` treats whole drives
+        as the exchangeable units (see there).
     """
 
     internal_budgets: np.ndarray
@@ -143,6 +170,7 @@ class CalibrationOutcomes:
     collided: np.ndarray
     progress: np.ndarray | None = None
     frames: np.ndarray | None = None
+    groups: np.ndarray | None = None
 
     def __post_init__(self):
         grid = np.asarray(self.internal_budgets, dtype=float)
@@ -171,6 +199,12 @@ class CalibrationOutcomes:
             if frames.shape != (ok.shape[0],) or not np.issubdtype(frames.dtype, np.integer):
                 raise ValueError(f"frames must hold one integer per frame ({ok.shape[0]})")
             object.__setattr__(self, "frames", frames.astype(np.int64))
+        if self.groups is not None:
+            groups = np.asarray(self.groups)
+            if groups.shape != (ok.shape[0],):
+                raise ValueError(f"groups must hold one label per frame ({ok.shape[0]}), got "
+                                 f"shape {groups.shape}")
+            object.__setattr__(self, "groups", groups)
 
     @property
     def n_frames(self) -> int:
@@ -181,11 +215,26 @@ class CalibrationOutcomes:
         rows = np.asarray(rows)
         return CalibrationOutcomes(self.internal_budgets, self.ok[rows], self.collided[rows],
                                    None if self.progress is None else self.progress[rows],
-                                   None if self.frames is None else self.frames[rows])
+                                   None if self.frames is None else self.frames[rows],
+                                   None if self.groups is None else self.groups[rows])
 
     def counts(self) -> tuple[np.ndarray, np.ndarray]:
         """Ok plans and ok plans that collided, per internal budget: (n (m,), k (m,))."""
         return self.ok.sum(axis=0), (self.ok & self.collided).sum(axis=0)
+
+    def group_losses(self, budget: float) -> np.ndarray:
+        """Per drive and internal budget, ``Z = (collided ok plans - budget * ok plans) / L +
+        budget`` with L the longest drive's frame count: in [0, 1], and its mean is at most
+        ``budget`` exactly when the ok plans' pooled collision rate is (shape (G, m))."""
+        if self.groups is None:
+            raise ValueError("these outcomes carry no groups")
+        _, inverse = np.unique(self.groups, return_inverse=True)
+        longest = np.bincount(inverse).max()
+        excess = (self.ok & self.collided).astype(float) - budget * self.ok
+        sums = np.zeros((inverse.max() + 1, self.ok.shape[1]))
+        np.add.at(sums, inverse, excess)
+        # Rounding keeps "no collision in a drive that was ok throughout" at exactly 0.
+        return np.clip(np.round(sums / longest + budget, 12), 0.0, 1.0)
 
     def ok_rate(self) -> np.ndarray:
         """Realized collision rate of ok plans per internal budget (NaN where none is ok)."""
@@ -282,10 +331,16 @@ class RiskGuarantee:
 
     def _shortfall(self, i) -> str:
         need = min_ok_plans(self.budgets[i], self.delta)
+        if self.metadata.get("unit") == "group":
+            units = (f"at least {int(self.frames_needed[i])} drives, each planned ok "
+                     f"throughout without a collision, are needed (the calibration has "
+                     f"{self.metadata.get('n_units')})")
+        else:
+            units = (f"at least {need} ok plans without a collision are needed, about "
+                     f"{int(self.frames_needed[i])} frames")
         return (f"{int(self.collisions[i])} of {int(self.n_ok[i])} ok plans collided at the "
                 f"first tested internal budget {self.first_tested[i]:.3g} (p = "
-                f"{self.p_values[i]:.3g} > delta); at least {need} ok plans without a "
-                f"collision are needed, about {int(self.frames_needed[i])} frames")
+                f"{self.p_values[i]:.3g} > delta); {units}")
 
     def check_disjoint(self, frames) -> None:
         """Raise ValueError when ``frames`` share positions with the calibration frames (the
@@ -366,7 +421,8 @@ class RiskGuarantee:
 
 # ---------------------------------------------------------------------------------------------
 def fit_guarantee(outcomes: CalibrationOutcomes, budgets=DEFAULT_BUDGETS, delta: float = 0.1,
-                  *, start: float = DEFAULT_START, metadata: dict | None = None) -> RiskGuarantee:
+                  *, start: float = DEFAULT_START, by_group: bool = True,
+                  metadata: dict | None = None) -> RiskGuarantee:
     """Learn-then-Test: the certified internal budget for each requested budget.
 
     Parameters
@@ -386,6 +442,9 @@ def fit_guarantee(outcomes: CalibrationOutcomes, budgets=DEFAULT_BUDGETS, delta:
         stops at once. A perception that under-states risk by much more than ``1 / start``
         gets nothing certified (and the fit says so); lower ``start`` for it, before looking
         at the outcomes.
+    by_group : bool, default=True
+        When the outcomes carry ``groups`` (drives), treat drives, not frames, as the
+        exchangeable units (see Notes). False uses the per-frame binomial test even then.
     metadata : dict, optional
         JSON-safe description stored with the fit (merged with the outcomes' frame positions).
 
@@ -398,6 +457,15 @@ def fit_guarantee(outcomes: CalibrationOutcomes, budgets=DEFAULT_BUDGETS, delta:
     For each Δ, the grid points ``start * Δ <= λ_j <= Δ`` are tested in ascending order with
     ``p_j = P(Bin(n_j, Δ) <= k_j)`` at level δ, stopping at the first p_j > δ; λ̂(Δ) is the last
     rejected λ_j (see the module docstring for why ``P(r(λ̂) <= Δ) >= 1 - δ``).
+
+    Frames of one drive are correlated (the same pedestrians over consecutive frames), so the
+    per-frame binomial p-value over-states the evidence when they are counted as independent.
+    With ``groups``, each of the G drives gives one loss
+    ``Z_g = (collided ok plans - Δ ok plans) / L + Δ`` in [0, 1] (L the longest drive), whose
+    mean is at most Δ exactly when the pooled collision rate of ok plans is
+    (``E[collided ok] <= Δ E[ok]``); drives are i.i.d., so the Hoeffding-Bentkus p-value of
+    their mean is valid (:func:`hoeffding_bentkus_p_value`), and the fixed sequence is the
+    same. ``frames_needed`` then counts drives (each ok throughout, no collision).
     """
     if not isinstance(outcomes, CalibrationOutcomes):
         raise TypeError(f"outcomes must be CalibrationOutcomes, got {type(outcomes).__name__}")
@@ -413,6 +481,8 @@ def fit_guarantee(outcomes: CalibrationOutcomes, budgets=DEFAULT_BUDGETS, delta:
         raise TypeError(f"metadata must be a dict, got {type(metadata).__name__}")
     grid = outcomes.internal_budgets
     n, k = outcomes.counts()
+    grouped = outcomes.groups is not None and by_group
+    n_units = len(np.unique(outcomes.groups)) if grouped else outcomes.n_frames
     out = {name: np.zeros(budgets.size, dtype=dtype) for name, dtype in
            (("internal", float), ("n_ok", np.int64), ("collisions", np.int64),
             ("p_values", float), ("frames_needed", np.int64), ("first", float))}
@@ -421,7 +491,11 @@ def fit_guarantee(outcomes: CalibrationOutcomes, budgets=DEFAULT_BUDGETS, delta:
         if usable.size == 0:
             raise ValueError(f"internal_budgets has no point in [{start * b:g}, {b:g}] "
                              f"(start * budget .. budget) for budget {b:g}")
-        p = binomial_p_value(k[usable], n[usable], b)
+        if grouped:
+            z = outcomes.group_losses(b)[:, usable]
+            p = hoeffding_bentkus_p_value(z.mean(axis=0), n_units, b)
+        else:
+            p = binomial_p_value(k[usable], n[usable], b)
         passed = np.cumprod(p <= delta).astype(bool)  # the fixed sequence's rejections
         last = int(np.flatnonzero(passed)[-1]) if passed[0] else 0
         j = int(usable[last])
@@ -432,12 +506,17 @@ def fit_guarantee(outcomes: CalibrationOutcomes, budgets=DEFAULT_BUDGETS, delta:
         else:
             out["internal"][i] = np.nan
             need = min_ok_plans(b, delta)
-            share = n[j] / outcomes.n_frames
-            out["frames_needed"][i] = math.ceil(need / share) if share > 0 else need
+            if grouped:  # drives, each ok throughout without a collision
+                out["frames_needed"][i] = need
+            else:
+                share = n[j] / outcomes.n_frames
+                out["frames_needed"][i] = math.ceil(need / share) if share > 0 else need
     meta = dict(metadata or {})
     if outcomes.frames is not None:
         meta.setdefault("frames", outcomes.frames.tolist())
     meta.setdefault("start", start)
+    meta["unit"] = "group" if grouped else "frame"
+    meta["n_units"] = int(n_units)
     return RiskGuarantee(delta, budgets, out["internal"], out["n_ok"], out["collisions"],
                          out["p_values"], out["frames_needed"], outcomes.n_frames, grid,
                          out["first"], meta)
@@ -511,7 +590,7 @@ def check_guarantee(guarantee, corridors=None, bound: str | None = None) -> Risk
 
 def calibration_outcomes(frames, perceive: Callable | None = None, candidates=None, *,
                          internal_budgets=None, bound: str = "union", objective="progress",
-                         positions: Sequence[int] | None = None,
+                         positions: Sequence[int] | None = None, by_sequence: bool = True,
                          progress: bool = False) -> CalibrationOutcomes:
     """Run :func:`~calperun_plan.select.select_trajectory`'s rule on calibration frames under
     every internal budget and label each plan with the frame's ground truth.
@@ -535,6 +614,9 @@ def calibration_outcomes(frames, perceive: Callable | None = None, candidates=No
     positions : sequence of int, optional
         Positions into ``frames`` to use (default all); stored so that test frames can be
         checked against them.
+    by_sequence : bool, default=True
+        Record each frame's drive (``frame.sequence``) as its group, so that the fit treats
+        drives as the exchangeable units.
     progress : bool, default=False
         Show a progress bar.
 
@@ -569,6 +651,7 @@ def calibration_outcomes(frames, perceive: Callable | None = None, candidates=No
     prog_of = np.array([t.progress for t in cs.trajectories])
     ok = np.zeros((rows.size, grid.size), dtype=bool)
     hit, prog = np.zeros_like(ok), np.zeros(ok.shape)
+    groups = []
     iterator = rows
     if progress:
         from tqdm.auto import tqdm
@@ -576,6 +659,7 @@ def calibration_outcomes(frames, perceive: Callable | None = None, candidates=No
         iterator = tqdm(rows, desc="calibration frames", leave=False)
     for f, i in enumerate(iterator):
         frame = frames[int(i)]
+        groups.append(str(getattr(frame, "sequence", "")))
         if frame.gt_radii is None:
             raise ValueError(f"frame {int(i)} has no ground-truth radii (gt_radii)")
         labels = collision_labels(cs, frame.gt_objects, frame.gt_radii).any(axis=1)
@@ -583,7 +667,8 @@ def calibration_outcomes(frames, perceive: Callable | None = None, candidates=No
         table = candidate_risks(perc, cs, bound)
         ok[f], hit[f], prog[f] = outcomes_from_labels(table.total, labels, costs,
                                                       cs.braking_index, grid, prog_of)
-    return CalibrationOutcomes(grid, ok, hit, prog, rows)
+    return CalibrationOutcomes(grid, ok, hit, prog, rows, np.asarray(groups) if by_sequence
+                               else None)
 
 
 def fit_on_frames(frames, budgets=DEFAULT_BUDGETS, delta: float = 0.1, *, perceive=None,

@@ -19,6 +19,7 @@ from calperun_plan.conformal import (
     default_internal_budgets,
     fit_guarantee,
     fit_on_frames,
+    hoeffding_bentkus_p_value,
     min_ok_plans,
     outcomes_from_labels,
 )
@@ -139,6 +140,62 @@ def test_fit_matches_a_plain_reference(n, rates, shares, budget, delta, start, s
         assert want <= budget and g.p_values[0] <= delta
     back = RiskGuarantee.from_dict(json.loads(json.dumps(g.to_dict())))
     assert back.internal_budget(budget) == g.internal_budget(budget)
+
+
+# ---------------------------------------------------------------------------------------------
+# Drives (groups) as the exchangeable units
+@pytest.mark.parametrize(("mean", "n", "b"), [(0.0, 22, 0.1), (0.05, 40, 0.1), (0.3, 30, 0.2),
+                                              (0.02, 300, 0.05)])
+def test_hoeffding_bentkus_p_value_by_hand(mean, n, b):
+    a = min(mean, b)
+    h = (a * math.log(a / b) if a > 0 else 0.0) + (1 - a) * math.log((1 - a) / (1 - b))
+    kmax = math.ceil(round(n * mean, 9))
+    bentkus = math.e * sum(math.comb(n, i) * b**i * (1 - b) ** (n - i) for i in range(kmax + 1))
+    expected = min(1.0, math.exp(-n * h), bentkus)
+    assert hoeffding_bentkus_p_value(mean, n, b) == pytest.approx(expected, rel=1e-9)
+
+
+def test_copies_of_a_frame_are_no_extra_evidence_by_drive():
+    # 30 drives whose 10 frames are identical copies: as frames, 300 trials certify budget
+    # 0.05 (k = 0 of 300); as drives, 30 trials of a drive-level loss cannot, and the drive
+    # fit equals the fit on one frame per drive.
+    rng = np.random.default_rng(0)
+    grid = np.array([0.01, 0.02, 0.05])
+    ok1 = rng.random((30, 1)) < [0.9, 0.95, 1.0]
+    one = CalibrationOutcomes(grid, ok1, np.zeros_like(ok1), groups=np.arange(30))
+    ten = CalibrationOutcomes(grid, np.repeat(ok1, 10, axis=0),
+                              np.zeros((300, 3), dtype=bool), groups=np.repeat(np.arange(30), 10))
+    by_frame = fit_guarantee(ten, (0.05,), DELTA, by_group=False)
+    by_drive = fit_guarantee(ten, (0.05,), DELTA)
+    assert by_frame.certified[0] and not by_drive.certified[0]
+    np.testing.assert_allclose(by_drive.p_values, fit_guarantee(one, (0.05,), DELTA).p_values)
+    assert by_drive.metadata["unit"] == "group" and by_drive.metadata["n_units"] == 30
+    assert by_drive.frames_needed[0] == min_ok_plans(0.05, DELTA)  # 45 clean drives
+    assert "45 drives" in by_drive.internal_budget(0.05)[1]
+
+
+def test_correlated_drives_break_the_frame_test_but_not_the_drive_test():
+    # Within a drive every ok plan collides or none does (one shared pedestrian); drives
+    # collide with known, non-monotone rates per internal budget. Counting frames as
+    # independent certifies a budget whose true rate exceeds 0.1 far more often than delta;
+    # the drive-level test does not.
+    grid = np.array([0.02, 0.04, 0.06, 0.08, 0.1])
+    rate = np.array([0.0, 0.02, 0.11, 0.05, 0.12])
+    rng = np.random.default_rng(11)
+    draws, n_drives, length = 400, 80, 10
+    wrong = {True: 0, False: 0}
+    for _ in range(draws):
+        drive_hits = rng.random((n_drives, 1)) < rate
+        collided = np.repeat(drive_hits, length, axis=0)
+        o = CalibrationOutcomes(grid, np.ones_like(collided), collided,
+                                groups=np.repeat(np.arange(n_drives), length))
+        for by_group in (True, False):
+            g = fit_guarantee(o, (0.1,), DELTA, by_group=by_group)
+            if g.certified[0]:
+                wrong[by_group] += rate[np.flatnonzero(grid == g.internal[0])[0]] > 0.1
+    se = math.sqrt(DELTA * (1 - DELTA) / draws)
+    assert wrong[True] / draws <= DELTA + 3 * se, wrong
+    assert wrong[False] / draws > DELTA + 3 * se, wrong
 
 
 # ---------------------------------------------------------------------------------------------
@@ -326,6 +383,7 @@ def test_calibration_outcomes_on_simulated_frames_match_the_planner():
     g = fit_on_frames(frames, (0.1,), candidates=cs, internal_budgets=grid, method="uncal")
     assert g.metadata["candidates_digest"] == candidates_digest(cs)
     assert g.metadata["bound"] == "union" and g.metadata["frames"] == [0, 1, 2, 3]
+    assert o.groups.tolist() == [frames[i].sequence for i in (0, 2, 3)]
     assert not g.certified[0] and g.frames_needed[0] >= 22  # 4 frames certify nothing
     with pytest.raises(TypeError, match="perceive"):
         calibration_outcomes(frames, perceive="uncal")
