@@ -362,8 +362,9 @@ class RiskGuarantee:
             rows.append([f"{b:g}", f"{self.internal[i]:.4g}" if self.certified[i] else "none",
                          int(self.n_ok[i]), int(self.collisions[i]), f"{self.p_values[i]:.3g}",
                          "" if self.certified[i] else int(self.frames_needed[i])])
+        unit = "drives" if self.metadata.get("unit") == "group" else "frames"
         return format_table(["budget", "internal budget", "ok plans", "collisions", "p",
-                             "frames needed"], rows)
+                             f"{unit} needed"], rows)
 
     def to_dict(self) -> dict:
         """JSON-safe, versioned dict (NaN internal budgets as None)."""
@@ -616,7 +617,7 @@ def calibration_outcomes(frames, perceive: Callable | None = None, candidates=No
         checked against them.
     by_sequence : bool, default=True
         Record each frame's drive (``frame.sequence``) as its group, so that the fit treats
-        drives as the exchangeable units.
+        drives as the exchangeable units (frames without a ``sequence`` get no groups).
     progress : bool, default=False
         Show a progress bar.
 
@@ -659,7 +660,7 @@ def calibration_outcomes(frames, perceive: Callable | None = None, candidates=No
         iterator = tqdm(rows, desc="calibration frames", leave=False)
     for f, i in enumerate(iterator):
         frame = frames[int(i)]
-        groups.append(str(getattr(frame, "sequence", "")))
+        groups.append(getattr(frame, "sequence", None))
         if frame.gt_radii is None:
             raise ValueError(f"frame {int(i)} has no ground-truth radii (gt_radii)")
         labels = collision_labels(cs, frame.gt_objects, frame.gt_radii).any(axis=1)
@@ -667,8 +668,9 @@ def calibration_outcomes(frames, perceive: Callable | None = None, candidates=No
         table = candidate_risks(perc, cs, bound)
         ok[f], hit[f], prog[f] = outcomes_from_labels(table.total, labels, costs,
                                                       cs.braking_index, grid, prog_of)
-    return CalibrationOutcomes(grid, ok, hit, prog, rows, np.asarray(groups) if by_sequence
-                               else None)
+    known = by_sequence and all(g is not None for g in groups)
+    return CalibrationOutcomes(grid, ok, hit, prog, rows,
+                               np.asarray([str(g) for g in groups]) if known else None)
 
 
 def fit_on_frames(frames, budgets=DEFAULT_BUDGETS, delta: float = 0.1, *, perceive=None,

@@ -385,6 +385,9 @@ def test_calibration_outcomes_on_simulated_frames_match_the_planner():
     assert g.metadata["bound"] == "union" and g.metadata["frames"] == [0, 1, 2, 3]
     assert o.groups.tolist() == [frames[i].sequence for i in (0, 2, 3)]
     assert not g.certified[0] and g.frames_needed[0] >= 22  # 4 frames certify nothing
+    flat = calibration_outcomes(frames, candidates=cs, internal_budgets=grid, positions=[0],
+                                by_sequence=False)
+    assert flat.groups is None and "drives needed" in g.table()
     with pytest.raises(TypeError, match="perceive"):
         calibration_outcomes(frames, perceive="uncal")
 
