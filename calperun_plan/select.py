@@ -21,9 +21,19 @@ from functools import lru_cache
 import numpy as np
 
 from calperun_plan.chance import check_budget
+from calperun_plan.conformal import check_guarantee
 from calperun_plan.plan import Plan, register_planner
-from calperun_plan.risk import CorridorSet, RiskTable, candidate_risks, check_bound, risk_of
+from calperun_plan.risk import (
+    CorridorSet,
+    RiskTable,
+    candidate_risks,
+    check_bound,
+    check_perception,
+    check_table,
+    risk_of,
+)
 from calperun_plan.trajectories import Footprint, Trajectory, paper_trajectories
+from perception.validation import index, real_number
 
 #: Objectives by name: each maps a trajectory to a cost to minimise.
 OBJECTIVES: dict[str, Callable[[Trajectory], float]] = {
@@ -58,6 +68,12 @@ def objective_costs(trajectories: Sequence[Trajectory], objective) -> np.ndarray
     return costs
 
 
+def budget_value(risk_budget, name: str = "risk_budget") -> float:
+    """A risk budget as a float in (0, 1): TypeError for a non-number (a string, None, a bool),
+    ValueError for NaN, infinities and values outside the open interval."""
+    return check_budget(real_number(risk_budget, name))
+
+
 def select_index(risks, costs, risk_budget, fallback: int) -> tuple[int, str]:
     """The decision rule on arrays: index of the chosen candidate and the plan status.
 
@@ -78,7 +94,7 @@ def select_index(risks, costs, risk_budget, fallback: int) -> tuple[int, str]:
     index : int
     status : {"ok", "fallback"}
     """
-    b = check_budget(risk_budget)
+    b = budget_value(risk_budget)
     risks = np.asarray(risks, dtype=float)
     costs = np.asarray(costs, dtype=float)
     if risks.ndim != 1 or risks.size == 0 or costs.shape != risks.shape:
@@ -86,8 +102,7 @@ def select_index(risks, costs, risk_budget, fallback: int) -> tuple[int, str]:
                          f"{risks.shape} and {costs.shape}")
     if not np.all(np.isfinite(risks) & (risks >= 0) & (risks <= 1)):
         raise ValueError(f"risks must be probabilities in [0, 1], got {risks}")
-    if not (0 <= fallback < risks.size):
-        raise ValueError(f"fallback must index a candidate, got {fallback}")
+    fallback = index(fallback, "fallback", risks.size)
     feasible = np.flatnonzero(risks <= b)
     if feasible.size == 0:
         return int(fallback), "fallback"
@@ -98,7 +113,7 @@ def select_index(risks, costs, risk_budget, fallback: int) -> tuple[int, str]:
 
 def select_trajectory(perception, candidates, risk_budget, objective="progress", *,
                       footprint: Footprint | None = None, bound: str = "union",
-                      table: RiskTable | None = None) -> Plan:
+                      table: RiskTable | None = None, guarantee=None) -> Plan:
     """Best candidate by ``objective`` among those with risk <= ``risk_budget``.
 
     Parameters
@@ -118,23 +133,36 @@ def select_trajectory(perception, candidates, risk_budget, objective="progress",
     table : RiskTable, optional
         :func:`~calperun_plan.risk.candidate_risks` of this perception, candidates and bound,
         when the caller has it already (e.g. to plan one frame under several budgets).
+    guarantee : RiskGuarantee, optional
+        A distribution-free budget map fitted on calibration frames
+        (:mod:`calperun_plan.conformal`): candidates are then held to the certified internal
+        budget for ``risk_budget`` (at most ``risk_budget``), and a budget the calibration
+        could not certify brakes (status "fallback"), with the reason in ``info``.
 
     Returns
     -------
     Plan
         ``status="ok"`` with the chosen trajectory and its risk, or ``status="fallback"`` with
-        the braking trajectory and the risk it carries (which exceeds the budget).
+        the braking trajectory and the risk it carries (which exceeds the budget, or, with a
+        guarantee, was not certified). ``budget`` is the requested ``risk_budget``.
         ``info`` holds ``index``, ``candidate_risks`` (every candidate's total),
-        ``feasible`` (mask), ``bound`` and ``planner``.
+        ``feasible`` (mask), ``bound``, ``planner`` and ``internal_budget`` (the budget the
+        candidates were held to; None when a guarantee certifies none), and with a guarantee
+        ``guarantee`` (why that internal budget).
 
     Raises
     ------
+    TypeError
+        For a budget that is no number, a non-Perception, candidates that are no sequence of
+        Trajectory, or a footprint, table or guarantee of the wrong type.
     ValueError
-        For a budget outside (0, 1), empty candidates, a non-Trajectory candidate, no braking
-        trajectory, mismatched dt or too few perception timesteps for ``bound="boole"``.
+        For a budget outside (0, 1), empty candidates, no braking trajectory, mismatched dt,
+        too few perception timesteps for ``bound="boole"``, a table of another bound or size,
+        or a guarantee fitted with another bound or candidate set.
     """
-    b = check_budget(risk_budget)
+    b = budget_value(risk_budget)
     bound = check_bound(bound)
+    check_perception(perception)
     if isinstance(candidates, CorridorSet):
         if footprint is not None and footprint != candidates.footprint:
             raise ValueError("footprint differs from the CorridorSet's footprint")
@@ -148,12 +176,22 @@ def select_trajectory(perception, candidates, risk_budget, objective="progress",
     costs = objective_costs(corridors.trajectories, objective)
     if table is None:
         table = candidate_risks(perception, corridors, bound)
-    elif len(table.total) != len(corridors):
-        raise ValueError(f"table has {len(table.total)} candidates, expected {len(corridors)}")
-    index, status = select_index(table.total, costs, b, fallback)
+    else:
+        check_table(table, corridors, bound)
+    internal, reason = b, None
+    if guarantee is not None:
+        internal, reason = check_guarantee(guarantee, corridors, bound).internal_budget(b)
+    if internal is None:
+        index, status = fallback, "fallback"
+        feasible = np.zeros(len(corridors), dtype=bool)
+    else:
+        index, status = select_index(table.total, costs, internal, fallback)
+        feasible = table.total <= internal
     risk = risk_of(perception, corridors, index, bound, table)
-    info = {"index": index, "candidate_risks": table.total.copy(),
-            "feasible": table.total <= b, "bound": bound, "planner": "select"}
+    info = {"index": index, "candidate_risks": table.total.copy(), "feasible": feasible,
+            "bound": bound, "planner": "select", "internal_budget": internal}
+    if guarantee is not None:
+        info["guarantee"] = reason
     return Plan(corridors.trajectories[index], risk, status, b, info)
 
 
@@ -168,7 +206,8 @@ def _paper_candidates(footprint: Footprint) -> CorridorSet:
 
 
 def select_planner(perception, risk_budget, *, candidates=None, footprint=None,
-                   bound: str = "union", objective="progress", **unused) -> Plan:
+                   bound: str = "union", objective="progress", guarantee=None,
+                   **unused) -> Plan:
     """Planner-registry entry for :func:`select_trajectory` (default: the paper's set).
 
     Keyword arguments other planners understand and this one does not are rejected, so a typo
@@ -180,7 +219,7 @@ def select_planner(perception, risk_budget, *, candidates=None, footprint=None,
         candidates = paper_candidates(footprint)
         footprint = None
     return select_trajectory(perception, candidates, risk_budget, objective,
-                             footprint=footprint, bound=bound)
+                             footprint=footprint, bound=bound, guarantee=guarantee)
 
 
 register_planner("select", select_planner)
