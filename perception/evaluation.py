@@ -34,20 +34,21 @@ from perception.calibration.bundle import (
     region_tiles,
 )
 from perception.calibration.labels import label_timestep
-from perception.calibration.pixel import PixelCounts
+from perception.detect import detect_objects
 from perception.grid import BEVGrid
-from perception.interface import perceive
 from perception.metrics import (
+    BinaryHistogram,
     auc,
     brier,
     ece,
+    histogram_metrics,
     max_calibration_deviation,
     miscalibration_area,
     nll,
 )
 from perception.regions import RegionSet, as_region, cell_masks
 from perception.tables import format_table
-from perception.validation import check_fitted
+from perception.validation import check_fitted, frame_indices, integer, real_number
 
 #: Name and version of ``metrics.json``.
 METRICS_FORMAT = "calperun-evaluation"
@@ -65,8 +66,9 @@ class TestStatistics:
     ----------
     timesteps : tuple of int
         The evaluated timesteps (t = 0 and the last).
-    pixels : dict t -> PixelCounts
-        Histogram of raw test cell probabilities with their occupancy.
+    pixels : dict t -> BinaryHistogram
+        Exact histogram of raw test cell probabilities with their occupancy
+        (``values``, ``counts``, ``positives``).
     presence : dict (method, t) -> (p, y)
     location : dict (variant, t, axis) -> q
         CDF values of the matched ground-truth centre.
@@ -93,16 +95,73 @@ def _append(store: dict, key, *values):
         acc.append(np.atleast_1d(np.asarray(v)))
 
 
+def check_dataset(dataset, name: str = "dataset"):
+    """Check that ``dataset`` is a logged dataset or a sequence of frames.
+
+    Accepts a :class:`perception.io.Dataset` or any non-empty sequence (``len`` and integer
+    indexing) whose items are :class:`perception.io.Frame` (the first is checked here, every
+    other one by :func:`check_frame` where it is read).
+
+    Raises
+    ------
+    TypeError
+        Naming ``name`` for None, a string, a mapping or a sequence of something else (e.g.
+        frame indices passed where the frames belong).
+    ValueError
+        For an empty dataset.
+    """
+    from perception.io import Dataset
+
+    if isinstance(dataset, Dataset):
+        if len(dataset) == 0:
+            raise ValueError(f"{name} holds no frames")
+        return dataset
+    if (dataset is None or isinstance(dataset, str | bytes | dict)
+            or not hasattr(dataset, "__len__") or not hasattr(dataset, "__getitem__")):
+        raise TypeError(f"{name} must be a Dataset or a sequence of Frame, got "
+                        f"{type(dataset).__name__}")
+    if len(dataset) == 0:
+        raise ValueError(f"{name} holds no frames")
+    check_frame(dataset[0], name)
+    return dataset
+
+
+def check_frame(frame, name: str = "dataset"):
+    """``frame`` if it is a :class:`perception.io.Frame`, else a TypeError naming ``name``."""
+    from perception.io import Frame
+
+    if not isinstance(frame, Frame):
+        raise TypeError(f"{name} must be a Dataset or a sequence of Frame, got an item of type "
+                        f"{type(frame).__name__}")
+    return frame
+
+
+def _check_calibrator(calibrator) -> PerceptionCalibrator:
+    if not isinstance(calibrator, PerceptionCalibrator):
+        raise TypeError("calibrator must be a PerceptionCalibrator, got "
+                        f"{type(calibrator).__name__}")
+    return calibrator
+
+
+def _detect(grid: BEVGrid, heat, settings) -> list:
+    """The detections :func:`perception.perceive` makes at every timestep of ``grid``."""
+    return [detect_objects(grid, j, heat, **settings) for j in range(grid.n_timesteps)]
+
+
 def collect_statistics(dataset, frames, calibrator: PerceptionCalibrator, region=None, *,
                        tiles: bool = True, max_pixel_frames: int | None = 400,
                        progress: bool = True) -> TestStatistics:
     """Run the three methods on test frames and gather predictions with their labels.
 
+    Each method's detections are made once per frame and evaluated timestep (``obj-cal``
+    calibrates the ``uncal`` ones) and labelled once, against the evaluation region and the
+    tiles together; presence, location and undetected statistics all come from that labelling.
+
     Parameters
     ----------
     dataset : Dataset or sequence of Frame
-    frames : array_like of int
-        Test frame positions (never the frames the calibrator was fitted on).
+    frames : array_like of int or None
+        Test frame positions (never the frames the calibrator was fitted on); None: all.
     calibrator : PerceptionCalibrator
         Fitted.
     region : shapely geometry, optional
@@ -122,44 +181,56 @@ def collect_statistics(dataset, frames, calibrator: PerceptionCalibrator, region
     """
     from tqdm.auto import tqdm
 
-    if not isinstance(calibrator, PerceptionCalibrator):
-        raise TypeError("calibrator must be a PerceptionCalibrator, got "
-                        f"{type(calibrator).__name__}")
+    dataset = check_dataset(dataset)
+    _check_calibrator(calibrator)
     check_fitted(calibrator, "pixel_")
     box_region = as_region(default_region() if region is None else region, "region")
-    indices = np.asarray(frames)
-    if indices.ndim != 1 or indices.size == 0 or not np.issubdtype(indices.dtype, np.integer):
-        raise ValueError("frames must be a non-empty 1-D array of frame indices")
-    if indices.min() < 0 or indices.max() >= len(dataset):
-        raise ValueError(f"frames holds indices outside [0, {len(dataset) - 1}]")
+    indices = frame_indices(frames, len(dataset))
+    if indices.size == 0:
+        raise ValueError("frames must hold at least one frame index")
+    if max_pixel_frames is not None:
+        max_pixel_frames = integer(max_pixel_frames, "max_pixel_frames", minimum=1)
     settings = calibrator._detect_settings()
+    settings.pop("footprint_radius")  # a Perception setting, not a detection one
     stats = None
-    families: dict[str, tuple[RegionSet, np.ndarray]] = {}
+    families: dict[str, slice] = {}
+    regions = cells = None
     pixel_every = 1
     if max_pixel_frames is not None:
-        pixel_every = max(1, int(np.ceil(indices.size / max(int(max_pixel_frames), 1))))
+        pixel_every = max(1, int(np.ceil(indices.size / max_pixel_frames)))
     for k, i in enumerate(tqdm(indices, desc="test frames", disable=not progress,
                                leave=False)):
-        frame = dataset[int(i)]
+        frame = check_frame(dataset[int(i)])
         if stats is None:
             last = frame.n_timesteps - 1
             stats = TestStatistics(timesteps=(0,) if last == 0 else (0, last))
-            stats.pixels = {t: PixelCounts() for t in stats.timesteps}
-        grid = frame.grid()
-        if not families:
-            sets = {"box": RegionSet([box_region])}
+            stats.pixels = {t: BinaryHistogram() for t in stats.timesteps}
+        ts = stats.timesteps
+        if frame.n_timesteps - 1 != ts[-1]:
+            raise ValueError(f"frame {int(i)} has {frame.n_timesteps} timesteps, the first "
+                             f"test frame {ts[-1] + 1}")
+        # Detection is per timestep: a grid of the evaluated timesteps only spares detecting
+        # (and validating) the others.
+        grid = BEVGrid(frame.probs[list(ts)], frame.resolution, frame.origin)
+        heat = None if frame.centres is None else frame.centres[list(ts)]
+        raw = _detect(grid, heat, settings)
+        if regions is None:
+            geoms = [box_region]
+            families["box"] = slice(0, 1)
             if tiles:
-                sets["tiles"] = RegionSet(region_tiles(grid.extent))
-            families = {name: (rs, cell_masks(grid, rs)) for name, rs in sets.items()}
-        raw = perceive(grid, frame.centres, dt=frame.dt, **settings)
+                geoms += region_tiles(grid.extent)
+                families["tiles"] = slice(1, len(geoms))
+            regions = RegionSet(geoms)
+            cells = cell_masks(grid, regions)
         pw_grid = BEVGrid(calibrator.calibrate_probs(grid.probs), grid.resolution, grid.origin)
-        pw = perceive(pw_grid, frame.centres, dt=frame.dt, **settings)
-        for t in stats.timesteps:
+        pw = _detect(pw_grid, heat, settings)
+        for j, t in enumerate(ts):
             if k % pixel_every == 0:
                 stats.pixels[t].add(frame.probs[t], frame.gt_occupancy[t])
-            args = (frame.gt_occupancy[t], frame.gt_objects[t])
-            lab = label_timestep(grid, t, raw.objects(t), *args)
-            lab_pw = label_timestep(pw_grid, t, pw.objects(t), *args)
+            args = (frame.gt_occupancy[t], frame.gt_objects[t], regions,
+                    calibrator.expected_size, cells)
+            lab = label_timestep(grid, j, raw[j], *args)
+            lab_pw = label_timestep(pw_grid, j, pw[j], *args)
             tp, tp_pw = lab.present, lab_pw.present
             _append(stats.presence, ("uncal", t), np.minimum(lab.presence_raw, 1.0), tp)
             _append(stats.presence, ("pw-cal", t), np.minimum(lab_pw.presence_raw, 1.0), tp_pw)
@@ -175,17 +246,15 @@ def collect_statistics(dataset, frames, calibrator: PerceptionCalibrator, region
                 _append(stats.location, ("obj-cal", t, axis), loc[axis].predict(q[tp]))
                 _append(stats.location, ("obj-cal (Gaussian)", t, axis),
                         loc[axis].gaussian_cdf(z[tp]))
-            for name, (rs, cells) in families.items():
-                extra = (rs, calibrator.expected_size, cells)
-                u = label_timestep(grid, t, raw.objects(t), *args, *extra)
-                u_pw = label_timestep(pw_grid, t, pw.objects(t), *args, *extra)
-                _append(stats.undetected, (name, "uncal", t), np.minimum(u.undetected_raw, 1.0),
-                        u.undetected, u.region_free)
-                _append(stats.undetected, (name, "pw-cal", t),
-                        np.minimum(u_pw.undetected_raw, 1.0), u_pw.undetected, u_pw.region_free)
+            for name, part in families.items():
+                raw_u, raw_pw = lab.undetected_raw[part], lab_pw.undetected_raw[part]
+                _append(stats.undetected, (name, "uncal", t), np.minimum(raw_u, 1.0),
+                        lab.undetected[part], lab.region_free[part])
+                _append(stats.undetected, (name, "pw-cal", t), np.minimum(raw_pw, 1.0),
+                        lab_pw.undetected[part], lab_pw.region_free[part])
                 _append(stats.undetected, (name, "obj-cal", t),
-                        calibrator.calibrate_undetected(u.undetected_raw, t), u.undetected,
-                        u.region_free)
+                        calibrator.calibrate_undetected(raw_u, t), lab.undetected[part],
+                        lab.region_free[part])
         stats.n_frames += 1
     stats.pixel_frames = len(range(0, indices.size, pixel_every))
     for store in (stats.presence, stats.location, stats.undetected):
@@ -217,18 +286,11 @@ def summarise(stats: TestStatistics, calibrator: PerceptionCalibrator, *, n_bins
     pixels = {}
     for t, counts in stats.pixels.items():
         v, n, pos = counts.values, counts.counts, counts.positives
-        freq = pos / n
+        # The calibrated values keep the raw order (the map is non-decreasing), so equal-size
+        # bins of both methods cut the cells in the same order.
         cal = calibrator.pixel_.predict(v)
-        pixels[str(t)] = {
-            "n_cells": float(n.sum()), "occupied": float(pos.sum()),
-            "uncal": {"ece_width": ece(v, freq, pixel_bins, "width", n),
-                      "ece_size": ece(v, freq, pixel_bins, "size", n), "nll": nll(v, freq, n),
-                      "brier": brier(v, freq, n), "mean_predicted": float(np.dot(v, n) / n.sum())},
-            "pw-cal": {"ece_width": ece(cal, freq, pixel_bins, "width", n),
-                       "ece_size": ece(cal, freq, pixel_bins, "size", n),
-                       "nll": nll(cal, freq, n), "brier": brier(cal, freq, n),
-                       "mean_predicted": float(np.dot(cal, n) / n.sum())},
-        }
+        pixels[str(t)] = {"n_cells": float(n.sum()), "occupied": float(pos.sum()),
+                          **histogram_metrics({"uncal": v, "pw-cal": cal}, n, pos, pixel_bins)}
     presence = {m: {str(t): _binary_metrics(*stats.presence[(m, t)], n_bins)
                     for t in stats.timesteps}
                 for m in METHODS}
@@ -447,6 +509,10 @@ def evaluate(dataset, out_dir, *, calibrator: PerceptionCalibrator | None = None
     """
     from perception.io import split_by_sequence
 
+    dataset = check_dataset(dataset)
+    if calibrator is not None:
+        _check_calibrator(calibrator)
+    validation_fraction = real_number(validation_fraction, "validation_fraction")
     if not 0 < validation_fraction < 1:
         raise ValueError(f"validation_fraction must lie in (0, 1), got {validation_fraction}")
     out = Path(out_dir)
@@ -458,8 +524,6 @@ def evaluate(dataset, out_dir, *, calibrator: PerceptionCalibrator | None = None
     if calibrator is None:
         calibrator = PerceptionCalibrator(region_tiles(dataset[int(val[0])].grid().extent),
                                           progress=progress)
-    elif not isinstance(calibrator, PerceptionCalibrator):
-        raise ValueError("calibrator must be a PerceptionCalibrator")
     calibrator.fit(dataset, val)
     files = {"calibration": calibrator.save(out / "calibration.json")}
 

@@ -381,3 +381,250 @@ def max_calibration_deviation(q) -> float:
     n = qs.size
     k = np.arange(1, n + 1)
     return float(max(np.max(k / n - qs), np.max(qs - (k - 1) / n)))
+
+
+# ---------------------------------------------------------------------------------------------
+# Histogram-aggregated binary events (millions of grid cells)
+
+
+class BinaryHistogram:
+    """Exact histogram of probabilities with 0/1 labels, built chunk by chunk.
+
+    Each cell is kept as one integer: the bit pattern of its probability shifted left by one,
+    with the label in the lowest bit. For non-negative floats the bit patterns sort like the
+    values, so one integer sort of all cells yields every distinct value with its count and its
+    number of positives: no float comparison sort, no index array, nothing rounded. float32
+    input stays 32 bits wide; float64 input (or a mix) is counted on float64 patterns.
+
+    Examples
+    --------
+    >>> h = BinaryHistogram()
+    >>> h.add(np.array([0.1, 0.1, 0.5], dtype=np.float32), np.array([False, True, True]))
+    >>> h.add(np.array([0.5], dtype=np.float32), np.array([False]))
+    >>> h.counts, h.positives
+    (array([2., 2.]), array([1., 1.]))
+    """
+
+    def __init__(self):
+        self._chunks: list[np.ndarray] = []
+        self._merged: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def add(self, p, y) -> None:
+        """Add cells: probabilities ``p`` (float) and labels ``y`` (bool or 0/1), same shape."""
+        p = probability_array(p, "p")
+        y = np.asarray(y)
+        if y.shape != p.shape:
+            raise ValueError(f"y must have the shape of p {p.shape}, got {y.shape}")
+        if y.dtype != bool:
+            if not np.all((y == 0) | (y == 1)):
+                raise ValueError("y must hold 0/1 labels")
+            y = y.astype(bool)
+        # Masking the sign bit turns -0.0 (the one negative value a probability check passes)
+        # into +0.0.
+        if p.dtype == np.float32:
+            bits = np.ascontiguousarray(p).ravel().view(np.uint32) & np.uint32(0x7FFFFFFF)
+            key = (bits << np.uint32(1)) | y.ravel().astype(np.uint32)
+        else:
+            key = _float64_keys(p.astype(np.float64, copy=False).ravel(), y.ravel())
+        self._chunks.append(key)
+        self._merged = None
+
+    def _histogram(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self._merged is not None:
+            return self._merged
+        if not self._chunks:
+            raise ValueError("no cells were added to this histogram")
+        if all(c.dtype == np.uint32 for c in self._chunks):
+            keys = np.sort(np.concatenate(self._chunks))
+            pattern = keys >> np.uint32(1)
+            as_float = np.float32
+        else:
+            keys = np.sort(np.concatenate([_widen(c) for c in self._chunks]))
+            pattern = keys >> np.uint64(1)
+            as_float = np.float64
+        starts = np.flatnonzero(np.r_[True, pattern[1:] != pattern[:-1]])
+        counts = np.diff(np.r_[starts, keys.size]).astype(np.float64)
+        positives = np.add.reduceat((keys & 1).astype(np.float64), starts)
+        values = pattern[starts].view(as_float).astype(np.float64)
+        self._chunks = [keys]  # sorted already: a later add re-sorts cheaply
+        self._merged = (values, counts, positives)
+        return self._merged
+
+    @property
+    def values(self) -> np.ndarray:
+        """Distinct probabilities, ascending (float64)."""
+        return self._histogram()[0]
+
+    @property
+    def counts(self) -> np.ndarray:
+        """Number of cells with each value."""
+        return self._histogram()[1]
+
+    @property
+    def positives(self) -> np.ndarray:
+        """Number of positive cells with each value."""
+        return self._histogram()[2]
+
+
+def _float64_keys(p: np.ndarray, y: np.ndarray) -> np.ndarray:
+    bits = p.view(np.uint64) & np.uint64(0x7FFFFFFFFFFFFFFF)
+    return (bits << np.uint64(1)) | y.astype(np.uint64)
+
+
+def _widen(keys: np.ndarray) -> np.ndarray:
+    if keys.dtype == np.uint64:
+        return keys
+    values = (keys >> np.uint32(1)).view(np.float32).astype(np.float64)
+    return _float64_keys(values, (keys & 1).astype(bool))
+
+
+def _segment_sums(x: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """Sums of x over the runs [bounds[b], bounds[b + 1]) (0 for an empty run)."""
+    out = np.zeros(bounds.size - 1)
+    nonempty = bounds[1:] > bounds[:-1]
+    if nonempty.any():
+        out[nonempty] = np.add.reduceat(x, bounds[:-1][nonempty])
+    return out
+
+
+class _RunningCounts:
+    """Cumulative sums of non-negative counts at chosen positions, without a full cumsum:
+    block totals once, then one block's partial sum per query (counts are whole numbers, so
+    every order of summation gives the same float)."""
+
+    BLOCK = 4096
+
+    def __init__(self, n: np.ndarray):
+        self.n = n
+        starts = np.arange(0, n.size, self.BLOCK)
+        self.before = np.concatenate([[0.0], np.cumsum(np.add.reduceat(n, starts))])
+        self.total = float(self.before[-1])
+
+    def at(self, i: int) -> float:
+        """``sum(n[:i + 1])``."""
+        block = i // self.BLOCK
+        return float(self.before[block] + self.n[block * self.BLOCK: i + 1].sum())
+
+    def first_reaching(self, x: float) -> int:
+        """Smallest i with ``sum(n[:i + 1]) >= x`` (the size of n when none)."""
+        block = int(np.searchsorted(self.before, x, side="left")) - 1
+        if block < 0:
+            return 0
+        if block >= self.before.size - 1:
+            return self.n.size
+        lo = block * self.BLOCK
+        local = self.before[block] + np.cumsum(self.n[lo: lo + self.BLOCK])
+        return lo + int(np.searchsorted(local, x, side="left"))
+
+
+def _size_bounds(running: _RunningCounts, n_bins: int) -> np.ndarray:
+    """Run limits of equal-size bins under :func:`bin_indices`' weighted rule, for entries in
+    their binning order: entry i goes to ``min(floor(n_bins * mid_i / total), n_bins - 1)`` with
+    ``mid_i = sum(n[:i + 1]) - n[i] / 2``. The first entry of bin j is found by bisection on the
+    cumulative counts and checked with that very expression, so no entry changes bin."""
+    n, total, size = running.n, running.total, running.n.size
+
+    def bin_of(i):
+        return min(int(n_bins * (running.at(i) - 0.5 * n[i]) / total), n_bins - 1)
+
+    bounds = [0]
+    for j in range(1, n_bins):
+        # mid_i lies between the cumulative counts before and after entry i.
+        i = max(running.first_reaching(j * total / n_bins) - 1, bounds[-1])
+        while i < size and bin_of(i) < j:
+            i += 1
+        while i > bounds[-1] and bin_of(i - 1) >= j:
+            i -= 1
+        bounds.append(i)
+    bounds.append(size)
+    return np.asarray(bounds)
+
+
+def histogram_metrics(p, counts, positives, n_bins: int = 10):
+    """ECE (both binnings), NLL, Brier score and mean of histogram-aggregated binary events.
+
+    The numbers :func:`ece`, :func:`nll` and :func:`brier` give for ``(p, positives / counts,
+    sample_weight=counts)``, computed in a few passes: equal-size bins keep each distinct value
+    in one bin, as the weighted rule does. The Brier score is that of the underlying events
+    (``sum(counts p^2 - 2 p positives + positives) / sum(counts)``), not of the per-value
+    frequencies, which would leave out the spread of the labels among tied predictions.
+
+    Parameters
+    ----------
+    p : array_like (D,) or dict of str to array_like (D,)
+        Predicted probability of each histogram entry, or several predictors of the same
+        events. Equal-size bins follow the order of ``p`` (stable), so entries sorted by an
+        underlying value with ``p`` a non-decreasing function of it are binned as that value
+        would be.
+    counts : array_like (D,)
+        Number of events with each prediction (> 0).
+    positives : array_like (D,)
+        Number of them that were positive, in [0, counts].
+    n_bins : int, default=10
+
+    Returns
+    -------
+    dict
+        ``ece_width``, ``ece_size``, ``nll``, ``brier``, ``mean_predicted``; for a dict ``p``,
+        one such dict per predictor.
+    """
+    n = finite_array(counts, "counts").astype(np.float64, copy=False).ravel()
+    pos = finite_array(positives, "positives").astype(np.float64, copy=False).ravel()
+    if pos.shape != n.shape:
+        raise ValueError(f"positives must have one entry per count ({n.size}), got {pos.size}")
+    if n.size == 0:
+        raise ValueError("counts must hold at least one entry")
+    if np.any(n <= 0) or np.any(pos < 0) or np.any(pos > n):
+        raise ValueError("counts must be > 0 and positives in [0, counts]")
+    n_bins = _n_bins(n_bins)
+    many = isinstance(p, dict)
+    predictors = p if many else {"p": p}
+    running = _RunningCounts(n)
+    total = running.total
+    n_pos = float(pos.sum())
+    size_bounds = None
+    negatives = n - pos
+    has_pos = pos > 0
+    has_neg = negatives > 0
+    all_neg = bool(has_neg.all())
+    out = {}
+    for name, values in predictors.items():
+        values = probability_array(values, "p" if not many else f"p[{name!r}]")
+        values = values.astype(np.float64, copy=False).ravel()
+        if values.shape != n.shape:
+            raise ValueError(f"p must have one prediction per count ({n.size}), got "
+                             f"{values.size}")
+        weighted = n * values
+        row = {"mean_predicted": float(weighted.sum() / total)}
+        in_order = bool(np.all(values[1:] >= values[:-1]))
+        for strategy in STRATEGIES:
+            if in_order and strategy == "width":
+                edges = np.linspace(0.0, 1.0, n_bins + 1)
+                bounds = np.r_[0, np.searchsorted(values, edges[1:-1], side="left"), n.size]
+            elif in_order:
+                if size_bounds is None:
+                    size_bounds = _size_bounds(running, n_bins)
+                bounds = size_bounds
+            else:
+                b = bin_indices(values, n_bins, strategy, n)
+                gaps = np.abs(np.bincount(b, weights=weighted, minlength=n_bins)
+                              - np.bincount(b, weights=pos, minlength=n_bins))
+                row[f"ece_{strategy}"] = float(gaps.sum() / total)
+                continue
+            gaps = np.abs(_segment_sums(weighted, bounds) - _segment_sums(pos, bounds))
+            row[f"ece_{strategy}"] = float(gaps.sum() / total)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            # xlogy's convention 0 log 0 = 0: only entries with positives (negatives) carry
+            # log p (log(1 - p)); log(1 - p) as the per-event loss has always been computed.
+            loss_pos = np.sum(pos[has_pos] * np.log(values[has_pos]))
+            if all_neg:
+                loss_neg = np.sum(negatives * np.log(1.0 - values))
+            else:
+                loss_neg = np.sum(negatives[has_neg] * np.log(1.0 - values[has_neg]))
+        row["nll"] = float(-(loss_pos + loss_neg) / total)
+        # Products summed elementwise rather than by a BLAS dot, whose threads cost more than
+        # the arithmetic at this size.
+        row["brier"] = float((np.sum(weighted * values) - 2.0 * np.sum(values * pos) + n_pos)
+                             / total)
+        out[name] = row
+    return out if many else out["p"]
