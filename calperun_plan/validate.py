@@ -13,45 +13,23 @@ An object collides with a region when its disc footprint meets it:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import shapely
-from scipy import stats
 
 from calperun_plan.risk import BOUNDS, CorridorSet, candidate_risks, check_bound
+from calperun_plan.sweep import (  # noqa: F401  (public names of this module)
+    ORACLE,
+    VERDICTS,
+    SweepResult,
+    clopper_pearson,
+    json_safe,
+    oracle_choice,
+    verdict,
+)
 from perception.atomic import atomic_write, save_figure, write_json
-
-
-def clopper_pearson(k, n, confidence: float = 0.99) -> tuple[np.ndarray, np.ndarray]:
-    """Exact (Clopper-Pearson) two-sided confidence interval for a binomial rate.
-
-    Parameters
-    ----------
-    k : int or array_like
-        Number of events.
-    n : int or array_like
-        Number of trials (> 0).
-    confidence : float, default=0.99
-
-    Returns
-    -------
-    lower, upper : ndarray
-        ``lower = Beta(alpha/2; k, n-k+1)`` (0 when k = 0), ``upper = Beta(1-alpha/2; k+1, n-k)``
-        (1 when k = n).
-    """
-    k = np.asarray(k, dtype=float)
-    n = np.asarray(n, dtype=float)
-    if np.any(n <= 0) or np.any(k < 0) or np.any(k > n) or np.any(k != np.round(k)):
-        raise ValueError(f"k must be integers in [0, n] and n > 0, got k={k}, n={n}")
-    if not 0 < confidence < 1:
-        raise ValueError(f"confidence must lie in (0, 1), got {confidence}")
-    alpha = 1.0 - confidence
-    with np.errstate(invalid="ignore"):
-        lower = np.where(k > 0, stats.beta.ppf(alpha / 2, k, n - k + 1), 0.0)
-        upper = np.where(k < n, stats.beta.ppf(1 - alpha / 2, k + 1, n - k), 1.0)
-    return lower, upper
 
 
 def disc_hits(region, centres: np.ndarray, radii) -> np.ndarray:
@@ -364,131 +342,6 @@ def _check_unit(p, name):
 
 
 @dataclass
-class SweepResult:
-    """Plans of every frame under each budget and planning method, judged on logged labels.
-
-    Attributes
-    ----------
-    budgets : ndarray (B,)
-    collided, fallback : dict of str to ndarray of bool (B, F)
-        Whether the chosen plan collides (any step) and whether it is the braking fallback.
-    claimed, progress : dict of str to ndarray (B, F)
-        The plan's claimed risk and forward progress (metres).
-    confidence : float
-        Of the Clopper-Pearson intervals.
-    """
-
-    budgets: np.ndarray
-    collided: dict[str, np.ndarray] = field(default_factory=dict)
-    fallback: dict[str, np.ndarray] = field(default_factory=dict)
-    claimed: dict[str, np.ndarray] = field(default_factory=dict)
-    progress: dict[str, np.ndarray] = field(default_factory=dict)
-    confidence: float = 0.99
-
-    @property
-    def names(self) -> list[str]:
-        return list(self.collided)
-
-    def summary(self) -> list[dict]:
-        """Per (planning method, budget): realized collision rate with its Clopper-Pearson
-        interval, over all plans and over the plans that met the budget ("ok"), mean claimed
-        risk, mean progress and fallback rate."""
-        rows = []
-        for name in self.names:
-            for b, budget in enumerate(self.budgets):
-                hit, fb = self.collided[name][b], self.fallback[name][b]
-                n, k = hit.size, int(hit.sum())
-                lo, hi = clopper_pearson(k, n, self.confidence)
-                ok = ~fb
-                row = {"method": name, "budget": float(budget), "n": int(n), "collisions": k,
-                       "rate": k / n, "rate_lo": float(lo), "rate_hi": float(hi),
-                       "n_ok": int(ok.sum()),
-                       "mean_claimed": float(self.claimed[name][b].mean()),
-                       "mean_progress": float(self.progress[name][b].mean()),
-                       "fallback_rate": float(fb.mean())}
-                if ok.any():
-                    k_ok = int(hit[ok].sum())
-                    lo_ok, hi_ok = clopper_pearson(k_ok, int(ok.sum()), self.confidence)
-                    row.update(ok_collisions=k_ok, ok_rate=k_ok / ok.sum(),
-                               ok_rate_lo=float(lo_ok), ok_rate_hi=float(hi_ok),
-                               ok_mean_claimed=float(self.claimed[name][b][ok].mean()))
-                else:
-                    row.update(ok_collisions=0, ok_rate=float("nan"), ok_rate_lo=float("nan"),
-                               ok_rate_hi=float("nan"), ok_mean_claimed=float("nan"))
-                # The promise: among plans that claim to meet the budget, the collision rate
-                # is at most the budget. Refuted when the interval lies above it.
-                row["ok_within_budget"] = bool(not ok.any() or row["ok_rate_lo"] <= budget)
-                rows.append(row)
-        return rows
-
-    def table(self) -> str:
-        """The summary as a text table."""
-        from perception.tables import format_table
-
-        pct = int(round(100 * self.confidence))
-        rows = []
-        for r in self.summary():
-            rows.append([r["method"], f"{r['budget']:g}",
-                         f"{r['rate']:.4f} [{r['rate_lo']:.4f}, {r['rate_hi']:.4f}]",
-                         f"{r['ok_rate']:.4f} [{r['ok_rate_lo']:.4f}, {r['ok_rate_hi']:.4f}]",
-                         "yes" if r["ok_within_budget"] else "NO",
-                         f"{r['mean_claimed']:.4f}", f"{r['mean_progress']:.2f}",
-                         f"{r['fallback_rate']:.3f}"])
-        return format_table(["method", "budget", f"realized rate [{pct}% CP]",
-                             f"ok plans: rate [{pct}% CP]", "ok <= budget", "mean claimed",
-                             "mean progress", "fallback"], rows)
-
-    def figure(self):
-        """Budget against realized collision rate (all plans; plans that met the budget), mean
-        progress and fallback rate, one line per planning method."""
-        from matplotlib.figure import Figure
-
-        fig = Figure(figsize=(11, 8), layout="constrained")
-        (ax_rate, ax_ok), (ax_prog, ax_fb) = fig.subplots(2, 2)
-        rows = self.summary()
-        b = np.asarray(self.budgets, dtype=float)
-        floor = 1e-4
-        n_lines = len(self.names)
-        for i, name in enumerate(self.names):
-            r = [row for row in rows if row["method"] == name]
-            style = {"color": f"C{i}", "ms": 4, "lw": 1.2, "label": name}
-            # Spread the points of the methods sideways so the intervals stay readable.
-            shift = b * 1.08 ** (i - (n_lines - 1) / 2)
-            for ax, key in ((ax_rate, "rate"), (ax_ok, "ok_rate")):
-                v = np.array([x[key] for x in r], dtype=float)
-                lo = np.array([x[key + "_lo"] for x in r], dtype=float)
-                hi = np.array([x[key + "_hi"] for x in r], dtype=float)
-                shown = np.maximum(v, floor)
-                ax.errorbar(shift, shown, yerr=[np.maximum(shown - np.maximum(lo, floor), 0),
-                                                np.maximum(hi - shown, 0)],
-                            fmt="o-", capsize=2, **style)
-            ax_prog.plot(b, [x["mean_progress"] for x in r], "o-", **style)
-            ax_fb.plot(b, [x["fallback_rate"] for x in r], "o-", **style)
-        n = rows[0]["n"] if rows else 0
-        pct = int(round(100 * self.confidence))
-        for ax, title in ((ax_rate, f"all {n} plans"), (ax_ok, "plans that met the budget")):
-            ax.plot(b, b, "k--", lw=1, label="rate = budget")
-            ax.set_xscale("log")
-            ax.set_yscale("log")
-            ax.set_ylim(floor / 1.5, 1)
-            ax.set_xlabel("risk budget")
-            ax.set_ylabel(f"realized collision rate ({pct}% Clopper-Pearson)")
-            ax.set_title(f"realized collision rate, {title}", fontsize=9)
-            ax.text(0.02, 0.98, f"no collisions drawn at {floor:g}", transform=ax.transAxes,
-                    fontsize=7, va="top")
-        ax_ok.legend(fontsize=7, loc="lower right")
-        for ax, label in ((ax_prog, "mean progress [m]"), (ax_fb, "fallback rate")):
-            ax.set_xscale("log")
-            ax.set_xlabel("risk budget")
-            ax.set_ylabel(label)
-        ax_prog.set_title("mean forward progress of the plan", fontsize=9)
-        ax_fb.set_title("share of frames planned with the braking fallback", fontsize=9)
-        ax_fb.set_ylim(-0.02, 1.02)
-        ax_prog.legend(fontsize=7, loc="lower right")
-        return fig
-
-
-@dataclass
 class ValidationReport:
     """The Table-1 analogue and the risk sweep of one run over logged frames."""
 
@@ -499,7 +352,7 @@ class ValidationReport:
     def to_dict(self) -> dict:
         return {"format": REPORT_FORMAT, "format_version": REPORT_VERSION,
                 "settings": self.settings, "table": json_safe(self.evaluation.metrics()),
-                "sweep": json_safe(self.sweep.summary())}
+                "sweep": self.sweep.rows()}
 
     def save(self, directory) -> dict[str, Path]:
         """Write ``validation.json`` (versioned), ``validation.npz`` (per-frame arrays, no
@@ -514,6 +367,9 @@ class ValidationReport:
         for kind in ("collided", "fallback", "claimed", "progress"):
             for name, v in getattr(self.sweep, kind).items():
                 arrays[f"sweep/{kind}/{name}"] = v
+            oracle = getattr(self.sweep, f"oracle_{kind}", None)
+            if oracle is not None:
+                arrays[f"sweep/{kind}/{ORACLE}"] = oracle
         out["npz"] = atomic_write(directory / "validation.npz",
                                   lambda fh: np.savez_compressed(fh, **arrays))
         names = list(self.evaluation.predictions)
@@ -526,11 +382,17 @@ class ValidationReport:
         return out
 
 
-def json_safe(rows):
-    """NaN (undefined metrics) as None, since JSON has no NaN."""
-    def fix(v):
-        return None if isinstance(v, float) and not np.isfinite(v) else v
-    return [{k: fix(v) for k, v in r.items()} for r in rows]
+def _check_calibrator(calibrator):
+    """None, or an object with the calibrator protocol evaluate_logs uses (``perceive(frame,
+    method)`` and ``calibrate_perception(raw)``, as a fitted
+    :class:`~perception.calibration.PerceptionCalibrator` has)."""
+    if calibrator is None:
+        return None
+    if not all(callable(getattr(calibrator, a, None))
+               for a in ("perceive", "calibrate_perception")):
+        raise TypeError("calibrator must be a fitted PerceptionCalibrator (with perceive and "
+                        f"calibrate_perception) or None, got {type(calibrator).__name__}")
+    return calibrator
 
 
 def evaluate_logs(dataset, frames=None, calibrator=None, *, methods=METHODS,
@@ -542,8 +404,13 @@ def evaluate_logs(dataset, frames=None, calibrator=None, *, methods=METHODS,
     For each frame: collision labels of every candidate (:func:`collision_labels`); each
     method's Perception; its ROQ risk of every candidate under both bounds (the Table-1
     predictors "<method> ROQ union" / "<method> ROQ boole") and the paper's cost maps
-    ("uncal cost map", "pw-cal cost map"); and, for every budget, the plan of ``planner`` with
-    that method ("<method> ROQ") and of the cost-map selection ("<method> cost map").
+    ("uncal cost map", "pw-cal cost map"); for every budget, the plan of ``planner`` with
+    that method ("<method> ROQ") and of the cost-map selection ("<method> cost map"); and the
+    oracle's choice (:func:`calperun_plan.sweep.oracle_choice`), the yardstick of progress.
+
+    Each frame's risk tables are computed once per method and bound; the select planner (with
+    no extra settings) and the cost-map selection apply the decision rule
+    (:func:`calperun_plan.select.select_index`) to them for every budget.
 
     Parameters
     ----------
@@ -573,41 +440,55 @@ def evaluate_logs(dataset, frames=None, calibrator=None, *, methods=METHODS,
     Returns
     -------
     ValidationReport
+
+    Raises
+    ------
+    TypeError
+        For a ``dataset`` that is no Dataset or sequence of Frame, a ``calibrator`` without the
+        calibrator protocol, or non-integer ``frames``.
+    ValueError
+        For bad methods, budgets, bound, planner, frames or candidates.
     """
     from tqdm.auto import tqdm
 
     from calperun_plan.chance import check_budget
     from calperun_plan.plan import get_planner
-    from calperun_plan.select import (
-        objective_costs,
-        paper_candidates,
-        select_index,
-        select_trajectory,
-    )
+    from calperun_plan.select import objective_costs, paper_candidates, select_index
+    from perception.evaluation import check_dataset, check_frame
+    from perception.validation import frame_indices, real_number
 
+    dataset = check_dataset(dataset)
+    calibrator = _check_calibrator(calibrator)
     methods = _check_methods(methods, calibrator)
     bound = check_bound(bound)
     budgets = np.array([check_budget(b) for b in budgets], dtype=float)
     if budgets.size == 0:
         raise ValueError("budgets must hold at least one budget")
+    confidence = real_number(confidence, "confidence")
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence must lie in (0, 1), got {confidence}")
     cs = paper_candidates() if candidates is None else candidates
     if not isinstance(cs, CorridorSet):
         cs = CorridorSet(cs)
     if cs.braking_index is None:
         raise ValueError("candidates must include a braking trajectory")
     plan_fn = get_planner(planner)
-    indices = np.arange(len(dataset)) if frames is None else np.asarray(frames)
-    if indices.ndim != 1 or indices.size == 0 or not np.issubdtype(indices.dtype, np.integer):
-        raise ValueError("frames must be a non-empty 1-D array of frame indices")
-    if indices.min() < 0 or indices.max() >= len(dataset):
-        raise ValueError(f"frames holds indices outside [0, {len(dataset) - 1}]")
+    indices = frame_indices(frames, len(dataset))
+    if indices.size == 0:
+        raise ValueError("frames must hold at least one frame index")
     progress_costs = objective_costs(cs.trajectories, "progress")
+    progress_m = np.array([t.progress for t in cs.trajectories])
     position = {id(t): i for i, t in enumerate(cs.trajectories)}
+    # The select planner's rule on a frame's risk table; other planners are called.
+    table_rule = planner == "select" and not planner_settings
 
     n_f, n_b = indices.size, budgets.size
     labels = np.zeros((n_f, len(cs)), dtype=bool)
     preds: dict[str, np.ndarray] = {}
-    sweep = SweepResult(budgets, confidence=confidence)
+    sweep = SweepResult(budgets, confidence=confidence,
+                        oracle_collided=np.zeros(n_f, dtype=bool),
+                        oracle_fallback=np.zeros(n_f, dtype=bool),
+                        oracle_progress=np.zeros(n_f))
 
     def record(name, f, b, collided, fallback, claimed, prog):
         if name not in sweep.collided:
@@ -620,18 +501,26 @@ def evaluate_logs(dataset, frames=None, calibrator=None, *, methods=METHODS,
         sweep.claimed[name][b, f] = claimed
         sweep.progress[name][b, f] = prog
 
+    def record_rule(name, f, risk):
+        for b, budget in enumerate(budgets):
+            j, status = select_index(risk, progress_costs, budget, cs.braking_index)
+            record(name, f, b, labels[f, j], status == "fallback", risk[j], progress_m[j])
+
     def predict(name, f, p):
         if name not in preds:
             preds[name] = np.zeros((n_f, len(cs)))
         preds[name][f] = p
 
     for f, i in enumerate(tqdm(indices, desc="frames", disable=not progress, leave=False)):
-        frame = dataset[int(i)]
+        frame = check_frame(dataset[int(i)])
         if frame.n_timesteps < cs.n_steps + 1:
             raise ValueError(f"frame {int(i)} has {frame.n_timesteps} timesteps; the candidates "
                              f"need {cs.n_steps + 1}")
         per_step = collision_labels(cs, frame.gt_objects, frame.gt_radii)
         labels[f] = per_step.any(axis=1)
+        j, fell_back = oracle_choice(labels[f], progress_m, cs.braking_index)
+        sweep.oracle_collided[f], sweep.oracle_fallback[f] = labels[f, j], fell_back
+        sweep.oracle_progress[f] = progress_m[j]
         perceptions = _perceive_all(frame, methods, calibrator)
         for method in methods:
             perc = perceptions[method]
@@ -641,16 +530,14 @@ def evaluate_logs(dataset, frames=None, calibrator=None, *, methods=METHODS,
             if cost_maps and method in ("uncal", "pw-cal"):
                 risk = cost_map_risk(perc.grid, cs)
                 predict(f"{method} cost map", f, risk)
-                for b, budget in enumerate(budgets):
-                    j, status = select_index(risk, progress_costs, budget, cs.braking_index)
-                    record(f"{method} cost map", f, b, labels[f, j], status == "fallback",
-                           risk[j], cs.trajectories[j].progress)
+                record_rule(f"{method} cost map", f, risk)
+            if table_rule:
+                # select_trajectory's choice, claimed risk and progress, without building the
+                # Plan (its per-step split is not recorded).
+                record_rule(f"{method} ROQ", f, tables[bound].total)
+                continue
             for b, budget in enumerate(budgets):
-                if planner == "select" and not planner_settings:
-                    # The risks do not depend on the budget: reuse this frame's table.
-                    plan = select_trajectory(perc, cs, budget, bound=bound, table=tables[bound])
-                else:
-                    plan = plan_fn(perc, budget, candidates=cs, bound=bound, **planner_settings)
+                plan = plan_fn(perc, budget, candidates=cs, bound=bound, **planner_settings)
                 j = position.get(id(plan.trajectory))
                 if j is None:  # a planner that builds its own trajectory
                     hit = collision_labels([plan.trajectory], frame.gt_objects,
@@ -667,5 +554,7 @@ def evaluate_logs(dataset, frames=None, calibrator=None, *, methods=METHODS,
                 "confidence": confidence, "footprint": [cs.footprint.length,
                                                         cs.footprint.width],
                 "label": "ego footprint at pose k meets a ground-truth disc at timestep k, "
-                         f"k = 1..{cs.n_steps}"}
+                         f"k = 1..{cs.n_steps}",
+                "oracle": "per frame, the candidate with the most progress that meets no "
+                          "logged pedestrian; braking when every candidate does"}
     return ValidationReport(evaluation, sweep, settings)

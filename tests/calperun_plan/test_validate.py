@@ -12,7 +12,7 @@ from sklearn.metrics import brier_score_loss, roc_auc_score
 import perception
 from calperun_plan.cli import main
 from calperun_plan.risk import CorridorSet, candidate_risks
-from calperun_plan.select import paper_candidates
+from calperun_plan.select import paper_candidates, select_trajectory
 from calperun_plan.trajectories import paper_trajectories, trajectory_set
 from calperun_plan.validate import (
     NLL_EPS,
@@ -23,6 +23,8 @@ from calperun_plan.validate import (
     cost_map_risk,
     cost_map_sums,
     evaluate_logs,
+    oracle_choice,
+    verdict,
 )
 from perception.io import open_dataset
 
@@ -56,11 +58,21 @@ def test_clopper_pearson_matches_scipy_exact_interval(k, n, confidence):
     assert 0 <= lo <= k / n <= hi <= 1
 
 
-@pytest.mark.parametrize(("k", "n", "confidence"), [(-1, 5, 0.9), (6, 5, 0.9), (1, 0, 0.9),
-                                                    (1.5, 5, 0.9), (1, 5, 1.0)])
-def test_clopper_pearson_bad_input(k, n, confidence):
-    with pytest.raises(ValueError):
+@pytest.mark.parametrize(("k", "n", "confidence", "name"), [
+    (-1, 5, 0.9, "k"), (6, 5, 0.9, "k"), (1, 0, 0.9, "n"), (1.5, 5, 0.9, "k"),
+    (1, 5, 1.0, "confidence"), (np.nan, 5, 0.9, "k"), (1, np.nan, 0.9, "n"),
+    (np.inf, 5, 0.9, "k"), (1, np.inf, 0.9, "n"), (1, 5.5, 0.9, "n"), (1, -3, 0.9, "n"),
+    ([1, 2], [3, 4, 5], 0.9, "broadcast"), (1, 5, np.nan, "confidence")])
+def test_clopper_pearson_bad_input(k, n, confidence, name):
+    with pytest.raises(ValueError, match=name):
         clopper_pearson(k, n, confidence)
+
+
+@pytest.mark.parametrize(("k", "n", "name"), [("3", 5, "k"), (None, 5, "k"), (1, "x", "n"),
+                                              (1, None, "n")])
+def test_clopper_pearson_wrong_types(k, n, name):
+    with pytest.raises(TypeError, match=name):
+        clopper_pearson(k, n)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -162,15 +174,112 @@ def test_sweep_summary_counts_and_intervals():
     assert r0["ok_rate"] == pytest.approx(1 / 6)
     assert r0["fallback_rate"] == pytest.approx(0.25)
     assert r0["mean_progress"] == pytest.approx(17.0)
-    # 1 in 6 ok plans: the 95% interval [0.004, 0.64] does not refute 0.01...
-    assert r0["ok_within_budget"]
+    # 1 in 6 ok plans: the 95% interval [0.004, 0.64] neither shows nor refutes 0.01...
+    assert r0["verdict"] == "not refuted" and r0["ok_within_budget"]
     # ...but 40 collisions in 100 ok plans refute a budget of 0.1.
     many = SweepResult(np.array([0.1]), {"m": (np.arange(100) < 40)[None]},
                        {"m": np.zeros((1, 100), bool)}, {"m": np.zeros((1, 100))},
                        {"m": np.zeros((1, 100))})
+    assert many.summary()[0]["verdict"] == "violated"
     assert not many.summary()[0]["ok_within_budget"]
-    assert "NO" in many.table()
+    assert "violated" in many.table()
     assert r1["collisions"] == 1 and r1["fallback_rate"] == 0
+    assert "progress_share" in r1 and np.isnan(r1["progress_share"])  # no oracle given
+
+
+@pytest.mark.parametrize(("collisions", "plans", "budget", "expected"), [
+    (0, 0, 0.1, "no plans"),
+    # One ok plan: the 99% interval is [0, 0.995] (no collision) or [0.005, 1] (one).
+    (0, 1, 0.1, "not refuted"), (1, 1, 0.001, "violated"), (1, 1, 0.01, "not refuted"),
+    # No collision in n plans: upper end 1 - 0.005^(1/n); 0.05 is reached from n = 104 on.
+    (0, 103, 0.05, "not refuted"), (0, 104, 0.05, "held"),
+    # 40 in 100: [0.2763, 0.5335].
+    (40, 100, 0.27, "violated"), (40, 100, 0.28, "not refuted"), (40, 100, 0.54, "held"),
+])
+def test_verdict_on_hand_counts(collisions, plans, budget, expected):
+    assert verdict(collisions, plans, budget, 0.99) == expected
+    if plans:  # the same cut from the exact interval of scipy
+        ref = binomtest(collisions, plans).proportion_ci(0.99, "exact")
+        want = ("held" if ref.high <= budget else "violated" if ref.low > budget
+                else "not refuted")
+        assert want == expected
+
+
+def test_sweep_rows_carry_verdicts_and_the_oracle():
+    budgets = np.array([0.01, 0.5])
+    # Budget 0.01: every plan is the fallback. Budget 0.5: one ok plan, which collides.
+    collided = np.array([[0, 0, 0], [1, 0, 0]], dtype=bool)
+    fallback = np.array([[1, 1, 1], [0, 1, 1]], dtype=bool)
+    sweep = SweepResult(budgets, {"m": collided}, {"m": fallback}, {"m": np.full((2, 3), 0.3)},
+                        {"m": np.array([[2.0, 2, 2], [10, 2, 2]])},
+                        oracle_collided=np.array([False, False, True]),
+                        oracle_fallback=np.array([False, False, True]),
+                        oracle_progress=np.array([20.0, 10.0, 2.0]))
+    rows = sweep.rows()
+    assert [(r["method"], r["budget"], r["verdict"]) for r in rows] == [
+        ("m", 0.01, "no plans"), ("m", 0.5, "not refuted"),
+        ("oracle", 0.01, "not refuted"), ("oracle", 0.5, "not refuted")]
+    for r in rows:
+        assert {"method", "budget", "verdict", "ok_plans", "collisions", "progress"} <= set(r)
+    assert rows[0]["ok_plans"] == 0 and rows[0]["ok_rate"] is None  # JSON has no NaN
+    assert rows[1]["ok_plans"] == 1 and rows[1]["collisions"] == 1
+    assert rows[1]["progress"] == pytest.approx(14 / 3)
+    assert rows[1]["progress_share"] == pytest.approx(14 / 32)
+    oracle = rows[2]
+    # The oracle's braking fallback in frame 3 is hit: 1 collision in 3 frames, 2 ok plans.
+    assert (oracle["collisions"], oracle["ok_plans"], oracle["ok_collisions"]) == (1, 2, 0)
+    assert oracle["progress_share"] == pytest.approx(1.0)
+    assert oracle["mean_claimed"] is None
+    assert json.loads(json.dumps(sweep.to_dict()))["rows"] == rows
+    assert "no plans" in sweep.table() and "oracle" in sweep.table()
+    assert sweep.figure().axes  # draws with verdict colours and the oracle's progress
+
+
+def test_oracle_choice_hand_cases():
+    progress = np.array([5.0, 20.0, 20.0, 12.0, 1.0])
+    # The fastest free candidate; of two equal, the first.
+    assert oracle_choice([False, True, False, False, False], progress, 4) == (2, False)
+    assert oracle_choice([False, False, False, False, False], progress, 4) == (1, False)
+    assert oracle_choice([True, True, True, False, True], progress, 4) == (3, False)
+    assert oracle_choice([True] * 5, progress, 4) == (4, True)
+    with pytest.raises(ValueError, match="collides"):
+        oracle_choice([0, 1, 0, 0, 0], progress, 4)
+    with pytest.raises(ValueError, match="progress"):
+        oracle_choice([False] * 5, progress[:3], 4)
+    with pytest.raises(ValueError, match="braking_index"):
+        oracle_choice([False] * 5, progress, 5)
+
+
+def test_oracle_on_a_hand_made_frame():
+    """A pedestrian stands on the ego's path 9 m ahead: every candidate whose footprint meets
+    its disc at some step k (checked here with plain shapely rectangles) collides; the oracle
+    takes the fastest of the others."""
+    from perception.io import Frame
+
+    cs = paper_candidates()
+    centre, radius = np.array([9.0, 0.0]), 0.3
+    n_t = cs.n_steps + 1
+    frame = Frame(probs=np.zeros((n_t, 200, 200), dtype=np.float32),
+                  gt_occupancy=np.zeros((n_t, 200, 200), dtype=bool),
+                  gt_objects=[centre[None]] * n_t, sequence="hand", ego_speed=5.0,
+                  gt_radii=[np.array([radius])] * n_t)
+    hits = np.array([any(rectangle(pose).distance(Point(*centre)) <= radius
+                         for pose in t.poses[1:]) for t in cs.trajectories])
+    assert hits.any() and not hits.all()  # the case is informative
+    progress = np.array([t.progress for t in cs.trajectories])
+    free = np.flatnonzero(~hits)
+    want = free[np.argmax(progress[free])]
+    rep = evaluate_logs([frame], None, None, methods=("uncal",), budgets=(0.1,),
+                        progress=False)
+    np.testing.assert_array_equal(rep.evaluation.labels[0], hits)
+    assert rep.sweep.oracle_progress[0] == progress[want]
+    assert not rep.sweep.oracle_collided[0] and not rep.sweep.oracle_fallback[0]
+    oracle = [r for r in rep.sweep.summary() if r["method"] == "oracle"]
+    assert len(oracle) == 1 and oracle[0]["collisions"] == 0
+    # An empty grid claims no risk: the ROQ plan is the fastest candidate, which collides.
+    roq = next(r for r in rep.sweep.summary() if r["method"] == "uncal ROQ")
+    assert roq["collisions"] == int(hits[np.argmax(progress)])
+    assert roq["progress_share"] == pytest.approx(progress.max() / progress[want])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -229,13 +338,31 @@ def test_evaluate_logs_end_to_end(dataset, tmp_path):
         # A larger budget never lowers a frame's progress (the paper's set).
         assert np.all(np.diff(sweep.progress[name], axis=0) >= -1e-12)
     rows = sweep.summary()
-    assert len(rows) == 5 * len(budgets)
+    assert len(rows) == 6 * len(budgets)  # five planning methods and the oracle
     for r in rows:
         assert 0 <= r["rate_lo"] <= r["rate"] <= r["rate_hi"] <= 1
+        assert r["verdict"] in ("held", "not refuted", "violated", "no plans")
+    # The plans equal those of the select planner itself, run frame by frame.
+    for f, i in enumerate(frames):
+        frame = dataset[int(i)]
+        for method in ("uncal", "obj-cal"):
+            perc = cal.perceive(frame, method)
+            for b, budget in enumerate(budgets):
+                plan = select_trajectory(perc, cs, budget)
+                name = f"{method} ROQ"
+                assert sweep.claimed[name][b, f] == plan.risk.total
+                assert sweep.progress[name][b, f] == plan.progress
+                assert sweep.fallback[name][b, f] == (plan.status == "fallback")
+        # The oracle: the fastest candidate free of logged pedestrians.
+        progress_m = np.array([t.progress for t in cs.trajectories])
+        free = ~ev.labels[f]
+        want = progress_m[free].max() if free.any() else progress_m[cs.braking_index]
+        assert sweep.oracle_progress[f] == want
     paths = rep.save(tmp_path / "out")
     doc = json.loads(paths["json"].read_text())
     assert doc["format"] == "calperun-plan-validation" and doc["format_version"] == 1
-    assert len(doc["table"]) == 8 and len(doc["sweep"]) == 15
+    assert len(doc["table"]) == 8 and len(doc["sweep"]) == 18
+    assert {r["method"] for r in doc["sweep"]} == {*sweep.names, "oracle"}
     with np.load(paths["npz"], allow_pickle=False) as z:
         np.testing.assert_array_equal(z["labels"], ev.labels)
         np.testing.assert_array_equal(z["sweep/collided/obj-cal ROQ"],
@@ -245,7 +372,23 @@ def test_evaluate_logs_end_to_end(dataset, tmp_path):
     assert not list((tmp_path / "out").glob(".*tmp"))  # atomic writes leave no temp files
 
 
+@pytest.mark.parametrize(("kwargs", "name"), [
+    ({"dataset": None}, "dataset"), ({"dataset": [1, 2, 3]}, "dataset"),
+    ({"dataset": "logs"}, "dataset"), ({"calibrator": [1, 2]}, "calibrator"),
+    ({"calibrator": "cal.json"}, "calibrator"), ({"frames": [0.5]}, "frames"),
+    ({"frames": [True]}, "frames")])
+def test_evaluate_logs_wrong_types(dataset, kwargs, name):
+    args = {"dataset": dataset, "frames": [0], "calibrator": None, **kwargs}
+    with pytest.raises(TypeError, match=name):
+        evaluate_logs(args["dataset"], args["frames"], args["calibrator"], methods=("uncal",),
+                      progress=False)
+
+
 def test_evaluate_logs_bad_input(dataset):
+    with pytest.raises(ValueError, match="frames"):
+        evaluate_logs(dataset, [], None, methods=("uncal",), progress=False)
+    with pytest.raises(ValueError, match="confidence"):
+        evaluate_logs(dataset, [0], None, methods=("uncal",), confidence=1.5, progress=False)
     with pytest.raises(ValueError, match="calibrator"):
         evaluate_logs(dataset, [0], None, methods=("obj-cal",), progress=False)
     with pytest.raises(ValueError, match="methods"):
@@ -289,7 +432,9 @@ def test_cli_sweep_and_validate(dataset, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "uncal ROQ" in out and "uncal cost map" in out
     doc = json.loads((tmp_path / "s" / "sweep.json").read_text())
-    assert len(doc["sweep"]) == 4
+    assert len(doc["sweep"]) == 6  # uncal ROQ, uncal cost map and the oracle, two budgets
+    assert all(r["verdict"] in ("held", "not refuted", "violated", "no plans")
+               for r in doc["sweep"])
     assert main(["validate", *args, "--out", str(tmp_path / "v")]) == 0
     out = capsys.readouterr().out
     assert "AUC" in out and "realized rate" in out
