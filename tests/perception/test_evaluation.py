@@ -9,12 +9,15 @@ import warnings
 
 import numpy as np
 import pytest
+from sklearn.metrics import brier_score_loss
 
 from perception import perceive
-from perception.calibration import PerceptionCalibrator, region_tiles
-from perception.evaluation import evaluate
+from perception.calibration import PerceptionCalibrator, default_region, region_tiles
+from perception.calibration.labels import label_timestep
+from perception.evaluation import collect_statistics, evaluate
 from perception.io import open_dataset
 from perception.metrics import ece, nll
+from perception.regions import RegionSet
 from perception.scenes import SimulatorSettings, simulate_dataset
 
 SMALL = SimulatorSettings(sequence_length=10, grid_shape=(100, 100), origin=(49.5, 49.5))
@@ -73,6 +76,81 @@ def test_pixel_metrics_match_a_direct_computation_on_every_cell(small_run):
     cal = result.calibrator.pixel_.predict(probs)
     assert px["pw-cal"]["ece_width"] == pytest.approx(ece(cal, occ, 15), rel=1e-9)
     assert px["pw-cal"]["nll"] == pytest.approx(nll(cal, occ), rel=1e-9)
+    # The Brier score of the cells themselves (scikit-learn's, on every cell).
+    assert px["uncal"]["brier"] == pytest.approx(brier_score_loss(occ, probs.astype(float)),
+                                                 rel=1e-9)
+    assert px["pw-cal"]["brier"] == pytest.approx(brier_score_loss(occ, cal), rel=1e-9)
+    assert px["uncal"]["mean_predicted"] == pytest.approx(probs.mean(dtype=float), rel=1e-9)
+    # Equal-size bins keep tied cells together: the weighted rule on np.unique's histogram.
+    values, inverse = np.unique(probs.astype(float), return_inverse=True)
+    n = np.bincount(inverse).astype(float)
+    freq = np.bincount(inverse, weights=occ) / n
+    assert px["uncal"]["ece_size"] == pytest.approx(ece(values, freq, 15, "size", n), rel=1e-9)
+    cal_v = result.calibrator.pixel_.predict(values)
+    assert px["pw-cal"]["ece_size"] == pytest.approx(ece(cal_v, freq, 15, "size", n),
+                                                     rel=1e-9)
+
+
+def test_undetected_statistics_match_a_labelling_of_full_perceptions(small_run):
+    """Regions labelled one family at a time on perceptions of every timestep (the
+    computation the evaluation shortcuts: detecting only the evaluated timesteps, one labelling
+    of both families)."""
+    ds, result = small_run
+    cal = result.calibrator
+    box = RegionSet([default_region()])
+    tiles = RegionSet(region_tiles(ds[0].grid().extent))
+    for t in (0, 4):
+        p_box, y_tiles, p_tiles_obj = [], [], []
+        for i in result.test_frames:
+            frame = ds[int(i)]
+            per = perceive(frame.grid(), frame.centres)
+            args = (frame.gt_occupancy[t], frame.gt_objects[t])
+            u_box = label_timestep(frame.grid(), t, per.objects(t), *args, box)
+            u_tiles = label_timestep(frame.grid(), t, per.objects(t), *args, tiles)
+            p_box.append(np.minimum(u_box.undetected_raw, 1.0))
+            y_tiles.append(u_tiles.undetected)
+            p_tiles_obj.append(cal.calibrate_undetected(u_tiles.undetected_raw, t))
+        p_box, y_tiles = np.concatenate(p_box), np.concatenate(y_tiles)
+        p_tiles_obj = np.concatenate(p_tiles_obj)
+        m = result.metrics["undetected"]
+        assert m["box"]["uncal"][str(t)]["all"]["mean_predicted"] == pytest.approx(
+            p_box.mean(), rel=1e-12)
+        tiles_obj = m["tiles"]["obj-cal"][str(t)]["all"]
+        assert tiles_obj["positives"] == int(y_tiles.sum())
+        assert tiles_obj["ece_width"] == pytest.approx(ece(p_tiles_obj, y_tiles), rel=1e-12)
+
+
+@pytest.mark.parametrize(("kwargs", "error", "name"), [
+    ({"dataset": None}, TypeError, "dataset"), ({"dataset": [1, 2, 3]}, TypeError, "dataset"),
+    ({"calibrator": [1, 2]}, TypeError, "calibrator"),
+    ({"calibrator": None}, TypeError, "calibrator"),
+    ({"frames": [0.5]}, TypeError, "frames"), ({"frames": [10_000]}, ValueError, "frames"),
+    ({"frames": []}, ValueError, "frames"),
+    ({"max_pixel_frames": 0}, ValueError, "max_pixel_frames"),
+])
+def test_collect_statistics_bad_input(small_run, kwargs, error, name):
+    ds, result = small_run
+    args = {"dataset": ds, "frames": result.test_frames[:1], "calibrator": result.calibrator,
+            **kwargs}
+    extra = {"max_pixel_frames": kwargs["max_pixel_frames"]} if "max_pixel_frames" in kwargs else {}
+    with pytest.raises(error, match=name):
+        collect_statistics(args["dataset"], args["frames"], args["calibrator"], progress=False,
+                           **extra)
+
+
+@pytest.mark.parametrize(("kwargs", "error", "name"), [
+    ({"dataset": None}, TypeError, "dataset"), ({"dataset": [0, 1]}, TypeError, "dataset"),
+    ({"calibrator": [1, 2]}, TypeError, "calibrator"),
+    ({"calibrator": "calibration.json"}, TypeError, "calibrator"),
+    ({"validation_fraction": 1.5}, ValueError, "validation_fraction"),
+    ({"validation_fraction": "0.2"}, TypeError, "validation_fraction"),
+])
+def test_evaluate_bad_input(small_run, tmp_path, kwargs, error, name):
+    ds, _ = small_run
+    args = {"dataset": ds, **kwargs}
+    dataset = args.pop("dataset")
+    with pytest.raises(error, match=name):
+        evaluate(dataset, tmp_path / "out", progress=False, **args)
 
 
 def test_presence_metrics_match_an_independent_labelling(small_run):

@@ -7,10 +7,12 @@ from sklearn.calibration import calibration_curve
 from sklearn.metrics import brier_score_loss, log_loss, roc_auc_score
 
 from perception.metrics import (
+    BinaryHistogram,
     auc,
     bin_indices,
     brier,
     ece,
+    histogram_metrics,
     max_calibration_deviation,
     miscalibration_area,
     nll,
@@ -160,3 +162,102 @@ def test_uniform_cdf_values_are_calibrated():
     q = np.random.default_rng(6).uniform(size=20_000)
     assert miscalibration_area(q) < 0.01
     assert max_calibration_deviation(q) < 0.02
+
+
+# ---------------------------------------------------------------------------------------------
+# Histogram-aggregated events
+def _cells(rng, n=20_000, dtype=np.float32):
+    """Cells with many ties (a coarse grid of values), exact 0s and 1s, and random labels."""
+    p = rng.choice(np.r_[0.0, 1.0, rng.uniform(0, 1, 300), rng.uniform(0, 1e-3, 300)], n)
+    p = p.astype(dtype)
+    y = rng.uniform(size=n) < np.clip(p * 0.8 + 0.05, 0, 1)
+    y[p == 0] = False  # a certain miss would make the NLL infinite
+    y[p == 1] = True
+    return p, y
+
+
+def test_binary_histogram_matches_np_unique():
+    rng = np.random.default_rng(0)
+    h = BinaryHistogram()
+    parts = [_cells(rng, 5000) for _ in range(3)] + [_cells(rng, 3000, np.float64)]
+    for p, y in parts:
+        h.add(p.reshape(50, -1), y.reshape(50, -1))  # any shape
+    p = np.concatenate([q.astype(np.float64) for q, _ in parts])
+    y = np.concatenate([q for _, q in parts])
+    values, inverse = np.unique(p, return_inverse=True)
+    np.testing.assert_array_equal(h.values, values)
+    np.testing.assert_array_equal(h.counts, np.bincount(inverse))
+    np.testing.assert_array_equal(h.positives, np.bincount(inverse, weights=y))
+
+
+def test_binary_histogram_float32_negative_zero_and_adding_after_reading():
+    h = BinaryHistogram()
+    h.add(np.array([-0.0, 0.0, 0.5], dtype=np.float32), np.array([True, False, False]))
+    np.testing.assert_array_equal(h.values, [0.0, 0.5])
+    np.testing.assert_array_equal(h.counts, [2, 1])
+    h.add(np.array([0.25], dtype=np.float32), np.array([1]))
+    np.testing.assert_array_equal(h.values, [0.0, 0.25, 0.5])
+    np.testing.assert_array_equal(h.positives, [1, 1, 0])
+
+
+@pytest.mark.parametrize(("p", "y", "error", "name"), [
+    (np.array([0.5, np.nan]), np.array([0, 1]), ValueError, "p"),
+    (np.array([0.5, 1.5]), np.array([0, 1]), ValueError, "p"),
+    (np.array([0.5, 0.2]), np.array([0, 2]), ValueError, "y"),
+    (np.array([0.5, 0.2]), np.array([0, 1, 1]), ValueError, "y"),
+    ("x", np.array([0]), ValueError, "p"),  # as perception.validation.probability_array
+])
+def test_binary_histogram_bad_input(p, y, error, name):
+    with pytest.raises(error, match=name):
+        BinaryHistogram().add(p, y)
+    with pytest.raises(ValueError, match="no cells"):
+        _ = BinaryHistogram().values
+
+
+@pytest.mark.parametrize("n_bins", [1, 7, 15])
+def test_histogram_metrics_equal_the_metric_functions(n_bins):
+    rng = np.random.default_rng(n_bins)
+    p, y = _cells(rng)
+    h = BinaryHistogram()
+    h.add(p, y)
+    v, n, pos = h.values, h.counts, h.positives
+    freq = pos / n
+    cal = np.sqrt(v)  # a non-decreasing map keeps the order: the fast path
+    tilted = np.where(v > 0.5, 0.1, v)  # out of order: the general path
+    got = histogram_metrics({"raw": v, "sqrt": cal, "tilted": tilted}, n, pos, n_bins)
+    cells = p.astype(np.float64)
+    for name, values, per_cell in (("raw", v, cells), ("sqrt", cal, np.sqrt(cells)),
+                                   ("tilted", tilted, np.where(cells > 0.5, 0.1, cells))):
+        r = got[name]
+        for strategy in ("width", "size"):
+            assert r[f"ece_{strategy}"] == pytest.approx(
+                ece(values, freq, n_bins, strategy, n), rel=1e-9, abs=1e-15), (name, strategy)
+        # ECE width and NLL of the histogram are those of the cells themselves...
+        assert r["ece_width"] == pytest.approx(ece(per_cell, y, n_bins, "width"), rel=1e-9)
+        assert r["nll"] == pytest.approx(nll(per_cell, y), rel=1e-9)
+        assert r["nll"] == pytest.approx(log_loss(y, per_cell), rel=1e-9)
+        # ...and so is the Brier score, which the per-value frequencies would understate.
+        assert r["brier"] == pytest.approx(brier_score_loss(y, per_cell), rel=1e-9)
+        assert r["mean_predicted"] == pytest.approx(per_cell.mean(), rel=1e-12)
+    assert got["raw"]["brier"] > brier(v, freq, n)  # ties with mixed labels exist here
+
+
+def test_histogram_metrics_single_entry_and_certain_mistakes():
+    r = histogram_metrics(np.array([0.25]), np.array([4.0]), np.array([1.0]), 10)
+    assert r["ece_width"] == r["ece_size"] == 0.0
+    assert r["brier"] == pytest.approx(brier_score_loss([1, 0, 0, 0], [0.25] * 4))
+    # A prediction of 0 for a positive: the honest NLL is infinite (nothing clipped).
+    r = histogram_metrics(np.array([0.0, 0.5]), np.array([2.0, 2.0]), np.array([1.0, 1.0]))
+    assert np.isinf(r["nll"])
+
+
+@pytest.mark.parametrize(("args", "name"), [
+    ((np.array([0.5]), np.array([0.0]), np.array([0.0])), "counts"),
+    ((np.array([0.5]), np.array([2.0]), np.array([3.0])), "positives"),
+    ((np.array([0.5]), np.array([np.nan]), np.array([0.0])), "counts"),
+    ((np.array([0.5, 0.6]), np.array([2.0]), np.array([1.0])), "p"),
+    ((np.array([1.5]), np.array([2.0]), np.array([1.0])), "p"),
+])
+def test_histogram_metrics_bad_input(args, name):
+    with pytest.raises(ValueError, match=name):
+        histogram_metrics(*args)

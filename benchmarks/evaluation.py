@@ -1,0 +1,401 @@
+"""Per-frame cost of ``perception.evaluation`` (collect + summarise) and of ``evaluate_logs``.
+
+Each is run side by side with the PREVIOUS implementation, copied below as the baseline
+(``baseline_collect_statistics`` / ``baseline_summarise`` / ``baseline_evaluate_logs``), in one
+process, on the same in-memory frames (reading the store is left out of both), on one thread,
+old and new interleaved block by block so that load from other processes hits both alike:
+
+* evaluation: the three methods at t = 0 and the last timestep, presence, location,
+  undetected (box and tiles) and the pixel statistics of every frame; one block is
+  ``collect_statistics`` + ``summarise`` over ``--block`` frames, and its time per frame is
+  one sample;
+* ``evaluate_logs``: select planner, default budgets, the three methods and the cost maps; one
+  frame per call, each call one sample.
+
+Medians and 90th percentiles over the samples, the ratio of the medians, and the largest
+difference between the numbers both return. The "perception" rows time what neither
+implementation can avoid and this module does not own: detecting the objects (and, for
+``evaluate_logs``, perceiving with the three methods and the risk tables of the ROQ).
+
+Frames: the simulator's default (ETH/UCY tracks, 200×200 cells, t = 0..4).
+
+Usage::
+
+    python benchmarks/evaluation.py            # full run (a few minutes)
+    python benchmarks/evaluation.py --quick    # a smoke run
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+# Run as a script, this file's folder comes first on sys.path and the sibling perception.py
+# would shadow the `perception` package; drop it.
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+import warnings  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+import perception  # noqa: E402
+from calperun_plan.risk import BOUNDS, candidate_risks  # noqa: E402
+from calperun_plan.select import paper_candidates  # noqa: E402
+from calperun_plan.validate import (  # noqa: E402
+    collision_labels,
+    cost_map_risk,
+    evaluate_logs,
+    planning_calibrator,
+)
+from perception.calibration import PerceptionCalibrator, region_tiles  # noqa: E402
+from perception.calibration.bundle import AXES, METHODS, default_region  # noqa: E402
+from perception.calibration.labels import label_timestep  # noqa: E402
+from perception.calibration.pixel import PixelCounts  # noqa: E402
+from perception.evaluation import LOCATION_VARIANTS, collect_statistics, summarise  # noqa: E402
+from perception.grid import BEVGrid  # noqa: E402
+from perception.metrics import (  # noqa: E402
+    auc,
+    brier,
+    ece,
+    max_calibration_deviation,
+    miscalibration_area,
+    nll,
+)
+from perception.regions import RegionSet, as_region, cell_masks  # noqa: E402
+
+
+# ------------------------------------------------------------------------------------------------
+# Baseline: perception.evaluation as it was (perceive every timestep of both grids, label each
+# family separately, pixel histogram by float sort, metrics through the validated functions).
+def _append(store, key, *values):
+    lists = store.setdefault(key, tuple([] for _ in values))
+    for acc, v in zip(lists, values):
+        acc.append(np.atleast_1d(np.asarray(v)))
+
+
+def baseline_collect_statistics(dataset, frames, calibrator, region=None, *, tiles=True,
+                                max_pixel_frames=400):
+    box_region = as_region(default_region() if region is None else region, "region")
+    indices = np.asarray(frames)
+    settings = calibrator._detect_settings()
+    stats = None
+    families = {}
+    pixel_every = 1
+    if max_pixel_frames is not None:
+        pixel_every = max(1, int(np.ceil(indices.size / max(int(max_pixel_frames), 1))))
+    for k, i in enumerate(indices):
+        frame = dataset[int(i)]
+        if stats is None:
+            last = frame.n_timesteps - 1
+            stats = {"timesteps": (0,) if last == 0 else (0, last), "presence": {},
+                     "location": {}, "undetected": {}, "n_frames": 0}
+            stats["pixels"] = {t: PixelCounts() for t in stats["timesteps"]}
+        grid = frame.grid()
+        if not families:
+            sets = {"box": RegionSet([box_region])}
+            if tiles:
+                sets["tiles"] = RegionSet(region_tiles(grid.extent))
+            families = {name: (rs, cell_masks(grid, rs)) for name, rs in sets.items()}
+        raw = perception.perceive(grid, frame.centres, dt=frame.dt, **settings)
+        pw_grid = BEVGrid(calibrator.calibrate_probs(grid.probs), grid.resolution, grid.origin)
+        pw = perception.perceive(pw_grid, frame.centres, dt=frame.dt, **settings)
+        for t in stats["timesteps"]:
+            if k % pixel_every == 0:
+                stats["pixels"][t].add(frame.probs[t], frame.gt_occupancy[t])
+            args = (frame.gt_occupancy[t], frame.gt_objects[t])
+            lab = label_timestep(grid, t, raw.objects(t), *args)
+            lab_pw = label_timestep(pw_grid, t, pw.objects(t), *args)
+            tp, tp_pw = lab.present, lab_pw.present
+            _append(stats["presence"], ("uncal", t), np.minimum(lab.presence_raw, 1.0), tp)
+            _append(stats["presence"], ("pw-cal", t), np.minimum(lab_pw.presence_raw, 1.0),
+                    tp_pw)
+            _append(stats["presence"], ("obj-cal", t),
+                    calibrator.calibrate_presence(lab.presence_raw, t), tp)
+            loc = calibrator.location_[t]
+            for axis, q, z, q_pw in ((AXES[0], lab.q_distance, lab.z_distance,
+                                      lab_pw.q_distance),
+                                     (AXES[1], lab.q_direction, lab.z_direction,
+                                      lab_pw.q_direction)):
+                _append(stats["location"], ("uncal", t, axis), q[tp])
+                _append(stats["location"], ("pw-cal", t, axis), q_pw[tp_pw])
+                _append(stats["location"], ("obj-cal", t, axis), loc[axis].predict(q[tp]))
+                _append(stats["location"], ("obj-cal (Gaussian)", t, axis),
+                        loc[axis].gaussian_cdf(z[tp]))
+            for name, (rs, cells) in families.items():
+                extra = (rs, calibrator.expected_size, cells)
+                u = label_timestep(grid, t, raw.objects(t), *args, *extra)
+                u_pw = label_timestep(pw_grid, t, pw.objects(t), *args, *extra)
+                _append(stats["undetected"], (name, "uncal", t),
+                        np.minimum(u.undetected_raw, 1.0), u.undetected, u.region_free)
+                _append(stats["undetected"], (name, "pw-cal", t),
+                        np.minimum(u_pw.undetected_raw, 1.0), u_pw.undetected, u_pw.region_free)
+                _append(stats["undetected"], (name, "obj-cal", t),
+                        calibrator.calibrate_undetected(u.undetected_raw, t), u.undetected,
+                        u.region_free)
+        stats["n_frames"] += 1
+    for store in (stats["presence"], stats["location"], stats["undetected"]):
+        for key, lists in store.items():
+            arrays = tuple(np.concatenate(v) for v in lists)
+            store[key] = arrays[0] if len(arrays) == 1 else arrays
+    return stats
+
+
+def _baseline_binary_metrics(p, y, n_bins):
+    out = {"n": int(p.size), "positives": int(np.sum(y)),
+           "mean_predicted": float(p.mean()) if p.size else float("nan"),
+           "frequency": float(np.mean(y)) if p.size else float("nan")}
+    if p.size == 0:
+        return out
+    out["ece_width"] = ece(p, y, n_bins, "width")
+    out["ece_size"] = ece(p, y, n_bins, "size")
+    out["nll"] = nll(p, y)
+    out["brier"] = brier(p, y)
+    if 0 < np.sum(y) < y.size:
+        out["auc"] = auc(p, y)
+    return out
+
+
+def baseline_summarise(stats, calibrator, *, n_bins=10, pixel_bins=15):
+    pixels = {}
+    for t, counts in stats["pixels"].items():
+        v, n, pos = counts.values, counts.counts, counts.positives
+        freq = pos / n
+        cal = calibrator.pixel_.predict(v)
+        pixels[str(t)] = {
+            "n_cells": float(n.sum()), "occupied": float(pos.sum()),
+            "uncal": {"ece_width": ece(v, freq, pixel_bins, "width", n),
+                      "ece_size": ece(v, freq, pixel_bins, "size", n), "nll": nll(v, freq, n),
+                      "brier": brier(v, freq, n), "mean_predicted": float(np.dot(v, n) / n.sum())},
+            "pw-cal": {"ece_width": ece(cal, freq, pixel_bins, "width", n),
+                       "ece_size": ece(cal, freq, pixel_bins, "size", n),
+                       "nll": nll(cal, freq, n), "brier": brier(cal, freq, n),
+                       "mean_predicted": float(np.dot(cal, n) / n.sum())},
+        }
+    ts = stats["timesteps"]
+    presence = {m: {str(t): _baseline_binary_metrics(*stats["presence"][(m, t)], n_bins)
+                    for t in ts} for m in METHODS}
+    location = {}
+    for variant in LOCATION_VARIANTS:
+        location[variant] = {}
+        for t in ts:
+            location[variant][str(t)] = {}
+            for axis in AXES:
+                q = stats["location"][(variant, t, axis)]
+                location[variant][str(t)][axis] = (
+                    {"n": int(q.size), "area": miscalibration_area(q),
+                     "max_gap": max_calibration_deviation(q)} if q.size else {"n": 0})
+    undetected = {}
+    for family in sorted({key[0] for key in stats["undetected"]}):
+        undetected[family] = {}
+        for m in METHODS:
+            undetected[family][m] = {}
+            for t in ts:
+                p, y, free = stats["undetected"][(family, m, t)]
+                undetected[family][m][str(t)] = {
+                    "all": _baseline_binary_metrics(p, y, n_bins),
+                    "free": _baseline_binary_metrics(p[free], y[free], n_bins)}
+    return {"pixels": pixels, "presence": presence, "location": location,
+            "undetected": undetected}
+
+
+# ------------------------------------------------------------------------------------------------
+# Baseline: evaluate_logs as it was (a Plan built by select_trajectory for every budget, with
+# the per-step split of its risk), returning the arrays it recorded.
+def _baseline_perceive_all(frame, methods, calibrator):
+    out, raw = {}, None
+    for method in methods:
+        if method in ("uncal", "obj-cal"):
+            if raw is None:
+                raw = calibrator.perceive(frame, "uncal")
+            out[method] = raw if method == "uncal" else calibrator.calibrate_perception(raw)
+        else:
+            out[method] = calibrator.perceive(frame, method)
+    return out
+
+
+def baseline_evaluate_logs(frames, calibrator, budgets=(0.001, 0.01, 0.05, 0.1, 0.2),
+                           methods=METHODS, bound="union"):
+    from calperun_plan.select import objective_costs, select_index, select_trajectory
+
+    cs = paper_candidates()
+    progress_costs = objective_costs(cs.trajectories, "progress")
+    position = {id(t): i for i, t in enumerate(cs.trajectories)}
+    n_f, n_b = len(frames), len(budgets)
+    labels = np.zeros((n_f, len(cs)), dtype=bool)
+    preds, sweep = {}, {}
+
+    def record(name, f, b, *values):
+        arrays = sweep.setdefault(name, [np.zeros((n_b, n_f)) for _ in range(4)])
+        for a, v in zip(arrays, values):
+            a[b, f] = v
+
+    def predict(name, f, p):
+        preds.setdefault(name, np.zeros((n_f, len(cs))))[f] = p
+
+    for f, frame in enumerate(frames):
+        labels[f] = collision_labels(cs, frame.gt_objects, frame.gt_radii).any(axis=1)
+        perceptions = _baseline_perceive_all(frame, methods, calibrator)
+        for method in methods:
+            perc = perceptions[method]
+            tables = {b_name: candidate_risks(perc, cs, b_name) for b_name in BOUNDS}
+            for b_name, table in tables.items():
+                predict(f"{method} ROQ {b_name}", f, table.total)
+            if method in ("uncal", "pw-cal"):
+                risk = cost_map_risk(perc.grid, cs)
+                predict(f"{method} cost map", f, risk)
+                for b, budget in enumerate(budgets):
+                    j, status = select_index(risk, progress_costs, budget, cs.braking_index)
+                    record(f"{method} cost map", f, b, labels[f, j], status == "fallback",
+                           risk[j], cs.trajectories[j].progress)
+            for b, budget in enumerate(budgets):
+                plan = select_trajectory(perc, cs, budget, bound=bound, table=tables[bound])
+                hit = labels[f, position[id(plan.trajectory)]]
+                record(f"{method} ROQ", f, b, bool(hit), plan.status == "fallback",
+                       plan.risk.total, plan.progress)
+    return preds, labels, sweep
+
+
+# ------------------------------------------------------------------------------------------------
+def _numbers(tree, prefix=""):
+    """Flatten nested dicts to {path: number}."""
+    out = {}
+    for k, v in tree.items():
+        path = f"{prefix}/{k}"
+        if isinstance(v, dict):
+            out.update(_numbers(v, path))
+        elif isinstance(v, int | float) and not isinstance(v, bool):
+            out[path] = float(v)
+    return out
+
+
+def largest_difference(new: dict, old: dict) -> tuple[float, str]:
+    """Largest |new - old| over the numbers both metric trees hold, and where."""
+    a, b = _numbers(new), _numbers(old)
+    worst, where = 0.0, ""
+    for key in sorted(set(a) & set(b)):
+        x, y = a[key], b[key]
+        if np.isnan(x) and np.isnan(y) or x == y:
+            continue
+        d = abs(x - y)
+        if d > worst:
+            worst, where = d, key
+    return worst, where
+
+
+def stats_line(name, samples_ms):
+    s = np.asarray(samples_ms)
+    return f"{name:<44} {np.median(s):>9.2f} {np.percentile(s, 90):>9.2f} {s.size:>6}"
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="few frames, for a smoke run")
+    ap.add_argument("--frames", type=int, default=None,
+                    help="test frames per benchmark (default 80, 12 with --quick)")
+    ap.add_argument("--block", type=int, default=8,
+                    help="frames per evaluation sample (default 8)")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    n_test = args.frames or (12 if args.quick else 80)
+    block = min(args.block, n_test)
+    from perception.io import open_dataset, split_by_sequence
+    from perception.scenes import simulate_dataset
+
+    with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # pooled fallbacks of small fits
+        n_sim = 60 if args.quick else 240
+        ds = open_dataset(simulate_dataset(Path(tmp) / "ds", n_sim, seed=args.seed))
+        fit, test = split_by_sequence(ds, (0.3, 0.7), seed=args.seed)
+        cal = PerceptionCalibrator(region_tiles(ds[0].grid().extent), progress=False)
+        cal.fit(ds, fit)
+        plan_cal = planning_calibrator(paper_candidates(), ds[0].grid().extent,
+                                       progress=False).fit(ds, fit)
+        frames = [ds[int(i)] for i in test[:n_test]]
+    print(f"{len(frames)} test frames of {frames[0].probs.shape} (simulator defaults), "
+          f"calibrations fitted on {len(fit)} others; one thread; times in ms per frame\n")
+    print(f"{'':<44} {'median':>9} {'p90':>9} {'n':>6}")
+
+    # -- perception.evaluation: blocks of frames, old and new interleaved.
+    old_ms, new_ms, floor_ms = [], [], []
+    worst = (0.0, "")
+    settings = cal._detect_settings()
+    settings.pop("footprint_radius")
+    for start in range(0, len(frames) - block + 1, block):
+        part = frames[start:start + block]
+        idx = np.arange(len(part))
+        t0 = time.perf_counter()
+        old = baseline_summarise(baseline_collect_statistics(part, idx, cal,
+                                                             max_pixel_frames=None), cal)
+        t1 = time.perf_counter()
+        new = summarise(collect_statistics(part, idx, cal, max_pixel_frames=None,
+                                           progress=False), cal)
+        t2 = time.perf_counter()
+        for frame in part:  # what neither can avoid: detection at t = 0 and the last
+            for probs in (frame.probs, cal.calibrate_probs(frame.probs)):
+                grid = BEVGrid(probs[[0, -1]], frame.resolution, frame.origin)
+                heat = None if frame.centres is None else frame.centres[[0, -1]]
+                for j in range(2):
+                    perception.detect_objects(grid, j, heat, **settings)
+        t3 = time.perf_counter()
+        old_ms.append((t1 - t0) / len(part) * 1e3)
+        new_ms.append((t2 - t1) / len(part) * 1e3)
+        floor_ms.append((t3 - t2) / len(part) * 1e3)
+        # Pixel Brier scores moved on purpose (per cell now); compare everything else.
+        diff = largest_difference({k: v for k, v in new.items() if k != "pixels"},
+                                  {k: v for k, v in old.items() if k != "pixels"})
+        px = {t: {m: {k: v for k, v in r.items() if k != "brier"} for m, r in d.items()
+                  if isinstance(r, dict)} for t, d in new["pixels"].items()}
+        px_old = {t: {m: {k: v for k, v in r.items() if k != "brier"} for m, r in d.items()
+                      if isinstance(r, dict)} for t, d in old["pixels"].items()}
+        diff = max(diff, largest_difference(px, px_old))
+        worst = max(worst, diff)
+    print(stats_line("evaluate, previous implementation", old_ms))
+    print(stats_line("evaluate, this implementation", new_ms))
+    print(stats_line("  of which detection (not this module)", floor_ms))
+    print(f"{'  speed-up (ratio of medians)':<44} {np.median(old_ms) / np.median(new_ms):>9.2f}")
+    print(f"  largest difference of any other number: {worst[0]:.2e} ({worst[1] or '-'})")
+    print("  pixel Brier scores differ on purpose: per cell now, per distinct value before")
+
+    # -- evaluate_logs: one frame per call.
+    old_ms, new_ms, floor_ms = [], [], []
+    worst = 0.0
+    cs = paper_candidates()
+    for frame in frames:
+        t0 = time.perf_counter()
+        preds, labels, sweep = baseline_evaluate_logs([frame], plan_cal)
+        t1 = time.perf_counter()
+        rep = evaluate_logs([frame], None, plan_cal, progress=False)
+        t2 = time.perf_counter()
+        percs = _baseline_perceive_all(frame, METHODS, plan_cal)
+        for perc in percs.values():
+            for b_name in BOUNDS:
+                candidate_risks(perc, cs, b_name)
+        t3 = time.perf_counter()
+        old_ms.append((t1 - t0) * 1e3)
+        new_ms.append((t2 - t1) * 1e3)
+        floor_ms.append((t3 - t2) * 1e3)
+        assert np.array_equal(labels, rep.evaluation.labels)
+        for name, p in preds.items():
+            worst = max(worst, float(np.abs(p - rep.evaluation.predictions[name]).max()))
+        for name, arrays in sweep.items():
+            for kind, a in zip(("collided", "fallback", "claimed", "progress"), arrays):
+                b = getattr(rep.sweep, kind)[name].astype(float)
+                worst = max(worst, float(np.abs(a - b).max()))
+    print(stats_line("evaluate_logs, previous implementation", old_ms))
+    print(stats_line("evaluate_logs, this implementation", new_ms))
+    print(stats_line("  of which perception + risk tables (not this module)", floor_ms))
+    print(f"{'  speed-up (ratio of medians)':<44} {np.median(old_ms) / np.median(new_ms):>9.2f}")
+    print(f"  largest difference of any number: {worst:.2e}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
