@@ -9,6 +9,8 @@ old and new interleaved block by block so that load from other processes hits bo
   undetected (box and tiles) and the pixel statistics of every frame; one block is
   ``collect_statistics`` + ``summarise`` over ``--block`` frames, and its time per frame is
   one sample;
+* the pixel panels of the evaluation's figures: the reliability bins of both methods and both
+  binnings, per evaluated timestep, from the same histogram;
 * ``evaluate_logs``: select planner, default budgets, the three methods and the cost maps; one
   frame per call, each call one sample.
 
@@ -65,9 +67,11 @@ from perception.metrics import (  # noqa: E402
     auc,
     brier,
     ece,
+    histogram_reliability_bins,
     max_calibration_deviation,
     miscalibration_area,
     nll,
+    reliability_bins,
 )
 from perception.regions import RegionSet, as_region, cell_masks  # noqa: E402
 
@@ -357,12 +361,44 @@ def main(argv=None):
                       if isinstance(r, dict)} for t, d in old["pixels"].items()}
         diff = max(diff, largest_difference(px, px_old))
         worst = max(worst, diff)
-    print(stats_line("evaluate, previous implementation", old_ms))
-    print(stats_line("evaluate, this implementation", new_ms))
+    print(stats_line("evaluate statistics, previous implementation", old_ms))
+    print(stats_line("evaluate statistics, this implementation", new_ms))
     print(stats_line("  of which detection (not this module)", floor_ms))
     print(f"{'  speed-up (ratio of medians)':<44} {np.median(old_ms) / np.median(new_ms):>9.2f}")
     print(f"  largest difference of any other number: {worst[0]:.2e} ({worst[1] or '-'})")
     print("  pixel Brier scores differ on purpose: per cell now, per distinct value before")
+
+    # -- the pixel panels of the figures: binning millions of cells (the drawing itself is a
+    # fixed cost per figure, the same for both).
+    old_ms, new_ms = [], []
+    worst = 0.0
+    for start in range(0, len(frames) - block + 1, block):
+        part = frames[start:start + block]
+        stats = collect_statistics(part, np.arange(len(part)), cal, max_pixel_frames=None,
+                                   progress=False)
+        for counts in stats.pixels.values():
+            v, n, pos = counts.values, counts.counts, counts.positives
+            t0 = time.perf_counter()
+            cal_v = cal.pixel_.predict(v)
+            old = [reliability_bins(p, pos / n, 15, s, n) for p in (v, cal_v)
+                   for s in ("width", "size")]
+            t1 = time.perf_counter()
+            cal_v = cal.pixel_.predict(v)
+            new = [histogram_reliability_bins(p, n, pos, 15, s) for p in (v, cal_v)
+                   for s in ("width", "size")]
+            t2 = time.perf_counter()
+            old_ms.append((t1 - t0) / len(part) * 1e3)
+            new_ms.append((t2 - t1) / len(part) * 1e3)
+            for a, b in zip(old, new):
+                keep = a.nonempty
+                worst = max(worst, float(np.abs(a.mean_predicted[keep]
+                                                - b.mean_predicted[keep]).max()),
+                            float(np.abs(a.frequency[keep] - b.frequency[keep]).max()),
+                            abs(a.ece - b.ece))
+    print(stats_line("pixel figure bins (per timestep), previous", old_ms))
+    print(stats_line("pixel figure bins (per timestep), this", new_ms))
+    print(f"{'  speed-up (ratio of medians)':<44} {np.median(old_ms) / np.median(new_ms):>9.2f}")
+    print(f"  largest difference of a bin mean, frequency or ECE: {worst:.2e}")
 
     # -- evaluate_logs: one frame per call.
     old_ms, new_ms, floor_ms = [], [], []

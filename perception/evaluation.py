@@ -42,6 +42,7 @@ from perception.metrics import (
     brier,
     ece,
     histogram_metrics,
+    histogram_reliability_bins,
     max_calibration_deviation,
     miscalibration_area,
     nll,
@@ -334,14 +335,13 @@ def make_figures(stats: TestStatistics, calibrator: PerceptionCalibrator, *, n_b
     figs = {}
     for t, counts in stats.pixels.items():
         v, n, pos = counts.values, counts.counts, counts.positives
-        freq, cal = pos / n, calibrator.pixel_.predict(v)
-        figs[f"pixels_t{t}_width"] = reliability_diagrams(
-            {"uncal": (v, freq, n), "pw-cal": (cal, freq, n)}, n_bins=pixel_bins,
-            strategy="width", suptitle=f"Cell probabilities, t = {t}, equal-width bins")
-        figs[f"pixels_t{t}_size"] = reliability_diagrams(
-            {"uncal": (v, freq, n), "pw-cal": (cal, freq, n)}, n_bins=pixel_bins,
-            strategy="size", log=True,
-            suptitle=f"Cell probabilities, t = {t}, equal-size bins (log axes)")
+        cal = calibrator.pixel_.predict(v)
+        for strategy, log, what in (("width", False, "equal-width bins"),
+                                    ("size", True, "equal-size bins (log axes)")):
+            figs[f"pixels_t{t}_{strategy}"] = reliability_diagrams(
+                {m: histogram_reliability_bins(p, n, pos, pixel_bins, strategy)
+                 for m, p in (("uncal", v), ("pw-cal", cal))},
+                log=log, suptitle=f"Cell probabilities, t = {t}, {what}")
     for t in stats.timesteps:
         figs[f"presence_t{t}"] = reliability_diagrams(
             {m: stats.presence[(m, t)] for m in METHODS}, n_bins=n_bins,

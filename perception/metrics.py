@@ -628,3 +628,53 @@ def histogram_metrics(p, counts, positives, n_bins: int = 10):
                              / total)
         out[name] = row
     return out if many else out["p"]
+
+
+def histogram_reliability_bins(p, counts, positives, n_bins: int = 10,
+                               strategy: str = "width") -> ReliabilityBins:
+    """:func:`reliability_bins` of histogram-aggregated events, ``(p, positives / counts,
+    sample_weight=counts)``, without a sort or per-entry bin indices when ``p`` is already
+    non-decreasing (as the values of a :class:`BinaryHistogram` and monotone maps of them are).
+
+    Parameters
+    ----------
+    p, counts, positives, n_bins :
+        As in :func:`histogram_metrics` (one predictor).
+    strategy : {"width", "size"}, default="width"
+
+    Returns
+    -------
+    ReliabilityBins
+    """
+    p = probability_array(p, "p").astype(np.float64, copy=False).ravel()
+    n = finite_array(counts, "counts").astype(np.float64, copy=False).ravel()
+    pos = finite_array(positives, "positives").astype(np.float64, copy=False).ravel()
+    if n.shape != p.shape or pos.shape != p.shape:
+        raise ValueError(f"counts and positives must have one entry per prediction ({p.size})")
+    if p.size == 0:
+        raise ValueError("p must hold at least one prediction")
+    if np.any(n <= 0) or np.any(pos < 0) or np.any(pos > n):
+        raise ValueError("counts must be > 0 and positives in [0, counts]")
+    n_bins = _n_bins(n_bins)
+    if strategy not in STRATEGIES:
+        raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
+    if not np.all(p[1:] >= p[:-1]):
+        return reliability_bins(p, pos / n, n_bins, strategy, n)
+    edges = np.linspace(0.0, 1.0, n_bins + 1)
+    if strategy == "width":
+        bounds = np.r_[0, np.searchsorted(p, edges[1:-1], side="left"), p.size]
+    else:
+        bounds = _size_bounds(_RunningCounts(n), n_bins)
+    weight = _segment_sums(n, bounds)
+    keep = weight > 0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean_p = np.where(keep, _segment_sums(n * p, bounds) / weight, np.nan)
+        freq = np.where(keep, _segment_sums(pos, bounds) / weight, np.nan)
+    if strategy == "width":
+        lower, upper = edges[:-1].copy(), edges[1:].copy()
+    else:
+        lower = np.full(n_bins, np.nan)
+        upper = np.full(n_bins, np.nan)
+        lower[keep] = p[bounds[:-1][keep]]
+        upper[keep] = p[bounds[1:][keep] - 1]
+    return ReliabilityBins(strategy, lower, upper, weight, mean_p, freq)

@@ -13,6 +13,7 @@ from perception.metrics import (
     brier,
     ece,
     histogram_metrics,
+    histogram_reliability_bins,
     max_calibration_deviation,
     miscalibration_area,
     nll,
@@ -261,3 +262,22 @@ def test_histogram_metrics_single_entry_and_certain_mistakes():
 def test_histogram_metrics_bad_input(args, name):
     with pytest.raises(ValueError, match=name):
         histogram_metrics(*args)
+
+
+@pytest.mark.parametrize("strategy", ["width", "size"])
+@pytest.mark.parametrize("n_bins", [1, 6, 15])
+def test_histogram_reliability_bins_equal_reliability_bins(strategy, n_bins):
+    rng = np.random.default_rng(10 + n_bins)
+    h = BinaryHistogram()
+    h.add(*_cells(rng, 8000))
+    v, n, pos = h.values, h.counts, h.positives
+    for values in (v, np.sqrt(v), np.where(v > 0.5, 0.1, v)):  # sorted, monotone, unsorted
+        got = histogram_reliability_bins(values, n, pos, n_bins, strategy)
+        want = reliability_bins(values, pos / n, n_bins, strategy, n)
+        np.testing.assert_array_equal(got.weight, want.weight)
+        for field in ("lower", "upper", "mean_predicted", "frequency"):
+            np.testing.assert_allclose(getattr(got, field), getattr(want, field), rtol=1e-10,
+                                       atol=1e-15, err_msg=field)
+        assert got.ece == pytest.approx(want.ece, rel=1e-9, abs=1e-15)
+    with pytest.raises(ValueError, match="strategy"):
+        histogram_reliability_bins(v, n, pos, n_bins, "quantile")
