@@ -4,8 +4,9 @@
 :class:`~perception.calibration.PerceptionCalibrator` on the validation part only, and judges the
 three methods on the test part:
 
-* pixels: ECE and NLL of cell probabilities before and after pixel-wise calibration (at t = 0
-  and the last timestep; one isotonic map is fitted on the cells of every timestep);
+* pixels: ECE, NLL and Brier score of cell probabilities before and after pixel-wise
+  calibration (at t = 0 and the last timestep; one isotonic map is fitted on the cells of every
+  timestep), from an exact histogram of the cells (:class:`perception.metrics.BinaryHistogram`);
 * presence: ECE of uncal / pw-cal / obj-cal presence at t = 0 and the last timestep;
 * location: regression calibration (miscalibration area, largest gap to the diagonal) of the
   distance and direction axes, for the raw Gaussians, the pixel-calibrated ones, the full

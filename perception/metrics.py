@@ -17,6 +17,11 @@ expected level, :func:`miscalibration_area` the area between that curve and the 
 
 Labels ``y`` may be 0/1 or frequencies in [0, 1] (for histogram-aggregated data: one entry per
 distinct prediction, ``y`` = fraction of positives, ``sample_weight`` = count).
+
+Millions of grid cells are aggregated exactly by :class:`BinaryHistogram` (one integer sort of
+float bit patterns) and judged by :func:`histogram_metrics` and
+:func:`histogram_reliability_bins`, which give the numbers of the functions above on the
+histogram in a few vector passes.
 """
 
 from __future__ import annotations
