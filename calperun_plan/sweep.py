@@ -114,10 +114,13 @@ def verdict(collisions: int, plans: int, budget: float, confidence: float = 0.99
         ``not refuted`` otherwise.
     """
     budget = probability(budget, "budget")
-    _counts(plans, "plans")
+    plans, collisions = _counts(plans, "plans"), _counts(collisions, "collisions")
+    if plans.ndim or collisions.ndim:
+        raise ValueError("collisions and plans must be single counts")
+    if plans < 0 or collisions < 0 or collisions > plans:
+        raise ValueError(f"collisions and plans must satisfy 0 <= collisions <= plans, got "
+                         f"collisions={collisions}, plans={plans}")
     if plans == 0:
-        if collisions != 0:
-            raise ValueError(f"collisions must be 0 when plans is 0, got {collisions}")
         return "no plans"
     lo, hi = clopper_pearson(collisions, plans, confidence)
     if hi <= budget:

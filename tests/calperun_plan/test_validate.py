@@ -205,6 +205,16 @@ def test_verdict_on_hand_counts(collisions, plans, budget, expected):
         assert want == expected
 
 
+@pytest.mark.parametrize(("args", "error", "name"), [
+    ((3, 2, 0.1), ValueError, "collisions"), ((1, 0, 0.1), ValueError, "collisions"),
+    ((-1, 5, 0.1), ValueError, "collisions"), ((0.5, 5, 0.1), ValueError, "collisions"),
+    ((0, np.nan, 0.1), ValueError, "plans"), ((0, 5, 1.5), ValueError, "budget"),
+    (("0", 5, 0.1), TypeError, "collisions")])
+def test_verdict_bad_input(args, error, name):
+    with pytest.raises(error, match=name):
+        verdict(*args)
+
+
 def test_sweep_rows_carry_verdicts_and_the_oracle():
     budgets = np.array([0.01, 0.5])
     # Budget 0.01: every plan is the fallback. Budget 0.5: one ok plan, which collides.
