@@ -7,6 +7,9 @@ import numpy as np
 #: Marker colour of each sweep verdict.
 VERDICT_COLOURS = {"held": "tab:green", "not refuted": "tab:orange", "violated": "tab:red",
                    "no plans": "tab:gray"}
+#: Line colours and markers of the planning methods: none of them a verdict colour.
+METHOD_COLOURS = ("tab:blue", "tab:purple", "tab:brown", "tab:pink", "tab:cyan", "0.35")
+METHOD_MARKERS = ("o", "s", "^", "D", "v", "P")
 
 
 def sweep_figure(sweep):
@@ -34,7 +37,9 @@ def sweep_figure(sweep):
     n_lines = len(names)
     for i, name in enumerate(names):
         r = [row for row in rows if row["method"] == name]
-        style = {"color": f"C{i}", "ms": 4, "lw": 1.2, "label": name}
+        colour = METHOD_COLOURS[i % len(METHOD_COLOURS)]
+        marker = METHOD_MARKERS[i % len(METHOD_MARKERS)]
+        style = {"color": colour, "ms": 4, "lw": 1.2, "label": name}
         # Spread the points of the methods sideways so the intervals stay readable.
         shift = b * 1.08 ** (i - (n_lines - 1) / 2)
         for ax, key in ((ax_rate, "rate"), (ax_ok, "ok_rate")):
@@ -46,14 +51,15 @@ def sweep_figure(sweep):
                                             np.maximum(hi - shown, 0)],
                         fmt="-", capsize=2, **style)
             if key == "ok_rate":
-                colours = [VERDICT_COLOURS[x["verdict"]] for x in r]
-                # No ok plan: no rate to draw, the marker sits on the floor.
-                ax.scatter(shift, np.where(np.isfinite(shown), shown, floor), c=colours,
-                           s=28, zorder=3, edgecolors=f"C{i}", linewidths=1.0)
+                # Face colour: the verdict; shape and edge: the method. No ok plan: no rate
+                # to draw, the marker sits on the floor.
+                ax.scatter(shift, np.where(np.isfinite(shown), shown, floor), marker=marker,
+                           c=[VERDICT_COLOURS[x["verdict"]] for x in r], s=34, zorder=3,
+                           edgecolors=colour, linewidths=1.2)
             else:
-                ax.plot(shift, shown, "o", color=f"C{i}", ms=4)
-        ax_prog.plot(b, [x["progress"] for x in r], "o-", **style)
-        ax_fb.plot(b, [x["fallback_rate"] for x in r], "o-", **style)
+                ax.plot(shift, shown, marker, color=colour, ms=4)
+        ax_prog.plot(b, [x["progress"] for x in r], marker=marker, ls="-", **style)
+        ax_fb.plot(b, [x["fallback_rate"] for x in r], marker=marker, ls="-", **style)
     oracle = [row for row in rows if row["method"] == "oracle"]
     if oracle:
         ax_prog.plot(b, [x["progress"] for x in oracle], "k--", lw=1.2,
@@ -73,8 +79,11 @@ def sweep_figure(sweep):
     ax_rate.legend(fontsize=7, loc="lower right")
     handles = [Line2D([], [], ls="", marker="o", color=c, label=v)
                for v, c in VERDICT_COLOURS.items()]
-    ax_ok.legend(handles=handles, fontsize=7, loc="lower right", title="verdict",
-                 title_fontsize=7)
+    handles += [Line2D([], [], ls="-", marker=METHOD_MARKERS[i % len(METHOD_MARKERS)],
+                       mfc="white", color=METHOD_COLOURS[i % len(METHOD_COLOURS)], label=name)
+                for i, name in enumerate(names)]
+    ax_ok.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0),
+                 title="verdict (colour)\nmethod (shape)", title_fontsize=7)
     for ax, label in ((ax_prog, "mean progress [m]"), (ax_fb, "fallback rate")):
         ax.set_xscale("log")
         ax.set_xlabel("risk budget")

@@ -242,7 +242,18 @@ def test_sweep_rows_carry_verdicts_and_the_oracle():
     assert oracle["mean_claimed"] is None
     assert json.loads(json.dumps(sweep.to_dict()))["rows"] == rows
     assert "no plans" in sweep.table() and "oracle" in sweep.table()
-    assert sweep.figure().axes  # draws with verdict colours and the oracle's progress
+    # The figure colours the ok-plan markers by verdict and draws the oracle's progress.
+    from matplotlib.colors import to_rgba
+
+    from calperun_plan.plots import VERDICT_COLOURS
+
+    fig = sweep.figure()
+    ax_ok, ax_prog = fig.axes[1], fig.axes[2]
+    (markers,) = ax_ok.collections[-1:]
+    want = [to_rgba(VERDICT_COLOURS[r["verdict"]]) for r in rows if r["method"] == "m"]
+    np.testing.assert_allclose(markers.get_facecolors(), want)
+    oracle_line = [ln for ln in ax_prog.get_lines() if ln.get_label().startswith("oracle")]
+    np.testing.assert_allclose(oracle_line[0].get_ydata(), [32 / 3] * 2)
 
 
 def test_oracle_choice_hand_cases():
