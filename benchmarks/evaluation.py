@@ -25,6 +25,7 @@ Usage::
 
     python benchmarks/evaluation.py            # full run (a few minutes)
     python benchmarks/evaluation.py --quick    # a smoke run
+    python benchmarks/evaluation.py --cpu-time # CPU instead of wall-clock time (shared machines)
 """
 
 from __future__ import annotations
@@ -307,7 +308,11 @@ def main(argv=None):
     ap.add_argument("--block", type=int, default=8,
                     help="frames per evaluation sample (default 8)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--cpu-time", action="store_true",
+                    help="time with the process's CPU clock instead of the wall clock (steadier "
+                         "on a machine shared with other work)")
     args = ap.parse_args(argv)
+    clock = time.process_time if args.cpu_time else time.perf_counter
     n_test = args.frames or (12 if args.quick else 80)
     block = min(args.block, n_test)
     from perception.io import open_dataset, split_by_sequence
@@ -324,7 +329,8 @@ def main(argv=None):
                                        progress=False).fit(ds, fit)
         frames = [ds[int(i)] for i in test[:n_test]]
     print(f"{len(frames)} test frames of {frames[0].probs.shape} (simulator defaults), "
-          f"calibrations fitted on {len(fit)} others; one thread; times in ms per frame\n")
+          f"calibrations fitted on {len(fit)} others; one thread; "
+          f"{'CPU' if args.cpu_time else 'wall-clock'} times in ms per frame\n")
     print(f"{'':<44} {'median':>9} {'p90':>9} {'n':>6}")
 
     # -- perception.evaluation: blocks of frames, old and new interleaved.
@@ -335,20 +341,20 @@ def main(argv=None):
     for start in range(0, len(frames) - block + 1, block):
         part = frames[start:start + block]
         idx = np.arange(len(part))
-        t0 = time.perf_counter()
+        t0 = clock()
         old = baseline_summarise(baseline_collect_statistics(part, idx, cal,
                                                              max_pixel_frames=None), cal)
-        t1 = time.perf_counter()
+        t1 = clock()
         new = summarise(collect_statistics(part, idx, cal, max_pixel_frames=None,
                                            progress=False), cal)
-        t2 = time.perf_counter()
+        t2 = clock()
         for frame in part:  # what neither can avoid: detection at t = 0 and the last
             for probs in (frame.probs, cal.calibrate_probs(frame.probs)):
                 grid = BEVGrid(probs[[0, -1]], frame.resolution, frame.origin)
                 heat = None if frame.centres is None else frame.centres[[0, -1]]
                 for j in range(2):
                     perception.detect_objects(grid, j, heat, **settings)
-        t3 = time.perf_counter()
+        t3 = clock()
         old_ms.append((t1 - t0) / len(part) * 1e3)
         new_ms.append((t2 - t1) / len(part) * 1e3)
         floor_ms.append((t3 - t2) / len(part) * 1e3)
@@ -378,15 +384,15 @@ def main(argv=None):
                                    progress=False)
         for counts in stats.pixels.values():
             v, n, pos = counts.values, counts.counts, counts.positives
-            t0 = time.perf_counter()
+            t0 = clock()
             cal_v = cal.pixel_.predict(v)
             old = [reliability_bins(p, pos / n, 15, s, n) for p in (v, cal_v)
                    for s in ("width", "size")]
-            t1 = time.perf_counter()
+            t1 = clock()
             cal_v = cal.pixel_.predict(v)
             new = [histogram_reliability_bins(p, n, pos, 15, s) for p in (v, cal_v)
                    for s in ("width", "size")]
-            t2 = time.perf_counter()
+            t2 = clock()
             old_ms.append((t1 - t0) / len(part) * 1e3)
             new_ms.append((t2 - t1) / len(part) * 1e3)
             for a, b in zip(old, new):
@@ -405,16 +411,16 @@ def main(argv=None):
     worst = 0.0
     cs = paper_candidates()
     for frame in frames:
-        t0 = time.perf_counter()
+        t0 = clock()
         preds, labels, sweep = baseline_evaluate_logs([frame], plan_cal)
-        t1 = time.perf_counter()
+        t1 = clock()
         rep = evaluate_logs([frame], None, plan_cal, progress=False)
-        t2 = time.perf_counter()
+        t2 = clock()
         percs = _baseline_perceive_all(frame, METHODS, plan_cal)
         for perc in percs.values():
             for b_name in BOUNDS:
                 candidate_risks(perc, cs, b_name)
-        t3 = time.perf_counter()
+        t3 = clock()
         old_ms.append((t1 - t0) * 1e3)
         new_ms.append((t2 - t1) * 1e3)
         floor_ms.append((t3 - t2) * 1e3)
