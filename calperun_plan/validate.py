@@ -114,7 +114,9 @@ def simulate_collisions(perception, corridors: CorridorSet, n_worlds: int,
 # Logged ground truth
 #: Name and version of the validation report written by :meth:`ValidationReport.save`.
 REPORT_FORMAT = "calperun-plan-validation"
-REPORT_VERSION = 1
+#: 2: sweep rows carry a verdict, ``ok_plans``, ``progress`` and ``progress_share``, and
+#: the oracle's rows follow the planning methods'.
+REPORT_VERSION = 2
 #: Perception methods (DESIGN §4 / the method paper §5).
 METHODS = ("uncal", "pw-cal", "obj-cal")
 #: Budgets of the risk sweep (the issue's list).

@@ -54,7 +54,8 @@ from perception.validation import check_fitted, frame_indices, integer, real_num
 
 #: Name and version of ``metrics.json``.
 METRICS_FORMAT = "calperun-evaluation"
-METRICS_VERSION = 1
+#: 2: the pixel Brier score is that of the cells (version 1 scored the per-value frequencies).
+METRICS_VERSION = 2
 #: Location variants: raw Gaussians of uncal / pw-cal detections, the full quantile remapping
 #: and its Gaussian summary (what the ROQ integrates).
 LOCATION_VARIANTS = ("uncal", "pw-cal", "obj-cal", "obj-cal (Gaussian)")

@@ -381,7 +381,7 @@ def test_evaluate_logs_end_to_end(dataset, tmp_path):
         assert sweep.oracle_progress[f] == want
     paths = rep.save(tmp_path / "out")
     doc = json.loads(paths["json"].read_text())
-    assert doc["format"] == "calperun-plan-validation" and doc["format_version"] == 1
+    assert doc["format"] == "calperun-plan-validation" and doc["format_version"] == 2
     assert len(doc["table"]) == 8 and len(doc["sweep"]) == 18
     assert {r["method"] for r in doc["sweep"]} == {*sweep.names, "oracle"}
     with np.load(paths["npz"], allow_pickle=False) as z:

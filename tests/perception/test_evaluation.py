@@ -50,7 +50,7 @@ def test_writes_report_metrics_calibration_and_figures(small_run):
         assert f"## {title}" in report
     assert "presence_t0.png" in report
     metrics = json.loads(files["metrics"].read_text())
-    assert metrics["format"] == "calperun-evaluation" and metrics["format_version"] == 1
+    assert metrics["format"] == "calperun-evaluation" and metrics["format_version"] == 2
     back = PerceptionCalibrator.load(files["calibration"])
     assert back.to_dict() == result.calibrator.to_dict()
     assert not list(files["report"].parent.glob(".*.tmp"))  # atomic writes leave no temp
