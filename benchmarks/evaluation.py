@@ -19,7 +19,8 @@ difference between the numbers both return. The "perception" rows time what neit
 implementation can avoid and this module does not own: detecting the objects (and, for
 ``evaluate_logs``, perceiving with the three methods and the risk tables of the ROQ).
 
-Frames: the simulator's default (ETH/UCY tracks, 200×200 cells, t = 0..4).
+Frames: the simulator's default (ETH/UCY tracks, 200×200 cells, t = 0..4); ``--sparse`` spaces
+the sidewalk scenes 4× further apart, for fewer pedestrians per frame.
 
 Usage::
 
@@ -308,6 +309,9 @@ def main(argv=None):
     ap.add_argument("--block", type=int, default=8,
                     help="frames per evaluation sample (default 8)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--sparse", action="store_true",
+                    help="sidewalk scenes 4x further apart than the simulator's default (fewer "
+                         "pedestrians per frame, so cheaper detection)")
     ap.add_argument("--cpu-time", action="store_true",
                     help="time with the process's CPU clock instead of the wall clock (steadier "
                          "on a machine shared with other work)")
@@ -316,19 +320,24 @@ def main(argv=None):
     n_test = args.frames or (12 if args.quick else 80)
     block = min(args.block, n_test)
     from perception.io import open_dataset, split_by_sequence
-    from perception.scenes import simulate_dataset
+    from perception.scenes import SimulatorSettings, simulate_dataset
 
     with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
         warnings.simplefilter("ignore")  # pooled fallbacks of small fits
         n_sim = 60 if args.quick else 240
-        ds = open_dataset(simulate_dataset(Path(tmp) / "ds", n_sim, seed=args.seed))
+        sim = SimulatorSettings(sidewalk_spacing=(120.0, 320.0)) if args.sparse else None
+        ds = open_dataset(simulate_dataset(Path(tmp) / "ds", n_sim, seed=args.seed,
+                                           settings=sim))
         fit, test = split_by_sequence(ds, (0.3, 0.7), seed=args.seed)
         cal = PerceptionCalibrator(region_tiles(ds[0].grid().extent), progress=False)
         cal.fit(ds, fit)
         plan_cal = planning_calibrator(paper_candidates(), ds[0].grid().extent,
                                        progress=False).fit(ds, fit)
         frames = [ds[int(i)] for i in test[:n_test]]
-    print(f"{len(frames)} test frames of {frames[0].probs.shape} (simulator defaults), "
+    objects = np.mean([len(f.gt_objects[0]) for f in frames])
+    print(f"{len(frames)} test frames of {frames[0].probs.shape} (simulator "
+          f"{'defaults, sidewalks 4x sparser' if args.sparse else 'defaults'}; {objects:.1f} "
+          "pedestrians per frame), "
           f"calibrations fitted on {len(fit)} others; one thread; "
           f"{'CPU' if args.cpu_time else 'wall-clock'} times in ms per frame\n")
     print(f"{'':<44} {'median':>9} {'p90':>9} {'n':>6}")
