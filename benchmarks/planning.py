@@ -45,11 +45,11 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 import perception  # noqa: E402
-from calperun_plan.commands.plan import walking_frame  # noqa: E402
 from calperun_plan.risk import CorridorSet, corridor_risk  # noqa: E402
 from calperun_plan.select import select_trajectory  # noqa: E402
 from calperun_plan.trajectories import Footprint, paper_trajectories  # noqa: E402
 from perception.regions import cell_sums, prefix_sums  # noqa: E402
+from perception.scenes.generators import walking_frame  # noqa: E402
 from perception.tables import format_table  # noqa: E402
 
 

@@ -1,46 +1,130 @@
 """The ``calperun`` command line.
 
-Each subcommand lives in its own module under :mod:`calperun_plan.commands` and exposes
-``register(subparsers)``, which adds its parser and sets ``func`` to the function that runs it.
+Each subcommand is a module of :mod:`calperun_plan.commands` (its name is the command's name)
+with ``HELP`` (one line for ``calperun --help``), ``DESCRIPTION``, ``add_arguments(parser)``
+and ``run(args) -> int``. Only the command being run gets its arguments added, so
+``calperun --help`` imports none of the heavy modules (solvers, plotting, the store).
+
+Every failure ends in one line on standard error, ``calperun <command>: error: <message>``,
+and a non-zero exit status, never a traceback: 2 for bad arguments or input (argparse errors,
+and ``ValueError`` / ``TypeError`` from the checks and the library), 1 for a failure while
+running (``OSError``, anything unexpected), 130 when interrupted. Set ``CALPERUN_TRACEBACK=1``
+to see the traceback of an unexpected error.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import pkgutil
 import sys
 
 from calperun_plan import commands
 
+EPILOG = ("Exit status: 0 on success, 2 for bad arguments or input, 1 for a failure while "
+          "running, 130 when interrupted. Every error is one line on standard error.")
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser with every subcommand module registered."""
-    parser = argparse.ArgumentParser(
-        prog="calperun",
+
+def _one_line(message: str) -> str:
+    """A message as one line (library messages may hold newlines)."""
+    return " ".join(str(message).split())
+
+
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose usage errors are one line (the usage is in ``--help``)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {_one_line(message)} (see {self.prog} --help)\n")
+
+
+def command_modules() -> dict:
+    """Every subcommand module by command name (cheap: they import their needs on use)."""
+    found = {}
+    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
+        if not info.name.startswith("_"):
+            found[info.name] = importlib.import_module(f"{commands.__name__}.{info.name}")
+    return found
+
+
+def build_parser(only=None) -> argparse.ArgumentParser:
+    """The argument parser of ``calperun``.
+
+    Parameters
+    ----------
+    only : collection of str, optional
+        Commands whose arguments are added (default: every command's). The others are still
+        listed, with their one-line help.
+    """
+    parser = _Parser(
+        prog="calperun", epilog=EPILOG,
         description="Calibrated BEV perception uncertainty and chance-constrained planning.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
-        if info.name.startswith("_"):
-            continue
-        module = importlib.import_module(f"{commands.__name__}.{info.name}")
-        module.register(sub)
+    for name, module in command_modules().items():
+        p = sub.add_parser(name, help=module.HELP, description=module.DESCRIPTION,
+                           epilog=EPILOG)
+        p.set_defaults(func=module.run)
+        if only is None or name in only:
+            module.add_arguments(p)
     return parser
 
 
+def _command_in(argv: list[str]) -> str | None:
+    """The command named on the command line: the first word that is not an option (the
+    top-level parser takes no option with a value)."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
+def _describe_os_error(exc: OSError) -> str:
+    """An OSError as "<problem>: '<path>'" (``str`` alone may lack the path or hold errno)."""
+    if exc.strerror is None:
+        return str(exc)
+    text = exc.strerror
+    if exc.filename is not None:
+        text += f": {os.fsdecode(exc.filename)!r}"
+        if exc.filename2 is not None:
+            text += f" -> {os.fsdecode(exc.filename2)!r}"
+    return text
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``calperun`` console script."""
-    parser = build_parser()
+    """Entry point of the ``calperun`` console script.
+
+    Returns the exit status; argument errors raise ``SystemExit(2)`` as argparse does.
+    """
+    argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
+    command = _command_in(argv)
+    parser = build_parser(only=() if command is None else (command,))
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    prog = f"calperun {args.command}"
+
+    def fail(message: str, status: int) -> int:
+        print(f"{prog}: error: {_one_line(message)}", file=sys.stderr)
+        return status
+
     try:
         return int(args.func(args) or 0)
-    except ValueError as exc:  # bad input: a clear message, not a traceback
-        print(f"calperun {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+    except KeyboardInterrupt:
+        return fail("interrupted", 130)
+    except (TypeError, ValueError) as exc:  # bad input: a clear message, not a traceback
+        return fail(str(exc), 2)
+    except BrokenPipeError:  # output piped into a program that stopped reading (head)
+        try:  # nothing more can be printed there; keep the interpreter's exit quiet too
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass
+        return 1
+    except OSError as exc:
+        return fail(_describe_os_error(exc), 1)
+    except Exception as exc:
+        if os.environ.get("CALPERUN_TRACEBACK"):
+            raise
+        return fail(f"unexpected {type(exc).__name__}: {exc} (set CALPERUN_TRACEBACK=1 for the "
+                    "traceback)", 1)
 
 
 if __name__ == "__main__":  # pragma: no cover

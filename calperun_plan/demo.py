@@ -22,8 +22,10 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-#: Budgets of the risk sweep.
-BUDGETS = (0.001, 0.01, 0.05, 0.1, 0.2)
+from calperun_plan.validate import DEFAULT_BUDGETS
+
+#: Budgets of the risk sweep: the validation's defaults.
+BUDGETS = DEFAULT_BUDGETS
 
 
 @dataclass(frozen=True)
@@ -49,7 +51,8 @@ class DemoSettings:
         logged pedestrians walk, and only the time-indexed bound covers an object that moves
         into the corridor (the union bound judges the world as it stands at t = 0).
     planner : str
-        ``"select"`` (discrete set), ``"speed"`` or ``"mpc"``.
+        A name from the planner registry (:func:`calperun_plan.plan.planner_names`):
+        ``"select"`` (discrete set), ``"speed"``, ``"mpc"`` or one registered by the user.
     """
 
     n_frames: int = 700
@@ -118,7 +121,7 @@ def run_demo(out_dir, settings: DemoSettings = DemoSettings(), *, progress: bool
     from perception.scenes.eth_ucy import packaged_data_dir
     from perception.tables import format_table
 
-    _check(settings)
+    check_settings(settings)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     timings = {}
@@ -188,20 +191,40 @@ def run_demo(out_dir, settings: DemoSettings = DemoSettings(), *, progress: bool
     return DemoResult(out, calibration, planning, files, timings)
 
 
-def _check(settings: DemoSettings) -> None:
+def check_settings(settings: DemoSettings) -> DemoSettings:
+    """Raise ``TypeError`` / ``ValueError``, naming the field, unless ``settings`` can run.
+
+    :func:`run_demo` calls it before writing anything; the CLI calls it before it checks the
+    output folder.
+    """
+    from calperun_plan.chance import check_budget
+    from calperun_plan.plan import planner_names
+    from calperun_plan.risk import check_bound
+    from perception.validation import integer
+
     if not isinstance(settings, DemoSettings):
-        raise ValueError(f"settings must be a DemoSettings, got {type(settings).__name__}")
-    if int(settings.n_frames) != settings.n_frames or settings.n_frames < 20:
-        raise ValueError(f"n_frames must be an integer >= 20, got {settings.n_frames!r}")
+        raise TypeError(f"settings must be a DemoSettings, got {type(settings).__name__}")
+    integer(settings.n_frames, "n_frames", minimum=20)
+    integer(settings.sequence_length, "sequence_length", minimum=1)
+    integer(settings.seed, "seed", minimum=0)
     if not 0 < settings.validation_fraction < 1:
         raise ValueError("validation_fraction must lie in (0, 1), "
                          f"got {settings.validation_fraction!r}")
     if settings.n_frames // settings.sequence_length < 4:
-        raise ValueError("need at least 4 drives (n_frames / sequence_length) to split "
-                         "validation and test by drive")
+        raise ValueError(f"n_frames must give at least 4 drives of sequence_length="
+                         f"{settings.sequence_length} frames (to split validation and test by "
+                         f"drive), got {settings.n_frames}")
+    if len(settings.budgets) == 0:
+        raise ValueError("budgets must hold at least one budget")
     for b in settings.budgets:
-        if not 0 < b < 1:
-            raise ValueError(f"budgets must lie in (0, 1), got {b!r}")
+        try:
+            check_budget(b)
+        except ValueError:
+            raise ValueError(f"budgets must lie in (0, 1), got {b!r}") from None
+    check_bound(settings.bound)
+    if settings.planner not in planner_names():
+        raise ValueError(f"planner must be one of {planner_names()}, got {settings.planner!r}")
+    return settings
 
 
 # ---------------------------------------------------------------------------------------------

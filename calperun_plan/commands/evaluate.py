@@ -7,29 +7,46 @@ uncal / pw-cal / obj-cal on the test part and writes ``report.md``, ``metrics.js
 
 from __future__ import annotations
 
-from perception.tables import format_table
+from calperun_plan.commands._common import (
+    add_deprecated,
+    add_progress_options,
+    count,
+    open_dataset,
+    open_unit,
+    output_folder,
+    progress_enabled,
+)
+
+HELP = "compare uncalibrated, pixel-wise and object-wise calibrated perception"
+DESCRIPTION = ("Split a logged dataset by sequence, fit every calibration map on the "
+               "validation part and compare uncal / pw-cal / obj-cal on the test part; writes "
+               "report.md, metrics.json, calibration.json and figures into --out.")
 
 
 def run(args) -> int:
     from perception.calibration import PerceptionCalibrator, default_region, region_tiles
     from perception.evaluation import evaluate, report_tables
-    from perception.io import open_dataset
+    from perception.tables import format_table
 
-    ds = open_dataset(args.data)
+    fraction = open_unit(args.validation_fraction, "--validation-fraction")
+    seed = count(args.seed, "--seed", minimum=0)
+    n_bins = count(args.bins, "--bins", minimum=1)
+    ds = open_dataset(args.dataset, "--dataset")
     if len(ds) == 0:
-        raise ValueError(f"--data {args.data} holds no frames")
+        raise ValueError(f"--dataset {args.dataset!r} holds no frames")
+    out = output_folder(args.out, "--out")
     if args.undetected_regions == "tiles":
         family = region_tiles(ds[0].grid().extent)
     else:
         family = [default_region()]
+    progress = progress_enabled(args)
     calibrator = PerceptionCalibrator(family, undetected_fit=args.undetected_fit,
-                                      progress=not args.no_progress)
-    result = evaluate(ds, args.out, calibrator=calibrator,
-                      validation_fraction=args.validation_fraction, seed=args.seed,
-                      n_bins=args.bins, progress=not args.no_progress)
+                                      progress=progress)
+    result = evaluate(ds, out, calibrator=calibrator, validation_fraction=fraction, seed=seed,
+                      n_bins=n_bins, progress=progress)
     split = result.metrics["split"]
-    print(f"Calibration comparison on {args.data}: {split['validation_frames']} validation "
-          f"frames, {split['test_frames']} test frames (split by sequence, seed {args.seed})")
+    print(f"Calibration comparison on {args.dataset}: {split['validation_frames']} validation "
+          f"frames, {split['test_frames']} test frames (split by sequence, seed {seed})")
     for title, (headers, rows) in report_tables(result.metrics).items():
         print(f"\n{title}")
         print(format_table(headers, rows))
@@ -38,10 +55,10 @@ def run(args) -> int:
     return 0
 
 
-def register(subparsers) -> None:
-    p = subparsers.add_parser(
-        "evaluate", help="compare uncalibrated, pixel-wise and object-wise calibrated perception")
-    p.add_argument("--data", required=True, help="logged dataset (calperun simulate --out ...)")
+def add_arguments(p) -> None:
+    data = p.add_mutually_exclusive_group(required=True)
+    data.add_argument("--dataset", help="logged dataset (calperun simulate --out ...)")
+    add_deprecated(data, "--data", "--dataset", "dataset")
     p.add_argument("--out", required=True, help="folder for the report, figures and JSON")
     p.add_argument("--validation-fraction", type=float, default=0.2,
                    help="share of frames (whole sequences) to calibrate on (default 0.2)")
@@ -53,5 +70,4 @@ def register(subparsers) -> None:
     p.add_argument("--undetected-fit", choices=("free", "all"), default="free",
                    help="fit the undetected map on regions free of detection masks (the "
                         "paper) or on all of them (default free)")
-    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
-    p.set_defaults(func=run)
+    add_progress_options(p)

@@ -2,9 +2,22 @@
 
 from __future__ import annotations
 
-import json
+import argparse
 import time
-from pathlib import Path
+
+from calperun_plan.commands._common import (
+    add_deprecated,
+    add_progress_options,
+    input_folder,
+    output_store,
+    progress_enabled,
+    read_json,
+)
+
+HELP = "simulate BEV perception over pedestrian tracks and write a dataset"
+DESCRIPTION = ("Simulate a probabilistic BEV segmentation (with the failure modes of a real "
+               "model) over real ETH/UCY pedestrian tracks or synthetic random walkers, and "
+               "write frames with ground truth as a Zarr dataset.")
 
 
 def run(args) -> int:
@@ -13,18 +26,23 @@ def run(args) -> int:
 
     settings = SimulatorSettings()
     if args.settings is not None:
-        path = Path(args.settings)
-        if not path.is_file():
-            raise ValueError(f"--settings {str(path)!r} is not a file")
+        data = read_json(args.settings, "--settings")
+        if not isinstance(data, dict):
+            raise ValueError(f"--settings {args.settings!r} must hold a JSON object, got "
+                             f"{type(data).__name__}")
         try:
-            data = json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"--settings {str(path)!r} is not valid JSON: {exc}") from exc
-        settings = SimulatorSettings.from_dict(data)
+            settings = SimulatorSettings.from_dict(data)
+        except (TypeError, ValueError) as exc:
+            kind = TypeError if isinstance(exc, TypeError) else ValueError
+            raise kind(f"--settings {args.settings!r}: {exc}") from exc
+    if args.data_dir is not None:
+        input_folder(args.data_dir, "--data-dir")
+    out = output_store(args.out, "--out", overwrite=args.overwrite)
+    out.parent.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    out = simulate_dataset(args.out, args.frames, source=args.source, seed=args.seed,
+    out = simulate_dataset(out, args.frames, source=args.source, seed=args.seed,
                            settings=settings, data_dir=args.data_dir,
-                           progress=not args.quiet, overwrite=args.overwrite)
+                           progress=progress_enabled(args), overwrite=args.overwrite)
     elapsed = time.perf_counter() - start
     ds = open_dataset(out)
     n_seq = len(set(ds.sequences))
@@ -36,8 +54,6 @@ def run(args) -> int:
 def _integer_at_least(minimum: int, what: str):
     """An argparse type: an integer >= ``minimum``, else an error saying ``what`` was expected."""
     def parse(text: str) -> int:
-        import argparse
-
         try:
             value = int(text)
         except ValueError:
@@ -49,24 +65,19 @@ def _integer_at_least(minimum: int, what: str):
     return parse
 
 
-_positive_int = _integer_at_least(1, "a positive integer")
-_seed = _integer_at_least(0, "a non-negative integer")
+positive_int = _integer_at_least(1, "a positive integer")
+seed_int = _integer_at_least(0, "a non-negative integer")
 
 
-def register(subparsers) -> None:
-    p = subparsers.add_parser(
-        "simulate",
-        help="simulate BEV perception over pedestrian tracks and write a dataset",
-        description="Simulate a probabilistic BEV segmentation (with the failure modes of a real "
-                    "model) over real ETH/UCY pedestrian tracks or synthetic random walkers, "
-                    "and write frames with ground truth as a Zarr dataset.",
-    )
-    p.add_argument("--source", choices=("eth-ucy", "synthetic"), default="eth-ucy",
-                   help="pedestrian tracks: real ETH/UCY scenes or random walkers "
-                        "(default eth-ucy)")
-    p.add_argument("--frames", type=_positive_int, default=1000,
+def add_arguments(p) -> None:
+    from perception.scenes.simulator import SOURCES
+
+    p.add_argument("--source", choices=SOURCES, default=SOURCES[0],
+                   help=f"pedestrian tracks: real ETH/UCY scenes or random walkers "
+                        f"(default {SOURCES[0]})")
+    p.add_argument("--frames", type=positive_int, default=1000,
                    help="number of frames (default 1000)")
-    p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
+    p.add_argument("--seed", type=seed_int, default=0, help="random seed (default 0)")
     p.add_argument("--out", required=True, help="dataset directory to create (e.g. sim.zarr)")
     p.add_argument("--settings", default=None,
                    help="JSON file of simulator settings (SimulatorSettings.to_dict() form)")
@@ -74,5 +85,5 @@ def register(subparsers) -> None:
                    help="folder of ETH/UCY track files (default: the full data set next to a "
                         "source checkout, else the packaged sample)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=run)
+    progress = add_progress_options(p)
+    add_deprecated(progress, "--quiet", "--no-progress", "progress", const=False)

@@ -11,14 +11,19 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from calperun_plan.commands.validate import add_arguments, evaluate
+from calperun_plan.commands import validate
+
+HELP = "realized collision rate vs risk budget"
+DESCRIPTION = ("Plan every test frame under each risk budget with each perception method and "
+               "compare the realized collision rate with the budget; writes sweep.json and "
+               "sweep.png. Data, split and calibration options as in calperun validate.")
 
 
 def run(args) -> int:
     from calperun_plan.validate import REPORT_FORMAT, REPORT_VERSION, json_safe
     from perception.atomic import save_figure, write_json
 
-    report = evaluate(args)
+    report = validate.evaluate(args)
     sweep = report.sweep
     print(f"\nRisk sweep over {len(report.evaluation.frames)} test frames "
           f"({report.settings['planner']} planner, {report.settings['bound']} bound)")
@@ -31,7 +36,5 @@ def run(args) -> int:
     return 0
 
 
-def register(subparsers) -> None:
-    p = subparsers.add_parser("sweep", help="realized collision rate vs risk budget")
-    add_arguments(p)
-    p.set_defaults(func=run, out="sweep")
+def add_arguments(p) -> None:
+    validate.add_arguments(p, out="sweep")

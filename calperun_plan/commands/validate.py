@@ -14,11 +14,22 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
+from calperun_plan.commands._common import (
+    add_deprecated,
+    add_progress_options,
+    budgets,
+    count,
+    load_calibration,
+    open_dataset,
+    open_unit,
+    output_folder,
+    progress_enabled,
+)
 
-from calperun_plan.plan import planner_names
-from calperun_plan.risk import BOUNDS
-from calperun_plan.validate import DEFAULT_BUDGETS, METHODS
+HELP = "plans vs logged ground truth: Table-1 analogue and sweep"
+DESCRIPTION = ("Predicted collision probability of every candidate against the logged "
+               "collisions (the Table-1 analogue), and a risk-budget sweep whose plans are "
+               "judged against the logged ground truth, on a logged or simulated dataset.")
 
 
 def calibrator_class():
@@ -29,6 +40,21 @@ def calibrator_class():
     return PerceptionCalibrator
 
 
+def check(args) -> None:
+    """Every argument of ``validate`` / ``sweep``, before any work is done.
+
+    Sets ``args.budgets`` to a tuple of checked floats.
+    """
+    if (args.dataset is None) == (args.simulate is None):
+        raise ValueError("give exactly one of --dataset PATH and --simulate N_FRAMES")
+    if args.simulate is not None:
+        count(args.simulate, "--simulate", minimum=1)
+    count(args.seed, "--seed", minimum=0)
+    open_unit(args.validation_fraction, "--validation-fraction")
+    open_unit(args.confidence, "--confidence")
+    args.budgets = budgets(args.budgets, "--budgets")
+
+
 def prepare(args):
     """Dataset, test frames and calibrator the arguments ask for.
 
@@ -37,44 +63,42 @@ def prepare(args):
     dataset, test_frames, calibrator (or None when only "uncal" is evaluated), notes (list of
     str describing what was done)
     """
+    import numpy as np
+
     from calperun_plan.select import paper_candidates
     from calperun_plan.validate import planning_calibrator
-    from perception.io import open_dataset, split_by_sequence
+    from perception.io import split_by_sequence
 
+    check(args)
+    progress = progress_enabled(args)
+    methods = tuple(args.methods)
+    needs_fit = not args.calibration and any(m != "uncal" for m in methods)
+    calibrator = load_calibration(args.calibration) if args.calibration else None
+    ds = None if args.dataset is None else open_dataset(args.dataset, "--dataset")
+    out = output_folder(args.out, "--out")
     notes = []
-    out = Path(args.out)
-    if (args.dataset is None) == (args.simulate is None):
-        raise ValueError("give exactly one of --dataset PATH and --simulate N_FRAMES")
-    if args.simulate is not None:
+    if ds is None:
         from perception.scenes.simulator import simulate_dataset
 
         path = out / "dataset"
         out.mkdir(parents=True, exist_ok=True)
         simulate_dataset(path, args.simulate, source=args.source, seed=args.seed,
-                         progress=True, overwrite=True)
+                         progress=progress, overwrite=True)
         notes.append(f"simulated {args.simulate} frames ({args.source}, seed {args.seed}) "
                      f"into {path}")
-    else:
-        path = Path(args.dataset)
-    ds = open_dataset(path)
-    methods = tuple(args.methods)
-    if not 0 < args.calibration_fraction < 1:
-        raise ValueError(f"--calibration-fraction must lie in (0, 1), "
-                         f"got {args.calibration_fraction}")
-    needs_fit = not args.calibration and any(m != "uncal" for m in methods)
+        ds = open_dataset(path, "--simulate")
+    fraction = args.validation_fraction
     if needs_fit or len(set(ds.sequences)) > 1:
-        fit_part, test = split_by_sequence(ds, (args.calibration_fraction,
-                                                1 - args.calibration_fraction), seed=args.seed)
+        fit_part, test = split_by_sequence(ds, (fraction, 1 - fraction), seed=args.seed)
     else:  # nothing to fit and a single sequence: every frame is a test frame
         fit_part, test = np.zeros(0, dtype=np.int64), np.arange(len(ds))
-    calibrator = None
-    if args.calibration:
-        calibrator = calibrator_class().load(args.calibration)
+    if calibrator is not None:
         notes.append(f"loaded calibration {args.calibration}")
     elif needs_fit:
-        calibrator = planning_calibrator(paper_candidates(), ds[0].grid().extent)
+        calibrator = planning_calibrator(paper_candidates(), ds[0].grid().extent,
+                                         progress=progress)
         calibrator.fit(ds, fit_part)
-        saved = calibrator.save(out / "calibration.json")
+        saved = calibrator.save(Path(out) / "calibration.json")
         notes.append(f"fitted calibration on {len(fit_part)} frames "
                      f"({len(set(ds.sequences[i] for i in fit_part))} sequences), saved {saved}")
     notes.append(f"test frames: {len(test)} of {len(ds)} "
@@ -89,10 +113,9 @@ def evaluate(args):
     ds, test, calibrator, notes = prepare(args)
     for n in notes:
         print(n)
-    report = evaluate_logs(ds, test, calibrator, methods=tuple(args.methods),
-                           budgets=tuple(args.budgets), bound=args.bound,
-                           planner=args.planner, confidence=args.confidence)
-    return report
+    return evaluate_logs(ds, test, calibrator, methods=tuple(args.methods),
+                         budgets=args.budgets, bound=args.bound, planner=args.planner,
+                         confidence=args.confidence, progress=progress_enabled(args))
 
 
 def run(args) -> int:
@@ -110,19 +133,29 @@ def run(args) -> int:
     return 0
 
 
-def add_arguments(p) -> None:
-    """The arguments ``validate`` and ``sweep`` share."""
+def add_arguments(p, out: str = "validation") -> None:
+    """The arguments ``validate`` and ``sweep`` share (``out``: the default folder)."""
+    from calperun_plan.plan import planner_names
+    from calperun_plan.risk import BOUNDS
+    from calperun_plan.validate import DEFAULT_BUDGETS
+    from perception.calibration.bundle import METHODS
+    from perception.scenes.simulator import SOURCES
+
     src = p.add_argument_group("data")
     src.add_argument("--dataset", help="logged dataset to validate on")
     src.add_argument("--simulate", type=int, metavar="N_FRAMES",
                      help="simulate a dataset of this many frames instead")
-    src.add_argument("--source", choices=("eth-ucy", "synthetic"), default="eth-ucy",
-                     help="pedestrian tracks of the simulation (default eth-ucy)")
+    src.add_argument("--source", choices=SOURCES, default=SOURCES[0],
+                     help=f"pedestrian tracks of the simulation (default {SOURCES[0]})")
     src.add_argument("--seed", type=int, default=0,
                      help="seed of the simulation and of the sequence split")
     src.add_argument("--calibration", help="saved calibration to use instead of fitting one")
-    src.add_argument("--calibration-fraction", type=float, default=0.3,
-                     help="share of frames (whole sequences) to fit the calibration on")
+    fraction = src.add_mutually_exclusive_group()
+    fraction.add_argument("--validation-fraction", type=float, default=0.3,
+                          help="share of frames (whole sequences) to fit the calibration on "
+                               "(default 0.3)")
+    add_deprecated(fraction, "--calibration-fraction", "--validation-fraction",
+                   "validation_fraction", type=float)
     p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS),
                    help="perception methods")
     p.add_argument("--budgets", nargs="+", type=float, default=list(DEFAULT_BUDGETS),
@@ -130,12 +163,6 @@ def add_arguments(p) -> None:
     p.add_argument("--bound", choices=BOUNDS, default="union", help="risk bound of the planner")
     p.add_argument("--planner", choices=planner_names(), default="select", help="planner")
     p.add_argument("--confidence", type=float, default=0.99,
-                   help="of the Clopper-Pearson intervals")
-    p.add_argument("--out", default="validation", help="output folder")
-
-
-def register(subparsers) -> None:
-    p = subparsers.add_parser("validate",
-                              help="plans vs logged ground truth: Table-1 analogue and sweep")
-    add_arguments(p)
-    p.set_defaults(func=run)
+                   help="of the Clopper-Pearson intervals (default 0.99)")
+    p.add_argument("--out", default=out, help=f"output folder (default {out})")
+    add_progress_options(p)

@@ -1,11 +1,17 @@
-"""The demo pipeline: settings validation, and (slow) a reproducible end-to-end run."""
+"""The demo pipeline: settings validation, a small end-to-end run whose report is checked
+against the arrays it wrote, and (slow) reproducibility."""
 
+import dataclasses
 import json
 import math
 
+import numpy as np
 import pytest
+from scipy import stats
 
-from calperun_plan.demo import QUICK, DemoSettings, _markdown, run_demo
+from calperun_plan.demo import QUICK, DemoSettings, _markdown, check_settings, run_demo
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.mark.parametrize(
@@ -13,21 +19,41 @@ from calperun_plan.demo import QUICK, DemoSettings, _markdown, run_demo
     [
         (dict(n_frames=10), "n_frames"),
         (dict(validation_fraction=1.0), "validation_fraction"),
+        (dict(validation_fraction=math.nan), "validation_fraction"),
         (dict(n_frames=30, sequence_length=10), "at least 4 drives"),
         (dict(budgets=(0.1, 1.0)), "budgets"),
+        (dict(budgets=()), "budgets"),
+        (dict(seed=-1), "seed"),
+        (dict(planner="no-such-planner"), "planner"),
+        (dict(bound="max"), "bound"),
     ],
 )
-def test_bad_settings_are_rejected(tmp_path, changes, match):
-    import dataclasses
-
+def test_bad_settings_are_rejected_before_anything_is_written(tmp_path, changes, match):
+    out = tmp_path / "out"
     with pytest.raises(ValueError, match=match):
-        run_demo(tmp_path, dataclasses.replace(QUICK, **changes), progress=False,
+        run_demo(out, dataclasses.replace(QUICK, **changes), progress=False,
                  echo=lambda m: None)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("changes, match", [(dict(n_frames=100.0), "n_frames"),
+                                            (dict(seed="0"), "seed")])
+def test_settings_of_the_wrong_type_are_type_errors(changes, match):
+    with pytest.raises(TypeError, match=match):
+        check_settings(dataclasses.replace(QUICK, **changes))
 
 
 def test_settings_must_be_demo_settings(tmp_path):
-    with pytest.raises(ValueError, match="settings must be a DemoSettings"):
+    with pytest.raises(TypeError, match="settings must be a DemoSettings"):
         run_demo(tmp_path, {"n_frames": 100}, progress=False, echo=lambda m: None)
+
+
+def test_planner_choices_come_from_the_registry(monkeypatch):
+    from calperun_plan import plan as registry
+
+    monkeypatch.setitem(registry._PLANNERS, "my-planner", lambda *a, **k: None)
+    assert check_settings(dataclasses.replace(QUICK, planner="my-planner")).planner == \
+        "my-planner"
 
 
 def test_markdown_table_formats_missing_values():
@@ -35,8 +61,98 @@ def test_markdown_table_formats_missing_values():
     assert text.splitlines() == ["| a | b |", "|---|---|", "| x | 0.5 |", "| y | – |"]
 
 
+def _clopper_pearson(k: int, n: int, confidence: float) -> tuple[float, float]:
+    """The exact interval from the beta quantiles, written out here independently."""
+    alpha = 1 - confidence
+    lo = 0.0 if k == 0 else stats.beta(k, n - k + 1).ppf(alpha / 2)
+    hi = 1.0 if k == n else stats.beta(k + 1, n - k).ppf(1 - alpha / 2)
+    return lo, hi
+
+
+def test_small_demo_run_reports_what_it_wrote(tmp_path):
+    """The whole pipeline on 24 frames (about 15 s): every file it names exists and is valid,
+    and every number of the report agrees with the dataset and arrays it wrote."""
+    from calperun_plan.select import paper_candidates
+    from perception.calibration import PerceptionCalibrator
+    from perception.io import open_dataset
+
+    settings = DemoSettings(n_frames=24, sequence_length=4, validation_fraction=0.5,
+                            budgets=(0.05, 0.2))
+    echoed = []
+    result = run_demo(tmp_path / "demo", settings, progress=False, echo=echoed.append)
+    out = result.out_dir
+    for stage in ("[1/4]", "[2/4]", "[3/4]", "[4/4]"):
+        assert any(line.startswith(stage) for line in echoed), stage
+
+    # Files: present, non-empty, of their kind.
+    assert set(result.timings) == {"simulate", "calibrate", "plan", "report"}
+    for name, path in result.files.items():
+        assert path.is_file() and path.stat().st_size > 0, name
+        if path.suffix == ".png":
+            assert path.read_bytes()[:8] == PNG_SIGNATURE, name
+        elif path.suffix == ".json":
+            json.loads(path.read_text())
+
+    # The dataset: 24 frames in 6 drives, split by drive.
+    ds = open_dataset(out / "dataset")
+    assert len(ds) == 24 and len(set(ds.sequences)) == 6
+    cal = result.calibration
+    val, test = cal.validation_frames, cal.test_frames
+    assert len(val) + len(test) == 24 and not set(val) & set(test)
+    assert not {ds.sequences[i] for i in val} & {ds.sequences[i] for i in test}
+    split = json.loads((out / "calibration" / "metrics.json").read_text())["split"]
+    assert (split["validation_frames"], split["test_frames"]) == (len(val), len(test))
+    saved = PerceptionCalibrator.load(result.files["calibration_calibration"])
+    assert saved.fit_summary_["n_frames"] == len(val)
+
+    # The planning arrays: the test frames, 26 candidates, and a sweep summary that follows
+    # from the per-frame outcomes.
+    doc = json.loads(result.files["planning_json"].read_text())
+    arrays = np.load(result.files["planning_npz"])
+    assert np.array_equal(arrays["frames"], test)
+    labels = arrays["labels"]
+    braking = paper_candidates().braking_index
+    assert labels.shape == (len(test), 26)
+    assert doc["settings"]["budgets"] == list(settings.budgets)
+    rows = doc["sweep"]
+    assert len(rows) == 5 * len(settings.budgets)  # 3 ROQ methods + 2 cost maps
+    confidence = doc["settings"]["confidence"]
+    for r in rows:
+        b = settings.budgets.index(r["budget"])
+        hit = arrays[f"sweep/collided/{r['method']}"][b]
+        fb = arrays[f"sweep/fallback/{r['method']}"][b]
+        claimed = arrays[f"sweep/claimed/{r['method']}"][b]
+        assert r["n"] == len(test) and r["collisions"] == int(hit.sum())
+        assert r["n_ok"] == int((~fb).sum())
+        assert r["fallback_rate"] == pytest.approx(fb.mean())
+        # A fallback plan is the braking trajectory: it collides when braking does.
+        assert np.array_equal(hit[fb], labels[fb, braking].astype(bool))
+        if r["method"].endswith("ROQ"):  # ok plans claim what the budget allows
+            assert np.all(claimed[~fb] <= r["budget"] + 1e-12)
+        lo, hi = _clopper_pearson(r["collisions"], r["n"], confidence)
+        assert (r["rate_lo"], r["rate_hi"]) == pytest.approx((lo, hi), abs=1e-9)
+        if r["n_ok"]:
+            lo, hi = _clopper_pearson(r["ok_collisions"], r["n_ok"], confidence)
+            assert (r["ok_rate_lo"], r["ok_rate_hi"]) == pytest.approx((lo, hi), abs=1e-9)
+            assert r["ok_within_budget"] == (r["ok_rate_lo"] <= r["budget"])
+        for key in ("rate", "mean_claimed", "fallback_rate"):
+            assert 0.0 <= r[key] <= 1.0
+
+    # The report states those numbers.
+    report = result.files["report"].read_text()
+    assert ("24 simulated frames in 6 drives of 4 frames" in report
+            and f"{len(val)} validation frames" in report
+            and f"{len(test)} test frames" in report)
+    assert f"rate {labels.mean():.4f}" in report
+    for r in rows:
+        assert f"| {r['method']} | {r['budget']:g} | {r['n_ok']} |" in report, r
+    for heading in ("## 1. Calibration", "## 2. Trajectory collision probability",
+                    "## 3. Risk-budget sweep"):
+        assert heading in report
+
+
 @pytest.mark.slow
-def test_demo_is_reproducible_and_writes_its_report(tmp_path):
+def test_demo_is_reproducible(tmp_path):
     settings = DemoSettings(n_frames=80, sequence_length=5, budgets=(0.01, 0.1))
     runs = [run_demo(tmp_path / name, settings, progress=False, echo=lambda m: None)
             for name in ("a", "b")]
@@ -45,13 +161,3 @@ def test_demo_is_reproducible_and_writes_its_report(tmp_path):
     metrics = [json.loads((r.out_dir / "calibration" / "metrics.json").read_text())
                for r in runs]
     assert metrics[0] == metrics[1]
-    report = (runs[0].out_dir / "report.md").read_text()
-    for heading in ("## 1. Calibration", "## 2. Trajectory collision probability",
-                    "## 3. Risk-budget sweep"):
-        assert heading in report
-    for path in runs[0].files.values():
-        assert path.exists() and path.stat().st_size > 0
-    # Every probability the sweep reports is one.
-    for row in a["sweep"]:
-        for key in ("rate", "mean_claimed", "fallback_rate"):
-            assert 0.0 <= row[key] <= 1.0
