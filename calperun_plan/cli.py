@@ -64,7 +64,7 @@ def build_parser(only=None) -> argparse.ArgumentParser:
     for name, module in command_modules().items():
         p = sub.add_parser(name, help=module.HELP, description=module.DESCRIPTION,
                            epilog=EPILOG)
-        p.set_defaults(func=module.run)
+        p.set_defaults(func=module.run, command_parser=p)
         if only is None or name in only:
             module.add_arguments(p)
     return parser
@@ -96,7 +96,10 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
     command = _command_in(argv)
     parser = build_parser(only=() if command is None else (command,))
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra:  # reported by the command's parser, so the message names the command
+        (getattr(args, "command_parser", None) or parser).error(
+            f"unrecognized arguments: {' '.join(extra)}")
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
