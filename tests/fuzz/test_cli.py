@@ -228,6 +228,18 @@ def test_truncated_store_names_store_and_array(files, capsys, tmp_path):
     assert_one_line_error(argv, code, err, out, "--dataset", str(broken), "probs")
 
 
+def test_corrupted_chunk_names_the_store(files, capsys, tmp_path):
+    """A chunk whose bytes were overwritten fails its checksum when the frame is read."""
+    broken = tmp_path / "corrupt.zarr"
+    shutil.copytree(files["ds"], broken)
+    chunk = next(p for p in sorted((broken / "probs").rglob("*")) if p.is_file()
+                 and p.name != "zarr.json")
+    chunk.write_bytes(bytes(range(100)))
+    argv = ["plan", "--dataset", str(broken), "--frame", "0", "--plot", ""]
+    code, err, out = run_cli(argv, capsys)
+    assert_one_line_error(argv, code, err, out, str(broken))
+
+
 # ------------------------------------------------------------------------------------------------
 # How main reports what the library raises while running.
 @pytest.mark.parametrize(("error", "status", "names"), [
