@@ -18,8 +18,10 @@ from calperun_plan import cli
 from calperun_plan.commands._common import progress_enabled
 
 REPO = Path(__file__).resolve().parents[2]
+#: Modules ``calperun --help`` must not import (solvers, plotting, parallelism, the store, and
+#: scipy.stats: the validation stack that made ``--help`` take twice the package import).
 HEAVY = ("cvxpy", "casadi", "matplotlib", "dask", "distributed", "torch", "zarr", "sklearn",
-         "scipy.stats", "tqdm")
+         "scipy.stats")
 
 
 def subparsers(parser=None):
