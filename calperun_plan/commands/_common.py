@@ -88,9 +88,9 @@ def output_folder(path, option: str = "--out") -> Path:
 
     Nothing is created; the command creates the folder when it writes.
     """
-    path = Path(path)
-    if str(path) == "":
+    if str(path) == "":  # Path("") would be the working folder
         raise ValueError(f"{option} must name a folder, got ''")
+    path = Path(path)
     if path.exists():
         if not path.is_dir():
             raise ValueError(f"{option} {_quoted(path)} is a file, not a folder")
@@ -104,6 +104,8 @@ def output_folder(path, option: str = "--out") -> Path:
 def output_file(path, option: str) -> Path:
     """Check, before any work, that a file can be written at ``path`` (parents are created on
     writing)."""
+    if str(path) == "":
+        raise ValueError(f"{option} must name a file, got ''")
     path = Path(path)
     if path.is_dir():
         raise ValueError(f"{option} {_quoted(path)} is a folder, not a file")
@@ -114,9 +116,9 @@ def output_file(path, option: str) -> Path:
 def output_store(path, option: str, *, overwrite: bool) -> Path:
     """Check, before any work, that a dataset store can be created at ``path``: it does not
     exist (unless ``overwrite``) and the folder it goes into is, or can become, writable."""
-    path = Path(path)
     if str(path) == "":
         raise ValueError(f"{option} must name a store, got ''")
+    path = Path(path)
     if path.exists() and not overwrite:
         raise ValueError(f"{option} {_quoted(path)} already exists (add --overwrite to "
                          "replace it)")

@@ -90,7 +90,7 @@ CASES = [
     (["simulate", "--frames", "2"], ["--out"]),
     (["simulate", "--frames", "2", "--out", "{ds}"], ["--out", "{ds}", "--overwrite"]),
     (["simulate", "--frames", "2", "--out", "{file}/x.zarr"], ["--out", "{file}"]),
-    (["simulate", "--frames", "2", "--out", ""], ["--out"]),
+    (["simulate", "--frames", "2", "--out", ""], ["--out", "must name"]),
     (["simulate", "--frames", "2", "--out", "{root}/x.zarr", "--settings", "{bin}"],
      ["--settings", "{bin}"]),
     (["simulate", "--frames", "2", "--out", "{root}/x.zarr", "--settings", "{file}"],
@@ -171,7 +171,8 @@ for _command in ("validate", "sweep"):
     ]
 # Outputs that cannot be written: a file where the folder should be, a folder under a file.
 for _command, _args in WRITES.items():
-    CASES += [([_command, *_args, "--out", "{file}"], ["--out", "{file}"]),
+    CASES += [([_command, *_args, "--out", ""], ["--out", "must name"]),
+              ([_command, *_args, "--out", "{file}"], ["--out", "{file}"]),
               ([_command, *_args, "--out", "{file}/below"], ["--out", "{file}"])]
 
 
