@@ -196,6 +196,15 @@ def check_settings(settings: DemoSettings) -> DemoSettings:
 
     :func:`run_demo` calls it before writing anything; the CLI calls it before it checks the
     output folder.
+
+    Parameters
+    ----------
+    settings : DemoSettings
+
+    Returns
+    -------
+    DemoSettings
+        ``settings``, unchanged.
     """
     from calperun_plan.chance import check_budget
     from calperun_plan.plan import planner_names
