@@ -5,13 +5,25 @@ and a folder of FIERY-style model-output files (one per sample token) into a log
 
 from __future__ import annotations
 
-import sys
+from calperun_plan.commands._common import add_progress_options, output_store, progress_enabled
+
+HELP = "read real logs (nuScenes + model outputs) into a logged dataset"
+DESCRIPTION = ("Read a logged dataset from real logs. Sources: nuscenes (nuScenes-format tables "
+               "+ FIERY-style model-output files). See calperun ingest nuscenes --help.")
+
+
+def run(args) -> int:
+    if getattr(args, "source", None) is None:
+        raise ValueError("name a source: calperun ingest nuscenes ... (see calperun ingest "
+                         "--help)")
+    return run_nuscenes(args)
 
 
 def run_nuscenes(args) -> int:
     from perception.nuscenes import ingest_nuscenes
 
-    progress = not args.no_progress and sys.stderr.isatty()
+    progress = progress_enabled(args)
+    output_store(args.out, "--out", overwrite=args.overwrite)
     summary = ingest_nuscenes(
         args.dataroot, args.version, args.predictions, args.out, classes=tuple(args.classes),
         n_future=args.future, layout=args.layout, raster=args.raster, radius=args.radius,
@@ -36,11 +48,8 @@ def _future(text: str) -> int:
     return value
 
 
-def register(subparsers) -> None:
-    p = subparsers.add_parser("ingest", help="read real logs (nuScenes + model outputs) into a "
-                                             "logged dataset")
+def add_arguments(p) -> None:
     sources = p.add_subparsers(dest="source", metavar="SOURCE")
-    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
     n = sources.add_parser(
         "nuscenes", help="nuScenes-format tables + FIERY-style prediction files",
         description="Ground truth from the nuScenes JSON tables of DATAROOT/VERSION (boxes "
@@ -73,5 +82,4 @@ def register(subparsers) -> None:
                    help="ignore the files' instance_center heatmaps (default: keep them when "
                         "the files have them)")
     n.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
-    n.add_argument("--no-progress", action="store_true", help="no progress bar")
-    n.set_defaults(func=run_nuscenes)
+    add_progress_options(n)

@@ -132,5 +132,5 @@ def test_argument_errors(release, tmp_path, capsys):
     assert "non-negative integer" in capsys.readouterr().err
     assert ingest(release, tmp_path / "b", "--classes", "pedestrian", "vehicle") == 2
     assert "exactly one class" in _one_line_error(capsys)
-    assert main(["ingest"]) == 2                              # no source: the help
-    assert "nuscenes" in capsys.readouterr().out
+    assert main(["ingest"]) == 2                              # no source: names the sources
+    assert "ingest nuscenes" in _one_line_error(capsys)
