@@ -32,6 +32,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402
+import json  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -88,42 +89,47 @@ def perception_at(peds, und, step: int, rng: np.random.Generator) -> Perception:
     return Perception(per_t, und, dt=DT)
 
 
+def _row(name, values, solver):
+    """Median and p90 of a timing (ms) and of its ratio to the same calls' solver time."""
+    v = np.asarray(values) * 1e3
+    r = np.asarray(values) / np.maximum(np.asarray(solver), 1e-9)
+    return [name, v.size, float(np.median(v)), float(np.percentile(v, 90)),
+            float(np.median(r)), float(np.percentile(r, 90))]
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", type=int, default=10)
     parser.add_argument("--steps", type=int, default=12, help="closed-loop MPC steps")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--quick", action="store_true", help="2 scenes, 4 steps")
+    parser.add_argument("--claims", type=Path, default=None,
+                        help="write every plan's status, claimed risk and progress (JSON)")
     args = parser.parse_args(argv)
     if args.quick:
         args.scenes, args.steps = 2, 4
     rng = np.random.default_rng(args.seed)
-    rows = {"speed cvxpy, one solve": [], "speed cvxpy, all solves": [], "speed clarabel": [],
-            "speed whole call": [],
-            "mpc cold ipopt": [], "mpc cold whole call": [],
-            "mpc warm ipopt": [], "mpc warm whole call": []}
+    # Per call: (solver time, whole call); "solver" is clarabel's / ipopt's own solve time.
+    calls = {"speed": [], "mpc cold": [], "mpc warm": []}
     iters = {"speed": [], "mpc cold": [], "mpc warm": []}
-    status = {"speed": [], "mpc": []}
+    claims = []
     # Compile the programs once (not timed: a planner on a vehicle compiles at start-up).
     peds, und = scene(np.random.default_rng(12345))
     warm_perc = perception_at(peds, und, 0, rng)
     ref = Trajectory(constant_turn_poses(10.0, 0.0, 2 * N, DT), DT)
     optimize_speed(warm_perc, ref, BUDGET, N)
     plan_mpc(warm_perc, [0, 0, 0, 10.0], ref, BUDGET, N)
-    for _ in range(args.scenes):
+    for i in range(args.scenes):
         peds, und = scene(rng)
         turn = float(rng.choice([0.0, 0.02]))
         ref = Trajectory(constant_turn_poses(10.0, turn, 2 * N, DT), DT)
         perc = perception_at(peds, und, 0, rng)
         t0 = time.perf_counter()
         plan = optimize_speed(perc, ref, BUDGET, N)
-        rows["speed whole call"].append(time.perf_counter() - t0)
-        rows["speed cvxpy, all solves"].append(plan.info["solve_wall_time"])
-        rows["speed cvxpy, one solve"].append(plan.info["solve_wall_time"]
-                                             / max(plan.info.get("solves", 1), 1))
-        rows["speed clarabel"].append(plan.info["solve_time"])
+        calls["speed"].append((plan.info["solve_time"], time.perf_counter() - t0))
         iters["speed"].append(plan.info["iterations"])
-        status["speed"].append(plan.status)
+        claims.append({"planner": "speed", "scene": i, "step": 0, "status": plan.status,
+                       "risk": plan.risk.total, "progress": plan.progress})
         state, prev = np.array([0.0, 0.0, 0.0, 10.0]), None
         for step in range(args.steps):
             perc = perception_at(peds, und, step, rng)
@@ -131,29 +137,36 @@ def main(argv=None) -> int:
             plan = plan_mpc(perc, state, ref, BUDGET, N, warm_start=prev)
             wall = time.perf_counter() - t0
             key = "mpc warm" if plan.info.get("warm_started") else "mpc cold"
-            rows[f"{key} ipopt"].append(plan.info["solve_time"])
-            rows[f"{key} whole call"].append(wall)
+            calls[key].append((plan.info["solve_time"], wall))
             iters[key].append(plan.info["iterations"])
-            status["mpc"].append(plan.status)
-            if plan.status != "ok":
-                state, prev = state, None  # braking fallback: start cold next step
+            claims.append({"planner": key, "scene": i, "step": step, "status": plan.status,
+                           "source": plan.info.get("source"), "risk": plan.risk.total,
+                           "progress": plan.progress})
+            if plan.status != "ok" or "warm_start" not in plan.info:
+                state, prev = state, None  # braking fallback or guide: start cold next step
                 continue
             state, prev = plan.info["states"][:, 1], plan
     table = []
-    for name, values in rows.items():
-        v = np.array(values) * 1e3
-        if v.size:
-            table.append([name, v.size, float(np.median(v)), float(np.percentile(v, 90)),
-                          float(v.max())])
+    for key, values in calls.items():
+        if not values:
+            continue
+        solver, whole = np.array(values).T
+        table.append(_row(f"{key}: solver", solver, solver))
+        table.append(_row(f"{key}: whole call", whole, solver))
+        table.append(_row(f"{key}: outside the solver", whole - solver, solver))
     print(f"N = {N}, dt = {DT} s, budget = {BUDGET}, one core "
           f"(OMP_NUM_THREADS={os.environ['OMP_NUM_THREADS']})\n")
-    print(format_table(["timing", "calls", "median ms", "p90 ms", "max ms"], table, ".1f"))
+    print(format_table(["timing", "calls", "median ms", "p90 ms", "median / solver",
+                        "p90 / solver"], table, ".2f"))
     print()
     for key, values in iters.items():
         if values:
             print(f"{key}: median solver iterations {np.median(values):.0f}")
-    for key, values in status.items():
-        print(f"{key}: {values.count('ok')} ok / {len(values)} plans")
+    for key in ("speed", "mpc"):
+        st = [c["status"] for c in claims if c["planner"].startswith(key)]
+        print(f"{key}: {st.count('ok')} ok / {len(st)} plans")
+    if args.claims is not None:
+        args.claims.write_text(json.dumps(claims, indent=1))
     return 0
 
 

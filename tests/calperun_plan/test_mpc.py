@@ -2,6 +2,7 @@
 
 import copy
 
+import cvxpy as cp
 import numpy as np
 import pytest
 from scipy import stats
@@ -174,7 +175,7 @@ def test_infeasible_budget_gives_a_braking_fallback():
 
 
 def test_solver_exception_gives_a_fallback(monkeypatch):
-    real = mpc_module._program
+    real = mpc_module.mpc_program
 
     def raising(**kwargs):
         raise RuntimeError("injected ipopt failure")
@@ -184,7 +185,7 @@ def test_solver_exception_gives_a_fallback(monkeypatch):
         prog.cold = prog.warm = raising
         return prog
 
-    monkeypatch.setattr(mpc_module, "_program", patched)
+    monkeypatch.setattr(mpc_module, "mpc_program", patched)
     # The convex speed profile along the reference (the cold start's guide) meets the budget
     # and is used instead, saying so.
     plan = plan_mpc(static_object(), START, reference(), 0.05)
@@ -193,26 +194,36 @@ def test_solver_exception_gives_a_fallback(monkeypatch):
     assert "injected" in plan.info["mpc_failure"]
     assert plan.risk.total <= 0.05
     # With that failing too, the braking fallback.
-    import cvxpy as cp
-
-    import calperun_plan.speed as speed_module
+    import calperun_plan.speed_program as speed_program_module
 
     def broken(self, values, tol, max_iter):
         raise cp.error.SolverError("injected clarabel failure")
 
-    monkeypatch.setattr(speed_module._Program, "solve", broken)
+    monkeypatch.setattr(speed_program_module.SpeedProgram, "solve", broken)
     plan = plan_mpc(static_object(), START, reference(), 0.05)
     assert plan.status == "fallback" and plan.trajectory.braking
     assert "injected" in plan.info["solver_status"]
     check_plan(plan)
 
 
-def test_iteration_limit_gives_a_fallback_not_an_exception():
+def test_iteration_limit_gives_a_fallback_not_an_exception(monkeypatch):
+    # ipopt stops after one iteration (far from converged), and the speed-profile guide is
+    # made to fail too: the plan must be the braking fallback, saying why, not an exception
+    # and not an unverified solution.
+    import calperun_plan.speed_program as speed_program_module
+
+    def no_guide(self, values, tol, max_iter):
+        raise cp.error.SolverError("injected clarabel failure")
+
+    monkeypatch.setattr(speed_program_module.SpeedProgram, "solve", no_guide)
     settings = MPCSettings(solver=SolverOptions(max_iter=1))
     plan = plan_mpc(static_object(), START, reference(), 0.05, settings=settings)
-    assert plan.status in ("ok", "fallback")
-    if plan.status == "fallback":
-        assert plan.trajectory.braking
+    assert plan.status == "fallback" and plan.trajectory.braking
+    assert plan.info["solver_status"] == "Maximum_Iterations_Exceeded"
+    assert "fallback_reason" in plan.info
+    x = plan.trajectory.poses[:, 0]
+    np.testing.assert_allclose(x[:3], [0.0, 4.25, 7.0])  # 6 m/s² from 10 m/s
+    check_plan(plan)
 
 
 def test_bad_arguments():
@@ -223,15 +234,17 @@ def test_bad_arguments():
         plan_mpc(perc, [0.0, np.nan, 0.0, 1.0], reference(), 0.1)
     with pytest.raises(ValueError, match="state"):
         plan_mpc(perc, [0.0, 0.0, 1.0], reference(), 0.1)
+    with pytest.raises(TypeError, match="state"):
+        plan_mpc(perc, "north", reference(), 0.1)
     with pytest.raises(ValueError, match="speed"):
         plan_mpc(perc, [0.0, 0.0, 0.0, -1.0], reference(), 0.1)
-    with pytest.raises(ValueError, match="reference"):
+    with pytest.raises(TypeError, match="reference"):
         plan_mpc(perc, START, reference().poses, 0.1)
     with pytest.raises(ValueError, match="dt"):
         plan_mpc(perc, START, reference(), 0.1, dt=0.25)
     with pytest.raises(ValueError, match="horizon"):
         plan_mpc(perc, START, reference(), 0.1, horizon=-2)
-    with pytest.raises(ValueError, match="warm_start"):
+    with pytest.raises(TypeError, match="warm_start"):
         plan_mpc(perc, START, reference(), 0.1, warm_start={"X": 1})
     with pytest.raises(ValueError, match="limits.steering"):
         MPCLimits(steering=0.0)
@@ -239,8 +252,14 @@ def test_bad_arguments():
         MPCWeights(slack=-1.0)
     with pytest.raises(ValueError, match="settings.undetected"):
         MPCSettings(undetected="never")
-    with pytest.raises(ValueError, match="solver.max_iter"):
+    with pytest.raises(TypeError, match="solver.max_iter"):
         SolverOptions(max_iter=1.5)
+    with pytest.raises(ValueError, match="solver.linear_solver"):
+        SolverOptions(linear_solver="gauss")
+    with pytest.raises(ValueError, match="solver.print_level"):
+        SolverOptions(print_level=13)
+    with pytest.raises(ValueError, match="state speed"):
+        plan_mpc(perc, [0.0, 0.0, 0.0, 1e5], reference(), 0.1)
 
 
 def test_registry_entry_follows_the_straightest_candidate():

@@ -7,7 +7,7 @@ import shapely
 from scipy import stats
 from shapely.geometry import box
 
-import calperun_plan.speed as speed_module
+import calperun_plan.speed_program as speed_program_module
 from calperun_plan.plan import Plan
 from calperun_plan.speed import (
     ReferencePath,
@@ -309,7 +309,7 @@ def test_solver_failure_gives_a_fallback_not_an_exception(monkeypatch):
     def broken(self, values, tol, max_iter):
         raise cp.error.SolverError("injected failure")
 
-    monkeypatch.setattr(speed_module._Program, "solve", broken)
+    monkeypatch.setattr(speed_program_module.SpeedProgram, "solve", broken)
     plan = optimize_speed(static_object(), straight(), 0.05)
     assert plan.status == "fallback"
     assert "injected failure" in plan.info["solver_status"]
@@ -336,7 +336,7 @@ def test_bad_arguments():
     bad_path[3, 1] = np.nan
     with pytest.raises(ValueError, match="NaN"):
         optimize_speed(perc, bad_path, 0.1, initial_speed=5.0)
-    with pytest.raises(ValueError, match="path"):
+    with pytest.raises(TypeError, match="path"):
         optimize_speed(perc, "north", 0.1)
     with pytest.raises(ValueError, match="limits.speed"):
         SpeedLimits(speed=0.0)
@@ -346,7 +346,7 @@ def test_bad_arguments():
         SpeedSettings(undetected="sometimes")
     with pytest.raises(ValueError, match="settings.max_iterations"):
         SpeedSettings(max_iterations=0)
-    with pytest.raises(ValueError, match="limits"):
+    with pytest.raises(TypeError, match="limits"):
         optimize_speed(perc, straight(), 0.1, limits={"speed": 3})
 
 

@@ -1,0 +1,234 @@
+"""One MPC frame: the reference path, the detected object-steps and their halfspace events,
+the reachable set and the undetected-object tube (:func:`calperun_plan.mpc.plan_mpc`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from calperun_plan.braking import straight_braking_poses
+from calperun_plan.chance import direction_key, object_steps, tail, z_direction
+from calperun_plan.mpc_program import support
+from calperun_plan.mpc_settings import MPCSettings
+from calperun_plan.plan import Plan
+from calperun_plan.reference import ReferencePath, speed_bounds
+from calperun_plan.trajectories import Trajectory
+from calperun_plan.tube import undetected_tube
+
+
+@dataclass
+class MPCEvent:
+    """One detected object-step: constrained by a halfspace, or a constant (clear) event."""
+
+    obj: object  # ObjectStep
+    mode: str = "constrained"  # or "clear"
+    direction: np.ndarray | None = None
+    sigma: float = 1.0
+    key: tuple = ()
+    clear_c: float = np.inf
+
+
+def static_units(objs) -> set:
+    """Objects whose every detection is identical over their steps: a standing tracked
+    object, or a detection held beyond the perception's horizon."""
+    first: dict = {}
+    moving: set = set()
+    for o in objs:
+        if o.unit not in first:
+            first[o.unit] = o
+        elif not (np.allclose(o.mean, first[o.unit].mean, atol=1e-9)
+                  and np.allclose(o.cov, first[o.unit].cov, atol=1e-12)):
+            moving.add(o.unit)
+    return set(first) - moving
+
+
+class MPCFrame:
+    """One frame: reference path, objects, reachable set, undetected tube."""
+
+    def __init__(self, perception, state, reference: Trajectory, n, dt, budget,
+                 settings: MPCSettings):
+        self.perception, self.state, self.n, self.dt = perception, state, n, dt
+        self.budget, self.settings = budget, settings
+        self.internal_budget = budget  # what the NLP plans under (lowered after a miss)
+        self.guide: Plan | None = None  # the convex speed profile of a cold start
+        lim, fp = settings.limits, settings.vehicle.footprint
+        v0 = state[3]
+        # Upper speed bound at each pose: the limit, or braking from above it.
+        self.vmax = speed_bounds(v0, lim.speed, lim.deceleration, np.arange(n + 1) * dt)
+        # Reachable distance per step (speed and acceleration limits only).
+        v, d, reach = v0, 0.0, np.zeros(n)
+        for k in range(n):
+            v = min(self.vmax[k + 1], v + lim.acceleration * dt)
+            d += max(v, self.vmax[k]) * dt
+            reach[k] = d
+        self.reach = reach
+        start = reference.poses[0]
+        offset = float(np.hypot(*(state[:2] - start[:2])))
+        self.path = ReferencePath(reference.poses, reach[-1] + offset + 2 * fp.length + 5.0,
+                                  0.2, back=fp.length + 10.0)
+        xi0, _, _, _ = self.path.project(state[None, :2])
+        self.s_start = float(xi0[0])
+        # Reference speed at each step (the reference's step speeds, the last one held).
+        speeds = reference.step_lengths / reference.dt
+        times = (np.arange(1, n + 1) - 0.5) * dt
+        idx = np.minimum((times / reference.dt).astype(int), len(speeds) - 1)
+        self.v_ref = speeds[idx]
+        self.objects, self.held = object_steps(perception, n)
+        self.static = static_units(self.objects)
+        self.tube = self._tube(perception)
+
+    # -- undetected --------------------------------------------------------------------------
+    def _tube(self, perception):
+        # The ego's own footprint along the path: inside the NLP the tube only steers, the
+        # final claim is the plan's exact corridor.
+        st = self.settings
+        self.und_timesteps = [0] if st.undetected == "static" else [
+            min(k, perception.n_timesteps - 1) for k in range(1, self.n + 1)]
+        return undetected_tube(perception, self.path, self.s_start, self.reach[-1] + 1.0,
+                               st.vehicle.footprint, self.und_timesteps,
+                               st.undetected_spacing, st.undetected_points, margin=0.5)
+
+    def undetected_majorant(self, anchor):
+        """(value, left, right, anchor) of the static charge, or zeros."""
+        if self.tube is None:
+            return 0.0, 0.0, 0.0, 0.0
+        if self.settings.undetected == "static":
+            m = self.tube.majorant(anchor, 0)
+            return m.value, m.left, m.right, m.anchor
+        # per step: a constant, the tube's charge of every step at its reach
+        total = sum(float(self.tube.bound(self.s_start + self.reach[k], t))
+                    for k, t in enumerate(self.und_timesteps))
+        return total, 0.0, 0.0, 0.0
+
+    # -- objects -----------------------------------------------------------------------------
+    def pairs(self, guess):
+        """Object-steps with their halfspace directions for the linearisation ``guess``
+        (poses (N+1, 3)) or, when None, the cold-start heuristic along the path."""
+        st = self.settings
+        fp = st.vehicle.footprint
+        out = []
+        if not self.objects:
+            return out
+        means = np.stack([o.mean for o in self.objects])
+        xi, q, tangent, normal = self.path.project(means)
+        p0 = self.state[:2]
+        for o in self.objects:
+            pair = MPCEvent(o)
+            # Constant "clear" event: the footprint stays within reach + circumradius of the
+            # start, so {n'(p0 - x) <= R + r} with n from the object to the start holds.
+            d0 = p0 - o.mean
+            dist = float(np.hypot(*d0))
+            if dist > 1e-9:
+                n0 = d0 / dist
+                sig0, _ = z_direction(o.chol, n0)
+                radius = self.reach[o.step - 1] + fp.circumradius
+                if o.step == self.n and st.terminal_braking:
+                    radius += st.limits.speed**2 / (2 * st.limits.deceleration)
+                pair.clear_c = (dist - radius - o.radius) / sig0
+            out.append(pair)
+        # Directions: the candidate with the largest standardised margin at the guess (both
+        # poses of the step); one direction for all steps of a static track (the one whose
+        # worst margin over the steps is largest), so that its events stay nested.
+        eps = st.support_smoothing
+        static_candidates: dict = {}
+        for i, pair in enumerate(out):
+            o = pair.obj
+            poses = guess[[o.step - 1, o.step]]
+            cands = [-tangent[i], tangent[i], normal[i], -normal[i]]
+            for pt in (poses[0, :2], poses[1, :2], poses[:, :2].mean(axis=0)):
+                diff = pt - o.mean
+                dist = float(np.hypot(*diff))
+                if dist > 1e-6:
+                    cands.append(diff / dist)
+            mid = cands[-1]
+            for ang in np.deg2rad([15, -15, 30, -30, 45, -45]):
+                c, s_ = np.cos(ang), np.sin(ang)
+                cands.append(np.array([c * mid[0] - s_ * mid[1], s_ * mid[0] + c * mid[1]]))
+            cands = np.array(cands)
+            margin = margins(cands, poses, o, fp, eps)
+            pair.direction = cands[int(np.argmax(margin))]
+            if o.unit in self.static:
+                static_candidates.setdefault(o.unit, []).append((i, cands))
+        for items in static_candidates.values():
+            cands = np.vstack([c for _, c in items])
+            worst = np.full(len(cands), np.inf)
+            for i, _ in items:
+                o = out[i].obj
+                worst = np.minimum(worst, margins(cands, guess[[o.step - 1, o.step]], o, fp,
+                                                   eps))
+            d = cands[int(np.argmax(worst))]
+            for i, _ in items:
+                out[i].direction = d
+        for pair in out:
+            pair.sigma, u = z_direction(pair.obj.chol, pair.direction)
+            pair.key = (pair.obj.unit, direction_key(u))
+        self._admit_clear(out)
+        return out
+
+    def _admit_clear(self, pairs):
+        cap = self.settings.clear_fraction * self.budget
+        order = sorted(range(len(pairs)), key=lambda i: pairs[i].obj.presence
+                       * float(tail(pairs[i].clear_c)))
+        # Identical events (a static object's steps) count once: per event, the largest
+        # presence times the tail of the smallest threshold (as clear_cost computes).
+        events: dict = {}
+        spent = 0.0
+        for i in order:
+            p = pairs[i]
+            if not np.isfinite(p.clear_c):
+                continue
+            key = event_key(p)
+            pmax, cmin = events.get(key, (0.0, np.inf))
+            old = pmax * float(tail(cmin)) if pmax > 0 else 0.0
+            pmax, cmin = max(pmax, p.obj.presence), min(cmin, p.clear_c)
+            new = pmax * float(tail(cmin))
+            if spent + new - old <= cap:
+                spent += new - old
+                events[key] = (pmax, cmin)
+                p.mode = "clear"
+
+    def fallback_poses(self):
+        """Straight braking from the state at the deceleration limit."""
+        return straight_braking_poses(self.state[:3], self.state[3],
+                                      self.settings.limits.deceleration, self.n, self.dt)
+
+
+def margins(cands, poses, o, footprint, eps) -> np.ndarray:
+    """Standardised margin ``min_j (d'(p_j - m) - supp(d, theta_j) - r) / sigma_d`` of each
+    candidate direction (C, 2) at the poses (2, 3) of a step."""
+    sig = np.sqrt(np.einsum("ci,ij,cj->c", cands, o.cov, cands) + 1e-12)
+    out = np.full(len(cands), np.inf)
+    for pose in poses:
+        supp = support(cands.T, pose[2], footprint, eps)
+        out = np.minimum(out, cands @ (pose[:2] - o.mean) - supp - o.radius)
+    return out / sig
+
+
+def event_key(p) -> tuple:
+    """Clear events of one object that are the same event: same detection values."""
+    return (p.obj.unit, tuple(np.round(p.obj.mean, 9)), tuple(np.round(p.obj.cov.ravel(), 12)))
+
+
+def clear_cost(members) -> float:
+    """Nested clear events of one object: the direction differs per step unless the object
+    is static, so they are added (Boole) except for identical ones."""
+    if not members:
+        return 0.0
+    by_event: dict = {}
+    for p in members:
+        by_event.setdefault(event_key(p), []).append(p)
+    total = 0.0
+    for group in by_event.values():
+        total += max(p.obj.presence for p in group) * float(tail(min(p.clear_c for p in group)))
+    return min(total, 1.0)
+
+
+def constrained_groups(pairs):
+    buckets: dict = {}
+    for i, p in enumerate(pairs):
+        if p.mode == "constrained":
+            buckets.setdefault(p.key, []).append(i)
+    return list(buckets.values())
+
+

@@ -1,0 +1,185 @@
+"""The NLP of the MPC (casadi, multiple shooting), built and compiled once per problem size.
+
+Everything that changes between frames is a parameter or a bound, so the sparsity never
+changes and the casadi functions and ipopt solvers are kept across calls
+(:func:`mpc_program`).
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from calperun_plan.cache import BoundedCache
+from calperun_plan.mpc_settings import MPCSettings
+from calperun_plan.trajectories import Footprint
+
+
+def support(n, theta, footprint: Footprint, eps):
+    """How far the footprint at heading ``theta`` reaches along ``-n`` from its centre (casadi
+    or numpy; ``eps > 0`` smooths ``|.|`` from above, ``eps = 0`` is exact)."""
+    lib = ca if isinstance(theta, ca.SX | ca.MX) else np
+    c, s = lib.cos(theta), lib.sin(theta)
+    along = n[0] * c + n[1] * s
+    across = -n[0] * s + n[1] * c
+    return (footprint.length / 2 * lib.sqrt(along**2 + eps**2)
+            + footprint.width / 2 * lib.sqrt(across**2 + eps**2))
+
+
+class MPCProgram:
+    """The NLP for one problem size, compiled once.
+
+    Object-steps sit in ``slots`` per step; an object keeps its slot over its steps, so the
+    tightenings of a nested group are chained by equalities ``y[k+1, j] = y[k, j]`` whose
+    bounds are opened (to +-inf) where the chain breaks. The budget charges ``w_i Q(y_i)`` with
+    ``w_i`` the group's largest presence at its first slot and 0 elsewhere. Everything that
+    changes between frames is a parameter or a bound, so the sparsity never changes.
+    """
+
+    def __init__(self, n, dt, slots, settings: MPCSettings):
+        self.n, self.dt, self.slots = n, dt, slots
+        veh, lim, w = settings.vehicle, settings.limits, settings.weights
+        fp = veh.footprint
+        lr = veh.wheelbase / 2
+        n_pairs = n * slots
+        self.n_pairs = n_pairs
+
+        X = ca.SX.sym("X", 4, n + 1)
+        U = ca.SX.sym("U", 2, n)
+        Y = ca.SX.sym("Y", n_pairs)
+        E = ca.SX.sym("E", n_pairs)
+        UU = ca.SX.sym("UU", 1)
+        self.sizes = [4 * (n + 1), 2 * n, n_pairs, n_pairs, 1]
+        z = ca.vertcat(ca.vec(X), ca.vec(U), Y, E, UU)
+
+        x0 = ca.SX.sym("x0", 4)
+        u_prev = ca.SX.sym("u_prev", 2)
+        ref = ca.SX.sym("ref", 7, n)  # q (2), t (2), theta_ref, v_ref, s(q) per step 1..N
+        pair = ca.SX.sym("pair", 7, n_pairs)  # n (2), m (2), r, sigma, risk weight
+        scal = ca.SX.sym("scal", 7)  # budget_left/b, 1/b, maj value, left, right, anchor, s0_N
+        p = ca.vertcat(x0, u_prev, ca.vec(ref), ca.vec(pair), scal)
+
+        def f(x, u):
+            beta = ca.atan(lr / veh.wheelbase * ca.tan(u[1]))
+            return ca.vertcat(x[3] * ca.cos(x[2] + beta), x[3] * ca.sin(x[2] + beta),
+                              x[3] / lr * ca.sin(beta), u[0])
+
+        def rk4(x, u, h):
+            k1 = f(x, u)
+            k2 = f(x + h / 2 * k1, u)
+            k3 = f(x + h / 2 * k2, u)
+            k4 = f(x + h * k3, u)
+            return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+        g, lbg, ubg = [], [], []
+
+        def add(expr, lo, hi):
+            g.append(expr)
+            lbg.extend([lo] * expr.shape[0])
+            ubg.extend([hi] * expr.shape[0])
+
+        add(X[:, 0] - x0, 0.0, 0.0)
+        for k in range(n):
+            xk = X[:, k]
+            for _ in range(2):  # two RK4 sub-steps per step
+                xk = rk4(xk, U[:, k], dt / 2)
+            add(X[:, k + 1] - xk, 0.0, 0.0)
+        eps = settings.support_smoothing
+        # Where the ego would stop braking at the limit from its final state.
+        stop_dist = X[3, n] ** 2 / (2 * lim.deceleration)
+        p_stop = X[0:2, n] + stop_dist * ca.vertcat(ca.cos(X[2, n]), ca.sin(X[2, n]))
+        for i in range(n_pairs):
+            k = i // slots + 1  # step k spans poses k-1 and k
+            nv, m, r, sig = pair[0:2, i], pair[2:4, i], pair[4, i], pair[5, i]
+            points = [(X[0:2, k - 1], X[2, k - 1]), (X[0:2, k], X[2, k])]
+            if k == n and settings.terminal_braking:
+                points.append((p_stop, X[2, n]))  # safety beyond the horizon (not claimed)
+            for pj, th in points:
+                add(ca.dot(nv, pj - m) - support(nv, th, fp, eps) - r - sig * Y[i] + E[i],
+                    0.0, ca.inf)
+        self.chain_start = len(lbg)
+        for i in range(n_pairs - slots):  # y of slot j at step k+1 minus at step k
+            add(Y[i + slots] - Y[i], -ca.inf, ca.inf)
+        self.chain_end = len(lbg)
+        cost = 0
+        for k in range(1, n + 1):
+            q, t = ref[0:2, k - 1], ref[2:4, k - 1]
+            nrm = ca.vertcat(-t[1], t[0])
+            lat = ca.dot(nrm, X[0:2, k] - q)
+            add(lat, -lim.lateral_deviation, lim.lateral_deviation)
+            cost += w.lateral * lat**2 + w.heading * (X[2, k] - ref[4, k - 1]) ** 2
+            cost += w.speed * (X[3, k] - ref[5, k - 1]) ** 2
+            # Progress along the path at every step (arc length of the reference point plus
+            # the displacement along its tangent).
+            cost += -w.progress_all / n * (ref[6, k - 1] + ca.dot(t, X[0:2, k] - q))
+        for k in range(n):
+            prev = u_prev if k == 0 else U[:, k - 1]
+            add((U[1, k] - prev[1]) / dt, -lim.steering_rate, lim.steering_rate)
+            add(X[3, k] ** 2 * ca.tan(U[1, k]) / veh.wheelbase, -lim.lateral_acceleration,
+                lim.lateral_acceleration)
+            cost += dt * (w.acceleration * U[0, k] ** 2 + w.steering * U[1, k] ** 2)
+            cost += dt * (w.acceleration_rate * ((U[0, k] - prev[0]) / dt) ** 2
+                          + w.steering_rate * ((U[1, k] - prev[1]) / dt) ** 2)
+        # Budget, in units of the budget (scal[1] = 1 / budget).
+        risk = ca.dot(pair[6, :].T, 0.5 * (1 - ca.erf(Y / np.sqrt(2))))
+        add(risk * scal[1] + UU - scal[0], -ca.inf, 0.0)
+        # Progress along the reference at the last step and the undetected majorant.
+        qN, tN = ref[0:2, n - 1], ref[2:4, n - 1]
+        progress = ref[6, n - 1] + ca.dot(tN, X[0:2, n] - qN)
+        add(UU - (scal[2] + scal[3] * (progress - scal[5])) * scal[1], 0.0, ca.inf)
+        add(UU - (scal[2] + scal[4] * (progress - scal[5])) * scal[1], 0.0, ca.inf)
+        cost += -w.progress * progress
+        cost += w.slack * (ca.sum1(E) + ca.sumsqr(E))
+        cost += 1e-4 * ca.sumsqr(settings.y_max - Y)  # a free tightening goes to y_max
+
+        self.lbg, self.ubg = np.array(lbg, dtype=float), np.array(ubg, dtype=float)
+        opts = {"ipopt.max_iter": settings.solver.max_iter, "ipopt.tol": settings.solver.tol,
+                "ipopt.acceptable_tol": settings.solver.acceptable_tol,
+                "ipopt.acceptable_iter": settings.solver.acceptable_iter,
+                "ipopt.max_cpu_time": settings.solver.max_cpu_time,
+                "ipopt.linear_solver": settings.solver.linear_solver,
+                "ipopt.print_level": settings.solver.print_level, "ipopt.sb": "yes",
+                "print_time": False, "error_on_fail": False}
+        self.opts = opts
+        self.nlp = {"x": z, "p": p, "f": cost, "g": ca.vertcat(*g)}
+        warm = dict(opts)
+        warm.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-4,
+                     "ipopt.warm_start_bound_push": 1e-6,
+                     "ipopt.warm_start_mult_bound_push": 1e-6})
+        try:
+            self.cold = ca.nlpsol("mpc", "ipopt", self.nlp, opts)
+            self.warm = ca.nlpsol("mpc_warm", "ipopt", self.nlp, warm)
+        except RuntimeError as exc:  # casadi reports a refused option this way
+            raise solver_option_error(settings, str(exc)) from exc
+
+    def split(self, z):
+        z = np.asarray(z).ravel()
+        out, i = [], 0
+        for size in self.sizes:
+            out.append(z[i:i + size])
+            i += size
+        X = out[0].reshape(self.n + 1, 4).T
+        U = out[1].reshape(self.n, 2).T
+        return X, U, out[2], out[3], out[4]
+
+
+_PROGRAMS = BoundedCache(16)
+
+
+def mpc_program(n, dt, slots, settings: MPCSettings) -> MPCProgram:
+    """The NLP of this size and these settings, built once (its casadi functions and ipopt
+    solvers are kept across calls)."""
+    key = (n, round(dt, 12), slots, settings.vehicle, settings.limits, settings.weights,
+           settings.solver, settings.y_max, settings.support_smoothing,
+           settings.terminal_braking)
+    return _PROGRAMS.get(key, lambda: MPCProgram(n, dt, slots, settings))
+
+
+def solver_option_error(settings: MPCSettings, message: str) -> ValueError:
+    """ipopt refused an option: a ValueError naming the ``settings.solver`` field."""
+    names = [f"solver.{f}" for f in ("linear_solver", "print_level", "max_iter", "tol",
+                                     "acceptable_tol", "acceptable_iter", "max_cpu_time")]
+    named = [n for n in names if n.split(".")[1] in message] or ["solver.linear_solver"]
+    return ValueError(f"settings.{named[0]} was refused by ipopt "
+                      f"({settings.solver!r}): {message.strip()[:300]} (ipopt's output, with "
+                      "solver.print_level > 0, says more)")
