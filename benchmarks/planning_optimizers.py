@@ -32,6 +32,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402
+import importlib  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -113,7 +114,13 @@ def main(argv=None) -> int:
     calls = {"speed": [], "mpc cold": [], "mpc warm": []}
     iters = {"speed": [], "mpc cold": [], "mpc warm": []}
     claims = []
-    # Compile the programs once (not timed: a planner on a vehicle compiles at start-up).
+    # Compile the programs once (not timed: a planner on a vehicle compiles at start-up),
+    # for every size the scenes can need where the planners say how.
+    for module in ("calperun_plan.speed_program", "calperun_plan.mpc_program"):
+        try:  # (an older checkout, run for comparison, compiles during the calls instead)
+            importlib.import_module(module).compile_sizes(N, DT)
+        except ImportError:
+            pass
     peds, und = scene(np.random.default_rng(12345))
     warm_perc = perception_at(peds, und, 0, rng)
     ref = Trajectory(constant_turn_poses(10.0, 0.0, 2 * N, DT), DT)

@@ -203,6 +203,46 @@ def anchored_majorant(s, values, anchor: float) -> Majorant:
     return Majorant(a, va, left, max(left, right))
 
 
+def anchored_majorants(s, values, anchors):
+    """:func:`anchored_majorant` of many functions on the same knots at once.
+
+    Parameters
+    ----------
+    s : array_like of shape (M,)
+        Increasing knots (M >= 2).
+    values : array_like of shape (P, M)
+    anchors : array_like of shape (P,)
+
+    Returns
+    -------
+    anchor, value, left, right : ndarray (P,)
+        As the fields of :class:`Majorant`, one per function.
+    exact : ndarray of bool (P,)
+        Whether each majorant equals its function at every knot (to 1e-9).
+    """
+    s = np.asarray(s, dtype=float)
+    v = np.asarray(values, dtype=float)
+    a = np.clip(np.asarray(anchors, dtype=float), s[0], s[-1])
+    j = np.clip(np.searchsorted(s, a, side="right") - 1, 0, len(s) - 2)
+    rows = np.arange(len(a))
+    slope = (v[rows, j + 1] - v[rows, j]) / (s[j + 1] - s[j])
+    va = v[rows, j] + slope * (a - s[j])
+    gap = s[None, :] - a[:, None]
+    lo, hi = gap < -1e-12, gap > 1e-12
+    with np.errstate(divide="ignore", invalid="ignore"):
+        chord = (v - va[:, None]) / gap
+    left = np.where(lo, chord, np.inf).min(axis=1)
+    right = np.where(hi, chord, -np.inf).max(axis=1)
+    has_lo, has_hi = lo.any(axis=1), hi.any(axis=1)
+    left = np.where(has_lo, left, 0.0)
+    right = np.where(has_hi, right, left)
+    left = np.where(has_lo, left, right)
+    right = np.maximum(left, right)
+    fitted = va[:, None] + np.maximum(left[:, None] * gap, right[:, None] * gap)
+    exact = np.max(np.abs(fitted - v), axis=1) < 1e-9
+    return a, va, left, right, exact
+
+
 # ---------------------------------------------------------------------------------------------
 @dataclass(frozen=True, eq=False)
 class ObjectStep:
@@ -265,6 +305,20 @@ def z_direction(chol: np.ndarray, d) -> tuple[float, np.ndarray]:
     g = chol.T @ np.asarray(d, dtype=float)
     sigma = float(np.hypot(g[0], g[1]))
     return sigma, g / sigma
+
+
+def z_directions(chol: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`z_direction` of many (Cholesky factor, direction) pairs: (K, 2, 2) and (K, 2)
+    -> sigma (K,), u (K, 2)."""
+    g = np.einsum("kji,kj->ki", chol, d)
+    sigma = np.hypot(g[:, 0], g[:, 1])
+    return sigma, g / sigma[:, None]
+
+
+def direction_keys(u: np.ndarray) -> list[tuple]:
+    """:func:`direction_key` of each row of ``u`` (K, 2)."""
+    return [tuple(r) for r in np.round(np.asarray(u, dtype=float) / DIRECTION_TOLERANCE)
+            .astype(np.int64).tolist()]
 
 
 def direction_key(u) -> tuple:

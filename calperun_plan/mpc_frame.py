@@ -8,11 +8,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from calperun_plan.braking import straight_braking_poses
-from calperun_plan.chance import direction_key, object_steps, tail, z_direction
+from calperun_plan.chance import direction_keys, object_steps, tail, z_directions
 from calperun_plan.mpc_program import support
 from calperun_plan.mpc_settings import MPCSettings
 from calperun_plan.plan import Plan
-from calperun_plan.reference import ReferencePath, speed_bounds
+from calperun_plan.reference import reference_path, speed_bounds
 from calperun_plan.trajectories import Trajectory
 from calperun_plan.tube import undetected_tube
 
@@ -65,7 +65,7 @@ class MPCFrame:
         self.reach = reach
         start = reference.poses[0]
         offset = float(np.hypot(*(state[:2] - start[:2])))
-        self.path = ReferencePath(reference.poses, reach[-1] + offset + 2 * fp.length + 5.0,
+        self.path = reference_path(reference.poses, reach[-1] + offset + 2 * fp.length + 5.0,
                                   0.2, back=fp.length + 10.0)
         xi0, _, _, _ = self.path.project(state[None, :2])
         self.s_start = float(xi0[0])
@@ -110,59 +110,67 @@ class MPCFrame:
         out = []
         if not self.objects:
             return out
-        means = np.stack([o.mean for o in self.objects])
-        xi, q, tangent, normal = self.path.project(means)
-        p0 = self.state[:2]
-        for o in self.objects:
-            pair = MPCEvent(o)
-            # Constant "clear" event: the footprint stays within reach + circumradius of the
-            # start, so {n'(p0 - x) <= R + r} with n from the object to the start holds.
-            d0 = p0 - o.mean
-            dist = float(np.hypot(*d0))
-            if dist > 1e-9:
-                n0 = d0 / dist
-                sig0, _ = z_direction(o.chol, n0)
-                radius = self.reach[o.step - 1] + fp.circumradius
-                if o.step == self.n and st.terminal_braking:
-                    radius += st.limits.speed**2 / (2 * st.limits.deceleration)
-                pair.clear_c = (dist - radius - o.radius) / sig0
-            out.append(pair)
+        objs = self.objects
+        means = np.stack([o.mean for o in objs])
+        chol = np.stack([o.chol for o in objs])
+        cov = np.stack([o.cov for o in objs])
+        radii = np.array([o.radius for o in objs])
+        steps = np.array([o.step for o in objs])
+        _, _, tangent, normal = self.path.project(means)
+        # Constant "clear" event: the footprint stays within reach + circumradius of the
+        # start, so {n'(p0 - x) <= R + r} with n from the object to the start holds.
+        d0 = self.state[:2] - means
+        dist = np.hypot(d0[:, 0], d0[:, 1])
+        away = dist > 1e-9
+        sig0, _ = z_directions(chol, d0 / np.where(away, dist, 1.0)[:, None])
+        radius = self.reach[steps - 1] + fp.circumradius
+        if st.terminal_braking:
+            radius = radius + np.where(steps == self.n,
+                                       st.limits.speed**2 / (2 * st.limits.deceleration), 0.0)
+        clear_c = np.where(away, (dist - radius - radii) / np.where(away, sig0, 1.0), np.inf)
+        out = [MPCEvent(o, clear_c=float(c)) for o, c in zip(objs, clear_c)]
         # Directions: the candidate with the largest standardised margin at the guess (both
         # poses of the step); one direction for all steps of a static track (the one whose
         # worst margin over the steps is largest), so that its events stay nested.
+        # Candidates: -t, t, n, -n, the unit vectors to the step's two poses and their mean
+        # (where not at the object), and rotations of the last of those by up to 45°.
         eps = st.support_smoothing
-        static_candidates: dict = {}
-        for i, pair in enumerate(out):
-            o = pair.obj
-            poses = guess[[o.step - 1, o.step]]
-            cands = [-tangent[i], tangent[i], normal[i], -normal[i]]
-            for pt in (poses[0, :2], poses[1, :2], poses[:, :2].mean(axis=0)):
-                diff = pt - o.mean
-                dist = float(np.hypot(*diff))
-                if dist > 1e-6:
-                    cands.append(diff / dist)
-            mid = cands[-1]
-            for ang in np.deg2rad([15, -15, 30, -30, 45, -45]):
-                c, s_ = np.cos(ang), np.sin(ang)
-                cands.append(np.array([c * mid[0] - s_ * mid[1], s_ * mid[0] + c * mid[1]]))
-            cands = np.array(cands)
-            margin = margins(cands, poses, o, fp, eps)
-            pair.direction = cands[int(np.argmax(margin))]
+        poses = np.stack([guess[steps - 1], guess[steps]], axis=1)  # (K, 2, 3)
+        points = np.stack([poses[:, 0, :2], poses[:, 1, :2], poses[:, :, :2].mean(axis=1)],
+                          axis=1)  # (K, 3, 2)
+        diff = points - means[:, None, :]
+        dd = np.hypot(diff[..., 0], diff[..., 1])
+        valid = dd > 1e-6
+        unit = diff / np.where(valid, dd, 1.0)[..., None]
+        mid = -normal.copy()
+        for j in range(3):  # the last valid one
+            mid = np.where(valid[:, j, None], unit[:, j], mid)
+        angles = np.deg2rad([15, -15, 30, -30, 45, -45])
+        c, s_ = np.cos(angles), np.sin(angles)
+        rot = np.stack([c * mid[:, None, 0] - s_ * mid[:, None, 1],
+                        s_ * mid[:, None, 0] + c * mid[:, None, 1]], axis=-1)  # (K, 6, 2)
+        cands = np.concatenate([np.stack([-tangent, tangent, normal, -normal], axis=1), unit,
+                                rot], axis=1)  # (K, 13, 2)
+        usable = np.concatenate([np.ones((len(objs), 4), bool), valid,
+                                 np.ones((len(objs), 6), bool)], axis=1)
+        margin = np.where(usable, _margins_many(cands, poses, means, cov, radii, fp, eps),
+                          -np.inf)
+        best = cands[np.arange(len(objs)), np.argmax(margin, axis=1)]
+        static_items: dict = {}
+        for i, o in enumerate(objs):
             if o.unit in self.static:
-                static_candidates.setdefault(o.unit, []).append((i, cands))
-        for items in static_candidates.values():
-            cands = np.vstack([c for _, c in items])
-            worst = np.full(len(cands), np.inf)
-            for i, _ in items:
-                o = out[i].obj
-                worst = np.minimum(worst, margins(cands, guess[[o.step - 1, o.step]], o, fp,
-                                                   eps))
-            d = cands[int(np.argmax(worst))]
-            for i, _ in items:
-                out[i].direction = d
-        for pair in out:
-            pair.sigma, u = z_direction(pair.obj.chol, pair.direction)
-            pair.key = (pair.obj.unit, direction_key(u))
+                static_items.setdefault(o.unit, []).append(i)
+        for items in static_items.values():
+            pool = cands[items][usable[items]]  # in item order, unusable ones left out
+            worst = np.full(len(pool), np.inf)
+            for i in items:
+                worst = np.minimum(worst, margins(pool, poses[i], objs[i], fp, eps))
+            best[items] = pool[int(np.argmax(worst))]
+        sigma, u = z_directions(chol, best)
+        keys = direction_keys(u)
+        for i, pair in enumerate(out):
+            pair.direction, pair.sigma = best[i], float(sigma[i])
+            pair.key = (pair.obj.unit, keys[i])
         self._admit_clear(out)
         return out
 
@@ -202,6 +210,22 @@ def margins(cands, poses, o, footprint, eps) -> np.ndarray:
     for pose in poses:
         supp = support(cands.T, pose[2], footprint, eps)
         out = np.minimum(out, cands @ (pose[:2] - o.mean) - supp - o.radius)
+    return out / sig
+
+
+def _margins_many(cands, poses, means, cov, radii, footprint, eps) -> np.ndarray:
+    """:func:`margins` of K object-steps at once: candidates (K, C, 2), poses (K, 2, 3)."""
+    sig = np.sqrt(np.einsum("kci,kij,kcj->kc", cands, cov, cands) + 1e-12)
+    out = np.full(cands.shape[:2], np.inf)
+    for j in range(2):
+        th = poses[:, j, 2][:, None]
+        c, s = np.cos(th), np.sin(th)
+        along = cands[..., 0] * c + cands[..., 1] * s
+        across = -cands[..., 0] * s + cands[..., 1] * c
+        supp = (footprint.length / 2 * np.sqrt(along**2 + eps**2)
+                + footprint.width / 2 * np.sqrt(across**2 + eps**2))
+        gap = np.einsum("kcd,kd->kc", cands, poses[:, j, :2] - means)
+        out = np.minimum(out, gap - supp - radii[:, None])
     return out / sig
 
 

@@ -183,3 +183,11 @@ def solver_option_error(settings: MPCSettings, message: str) -> ValueError:
     return ValueError(f"settings.{named[0]} was refused by ipopt "
                       f"({settings.solver!r}): {message.strip()[:300]} (ipopt's output, with "
                       "solver.print_level > 0, says more)")
+
+
+def compile_sizes(n: int, dt: float, slots=(2, 4, 8, 16), settings: MPCSettings | None = None):
+    """Build the NLPs (casadi functions, ipopt solvers) of these sizes now (start-up, not
+    planning time); ``slots`` are object slots per step, rounded up to powers of two."""
+    settings = MPCSettings() if settings is None else settings
+    for k in slots:
+        mpc_program(n, dt, max(2, 1 << max(int(k) - 1, 0).bit_length()), settings)

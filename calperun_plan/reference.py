@@ -14,6 +14,7 @@ from dataclasses import replace
 import numpy as np
 from scipy.spatial import cKDTree
 
+from calperun_plan.cache import BoundedCache
 from calperun_plan.risk import check_bound, check_timing
 from calperun_plan.trajectories import Trajectory
 from perception.validation import integer, positive
@@ -145,9 +146,10 @@ class ReferencePath:
         # Candidate segments: those ending at one of the k nearest samples.
         cand = np.concatenate([idx - 1, idx], axis=1).clip(0, len(a) - 1)
         j, best = self._closest(p, cand)
-        # A segment not among the candidates has both ends farther than the k-th nearest
-        # sample, so its points are at least (k-th distance - half the longest segment) away.
-        unsure = dist[:, -1] - 0.5 * self._max_seg <= best
+        # A segment not among the candidates has both ends at least the k-th nearest sample's
+        # distance r away, so its points are at least sqrt(r² - (longest segment / 2)²) away.
+        floor = np.sqrt(np.maximum(dist[:, -1] ** 2 - 0.25 * self._max_seg**2, 0.0))
+        unsure = floor <= best
         if k < len(self.xy) and unsure.any():
             rows = np.flatnonzero(unsure)
             full = np.broadcast_to(np.arange(len(a)), (len(rows), len(a)))
@@ -168,6 +170,23 @@ class ReferencePath:
         pick = np.argmin(d2, axis=1)
         rows = np.arange(len(p))
         return cand[rows, pick].copy(), np.sqrt(d2[rows, pick])
+
+
+_PATHS = BoundedCache(16)
+
+
+def reference_path(poses, length: float, spacing: float = 0.2,
+                   back: float = 10.0) -> ReferencePath:
+    """:class:`ReferencePath` of ``poses``, reused across calls along the same path.
+
+    The length is rounded up to a multiple of 10 m (the straight extension beyond what a call
+    needs changes nothing it computes), so that successive frames share one path.
+    """
+    poses = np.asarray(poses, dtype=float)
+    length = 10.0 * np.ceil(length / 10.0 + 1e-9)
+    key = (poses.shape, np.round(poses, 12).tobytes(), float(length), float(spacing),
+           float(back))
+    return _PATHS.get(key, lambda: ReferencePath(poses, length, spacing, back))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -70,7 +70,7 @@ from calperun_plan.allocation import EventGroup, ObjectStepMode, allocation_risk
 from calperun_plan.braking import braking_distances
 from calperun_plan.chance import (
     TailBound,
-    anchored_majorant,
+    anchored_majorants,
     check_budget,
     inverse_tail,
     tail,
@@ -421,12 +421,13 @@ def _solve(frame: SpeedFrame, budget: float, info: dict):
     tb = st.tail
     # Initial anchors: each ahead pair's stopping point for risk budget/p, else its reach.
     anchors = np.zeros(len(pairs))
-    for i in ahead:
-        p = pairs[i]
-        x0 = min(0.5, budget / max(p.presence, 1e-300))
-        y0 = min(float(inverse_tail(max(x0, 1e-300))), tb.y_max)
-        j = int(np.searchsorted(p.g_grid, p.offset - p.sigma * y0, side="right")) - 1
-        anchors[i] = frame.grid[max(j, 0)]
+    if ahead:
+        x0 = np.minimum(0.5, budget / np.maximum([pairs[i].presence for i in ahead], 1e-300))
+        y0 = np.minimum(inverse_tail(np.maximum(x0, 1e-300)), tb.y_max)
+        for i, y in zip(ahead, y0):
+            p = pairs[i]
+            j = int(np.searchsorted(p.g_grid, p.offset - p.sigma * y, side="right")) - 1
+            anchors[i] = frame.grid[max(j, 0)]
     # Undetected: anchor where the corridor alone would use half the budget (the ego cannot
     # go much farther), within each step's reach.
     u_anchor = frame.smax.copy()
@@ -505,9 +506,9 @@ def _static_values(frame, shape, groups, pairs, budget, budget_left):
     # exceed the budget. Each group is bounded below by its own value, and the tail bound's
     # pieces are spread over [the smallest of them, y_max].
     ylo = np.zeros(G)
-    for g in range(len(groups)):
-        ylo[g] = min(float(inverse_tail(min(0.5, budget / max(pg[g], 1e-300)))),
-                     st.tail.y_max)
+    if groups:
+        x = np.minimum(0.5, budget / np.maximum(pg[:len(groups)], 1e-300))
+        ylo[:len(groups)] = np.minimum(inverse_tail(x), st.tail.y_max)
     la, lb = st.tail.chords(float(ylo[:len(groups)].min()) if len(groups) else 0.0)
     return {"v0": frame.v0, "vlim": frame.vlim, "acc": lim.acceleration,
             "dec": lim.deceleration, "jerk": jerk, "sig": sig, "pg": pg,
@@ -526,21 +527,24 @@ def _fill_majorants(frame, values, shape, groups, pairs, anchors, u_anchor, scal
     c_lo, c_hi = np.full(rows, -1.0), np.full(rows, -1.0)  # empty rows: -1 <= 0
     B_lo, B_hi = np.zeros(rows), np.zeros(rows)
     exact = True
-    for g, members in enumerate(groups):
-        for i in members:
-            p = pairs[i]
-            k = p.step - 1
-            row = k * G + g
-            m = anchored_majorant(frame.grid, p.g_grid, anchors[i])
-            a_lo[row], a_hi[row] = m.left, m.right
-            if k == n - 1 and frame.settings.terminal_braking:
-                # The last step's ahead constraints hold at the point where the ego would
-                # stop braking from its final speed (safety beyond the horizon; G and its
-                # majorant are nondecreasing, so this implies the step's own constraint).
-                B_lo[row], B_hi[row] = m.left, m.right
-            c_lo[row] = m.value - m.left * m.anchor - p.offset
-            c_hi[row] = m.value - m.right * m.anchor - p.offset
-            exact = exact and _is_exact(m, frame.grid, p.g_grid)
+    # Every ahead pair's G is known on the same grid: all majorants in one batch.
+    idx = [i for members in groups for i in members]
+    if idx:
+        row = np.array([(pairs[i].step - 1) * G + g for g, members in enumerate(groups)
+                        for i in members])
+        last = np.array([pairs[i].step == n for i in idx])
+        offset = np.array([pairs[i].offset for i in idx])
+        anchor, value, left, right, ok = anchored_majorants(
+            frame.grid, np.stack([pairs[i].g_grid for i in idx]), anchors[idx])
+        a_lo[row], a_hi[row] = left, right
+        if frame.settings.terminal_braking:
+            # The last step's ahead constraints hold at the point where the ego would stop
+            # braking from its final speed (safety beyond the horizon; G and its majorant are
+            # nondecreasing, so this implies the step's own constraint).
+            B_lo[row[last]], B_hi[row[last]] = left[last], right[last]
+        c_lo[row] = value - left * anchor - offset
+        c_hi[row] = value - right * anchor - offset
+        exact = bool(ok.all())
     m_lo, m_hi = np.zeros(U), np.zeros(U)
     cu_lo, cu_hi = np.zeros(U), np.zeros(U)
     tube = frame.tube

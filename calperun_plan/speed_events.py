@@ -15,8 +15,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from calperun_plan.chance import direction_key, inverse_tail, object_steps, tail, z_direction
-from calperun_plan.reference import ReferencePath, speed_bounds
+from calperun_plan.chance import (
+    direction_keys,
+    inverse_tail,
+    object_steps,
+    tail,
+    z_directions,
+)
+from calperun_plan.reference import reference_path, speed_bounds
 from calperun_plan.tube import undetected_tube
 
 if TYPE_CHECKING:
@@ -59,7 +65,7 @@ class SpeedFrame:
         # Reachable arc range per step (speed limit only, then with the curvature limit).
         smin, smax = self._reach(np.full(n_steps, limits.speed))
         braking = limits.speed**2 / (2 * limits.deceleration)
-        self.path = ReferencePath(path_poses, smax[-1] + braking + 2 * fp.length + 2 * h, h,
+        self.path = reference_path(path_poses, smax[-1] + braking + 2 * fp.length + 2 * h, h,
                                   back=fp.length + 10.0)
         start = np.concatenate([[0.0], smin[:-1]])
         kappa = self.path.max_curvature(start, smax)
@@ -121,60 +127,70 @@ class SpeedFrame:
         radii = np.array([o.radius for o in objs])
         # Footprint corners along each object's tangent and normal, for every grid pose:
         # (K, M, 4), relative to the object's projection q.
-        along = (np.einsum("mcd,kd->kmc", self.corners, tangent)
-                 - np.einsum("kd,kd->k", q, tangent)[:, None, None])
-        across = (np.einsum("mcd,kd->kmc", self.corners, normal)
-                  - np.einsum("kd,kd->k", q, normal)[:, None, None])
-        hi_all = along.max(axis=2) + (radii + self.margin)[:, None]
-        lo_all = along.min(axis=2) - (radii + self.margin)[:, None]
-        across_max = across.max(axis=2) + (radii + self.margin)[:, None]
+        m = len(self.grid)
+        flat = self.corners.reshape(-1, 2)
+        along = (flat @ tangent.T).reshape(m, 4, -1)  # (M, 4, K)
+        across = (flat @ normal.T).reshape(m, 4, -1)
+        grow = radii + self.margin
+        hi_all = (along.max(axis=1) - np.einsum("kd,kd->k", q, tangent) + grow).T  # (K, M)
+        lo_all = (along.min(axis=1) - np.einsum("kd,kd->k", q, tangent) - grow).T
+        across_max = (across.max(axis=1) - np.einsum("kd,kd->k", q, normal) + grow).T
         g_all = np.maximum.accumulate(hi_all, axis=1)
+        # Every object-step at once: standard deviations and z-space directions along the
+        # tangent and the normal, reach, and the thresholds of the constant events.
+        chol = np.stack([o.chol for o in objs])
+        sig_t, u_t = z_directions(chol, tangent)
+        sig_n, u_n = z_directions(chol, normal)
+        off_t = np.einsum("kd,kd->k", tangent, means - q)
+        eta = np.abs(eta_all)
+        steps = np.array([o.step for o in objs])
+        reach = self.smax[steps - 1].copy()
+        if self.settings.terminal_braking:
+            # The last step's constraints extend to the stop after the horizon.
+            last = steps == self.n
+            reach[last] += self.vlim[-1] ** 2 / (2 * self.limits.deceleration)
+        reach_idx = np.minimum(np.searchsorted(self.grid, reach - 1e-12), m - 1)
+        rows = np.arange(len(objs))
+        reachable = np.arange(m)[None, :] <= reach_idx[:, None]  # (K, M)
+        c_oor = (off_t - g_all[rows, reach_idx]) / sig_t
+        c_beh = (np.where(reachable, lo_all, np.inf).min(axis=1) - off_t) / sig_t
+        a_slab = slab * sig_t
+        window = (reachable & (lo_all <= (off_t + a_slab)[:, None])
+                  & (hi_all >= (off_t - a_slab)[:, None]))
+        # Grow the window by one grid point each side: the footprint moves continuously.
+        grown = window.copy()
+        grown[:, 1:] |= window[:, :-1]
+        grown[:, :-1] |= window[:, 1:]
+        grown &= reachable
+        has_window = grown.any(axis=1)
+        lmax = np.where(grown, across_max, -np.inf).max(axis=1)
+        c_lat = np.where(has_window, (eta - lmax) / sig_n, np.inf)
+        presence = np.array([o.presence for o in objs])
+        q_slab = float(tail(slab))
+        costs = np.stack([presence * tail(c_oor),
+                          presence * np.where(has_window, q_slab + q_slab + tail(c_lat),
+                                              q_slab + q_slab),
+                          presence * tail(c_beh)], axis=1)  # CONSTANT_MODES order
+        best = np.argmin(costs, axis=1)
+        best_cost = costs[rows, best]
+        key_t, key_mt, key_mn = (direction_keys(u) for u in (u_t, -u_t, -u_n))
         pairs = []
         for i, o in enumerate(objs):
-            t, n = tangent[i], normal[i]
-            eta = abs(float(eta_all[i]))
-            sig_t, u_t = z_direction(o.chol, t)
-            sig_n, u_n = z_direction(o.chol, n)
-            off_t = float(t @ (o.mean - q[i]))
-            hi, lo, g = hi_all[i], lo_all[i], g_all[i]
-            kk = o.step - 1
-            reach = self.smax[kk]
-            if kk == self.n - 1 and self.settings.terminal_braking:
-                # The last step's constraints extend to the stop after the horizon.
-                reach += self.vlim[kk] ** 2 / (2 * self.limits.deceleration)
-            reach_idx = int(np.searchsorted(self.grid, reach - 1e-12))
-            reach_idx = min(reach_idx, len(self.grid) - 1)
-            p = o.presence
-            pair = ObjectEvent(o.unit, o.step, p, obj=o, tangent=t)
+            pair = ObjectEvent(o.unit, o.step, float(presence[i]), obj=o, tangent=tangent[i])
             # Constant events; c is the standardised threshold of {u'z >= c}.
-            options = {
-                "out_of_reach": [(("ahead",) + direction_key(-u_t),
-                                  (off_t - g[reach_idx]) / sig_t)],
-                "behind": [(("behind",) + direction_key(u_t),
-                            (lo[: reach_idx + 1].min() - off_t) / sig_t)],
-            }
-            a_slab = slab * sig_t
-            reachable = slice(0, reach_idx + 1)
-            window = (lo[reachable] <= off_t + a_slab) & (hi[reachable] >= off_t - a_slab)
-            # Grow the window by one grid point each side: the footprint moves continuously.
-            window = np.convolve(window, np.ones(3), mode="same") > 0
-            lat_terms = [(("slab-",) + direction_key(-u_t), slab), (("slab+",) + direction_key(u_t),
-                                                                    slab)]
-            if window.any():
-                lmax = across_max[i, : reach_idx + 1][window].max()
-                lat_terms.append((("lateral",) + direction_key(-u_n), (eta - lmax) / sig_n))
-            options["lateral"] = lat_terms
-            best, best_cost = None, np.inf
-            for mode in CONSTANT_MODES[:-1]:
-                cost = p * float(sum(tail(c) for _, c in options[mode]))
-                if cost < best_cost - 1e-300:
-                    best, best_cost = mode, cost
-            if p <= best_cost:
-                best, best_cost = "ignored", p
-            options["ignored"] = []
-            pair.mode = best
-            pair.terms = options[best]
-            pair.const_cost = best_cost
+            mode = CONSTANT_MODES[best[i]]
+            if presence[i] <= best_cost[i]:
+                pair.mode, pair.terms, pair.const_cost = "ignored", [], float(presence[i])
+            else:
+                if mode == "out_of_reach":
+                    terms = [(("ahead",) + key_mt[i], float(c_oor[i]))]
+                elif mode == "behind":
+                    terms = [(("behind",) + key_t[i], float(c_beh[i]))]
+                else:
+                    terms = [(("slab-",) + key_mt[i], slab), (("slab+",) + key_t[i], slab)]
+                    if has_window[i]:
+                        terms.append((("lateral",) + key_mn[i], float(c_lat[i])))
+                pair.mode, pair.terms, pair.const_cost = mode, terms, float(best_cost[i])
             pairs.append(pair)
         self._assign_constant_modes(pairs)
         # An object's out-of-reach events are the ahead events at the step's reach: for an
@@ -216,32 +232,40 @@ class SpeedFrame:
         angles = np.deg2rad([0, 15, -15, 30, -30, 45, -45, 60, -60, 75, -75])
         tb = self.settings.tail
         flat = self.corners.reshape(-1, 2)
+        c, s_ = np.cos(angles), np.sin(angles)
         for members in units.values():
             t = pairs[members[0]].tangent
-            c, s_ = np.cos(angles), np.sin(angles)
             dirs = np.stack([c * t[0] - s_ * t[1], s_ * t[0] + c * t[1]], axis=1)  # (C, 2)
             # Farthest corner along each direction, per grid point, then its running max.
             reach = np.maximum.accumulate((flat @ dirs.T).reshape(len(self.grid), 4, -1)
                                           .max(axis=1), axis=0)  # (M, C)
-            for i in members:
+            objs = [pairs[i].obj for i in members]
+            chol = np.stack([o.chol for o in objs])
+            mean = np.stack([o.mean for o in objs])
+            radius = np.array([o.radius for o in objs])
+            x = np.minimum(0.5, self.budget / np.maximum([o.presence for o in objs], 1e-300))
+            y = np.minimum(inverse_tail(x), tb.y_max)
+            g = np.einsum("pji,cj->pci", chol, dirs)
+            sig = np.hypot(g[..., 0], g[..., 1])  # (P, C)
+            limit = mean @ dirs.T - (radius + self.margin)[:, None] - sig * y[:, None]
+            smax = self.smax[[o.step - 1 for o in objs]]
+            best = np.zeros(len(objs), dtype=int)
+            best_cap = np.full(len(objs), -np.inf)
+            for j in range(len(dirs)):  # first candidate that gets more than 1 nm farther
+                idx = np.searchsorted(reach[:, j], limit[:, j], side="right") - 1
+                cap = np.minimum(np.where(idx >= 0, self.grid[np.maximum(idx, 0)], -1.0), smax)
+                better = cap > best_cap + 1e-9
+                best[better], best_cap[better] = j, cap[better]
+            d = dirs[best]
+            sig_d, u = z_directions(chol, d)
+            keys = direction_keys(-u)
+            for n_, i in enumerate(members):
                 p = pairs[i]
-                o = p.obj
-                x = min(0.5, self.budget / max(o.presence, 1e-300))
-                y = min(float(inverse_tail(x)), tb.y_max)
-                best, best_cap = 0, -np.inf
-                for j, d in enumerate(dirs):
-                    sig, _ = z_direction(o.chol, d)
-                    limit = float(d @ o.mean) - o.radius - self.margin - sig * y
-                    idx = int(np.searchsorted(reach[:, j], limit, side="right")) - 1
-                    cap = min(self.grid[idx] if idx >= 0 else -1.0, self.smax[o.step - 1])
-                    if cap > best_cap + 1e-9:
-                        best, best_cap = j, cap
-                d = dirs[best]
-                sig, u = z_direction(o.chol, d)
                 # collision ⊆ {d'(x - m) <= G(s)}, G = farthest grown footprint along d.
-                p.g_grid = reach[:, best] - float(d @ o.mean) + o.radius + self.margin
-                p.sigma, p.offset, p.ahead_key = sig, 0.0, direction_key(-u)
-                p.direction = d
+                p.g_grid = (reach[:, best[n_]] - float(d[n_] @ mean[n_]) + radius[n_]
+                            + self.margin)
+                p.sigma, p.offset, p.ahead_key = float(sig_d[n_]), 0.0, keys[n_]
+                p.direction = d[n_]
 
     def _assign_constant_modes(self, pairs):
         """Admit constant events, cheapest object-step first, while all admitted events
@@ -254,16 +278,21 @@ class SpeedFrame:
         for p in pairs:
             p.candidate, p.mode = p.mode, "ahead"
         spent = 0.0
-        groups: dict = {}
+        groups: dict = {}  # key -> (p_max, smallest threshold per term) of admitted members
         for i in order:
             p = pairs[i]
             key = (p.unit, p.candidate, tuple(k for k, _ in p.terms))
-            members = groups.get(key, [])
-            old = group_cost([pairs[j] for j in members], p.candidate)
-            new = group_cost([pairs[j] for j in members] + [p], p.candidate)
+            if key in groups:
+                pmax, cmin = groups[key]
+                old = _union_cost(pmax, cmin, p.candidate)
+                pmax = max(pmax, p.presence)
+                cmin = [min(a, c) for a, (_, c) in zip(cmin, p.terms)]
+            else:
+                old, pmax, cmin = 0.0, p.presence, [c for _, c in p.terms]
+            new = _union_cost(pmax, cmin, p.candidate)
             if spent + new - old <= cap:
                 spent += new - old
-                groups[key] = members + [i]
+                groups[key] = (pmax, cmin)
                 p.mode = p.candidate
 
 
@@ -273,15 +302,15 @@ def group_cost(members, mode) -> float:
     if not members:
         return 0.0
     pmax = max(p.presence for p in members)
+    n_terms = len(members[0].terms)
+    return _union_cost(pmax, [min(p.terms[j][1] for p in members) for j in range(n_terms)],
+                       mode)
+
+
+def _union_cost(pmax: float, thresholds, mode: str) -> float:
     if mode == "ignored":
         return pmax
-    n_terms = len(members[0].terms)
-    cost = pmax * sum(float(tail(min(p.terms[j][1] for p in members))) for j in range(n_terms))
-    return min(cost, 1.0)
-
-
-_CORRIDORS: dict = {}
-
+    return min(pmax * sum(float(tail(c)) for c in thresholds), 1.0)
 
 
 def constant_groups(pairs):

@@ -135,6 +135,12 @@ class SpeedProgram:
                                float(sol.obj_val + offset), int(sol.iterations),
                                float(sol.solve_time))
 
+    def compile(self) -> None:
+        """Compile now (cvxpy canonicalisation, once per program), e.g. at start-up, so that
+        no planning call pays for it."""
+        if self._compiled is None:
+            self._compile()
+
     def _compile(self):
         from cvxpy.reductions.solvers.conic_solvers.clarabel_conif import dims_to_solver_cones
 
@@ -189,3 +195,16 @@ def speed_program(n, dt, n_groups, n_und, tail_bound) -> SpeedProgram:
 def capacity(n: int, minimum: int) -> int:
     """Round a size up to a power of two (so programs are reused across frames)."""
     return max(minimum, 1 << max(int(n) - 1, 0).bit_length())
+
+
+def compile_sizes(n: int, dt: float, groups=(4, 8, 16, 32), n_und=(1,),
+                  tail_bound: TailBound | None = None) -> None:
+    """Build and compile the programs of these sizes now (start-up, not planning time).
+
+    ``groups`` are constrained event groups (rounded up to powers of two, at least 4, as the
+    planner does), ``n_und`` the undetected charges (1 for ``"static"``, N for ``"per_step"``).
+    """
+    tail_bound = TailBound() if tail_bound is None else tail_bound
+    for g in groups:
+        for u in n_und:
+            speed_program(n, dt, capacity(g, 4), u, tail_bound).compile()

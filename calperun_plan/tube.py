@@ -17,7 +17,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import shapely
-from shapely.geometry import LineString
 
 from calperun_plan.cache import BoundedCache
 from calperun_plan.chance import Majorant, anchored_majorant
@@ -126,9 +125,10 @@ def undetected_tube(perception, path, start: float, length: float, footprint: Fo
     timesteps = tuple(sorted({int(t) for t in timesteps}))
     # p_uo only grows with the region, so one query of a region around everything the ego
     # can sweep (the path to the last stop, grown by the footprint's circumradius) tells
-    # whether there is any undetected mass to charge.
+    # whether there is any undetected mass to charge (a box around it: any superset will do).
     pts = path.pose(np.linspace(stops[0], stops[-1], 4 * len(stops)))[:, :2]
-    around = LineString(pts).buffer(footprint.circumradius + margin)
+    grow = footprint.circumradius + margin
+    around = shapely.box(*(pts.min(axis=0) - grow), *(pts.max(axis=0) + grow))
     if all(float(perception.undetected(around, t)) == 0.0 for t in timesteps):
         return None
     regions, region_set = stop_corridors(path.pose(stops), footprint)

@@ -8,6 +8,7 @@ from scipy.optimize import brentq
 from calperun_plan.chance import (
     TailBound,
     anchored_majorant,
+    anchored_majorants,
     check_budget,
     direction_key,
     inverse_tail,
@@ -95,6 +96,24 @@ def test_anchored_majorant_bounds_monotone_piecewise_linear_functions(seed):
         assert np.all(m(dense) >= f - 1e-9)
         assert m(anchor) == pytest.approx(np.interp(anchor, knots, values), abs=1e-12)
         assert m.left <= m.right  # convex
+
+
+def test_batched_majorants_equal_the_one_at_a_time_reference():
+    rng = np.random.default_rng(3)
+    knots = np.cumsum(rng.uniform(0.1, 2.0, 30))
+    values = np.cumsum(rng.exponential(1.0, (12, 30)) * (rng.random((12, 30)) < 0.5), axis=1)
+    values[3] = 2.0 + 0.25 * knots  # linear: exact
+    anchors = np.concatenate([[knots[0] - 1.0, knots[-1] + 1.0, knots[5]],
+                              rng.uniform(knots[0], knots[-1], 9)])
+    anchor, value, left, right, exact = anchored_majorants(knots, values, anchors)
+    for i in range(len(anchors)):
+        m = anchored_majorant(knots, values[i], anchors[i])
+        assert anchor[i] == m.anchor
+        assert value[i] == pytest.approx(m.value, abs=1e-12)
+        assert left[i] == pytest.approx(m.left, rel=1e-12, abs=1e-12)
+        assert right[i] == pytest.approx(m.right, rel=1e-12, abs=1e-12)
+        assert exact[i] == bool(np.max(np.abs(m(knots) - values[i])) < 1e-9)
+    assert exact[3] and not exact.all()
 
 
 def test_anchored_majorant_is_exact_for_linear_and_tangent_for_concave():

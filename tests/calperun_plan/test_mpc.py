@@ -226,6 +226,99 @@ def test_iteration_limit_gives_a_fallback_not_an_exception(monkeypatch):
     check_plan(plan)
 
 
+def simulate_bicycle(state, controls, dt, wheelbase=2.8):
+    """The documented kinematic bicycle (reference point at the centre, l_r = L / 2), two RK4
+    sub-steps per step: the states the controls drive from ``state``."""
+    lr = wheelbase / 2
+
+    def f(x, u):
+        beta = np.arctan(lr / wheelbase * np.tan(u[1]))
+        return np.array([x[3] * np.cos(x[2] + beta), x[3] * np.sin(x[2] + beta),
+                         x[3] / lr * np.sin(beta), u[0]])
+
+    xs = [np.asarray(state, dtype=float)]
+    for u in controls.T:
+        x = xs[-1]
+        for _ in range(2):
+            h = dt / 2
+            k1 = f(x, u)
+            k2 = f(x + h / 2 * k1, u)
+            k3 = f(x + h / 2 * k2, u)
+            k4 = f(x + h * k3, u)
+            x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        xs.append(x)
+    return np.array(xs).T
+
+
+def test_above_the_speed_limit_starts_from_the_state_and_brakes_at_the_limit():
+    # 14 m/s with a 10 m/s limit on an empty road: the plan starts from the state, brakes at
+    # 6 m/s² until under the limit, and its states are what its controls drive.
+    perc = Perception([[] for _ in range(21)], dt=0.5)
+    state = np.array([0.0, 0.0, 0.0, 14.0])
+    plan = plan_mpc(perc, state, reference(), 0.05)
+    X, U = plan.info["states"], plan.info["controls"]
+    assert plan.status == "ok" and plan.info["source"] == "mpc"
+    np.testing.assert_allclose(X[:, 0], state, atol=1e-6)
+    np.testing.assert_allclose(X[3, 1], 11.0, atol=1e-3)
+    assert np.all(X[3] <= np.maximum(10.0, 14.0 - 6.0 * 0.5 * np.arange(21)) + 1e-6)
+    assert np.all(U[0] >= -6.0 - 1e-9)
+    np.testing.assert_allclose(simulate_bicycle(state, U, 0.5), X, atol=1e-4)
+
+
+@pytest.fixture
+def failing_ipopt(monkeypatch):
+    real = mpc_module.mpc_program
+
+    def raising(**kwargs):
+        raise RuntimeError("injected ipopt failure")
+
+    def patched(*args, **kwargs):
+        prog = copy.copy(real(*args, **kwargs))
+        prog.cold = prog.warm = raising
+        return prog
+
+    monkeypatch.setattr(mpc_module, "mpc_program", patched)
+
+
+def test_guide_plan_starts_from_the_state_or_the_fallback_says_why(failing_ipopt):
+    perc = Perception([[] for _ in range(21)], dt=0.5)
+    # Above the limit: the guide brakes from the state's speed (not from the limit).
+    fast = plan_mpc(perc, [0.0, 0.0, 0.0, 14.0], reference(), 0.05)
+    assert fast.status == "ok" and fast.info["source"] == "speed profile"
+    assert fast.info["speeds"][0] == pytest.approx(14.0 - 6.0 * 0.25, abs=1e-4)
+    # A small heading error: the guide is the reference turned onto the state.
+    state = np.array([0.0, 0.0, 0.01, 10.0])
+    plan = plan_mpc(perc, state, reference(), 0.05)
+    assert plan.status == "ok" and plan.info["source"] == "speed profile"
+    np.testing.assert_allclose(plan.trajectory.poses[0], state[:3], atol=1e-9)
+    # Far from the reference's heading: no plan that follows the path starts here; brake.
+    state = np.array([0.0, 0.0, 0.6, 10.0])
+    plan = plan_mpc(perc, state, reference(), 0.05)
+    assert plan.status == "fallback" and plan.trajectory.braking
+    assert "guide is not feasible from the state" in plan.info["fallback_reason"]
+    assert "injected" in plan.info["fallback_reason"]
+    np.testing.assert_allclose(plan.trajectory.poses[0], state[:3])
+    d = plan.trajectory.poses[-1, :2]
+    assert np.arctan2(d[1], d[0]) == pytest.approx(0.6)  # straight along its own heading
+
+
+def test_bad_warm_starts_and_solver_options_name_the_argument():
+    perc = static_object()
+    plan = plan_mpc(perc, START, reference(), 0.05)
+    state = plan.info["states"][:, 1]
+    info = dict(plan.info)
+    info["warm_start"] = dict(info["warm_start"], X=info["warm_start"]["X"][:, :5])
+    broken = type(plan)(plan.trajectory, plan.risk, plan.status, plan.budget, info)
+    with pytest.raises(ValueError, match="warm_start"):
+        plan_mpc(perc, state, reference(), 0.05, warm_start=broken)
+    with pytest.raises(ValueError, match="warm_start"):
+        plan_mpc(perc, state, reference(), 0.05, horizon=10, warm_start=plan)
+    # ipopt of this build has no HSL solvers: refused at the first solve, named.
+    with pytest.raises(ValueError, match="solver.linear_solver"):
+        plan_mpc(perc, START, reference(), 0.05,
+                 settings=MPCSettings(solver=SolverOptions(linear_solver="ma27")))
+
+
 def test_bad_arguments():
     perc = static_object()
     with pytest.raises(ValueError, match="risk_budget"):

@@ -139,6 +139,61 @@ def test_closed_form_for_an_offset_object_with_rotated_covariance():
     assert plan.info["arc_positions"][-1] == pytest.approx(exact, rel=0.01)
 
 
+@pytest.mark.parametrize("cov", [np.diag([1.0, 0.0]), np.array([[1.0, 0.5], [0.5, 0.25]]),
+                                 np.zeros((2, 2))])
+def test_singular_covariances_give_the_closed_form(cov):
+    # Singular covariances (no lateral spread; perfectly correlated axes; no spread at all):
+    # only the x-marginal matters on a straight path, sd = sqrt(cov_xx), and a certain
+    # position (sd = 0) is a hard stop at mu - L/2 - r.
+    mu, p, budget = 40.0, 0.8, 0.05
+    per_t = [[Detection([mu, 0.0], cov, p, t=t, track_id=0)] for t in range(21)]
+    plan = optimize_speed(Perception(per_t, dt=0.5, footprint_radius=RADIUS), straight(), budget)
+    sd = np.sqrt(cov[0, 0])
+    exact = mu - FOOT.length / 2 - RADIUS - sd * stats.norm.isf(budget / p)
+    assert plan.status == "ok"
+    assert exact - 0.05 * max(sd, 0.01) - 1e-3 <= plan.info["arc_positions"][-1] <= exact + 1e-6
+    assert plan.risk.total <= budget
+
+
+def test_fast_solve_matches_cvxpys_own_solve():
+    # The program hands clarabel the compiled problem data directly; cvxpy's own
+    # Problem.solve of the same parametrised problem is the reference.
+    from calperun_plan.speed import SpeedFrame, _fill_majorants, _static_values
+    from calperun_plan.speed_events import ahead_groups
+    from calperun_plan.speed_program import SpeedProgram, capacity
+
+    perc, _ = street()
+    frame = SpeedFrame(perc, straight().poses, 20, 0.5, 10.0, SpeedLimits(), SpeedSettings(),
+                       0.05)
+    groups = ahead_groups(frame.pairs)
+    shape = (capacity(len(groups), 4), len(frame.und_timesteps))
+    values = _static_values(frame, shape, groups, frame.pairs, 0.05, 0.045)
+    anchors = np.full(len(frame.pairs), 20.0)
+    _fill_majorants(frame, values, shape, groups, frame.pairs, anchors, frame.smax.copy(), 0.05)
+    prog = SpeedProgram(20, 0.5, shape[0], shape[1], SpeedSettings().tail)
+    fast = prog.solve(values, 1e-8, 200)
+    reference = prog.solve_reference(values, 1e-8, 200)
+    assert fast.status == reference.status == cp.OPTIMAL
+    np.testing.assert_allclose(fast.s, prog.s.value, atol=1e-5)
+    np.testing.assert_allclose(fast.y, prog.y.value, atol=1e-4)
+    assert fast.objective == pytest.approx(reference.value, rel=1e-7, abs=1e-7)
+
+
+def test_above_the_speed_limit_brakes_at_the_limit_until_under_it():
+    # 16 m/s with a 10 m/s limit: the only profiles from this state brake at 6 m/s² until
+    # under the limit; step k's mean speed is then 16 - 6 (k - 1/2) dt.
+    perc = Perception([[] for _ in range(21)], dt=0.5)
+    plan = optimize_speed(perc, straight(), 0.05, initial_speed=16.0)
+    assert plan.status == "ok"
+    v, a = plan.info["speeds"], plan.info["accelerations"]
+    np.testing.assert_allclose(v[:2], [16 - 6 * 0.25, 16 - 6 * 0.75], atol=1e-4)
+    assert np.all(a >= -6.0 - 1e-6)
+    assert np.all(v[3:] <= 10.0 + 1e-6)
+    assert v[-1] == pytest.approx(10.0, abs=1e-3)
+    with pytest.raises(ValueError, match="initial_speed"):
+        optimize_speed(perc, straight(), 0.05, initial_speed=1e5)  # refused, not hours
+
+
 def test_low_presence_object_is_ignored_through_the_allocation():
     # Presence 0.01 under a budget of 0.05: charging its whole presence is cheaper than any
     # tightening, so the ego drives through at the speed limit and claims 0.01.
@@ -328,6 +383,10 @@ def test_bad_arguments():
         optimize_speed(perc, straight(), 0.1, dt=0.1)
     with pytest.raises(ValueError, match="horizon"):
         optimize_speed(perc, straight(), 0.1, horizon=0)
+    with pytest.raises(TypeError, match="horizon"):
+        optimize_speed(perc, straight(), 0.1, horizon=2.5)
+    with pytest.raises(TypeError, match="initial_speed"):
+        optimize_speed(perc, straight(), 0.1, initial_speed="fast")
     with pytest.raises(ValueError, match="initial_speed"):
         optimize_speed(perc, straight(), 0.1, initial_speed=-1.0)
     with pytest.raises(ValueError, match="initial_speed"):
