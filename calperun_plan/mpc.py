@@ -67,7 +67,6 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import shapely
 
 from calperun_plan.allocation import EventGroup, ObjectStepMode, allocation_risk
 from calperun_plan.chance import TailBound, check_budget, inverse_tail, tail
@@ -91,6 +90,7 @@ from calperun_plan.reference import (
 from calperun_plan.risk import check_bound
 from calperun_plan.speed import SpeedLimits, SpeedSettings, optimize_speed
 from calperun_plan.speed_program import capacity
+from calperun_plan.sweep import swept_steps, swept_union
 from calperun_plan.trajectories import Trajectory
 from perception.validation import finite_array
 
@@ -125,13 +125,11 @@ def _claimed(problem: MPCFrame, pairs, poses):
     detected = float(sum(g.risk for g in groups))
     und_total, und_steps = 0.0, np.zeros(n)
     if problem.tube is not None:
-        traj = Trajectory(poses, problem.dt)
-        steps = traj.step_corridors(fp)
         if problem.settings.undetected == "static":
             # The union of the step corridors contains the area swept from pose 0 to N: one
             # query. Its split over steps follows the tube's risk at each step's progress
             # (first contact), scaled to the total.
-            und_total = float(problem.perception.undetected(shapely.union_all(steps), 0))
+            und_total = float(problem.perception.undetected(swept_union(poses, fp), 0))
             xi, _, _, _ = problem.path.project(poses[:, :2])
             knots = np.maximum.accumulate(problem.tube.bound(np.maximum.accumulate(xi), 0))
             shares = np.diff(knots)
@@ -140,7 +138,7 @@ def _claimed(problem: MPCFrame, pairs, poses):
             und_steps = (shares * (und_total / total_knots) if total_knots > 0
                          else np.eye(1, n)[0] * und_total)
         else:
-            for k, region in enumerate(steps, start=1):
+            for k, region in enumerate(swept_steps(poses, fp), start=1):
                 t = min(k, problem.perception.n_timesteps - 1)
                 und_steps[k - 1] = float(problem.perception.undetected(region, t))
             und_total = float(und_steps.sum())

@@ -90,6 +90,7 @@ from calperun_plan.reference import (  # noqa: F401  (registry helpers re-export
 from calperun_plan.risk import check_bound
 from calperun_plan.speed_events import SpeedFrame, ahead_groups, constant_groups
 from calperun_plan.speed_program import capacity, speed_program
+from calperun_plan.sweep import swept_steps
 from calperun_plan.trajectories import Footprint, Trajectory
 from calperun_plan.tube import stop_corridors  # noqa: F401  (public helper re-exported)
 from perception.validation import positive
@@ -268,7 +269,7 @@ class _Evaluator:
             shares[0] += knots[0]
             return total, shares * (total / knots[-1] if knots[-1] > 0 else 0.0)
         per = np.zeros(n)
-        for k, region in enumerate(trajectory.step_corridors(fp), start=1):
+        for k, region in enumerate(swept_steps(trajectory.poses, fp), start=1):
             t = min(k, self.perception.n_timesteps - 1)
             per[k - 1] = min(float(self.perception.undetected(region, t)),
                              float(f.tube.bound(float(s[k - 1]), t)))

@@ -20,7 +20,8 @@ import shapely
 
 from calperun_plan.cache import BoundedCache
 from calperun_plan.chance import Majorant, anchored_majorant
-from calperun_plan.trajectories import Footprint, Trajectory
+from calperun_plan.sweep import swept_prefixes, swept_steps
+from calperun_plan.trajectories import Footprint
 from perception.regions import RegionSet
 
 _CORRIDORS = BoundedCache(32)
@@ -38,8 +39,7 @@ def stop_corridors(poses: np.ndarray, footprint: Footprint):
     key = (np.round(poses, 9).tobytes(), footprint)
 
     def build():
-        traj = Trajectory(poses, 1.0)
-        regions = [footprint.polygon(poses[0])] + traj.prefix_corridors(footprint)
+        regions = swept_prefixes(poses, footprint)
         return regions, RegionSet(regions)
 
     return _CORRIDORS.get(key, build)
@@ -95,8 +95,7 @@ class UndetectedTube:
         base = self.regions[j]
         if s - self.stops[j] <= 1e-9:
             return base
-        step = Trajectory(path.pose([self.stops[j], s]), 1.0).step_corridors(footprint)[0]
-        return shapely.union(base, step)
+        return shapely.union(base, swept_steps(path.pose([self.stops[j], s]), footprint)[0])
 
 
 def undetected_tube(perception, path, start: float, length: float, footprint: Footprint,
