@@ -55,8 +55,10 @@ above the budget sends the NLP round again under a lowered budget.
 
 **Warm start.** The returned plan's ``info["warm_start"]`` holds the solution; passing the plan
 as ``warm_start`` to the next call shifts it by one step and starts ipopt from it (primal and
-dual), and skips the cold start's second linearisation pass. Solvers are compiled once per
-problem size and cached.
+dual), and skips the cold start's second linearisation pass. The casadi functions and ipopt
+solvers are built once per problem size and settings and kept across calls
+(:mod:`calperun_plan.mpc_program`; :func:`~calperun_plan.mpc_program.compile_sizes` builds
+them at start-up).
 
 Horizon and timing follow :func:`calperun_plan.speed.optimize_speed`: ``dt`` must equal
 ``perception.dt`` and the last prediction is held beyond the perception's horizon.
@@ -79,7 +81,7 @@ from calperun_plan.mpc_settings import (  # noqa: F401  (public names of this mo
     SolverOptions,
     Vehicle,
 )
-from calperun_plan.plan import Plan
+from calperun_plan.plan import Plan, register_planner
 from calperun_plan.reference import (
     check_dt,
     check_horizon,
@@ -184,9 +186,23 @@ def plan_mpc(perception, state, reference, risk_budget, horizon: int | None = No
 
     Raises
     ------
+    TypeError
+        For a reference that is not a Trajectory, settings that are not MPCSettings, a state
+        that is not numeric, or a warm start that is not a Plan.
     ValueError
-        For a budget outside (0, 1), NaN or badly shaped state or reference, dt different
-        from the perception's, or bad settings. Solver failures give the fallback plan.
+        For a budget outside (0, 1), NaN or badly shaped state, dt different from the
+        perception's, bad settings or an ipopt option ipopt refuses (naming the
+        ``settings.solver`` field), a state speed that braking cannot bring under the limit
+        within the horizon, or a warm start from another horizon or with malformed data.
+        Solver failures give the fallback plan.
+
+    Notes
+    -----
+    A plan is "ok" only if it is dynamically feasible from ``state``: the NLP's (whose first
+    state is ``state``; a speed above the limit is braked at the deceleration limit), or the
+    speed-profile guide moved rigidly onto the state, used only when the bicycle can drive it
+    (heading change per step within the steering limit, motion within its slip angle, within
+    the lateral-deviation limit; otherwise ``info["guide_rejected"]`` says why).
     """
     t_start = time.perf_counter()
     budget = check_budget(risk_budget)
@@ -595,10 +611,4 @@ def mpc_planner(perception, risk_budget, *, candidates=None, bound: str = "union
     return plan_mpc(perception, state, reference, risk_budget, horizon, settings=settings)
 
 
-def _register():
-    from calperun_plan.plan import register_planner
-
-    register_planner("mpc", mpc_planner)
-
-
-_register()
+register_planner("mpc", mpc_planner)

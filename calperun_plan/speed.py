@@ -52,6 +52,12 @@ After solving, the claimed risk is re-evaluated exactly for the chosen profile (
 fails, or the budget cannot be met), the plan is a braking profile along the path with
 ``status="fallback"`` and the risk it carries.
 
+Speed: the convex program is built once per (horizon, dt, number of event groups, tail bound)
+with cvxpy parameters, compiled once (DPP), and re-solved by handing clarabel the matrices the
+compiled maps give for the new parameters (:mod:`calperun_plan.speed_program`); the events are
+built in batches (:mod:`calperun_plan.speed_events`), the undetected-object tube is a
+:class:`~calperun_plan.tube.UndetectedTube` whose corridors are cached per path.
+
 Horizon and timing: step k is compared with the perception's timestep k, so ``dt`` must equal
 ``perception.dt``; for steps beyond the perception's last timestep the last prediction is held
 (``plan.info["held_steps"]`` lists them). The path is extended straight beyond its last pose
@@ -76,7 +82,7 @@ from calperun_plan.chance import (
     tail,
     unit_label,
 )
-from calperun_plan.plan import Plan
+from calperun_plan.plan import Plan, register_planner
 from calperun_plan.reference import (  # noqa: F401  (registry helpers re-exported)
     ReferencePath,
     check_dt,
@@ -323,9 +329,18 @@ def optimize_speed(perception, path, risk_budget, horizon: int | None = None,
 
     Raises
     ------
+    TypeError
+        For arguments of the wrong type (a path that is neither a Trajectory nor poses, limits
+        or settings of the wrong class, a non-integer horizon, a non-numeric speed).
     ValueError
         For a budget outside (0, 1), NaN or badly shaped inputs, a dt different from the
-        perception's, or bad settings. Solver failures never raise: they give the fallback.
+        perception's, bad settings, or an initial speed that braking cannot bring under the
+        speed limit within the horizon. Solver failures never raise: they give the fallback.
+
+    Notes
+    -----
+    An ``initial_speed`` above the speed limit is allowed: the profile then brakes at the
+    deceleration limit until it is under it (the only profiles that start from that state).
     """
     t_start = time.perf_counter()
     budget = check_budget(risk_budget)
@@ -622,10 +637,4 @@ def speed_planner(perception, risk_budget, *, candidates=None, bound: str = "uni
                           initial_speed=initial_speed, settings=settings)
 
 
-def _register():
-    from calperun_plan.plan import register_planner
-
-    register_planner("speed", speed_planner)
-
-
-_register()
+register_planner("speed", speed_planner)

@@ -115,15 +115,13 @@ class SpeedProgram:
             self._values[name] = np.asarray(v, dtype=float)
         if self._compiled is None:
             self._compile()
-        pp, cones, cols = self._compiled
-        ids = {self.params[name].id: v for name, v in self._values.items()}
-        P, q, offset, A, b = pp.apply_parameters(ids, quad_obj=True)
+        maps, cones, cols = self._compiled
+        P, q, offset, A, b = maps.apply(self._values)
         settings = clarabel.DefaultSettings()
         settings.verbose = False
         settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = tol
         settings.max_iter = max_iter
-        solver = clarabel.DefaultSolver(sparse.triu(P).tocsc(), q, (-A).tocsc(), b, cones,
-                                        settings)
+        solver = clarabel.DefaultSolver(P, q, A, b, cones, settings)
         sol = solver.solve()
         status = _STATUS.get(str(sol.status), cp.SOLVER_ERROR)
         x = np.asarray(sol.x, dtype=float)
@@ -150,7 +148,8 @@ class SpeedProgram:
         pp = data[cp.settings.PARAM_PROB]
         cols = {name: (pp.var_id_to_col[var.id], var.size)
                 for name, var in (("s", self.s), ("y", self.y), ("u", self.u))}
-        self._compiled = (pp, dims_to_solver_cones(data["dims"]), cols)
+        maps = _ParameterMaps(pp, {name: par.id for name, par in self.params.items()})
+        self._compiled = (maps, dims_to_solver_cones(data["dims"]), cols)
 
     def solve_reference(self, values: dict, tol: float, max_iter: int):
         """The same solve through cvxpy's own ``Problem.solve`` (for tests)."""
@@ -159,6 +158,71 @@ class SpeedProgram:
         self.problem.solve(solver=cp.CLARABEL, tol_gap_abs=tol, tol_gap_rel=tol, tol_feas=tol,
                            max_iter=max_iter)
         return self.problem
+
+
+class _ParameterMaps:
+    """The compiled maps from parameter values to clarabel's data (cvxpy's reduced tensors
+    of a ``ParamConeProg``), applied without cvxpy's per-solve bookkeeping.
+
+    cvxpy keeps, for A (with b as its last column) and P, a CSR matrix whose product with the
+    parameter vector is the data array of a CSC matrix of fixed pattern, and a sparse tensor
+    for q (with the objective's offset last). Clarabel takes ``-A`` (cvxpy's ``Ax + s = b``
+    convention, as cvxpy's own Clarabel interface passes it) and the upper triangle of P.
+    """
+
+    def __init__(self, pp, param_ids: dict):
+        pp.apply_parameters(quad_obj=True)  # lets cvxpy build and cache its reduced maps
+        self.n = pp.x.size
+        self.size = pp.total_param_size + 1
+        self.slots = []
+        for name, pid in param_ids.items():
+            if pid in pp.param_id_to_col:
+                self.slots.append((name, pp.param_id_to_col[pid], pp.param_id_to_size[pid]))
+        self.constant = pp.param_id_to_col[lo_constant_id()]
+        self.q = sparse.csr_matrix(pp.q)
+        self.A = self._split(pp.reduced_A, with_offset=True)
+        self.P = self._split(pp.reduced_P, with_offset=False, upper=True)
+
+    def _split(self, reduced, with_offset: bool, upper: bool = False):
+        indices, indptr, shape = reduced.problem_data_index
+        rows, cols = shape[0], self.n
+        end = indptr[cols]  # entries of the variables' columns; the offset column follows
+        keep = np.arange(end)
+        col_of = np.repeat(np.arange(cols), np.diff(indptr[:cols + 1]))
+        if upper:
+            keep = keep[indices[:end] <= col_of]
+        counts = np.bincount(col_of[keep], minlength=cols)
+        return {"mat": sparse.csr_matrix(reduced.reduced_mat), "keep": keep,
+                "indices": indices[keep].astype(np.int64),
+                "indptr": np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+                "shape": (rows, cols), "offset_rows": indices[end:indptr[cols + 1]]
+                if with_offset else None, "end": end}
+
+    def apply(self, values: dict):
+        vec = np.zeros(self.size)
+        vec[self.constant] = 1.0
+        for name, col, size in self.slots:
+            vec[col:col + size] = np.ravel(values[name], order="F")
+        qd = self.q @ vec
+        A = self._matrix(self.A, vec, negate=True)
+        b = np.zeros(self.A["shape"][0])
+        data = self.A["mat"] @ vec
+        b[self.A["offset_rows"]] = data[self.A["end"]:]
+        P = self._matrix(self.P, vec)
+        return P, qd[:self.n], float(qd[self.n]), A, b
+
+    @staticmethod
+    def _matrix(m, vec, negate: bool = False):
+        data = (m["mat"] @ vec)[m["keep"]]
+        return sparse.csc_matrix((-data if negate else data, m["indices"], m["indptr"]),
+                                 shape=m["shape"])
+
+
+def lo_constant_id():
+    """cvxpy's id of the constant column in a parameter vector."""
+    from cvxpy.lin_ops import lin_op
+
+    return lin_op.CONSTANT_ID
 
 
 _STATUS = {"Solved": cp.OPTIMAL, "AlmostSolved": cp.OPTIMAL_INACCURATE,
