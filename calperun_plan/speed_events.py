@@ -82,7 +82,8 @@ class SpeedFrame:
         m = max(int(np.ceil(top / h)), 1)
         self.grid = np.linspace(0.0, top, m + 1)
         self.grid_poses = self.path.pose(self.grid)
-        self.corners = fp.corners(self.grid_poses)  # (M, 4, 2)
+        th = self.grid_poses[:, 2]
+        self._heading_vectors = np.stack([np.cos(th), np.sin(th)], axis=1)
         kmax = float(self.path.curvature.max()) if len(self.path.curvature) else 0.0
         step = self.grid[1] - self.grid[0]
         # Linear interpolation between grid points of a corner's projection errs by at most
@@ -114,6 +115,17 @@ class SpeedFrame:
             smin[k], smax[k] = a, b
         return smin, smax
 
+    def _extent(self, dirs):
+        """For unit directions (K, 2): the footprint centre's coordinate along each at every
+        grid pose and how far the footprint reaches beyond it, ``L/2 |d'h| + W/2 |d'h_perp|``
+        (its farthest corner), both (M, K)."""
+        fp = self.settings.footprint
+        centre = self.grid_poses[:, :2] @ dirs.T
+        h = self._heading_vectors
+        reach = (fp.length / 2 * np.abs(h @ dirs.T)
+                 + fp.width / 2 * np.abs(np.stack([-h[:, 1], h[:, 0]], axis=1) @ dirs.T))
+        return centre, reach
+
     # -- detected objects ------------------------------------------------------------------
     def _pairs(self) -> list[ObjectEvent]:
         objs = self.objects
@@ -128,13 +140,12 @@ class SpeedFrame:
         # Footprint corners along each object's tangent and normal, for every grid pose:
         # (K, M, 4), relative to the object's projection q.
         m = len(self.grid)
-        flat = self.corners.reshape(-1, 2)
-        along = (flat @ tangent.T).reshape(m, 4, -1)  # (M, 4, K)
-        across = (flat @ normal.T).reshape(m, 4, -1)
+        centre_t, reach_t = self._extent(tangent)  # (M, K) each
+        centre_n, reach_n = self._extent(normal)
         grow = radii + self.margin
-        hi_all = (along.max(axis=1) - np.einsum("kd,kd->k", q, tangent) + grow).T  # (K, M)
-        lo_all = (along.min(axis=1) - np.einsum("kd,kd->k", q, tangent) - grow).T
-        across_max = (across.max(axis=1) - np.einsum("kd,kd->k", q, normal) + grow).T
+        hi_all = (centre_t + reach_t - np.einsum("kd,kd->k", q, tangent) + grow).T  # (K, M)
+        lo_all = (centre_t - reach_t - np.einsum("kd,kd->k", q, tangent) - grow).T
+        across_max = (centre_n + reach_n - np.einsum("kd,kd->k", q, normal) + grow).T
         g_all = np.maximum.accumulate(hi_all, axis=1)
         # Every object-step at once: standard deviations and z-space directions along the
         # tangent and the normal, reach, and the thresholds of the constant events.
@@ -231,14 +242,13 @@ class SpeedFrame:
                 units.setdefault(p.unit, []).append(i)
         angles = np.deg2rad([0, 15, -15, 30, -30, 45, -45, 60, -60, 75, -75])
         tb = self.settings.tail
-        flat = self.corners.reshape(-1, 2)
         c, s_ = np.cos(angles), np.sin(angles)
         for members in units.values():
             t = pairs[members[0]].tangent
             dirs = np.stack([c * t[0] - s_ * t[1], s_ * t[0] + c * t[1]], axis=1)  # (C, 2)
             # Farthest corner along each direction, per grid point, then its running max.
-            reach = np.maximum.accumulate((flat @ dirs.T).reshape(len(self.grid), 4, -1)
-                                          .max(axis=1), axis=0)  # (M, C)
+            centre, extent = self._extent(dirs)
+            reach = np.maximum.accumulate(centre + extent, axis=0)  # (M, C)
             objs = [pairs[i].obj for i in members]
             chol = np.stack([o.chol for o in objs])
             mean = np.stack([o.mean for o in objs])
@@ -249,21 +259,25 @@ class SpeedFrame:
             sig = np.hypot(g[..., 0], g[..., 1])  # (P, C)
             limit = mean @ dirs.T - (radius + self.margin)[:, None] - sig * y[:, None]
             smax = self.smax[[o.step - 1 for o in objs]]
+            # Grid index of the last point each candidate lets the ego reach (the reach is
+            # nondecreasing along the grid, so it is a count), capped by the step's reach.
+            idx = (reach[None, :, :] <= limit[:, None, :]).sum(axis=1) - 1  # (P, C)
+            cap = np.minimum(np.where(idx >= 0, self.grid[np.maximum(idx, 0)], -1.0),
+                             smax[:, None])
             best = np.zeros(len(objs), dtype=int)
             best_cap = np.full(len(objs), -np.inf)
             for j in range(len(dirs)):  # first candidate that gets more than 1 nm farther
-                idx = np.searchsorted(reach[:, j], limit[:, j], side="right") - 1
-                cap = np.minimum(np.where(idx >= 0, self.grid[np.maximum(idx, 0)], -1.0), smax)
-                better = cap > best_cap + 1e-9
-                best[better], best_cap[better] = j, cap[better]
+                better = cap[:, j] > best_cap + 1e-9
+                best[better], best_cap[better] = j, cap[better, j]
             d = dirs[best]
             sig_d, u = z_directions(chol, d)
             keys = direction_keys(-u)
+            # collision ⊆ {d'(x - m) <= G(s)}, G = farthest grown footprint along d.
+            g_grid = (reach[:, best].T - np.einsum("pd,pd->p", d, mean)[:, None]
+                      + (radius + self.margin)[:, None])
             for n_, i in enumerate(members):
                 p = pairs[i]
-                # collision ⊆ {d'(x - m) <= G(s)}, G = farthest grown footprint along d.
-                p.g_grid = (reach[:, best[n_]] - float(d[n_] @ mean[n_]) + radius[n_]
-                            + self.margin)
+                p.g_grid = g_grid[n_]
                 p.sigma, p.offset, p.ahead_key = float(sig_d[n_]), 0.0, keys[n_]
                 p.direction = d[n_]
 
