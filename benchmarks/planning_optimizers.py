@@ -7,21 +7,24 @@ low-presence detections, and a Poisson field of undetected pedestrians over the 
 0.5 s, N = 20 steps (10 s), budget 0.05, straight or gently curved reference.
 
 * ``speed``: :func:`calperun_plan.speed.optimize_speed` from the same start on each scene.
-  Reported: one cvxpy solve (parameter update + canonicalisation + clarabel; the program is
-  compiled once per size and re-solved with new parameters, DPP) and all of a call's solves
-  (majorisation passes and the try with low-presence objects ignored), clarabel's own solve
-  time (all solves), and the whole call (building the events from the perception, the
-  undetected-risk corridors, solving, exact re-evaluation).
 * ``mpc warm``: :func:`calperun_plan.mpc.plan_mpc` in closed loop: each step the world moves on
   by dt, the ego starts from the previous plan's second state and the solver is warm-started
-  from the previous plan (primal and dual). Reported: ipopt's wall time (all passes of the
-  call) and the whole call. The first (cold) step of every run is reported separately as
-  ``mpc cold``.
+  from the previous plan (primal and dual). The first (cold) step of every run, and any step
+  after a fallback or a speed-profile plan, is reported as ``mpc cold``.
+
+For each line: the solver's own time (clarabel's solve time summed over a call's solves;
+ipopt's wall time summed over a call's passes), the whole call, and the time outside the
+solver, each as median and p90 over the calls and as the median and p90 of its ratio to the
+same call's solver time (ratios are what compare across machines and loads). Programs are
+compiled before timing for every size the scenes can need (start-up work on a vehicle).
+``--claims FILE`` writes every plan's status, claimed risk and progress, to compare two
+checkouts on the same scenes.
 
 Usage::
 
     python benchmarks/planning_optimizers.py           # 10 scenes x 12 closed-loop steps
     python benchmarks/planning_optimizers.py --quick   # a smoke run
+    python benchmarks/planning_optimizers.py --claims claims.json
 """
 
 from __future__ import annotations
