@@ -260,7 +260,8 @@ class ObjectStep:
     mean : ndarray (2,)
     cov : ndarray (2, 2)
     chol : ndarray (2, 2)
-        Cholesky factor of ``cov + COV_JITTER I``: how ``z`` moves the centre.
+        Cholesky factor of ``cov + COV_JITTER I`` (:func:`location_factor`): how ``z`` moves
+        the centre.
     presence : float
         Clipped presence probability.
     radius : float
@@ -278,6 +279,31 @@ class ObjectStep:
     radius: float
 
 
+def location_factor(cov) -> np.ndarray:
+    """Lower Cholesky factor of ``cov + COV_JITTER I``, the world sampler's ``L`` (so that
+    nested events are nested in its model too).
+
+    A covariance that is singular at a large scale (e.g. perfectly correlated axes of
+    hundreds of metres) can fail that factorisation by rounding; then the jitter is raised,
+    relative to the covariance's scale, until it succeeds: the object is treated as very
+    slightly more uncertain (by at most 1e-6 of its trace), which changes its risks by as
+    little, where the sampler itself could not draw it.
+    """
+    cov = np.asarray(cov, dtype=float)
+    eye = np.eye(2)
+    try:
+        return np.linalg.cholesky(cov + COV_JITTER * eye)
+    except np.linalg.LinAlgError:
+        pass
+    scale = max(float(np.trace(cov)), 1.0)
+    for k in range(1, 7):
+        try:
+            return np.linalg.cholesky(cov + COV_JITTER * 10.0**k * scale * eye)
+        except np.linalg.LinAlgError:
+            continue
+    raise ValueError(f"cov must be positive semi-definite, got {cov.tolist()}")
+
+
 def object_steps(perception, n_steps: int) -> tuple[list[ObjectStep], list[int]]:
     """The detected objects at every planning step k = 1..N.
 
@@ -292,7 +318,7 @@ def object_steps(perception, n_steps: int) -> tuple[list[ObjectStep], list[int]]
         for i, d in enumerate(perception.objects(t)):
             unit = ("track", d.track_id) if d.track_id is not None else ("detection", t, i)
             radius = perception.footprint_radius if d.extent is None else max(d.extent.radii)
-            chol = np.linalg.cholesky(d.cov + COV_JITTER * np.eye(2))
+            chol = location_factor(d.cov)
             out.append(ObjectStep(unit, k, t, d.mean, d.cov, chol, d.presence_probability,
                                   float(radius)))
     held = [k for k in range(1, n_steps + 1) if k > last]

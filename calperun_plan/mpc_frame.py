@@ -205,7 +205,7 @@ class MPCFrame:
 def margins(cands, poses, o, footprint, eps) -> np.ndarray:
     """Standardised margin ``min_j (d'(p_j - m) - supp(d, theta_j) - r) / sigma_d`` of each
     candidate direction (C, 2) at the poses (2, 3) of a step."""
-    sig = np.sqrt(np.einsum("ci,ij,cj->c", cands, o.cov, cands) + 1e-12)
+    sig = np.sqrt(np.maximum(np.einsum("ci,ij,cj->c", cands, o.cov, cands), 0.0) + 1e-12)
     out = np.full(len(cands), np.inf)
     for pose in poses:
         supp = support(cands.T, pose[2], footprint, eps)
@@ -215,7 +215,8 @@ def margins(cands, poses, o, footprint, eps) -> np.ndarray:
 
 def _margins_many(cands, poses, means, cov, radii, footprint, eps) -> np.ndarray:
     """:func:`margins` of K object-steps at once: candidates (K, C, 2), poses (K, 2, 3)."""
-    sig = np.sqrt(np.einsum("kci,kij,kcj->kc", cands, cov, cands) + 1e-12)
+    # (d' cov d can round below zero for a singular covariance of a large scale)
+    sig = np.sqrt(np.maximum(np.einsum("kci,kij,kcj->kc", cands, cov, cands), 0.0) + 1e-12)
     out = np.full(cands.shape[:2], np.inf)
     for j in range(2):
         th = poses[:, j, 2][:, None]

@@ -12,6 +12,7 @@ from calperun_plan.chance import (
     check_budget,
     direction_key,
     inverse_tail,
+    location_factor,
     object_steps,
     tail,
     z_direction,
@@ -145,6 +146,34 @@ def test_object_steps_hold_the_last_prediction_and_name_units():
     np.testing.assert_allclose(steps[8].mean, [7.0, 0.0])
     assert steps[1].radius == 0.6 and steps[0].radius == 0.25  # largest extent radius
     assert steps[0].presence == 0.6
+
+
+def test_location_factor_is_the_samplers_and_survives_singular_covariances():
+    cov = np.array([[2.0, 0.6], [0.6, 0.5]])
+    np.testing.assert_array_equal(location_factor(cov), np.linalg.cholesky(cov + 1e-12 * np.eye(2)))
+    big = np.full((2, 2), 1e8)  # rank one at 10 km: plain Cholesky fails by rounding
+    with pytest.raises(np.linalg.LinAlgError):
+        np.linalg.cholesky(big + 1e-12 * np.eye(2))
+    L = location_factor(big)
+    np.testing.assert_allclose(L @ L.T, big, rtol=1e-6, atol=1e-6 * np.trace(big))
+    # The planners run on such an object and give a right answer. It lies on the line
+    # x - y = 40 (spread 10 km along it, a hair across it), so a plan that keeps its
+    # footprint, grown by the object's radius, on one side of the line is safe; both planners
+    # drive up to that line and stop there, claiming next to nothing.
+    from calperun_plan.mpc import plan_mpc
+    from calperun_plan.speed import optimize_speed
+    from calperun_plan.trajectories import Footprint, Trajectory, constant_turn_poses
+
+    perc = Perception([[Detection([40.0, 0.0], big, 0.8, t=t, track_id=0)] for t in range(9)],
+                      dt=0.5)
+    reference = Trajectory(constant_turn_poses(10, 0, 8, 0.5), 0.5)
+    for plan in (optimize_speed(perc, reference, 0.05),
+                 plan_mpc(perc, [0.0, 0.0, 0.0, 10.0], reference, 0.05)):
+        assert plan.status == "ok" and plan.risk.total <= 1e-12
+        corners = Footprint().corners(plan.trajectory.poses).reshape(-1, 2)
+        clearance = (40.0 - (corners[:, 0] - corners[:, 1])) / np.sqrt(2) - 0.25
+        assert clearance.min() > 0.0  # the claim is right: the object cannot be reached
+        assert clearance.min() < 2.0  # and the plan is not needlessly timid
 
 
 def test_z_direction_reproduces_the_samplers_coupling():
