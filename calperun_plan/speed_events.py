@@ -242,44 +242,53 @@ class SpeedFrame:
                 units.setdefault(p.unit, []).append(i)
         angles = np.deg2rad([0, 15, -15, 30, -30, 45, -45, 60, -60, 75, -75])
         tb = self.settings.tail
+        if not units:
+            return
         c, s_ = np.cos(angles), np.sin(angles)
-        for members in units.values():
-            t = pairs[members[0]].tangent
-            dirs = np.stack([c * t[0] - s_ * t[1], s_ * t[0] + c * t[1]], axis=1)  # (C, 2)
-            # Farthest corner along each direction, per grid point, then its running max.
-            centre, extent = self._extent(dirs)
-            reach = np.maximum.accumulate(centre + extent, axis=0)  # (M, C)
-            objs = [pairs[i].obj for i in members]
-            chol = np.stack([o.chol for o in objs])
-            mean = np.stack([o.mean for o in objs])
-            radius = np.array([o.radius for o in objs])
-            x = np.minimum(0.5, self.budget / np.maximum([o.presence for o in objs], 1e-300))
-            y = np.minimum(inverse_tail(x), tb.y_max)
-            g = np.einsum("pji,cj->pci", chol, dirs)
-            sig = np.hypot(g[..., 0], g[..., 1])  # (P, C)
-            limit = mean @ dirs.T - (radius + self.margin)[:, None] - sig * y[:, None]
-            smax = self.smax[[o.step - 1 for o in objs]]
-            # Grid index of the last point each candidate lets the ego reach (the reach is
-            # nondecreasing along the grid, so it is a count), capped by the step's reach.
-            idx = (reach[None, :, :] <= limit[:, None, :]).sum(axis=1) - 1  # (P, C)
-            cap = np.minimum(np.where(idx >= 0, self.grid[np.maximum(idx, 0)], -1.0),
-                             smax[:, None])
-            best = np.zeros(len(objs), dtype=int)
-            best_cap = np.full(len(objs), -np.inf)
-            for j in range(len(dirs)):  # first candidate that gets more than 1 nm farther
-                better = cap[:, j] > best_cap + 1e-9
-                best[better], best_cap[better] = j, cap[better, j]
-            d = dirs[best]
-            sig_d, u = z_directions(chol, d)
-            keys = direction_keys(-u)
-            # collision ⊆ {d'(x - m) <= G(s)}, G = farthest grown footprint along d.
-            g_grid = (reach[:, best].T - np.einsum("pd,pd->p", d, mean)[:, None]
-                      + (radius + self.margin)[:, None])
-            for n_, i in enumerate(members):
-                p = pairs[i]
-                p.g_grid = g_grid[n_]
-                p.sigma, p.offset, p.ahead_key = float(sig_d[n_]), 0.0, keys[n_]
-                p.direction = d[n_]
+        n_c = len(angles)
+        # Every unit's candidates at once: (U, C, 2), and per grid point the farthest corner
+        # along each, then its running max: (M, U, C).
+        t = np.stack([pairs[members[0]].tangent for members in units.values()])
+        dirs = np.stack([c * t[:, :1] - s_ * t[:, 1:], s_ * t[:, :1] + c * t[:, 1:]], axis=2)
+        centre, extent = self._extent(dirs.reshape(-1, 2))
+        reach = np.maximum.accumulate(centre + extent, axis=0).reshape(len(self.grid), -1, n_c)
+        members = [i for ms in units.values() for i in ms]
+        unit_of = np.repeat(np.arange(len(units)), [len(ms) for ms in units.values()])
+        objs = [pairs[i].obj for i in members]
+        chol = np.stack([o.chol for o in objs])
+        mean = np.stack([o.mean for o in objs])
+        radius = np.array([o.radius for o in objs])
+        x = np.minimum(0.5, self.budget / np.maximum([o.presence for o in objs], 1e-300))
+        y = np.minimum(inverse_tail(x), tb.y_max)
+        cand = dirs[unit_of]  # (P, C, 2)
+        g = np.einsum("pji,pcj->pci", chol, cand)
+        sig = np.hypot(g[..., 0], g[..., 1])  # (P, C)
+        limit = (np.einsum("pcd,pd->pc", cand, mean) - (radius + self.margin)[:, None]
+                 - sig * y[:, None])
+        smax = self.smax[[o.step - 1 for o in objs]]
+        # Grid index of the last point each candidate lets the ego reach (the reach is
+        # nondecreasing along the grid, so it is a count), capped by the step's reach.
+        own = reach[:, unit_of, :]  # (M, P, C)
+        idx = (own <= limit[None, :, :]).sum(axis=0) - 1  # (P, C)
+        cap = np.minimum(np.where(idx >= 0, self.grid[np.maximum(idx, 0)], -1.0),
+                         smax[:, None])
+        best = np.zeros(len(objs), dtype=int)
+        best_cap = np.full(len(objs), -np.inf)
+        for j in range(n_c):  # first candidate that gets more than 1 nm farther
+            better = cap[:, j] > best_cap + 1e-9
+            best[better], best_cap[better] = j, cap[better, j]
+        rows = np.arange(len(objs))
+        d = cand[rows, best]
+        sig_d, u = z_directions(chol, d)
+        keys = direction_keys(-u)
+        # collision ⊆ {d'(x - m) <= G(s)}, G = farthest grown footprint along d.
+        g_grid = (own[:, rows, best].T - np.einsum("pd,pd->p", d, mean)[:, None]
+                  + (radius + self.margin)[:, None])
+        for n_, i in enumerate(members):
+            p = pairs[i]
+            p.g_grid = g_grid[n_]
+            p.sigma, p.offset, p.ahead_key = float(sig_d[n_]), 0.0, keys[n_]
+            p.direction = d[n_]
 
     def _assign_constant_modes(self, pairs):
         """Admit constant events, cheapest object-step first, while all admitted events
