@@ -205,3 +205,39 @@ def test_swept_areas_contain_every_footprint_on_the_way(steps):
     # And not much more: within a 5 cm band of the sampled sweep (the hulls of sub-step
     # footprints fill thin gaps near the corners of a footprint turning on the spot).
     assert union.area <= shapely.union_all(footprints.ravel()).buffer(0.05).area
+
+
+@settings(max_examples=6, deadline=None, derandomize=True)
+@given(turn=st.floats(-0.1, 0.1), where=st.lists(st.floats(0.0, 1.0), min_size=1, max_size=2))
+def test_undetected_tube_bounds_the_corridor_to_any_point(turn, where):
+    # The tube's value at s must bound p_uo of the area swept from the start to s, computed
+    # here independently (the trajectories module's corridor of a densely sampled path).
+    from calperun_plan.reference import ReferencePath
+    from calperun_plan.tube import undetected_tube
+
+    path = ReferencePath(constant_turn_poses(10.0, turn, 8, 0.5), 60.0)
+    perception = Perception([[]], PoissonUndetected(box(-10, -6, 80, 6), 2e-3), dt=0.5)
+    tube = undetected_tube(perception, path, 0.0, 40.0, FOOT, [0], 1.0, 30)
+    for f in where:
+        s = 40.0 * f
+        poses = path.pose(np.linspace(0.0, s, 6))
+        corridor = Trajectory(poses, 1.0).corridor(FOOT) if s > 0 else FOOT.polygon(poses[0])
+        assert perception.undetected(corridor, 0) <= tube.bound(s, 0) + 1e-12
+
+
+def test_bounded_cache_keeps_the_most_recently_used():
+    from calperun_plan.cache import BoundedCache
+
+    cache, built = BoundedCache(2), []
+
+    def build(key):
+        return lambda: built.append(key) or key.upper()
+
+    assert cache.get("a", build("a")) == "A"
+    assert cache.get("b", build("b")) == "B"
+    assert cache.get("a", build("a")) == "A"  # a hit, and now the most recent
+    cache.get("c", build("c"))  # evicts b, the least recently used
+    assert "a" in cache and "c" in cache and "b" not in cache and len(cache) == 2
+    assert built == ["a", "b", "c"]
+    with pytest.raises(ValueError, match="maxsize"):
+        BoundedCache(0)
