@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from calperun_plan.braking import straight_braking_poses
+from calperun_plan.cache import BoundedCache
 from calperun_plan.chance import direction_keys, object_steps, tail, z_directions
 from calperun_plan.mpc_program import support
 from calperun_plan.mpc_settings import MPCSettings
@@ -15,6 +16,10 @@ from calperun_plan.plan import Plan
 from calperun_plan.reference import reference_path, speed_bounds
 from calperun_plan.trajectories import Trajectory
 from calperun_plan.tube import undetected_tube
+
+#: The MPC's own corridor cache: its stopping points start at the ego's position, which moves
+#: every frame, so its entries would only push out the speed planner's.
+_CORRIDORS = BoundedCache(4)
 
 
 @dataclass
@@ -87,7 +92,8 @@ class MPCFrame:
             min(k, perception.n_timesteps - 1) for k in range(1, self.n + 1)]
         return undetected_tube(perception, self.path, self.s_start, self.reach[-1] + 1.0,
                                st.vehicle.footprint, self.und_timesteps,
-                               st.undetected_spacing, st.undetected_points, margin=0.5)
+                               st.undetected_spacing, st.undetected_points, margin=0.5,
+                               cache=_CORRIDORS)
 
     def undetected_majorant(self, anchor):
         """(value, left, right, anchor) of the static charge, or zeros."""

@@ -27,13 +27,15 @@ from perception.regions import RegionSet
 _CORRIDORS = BoundedCache(32)
 
 
-def stop_corridors(poses: np.ndarray, footprint: Footprint):
+def stop_corridors(poses: np.ndarray, footprint: Footprint, cache: BoundedCache | None = None):
     """Corridors swept from the first pose to each pose (the footprint at the first pose
     first), as polygons and as a :class:`perception.RegionSet`.
 
-    Cached on the poses and footprint: successive frames planned along the same path reuse
-    the geometry and the RegionSet's dilations by object footprints (the costly part of an
-    undetected-object query); only the perception's answer is new.
+    Cached on the poses and footprint (in ``cache``, default a module-wide one of 32
+    entries): successive frames planned along the same path reuse the geometry and the
+    RegionSet's dilations by object footprints; only the perception's answer is new. A
+    planner whose stopping points move every frame passes a cache of its own, so that it does
+    not evict the entries of one whose points repeat.
     """
     poses = np.asarray(poses, dtype=float)
     key = (np.round(poses, 9).tobytes(), footprint)
@@ -42,7 +44,7 @@ def stop_corridors(poses: np.ndarray, footprint: Footprint):
         regions = swept_prefixes(poses, footprint)
         return regions, RegionSet(regions)
 
-    return _CORRIDORS.get(key, build)
+    return (_CORRIDORS if cache is None else cache).get(key, build)
 
 
 @dataclass(frozen=True, eq=False)
@@ -99,8 +101,8 @@ class UndetectedTube:
 
 
 def undetected_tube(perception, path, start: float, length: float, footprint: Footprint,
-                    timesteps, spacing: float, points: int,
-                    margin: float = 0.1) -> UndetectedTube | None:
+                    timesteps, spacing: float, points: int, margin: float = 0.1,
+                    cache: BoundedCache | None = None) -> UndetectedTube | None:
     """The tube along ``path`` from arc length ``start`` over ``length`` metres (and one
     spacing more), or None when the perception has no undetected mass anywhere near it.
 
@@ -118,6 +120,8 @@ def undetected_tube(perception, path, start: float, length: float, footprint: Fo
     points : int
     margin : float
         Extra width of the region checked for any undetected mass at all.
+    cache : BoundedCache, optional
+        Where the corridors are kept (see :func:`stop_corridors`).
     """
     step = max(spacing, (length + 1e-9) / (points - 1))
     stops = np.arange(start, start + length + 2 * step, step)
@@ -130,7 +134,7 @@ def undetected_tube(perception, path, start: float, length: float, footprint: Fo
     around = shapely.box(*(pts.min(axis=0) - grow), *(pts.max(axis=0) + grow))
     if all(float(perception.undetected(around, t)) == 0.0 for t in timesteps):
         return None
-    regions, region_set = stop_corridors(path.pose(stops), footprint)
+    regions, region_set = stop_corridors(path.pose(stops), footprint, cache)
     # Nested corridors: monotone up to rounding, which the running maximum removes.
     values = np.stack([np.maximum.accumulate(np.asarray(perception.undetected(region_set, t),
                                                         dtype=float)) for t in timesteps])
