@@ -203,6 +203,46 @@ def anchored_majorant(s, values, anchor: float) -> Majorant:
     return Majorant(a, va, left, max(left, right))
 
 
+def anchored_majorants(s, values, anchors):
+    """:func:`anchored_majorant` of many functions on the same knots at once.
+
+    Parameters
+    ----------
+    s : array_like of shape (M,)
+        Increasing knots (M >= 2).
+    values : array_like of shape (P, M)
+    anchors : array_like of shape (P,)
+
+    Returns
+    -------
+    anchor, value, left, right : ndarray (P,)
+        As the fields of :class:`Majorant`, one per function.
+    exact : ndarray of bool (P,)
+        Whether each majorant equals its function at every knot (to 1e-9).
+    """
+    s = np.asarray(s, dtype=float)
+    v = np.asarray(values, dtype=float)
+    a = np.clip(np.asarray(anchors, dtype=float), s[0], s[-1])
+    j = np.clip(np.searchsorted(s, a, side="right") - 1, 0, len(s) - 2)
+    rows = np.arange(len(a))
+    slope = (v[rows, j + 1] - v[rows, j]) / (s[j + 1] - s[j])
+    va = v[rows, j] + slope * (a - s[j])
+    gap = s[None, :] - a[:, None]
+    lo, hi = gap < -1e-12, gap > 1e-12
+    with np.errstate(divide="ignore", invalid="ignore"):
+        chord = (v - va[:, None]) / gap
+    left = np.where(lo, chord, np.inf).min(axis=1)
+    right = np.where(hi, chord, -np.inf).max(axis=1)
+    has_lo, has_hi = lo.any(axis=1), hi.any(axis=1)
+    left = np.where(has_lo, left, 0.0)
+    right = np.where(has_hi, right, left)
+    left = np.where(has_lo, left, right)
+    right = np.maximum(left, right)
+    fitted = va[:, None] + np.maximum(left[:, None] * gap, right[:, None] * gap)
+    exact = np.max(np.abs(fitted - v), axis=1) < 1e-9
+    return a, va, left, right, exact
+
+
 # ---------------------------------------------------------------------------------------------
 @dataclass(frozen=True, eq=False)
 class ObjectStep:
@@ -220,7 +260,8 @@ class ObjectStep:
     mean : ndarray (2,)
     cov : ndarray (2, 2)
     chol : ndarray (2, 2)
-        Cholesky factor of ``cov + COV_JITTER I``: how ``z`` moves the centre.
+        Cholesky factor of ``cov + COV_JITTER I`` (:func:`location_factor`): how ``z`` moves
+        the centre.
     presence : float
         Clipped presence probability.
     radius : float
@@ -238,6 +279,31 @@ class ObjectStep:
     radius: float
 
 
+def location_factor(cov) -> np.ndarray:
+    """Lower Cholesky factor of ``cov + COV_JITTER I``, the world sampler's ``L`` (so that
+    nested events are nested in its model too).
+
+    A covariance that is singular at a large scale (e.g. perfectly correlated axes of
+    hundreds of metres) can fail that factorisation by rounding; then the jitter is raised,
+    relative to the covariance's scale, until it succeeds: the object is treated as very
+    slightly more uncertain (by at most 1e-6 of its trace), which changes its risks by as
+    little, where the sampler itself could not draw it.
+    """
+    cov = np.asarray(cov, dtype=float)
+    eye = np.eye(2)
+    try:
+        return np.linalg.cholesky(cov + COV_JITTER * eye)
+    except np.linalg.LinAlgError:
+        pass
+    scale = max(float(np.trace(cov)), 1.0)
+    for k in range(1, 7):
+        try:
+            return np.linalg.cholesky(cov + COV_JITTER * 10.0**k * scale * eye)
+        except np.linalg.LinAlgError:
+            continue
+    raise ValueError(f"cov must be positive semi-definite, got {cov.tolist()}")
+
+
 def object_steps(perception, n_steps: int) -> tuple[list[ObjectStep], list[int]]:
     """The detected objects at every planning step k = 1..N.
 
@@ -252,7 +318,7 @@ def object_steps(perception, n_steps: int) -> tuple[list[ObjectStep], list[int]]
         for i, d in enumerate(perception.objects(t)):
             unit = ("track", d.track_id) if d.track_id is not None else ("detection", t, i)
             radius = perception.footprint_radius if d.extent is None else max(d.extent.radii)
-            chol = np.linalg.cholesky(d.cov + COV_JITTER * np.eye(2))
+            chol = location_factor(d.cov)
             out.append(ObjectStep(unit, k, t, d.mean, d.cov, chol, d.presence_probability,
                                   float(radius)))
     held = [k for k in range(1, n_steps + 1) if k > last]
@@ -265,6 +331,20 @@ def z_direction(chol: np.ndarray, d) -> tuple[float, np.ndarray]:
     g = chol.T @ np.asarray(d, dtype=float)
     sigma = float(np.hypot(g[0], g[1]))
     return sigma, g / sigma
+
+
+def z_directions(chol: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`z_direction` of many (Cholesky factor, direction) pairs: (K, 2, 2) and (K, 2)
+    -> sigma (K,), u (K, 2)."""
+    g = np.einsum("kji,kj->ki", chol, d)
+    sigma = np.hypot(g[:, 0], g[:, 1])
+    return sigma, g / sigma[:, None]
+
+
+def direction_keys(u: np.ndarray) -> list[tuple]:
+    """:func:`direction_key` of each row of ``u`` (K, 2)."""
+    return [tuple(r) for r in np.round(np.asarray(u, dtype=float) / DIRECTION_TOLERANCE)
+            .astype(np.int64).tolist()]
 
 
 def direction_key(u) -> tuple:
