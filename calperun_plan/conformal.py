@@ -73,7 +73,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import stats
+from scipy import special
 
 from calperun_plan.chance import check_budget
 from perception.validation import integer, real_number
@@ -86,6 +86,13 @@ DEFAULT_START = 0.1
 #: Requested budgets fitted by default (those of the validation sweep).
 DEFAULT_BUDGETS = (0.001, 0.01, 0.05, 0.1, 0.2)
 
+
+
+def _binomial_cdf(k, n, p):
+    """P(Bin(n, p) <= k), through scipy.special so that planning never loads scipy.stats
+    (``bdtr`` is NaN for k > n, where the probability is 1)."""
+    k, n = np.asarray(k, dtype=float), np.asarray(n)
+    return np.where(k >= n, 1.0, special.bdtr(np.minimum(k, n), n, p))
 
 def default_internal_budgets(budgets=DEFAULT_BUDGETS) -> np.ndarray:
     """The default grid of internal budgets: 40 points log-spaced from 1e-5 to the largest
@@ -110,7 +117,7 @@ def binomial_p_value(collisions, n_ok, budget) -> np.ndarray:
     n = np.asarray(n_ok)
     if np.any(k < 0) or np.any(k > n):
         raise ValueError(f"collisions must lie in [0, n_ok], got {k} of {n}")
-    return np.where(n > 0, stats.binom.cdf(k, n, budget), 1.0)
+    return np.where(n > 0, _binomial_cdf(k, n, budget), 1.0)
 
 
 def hoeffding_bentkus_p_value(mean, n, budget) -> np.ndarray:
@@ -125,7 +132,7 @@ def hoeffding_bentkus_p_value(mean, n, budget) -> np.ndarray:
              + np.where(a < 1, (1 - a) * np.log((1 - a) / (1 - b)), 0.0))
     hoeffding = np.exp(-n * h)
     # The count is rounded to 9 decimals first so that n * mean = 3 stays 3 in floating point.
-    bentkus = np.e * stats.binom.cdf(np.ceil(np.round(n * m, 9)), n, b)
+    bentkus = np.e * _binomial_cdf(np.ceil(np.round(n * m, 9)), n, b)
     return np.minimum(1.0, np.minimum(hoeffding, bentkus))
 
 

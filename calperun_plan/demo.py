@@ -22,6 +22,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from calperun_plan.sweep import ORACLE
 from calperun_plan.validate import DEFAULT_BUDGETS
 
 #: Budgets of the risk sweep: the validation's defaults.
@@ -260,11 +261,11 @@ def _calibration_summary(metrics: dict):
 def _sweep_summary(summary: list[dict], confidence: float):
     pct = int(round(100 * confidence))
     rows = [[r["method"], f"{r['budget']:g}", r["fallback_rate"], r["mean_progress"],
-             f"{r['ok_rate']:.4f} [{r['ok_rate_lo']:.4f}, {r['ok_rate_hi']:.4f}]",
-             "yes" if r["ok_within_budget"] else "NO"]
-            for r in summary if r["method"].endswith("ROQ")]
-    return (["method", "budget", "fallback", "progress [m]",
-             f"collision rate of ok plans [{pct}% CP]", "within budget"], rows)
+             r["progress_share"],
+             f"{r['ok_rate']:.4f} [{r['ok_rate_lo']:.4f}, {r['ok_rate_hi']:.4f}]", r["verdict"]]
+            for r in summary if r["method"].endswith("ROQ") or r["method"] == ORACLE]
+    return (["method", "budget", "fallback", "progress [m]", "share of oracle",
+             f"collision rate of ok plans [{pct}% CP]", "verdict"], rows)
 
 
 def _markdown(headers, rows, floatfmt=".4g") -> str:
@@ -329,16 +330,21 @@ def _report(settings, ds, calibration, planning, files, out, timings) -> str:
         f"Each test frame planned under each budget ({planning.settings['planner']} planner, "
         f"{planning.settings['bound']} bound). A plan is *ok* when it claims risk <= budget; "
         "otherwise the planner brakes (fallback). The promise checked: among ok plans the "
-        "logged collision rate is at most the budget (Clopper-Pearson interval).",
+        "logged collision rate is at most the budget (Clopper-Pearson interval). Verdict: "
+        "*held* when the interval's upper end is at most the budget, *violated* when its lower "
+        "end is above it, *not refuted* otherwise (too few plans to tell), *no plans* when "
+        "every frame fell back. The *oracle* takes, per frame, the candidate with most "
+        "progress that meets no logged pedestrian (braking when every candidate does).",
         "",
     ]
     rows = [[r["method"], f"{r['budget']:g}", r["n_ok"], r["ok_mean_claimed"], r["ok_rate"],
              f"[{r['ok_rate_lo']:.4f}, {r['ok_rate_hi']:.4f}]",
-             "yes" if r["ok_within_budget"] else "**no**", r["fallback_rate"],
-             r["mean_progress"], r["rate"]] for r in planning.sweep.summary()]
+             r["verdict"] if r["verdict"] != "violated" else "**violated**",
+             r["fallback_rate"], r["mean_progress"], r["progress_share"], r["rate"]]
+            for r in planning.sweep.summary()]
     lines += [_markdown(["method", "budget", "ok plans", "mean claimed (ok)",
                          "collision rate (ok)", f"{int(100 * planning.sweep.confidence)}% CP",
-                         "within budget", "fallback", "progress [m]",
+                         "verdict", "fallback", "progress [m]", "share of oracle",
                          "collision rate (all plans)"], rows),
               "", f"![sweep]({rel['planning_sweep']})", "",
               "## Run time", "",

@@ -10,6 +10,7 @@ import pytest
 from scipy import stats
 
 from calperun_plan.demo import QUICK, DemoSettings, _markdown, check_settings, run_demo
+from calperun_plan.sweep import ORACLE
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -115,27 +116,39 @@ def test_small_demo_run_reports_what_it_wrote(tmp_path):
     assert labels.shape == (len(test), 26)
     assert doc["settings"]["budgets"] == list(settings.budgets)
     rows = doc["sweep"]
-    assert len(rows) == 5 * len(settings.budgets)  # 3 ROQ methods + 2 cost maps
+    # 3 ROQ methods + 2 cost maps, then the oracle, per budget
+    assert len(rows) == 6 * len(settings.budgets)
+    assert [r["method"] for r in rows[-len(settings.budgets):]] == [ORACLE] * len(
+        settings.budgets)
     confidence = doc["settings"]["confidence"]
     for r in rows:
         b = settings.budgets.index(r["budget"])
-        hit = arrays[f"sweep/collided/{r['method']}"][b]
-        fb = arrays[f"sweep/fallback/{r['method']}"][b]
-        claimed = arrays[f"sweep/claimed/{r['method']}"][b]
+        # the oracle's choice does not depend on the budget: one row per frame
+        hit, fb = (arrays[f"sweep/{kind}/{r['method']}"] for kind in ("collided", "fallback"))
+        if r["method"] != ORACLE:
+            hit, fb = hit[b], fb[b]
         assert r["n"] == len(test) and r["collisions"] == int(hit.sum())
         assert r["n_ok"] == int((~fb).sum())
         assert r["fallback_rate"] == pytest.approx(fb.mean())
         # A fallback plan is the braking trajectory: it collides when braking does.
         assert np.array_equal(hit[fb], labels[fb, braking].astype(bool))
         if r["method"].endswith("ROQ"):  # ok plans claim what the budget allows
+            claimed = arrays[f"sweep/claimed/{r['method']}"][b]
             assert np.all(claimed[~fb] <= r["budget"] + 1e-12)
+        if r["method"] == ORACLE:  # it never picks a colliding candidate it could avoid
+            assert np.array_equal(hit, labels.all(axis=1) & labels[:, braking])
         lo, hi = _clopper_pearson(r["collisions"], r["n"], confidence)
         assert (r["rate_lo"], r["rate_hi"]) == pytest.approx((lo, hi), abs=1e-9)
         if r["n_ok"]:
             lo, hi = _clopper_pearson(r["ok_collisions"], r["n_ok"], confidence)
             assert (r["ok_rate_lo"], r["ok_rate_hi"]) == pytest.approx((lo, hi), abs=1e-9)
-            assert r["ok_within_budget"] == (r["ok_rate_lo"] <= r["budget"])
-        for key in ("rate", "mean_claimed", "fallback_rate"):
+            expected = ("held" if hi <= r["budget"] else "violated" if lo > r["budget"]
+                        else "not refuted")
+            assert r["verdict"] == expected
+        else:
+            assert r["verdict"] == "no plans"
+        for key in ("rate", "fallback_rate") + (() if r["method"] == ORACLE else
+                                                 ("mean_claimed",)):
             assert 0.0 <= r[key] <= 1.0
 
     # The report states those numbers.
