@@ -95,7 +95,6 @@ def test_frame_defaults_and_grid():
     (dict(gt_radii=[np.ones(2)] * T), "gt_radii"),
     (dict(gt_ids=[np.array([0.5])] * T), "gt_ids"),
     (dict(sequence=""), "sequence"),
-    (dict(sequence=3), "sequence"),
     (dict(ego_speed=-1.0), "ego_speed"),
     (dict(centres=np.full((T, H, W), 2.0)), "centres"),
     (dict(ego_poses=np.zeros((T, 2))), "ego_poses"),
@@ -106,6 +105,20 @@ def test_frame_rejects_bad_input_naming_the_argument(change, name):
                 gt_objects=[np.zeros((1, 2))] * T, sequence="s", ego_speed=1.0)
     base.update(change)
     with pytest.raises(ValueError, match=name):
+        Frame(**base)
+
+
+@pytest.mark.parametrize("change, name", [
+    (dict(sequence=3), "sequence"),
+    (dict(gt_objects=None), "gt_objects"),
+    (dict(gt_radii=5.0), "gt_radii"),
+    (dict(gt_ids="abc"), "gt_ids"),
+])
+def test_frame_rejects_wrong_types_naming_the_argument(change, name):
+    base = dict(probs=np.zeros((T, H, W)), gt_occupancy=np.zeros((T, H, W), bool),
+                gt_objects=[np.zeros((1, 2))] * T, sequence="s", ego_speed=1.0)
+    base.update(change)
+    with pytest.raises(TypeError, match=name):
         Frame(**base)
 
 
@@ -136,8 +149,12 @@ def test_round_trip_is_exact_and_lazy_views_work(tmp_path, frames):
     assert [f.sequence for f in ds[::3]] == [f.sequence for f in frames[::3]]
     with pytest.raises(IndexError):
         ds[len(frames)]
-    with pytest.raises(ValueError, match="key"):
+    with pytest.raises(TypeError, match="key"):
         ds["a"]
+    with pytest.raises(TypeError, match="key"):
+        ds[[0.5]]
+    with pytest.raises(IndexError, match="outside"):
+        ds[[0, len(frames)]]
 
 
 def test_frames_without_optional_arrays(tmp_path):
@@ -170,8 +187,16 @@ def test_inconsistent_frames_and_bad_metadata_are_rejected(tmp_path, frames):
     odd = make_frame(rng, "z", centres=False)
     with pytest.raises(ValueError, match=r"frames\[2\].*centres"):
         write_dataset(tmp_path / "a.zarr", [frames[0], frames[1], odd])
-    with pytest.raises(ValueError, match=r"frames\[1\] must be a Frame"):
+    with pytest.raises(TypeError, match=r"frames\[1\] must be a Frame"):
         write_dataset(tmp_path / "b.zarr", [frames[0], "nope"])
+    with pytest.raises(TypeError, match=r"frames\[0\] must be a Frame"):
+        write_dataset(tmp_path / "b.zarr", [1, 2, 3])
+    with pytest.raises(TypeError, match="frames"):
+        write_dataset(tmp_path / "b.zarr", None)
+    with pytest.raises(TypeError, match="metadata"):
+        write_dataset(tmp_path / "b.zarr", frames, ["not", "a", "dict"])
+    with pytest.raises(TypeError, match="path"):
+        write_dataset(None, frames)
     with pytest.raises(ValueError, match="at least one"):
         write_dataset(tmp_path / "c.zarr", [])
     with pytest.raises(ValueError, match="reserved"):

@@ -1,0 +1,180 @@
+"""One logged frame: predicted BEV probabilities and the ground truth they are judged against."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from perception.detection import PEDESTRIAN_RADIUS
+from perception.grid import BEVGrid
+from perception.validation import finite_array, positive, probability_array
+
+_INT64_MAX = np.iinfo(np.int64).max
+
+
+@dataclass(eq=False)
+class Frame:
+    """One logged frame: predicted probabilities and the ground truth they are judged against.
+
+    Parameters
+    ----------
+    probs : array_like of shape (T, H, W)
+        Segmentation probabilities for the current frame (t = 0) and T - 1 future timesteps,
+        in [0, 1]. Stored as float32.
+    gt_occupancy : array_like of bool, shape (T, H, W)
+        Cells overlapped by a ground-truth object at each timestep.
+    gt_objects : sequence of array_like of shape (n_t, 2)
+        Ground-truth object centres (x, y) in metres, in the ego frame of t = 0, one array per
+        timestep (n_t may differ between timesteps).
+    sequence : str
+        Identity of the drive the frame belongs to (splits never separate a sequence).
+    ego_speed : float
+        Ego speed at t = 0 in m/s (>= 0).
+    centres : array_like of shape (T, H, W), optional
+        Centre heatmap (e.g. FIERY's centerness) in [0, 1]. Stored as float32.
+    gt_radii : sequence of array_like of shape (n_t,), optional
+        Footprint disc radius of each ground-truth object, metres. Default: the pedestrian
+        radius of :data:`perception.PEDESTRIAN_RADIUS` for every object.
+    gt_ids : sequence of array_like of int, shape (n_t,), optional
+        Identity of each ground-truth object, the same for one object at every timestep (and
+        across the frames of a sequence), kept as int64. Default: -1 (unknown).
+    ego_poses : array_like of shape (T, 3), optional
+        Ego (x, y, yaw) at each timestep in the ego frame of t = 0 (row 0 is (0, 0, 0)).
+    resolution : float, default=0.5
+        Cell side in metres.
+    origin : tuple of float, default=(99.5, 99.5)
+        Fractional (row, col) of the ego in the grid (see :class:`perception.BEVGrid`).
+    dt : float, default=0.5
+        Seconds between timesteps.
+
+    Raises
+    ------
+    TypeError
+        If ``gt_objects``, ``gt_radii``, ``gt_ids`` is not a list or ``sequence`` not a str.
+    ValueError
+        If an array has the wrong shape, holds NaN/inf, probabilities lie outside [0, 1], or an
+        id does not fit int64.
+    """
+
+    probs: np.ndarray
+    gt_occupancy: np.ndarray
+    gt_objects: list[np.ndarray]
+    sequence: str
+    ego_speed: float
+    centres: np.ndarray | None = None
+    gt_radii: list[np.ndarray] | None = None
+    gt_ids: list[np.ndarray] | None = None
+    ego_poses: np.ndarray | None = None
+    resolution: float = 0.5
+    origin: tuple[float, float] = field(default=(99.5, 99.5))
+    dt: float = 0.5
+
+    def __post_init__(self):
+        probs = probability_array(self.probs, "probs", ndim=3)
+        if 0 in probs.shape:
+            raise ValueError(f"probs must not be empty, got shape {probs.shape}")
+        self.probs = probs.astype(np.float32, copy=False)
+        shape = self.probs.shape
+        occ = np.asarray(self.gt_occupancy)
+        if occ.dtype != bool:
+            raise ValueError(f"gt_occupancy must be a bool array, got dtype {occ.dtype}")
+        if occ.shape != shape:
+            raise ValueError(f"gt_occupancy must have shape {shape} like probs, got {occ.shape}")
+        self.gt_occupancy = occ
+        n_t = shape[0]
+        if isinstance(self.gt_objects, np.ndarray) and self.gt_objects.dtype != object:
+            objects = list(self.gt_objects) if self.gt_objects.ndim == 3 else None
+        elif isinstance(self.gt_objects, Sequence) and not isinstance(self.gt_objects, str):
+            objects = list(self.gt_objects)
+        else:
+            raise TypeError(f"gt_objects must be a list of {n_t} arrays of shape (n, 2), one "
+                            f"per timestep, got {type(self.gt_objects).__name__}")
+        if objects is None or len(objects) != n_t:
+            raise ValueError(f"gt_objects must be a list of {n_t} arrays of shape (n, 2), "
+                             "one per timestep")
+        self.gt_objects = [
+            finite_array(o, f"gt_objects[{t}]").reshape(-1, 2) if np.size(o) == 0
+            else finite_array(o, f"gt_objects[{t}]", shape=(None, 2))
+            for t, o in enumerate(objects)
+        ]
+        counts = [len(o) for o in self.gt_objects]
+        self.gt_radii = _per_timestep(self.gt_radii, "gt_radii", counts, float,
+                                      PEDESTRIAN_RADIUS)
+        for t, r in enumerate(self.gt_radii):
+            if np.any(r <= 0):
+                raise ValueError(f"gt_radii[{t}] must be > 0")
+        self.gt_ids = _per_timestep(self.gt_ids, "gt_ids", counts, np.int64, -1)
+        if not isinstance(self.sequence, str):
+            raise TypeError(f"sequence must be a str, got {type(self.sequence).__name__}")
+        if not self.sequence:
+            raise ValueError("sequence must be a non-empty string, got ''")
+        self.ego_speed = positive(self.ego_speed, "ego_speed", allow_zero=True)
+        if self.centres is not None:
+            centres = probability_array(self.centres, "centres", ndim=3)
+            if centres.shape != shape:
+                raise ValueError(f"centres must have shape {shape} like probs, "
+                                 f"got {centres.shape}")
+            self.centres = centres.astype(np.float32, copy=False)
+        if self.ego_poses is not None:
+            self.ego_poses = finite_array(self.ego_poses, "ego_poses", shape=(n_t, 3))
+        self.resolution = positive(self.resolution, "resolution")
+        self.origin = tuple(finite_array(self.origin, "origin", shape=(2,)).tolist())
+        self.dt = positive(self.dt, "dt")
+
+    @property
+    def n_timesteps(self) -> int:
+        """Number of timesteps T (current frame plus predictions)."""
+        return self.probs.shape[0]
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """Spatial grid shape (H, W)."""
+        return self.probs.shape[1], self.probs.shape[2]
+
+    def grid(self) -> BEVGrid:
+        """The probabilities as a :class:`perception.BEVGrid` with this frame's geometry."""
+        return BEVGrid(self.probs, self.resolution, self.origin)
+
+    def centre_grid(self) -> BEVGrid | None:
+        """The centre heatmap as a :class:`perception.BEVGrid`, or None without one."""
+        if self.centres is None:
+            return None
+        return BEVGrid(self.centres, self.resolution, self.origin)
+
+    def __repr__(self) -> str:
+        t, h, w = self.probs.shape
+        counts = [len(o) for o in self.gt_objects]
+        return (f"Frame(sequence={self.sequence!r}, T={t}, H={h}, W={w}, "
+                f"ego_speed={self.ego_speed:.2f}, gt objects per timestep={counts})")
+
+
+def _per_timestep(values, name, counts, dtype, default) -> list[np.ndarray]:
+    if values is None:
+        return [np.full(n, default, dtype=dtype) for n in counts]
+    if not isinstance(values, Sequence | np.ndarray) or isinstance(values, str):
+        raise TypeError(f"{name} must be a list of {len(counts)} arrays, one per timestep, "
+                        f"got {type(values).__name__}")
+    if len(values) != len(counts):
+        raise ValueError(f"{name} must be a list of {len(counts)} arrays, one per timestep")
+    out = []
+    for t, (v, n) in enumerate(zip(values, counts)):
+        if dtype is float:
+            arr = finite_array(v, f"{name}[{t}]").reshape(-1)
+        else:
+            raw = np.asarray(v)
+            if raw.size and not np.issubdtype(raw.dtype, np.integer):
+                raise ValueError(f"{name}[{t}] must hold integers, got dtype {raw.dtype}")
+            # Stored as int64 (-1: unknown): an unsigned id above its range would come back
+            # negative, so it is refused rather than wrapped.
+            if raw.size and raw.dtype.kind == "u" and raw.max() > _INT64_MAX:
+                raise ValueError(f"{name}[{t}] holds the id {int(raw.max())}, above the int64 "
+                                 f"maximum {_INT64_MAX} that a store keeps exactly; map ids to "
+                                 "smaller integers (e.g. np.unique(ids, return_inverse=True))")
+            arr = raw.astype(np.int64).reshape(-1)
+        if arr.shape != (n,):
+            raise ValueError(f"{name}[{t}] must have {n} entries like gt_objects[{t}], "
+                             f"got {arr.shape[0]}")
+        out.append(arr)
+    return out

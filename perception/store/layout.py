@@ -1,0 +1,72 @@
+"""The on-disk layout of a dataset store: format name and version, arrays, codecs, attributes.
+
+A dataset is a directory holding a Zarr (v3) group::
+
+    probs          (N, T, H, W) float32   segmentation probabilities, chunk = one frame
+    centres        (N, T, H, W) float32   optional centre heatmap, chunk = one frame
+    gt_occupancy   (N, T, H, W) bool      ground-truth occupancy rasters, chunk = one frame
+    gt_offsets     (N * T + 1,) int64     row range of frame i, timestep t in the flat GT arrays:
+                                          offsets[i * T + t] : offsets[i * T + t + 1]
+    gt_centres     (M, 2) float64         ground-truth object centres, ego metres (frame t = 0)
+    gt_radii       (M,) float64           their disc footprint radii, metres
+    gt_ids         (M,) int64             their identities, stable across timesteps (-1: unknown)
+    ego_speed      (N,) float64           ego speed at t = 0, m/s
+    sequence       (N,) int32             index into the ``sequences`` attribute
+    ego_poses      (N, T, 3) float64      optional ego (x, y, yaw) per timestep in the t = 0 frame
+
+Every chunk of every array is written (also one equal to the fill value) and carries a CRC-32C
+checksum, so a missing chunk file and a damaged one are both detectable. The group's attributes
+carry the format name and version (written first, so even a partial store is recognisable), the
+grid geometry, ``dt``, the sequence names, user metadata and, written last, ``complete``.
+"""
+
+from __future__ import annotations
+
+#: Name written into every store, checked on reading.
+FORMAT_NAME = "calperun-dataset"
+#: Version of the on-disk layout described in this module's docstring.
+FORMAT_VERSION = 1
+
+#: Attributes of the library; user metadata must not use these keys.
+RESERVED = frozenset({"format", "format_version", "complete", "n_frames", "n_timesteps", "grid",
+                      "dt", "sequences", "has_centres", "has_ego_poses"})
+
+#: Arrays chunked by frame: shape (N, T, H, W), chunk (1, T, H, W). name -> dtype.
+FRAME_ARRAYS = {"probs": "float32", "gt_occupancy": "bool", "centres": "float32"}
+#: Arrays read whole when a store is opened. name -> dtype.
+INDEX_ARRAYS = {"gt_offsets": "int64", "gt_centres": "float64", "gt_radii": "float64",
+                "gt_ids": "int64", "ego_speed": "float64", "sequence": "int32",
+                "ego_poses": "float64"}
+#: Optional arrays and the attribute that says whether a store has them.
+OPTIONAL = {"centres": "has_centres", "ego_poses": "has_ego_poses"}
+
+#: Frames written per batch (one resize and one write per array per batch).
+WRITE_BATCH = 16
+#: Write every chunk, even one equal to the fill value (an all-False occupancy frame), so that a
+#: missing chunk file always means a damaged store.
+ARRAY_CONFIG = {"write_empty_chunks": True}
+
+
+def compressors():
+    """The codecs of every array: lz4 (byte shuffle), then a CRC-32C checksum."""
+    from zarr.codecs import BloscCodec, Crc32cCodec
+
+    # lz4 with byte shuffle: fastest of the lossless options at a similar ratio to zstd. The
+    # checksum turns a damaged chunk into a read error instead of garbage numbers.
+    return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle"), Crc32cCodec()]
+
+
+def expected_arrays(meta, n_rows: int) -> dict[str, tuple[tuple[int, ...], str]]:
+    """The arrays a store with metadata ``meta`` must hold: name -> (shape, dtype).
+
+    ``n_rows`` is M, the number of ground-truth rows (the length of ``gt_centres``).
+    """
+    n, t, (h, w) = meta.n_frames, meta.n_timesteps, meta.shape
+    shapes = {"probs": (n, t, h, w), "gt_occupancy": (n, t, h, w), "centres": (n, t, h, w),
+              "gt_offsets": (n * t + 1,), "gt_centres": (n_rows, 2), "gt_radii": (n_rows,),
+              "gt_ids": (n_rows,), "ego_speed": (n,), "sequence": (n,),
+              "ego_poses": (n, t, 3)}
+    present = {"centres": meta.has_centres, "ego_poses": meta.has_ego_poses}
+    dtypes = {**FRAME_ARRAYS, **INDEX_ARRAYS}
+    return {name: (shape, dtypes[name]) for name, shape in shapes.items()
+            if present.get(name, True)}

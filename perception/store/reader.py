@@ -1,0 +1,220 @@
+"""Reading a dataset store: checked on opening, frames read lazily, each chunk checked."""
+
+from __future__ import annotations
+
+import json
+import numbers
+from pathlib import Path
+
+import numpy as np
+
+from perception.store import integrity as ig
+from perception.store.errors import StoreError
+from perception.store.frame import Frame
+from perception.store.layout import FRAME_ARRAYS, INDEX_ARRAYS, expected_arrays
+from perception.store.replace import recover
+from perception.store.writer import check_path
+
+
+class Dataset:
+    """A logged dataset opened with :func:`open_dataset`, or a view of some of its frames.
+
+    ``len(ds)`` counts frames, ``ds[i]`` reads frame i as a :class:`Frame`, ``ds[a:b]`` and
+    ``ds[[i, j, ...]]`` return views (nothing is read until a frame is indexed), and iterating
+    yields frames in order. Reading a frame whose chunks are missing or fail their checksum
+    raises :class:`StoreError` naming the store, the array and the frame.
+    """
+
+    def __init__(self, path: Path, arrays: dict, attrs: dict, meta: ig.StoreMeta,
+                 small: dict, indices: np.ndarray):
+        self._path = path
+        self._arrays = arrays
+        self._attrs = attrs
+        self._meta = meta
+        self._small = small
+        self._indices = indices
+
+    @property
+    def path(self) -> Path:
+        """Where the store lives."""
+        return self._path
+
+    @property
+    def metadata(self) -> dict:
+        """Format version, grid geometry, dt, timesteps and the metadata given when writing."""
+        out = {k: v for k, v in self._attrs.items() if k not in ("complete", "sequences")}
+        return json.loads(json.dumps(out))
+
+    @property
+    def n_timesteps(self) -> int:
+        """Timesteps per frame."""
+        return self._meta.n_timesteps
+
+    @property
+    def sequences(self) -> list[str]:
+        """Sequence name of each frame of this view, in order."""
+        names = self._meta.sequences
+        return [names[c] for c in self._small["sequence"][self._indices]]
+
+    @property
+    def ego_speeds(self) -> np.ndarray:
+        """Ego speed of each frame of this view, m/s."""
+        return self._small["ego_speed"][self._indices].copy()
+
+    @property
+    def indices(self) -> np.ndarray:
+        """Positions of this view's frames in the whole store."""
+        return self._indices.copy()
+
+    def __len__(self) -> int:
+        return len(self._indices)
+
+    def __iter__(self):
+        for i in range(len(self)):
+            yield self[i]
+
+    def __getitem__(self, key):
+        if isinstance(key, slice):
+            return self._view(self._indices[key])
+        if isinstance(key, numbers.Integral) and not isinstance(key, bool):
+            n = len(self)
+            i = int(key)
+            if not -n <= i < n:
+                raise IndexError(f"frame index {i} out of range for a dataset of {n} frames")
+            return self._read(int(self._indices[i]))
+        if isinstance(key, str | bytes | bool | float | dict | set) or key is None:
+            raise TypeError("key must be an integer, a slice or a 1-D sequence of integers, "
+                            f"got {type(key).__name__}")
+        try:
+            idx = np.asarray(key)
+        except (TypeError, ValueError):
+            idx = None
+        if idx is None or idx.ndim != 1 or (idx.size and not np.issubdtype(idx.dtype,
+                                                                           np.integer)):
+            raise TypeError("key must be an integer, a slice or a 1-D sequence of integers, "
+                            f"got {key!r}")
+        n = len(self)
+        if idx.size and (idx.min() < -n or idx.max() >= n):
+            raise IndexError(f"key holds indices outside [-{n}, {n - 1}]")
+        return self._view(self._indices[idx.astype(np.int64)])
+
+    def _view(self, indices) -> Dataset:
+        return Dataset(self._path, self._arrays, self._attrs, self._meta, self._small,
+                       np.asarray(indices, dtype=np.int64))
+
+    def _read(self, i: int) -> Frame:
+        arrays = {name: ig.read_frame(self._path, arr, name, i)
+                  for name, arr in self._arrays.items() if name in FRAME_ARRAYS}
+        for name in ("probs", "centres"):
+            if name in arrays and np.isnan(arrays[name]).any():
+                raise StoreError(f"{ig.where(self._path)}: array {name!r}, frame {i}, holds "
+                                 "NaN (missing data)", path=self._path, array=name, frame=i)
+        n_t = self._meta.n_timesteps
+        off = self._small["gt_offsets"][i * n_t: (i + 1) * n_t + 1]
+        rows = [slice(int(off[t]), int(off[t + 1])) for t in range(n_t)]
+        s, meta = self._small, self._meta
+        poses = s["ego_poses"][i].copy() if meta.has_ego_poses else None
+        try:
+            return Frame(
+                probs=arrays["probs"], gt_occupancy=arrays["gt_occupancy"],
+                gt_objects=[s["gt_centres"][r].copy() for r in rows],
+                sequence=meta.sequences[int(s["sequence"][i])],
+                ego_speed=float(s["ego_speed"][i]),
+                centres=arrays.get("centres"),
+                gt_radii=[s["gt_radii"][r].copy() for r in rows],
+                gt_ids=[s["gt_ids"][r].copy() for r in rows],
+                ego_poses=poses, resolution=meta.resolution, origin=meta.origin, dt=meta.dt,
+            )
+        except (TypeError, ValueError) as exc:
+            raise StoreError(f"{ig.where(self._path)}: frame {i} is invalid ({exc})",
+                             path=self._path, frame=i) from exc
+
+    def verify(self) -> int:
+        """Read every frame of this view, checking each chunk's presence and checksum.
+
+        Returns
+        -------
+        int
+            The number of frames checked.
+
+        Raises
+        ------
+        StoreError
+            At the first damaged frame, naming the array and frame.
+        """
+        for i in self._indices:
+            self._read(int(i))
+        return len(self._indices)
+
+    def __repr__(self) -> str:
+        return (f"Dataset({str(self._path)!r}, frames={len(self)}, "
+                f"sequences={len(set(self.sequences))}, T={self.n_timesteps})")
+
+
+def open_dataset(path) -> Dataset:
+    """Open a dataset written by :func:`write_dataset` (lazily: frames are read on indexing).
+
+    Opening checks the metadata, the layout and checksum codec of every array, that every
+    chunk of every array is present, and reads (with checksums) the small index arrays. A
+    frame's own chunks are checked when it is read (:meth:`Dataset.verify` reads them all).
+    If an overwrite was killed between its two renames, the old store beside the path is
+    first put back (see :mod:`perception.store.replace`).
+
+    Parameters
+    ----------
+    path : str or path-like
+
+    Returns
+    -------
+    Dataset
+
+    Raises
+    ------
+    TypeError
+        If ``path`` is not a str or path-like.
+    StoreError
+        A ``ValueError``: if ``path`` is not a dataset store, has another format version, was
+        not completely written, has a metadata field missing or invalid, or an array missing,
+        of the wrong shape, dtype or chunks, with chunks missing or failing their checksum.
+        The message names the store and the array or field.
+    """
+    import zarr
+
+    path = check_path(path)
+    recover(path)
+    where = ig.where(path)
+    if not (path / "zarr.json").is_file():
+        raise StoreError(f"{where} is not a Zarr store (no zarr.json)", path=path)
+    try:
+        root = zarr.open_group(path, mode="r")
+        attrs = dict(root.attrs)
+    except Exception as exc:
+        raise StoreError(f"{where} could not be opened ({type(exc).__name__}: {exc})",
+                         path=path) from exc
+    ig.check_identity(path, attrs)
+    meta = ig.read_meta(path, attrs)
+    rows = ig.open_array(path, "gt_centres")
+    n_rows = int(rows.shape[0]) if rows.ndim else -1
+    arrays, small = {}, {}
+    for name, (shape, dtype) in expected_arrays(meta, n_rows).items():
+        arr = rows if name == "gt_centres" else ig.open_array(path, name)
+        ig.check_layout(path, arr, name, shape, dtype)
+        ig.check_chunks_present(path, arr, name)
+        arrays[name] = arr
+        if name in INDEX_ARRAYS:
+            small[name] = ig.read_whole(path, arr, name)
+    _check_index(path, meta, small)
+    return Dataset(path, arrays, attrs, meta, small, np.arange(meta.n_frames, dtype=np.int64))
+
+
+def _check_index(path: Path, meta: ig.StoreMeta, small: dict) -> None:
+    where = ig.where(path)
+    off = small["gt_offsets"]
+    m = len(small["gt_centres"])
+    if off[0] != 0 or off[-1] != m or np.any(np.diff(off) < 0):
+        raise StoreError(f"{where}: array 'gt_offsets' is inconsistent with the {m} "
+                         "ground-truth rows", path=path, array="gt_offsets")
+    codes = small["sequence"]
+    if codes.min() < 0 or codes.max() >= len(meta.sequences):
+        raise StoreError(f"{where}: array 'sequence' holds codes outside the "
+                         f"{len(meta.sequences)} sequence names", path=path, array="sequence")

@@ -1,0 +1,260 @@
+"""Writing frames to a dataset store: streamed in batches, then moved into place atomically."""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+
+from perception.store.errors import write_error
+from perception.store.frame import Frame
+from perception.store.layout import (
+    ARRAY_CONFIG,
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    RESERVED,
+    WRITE_BATCH,
+    compressors,
+)
+from perception.store.replace import Partial, _checkpoint
+
+
+def check_path(path, name: str = "path") -> Path:
+    """``path`` as a Path; TypeError unless it is a str or path-like."""
+    if not isinstance(path, str | os.PathLike):
+        raise TypeError(f"{name} must be a str or path-like, got {type(path).__name__}")
+    path = Path(path)
+    if not path.name or path.name in (".", ".."):
+        raise ValueError(f"{name} {str(path)!r} does not name a store directory")
+    return path
+
+
+def _check_metadata(metadata) -> dict:
+    if metadata is None:
+        return {}
+    if not isinstance(metadata, dict):
+        raise TypeError(f"metadata must be a dict, got {type(metadata).__name__}")
+    clash = sorted(RESERVED & set(metadata))
+    if clash:
+        raise ValueError(f"metadata must not use the reserved keys {clash}")
+    try:
+        return json.loads(json.dumps(metadata, allow_nan=False))
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"metadata must be JSON-serialisable (no NaN): {exc}") from exc
+
+
+def _os_errors(path: Path, fn, *args, **kwargs):
+    """Call ``fn``; an OSError of the store's files becomes a WriteError naming ``path``."""
+    try:
+        return fn(*args, **kwargs)
+    except OSError as exc:
+        raise write_error(exc, path, "writing the store") from exc
+
+
+def _check_parent(path: Path) -> None:
+    parent = path.parent
+    if parent.is_dir():
+        return
+    for above in (parent, *parent.parents):
+        if above.exists() and not above.is_dir():
+            raise ValueError(f"path {str(path)!r}: {str(above)!r} is a file, not a folder")
+    raise ValueError(f"path {str(path)!r}: parent directory does not exist")
+
+
+def write_dataset(path, frames: Iterable[Frame], metadata: dict | None = None, *,
+                  overwrite: bool = False, progress: bool = False, total: int | None = None
+                  ) -> Path:
+    """Write frames to a Zarr store at ``path``, atomically.
+
+    The store is written in a hidden sibling folder and renamed into place once complete, so
+    the path holds the old store (or nothing) or the complete new one, even if the process is
+    killed at any point; see :mod:`perception.store.replace`.
+
+    Parameters
+    ----------
+    path : str or path-like
+        Directory of the store to create (conventionally ending in ``.zarr``).
+    frames : iterable of Frame
+        The frames, consumed once (a generator is fine). All must share timesteps, grid shape,
+        geometry, ``dt`` and which optional arrays (``centres``, ``ego_poses``) they carry.
+    metadata : dict, optional
+        JSON-serialisable extra metadata (e.g. ``{"simulator": settings.to_dict(),
+        "seed": 0}``), returned by ``Dataset.metadata``.
+    overwrite : bool, default=False
+        Replace an existing store at ``path``. Without it an existing path is an error. Only a
+        store of this library is ever replaced: any other file or folder is left untouched and
+        is an error.
+    progress : bool, default=False
+        Show a progress bar.
+    total : int, optional
+        Expected number of frames, for the progress bar only.
+
+    Returns
+    -------
+    pathlib.Path
+        The store's path.
+
+    Raises
+    ------
+    TypeError
+        If ``path`` is not a str or path-like, ``frames`` is not an iterable, a frame is not a
+        :class:`Frame`, or ``metadata`` is not a dict.
+    ValueError
+        If ``path`` exists (without ``overwrite``) or is not a store of this library (with
+        it), its parent folder is missing, there are no frames, a frame does not match the
+        first, or ``metadata`` is not JSON-serialisable. Any error while consuming ``frames``
+        removes the partial store and propagates.
+    WriteError
+        If the operating system refuses the write (read-only folder, disk full, ...); the
+        message names ``path``.
+    """
+    import zarr
+    from tqdm.auto import tqdm
+
+    path = check_path(path)
+    if frames is None or isinstance(frames, str | bytes | Frame) \
+            or not isinstance(frames, Iterable):
+        raise TypeError(f"frames must be an iterable of Frame, got {type(frames).__name__}")
+    user_meta = _check_metadata(metadata)
+    _check_parent(path)
+    partial = Partial(path, bool(overwrite))
+    tmp = partial.begin()
+    bar = tqdm(total=total, desc="writing frames", unit="frame", disable=not progress)
+    try:
+        root = _os_errors(path, zarr.open_group, tmp, mode="w")
+        # The format first: even a partial store says whose it is.
+        _os_errors(path, root.attrs.update,
+                   {"format": FORMAT_NAME, "format_version": FORMAT_VERSION})
+        writer = _Writer(root)
+        for i, frame in enumerate(frames):  # errors of the frames' source propagate as they are
+            _os_errors(path, writer.add, frame, i)
+            bar.update(1)
+        _os_errors(path, writer.finish, user_meta)
+        _checkpoint("frames-written")
+    except BaseException:
+        partial.abort()
+        raise
+    finally:
+        bar.close()
+    partial.commit()
+    return path
+
+
+class _Writer:
+    """Streams frames into the arrays of an open group in batches of ``WRITE_BATCH``."""
+
+    def __init__(self, root):
+        self.root = root
+        self.first: Frame | None = None
+        self.n = 0
+        self.batch: list[Frame] = []
+        self.centres_rows: list[np.ndarray] = []
+        self.radii_rows: list[np.ndarray] = []
+        self.ids_rows: list[np.ndarray] = []
+        self.counts: list[int] = []
+        self.speeds: list[float] = []
+        self.sequence_codes: list[int] = []
+        self.sequence_names: dict[str, int] = {}
+        self.poses: list[np.ndarray] = []
+
+    def _create(self, frame: Frame) -> None:
+        t, h, w = frame.probs.shape
+        kw = dict(shape=(0, t, h, w), chunks=(1, t, h, w), compressors=compressors(),
+                  config=ARRAY_CONFIG)
+        # Keep the array objects: their write_empty_chunks setting is not stored on disk.
+        self.arrays = {
+            "probs": self.root.create_array("probs", dtype="float32", fill_value=np.nan, **kw),
+            "gt_occupancy": self.root.create_array("gt_occupancy", dtype="bool",
+                                                   fill_value=False, **kw),
+        }
+        if frame.centres is not None:
+            self.arrays["centres"] = self.root.create_array("centres", dtype="float32",
+                                                            fill_value=np.nan, **kw)
+
+    def add(self, frame: Frame, i: int) -> None:
+        if not isinstance(frame, Frame):
+            raise TypeError(f"frames[{i}] must be a Frame, got {type(frame).__name__}")
+        if self.first is None:
+            self.first = frame
+            self._create(frame)
+        else:
+            _check_same_layout(self.first, frame, i)
+        self.batch.append(frame)
+        for t in range(frame.n_timesteps):
+            self.centres_rows.append(frame.gt_objects[t])
+            self.radii_rows.append(frame.gt_radii[t])
+            self.ids_rows.append(frame.gt_ids[t])
+            self.counts.append(len(frame.gt_objects[t]))
+        self.speeds.append(frame.ego_speed)
+        code = self.sequence_names.setdefault(frame.sequence, len(self.sequence_names))
+        self.sequence_codes.append(code)
+        if frame.ego_poses is not None:
+            self.poses.append(frame.ego_poses)
+        if len(self.batch) >= WRITE_BATCH:
+            self._flush()
+
+    def _flush(self) -> None:
+        if not self.batch:
+            return
+        a, b = self.n, self.n + len(self.batch)
+        for name, arr in self.arrays.items():
+            arr.resize((b, *arr.shape[1:]))
+            arr[a:b] = np.stack([getattr(f, name) for f in self.batch])
+        self.n = b
+        self.batch = []
+
+    def finish(self, user_meta: dict) -> None:
+        self._flush()
+        if self.first is None:
+            raise ValueError("frames must hold at least one Frame")
+        first, n = self.first, self.n
+        offsets = np.concatenate([[0], np.cumsum(self.counts)]).astype(np.int64)
+        m = int(offsets[-1])
+        small = {
+            "gt_offsets": offsets,
+            "gt_centres": np.concatenate(self.centres_rows).reshape(m, 2),
+            "gt_radii": np.concatenate(self.radii_rows).astype(np.float64),
+            "gt_ids": np.concatenate(self.ids_rows).astype(np.int64),
+            "ego_speed": np.asarray(self.speeds, dtype=np.float64),
+            "sequence": np.asarray(self.sequence_codes, dtype=np.int32),
+        }
+        if first.ego_poses is not None:
+            small["ego_poses"] = np.stack(self.poses)
+        for name, data in small.items():
+            chunks = (max(min(len(data), 1 << 16), 1), *data.shape[1:])
+            arr = self.root.create_array(name, shape=data.shape, chunks=chunks,
+                                         dtype=data.dtype, compressors=compressors(),
+                                         config=ARRAY_CONFIG)
+            if data.size:
+                arr[...] = data
+        attrs = {
+            "n_frames": n,
+            "n_timesteps": first.n_timesteps,
+            "grid": {"shape": list(first.shape), "resolution": first.resolution,
+                     "origin": list(first.origin)},
+            "dt": first.dt,
+            "sequences": list(self.sequence_names),
+            "has_centres": first.centres is not None,
+            "has_ego_poses": first.ego_poses is not None,
+            **user_meta,
+        }
+        self.root.attrs.update(attrs)
+        # Written last: only a store whose every array is in place says it is complete.
+        self.root.attrs["complete"] = True
+
+
+def _check_same_layout(first: Frame, frame: Frame, i: int) -> None:
+    checks = [
+        ("probs shape", first.probs.shape, frame.probs.shape),
+        ("resolution", first.resolution, frame.resolution),
+        ("origin", first.origin, frame.origin),
+        ("dt", first.dt, frame.dt),
+        ("centres (present)", first.centres is not None, frame.centres is not None),
+        ("ego_poses (present)", first.ego_poses is not None, frame.ego_poses is not None),
+    ]
+    for what, want, got in checks:
+        if want != got:
+            raise ValueError(f"frames[{i}] differs from frames[0] in {what}: {got} vs {want}")
