@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from perception.store import replace
 from perception.store.errors import write_error
 from perception.store.frame import Frame
 from perception.store.layout import (
@@ -19,7 +20,7 @@ from perception.store.layout import (
     WRITE_BATCH,
     compressors,
 )
-from perception.store.replace import Partial, _checkpoint
+from perception.store.replace import Partial
 
 
 def check_path(path, name: str = "path") -> Path:
@@ -133,7 +134,7 @@ def write_dataset(path, frames: Iterable[Frame], metadata: dict | None = None, *
             _os_errors(path, writer.add, frame, i)
             bar.update(1)
         _os_errors(path, writer.finish, user_meta)
-        _checkpoint("frames-written")
+        replace._checkpoint("frames-written")
     except BaseException:
         partial.abort()
         raise
