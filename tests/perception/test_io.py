@@ -14,6 +14,7 @@ from perception.io import (
     FORMAT_VERSION,
     Dataset,
     Frame,
+    StoreError,
     open_dataset,
     split_by_sequence,
     write_dataset,
@@ -289,6 +290,179 @@ def test_corrupted_chunk_is_reported_when_read(tmp_path, frames):
     assert_same_frame(ds[1], frames[1])
     with pytest.raises(ValueError, match="frame 2"):
         ds[2]
+
+
+# Every array of a store (with the optional ones), and whether it is chunked by frame.
+ALL_ARRAYS = {"probs": True, "gt_occupancy": True, "centres": True, "gt_offsets": False,
+              "gt_centres": False, "gt_radii": False, "gt_ids": False, "ego_speed": False,
+              "sequence": False, "ego_poses": False}
+DAMAGED_FRAME = 2
+
+
+def chunk_of(path, name):
+    """The chunk file of frame DAMAGED_FRAME (frame arrays) or the first chunk of an array."""
+    files = sorted(p for p in (path / name / "c").rglob("*") if p.is_file())
+    assert files, name
+    if ALL_ARRAYS[name]:
+        return path / name / "c" / str(DAMAGED_FRAME) / "0" / "0" / "0"
+    return files[0]
+
+
+def delete(chunk):
+    chunk.unlink()
+
+
+def flip(chunk):
+    data = bytearray(chunk.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    chunk.write_bytes(bytes(data))
+
+
+def truncate(chunk):
+    data = chunk.read_bytes()
+    chunk.write_bytes(data[: len(data) - 3])
+
+
+def test_every_array_is_non_empty_in_the_damage_fixture(tmp_path, frames):
+    path = write_dataset(tmp_path / "d.zarr", frames)
+    assert sorted(zarr.open_group(path, mode="r").array_keys()) == sorted(ALL_ARRAYS)
+    for name in ALL_ARRAYS:
+        assert chunk_of(path, name).is_file()
+
+
+@pytest.mark.parametrize("damage", [delete, flip, truncate])
+@pytest.mark.parametrize("name", list(ALL_ARRAYS))
+def test_damage_to_any_array_is_an_error_naming_it(tmp_path, frames, name, damage):
+    path = write_dataset(tmp_path / "d.zarr", frames)
+    damage(chunk_of(path, name))
+    if ALL_ARRAYS[name] and damage is not delete:
+        # A frame's chunks are checked when that frame is read: the others still read.
+        ds = open_dataset(path)
+        assert_same_frame(ds[DAMAGED_FRAME - 1], frames[DAMAGED_FRAME - 1])
+        with pytest.raises(StoreError) as info:
+            ds[DAMAGED_FRAME]
+        with pytest.raises(StoreError):
+            ds.verify()
+    else:
+        # Missing chunks of any array, and damaged index arrays, are found on opening.
+        with pytest.raises(StoreError) as info:
+            open_dataset(path)
+    err = info.value
+    assert isinstance(err, ValueError)
+    message = str(err)
+    assert str(path) in message and repr(name) in message, message
+    assert err.path == str(path) and err.array == name
+    if ALL_ARRAYS[name]:
+        assert err.frame == DAMAGED_FRAME and "frame" in message
+        assert str(DAMAGED_FRAME) in message
+
+
+@pytest.mark.parametrize("name", ["probs", "gt_occupancy", "centres"])
+def test_a_chunk_deleted_after_opening_is_not_read_as_fill_values(tmp_path, frames, name):
+    path = write_dataset(tmp_path / "d.zarr", frames)
+    ds = open_dataset(path)
+    chunk_of(path, name).unlink()
+    with pytest.raises(StoreError, match=rf"'{name}'.*frame {DAMAGED_FRAME}") as info:
+        ds[DAMAGED_FRAME]
+    assert info.value.frame == DAMAGED_FRAME
+
+
+def test_deleted_ground_truth_no_longer_reads_as_zeros(tmp_path, frames):
+    # The reported bug: gt_centres and gt_ids chunks deleted, the values came back as zeros.
+    for name in ("gt_centres", "gt_ids"):
+        path = write_dataset(tmp_path / f"{name}.zarr", frames)
+        for chunk in (path / name / "c").rglob("*"):
+            if chunk.is_file():
+                chunk.unlink()
+        with pytest.raises(StoreError, match=f"'{name}' is missing"):
+            open_dataset(path)
+
+
+def _attrs(path):
+    return json.loads((path / "zarr.json").read_text())
+
+
+def _edit_attr(path, dotted, value=None, remove=False):
+    meta = _attrs(path)
+    node = meta["attributes"]
+    *parents, key = dotted.split(".")
+    for p in parents:
+        node = node[p]
+    if remove:
+        node.pop(key)
+    else:
+        node[key] = value
+    (path / "zarr.json").write_text(json.dumps(meta))
+
+
+FIELDS = ["n_frames", "n_timesteps", "grid", "grid.shape", "grid.resolution", "grid.origin",
+          "dt", "sequences", "has_centres", "has_ego_poses"]
+
+
+@pytest.mark.parametrize("field", FIELDS)
+def test_a_missing_metadata_field_is_an_error_naming_it(tmp_path, frames, field):
+    path = write_dataset(tmp_path / "d.zarr", frames[:3])
+    _edit_attr(path, field, remove=True)
+    with pytest.raises(StoreError, match=f"metadata field '{field}' is missing") as info:
+        open_dataset(path)
+    assert info.value.field == field and str(path) in str(info.value)
+
+
+@pytest.mark.parametrize("field, value", [
+    ("n_frames", "3"), ("n_frames", 0), ("n_frames", True), ("n_timesteps", 1.5),
+    ("grid", [1, 2]), ("grid.shape", [H]), ("grid.shape", [0, W]), ("grid.resolution", -0.5),
+    ("grid.origin", ["a", 1.0]), ("dt", 0), ("dt", "0.5"), ("sequences", []),
+    ("sequences", ["a", "a"]), ("sequences", [3]), ("has_centres", "yes"),
+    ("has_ego_poses", 1),
+])
+def test_an_invalid_metadata_field_is_an_error_naming_it(tmp_path, frames, field, value):
+    path = write_dataset(tmp_path / "d.zarr", frames[:3])
+    _edit_attr(path, field, value)
+    with pytest.raises(StoreError, match=f"metadata field '{field}' must be") as info:
+        open_dataset(path)
+    assert info.value.field == field
+
+
+def _edit_array_meta(path, name, edit):
+    file = path / name / "zarr.json"
+    meta = json.loads(file.read_text())
+    edit(meta)
+    file.write_text(json.dumps(meta))
+
+
+@pytest.mark.parametrize("name, edit, message", [
+    ("gt_ids", lambda m: m.update(data_type="int32"), "dtype"),
+    ("probs", lambda m: m.update(data_type="float64"), "dtype"),
+    ("gt_radii", lambda m: m.update(codecs=m["codecs"][:-1]), "no checksum"),
+    ("gt_occupancy", lambda m: m["chunk_grid"]["configuration"].update(
+        chunk_shape=[2, T, H, W]), "chunks"),
+    ("ego_speed", lambda m: m.update(shape=[3]), "shape"),
+])
+def test_damaged_array_metadata_is_an_error_naming_the_array(tmp_path, frames, name, edit,
+                                                            message):
+    path = write_dataset(tmp_path / "d.zarr", frames)
+    _edit_array_meta(path, name, edit)
+    with pytest.raises(StoreError, match=rf"'{name}'.*{message}") as info:
+        open_dataset(path)
+    assert info.value.array == name
+
+
+@pytest.mark.parametrize("name", ["gt_centres", "sequence", "centres"])
+def test_unreadable_or_missing_array_metadata_is_an_error(tmp_path, frames, name):
+    path = write_dataset(tmp_path / "d.zarr", frames)
+    (path / name / "zarr.json").write_text("{not json")
+    with pytest.raises(StoreError, match=f"metadata of array '{name}'"):
+        open_dataset(path)
+    (path / name / "zarr.json").unlink()
+    with pytest.raises(StoreError, match=f"lacks the array '{name}'"):
+        open_dataset(path)
+
+
+def test_open_dataset_rejects_a_wrong_path_type():
+    with pytest.raises(TypeError, match="path"):
+        open_dataset(None)
+    with pytest.raises(TypeError, match="path"):
+        open_dataset(["d.zarr"])
 
 
 def test_missing_directory_is_an_error(tmp_path):
