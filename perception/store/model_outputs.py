@@ -198,7 +198,8 @@ def write_model_outputs(path, probs, gt_occupancy, gt_objects, sequences, ego_sp
     speeds = finite_array(_to_numpy(ego_speeds, "ego_speeds"), "ego_speeds")
     if speeds.shape != (n,):
         raise ValueError(f"ego_speeds has shape {speeds.shape}, but probs, read as "
-                         f"{_read_as(p.shape)}, has N = {n} frames")
+                         f"{_read_as(p.shape)}, has N = {n} frames (are the axes of probs in "
+                         f"the order {ORDER}?)")
     poses = None
     if ego_poses is not None:
         poses = finite_array(_to_numpy(ego_poses, "ego_poses"), "ego_poses")

@@ -577,3 +577,108 @@ def test_write_model_outputs_single_timestep_and_errors(tmp_path):
         write_model_outputs(tmp_path / "x.zarr", probs + 2.0, occ, [np.zeros((0, 2))] * 2,
                             ["a", "b"], [1.0, 2.0])
     assert not (tmp_path / "x.zarr").exists()
+
+
+def _model_arrays(rng, n=3, t=T):
+    probs = rng.random((n, t, H, W)).astype(np.float32)
+    occ = rng.random((n, t, H, W)) < 0.1
+    objects = [[rng.normal(size=(k, 2)) for k in rng.integers(0, 3, size=t)] for _ in range(n)]
+    return probs, occ, objects, [f"s{i}" for i in range(n)], np.arange(n) + 1.0
+
+
+@pytest.mark.parametrize("order", [(1, 0, 2, 3), (0, 2, 3, 1), (0, 1, 3, 2)])
+def test_write_model_outputs_refuses_axes_in_another_order(tmp_path, order):
+    rng = np.random.default_rng(7)
+    probs, occ, objects, seqs, speeds = _model_arrays(rng, n=4)
+    moved_p, moved_o = probs.transpose(order), occ.transpose(order)
+    kwargs = dict(grid_shape=(H, W)) if order == (0, 1, 3, 2) else {}
+    with pytest.raises(ValueError, match=r"\(N, T, H, W\)"):
+        write_model_outputs(tmp_path / "m.zarr", moved_p, moved_o, objects, seqs, speeds,
+                            **kwargs)
+    assert not (tmp_path / "m.zarr").exists()
+
+
+def test_write_model_outputs_never_reshapes_centres_or_occupancy(tmp_path):
+    rng = np.random.default_rng(8)
+    probs, occ, objects, seqs, speeds = _model_arrays(rng)
+    # Same number of elements, axes in another order: was silently reshaped before.
+    with pytest.raises(ValueError, match=r"centres has shape .*\(N, T, H, W\)"):
+        write_model_outputs(tmp_path / "m.zarr", probs, occ, objects, seqs, speeds,
+                            centres=probs.transpose(0, 1, 3, 2))
+    with pytest.raises(ValueError, match="gt_occupancy has shape"):
+        write_model_outputs(tmp_path / "m.zarr", probs, occ.reshape(3, T, W, H), objects,
+                            seqs, speeds)
+    with pytest.raises(ValueError, match="gt_occupancy has shape"):
+        write_model_outputs(tmp_path / "m.zarr", probs[:, 0], occ, [o[:1] for o in objects],
+                            seqs, speeds)
+    assert not (tmp_path / "m.zarr").exists()
+
+
+def test_write_model_outputs_checks_timesteps_and_grid_when_given(tmp_path):
+    rng = np.random.default_rng(9)
+    probs, occ, objects, seqs, speeds = _model_arrays(rng)
+    with pytest.raises(ValueError, match=r"n_timesteps = 4.*\(N, T, H, W\)"):
+        write_model_outputs(tmp_path / "m.zarr", probs, occ, objects, seqs, speeds,
+                            n_timesteps=4)
+    with pytest.raises(ValueError, match=r"grid_shape = \(16, 12\)"):
+        write_model_outputs(tmp_path / "m.zarr", probs, occ, objects, seqs, speeds,
+                            grid_shape=(W, H))
+    with pytest.raises(ValueError, match=r"gt_objects\[1\] has 2 timesteps.*T = 3"):
+        write_model_outputs(tmp_path / "m.zarr", probs, occ,
+                            [objects[0], objects[1][:2], objects[2]], seqs, speeds)
+    with pytest.raises(ValueError, match=r"ego_poses has shape \(3, 2, 3\)"):
+        write_model_outputs(tmp_path / "m.zarr", probs, occ, objects, seqs, speeds,
+                            ego_poses=np.zeros((3, 2, 3)))
+    path = write_model_outputs(tmp_path / "m.zarr", probs, occ, objects, seqs, speeds,
+                               n_timesteps=T, grid_shape=(H, W), origin=(5.5, 7.5))
+    np.testing.assert_array_equal(open_dataset(path)[2].probs, probs[2])
+
+
+def test_uint64_ids_round_trip_exactly_or_are_refused(tmp_path):
+    rng = np.random.default_rng(10)
+    probs, occ, _, seqs, speeds = _model_arrays(rng, n=2, t=1)
+    objects = [[np.zeros((2, 2))], [np.ones((1, 2))]]
+    top = np.iinfo(np.int64).max
+    ids = [[np.array([top, 0], dtype=np.uint64)], [np.array([2**40 + 3], dtype=np.uint64)]]
+    path = write_model_outputs(tmp_path / "ok.zarr", probs, occ, objects, seqs, speeds,
+                               gt_ids=ids, origin=(5.5, 7.5))
+    ds = open_dataset(path)
+    assert ds[0].gt_ids[0].tolist() == [top, 0]  # 2**63 - 1 exactly, not negative
+    assert ds[1].gt_ids[0].tolist() == [2**40 + 3]
+    too_big = [[np.array([2**63 + 5, 1], dtype=np.uint64)], [np.array([0], dtype=np.uint64)]]
+    with pytest.raises(ValueError, match=r"gt_ids\[0\] holds the id 9223372036854775813"):
+        write_model_outputs(tmp_path / "big.zarr", probs, occ, objects, seqs, speeds,
+                            gt_ids=too_big)
+    assert not (tmp_path / "big.zarr").exists()
+
+
+@pytest.mark.parametrize("change, name", [
+    (dict(probs=None), "probs"),
+    (dict(probs=[[1, 2], [3]]), "probs"),
+    (dict(gt_occupancy=None), "gt_occupancy"),
+    (dict(gt_objects=None), "gt_objects"),
+    (dict(gt_objects=[1, 2, 3]), r"gt_objects\[0\]"),
+    (dict(gt_objects=5), "gt_objects"),
+    (dict(sequences=None), "sequences"),
+    (dict(sequences="abc"), "sequences"),
+    (dict(sequences=[0.5, 1.5, 2.5]), r"sequences\[0\]"),
+    (dict(ego_speeds=None), "ego_speeds"),
+    (dict(path=None), "path"),
+    (dict(grid_shape=12), "grid_shape"),
+    (dict(n_timesteps=2.5), "n_timesteps"),
+])
+def test_write_model_outputs_wrong_types_raise_type_error(tmp_path, change, name):
+    rng = np.random.default_rng(12)
+    probs, occ, objects, seqs, speeds = _model_arrays(rng)
+    args = dict(path=tmp_path / "m.zarr", probs=probs, gt_occupancy=occ, gt_objects=objects,
+                sequences=seqs, ego_speeds=speeds)
+    args.update(change)
+    with pytest.raises(TypeError, match=name):
+        write_model_outputs(**args)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("dataset", [None, 5, "abc", [1, 2, 3]])
+def test_split_by_sequence_wrong_types(dataset):
+    with pytest.raises(TypeError, match="dataset"):
+        split_by_sequence(dataset, (0.5, 0.5))
