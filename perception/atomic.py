@@ -25,7 +25,7 @@ from perception.store.errors import WriteError, write_error
 from perception.store.locks import lock, open_dir, sync_dir, try_lock
 
 __all__ = ["WriteError", "atomic_write", "atomic_write_bytes", "atomic_write_text",
-           "save_figure", "write_json"]
+           "remove_leftovers", "save_figure", "write_json"]
 
 _LEFTOVER = re.compile(r"[0-9a-f]{12}\.tmp")
 
