@@ -122,9 +122,9 @@ def write_dataset(path, frames: Iterable[Frame], metadata: dict | None = None, *
     user_meta = _check_metadata(metadata)
     _check_parent(path)
     partial = Partial(path, bool(overwrite))
-    tmp = partial.begin()
     bar = tqdm(total=total, desc="writing frames", unit="frame", disable=not progress)
     try:
+        tmp = partial.begin()
         root = _os_errors(path, zarr.open_group, tmp, mode="w")
         # The format first: even a partial store says whose it is.
         _os_errors(path, root.attrs.update,
