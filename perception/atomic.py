@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import BinaryIO
 
 from perception.store.errors import WriteError, write_error
-from perception.store.locks import lock, open_dir, sync_dir, try_lock
+from perception.store.locks import close, lock, open_dir, sync_dir, try_lock
 
 __all__ = ["WriteError", "atomic_write", "atomic_write_bytes", "atomic_write_text",
            "remove_leftovers", "save_figure", "write_json"]
@@ -145,7 +145,7 @@ def atomic_write(path, write: Callable[[BinaryIO], None]) -> Path:
         try:
             sync_dir(dfd)  # make the rename itself durable
         finally:
-            os.close(dfd)
+            close(dfd)
     return path
 
 

@@ -18,16 +18,19 @@ try:
 except ImportError:  # pragma: no cover - not on POSIX
     fcntl = None
 
+#: Whether advisory locks (and so the clean-up of leftovers) are available here.
+AVAILABLE = fcntl is not None
 
-def lock(fd: int) -> None:
+
+def lock(fd: int | None) -> None:
     """Take an exclusive lock on the open file ``fd``, waiting for it."""
-    if fcntl is not None:
+    if fcntl is not None and fd is not None:
         fcntl.flock(fd, fcntl.LOCK_EX)
 
 
-def try_lock(fd: int) -> bool:
+def try_lock(fd: int | None) -> bool:
     """Take an exclusive lock on ``fd`` if free; False if another open file holds one."""
-    if fcntl is None:  # pragma: no cover - not on POSIX
+    if fcntl is None or fd is None:  # pragma: no cover - not on POSIX
         return False
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -36,13 +39,24 @@ def try_lock(fd: int) -> bool:
     return True
 
 
-def open_dir(path) -> int:
-    """A read-only descriptor of the folder ``path`` (to lock it, or to sync its entries)."""
+def open_dir(path) -> int | None:
+    """A read-only descriptor of the folder ``path`` (to lock it, or to sync its entries).
+
+    None where folders cannot be opened or locked (Windows).
+    """
+    if not AVAILABLE:  # pragma: no cover - not on POSIX
+        return None
     return os.open(path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
 
 
+def close(fd: int | None) -> None:
+    """Close a descriptor from :func:`open_dir` (releasing its lock)."""
+    if fd is not None:
+        os.close(fd)
+
+
 @contextlib.contextmanager
-def locked_dir(path) -> Iterator[int]:
+def locked_dir(path) -> Iterator[int | None]:
     """Hold an exclusive lock on the folder ``path``; yields its descriptor.
 
     Writers hold it only for the short steps that look at or rename entries of the folder
@@ -53,10 +67,11 @@ def locked_dir(path) -> Iterator[int]:
         lock(fd)
         yield fd
     finally:
-        os.close(fd)  # closing releases the lock
+        close(fd)  # closing releases the lock
 
 
-def sync_dir(fd: int) -> None:
+def sync_dir(fd: int | None) -> None:
     """Flush a folder's entries (renames, new names) to disk, where the platform can."""
-    with contextlib.suppress(OSError):
-        os.fsync(fd)
+    if fd is not None:
+        with contextlib.suppress(OSError):
+            os.fsync(fd)

@@ -29,7 +29,7 @@ from pathlib import Path
 
 from perception.store.errors import WriteError, write_error
 from perception.store.layout import FORMAT_NAME
-from perception.store.locks import locked_dir, open_dir, sync_dir, try_lock
+from perception.store.locks import close, locked_dir, open_dir, sync_dir, try_lock
 
 _HIDDEN = re.compile(r"(partial|old|trash)-[0-9a-f]{12}")
 
@@ -151,11 +151,11 @@ def _cleanup(path: Path, keep: Path | None = None) -> list[Path]:
         except OSError:
             continue
         try:
-            if try_lock(fd):  # free: its writer is dead
+            if try_lock(fd):  # free: its writer is dead (never taken without locks)
                 _remove_tree(partial)
                 removed.append(partial)
         finally:
-            os.close(fd)
+            close(fd)
     # With the path in place an old store beside it was superseded by a finished replacement.
     olds = siblings(path, "old") if path.exists() else []
     for leftover in olds + siblings(path, "trash"):
@@ -248,9 +248,8 @@ class Partial:
         return trash
 
     def _release(self) -> None:
-        if self._fd is not None:
-            os.close(self._fd)
-            self._fd = None
+        close(self._fd)
+        self._fd = None
 
     def abort(self) -> None:
         """Delete the partial folder (if still there) and release its lock."""
