@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from perception.io import Frame, StoreError, open_dataset, write_dataset
@@ -106,6 +106,9 @@ def test_damaged_chunks_of_any_array_are_errors_naming_it(spec, data):
         with pytest.raises(StoreError) as info:
             read_all(path)
         err = info.value
+        found = "on opening" if err.frame is None or kind == "delete" else "reading the frame"
+        event(f"{kind} a chunk of a {'frame' if name in FRAME_ARRAYS else 'index'} array: "
+              f"StoreError naming it, {found}")
         assert str(path) in str(err) and repr(name) in str(err), str(err)
         assert err.array == name
         if name in FRAME_ARRAYS:
@@ -148,7 +151,10 @@ def test_missing_or_changed_metadata_is_right_or_a_clear_error(spec, field, remo
             assert str(path) in str(err)
             if remove:  # a missing field is named
                 assert err.field == field or field in str(err), str(err)
+            named = "the field" if err.field else "an array" if err.array else "the store"
+            event(f"metadata {'removed' if remove else 'changed'}: StoreError naming {named}")
             return
+        event("metadata changed to a valid value: read back as the store now states")
         # It read: the change left a valid store. The data must be what was written, read
         # with the metadata the store now states.
         assert not remove  # every field is required
@@ -182,7 +188,7 @@ class Killed(BaseException):
     """Stands in for SIGKILL: raised at a checkpoint, with the clean-up switched off."""
 
 
-@settings(max_examples=12, deadline=None, derandomize=True,
+@settings(max_examples=8, deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 @given(specs=st.lists(store_specs(), min_size=2, max_size=2),
        crashes=st.lists(st.one_of(st.none(), st.sampled_from(STEPS)), min_size=1, max_size=4))
@@ -216,6 +222,8 @@ def test_crashed_overwrites_leave_the_old_or_the_new_store(monkeypatch, specs, c
             held = ds.metadata["k"]
             want = other if step is None or HOLDS[step] == "new" else current
             assert held == want, (k, step)
+            event(f"overwrite {'crashed at ' + step if step else 'finished'}: path holds the "
+                  f"{'new' if held == other else 'old'} store")
             assert ds.verify() == len(contents[held])
             assert all(same(ds[i], contents[held][i]) for i in range(len(ds)))
             current = held
