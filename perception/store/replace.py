@@ -141,11 +141,12 @@ def _remove_tree(folder: Path) -> None:
 
 
 def _cleanup(path: Path, keep: Path | None = None) -> list[Path]:
-    """Under the folder lock: delete the leftovers of killed writers of ``path``."""
+    """Under the folder lock: delete the leftovers of killed writers of ``path``.
+
+    ``keep`` is this writer's own trash, deleted after the lock is released.
+    """
     removed = []
     for partial in siblings(path, "partial"):
-        if partial == keep:
-            continue
         try:
             fd = open_dir(partial)
         except OSError:
@@ -159,6 +160,8 @@ def _cleanup(path: Path, keep: Path | None = None) -> list[Path]:
     # With the path in place an old store beside it was superseded by a finished replacement.
     olds = siblings(path, "old") if path.exists() else []
     for leftover in olds + siblings(path, "trash"):
+        if leftover == keep:
+            continue
         _remove_tree(leftover)
         removed.append(leftover)
     return removed
@@ -215,7 +218,7 @@ class Partial:
                     os.replace(self.folder, path)
                     sync_dir(dfd)
                     _checkpoint("new-moved")
-                _cleanup(path)
+                _cleanup(path, keep=trash)
         except OSError as exc:
             self.abort()
             raise write_error(exc, path, "moving the finished store into place") from exc
