@@ -54,7 +54,7 @@ def make_frames(tag: str) -> list[Frame]:
 
 
 def file_content(tag: str) -> bytes:
-    return (tag.encode() * 4096) * (64 if tag == "A" else 80)  # 256 KiB / 320 KiB
+    return (tag.encode() * 4096) * (1024 if tag == "A" else 1280)  # 4 MiB / 5 MiB
 
 
 WORKER = textwrap.dedent('''
@@ -83,9 +83,10 @@ WORKER = textwrap.dedent('''
             open_dataset(target)
         else:
             data = files[tag]
-            def write(fh):
-                for k in range(0, len(data), 8192):
-                    fh.write(data[k:k + 8192])
+            def write(fh):  # a slow producer (as savefig is), so kills land inside it
+                for k in range(0, len(data), 65536):
+                    fh.write(data[k:k + 65536])
+                    time.sleep(0.001)
             atomic.atomic_write(target, write)
 
     for line in sys.stdin:
@@ -245,9 +246,14 @@ def _kill_files(tmp_path, n_random: int, seed: int) -> Counter:
     outcomes: Counter = Counter()
     try:
         current = "A"
-        outcome, seconds = worker.run("file", "B")
-        assert outcome == "exit0" and contents[path.read_bytes()] == "B"
-        current = "B"
+        times = []
+        for _ in range(3):  # how long an unkilled write takes (median of three)
+            other = "B" if current == "A" else "A"
+            outcome, seconds = worker.run("file", other)
+            assert outcome == "exit0" and contents[path.read_bytes()] == other
+            current = other
+            times.append(seconds)
+        seconds = float(np.median(times))
         rng = np.random.default_rng(seed)
         for _ in range(n_random):
             other = "B" if current == "A" else "A"
