@@ -14,6 +14,7 @@ from perception.io import (
     FORMAT_VERSION,
     Dataset,
     Frame,
+    StoreError,
     open_dataset,
     split_by_sequence,
     write_dataset,
@@ -95,7 +96,6 @@ def test_frame_defaults_and_grid():
     (dict(gt_radii=[np.ones(2)] * T), "gt_radii"),
     (dict(gt_ids=[np.array([0.5])] * T), "gt_ids"),
     (dict(sequence=""), "sequence"),
-    (dict(sequence=3), "sequence"),
     (dict(ego_speed=-1.0), "ego_speed"),
     (dict(centres=np.full((T, H, W), 2.0)), "centres"),
     (dict(ego_poses=np.zeros((T, 2))), "ego_poses"),
@@ -106,6 +106,20 @@ def test_frame_rejects_bad_input_naming_the_argument(change, name):
                 gt_objects=[np.zeros((1, 2))] * T, sequence="s", ego_speed=1.0)
     base.update(change)
     with pytest.raises(ValueError, match=name):
+        Frame(**base)
+
+
+@pytest.mark.parametrize("change, name", [
+    (dict(sequence=3), "sequence"),
+    (dict(gt_objects=None), "gt_objects"),
+    (dict(gt_radii=5.0), "gt_radii"),
+    (dict(gt_ids="abc"), "gt_ids"),
+])
+def test_frame_rejects_wrong_types_naming_the_argument(change, name):
+    base = dict(probs=np.zeros((T, H, W)), gt_occupancy=np.zeros((T, H, W), bool),
+                gt_objects=[np.zeros((1, 2))] * T, sequence="s", ego_speed=1.0)
+    base.update(change)
+    with pytest.raises(TypeError, match=name):
         Frame(**base)
 
 
@@ -136,8 +150,12 @@ def test_round_trip_is_exact_and_lazy_views_work(tmp_path, frames):
     assert [f.sequence for f in ds[::3]] == [f.sequence for f in frames[::3]]
     with pytest.raises(IndexError):
         ds[len(frames)]
-    with pytest.raises(ValueError, match="key"):
+    with pytest.raises(TypeError, match="key"):
         ds["a"]
+    with pytest.raises(TypeError, match="key"):
+        ds[[0.5]]
+    with pytest.raises(IndexError, match="outside"):
+        ds[[0, len(frames)]]
 
 
 def test_frames_without_optional_arrays(tmp_path):
@@ -170,8 +188,16 @@ def test_inconsistent_frames_and_bad_metadata_are_rejected(tmp_path, frames):
     odd = make_frame(rng, "z", centres=False)
     with pytest.raises(ValueError, match=r"frames\[2\].*centres"):
         write_dataset(tmp_path / "a.zarr", [frames[0], frames[1], odd])
-    with pytest.raises(ValueError, match=r"frames\[1\] must be a Frame"):
+    with pytest.raises(TypeError, match=r"frames\[1\] must be a Frame"):
         write_dataset(tmp_path / "b.zarr", [frames[0], "nope"])
+    with pytest.raises(TypeError, match=r"frames\[0\] must be a Frame"):
+        write_dataset(tmp_path / "b.zarr", [1, 2, 3])
+    with pytest.raises(TypeError, match="frames"):
+        write_dataset(tmp_path / "b.zarr", None)
+    with pytest.raises(TypeError, match="metadata"):
+        write_dataset(tmp_path / "b.zarr", frames, ["not", "a", "dict"])
+    with pytest.raises(TypeError, match="path"):
+        write_dataset(None, frames)
     with pytest.raises(ValueError, match="at least one"):
         write_dataset(tmp_path / "c.zarr", [])
     with pytest.raises(ValueError, match="reserved"):
@@ -264,6 +290,179 @@ def test_corrupted_chunk_is_reported_when_read(tmp_path, frames):
     assert_same_frame(ds[1], frames[1])
     with pytest.raises(ValueError, match="frame 2"):
         ds[2]
+
+
+# Every array of a store (with the optional ones), and whether it is chunked by frame.
+ALL_ARRAYS = {"probs": True, "gt_occupancy": True, "centres": True, "gt_offsets": False,
+              "gt_centres": False, "gt_radii": False, "gt_ids": False, "ego_speed": False,
+              "sequence": False, "ego_poses": False}
+DAMAGED_FRAME = 2
+
+
+def chunk_of(path, name):
+    """The chunk file of frame DAMAGED_FRAME (frame arrays) or the first chunk of an array."""
+    files = sorted(p for p in (path / name / "c").rglob("*") if p.is_file())
+    assert files, name
+    if ALL_ARRAYS[name]:
+        return path / name / "c" / str(DAMAGED_FRAME) / "0" / "0" / "0"
+    return files[0]
+
+
+def delete(chunk):
+    chunk.unlink()
+
+
+def flip(chunk):
+    data = bytearray(chunk.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    chunk.write_bytes(bytes(data))
+
+
+def truncate(chunk):
+    data = chunk.read_bytes()
+    chunk.write_bytes(data[: len(data) - 3])
+
+
+def test_every_array_is_non_empty_in_the_damage_fixture(tmp_path, frames):
+    path = write_dataset(tmp_path / "d.zarr", frames)
+    assert sorted(zarr.open_group(path, mode="r").array_keys()) == sorted(ALL_ARRAYS)
+    for name in ALL_ARRAYS:
+        assert chunk_of(path, name).is_file()
+
+
+@pytest.mark.parametrize("damage", [delete, flip, truncate])
+@pytest.mark.parametrize("name", list(ALL_ARRAYS))
+def test_damage_to_any_array_is_an_error_naming_it(tmp_path, frames, name, damage):
+    path = write_dataset(tmp_path / "d.zarr", frames)
+    damage(chunk_of(path, name))
+    if ALL_ARRAYS[name] and damage is not delete:
+        # A frame's chunks are checked when that frame is read: the others still read.
+        ds = open_dataset(path)
+        assert_same_frame(ds[DAMAGED_FRAME - 1], frames[DAMAGED_FRAME - 1])
+        with pytest.raises(StoreError) as info:
+            ds[DAMAGED_FRAME]
+        with pytest.raises(StoreError):
+            ds.verify()
+    else:
+        # Missing chunks of any array, and damaged index arrays, are found on opening.
+        with pytest.raises(StoreError) as info:
+            open_dataset(path)
+    err = info.value
+    assert isinstance(err, ValueError)
+    message = str(err)
+    assert str(path) in message and repr(name) in message, message
+    assert err.path == str(path) and err.array == name
+    if ALL_ARRAYS[name]:
+        assert err.frame == DAMAGED_FRAME and "frame" in message
+        assert str(DAMAGED_FRAME) in message
+
+
+@pytest.mark.parametrize("name", ["probs", "gt_occupancy", "centres"])
+def test_a_chunk_deleted_after_opening_is_not_read_as_fill_values(tmp_path, frames, name):
+    path = write_dataset(tmp_path / "d.zarr", frames)
+    ds = open_dataset(path)
+    chunk_of(path, name).unlink()
+    with pytest.raises(StoreError, match=rf"'{name}'.*frame {DAMAGED_FRAME}") as info:
+        ds[DAMAGED_FRAME]
+    assert info.value.frame == DAMAGED_FRAME
+
+
+def test_deleted_ground_truth_no_longer_reads_as_zeros(tmp_path, frames):
+    # The reported bug: gt_centres and gt_ids chunks deleted, the values came back as zeros.
+    for name in ("gt_centres", "gt_ids"):
+        path = write_dataset(tmp_path / f"{name}.zarr", frames)
+        for chunk in (path / name / "c").rglob("*"):
+            if chunk.is_file():
+                chunk.unlink()
+        with pytest.raises(StoreError, match=f"'{name}' is missing"):
+            open_dataset(path)
+
+
+def _attrs(path):
+    return json.loads((path / "zarr.json").read_text())
+
+
+def _edit_attr(path, dotted, value=None, remove=False):
+    meta = _attrs(path)
+    node = meta["attributes"]
+    *parents, key = dotted.split(".")
+    for p in parents:
+        node = node[p]
+    if remove:
+        node.pop(key)
+    else:
+        node[key] = value
+    (path / "zarr.json").write_text(json.dumps(meta))
+
+
+FIELDS = ["n_frames", "n_timesteps", "grid", "grid.shape", "grid.resolution", "grid.origin",
+          "dt", "sequences", "has_centres", "has_ego_poses"]
+
+
+@pytest.mark.parametrize("field", FIELDS)
+def test_a_missing_metadata_field_is_an_error_naming_it(tmp_path, frames, field):
+    path = write_dataset(tmp_path / "d.zarr", frames[:3])
+    _edit_attr(path, field, remove=True)
+    with pytest.raises(StoreError, match=f"metadata field '{field}' is missing") as info:
+        open_dataset(path)
+    assert info.value.field == field and str(path) in str(info.value)
+
+
+@pytest.mark.parametrize("field, value", [
+    ("n_frames", "3"), ("n_frames", 0), ("n_frames", True), ("n_timesteps", 1.5),
+    ("grid", [1, 2]), ("grid.shape", [H]), ("grid.shape", [0, W]), ("grid.resolution", -0.5),
+    ("grid.origin", ["a", 1.0]), ("dt", 0), ("dt", "0.5"), ("sequences", []),
+    ("sequences", ["a", "a"]), ("sequences", [3]), ("has_centres", "yes"),
+    ("has_ego_poses", 1),
+])
+def test_an_invalid_metadata_field_is_an_error_naming_it(tmp_path, frames, field, value):
+    path = write_dataset(tmp_path / "d.zarr", frames[:3])
+    _edit_attr(path, field, value)
+    with pytest.raises(StoreError, match=f"metadata field '{field}' must be") as info:
+        open_dataset(path)
+    assert info.value.field == field
+
+
+def _edit_array_meta(path, name, edit):
+    file = path / name / "zarr.json"
+    meta = json.loads(file.read_text())
+    edit(meta)
+    file.write_text(json.dumps(meta))
+
+
+@pytest.mark.parametrize("name, edit, message", [
+    ("gt_ids", lambda m: m.update(data_type="int32"), "dtype"),
+    ("probs", lambda m: m.update(data_type="float64"), "dtype"),
+    ("gt_radii", lambda m: m.update(codecs=m["codecs"][:-1]), "no checksum"),
+    ("gt_occupancy", lambda m: m["chunk_grid"]["configuration"].update(
+        chunk_shape=[2, T, H, W]), "chunks"),
+    ("ego_speed", lambda m: m.update(shape=[3]), "shape"),
+])
+def test_damaged_array_metadata_is_an_error_naming_the_array(tmp_path, frames, name, edit,
+                                                            message):
+    path = write_dataset(tmp_path / "d.zarr", frames)
+    _edit_array_meta(path, name, edit)
+    with pytest.raises(StoreError, match=rf"'{name}'.*{message}") as info:
+        open_dataset(path)
+    assert info.value.array == name
+
+
+@pytest.mark.parametrize("name", ["gt_centres", "sequence", "centres"])
+def test_unreadable_or_missing_array_metadata_is_an_error(tmp_path, frames, name):
+    path = write_dataset(tmp_path / "d.zarr", frames)
+    (path / name / "zarr.json").write_text("{not json")
+    with pytest.raises(StoreError, match=f"metadata of array '{name}'"):
+        open_dataset(path)
+    (path / name / "zarr.json").unlink()
+    with pytest.raises(StoreError, match=f"lacks the array '{name}'"):
+        open_dataset(path)
+
+
+def test_open_dataset_rejects_a_wrong_path_type():
+    with pytest.raises(TypeError, match="path"):
+        open_dataset(None)
+    with pytest.raises(TypeError, match="path"):
+        open_dataset(["d.zarr"])
 
 
 def test_missing_directory_is_an_error(tmp_path):
@@ -378,3 +577,108 @@ def test_write_model_outputs_single_timestep_and_errors(tmp_path):
         write_model_outputs(tmp_path / "x.zarr", probs + 2.0, occ, [np.zeros((0, 2))] * 2,
                             ["a", "b"], [1.0, 2.0])
     assert not (tmp_path / "x.zarr").exists()
+
+
+def _model_arrays(rng, n=3, t=T):
+    probs = rng.random((n, t, H, W)).astype(np.float32)
+    occ = rng.random((n, t, H, W)) < 0.1
+    objects = [[rng.normal(size=(k, 2)) for k in rng.integers(0, 3, size=t)] for _ in range(n)]
+    return probs, occ, objects, [f"s{i}" for i in range(n)], np.arange(n) + 1.0
+
+
+@pytest.mark.parametrize("order", [(1, 0, 2, 3), (0, 2, 3, 1), (0, 1, 3, 2)])
+def test_write_model_outputs_refuses_axes_in_another_order(tmp_path, order):
+    rng = np.random.default_rng(7)
+    probs, occ, objects, seqs, speeds = _model_arrays(rng, n=4)
+    moved_p, moved_o = probs.transpose(order), occ.transpose(order)
+    kwargs = dict(grid_shape=(H, W)) if order == (0, 1, 3, 2) else {}
+    with pytest.raises(ValueError, match=r"\(N, T, H, W\)"):
+        write_model_outputs(tmp_path / "m.zarr", moved_p, moved_o, objects, seqs, speeds,
+                            **kwargs)
+    assert not (tmp_path / "m.zarr").exists()
+
+
+def test_write_model_outputs_never_reshapes_centres_or_occupancy(tmp_path):
+    rng = np.random.default_rng(8)
+    probs, occ, objects, seqs, speeds = _model_arrays(rng)
+    # Same number of elements, axes in another order: was silently reshaped before.
+    with pytest.raises(ValueError, match=r"centres has shape .*\(N, T, H, W\)"):
+        write_model_outputs(tmp_path / "m.zarr", probs, occ, objects, seqs, speeds,
+                            centres=probs.transpose(0, 1, 3, 2))
+    with pytest.raises(ValueError, match="gt_occupancy has shape"):
+        write_model_outputs(tmp_path / "m.zarr", probs, occ.reshape(3, T, W, H), objects,
+                            seqs, speeds)
+    with pytest.raises(ValueError, match="gt_occupancy has shape"):
+        write_model_outputs(tmp_path / "m.zarr", probs[:, 0], occ, [o[:1] for o in objects],
+                            seqs, speeds)
+    assert not (tmp_path / "m.zarr").exists()
+
+
+def test_write_model_outputs_checks_timesteps_and_grid_when_given(tmp_path):
+    rng = np.random.default_rng(9)
+    probs, occ, objects, seqs, speeds = _model_arrays(rng)
+    with pytest.raises(ValueError, match=r"n_timesteps = 4.*\(N, T, H, W\)"):
+        write_model_outputs(tmp_path / "m.zarr", probs, occ, objects, seqs, speeds,
+                            n_timesteps=4)
+    with pytest.raises(ValueError, match=r"grid_shape = \(16, 12\)"):
+        write_model_outputs(tmp_path / "m.zarr", probs, occ, objects, seqs, speeds,
+                            grid_shape=(W, H))
+    with pytest.raises(ValueError, match=r"gt_objects\[1\] has 2 timesteps.*T = 3"):
+        write_model_outputs(tmp_path / "m.zarr", probs, occ,
+                            [objects[0], objects[1][:2], objects[2]], seqs, speeds)
+    with pytest.raises(ValueError, match=r"ego_poses has shape \(3, 2, 3\)"):
+        write_model_outputs(tmp_path / "m.zarr", probs, occ, objects, seqs, speeds,
+                            ego_poses=np.zeros((3, 2, 3)))
+    path = write_model_outputs(tmp_path / "m.zarr", probs, occ, objects, seqs, speeds,
+                               n_timesteps=T, grid_shape=(H, W), origin=(5.5, 7.5))
+    np.testing.assert_array_equal(open_dataset(path)[2].probs, probs[2])
+
+
+def test_uint64_ids_round_trip_exactly_or_are_refused(tmp_path):
+    rng = np.random.default_rng(10)
+    probs, occ, _, seqs, speeds = _model_arrays(rng, n=2, t=1)
+    objects = [[np.zeros((2, 2))], [np.ones((1, 2))]]
+    top = np.iinfo(np.int64).max
+    ids = [[np.array([top, 0], dtype=np.uint64)], [np.array([2**40 + 3], dtype=np.uint64)]]
+    path = write_model_outputs(tmp_path / "ok.zarr", probs, occ, objects, seqs, speeds,
+                               gt_ids=ids, origin=(5.5, 7.5))
+    ds = open_dataset(path)
+    assert ds[0].gt_ids[0].tolist() == [top, 0]  # 2**63 - 1 exactly, not negative
+    assert ds[1].gt_ids[0].tolist() == [2**40 + 3]
+    too_big = [[np.array([2**63 + 5, 1], dtype=np.uint64)], [np.array([0], dtype=np.uint64)]]
+    with pytest.raises(ValueError, match=r"gt_ids\[0\] holds the id 9223372036854775813"):
+        write_model_outputs(tmp_path / "big.zarr", probs, occ, objects, seqs, speeds,
+                            gt_ids=too_big)
+    assert not (tmp_path / "big.zarr").exists()
+
+
+@pytest.mark.parametrize("change, name", [
+    (dict(probs=None), "probs"),
+    (dict(probs=[[1, 2], [3]]), "probs"),
+    (dict(gt_occupancy=None), "gt_occupancy"),
+    (dict(gt_objects=None), "gt_objects"),
+    (dict(gt_objects=[1, 2, 3]), r"gt_objects\[0\]"),
+    (dict(gt_objects=5), "gt_objects"),
+    (dict(sequences=None), "sequences"),
+    (dict(sequences="abc"), "sequences"),
+    (dict(sequences=[0.5, 1.5, 2.5]), r"sequences\[0\]"),
+    (dict(ego_speeds=None), "ego_speeds"),
+    (dict(path=None), "path"),
+    (dict(grid_shape=12), "grid_shape"),
+    (dict(n_timesteps=2.5), "n_timesteps"),
+])
+def test_write_model_outputs_wrong_types_raise_type_error(tmp_path, change, name):
+    rng = np.random.default_rng(12)
+    probs, occ, objects, seqs, speeds = _model_arrays(rng)
+    args = dict(path=tmp_path / "m.zarr", probs=probs, gt_occupancy=occ, gt_objects=objects,
+                sequences=seqs, ego_speeds=speeds)
+    args.update(change)
+    with pytest.raises(TypeError, match=name):
+        write_model_outputs(**args)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("dataset", [None, 5, "abc", [1, 2, 3]])
+def test_split_by_sequence_wrong_types(dataset):
+    with pytest.raises(TypeError, match="dataset"):
+        split_by_sequence(dataset, (0.5, 0.5))
