@@ -92,7 +92,7 @@ from calperun_plan.reference import (
 from calperun_plan.risk import check_bound
 from calperun_plan.speed import SpeedLimits, SpeedSettings, optimize_speed
 from calperun_plan.speed_program import capacity
-from calperun_plan.sweep import swept_steps, swept_union
+from calperun_plan.swept import swept_steps, swept_union
 from calperun_plan.trajectories import Trajectory
 from perception.validation import finite_array
 

@@ -96,7 +96,7 @@ from calperun_plan.reference import (  # noqa: F401  (registry helpers re-export
 from calperun_plan.risk import check_bound
 from calperun_plan.speed_events import SpeedFrame, ahead_groups, constant_groups
 from calperun_plan.speed_program import capacity, speed_program
-from calperun_plan.sweep import swept_steps
+from calperun_plan.swept import swept_steps
 from calperun_plan.trajectories import Footprint, Trajectory
 from calperun_plan.tube import stop_corridors  # noqa: F401  (public helper re-exported)
 from perception.validation import positive

@@ -20,7 +20,7 @@ import shapely
 
 from calperun_plan.cache import BoundedCache
 from calperun_plan.chance import Majorant, anchored_majorant
-from calperun_plan.sweep import swept_prefixes, swept_steps
+from calperun_plan.swept import swept_prefixes, swept_steps
 from calperun_plan.trajectories import Footprint
 from perception.regions import RegionSet
 

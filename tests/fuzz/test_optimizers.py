@@ -20,7 +20,7 @@ from calperun_plan.mpc import MPCSettings, SolverOptions, plan_mpc
 from calperun_plan.plan import Plan
 from calperun_plan.risk import corridor_risk
 from calperun_plan.speed import SpeedLimits, SpeedSettings, optimize_speed
-from calperun_plan.sweep import substep_poses, swept_prefixes, swept_steps, swept_union
+from calperun_plan.swept import substep_poses, swept_prefixes, swept_steps, swept_union
 from calperun_plan.trajectories import Footprint, Trajectory, constant_turn_poses
 from perception import Detection, Perception
 from perception.sampling import PoissonUndetected
