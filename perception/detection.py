@@ -9,10 +9,12 @@ its detections over ``t``).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from perception.gaussian import regularise_covariance
 from perception.validation import finite_array, positive, real_number
 
 #: Default footprint radius of a pedestrian in metres (about half an adult's shoulder width).
@@ -66,7 +68,11 @@ class Detection:
     mean : array_like of shape (2,)
         Mean (x, y) of the object's centre location Gaussian.
     cov : array_like of shape (2, 2)
-        Covariance of the centre location, square metres; symmetric positive semi-definite.
+        Covariance of the centre location, square metres; symmetric (to a relative 1e-9) and
+        positive semi-definite. Stored symmetrised and with its smallest eigenvalue raised to
+        at least ``1e-12 * max(1, largest eigenvalue)`` (:mod:`perception.gaussian`), so a
+        singular covariance (point mass, line segment) is a Gaussian one micron (relative)
+        thick and ``numpy.linalg.cholesky(cov)`` always succeeds.
     presence : float
         Raw presence score p_obj (mass inside the mask / S_exp). Unclipped, so it may exceed 1;
         use :attr:`presence_probability` where a probability is needed.
@@ -91,14 +97,7 @@ class Detection:
 
     def __post_init__(self):
         mean = finite_array(self.mean, "mean", shape=(2,))
-        cov = finite_array(self.cov, "cov", shape=(2, 2))
-        (a, b), (b2, c) = cov.tolist()
-        scale = max(1.0, abs(a), abs(c))
-        if abs(b - b2) > 1e-9 * scale:
-            raise ValueError(f"cov must be symmetric, got {cov.tolist()}")
-        if a < -1e-12 * scale or c < -1e-12 * scale or a * c - b * b2 < -1e-12 * scale**2:
-            raise ValueError(f"cov must be positive semi-definite, got {cov.tolist()}")
-        cov = 0.5 * (cov + cov.T)
+        cov = regularise_covariance(finite_array(self.cov, "cov", shape=(2, 2)), "cov")
         presence = real_number(self.presence, "presence")
         if presence < 0:
             raise ValueError(f"presence must be >= 0, got {presence}")
@@ -118,7 +117,19 @@ class Detection:
 
     @classmethod
     def _from_fit(cls, mean, cov, presence, mask, t) -> Detection:
-        """Construct without re-validating values the detector computed itself (hot path)."""
+        """Construct without re-validating what the detector computed itself (hot path).
+
+        Only the covariance goes through the floor (a scalar check, nearly free), so that the
+        invariant of ``cov`` holds for every Detection; one that overflowed (a huge grid
+        resolution) is refused.
+        """
+        try:
+            if not (math.isfinite(mean[0]) and math.isfinite(mean[1])):
+                raise ValueError(f"mean contains NaN or infinite values, got {mean}")
+            cov = regularise_covariance(np.asarray(cov, dtype=float), "cov")
+        except ValueError as exc:
+            raise ValueError(f"the fitted location is unusable ({exc}); does the grid "
+                             "resolution overflow float64 when squared?") from exc
         d = object.__new__(cls)
         for name, value in (("mean", mean), ("cov", cov), ("presence", float(presence)),
                             ("mask", mask), ("t", int(t)), ("extent", None), ("track_id", None)):

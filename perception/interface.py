@@ -25,10 +25,11 @@ from perception.occupancy import (
     _check_detections,
     _regions,
     combine_occupancy,
-    overlap_matrix,
+    footprint_groups,
+    grouped_overlap,
     undetected_mass,
 )
-from perception.regions import RegionSet, cell_sums, prefix_sums
+from perception.regions import RegionSet, cell_sums, prefix_sums, prepared_cell_sum
 from perception.validation import index, positive
 
 
@@ -49,19 +50,33 @@ class GridUndetected:
 
     def __init__(self, grid: BEVGrid, detections_per_timestep, expected_size: float = 5.0,
                  transform: Callable[[np.ndarray], np.ndarray] | None = None):
+        if not isinstance(grid, BEVGrid):
+            raise TypeError(f"grid must be a BEVGrid, got {type(grid).__name__}")
         self.grid = grid
-        self.detections_per_timestep = [list(d) for d in detections_per_timestep]
+        self.detections_per_timestep = [_check_detections(d) for d in detections_per_timestep]
+        if len(self.detections_per_timestep) != grid.n_timesteps:
+            raise ValueError(
+                f"detections_per_timestep must hold one list per timestep of the grid "
+                f"({grid.n_timesteps}), got {len(self.detections_per_timestep)}")
         self.expected_size = positive(expected_size, "expected_size")
         self.transform = transform
         self._prefix: dict[int, np.ndarray] = {}
 
+    def _prefix_sums(self, t) -> np.ndarray:
+        t = self.grid.check_t(t)
+        found = self._prefix.get(t)
+        if found is None:
+            free = undetected_mass(self.grid, self.detections_per_timestep[t], t)
+            found = self._prefix[t] = prefix_sums(free)
+        return found
+
     def raw(self, regions: RegionSet, t: int = 0) -> np.ndarray:
         """Unclipped p_uo of each region at timestep ``t``."""
-        t = self.grid.check_t(t)
-        if t not in self._prefix:
-            free = undetected_mass(self.grid, self.detections_per_timestep[t], t)
-            self._prefix[t] = prefix_sums(free)
-        return cell_sums(self.grid, None, regions, prefix=self._prefix[t]) / self.expected_size
+        prefix = self._prefix_sums(t)
+        if len(regions) == 1:  # one prepared region: its cached crossings, no concatenation
+            return np.array([prepared_cell_sum(self.grid, prefix, regions.prepared[0])
+                             / self.expected_size])
+        return cell_sums(self.grid, None, regions, prefix=prefix) / self.expected_size
 
     def many(self, regions: RegionSet, t: int = 0) -> np.ndarray:
         """p_uo in [0, 1] for each region."""
@@ -71,7 +86,8 @@ class GridUndetected:
         return np.asarray(self.transform(raw), dtype=float)
 
     def __call__(self, region, t: int = 0) -> float:
-        return float(self.many(RegionSet(region), t)[0])
+        regions, _ = _regions(region)
+        return float(self.many(regions, t)[0])
 
 
 @dataclass(frozen=True)
@@ -149,6 +165,7 @@ class Perception:
         self.dt = positive(dt, "dt")
         self.footprint_radius = positive(footprint_radius, "footprint_radius", allow_zero=True)
         self.grid = grid
+        self._prepared: dict[int, tuple] = {}
 
     @classmethod
     def from_detections(cls, detections_per_timestep, undetected=None, *, dt: float = 0.5,
@@ -177,7 +194,20 @@ class Perception:
         return float(p[0]) if single else p
 
     def occupancy(self, region, t: int = 0):
-        """Region occupancy query: probability that ``region`` is not free at timestep ``t``."""
+        """Region occupancy query: probability that ``region`` is not free at timestep ``t``.
+
+        Parameters
+        ----------
+        region : shapely Polygon or MultiPolygon, (N, 2) vertex array, sequence of them, or
+            RegionSet. Each polygon's preparation (validation, edges, dilation by the footprint,
+            grid crossings) is cached on its coordinates, so fresh polygons equal to earlier
+            ones cost a lookup.
+        t : int, default=0
+
+        Returns
+        -------
+        float, or ndarray of shape (M,) for several regions.
+        """
         regions, single = _regions(region)
         p = self.query(regions, t).occupancy
         return float(p[0]) if single else p
@@ -186,10 +216,22 @@ class Perception:
         """The terms of the ROQ for a batch of regions (undetected, presence, overlap)."""
         regions, _ = _regions(region)
         t = self.check_t(t)
-        dets = self._detections[t]
-        presence = np.array([d.presence_probability for d in dets], dtype=float)
-        overlap = overlap_matrix(dets, regions, self.footprint_radius)
+        presence, groups = self._groups(t)
+        if groups:
+            overlap = grouped_overlap(groups, len(presence), regions)
+        else:
+            overlap = np.zeros((0, len(regions)))
         return OccupancyQuery(self._undetected_many(regions, t), presence, overlap)
+
+    def _groups(self, t: int):
+        """Presence and whitened footprint groups of timestep ``t``, computed once."""
+        found = self._prepared.get(t)
+        if found is None:
+            dets = self._detections[t]
+            presence = np.array([d.presence_probability for d in dets], dtype=float)
+            groups = footprint_groups(dets, self.footprint_radius) if dets else []
+            found = self._prepared[t] = (presence, groups)
+        return found
 
     def _undetected_many(self, regions: RegionSet, t: int) -> np.ndarray:
         if self._undetected is None:

@@ -15,23 +15,29 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+from shapely.geometry.base import BaseGeometry
 
 from perception.detection import Detection
+from perception.gaussian import GaussianBatch
 from perception.grid import BEVGrid
-from perception.regions import RegionSet, as_region, cell_sums, gaussian_mass
+from perception.prepared import PreparedRegion
+from perception.regions import RegionSet, _is_vertex_array, batch_mass, cell_sums, prepare_region
 from perception.validation import positive, probability
 
 
-def _regions(region) -> tuple[RegionSet, bool]:
+def _regions(region, name: str = "region") -> tuple[RegionSet, bool]:
     """A RegionSet and whether the caller passed a single region (to return a scalar)."""
     if isinstance(region, RegionSet):
         return region, False
-    single = not isinstance(region, Sequence | np.ndarray) or (
-        isinstance(region, np.ndarray) and region.dtype != object
-    )
-    if single:
-        return RegionSet([as_region(region, "region")]), True
-    return RegionSet(region), False
+    if isinstance(region, BaseGeometry | PreparedRegion) or _is_vertex_array(region):
+        return RegionSet.from_prepared([prepare_region(region, name)]), True
+    if not isinstance(region, Sequence | np.ndarray) or isinstance(region, str):
+        raise TypeError(f"{name} must be a shapely Polygon or MultiPolygon, a vertex array, a "
+                        f"RegionSet or a sequence of polygons, got {type(region).__name__}")
+    if len(region) == 0:
+        raise ValueError(f"{name} must be a non-empty sequence of polygons")
+    return RegionSet.from_prepared(
+        [prepare_region(r, f"{name}[{i}]") for i, r in enumerate(region)]), False
 
 
 def _check_detections(detections) -> list[Detection]:
@@ -42,6 +48,47 @@ def _check_detections(detections) -> list[Detection]:
     return detections
 
 
+def footprint_groups(detections: Sequence[Detection], footprint_radius: float):
+    """The detections grouped by footprint radius, whitened once per group.
+
+    Returns
+    -------
+    list of (radius, index, weight, GaussianBatch)
+        ``index`` (n,) and ``weight`` (n,) say which detection each Gaussian of the batch is
+        and with which probability it has that radius (1 without an Extent).
+    """
+    groups: dict[float, list[tuple[int, float]]] = {}
+    for i, d in enumerate(detections):
+        if d.extent is None:
+            groups.setdefault(footprint_radius, []).append((i, 1.0))
+        else:
+            for radius, weight in zip(d.extent.radii, d.extent.weights):
+                groups.setdefault(radius, []).append((i, weight))
+    out = []
+    for radius, members in groups.items():
+        idx = np.array([i for i, _ in members])
+        weight = np.array([w for _, w in members])
+        # Detection.cov already carries the eigenvalue floor: no second regularisation.
+        batch = GaussianBatch(np.stack([detections[i].mean for i in idx]),
+                              np.stack([detections[i].cov for i in idx]))
+        out.append((radius, idx, weight, batch))
+    return out
+
+
+def grouped_overlap(groups, n_detections: int, regions) -> np.ndarray:
+    """p_overlap (K, M) from :func:`footprint_groups` over a RegionSet or a PreparedRegion."""
+    n_reg = 1 if isinstance(regions, PreparedRegion) else len(regions)
+    if len(groups) == 1 and np.array_equal(groups[0][1], np.arange(n_detections)) \
+            and np.all(groups[0][2] == 1.0):
+        radius, _, _, batch = groups[0]
+        return batch_mass(batch, regions.dilated(radius))  # the usual case: one disc each
+    out = np.zeros((n_detections, n_reg))
+    for radius, idx, weight, batch in groups:
+        mass = batch_mass(batch, regions.dilated(radius))
+        np.add.at(out, idx, weight[:, None] * mass)
+    return np.clip(out, 0.0, 1.0)
+
+
 def overlap_matrix(detections: Sequence[Detection], regions: RegionSet,
                    footprint_radius: float = 0.0) -> np.ndarray:
     """p_overlap for every detection and region, shape (K, M).
@@ -50,22 +97,12 @@ def overlap_matrix(detections: Sequence[Detection], regions: RegionSet,
     the others use ``footprint_radius``.
     """
     footprint_radius = positive(footprint_radius, "footprint_radius", allow_zero=True)
-    out = np.zeros((len(detections), len(regions)))
-    groups: dict[float, list[tuple[int, float]]] = {}
-    for i, d in enumerate(detections):
-        if d.extent is None:
-            groups.setdefault(footprint_radius, []).append((i, 1.0))
-        else:
-            for radius, weight in zip(d.extent.radii, d.extent.weights):
-                groups.setdefault(radius, []).append((i, weight))
-    for radius, members in groups.items():
-        idx = np.array([i for i, _ in members])
-        weight = np.array([w for _, w in members])
-        means = np.stack([detections[i].mean for i in idx])
-        covs = np.stack([detections[i].cov for i in idx])
-        mass = gaussian_mass(means, covs, regions.dilated(radius))
-        np.add.at(out, idx, weight[:, None] * mass)
-    return np.clip(out, 0.0, 1.0)
+    if not isinstance(regions, RegionSet):
+        regions, _ = _regions(regions, "regions")
+    if len(detections) == 0:
+        return np.zeros((0, len(regions)))
+    return grouped_overlap(footprint_groups(detections, footprint_radius), len(detections),
+                           regions)
 
 
 def overlap_probability(detection: Detection, region, footprint_radius: float = 0.0) -> float:
@@ -129,7 +166,7 @@ def undetected_probability(grid: BEVGrid, detections: Sequence[Detection], regio
     float, or ndarray of shape (M,) for several regions.
     """
     if not isinstance(grid, BEVGrid):
-        raise ValueError(f"grid must be a BEVGrid, got {type(grid).__name__}")
+        raise TypeError(f"grid must be a BEVGrid, got {type(grid).__name__}")
     expected_size = positive(expected_size, "expected_size")
     regions, single = _regions(region)
     p = cell_sums(grid, undetected_mass(grid, detections, t), regions) / expected_size

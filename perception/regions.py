@@ -14,7 +14,7 @@ queried against every frame.
 
 from __future__ import annotations
 
-import functools
+import numbers
 from collections.abc import Sequence
 
 import numpy as np
@@ -22,10 +22,31 @@ import shapely
 from scipy.special import ndtr, owens_t
 from shapely.geometry import MultiPolygon, Polygon
 from shapely.geometry.base import BaseGeometry
-from shapely.geometry.polygon import orient
+
+from perception import prepared
+from perception.gaussian import OWENS_T_RANGE, GaussianBatch, regularise_covariances
+from perception.prepared import PreparedRegion, oriented_edges
+from perception.validation import finite_array
 
 #: Arc segments per quarter circle when a region is dilated by a disc footprint.
 DILATION_QUAD_SEGS = 8
+
+
+#: Largest coordinate magnitude accepted in a region, metres. Far beyond any ego-frame scene,
+#: and small enough that no product of coordinates overflows and float64 still resolves
+#: micrometres.
+MAX_COORDINATE = 1e9
+
+
+def _is_vertex_array(value) -> bool:
+    """Whether ``value`` looks like one (N, 2) vertex array rather than a list of regions."""
+    if isinstance(value, np.ndarray):
+        return value.dtype != object
+    if isinstance(value, Sequence) and len(value) > 0:
+        first = value[0]
+        return isinstance(first, Sequence | np.ndarray) and not isinstance(first, str) and all(
+            isinstance(v, numbers.Real) for v in first)
+    return False
 
 
 def as_region(region, name: str = "region") -> BaseGeometry:
@@ -33,27 +54,38 @@ def as_region(region, name: str = "region") -> BaseGeometry:
 
     Raises
     ------
+    TypeError
+        Naming ``name`` when the region is neither a shapely geometry nor a vertex array.
     ValueError
-        Naming ``name`` when the region is empty, invalid, of zero area or not polygonal.
+        Naming ``name`` when the region is empty, invalid, of zero area, not polygonal, or has
+        coordinates beyond ``MAX_COORDINATE``.
     """
     if isinstance(region, BaseGeometry):
         geom = region
-    else:
+    elif _is_vertex_array(region):
         try:
             coords = np.asarray(region, dtype=float)
         except (TypeError, ValueError) as exc:
-            raise ValueError(f"{name} must be a shapely Polygon or an (N, 2) vertex array") from exc
+            raise TypeError(f"{name} must be a shapely Polygon or an (N, 2) vertex array") from exc
         if coords.ndim != 2 or coords.shape[1] != 2 or len(coords) < 3:
             raise ValueError(f"{name} as vertices must have shape (N>=3, 2), got {coords.shape}")
         if not np.all(np.isfinite(coords)):
             raise ValueError(f"{name} vertices contain NaN or infinite values")
+        if np.max(np.abs(coords)) > MAX_COORDINATE:
+            raise ValueError(f"{name} has coordinates beyond {MAX_COORDINATE:g} m")
         geom = Polygon(coords)
+    else:
+        raise TypeError(f"{name} must be a shapely Polygon or MultiPolygon or an (N, 2) vertex "
+                        f"array, got {type(region).__name__}")
     if not isinstance(geom, Polygon | MultiPolygon):
         raise ValueError(f"{name} must be a Polygon or MultiPolygon, got {geom.geom_type}")
     if geom.is_empty:
         raise ValueError(f"{name} is empty")
-    if not np.all(np.isfinite(shapely.get_coordinates(geom))):
+    coords = shapely.get_coordinates(geom)
+    if not np.all(np.isfinite(coords)):
         raise ValueError(f"{name} has NaN or infinite coordinates")
+    if np.max(np.abs(coords)) > MAX_COORDINATE:
+        raise ValueError(f"{name} has coordinates beyond {MAX_COORDINATE:g} m")
     if not geom.is_valid:
         raise ValueError(f"{name} is invalid: {shapely.is_valid_reason(geom)}")
     if geom.area <= 0:
@@ -61,24 +93,34 @@ def as_region(region, name: str = "region") -> BaseGeometry:
     return geom
 
 
-def _oriented_edges(geom: BaseGeometry) -> np.ndarray:
-    """Edges (E, 4) = (x1, y1, x2, y2), exteriors counter-clockwise and holes clockwise."""
-    parts = geom.geoms if isinstance(geom, MultiPolygon) else [geom]
-    edges = []
-    for part in parts:
-        part = orient(part, sign=1.0)
-        for ring in [part.exterior, *part.interiors]:
-            xy = np.asarray(ring.coords)
-            edges.append(np.hstack([xy[:-1], xy[1:]]))
-    return np.vstack(edges)
+def prepare_region(region, name: str = "region") -> PreparedRegion:
+    """A validated region's cached :class:`~perception.prepared.PreparedRegion`.
+
+    A shapely geometry equal (by value) to one prepared before is a lookup; anything else is
+    validated with :func:`as_region`, prepared and remembered.
+    """
+    if isinstance(region, PreparedRegion):
+        return region
+    if isinstance(region, BaseGeometry):
+        found = prepared.cached(region)
+        if found is not None:
+            return found
+    geom = as_region(region, name)
+    found = prepared.cached(geom)
+    if found is not None:
+        return found
+    return prepared.remember(geom, PreparedRegion(geom))
 
 
 class RegionSet:
     """A batch of validated regions with their edges extracted once.
 
+    Building one from polygons prepared before (equal coordinates, even as new objects) costs a
+    cache lookup per region and a concatenation.
+
     Parameters
     ----------
-    regions : shapely geometry or sequence of them
+    regions : shapely geometry, (N, 2) vertex array, or sequence of them
         Polygons or MultiPolygons in ego metres (holes allowed).
 
     Attributes
@@ -97,63 +139,85 @@ class RegionSet:
 
     def __init__(self, regions):
         if isinstance(regions, RegionSet):
-            regions = regions.geometries
-        if isinstance(regions, BaseGeometry):
+            self._init(regions.prepared)
+            return
+        if isinstance(regions, BaseGeometry | PreparedRegion) or _is_vertex_array(regions):
             regions = [regions]
-        elif isinstance(regions, np.ndarray) and regions.dtype != object:
-            regions = [regions]
-        if not isinstance(regions, Sequence | np.ndarray) or len(regions) == 0:
+        if not isinstance(regions, Sequence | np.ndarray) or isinstance(regions, str):
+            raise TypeError("regions must be a shapely geometry, a vertex array or a sequence of "
+                            f"them, got {type(regions).__name__}")
+        if len(regions) == 0:
             raise ValueError("regions must be a non-empty sequence of polygons")
-        self.geometries = tuple(as_region(r, f"regions[{i}]") for i, r in enumerate(regions))
-        edge_lists = [_oriented_edges(g) for g in self.geometries]
-        self.flat_edges = np.vstack(edge_lists)
-        fe = self.flat_edges
-        self.edge_boxes = np.stack([np.minimum(fe[:, 0], fe[:, 2]), np.maximum(fe[:, 0], fe[:, 2]),
-                                    np.minimum(fe[:, 1], fe[:, 3]), np.maximum(fe[:, 1], fe[:, 3])],
-                                   axis=1)
-        for g in self.geometries:
-            shapely.prepare(g)
-        self.flat_region = np.repeat(np.arange(len(edge_lists)), [len(e) for e in edge_lists])
-        self.bounds = np.array([g.bounds for g in self.geometries], dtype=float)
+        self._init([prepare_region(r, f"regions[{i}]") for i, r in enumerate(regions)])
+
+    @classmethod
+    def from_prepared(cls, regions: Sequence[PreparedRegion]) -> RegionSet:
+        """A RegionSet of already prepared regions (no validation)."""
+        out = cls.__new__(cls)
+        out._init(list(regions))
+        return out
+
+    def _init(self, regions: list[PreparedRegion]) -> None:
+        self.prepared = tuple(regions)
+        self.geometries = tuple(p.geometry for p in regions)
+        self._geometry_array = np.array(self.geometries, dtype=object)
+        if len(regions) == 1:
+            self.flat_edges, self.edge_boxes = regions[0].edges, regions[0].edge_boxes
+            self.bounds = regions[0].bounds[None]
+        else:
+            self.flat_edges = np.concatenate([p.edges for p in regions])
+            self.edge_boxes = np.concatenate([p.edge_boxes for p in regions])
+            self.bounds = np.stack([p.bounds for p in regions])
+        counts = [len(p.edges) for p in regions]
+        self.flat_region = np.repeat(np.arange(len(regions)), counts)
         self._dilated: dict[float, RegionSet] = {}
+        self._crossings: dict[tuple, tuple] = {}
 
     def __len__(self) -> int:
         return len(self.geometries)
 
     def dilated(self, radius: float) -> RegionSet:
-        """The regions grown by a disc of ``radius`` metres (cached per radius).
+        """The regions grown by a disc of ``radius`` metres (cached per radius and region).
 
         Straight parts of the boundary are offset exactly; each round corner is replaced by the
         polygon that *circumscribes* its arc (tangent lines at least every pi/16 of turning,
         ``DILATION_QUAD_SEGS`` per quarter turn), so the result contains the exact Minkowski
         sum and exceeds it by at most ``radius * (1/cos(pi/32) - 1)`` (0.5% of the radius),
-        near corners only. Building it costs a few milliseconds per polygon: reuse the set.
+        near corners only. Building it costs a few milliseconds per new polygon; it is kept
+        with the region's preparation, so equal polygons pay once.
         """
         radius = float(radius)
         if radius < 0 or not np.isfinite(radius):
             raise ValueError(f"footprint_radius must be a finite value >= 0, got {radius}")
         if radius == 0.0:
             return self
-        if radius not in self._dilated:
-            grown = [_dilate_cached(shapely.to_wkb(g), radius) for g in self.geometries]
-            self._dilated[radius] = RegionSet(grown)
-        return self._dilated[radius]
+        found = self._dilated.get(radius)
+        if found is None:
+            found = RegionSet.from_prepared([p.dilated(radius) for p in self.prepared])
+            self._dilated[radius] = found
+        return found
+
+    def grid_crossings(self, grid):
+        """(region, row, column count, sign) of every edge crossing ``grid``'s row lines."""
+        key = (grid.shape, grid.resolution, grid.origin)
+        found = self._crossings.get(key)
+        if found is None:
+            parts = [p.crossings(grid) for p in self.prepared]
+            counts = [len(part[0]) for part in parts]
+            region = np.repeat(np.arange(len(parts)), counts)
+            found = (region, *(np.concatenate([part[i] for part in parts]) for i in range(3)))
+            self._crossings[key] = found
+        return found
 
 
-@functools.lru_cache(maxsize=1024)
-def _dilate_cached(wkb: bytes, radius: float) -> BaseGeometry:
-    """:func:`_dilate` memoised on the exact geometry, for regions queried again and again."""
-    return _dilate(shapely.from_wkb(wkb), radius)
-
-
-def _dilate(geom: BaseGeometry, radius: float) -> BaseGeometry:
+def dilate(geom: BaseGeometry, radius: float) -> BaseGeometry:
     """The decomposition P ⊕ B = P ∪ (outer half-band of every edge) ∪ (fan at every convex
     vertex), each band an exact rectangle and each fan the polygon circumscribing its arc.
 
     Points outside P within ``radius`` of the boundary are within it of an edge (its outer
     band) or of a convex vertex (its fan); near a concave vertex the bands already cover them.
     """
-    edges = _oriented_edges(geom)  # region on the left of every edge
+    edges = oriented_edges(geom)  # region on the left of every edge
     d = edges[:, 2:] - edges[:, :2]
     length = np.hypot(d[:, 0], d[:, 1])
     edges, d, length = edges[length > 0], d[length > 0], length[length > 0]
@@ -183,8 +247,8 @@ def _dilate(geom: BaseGeometry, radius: float) -> BaseGeometry:
     return shapely.simplify(grown, 1e-10, preserve_topology=True)
 
 
-def _crossings(grid, regions: RegionSet):
-    """Signed crossings of every region edge with the grid's row centre lines x = x_i.
+def row_crossings(grid, edges: np.ndarray):
+    """Signed crossings of edges (E, 4) with the grid's row centre lines x = x_i.
 
     Row i is crossed by an edge when min(x1, x2) <= x_i < max(x1, x2) (half-open, so a vertex
     on a row line is counted once). Each edge crosses a contiguous range of rows, found in O(1),
@@ -192,20 +256,22 @@ def _crossings(grid, regions: RegionSet):
 
     Returns
     -------
-    region, row : ndarray of int
+    row : ndarray of int
     y : ndarray of float
         y coordinate of each crossing.
     sign : ndarray of float
         +1 for edges running towards +x, -1 otherwise. For a point on a row line, the winding
         number of the region is the signed count of crossings at larger y.
     """
-    e = regions.flat_edges
+    e = edges
     x1, y1, x2, y2 = e[:, 0], e[:, 1], e[:, 2], e[:, 3]
     res, r0 = grid.resolution, grid.origin[0]
     lo, hi = np.minimum(x1, x2), np.maximum(x1, x2)
-    # x_i >= lo  <=>  i <= r0 - lo/res ;  x_i < hi  <=>  i > r0 - hi/res
-    first = np.maximum(np.floor(r0 - hi / res) + 1, 0).astype(np.int64)
-    last = np.minimum(np.floor(r0 - lo / res), grid.shape[0] - 1).astype(np.int64)
+    n_rows = grid.shape[0]
+    # x_i >= lo  <=>  i <= r0 - lo/res ;  x_i < hi  <=>  i > r0 - hi/res. Clipped as floats
+    # first, so that an extreme resolution (lo/res = ±inf) cannot overflow the integer cast.
+    first = np.clip(np.floor(r0 - hi / res) + 1, 0, n_rows).astype(np.int64)
+    last = np.clip(np.floor(r0 - lo / res), -1, n_rows - 1).astype(np.int64)
     count = np.maximum(last - first + 1, 0)
     edge = np.repeat(np.arange(len(e)), count)
     starts = np.cumsum(count) - count
@@ -213,13 +279,7 @@ def _crossings(grid, regions: RegionSet):
     xe = (r0 - row) * res
     y = y1[edge] + (xe - x1[edge]) * (y2[edge] - y1[edge]) / (x2[edge] - x1[edge])
     sign = np.where(x2[edge] > x1[edge], 1.0, -1.0)
-    return regions.flat_region[edge], row, y, sign
-
-
-def _column_counts(grid, y: np.ndarray) -> np.ndarray:
-    """Number of columns whose centre has y_j >= y (columns 0..J-1)."""
-    j = np.floor(grid.origin[1] - y / grid.resolution) + 1
-    return np.clip(j, 0, grid.shape[1]).astype(np.int64)
+    return row, y, sign
 
 
 def cell_sums(grid, values: np.ndarray | None, regions: RegionSet,
@@ -234,6 +294,7 @@ def cell_sums(grid, values: np.ndarray | None, regions: RegionSet,
         Per-cell quantity; cells outside the grid contribute nothing. May be None when
         ``prefix`` is given.
     regions : RegionSet
+        Its crossings with ``grid`` are computed once and kept.
     prefix : ndarray of shape (H, W + 1), optional
         ``prefix_sums(values)``, when the caller reuses it across queries.
 
@@ -243,11 +304,17 @@ def cell_sums(grid, values: np.ndarray | None, regions: RegionSet,
     """
     if prefix is None:
         prefix = prefix_sums(values)
-    m, row, y, sign = _crossings(grid, regions)
-    contributions = sign * prefix[row, _column_counts(grid, y)]
+    m, row, cols, sign = regions.grid_crossings(grid)
+    contributions = sign * prefix[row, cols]
     out = np.bincount(m, weights=contributions, minlength=len(regions))
     # Each closed ring crosses a row an even number of times; tiny negative totals are rounding.
     return np.maximum(out, 0.0)
+
+
+def prepared_cell_sum(grid, prefix: np.ndarray, region: PreparedRegion) -> float:
+    """:func:`cell_sums` of one prepared region against row-wise prefix sums."""
+    row, cols, sign = region.crossings(grid)
+    return max(float(sign @ prefix[row, cols]), 0.0)
 
 
 def prefix_sums(values: np.ndarray) -> np.ndarray:
@@ -262,8 +329,8 @@ def cell_masks(grid, regions: RegionSet) -> np.ndarray:
     """Bool masks (M, H, W) of the cells whose centres lie inside each region."""
     h, w = grid.shape
     diff = np.zeros((len(regions), h, w + 1))
-    m, row, y, sign = _crossings(grid, regions)
-    np.add.at(diff, (m, row, _column_counts(grid, y)), sign)
+    m, row, cols, sign = regions.grid_crossings(grid)
+    np.add.at(diff, (m, row, cols), sign)
     # Winding number of column j = signed crossings with J > j, a reversed cumulative sum.
     winding = np.cumsum(diff[..., :0:-1], axis=-1)[..., ::-1]
     return np.rint(winding) != 0
@@ -272,14 +339,6 @@ def cell_masks(grid, regions: RegionSet) -> np.ndarray:
 def cell_mask(grid, region) -> np.ndarray:
     """Bool mask (H, W) of the cells whose centres lie inside ``region``."""
     return cell_masks(grid, RegionSet(region))[0]
-
-
-def _cholesky_2x2(covs: np.ndarray):
-    a = covs[:, 0, 0]
-    l00 = np.sqrt(a)
-    l10 = covs[:, 1, 0] / l00
-    l11 = np.sqrt(np.maximum(covs[:, 1, 1] - l10 * l10, 0.0))
-    return l00, l10, l11
 
 
 def gaussian_mass(means, covs, regions: RegionSet) -> np.ndarray:
@@ -296,60 +355,73 @@ def gaussian_mass(means, covs, regions: RegionSet) -> np.ndarray:
 
     Parameters
     ----------
-    means : ndarray of shape (K, 2)
-    covs : ndarray of shape (K, 2, 2)
-        Positive semi-definite; a jitter of 1e-12 m² keeps degenerate (point-mass) Gaussians
-        well defined.
+    means : array_like of shape (K, 2)
+    covs : array_like of shape (K, 2, 2)
+        Symmetric positive semi-definite. Singular ones (point masses, Gaussians on a segment)
+        get the eigenvalue floor of :mod:`perception.gaussian`, which changes a mass by at most
+        about 4e-7 and keeps every value well defined.
     regions : RegionSet
 
     Returns
     -------
     ndarray of shape (K, M)
         Exact up to floating point and the skipped far edges (absolute error below 1e-7).
+
+    Raises
+    ------
+    TypeError, ValueError
+        Naming ``means``, ``covs`` or ``regions``.
     """
-    means = np.asarray(means, dtype=float).reshape(-1, 2)
-    covs = np.asarray(covs, dtype=float).reshape(-1, 2, 2) + 1e-12 * np.eye(2)
-    n_obj, n_reg = len(means), len(regions)
+    if not isinstance(regions, RegionSet):
+        raise TypeError(f"regions must be a RegionSet, got {type(regions).__name__}")
+    means = finite_array(means, "means")
+    if means.ndim == 1:
+        means = means.reshape(1, -1)
+    if means.ndim != 2 or means.shape[1] != 2:
+        raise ValueError(f"means must have shape Kx2, got {means.shape}")
+    covs = regularise_covariances(covs, "covs")
+    if covs.ndim == 2:
+        covs = covs[None]
+    if covs.shape[0] != means.shape[0]:
+        raise ValueError(f"covs must hold one covariance per mean ({len(means)}), "
+                         f"got {covs.shape[0]}")
+    return batch_mass(GaussianBatch(means, covs), regions)
+
+
+def batch_mass(batch: GaussianBatch, regions) -> np.ndarray:
+    """Masses (K, M) of prepared Gaussians over a RegionSet (the kernel of :func:`gaussian_mass`).
+
+    ``regions`` may also be a single :class:`~perception.prepared.PreparedRegion` (M = 1).
+    """
+    if isinstance(regions, PreparedRegion):
+        n_reg, edges, boxes, edge_region = 1, regions.edges, regions.edge_boxes, None
+        winding = shapely.contains_xy(regions.geometry, batch.mux, batch.muy)[:, None]
+    else:
+        n_reg, edges, boxes = len(regions), regions.flat_edges, regions.edge_boxes
+        edge_region = regions.flat_region if n_reg > 1 else None
+        winding = shapely.contains_xy(regions._geometry_array[:, None], batch.mux, batch.muy).T
+    n_obj = len(batch.mux)
     if n_obj == 0:
         return np.zeros((0, n_reg))
-    l00, l10, l11 = _cholesky_2x2(covs)
-    # A tiny fixed offset (in whitened units) keeps a mean that sits exactly on an edge or vertex
-    # (easy to hit with round numbers) off it, so the winding number is unambiguous.
-    mu = means.copy()
-    mu[:, 0] += l00 * _ORIGIN_NUDGE[0]
-    mu[:, 1] += l10 * _ORIGIN_NUDGE[0] + l11 * _ORIGIN_NUDGE[1]
-
-    winding = np.zeros((n_obj, n_reg))
-    for m, geom in enumerate(regions.geometries):
-        winding[:, m] = shapely.contains_xy(geom, mu[:, 0], mu[:, 1])
-
     # Edges whose bounding box meets each object's 6.5-sigma ellipse box.
-    reach = _OWENS_T_RANGE * np.sqrt(np.stack([covs[:, 0, 0], covs[:, 1, 1]], axis=1))
-    eb = regions.edge_boxes
-    near = (
-        (eb[None, :, 0] <= mu[:, None, 0] + reach[:, None, 0])
-        & (eb[None, :, 1] >= mu[:, None, 0] - reach[:, None, 0])
-        & (eb[None, :, 2] <= mu[:, None, 1] + reach[:, None, 1])
-        & (eb[None, :, 3] >= mu[:, None, 1] - reach[:, None, 1])
-    )
+    near = ((boxes[:, 0] <= batch.hix[:, None]) & (boxes[:, 1] >= batch.lox[:, None])
+            & (boxes[:, 2] <= batch.hiy[:, None]) & (boxes[:, 3] >= batch.loy[:, None]))
     k, j = np.nonzero(near)
-    e = regions.flat_edges[j]
-    z = []
-    for x, y in ((e[:, 0], e[:, 1]), (e[:, 2], e[:, 3])):
-        z0 = (x - mu[k, 0]) / l00[k]
-        z.append((z0, (y - mu[k, 1] - l10[k] * z0) / l11[k]))
-    (a0, a1), (b0, b1) = z
+    if k.size == 0:
+        return winding.astype(float)
+    e = edges[j]
+    mux, muy, i00, i11, r10 = batch.params[k].T
+    a0 = (e[:, 0] - mux) * i00
+    a1 = (e[:, 1] - muy) * i11 - a0 * r10
+    b0 = (e[:, 2] - mux) * i00
+    b1 = (e[:, 3] - muy) * i11 - b0 * r10
     t_terms = _owens_t_edge_terms(a0, a1, b0, b1)
-    t_sum = np.bincount(k * n_reg + regions.flat_region[j], weights=t_terms,
-                        minlength=n_obj * n_reg).reshape(n_obj, n_reg)
+    if edge_region is None:
+        t_sum = np.bincount(k, weights=t_terms, minlength=n_obj)[:, None]
+    else:
+        t_sum = np.bincount(k * n_reg + edge_region[j], weights=t_terms,
+                            minlength=n_obj * n_reg).reshape(n_obj, n_reg)
     return np.clip(winding - t_sum, 0.0, 1.0)
-
-
-_ORIGIN_NUDGE = (1.2345e-10, 2.3456e-10)
-#: Edges whose nearest point is farther than this (whitened units) from the origin drop out of
-#: the Owen's T sum: along such an edge the integrand of T is below exp(-d²/2) / (2π (1+x²)),
-#: so its term is below exp(-d²/2) / 2 < 4e-10.
-_OWENS_T_RANGE = 6.5
 
 
 def _owens_t_edge_terms(a0, a1, b0, b1) -> np.ndarray:
@@ -362,7 +434,7 @@ def _owens_t_edge_terms(a0, a1, b0, b1) -> np.ndarray:
     ta_l = a0 * d0 + a1 * d1
     tb_l = b0 * d0 + b1 * d1
     foot_inside = (ta_l < 0) & (tb_l > 0)
-    r2 = _OWENS_T_RANGE**2
+    r2 = OWENS_T_RANGE**2
     close = np.where(foot_inside, cross * cross < r2 * len2,
                      np.minimum(a0 * a0 + a1 * a1, b0 * b0 + b1 * b1) < r2)
     close &= (len2 > 0) & (cross != 0)
@@ -371,7 +443,10 @@ def _owens_t_edge_terms(a0, a1, b0, b1) -> np.ndarray:
     c, ll = cross[i], np.sqrt(len2[i])
     abs_c = np.abs(c)
     h = abs_c / ll
-    out[i] = np.sign(c) * (_owens_t(h, tb_l[i] / abs_c) - _owens_t(h, ta_l[i] / abs_c))
+    # Both end points in one call (the work is per element; the call overhead is not).
+    both = _owens_t(np.concatenate([h, h]),
+                    np.concatenate([tb_l[i], ta_l[i]]) / np.concatenate([abs_c, abs_c]))
+    out[i] = np.sign(c) * (both[:i.size] - both[i.size:])
     return out
 
 

@@ -173,7 +173,7 @@ def test_bad_inputs_name_the_argument():
         region_occupancy([region, region], [d], [0.1, 0.2, 0.3])
     with pytest.raises(ValueError, match=r"detections\[0\]"):
         region_occupancy(region, ["not a detection"], 0.1)
-    with pytest.raises(ValueError, match="grid must be a BEVGrid"):
+    with pytest.raises(TypeError, match="grid must be a BEVGrid"):
         undetected_probability(np.zeros((10, 10)), [], region)
     grid = BEVGrid(np.zeros((200, 200)))
     with pytest.raises(ValueError, match="t must be in"):

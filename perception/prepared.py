@@ -1,0 +1,139 @@
+"""Prepared regions: the per-geometry work of a region occupancy query, done once and cached.
+
+Preparing a region — validating it, orienting its rings, extracting its edges, dilating it by a
+footprint and rasterising it against a grid's rows — costs far more than querying it. Shapely
+geometries are immutable and hashable (by value: two polygons with identical coordinates are
+equal), so the preparation is memoised in a bounded LRU keyed on the geometry itself: a planner
+that builds fresh polygons with the same coordinates every frame pays for a hash and a lookup.
+
+Each :class:`PreparedRegion` lazily holds its dilation per footprint radius and its row
+crossings per grid geometry; entries are immutable once built, so sharing them is safe.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+
+import numpy as np
+import shapely
+from shapely.geometry import MultiPolygon
+from shapely.geometry.base import BaseGeometry
+from shapely.geometry.polygon import orient
+
+#: Prepared regions kept by :func:`prepare_region` (least recently used dropped first).
+CACHE_SIZE = 1024
+
+
+def oriented_edges(geom: BaseGeometry) -> np.ndarray:
+    """Edges (E, 4) = (x1, y1, x2, y2), exteriors counter-clockwise and holes clockwise."""
+    parts = geom.geoms if isinstance(geom, MultiPolygon) else [geom]
+    edges = []
+    for part in parts:
+        part = orient(part, sign=1.0)
+        for ring in [part.exterior, *part.interiors]:
+            xy = shapely.get_coordinates(ring)
+            edges.append(np.hstack([xy[:-1], xy[1:]]))
+    return np.vstack(edges)
+
+
+class PreparedRegion:
+    """One validated region with its edges, bounds and (lazily) dilations and row crossings.
+
+    Build through :func:`prepare_region`, which caches; the constructor trusts ``geometry`` to
+    be valid (see :func:`perception.regions.as_region`).
+
+    Attributes
+    ----------
+    geometry : shapely Polygon or MultiPolygon
+        Prepared for fast point queries.
+    edges : ndarray of shape (E, 4)
+        (x1, y1, x2, y2), exteriors counter-clockwise and holes clockwise.
+    edge_boxes : ndarray of shape (E, 4)
+        (x_min, x_max, y_min, y_max) of each edge.
+    bounds : ndarray of shape (4,)
+        (x_min, y_min, x_max, y_max).
+    """
+
+    __slots__ = ("geometry", "edges", "edge_boxes", "bounds", "_dilated", "_crossings",
+                 "_lock")
+
+    def __init__(self, geometry: BaseGeometry):
+        shapely.prepare(geometry)
+        self.geometry = geometry
+        e = oriented_edges(geometry)
+        self.edges = e
+        self.edge_boxes = np.stack([np.minimum(e[:, 0], e[:, 2]), np.maximum(e[:, 0], e[:, 2]),
+                                    np.minimum(e[:, 1], e[:, 3]), np.maximum(e[:, 1], e[:, 3])],
+                                   axis=1)
+        self.bounds = np.array(geometry.bounds, dtype=float)
+        self._dilated: dict[float, PreparedRegion] = {}
+        self._crossings: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._lock = threading.Lock()
+
+    def dilated(self, radius: float) -> PreparedRegion:
+        """The region grown by a disc of ``radius`` metres (>= 0, validated by the caller)."""
+        if radius == 0.0:
+            return self
+        grown = self._dilated.get(radius)
+        if grown is None:
+            from perception.regions import dilate  # regions imports this module
+
+            grown = PreparedRegion(dilate(self.geometry, radius))
+            with self._lock:
+                grown = self._dilated.setdefault(radius, grown)
+        return grown
+
+    def crossings(self, grid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(row, column count, sign) of the region's crossings with ``grid``'s row lines.
+
+        ``cell sum = sum(sign * prefix[row, column count])`` for row-wise prefix sums; see
+        :func:`perception.regions.row_crossings`.
+        """
+        key = (grid.shape, grid.resolution, grid.origin)
+        found = self._crossings.get(key)
+        if found is None:
+            from perception.regions import row_crossings
+
+            row, y, sign = row_crossings(grid, self.edges)
+            j = np.floor(grid.origin[1] - y / grid.resolution) + 1
+            cols = np.clip(j, 0, grid.shape[1]).astype(np.int64)
+            found = (row, cols, sign)
+            with self._lock:
+                found = self._crossings.setdefault(key, found)
+        return found
+
+
+_CACHE: OrderedDict[BaseGeometry, PreparedRegion] = OrderedDict()
+_CACHE_LOCK = threading.Lock()
+
+
+def cached(geometry: BaseGeometry) -> PreparedRegion | None:
+    """The cached preparation of ``geometry`` (equal by value), or None."""
+    try:
+        with _CACHE_LOCK:
+            found = _CACHE.get(geometry)
+            if found is not None:
+                _CACHE.move_to_end(geometry)
+        return found
+    except TypeError:  # an unhashable geometry (never the case for shapely >= 2)
+        return None
+
+
+def remember(geometry: BaseGeometry, prepared: PreparedRegion) -> PreparedRegion:
+    """Store ``prepared`` as the preparation of ``geometry``, evicting the oldest if full."""
+    try:
+        with _CACHE_LOCK:
+            prepared = _CACHE.setdefault(geometry, prepared)
+            _CACHE.move_to_end(geometry)
+            while len(_CACHE) > CACHE_SIZE:
+                _CACHE.popitem(last=False)
+    except TypeError:
+        pass
+    return prepared
+
+
+def clear_cache() -> None:
+    """Forget every prepared region (e.g. to measure the cost of new geometry)."""
+    with _CACHE_LOCK:
+        _CACHE.clear()
