@@ -98,7 +98,7 @@ def regularise_covariances(covs, name: str = "cov") -> np.ndarray:
     low = small < floor
     out = np.empty_like(flat)
     out[:, 0, 0], out[:, 1, 1] = a, c
-    out[:, 0, 1] = out[:, 1, 0] = bn * unit
+    out[:, 0, 1] = out[:, 1, 0] = 0.5 * (b + b2)  # exactly b when already symmetric
     if np.any(low):
         i = np.flatnonzero(low)
         lam1 = np.maximum(big[i], floor[i])

@@ -19,7 +19,7 @@ import shapely
 
 from perception.detection import PEDESTRIAN_RADIUS
 from perception.regions import RegionSet, as_region
-from perception.validation import positive
+from perception.validation import integer, positive
 
 
 @dataclass(frozen=True)
@@ -52,11 +52,13 @@ def sample_detected(perception, n_worlds: int, rng: np.random.Generator) -> list
     -------
     list of SampledObjects, one per timestep of ``perception``.
     """
-    if int(n_worlds) != n_worlds or n_worlds < 1:
-        raise ValueError(f"n_worlds must be a positive integer, got {n_worlds!r}")
+    from perception.interface import Perception  # interface does not import this module
+
+    if not isinstance(perception, Perception):
+        raise TypeError(f"perception must be a Perception, got {type(perception).__name__}")
+    n_worlds = integer(n_worlds, "n_worlds", minimum=1)
     if not isinstance(rng, np.random.Generator):
-        raise ValueError("rng must be a numpy.random.Generator")
-    n_worlds = int(n_worlds)
+        raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
     shared: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     def draws(track_id):
@@ -76,7 +78,8 @@ def sample_detected(perception, n_worlds: int, rng: np.random.Generator) -> list
         for i, d in enumerate(dets):
             u, z = draws(d.track_id)
             present[:, i] = u < d.presence_probability
-            chol = np.linalg.cholesky(d.cov + 1e-12 * np.eye(2))
+            # Detection.cov carries the eigenvalue floor: the Gaussian the ROQ integrates.
+            chol = np.linalg.cholesky(d.cov)
             centres[:, i] = d.mean + z @ chol.T
             if d.extent is not None:
                 radii[:, i] = rng.choice(d.extent.radii, size=n_worlds, p=d.extent.weights)

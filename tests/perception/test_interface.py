@@ -2,11 +2,14 @@
 
 import numpy as np
 import pytest
+import shapely
+from scipy.stats import norm
 from shapely.geometry import Point, box
 
 from perception import (
     BEVGrid,
     Detection,
+    GridUndetected,
     Perception,
     RegionSet,
     detect_objects,
@@ -14,7 +17,7 @@ from perception import (
     region_occupancy,
     undetected_probability,
 )
-from perception.sampling import PoissonUndetected
+from perception.sampling import PoissonUndetected, sample_detected
 from perception.scenes.render import render_gaussian_blobs
 
 
@@ -46,14 +49,65 @@ def test_perceive_composes_the_core_functions(frames):
         assert isinstance(perc.occupancy(regions[0], t), float)
 
 
-def test_query_terms_are_consistent(frames):
+def test_query_terms_match_monte_carlo_of_the_generative_model(frames):
+    # Independent of the ROQ formula: sample worlds from the perception's own model
+    # (perception.sampling), count those where a detected footprint meets each region, and
+    # combine with p_uo as an independent event drawn per world.
     perc = perceive(frames)
-    regions = RegionSet([box(0, -2, 20, 2), box(0, -8, 30, 8)])
+    regions = RegionSet([box(0, -2, 20, 2), box(0, -8, 30, 8), box(14, -6, 16, 0)])
     q = perc.query(regions, t=1)
-    assert q.overlap.shape == (2, 2) and q.presence.shape == (2,)
-    expected = 1 - (1 - q.undetected) * (1 - q.detected)
-    np.testing.assert_allclose(q.occupancy, expected, rtol=1e-12)
+    assert q.overlap.shape == (2, 3) and q.presence.shape == (2,)
+    n = 40_000
+    rng = np.random.default_rng(4)
+    s = sample_detected(perc, n, rng)[1]
+    hit = np.zeros((n, len(regions)), dtype=bool)
+    for k in range(s.centres.shape[1]):
+        pts = shapely.points(s.centres[:, k])
+        dist = shapely.distance(regions._geometry_array[None, :], pts[:, None])
+        hit |= s.present[:, k, None] & (dist <= s.radii[:, k, None])
+    undetected = rng.random((n, len(regions))) < q.undetected
+    mc_detected, mc_occupied = hit.mean(0), (hit | undetected).mean(0)
+    tol = 4 * np.sqrt(np.maximum(mc_occupied * (1 - mc_occupied), 1e-4) / n)
+    # The dilated region circumscribes the exact disc sweep: it may exceed it by 0.5% of the
+    # radius near corners, a bias far below this tolerance for these boxes.
+    np.testing.assert_allclose(q.detected, mc_detected, atol=tol.max())
+    np.testing.assert_allclose(q.occupancy, mc_occupied, atol=tol.max())
     assert np.all((q.occupancy >= 0) & (q.occupancy <= 1))
+
+
+def test_single_fresh_polygon_queries_equal_the_batched_path(frames):
+    # The cached single-region path against the batched RegionSet path and a direct
+    # evaluation on a RegionSet built without the cache.
+    from perception import prepared
+    from perception.regions import as_region
+
+    perc = perceive(frames)
+    polys = [box(0, -2, 20, 2), Point(15, -3).buffer(3), box(7, 0, 9, 3).union(box(8, 0, 20, 1))]
+    for t in range(3):
+        batched = perc.occupancy(RegionSet(polys), t)
+        one_by_one = [perc.occupancy(shapely.from_wkb(shapely.to_wkb(g)), t) for g in polys]
+        np.testing.assert_allclose(one_by_one, batched, rtol=0, atol=1e-12)
+        direct = RegionSet.from_prepared([prepared.PreparedRegion(as_region(g)) for g in polys])
+        dets = perc.objects(t)
+        p_uo = undetected_probability(perc.grid, dets, direct, t=t)
+        np.testing.assert_allclose(batched, region_occupancy(direct, dets, p_uo), atol=1e-12)
+
+
+def test_singular_detection_roq_is_the_exact_line_mass():
+    # A detection whose location is certain across a line (rank-1 covariance).
+    v = np.array([1.0, 1.0]) / np.sqrt(2)
+    d = Detection([0.0, 0.0], [[1e6, 1e6], [1e6, 1e6]], 0.8)
+    perc = Perception.from_detections([[d]], footprint_radius=0.0)
+    region = box(0, 0, 1000, 1000)
+    expected = 0.8 * (norm.cdf(1000 * np.sqrt(2) / np.sqrt(2e6)) - 0.5)
+    assert perc.occupancy(region) == pytest.approx(expected, abs=1e-6)
+    # With a footprint, against the line through our own dilated polygon.
+    perc = Perception.from_detections([[d]], footprint_radius=0.25)
+    grown = RegionSet(region).dilated(0.25).geometries[0]
+    line = shapely.LineString([-40e3 * v, 40e3 * v]).intersection(grown)
+    s = np.asarray(line.coords) @ v / np.sqrt(2e6)
+    assert perc.occupancy(region) == pytest.approx(
+        0.8 * (norm.cdf(s.max()) - norm.cdf(s.min())), abs=1e-6)
 
 
 def test_from_detections_with_an_undetected_model():
@@ -107,3 +161,23 @@ def test_bad_inputs():
         perc.occupancy(box(0, 0, 1, 1), t=3)
     with pytest.raises(ValueError, match="probs"):
         perceive(np.full((10, 10), 2.0))
+
+
+def test_wrong_types_and_timesteps_name_the_argument(frames):
+    perc = perceive(frames)
+    for bad in (None, [1, 2, 3], 3.5, "box"):
+        with pytest.raises(TypeError, match="region"):
+            perc.occupancy(bad)
+        with pytest.raises(TypeError, match="region"):
+            perc.undetected(bad)
+    with pytest.raises(TypeError, match=r"region\[1\]"):
+        perc.occupancy([box(0, 0, 1, 1), None])
+    und = perc._undetected
+    with pytest.raises(ValueError, match="t must be in"):
+        und(box(0, 0, 1, 1), t=3)
+    with pytest.raises(ValueError, match="detections_per_timestep must hold one list"):
+        GridUndetected(BEVGrid(frames), [[]])
+    with pytest.raises(TypeError, match="grid must be a BEVGrid"):
+        GridUndetected(None, [[]])
+    with pytest.raises(TypeError, match="t must be an integer"):
+        perc.occupancy(box(0, 0, 1, 1), t=None)

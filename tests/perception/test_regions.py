@@ -188,3 +188,126 @@ def test_bad_region_sets_and_radii():
         RegionSet([box(0, 0, 1, 1), Polygon()])
     with pytest.raises(ValueError, match="footprint_radius"):
         RegionSet(box(0, 0, 1, 1)).dilated(-0.1)
+
+
+# ------------------------------------------------------------ singular and extreme covariances
+def line_mass(mean, direction, sd, region):
+    """Exact mass of the degenerate Gaussian mean + sd * u * direction (u ~ N(0, 1)) in
+    ``region``: the normal probability of the intervals where that line lies in the region."""
+    direction = np.asarray(direction, float) / np.linalg.norm(direction)
+    u = 40.0
+    line = shapely.LineString([mean - u * sd * direction, mean + u * sd * direction])
+    pieces = line.intersection(region)
+    parts = getattr(pieces, "geoms", [pieces])
+    total = 0.0
+    for part in parts:
+        if part.is_empty or part.length == 0:
+            continue
+        xy = np.asarray(part.coords)
+        s = (xy - mean) @ direction / sd
+        total += norm.cdf(s.max()) - norm.cdf(s.min())
+    return total
+
+
+@pytest.mark.parametrize(
+    "mean, var, angle, region",
+    [
+        ([0.0, 0.0], 1e6, np.pi / 4, box(0, 0, 1000, 1000)),  # the reported case
+        ([500.0, 200.0], 1e6, np.pi / 4, REGIONS[1].buffer(100)),
+        ([3.0, -1.0], 4.0, 0.3, REGIONS[2]),
+        ([3.0, 0.2], 25.0, 0.0, REGIONS[6]),  # along a thin sliver
+        ([1.0, 1.0], 9.0, 1.1, REGIONS[3]),  # two parts
+        ([10.0, 2.0], 1e-4, 2.0, REGIONS[1]),
+    ],
+)
+def test_singular_covariance_mass_is_the_exact_line_mass(mean, var, angle, region):
+    v = np.array([np.cos(angle), np.sin(angle)])
+    cov = var * np.outer(v, v)
+    got = gaussian_mass(np.array([mean]), cov[None], RegionSet(region))[0, 0]
+    exact = line_mass(np.array(mean), v, np.sqrt(var), region)
+    assert got == pytest.approx(exact, abs=1e-6)
+    # A hair-regularised covariance (an extra sd of 1e-7 of the largest one) agrees too.
+    hair = gaussian_mass(np.array([mean]), (cov + 1e-14 * var * np.eye(2))[None],
+                         RegionSet(region))[0, 0]
+    assert got == pytest.approx(hair, abs=1e-6)
+
+
+def test_singular_covariance_mass_matches_monte_carlo():
+    # The reported case: [[1e6, 1e6], [1e6, 1e6]], variance 2e6 along the diagonal.
+    mean, v, var = np.array([0.0, 0.0]), np.array([1.0, 1.0]) / np.sqrt(2), 2e6
+    region = box(0, 0, 1000, 1000)
+    got = gaussian_mass(mean[None], np.array([[[1e6, 1e6], [1e6, 1e6]]]), RegionSet(region))[0, 0]
+    rng = np.random.default_rng(5)
+    pts = mean + np.sqrt(var) * rng.standard_normal(200_000)[:, None] * v
+    # Sampled points on the diagonal sit on the box's corner line: nudge them off it
+    # perpendicular to the line, as the floor's micron thickness does (symmetrically).
+    pts += 1e-9 * rng.standard_normal((len(pts), 1)) * np.array([v[1], -v[0]])
+    mc = shapely.contains_xy(region, pts[:, 0], pts[:, 1]).mean()
+    assert got == pytest.approx(mc, abs=4 * np.sqrt(mc * (1 - mc) / len(pts)))
+    assert got == pytest.approx(norm.cdf(1000 * np.sqrt(2) / np.sqrt(2e6)) - 0.5, abs=1e-6)
+
+
+def test_huge_and_tiny_covariances_are_right_or_refused():
+    region = RegionSet(box(-5, -5, 5, 5))
+    # sd 1e14 m: the box holds (10 / sd)^2 / (2 pi) of the mass, i.e. nothing measurable.
+    got = gaussian_mass(np.zeros((1, 2)), np.array([1e28 * np.eye(2)]), region)[0, 0]
+    assert 0.0 <= got < 1e-12
+    got = gaussian_mass(np.array([[1e20, 0.0]]), np.array([1e28 * np.eye(2)]), region)[0, 0]
+    assert 0.0 <= got < 1e-12
+    # A huge covariance that still sees the region: product of normal CDFs.
+    sd = 3e3
+    got = gaussian_mass(np.array([[4e3, 0.0]]), np.array([sd**2 * np.eye(2)]),
+                        RegionSet(box(0, -1e4, 1e4, 1e4)))[0, 0]
+    assert got == pytest.approx((norm.cdf(2) - norm.cdf(-4 / 3)) * (2 * norm.cdf(1e4 / sd) - 1),
+                                abs=1e-9)
+    with pytest.raises(ValueError, match="covs has entries beyond"):
+        gaussian_mass(np.zeros((1, 2)), np.array([1e31 * np.eye(2)]), region)
+    # Exactly zero: a point mass, inside or outside.
+    got = gaussian_mass(np.array([[1.0, 2.0], [9.0, 0.0]]), np.zeros((2, 2, 2)), region)[:, 0]
+    np.testing.assert_allclose(got, [1.0, 0.0], atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "means, covs, exc, match",
+    [
+        (np.zeros((1, 2)), np.array([[[1.0, 0.5], [0.1, 1.0]]]), ValueError, "covs must be sym"),
+        (np.zeros((1, 2)), np.array([[[1.0, 2.0], [2.0, 1.0]]]), ValueError, "covs must be pos"),
+        (np.zeros((1, 2)), np.array([[[np.nan, 0], [0, 1.0]]]), ValueError, "covs contains NaN"),
+        (np.zeros((1, 2)), np.zeros((1, 3, 3)), ValueError, "covs must have shape"),
+        (np.zeros((2, 2)), np.zeros((1, 2, 2)), ValueError, "covs must hold one"),
+        (np.zeros((1, 3)), np.zeros((1, 2, 2)), ValueError, "means must have shape"),
+        (np.zeros((1, 2)), "cov", TypeError, "covs must be a numeric array"),
+    ],
+)
+def test_gaussian_mass_refuses_bad_gaussians(means, covs, exc, match):
+    with pytest.raises(exc, match=match):
+        gaussian_mass(means, covs, RegionSet(box(0, 0, 1, 1)))
+
+
+def test_gaussian_mass_wants_a_region_set():
+    with pytest.raises(TypeError, match="regions must be a RegionSet"):
+        gaussian_mass(np.zeros((1, 2)), np.eye(2)[None], box(0, 0, 1, 1))
+
+
+def test_covariance_floor_invariant():
+    from perception.gaussian import COV_FLOOR, regularise_covariance, regularise_covariances
+
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        scale = 10.0 ** rng.uniform(-14, 29)
+        angle = rng.uniform(0, np.pi)
+        v = np.array([np.cos(angle), np.sin(angle)])
+        ratio = rng.choice([0.0, 1e-20, 1e-13, 1e-11, 1e-3, 1.0])
+        w = np.array([-v[1], v[0]])
+        cov = scale * (np.outer(v, v) + ratio * np.outer(w, w))
+        out = regularise_covariances(cov)
+        lam = np.linalg.eigvalsh(out / np.abs(out).max()) * np.abs(out).max()
+        floor = COV_FLOOR * max(1.0, lam[1])
+        assert lam[0] >= 0.999 * floor  # up to the rounding of a 2x2 in float64
+        assert np.array_equal(out, out.T)
+        np.linalg.cholesky(out)
+        if ratio >= 1e-11 and scale * ratio > 10 * COV_FLOOR:
+            np.testing.assert_allclose(out, cov, rtol=1e-12, atol=0)  # untouched
+        np.testing.assert_array_equal(regularise_covariance(cov), out)  # one rule
+    regular = np.array([[0.3, 0.1], [0.1, 0.2]])
+    assert regularise_covariance(regular) is regular

@@ -47,7 +47,12 @@ def test_bad_arguments():
     perc = Perception.from_detections([[]])
     with pytest.raises(ValueError, match="n_worlds"):
         sample_detected(perc, 0, np.random.default_rng(0))
-    with pytest.raises(ValueError, match="rng"):
+    with pytest.raises(TypeError, match="rng"):
         sample_detected(perc, 10, 0)
+    with pytest.raises(TypeError, match="n_worlds"):
+        sample_detected(perc, 2.5, np.random.default_rng(0))
+    for bad in (None, [1, 2, 3]):
+        with pytest.raises(TypeError, match="perception must be a Perception"):
+            sample_detected(bad, 10, np.random.default_rng(0))
     with pytest.raises(ValueError, match="intensity"):
         PoissonUndetected(box(0, 0, 1, 1), intensity=-1)
