@@ -44,8 +44,8 @@ def _is_vertex_array(value) -> bool:
         return value.dtype != object
     if isinstance(value, Sequence) and len(value) > 0:
         first = value[0]
-        return isinstance(first, Sequence | np.ndarray) and not isinstance(first, str) and all(
-            isinstance(v, numbers.Real) for v in first)
+        return (isinstance(first, Sequence | np.ndarray) and not isinstance(first, str)
+                and len(first) == 2 and all(isinstance(v, numbers.Real) for v in first))
     return False
 
 
