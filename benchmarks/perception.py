@@ -15,6 +15,11 @@ Frames are 200×200 with 0-15 pedestrian-like blobs (blurred, some faint), a 1e-
 and a few false-positive specks. Two layouts: objects anywhere on the grid ("spread"), and objects
 concentrated in the 0-30 m fan the corridors sweep ("ahead", the worst case for the ROQ).
 
+A second table times the calls users make: ``Perception.occupancy`` on 25 fresh polygon
+objects one by one (equal coordinates every frame, as a planner builds them: the preparation
+cache hits; and with the cache cleared, truly new geometry), and on a list of them, each as a
+ratio against the reference and the batched prepared path in the same process.
+
 Usage::
 
     python benchmarks/perception.py            # full run (about two minutes)
@@ -117,6 +122,70 @@ class Reference:
         return 1.0 - p_free, means, covs
 
 
+def time_stats(fn, frames, repeat=3):
+    """Median and p90 over frames of the best of ``repeat`` runs per frame, in seconds."""
+    best = []
+    for f in frames:
+        times = []
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            fn(f)
+            times.append(time.perf_counter() - t0)
+        best.append(min(times))
+    return float(np.median(best)), float(np.percentile(best, 90))
+
+
+def fresh_copies(polygons):
+    """New shapely objects with the same coordinates (what a planner builds every frame)."""
+    return [shapely.from_wkb(shapely.to_wkb(p)) for p in polygons]
+
+
+def user_paths(frames, corridors, regions, ref):
+    """The two calls users make, against the batched RegionSet path and the reference."""
+    from perception import prepared
+
+    def loop(probs):
+        per = perception.perceive(probs)
+        return [per.occupancy(c) for c in fresh_copies(corridors)]
+
+    def loop_new(probs):  # truly new geometry: nothing prepared before
+        prepared.clear_cache()
+        return loop(probs)
+
+    def batched(probs):
+        return perception.perceive(probs).query(regions).occupancy
+
+    perceptions = [perception.perceive(f) for f in frames]
+    lists = {id(p): fresh_copies(corridors) for p in perceptions}
+    rows = [
+        ("perceive + 25 x occupancy(fresh polygon), cached", loop, frames, 3),
+        ("perceive + 25 x occupancy(new polygon), no cache", loop_new, frames[:4], 1),
+        ("perceive + query(prepared RegionSet) (batched)", batched, frames, 3),
+        ("reference extraction (paper's code)", lambda f: ref.run(f), frames, 1),
+        ("occupancy(list of 25 fresh polygons)",
+         lambda p: p.occupancy(lists[id(p)]), perceptions, 3),
+        ("query(prepared RegionSet).occupancy",
+         lambda p: p.query(regions).occupancy, perceptions, 3),
+    ]
+    loop([frames[0]][0])  # warm the preparation cache, as a planner's first frame does
+    results = {name: time_stats(fn, data, rep) for name, fn, data, rep in rows}
+    t_ref = results["reference extraction (paper's code)"][0]
+    t_batch = results["perceive + query(prepared RegionSet) (batched)"][0]
+    t_set = results["query(prepared RegionSet).occupancy"][0]
+    print(f"\n{'call':<52} {'median [ms]':>11} {'p90 [ms]':>9} {'vs reference':>13} "
+          f"{'vs batched':>11}")
+    for name, (med, p90) in results.items():
+        base = t_set if name.startswith(("occupancy(list", "query(")) else t_batch
+        print(f"{name:<52} {med * 1e3:>11.3f} {p90 * 1e3:>9.3f} {t_ref / med:>12.1f}x "
+              f"{med / base:>10.2f}x")
+    # Same answers: one-by-one fresh polygons against the batched prepared path.
+    worst = max(np.abs(np.array(loop(f)) - batched(f)).max() for f in frames)
+    print(f"max |ROQ one-by-one - ROQ batched| over these frames: {worst:.2e}")
+    print("vs reference: reference median / this median (perception rows only; the list rows "
+          "exclude perceive);\nvs batched: this / the batched prepared RegionSet row of the "
+          "same kind (one thread, same process).")
+
+
 def median_time(fn, frames, repeat=3):
     best = []
     for f in frames:
@@ -182,6 +251,10 @@ def main(argv=None):
                   f"{agree / len(frames):>9.0%} {max(diffs):>11.2e}")
     print("\nsame fit: share of frames where both mixtures agree (means within 0.05 cells);")
     print("max |dROQ|: our exact ROQ of the reference's own Gaussians minus its per-cell ROQ.")
+
+    frames = [make_frame(rng, n_obj, layout) for layout in ("spread", "ahead")
+              for n_obj in (1, 5, 10, 15) for _ in range(max(n_frames // 6, 1))]
+    user_paths(frames, corridors, regions, ref)
 
 
 if __name__ == "__main__":

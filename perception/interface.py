@@ -13,6 +13,7 @@ Build one from a BEV grid with :func:`perceive`, or directly from detections wit
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -29,6 +30,7 @@ from perception.occupancy import (
     grouped_overlap,
     undetected_mass,
 )
+from perception.prepared import PreparedRegion
 from perception.regions import RegionSet, cell_sums, prefix_sums, prepared_cell_sum
 from perception.validation import index, positive
 
@@ -166,6 +168,7 @@ class Perception:
         self.footprint_radius = positive(footprint_radius, "footprint_radius", allow_zero=True)
         self.grid = grid
         self._prepared: dict[int, tuple] = {}
+        self._overlaps: dict[int, dict] = {}
 
     @classmethod
     def from_detections(cls, detections_per_timestep, undetected=None, *, dt: float = 0.5,
@@ -209,8 +212,38 @@ class Perception:
         float, or ndarray of shape (M,) for several regions.
         """
         regions, single = _regions(region)
-        p = self.query(regions, t).occupancy
-        return float(p[0]) if single else p
+        if not single:
+            return self.query(regions, t).occupancy
+        t = self.check_t(t)
+        presence, groups = self._groups(t)
+        overlap = self._single_overlap(regions.prepared[0], t, groups, len(presence))
+        p_uo = self._undetected_many(regions, t)
+        return float(combine_occupancy(p_uo, presence, overlap[:, None])[0])
+
+    def _single_overlap(self, region: PreparedRegion, t: int, groups, n_det: int) -> np.ndarray:
+        """p_overlap (K,) of one prepared region, batching the planner's loop pattern.
+
+        Regions queried one by one on the previous Perception (a planner's corridors, rebuilt
+        each frame) are computed together in one batched call the first time one of them is
+        asked here, and kept on this Perception: the answers are the same numbers, the cost
+        is that of the batched path. Any other region is computed on its own.
+        """
+        if not groups:
+            return np.zeros(0)
+        memo = self._overlaps.setdefault(t, {})
+        found = memo.get(region)
+        if found is None:
+            cohort = _RECENT.cohort(self)
+            if cohort is not None and region in cohort[0]:
+                regions, order = cohort[1], cohort[0]
+                overlap = grouped_overlap(groups, n_det, regions)
+                for i, r in enumerate(order):
+                    memo.setdefault(r, overlap[:, i])
+                found = memo[region]
+            else:
+                found = memo[region] = grouped_overlap(groups, n_det, region)[:, 0]
+        _RECENT.record(self, region)
+        return found
 
     def query(self, region, t: int = 0) -> OccupancyQuery:
         """The terms of the ROQ for a batch of regions (undetected, presence, overlap)."""
@@ -247,6 +280,39 @@ class Perception:
     def __repr__(self) -> str:
         counts = [len(d) for d in self._detections]
         return f"Perception(T={self.n_timesteps}, objects per timestep={counts}, dt={self.dt})"
+
+
+class _RecentSingles:
+    """The regions queried one by one on the latest Perception and on the one before it."""
+
+    MAX = 256
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._owner = None
+        self._current: dict[PreparedRegion, None] = {}
+        self._previous: tuple[dict, RegionSet] | None = None
+
+    def record(self, per: Perception, region: PreparedRegion) -> None:
+        with self._lock:
+            if self._owner is not per:
+                if self._current:
+                    keys = dict(self._current)
+                    self._previous = (keys, RegionSet.from_prepared(list(keys)))
+                self._owner, self._current = per, {}
+            if len(self._current) < self.MAX:
+                self._current[region] = None
+
+    def cohort(self, per: Perception):
+        """(regions, their RegionSet) queried singly on the Perception before ``per``."""
+        with self._lock:
+            if self._owner is per or self._owner is None:
+                return self._previous
+            return (self._current, RegionSet.from_prepared(list(self._current))) \
+                if self._current else None
+
+
+_RECENT = _RecentSingles()
 
 
 def perceive(grid, centres=None, *, centre_threshold: float = 0.1, samples_per_unit: float = 100,

@@ -68,7 +68,7 @@ class PreparedRegion:
                                    axis=1)
         self.bounds = np.array(geometry.bounds, dtype=float)
         self._dilated: dict[float, PreparedRegion] = {}
-        self._crossings: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._crossings: dict[tuple, tuple] = {}
         self._lock = threading.Lock()
 
     def dilated(self, radius: float) -> PreparedRegion:
@@ -84,8 +84,8 @@ class PreparedRegion:
                 grown = self._dilated.setdefault(radius, grown)
         return grown
 
-    def crossings(self, grid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(row, column count, sign) of the region's crossings with ``grid``'s row lines.
+    def crossings(self, grid) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(row, column count, sign, flat index) of the region's crossings with row lines.
 
         ``cell sum = sum(sign * prefix[row, column count])`` for row-wise prefix sums; see
         :func:`perception.regions.row_crossings`.
@@ -98,7 +98,8 @@ class PreparedRegion:
             row, y, sign = row_crossings(grid, self.edges)
             j = np.floor(grid.origin[1] - y / grid.resolution) + 1
             cols = np.clip(j, 0, grid.shape[1]).astype(np.int64)
-            found = (row, cols, sign)
+            # Flat indices into the (H, W + 1) prefix array: one take instead of 2-D indexing.
+            found = (row, cols, sign, row * (grid.shape[1] + 1) + cols)
             with self._lock:
                 found = self._crossings.setdefault(key, found)
         return found

@@ -313,8 +313,8 @@ def cell_sums(grid, values: np.ndarray | None, regions: RegionSet,
 
 def prepared_cell_sum(grid, prefix: np.ndarray, region: PreparedRegion) -> float:
     """:func:`cell_sums` of one prepared region against row-wise prefix sums."""
-    row, cols, sign = region.crossings(grid)
-    return max(float(sign @ prefix[row, cols]), 0.0)
+    sign, flat = region.crossings(grid)[2:]
+    return max(float(sign @ prefix.ravel().take(flat)), 0.0)
 
 
 def prefix_sums(values: np.ndarray) -> np.ndarray:

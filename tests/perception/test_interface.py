@@ -181,3 +181,16 @@ def test_wrong_types_and_timesteps_name_the_argument(frames):
         GridUndetected(None, [[]])
     with pytest.raises(TypeError, match="t must be an integer"):
         perc.occupancy(box(0, 0, 1, 1), t=None)
+
+
+def test_loop_over_fresh_polygons_across_perceptions_equals_the_batched_path(frames):
+    # The second Perception computes the first one's singly-queried regions in one batch:
+    # the answers must be those of the batched path, and of a region outside that batch.
+    polys = [box(0, -2, 20, 2), box(5, -6, 25, 6), Point(15, -3).buffer(3)]
+    first, second = perceive(frames), perceive(frames[::-1].copy())
+    [first.occupancy(g) for g in polys]
+    for t in range(3):
+        loop = [second.occupancy(shapely.from_wkb(shapely.to_wkb(g)), t) for g in polys]
+        np.testing.assert_allclose(loop, second.occupancy(RegionSet(polys), t), atol=1e-12)
+    other = box(1, 1, 4, 9)
+    assert second.occupancy(other) == pytest.approx(second.occupancy([other])[0], abs=1e-12)
