@@ -217,8 +217,9 @@ class Perception:
         t = self.check_t(t)
         presence, groups = self._groups(t)
         overlap = self._single_overlap(regions.prepared[0], t, groups, len(presence))
-        p_uo = self._undetected_many(regions, t)
-        return float(combine_occupancy(p_uo, presence, overlap[:, None])[0])
+        p_uo = float(self._undetected_many(regions, t)[0])
+        p_free_detected = float(np.prod(1.0 - presence * overlap)) if len(overlap) else 1.0
+        return 1.0 - (1.0 - p_uo) * p_free_detected
 
     def _single_overlap(self, region: PreparedRegion, t: int, groups, n_det: int) -> np.ndarray:
         """p_overlap (K,) of one prepared region, batching the planner's loop pattern.
@@ -273,6 +274,8 @@ class Perception:
             p = np.asarray(self._undetected.many(regions, t), dtype=float)
         else:
             p = np.array([self._undetected(g, t) for g in regions.geometries], dtype=float)
+        if p.shape == (1,) and 0.0 <= p[0] <= 1.0:
+            return p
         if p.shape != (len(regions),) or not np.all((p >= 0) & (p <= 1)):
             raise ValueError(f"undetected returned values outside [0, 1] or of bad shape: {p}")
         return p

@@ -15,6 +15,8 @@ queried against every frame.
 from __future__ import annotations
 
 import numbers
+import threading
+from collections import OrderedDict
 from collections.abc import Sequence
 
 import numpy as np
@@ -112,6 +114,11 @@ def prepare_region(region, name: str = "region") -> PreparedRegion:
     return prepared.remember(geom, PreparedRegion(geom))
 
 
+_SETS: OrderedDict[tuple, RegionSet] = OrderedDict()
+_SETS_LOCK = threading.Lock()
+_SETS_SIZE = 64
+
+
 class RegionSet:
     """A batch of validated regions with their edges extracted once.
 
@@ -148,30 +155,75 @@ class RegionSet:
                             f"them, got {type(regions).__name__}")
         if len(regions) == 0:
             raise ValueError("regions must be a non-empty sequence of polygons")
-        self._init([prepare_region(r, f"regions[{i}]") for i, r in enumerate(regions)])
+        self._init(tuple(prepare_region(r, f"regions[{i}]") for i, r in enumerate(regions)))
 
     @classmethod
     def from_prepared(cls, regions: Sequence[PreparedRegion]) -> RegionSet:
-        """A RegionSet of already prepared regions (no validation)."""
+        """A RegionSet of already prepared regions (no validation).
+
+        Sets of several regions are remembered (a small LRU on the regions' identities), so
+        a list of the same polygons queried again reuses its dilations and grid crossings.
+        """
+        regions = tuple(regions)
+        if len(regions) == 1:
+            out = cls.__new__(cls)
+            out._init(regions)
+            return out
+        with _SETS_LOCK:
+            out = _SETS.get(regions)
+            if out is not None:
+                _SETS.move_to_end(regions)
+                return out
         out = cls.__new__(cls)
-        out._init(list(regions))
+        out._init(regions)
+        with _SETS_LOCK:
+            out = _SETS.setdefault(regions, out)
+            while len(_SETS) > _SETS_SIZE:
+                _SETS.popitem(last=False)
         return out
 
     def _init(self, regions: list[PreparedRegion]) -> None:
         self.prepared = tuple(regions)
         self.geometries = tuple(p.geometry for p in regions)
-        self._geometry_array = np.array(self.geometries, dtype=object)
-        if len(regions) == 1:
-            self.flat_edges, self.edge_boxes = regions[0].edges, regions[0].edge_boxes
-            self.bounds = regions[0].bounds[None]
-        else:
-            self.flat_edges = np.concatenate([p.edges for p in regions])
-            self.edge_boxes = np.concatenate([p.edge_boxes for p in regions])
-            self.bounds = np.stack([p.bounds for p in regions])
-        counts = [len(p.edges) for p in regions]
-        self.flat_region = np.repeat(np.arange(len(regions)), counts)
         self._dilated: dict[float, RegionSet] = {}
         self._crossings: dict[tuple, tuple] = {}
+        self._arrays: tuple | None = None
+
+    def _concatenated(self) -> tuple:
+        """(flat_edges, edge_boxes, bounds, flat_region, geometry array), built on first use."""
+        if self._arrays is None:
+            regions = self.prepared
+            if len(regions) == 1:
+                edges, boxes = regions[0].edges, regions[0].edge_boxes
+                bounds = regions[0].bounds[None]
+            else:
+                edges = np.concatenate([p.edges for p in regions])
+                boxes = np.concatenate([p.edge_boxes for p in regions])
+                bounds = np.stack([p.bounds for p in regions])
+            flat_region = np.repeat(np.arange(len(regions)), [len(p.edges) for p in regions])
+            self._arrays = (edges, boxes, bounds, flat_region,
+                            np.array(self.geometries, dtype=object))
+        return self._arrays
+
+    @property
+    def flat_edges(self) -> np.ndarray:
+        return self._concatenated()[0]
+
+    @property
+    def edge_boxes(self) -> np.ndarray:
+        return self._concatenated()[1]
+
+    @property
+    def bounds(self) -> np.ndarray:
+        return self._concatenated()[2]
+
+    @property
+    def flat_region(self) -> np.ndarray:
+        return self._concatenated()[3]
+
+    @property
+    def _geometry_array(self) -> np.ndarray:
+        return self._concatenated()[4]
 
     def __len__(self) -> int:
         return len(self.geometries)
