@@ -277,23 +277,36 @@ def dilate(geom: BaseGeometry, radius: float) -> BaseGeometry:
     p, q = edges[:, :2], edges[:, 2:]
     pieces = list(shapely.polygons(np.stack([p, q, q + radius * outward, p + radius * outward],
                                             axis=1)))
-    # Edge i ends where edge nxt[i] starts (same ring).
-    starts = {tuple(pt): i for i, pt in enumerate(p)}
-    step = np.pi / (2 * DILATION_QUAD_SEGS)
-    for i, end in enumerate(q):
-        j = starts.get(tuple(end))
-        if j is None:
-            continue
-        turn = np.arctan2(d[i, 0] * d[j, 1] - d[i, 1] * d[j, 0], d[i] @ d[j])
-        if turn <= 0:  # concave or straight: the bands cover it
-            continue
-        m = int(np.ceil(turn / step))
+    # Edge i ends where edge j = nxt[i] starts (same ring).
+    starts = {tuple(pt): i for i, pt in enumerate(p.tolist())}
+    nxt = np.array([starts.get(tuple(end), -1) for end in q.tolist()], dtype=np.int64)
+    i = np.flatnonzero(nxt >= 0)
+    j = nxt[i]
+    turn = np.arctan2(d[i, 0] * d[j, 1] - d[i, 1] * d[j, 0],
+                      d[i, 0] * d[j, 0] + d[i, 1] * d[j, 1])
+    convex = turn > 0  # concave or straight: the bands cover it
+    i, j, turn = i[convex], j[convex], turn[convex]
+    if i.size:
+        # All fans at once: fan f has m_f apexes, between its two radius-r end points.
+        step = np.pi / (2 * DILATION_QUAD_SEGS)
+        m = np.ceil(turn / step).astype(np.int64)
         delta = turn / m
         theta0 = np.arctan2(outward[i, 1], outward[i, 0])
-        mids = theta0 + (np.arange(m) + 0.5) * delta
-        apexes = end + radius / np.cos(delta / 2) * np.stack([np.cos(mids), np.sin(mids)], 1)
-        fan = np.vstack([end, end + radius * outward[i], apexes, end + radius * outward[j]])
-        pieces.append(Polygon(fan))
+        fan = np.repeat(np.arange(i.size), m)
+        k = np.arange(fan.size) - np.repeat(np.cumsum(m) - m, m)
+        mids = theta0[fan] + (k + 0.5) * delta[fan]
+        end = q[i]
+        apexes = end[fan] + (radius / np.cos(delta / 2))[fan, None] * np.stack(
+            [np.cos(mids), np.sin(mids)], 1)
+        n_pts = m + 3
+        first = np.cumsum(n_pts) - n_pts
+        coords = np.empty((int(n_pts.sum()), 2))
+        coords[first] = end
+        coords[first + 1] = end + radius * outward[i]
+        coords[np.repeat(first + 2, m) + k] = apexes
+        coords[first + 2 + m] = end + radius * outward[j]
+        rings = shapely.linearrings(coords, indices=np.repeat(np.arange(i.size), n_pts))
+        pieces.extend(shapely.polygons(rings))
     grown = shapely.union_all([geom, *pieces])
     # Drop the collinear points where bands meet fans (moves the boundary by < 1e-10 m).
     return shapely.simplify(grown, 1e-10, preserve_topology=True)
