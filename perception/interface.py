@@ -201,10 +201,11 @@ class Perception:
 
         Parameters
         ----------
-        region : shapely Polygon or MultiPolygon, (N, 2) vertex array, sequence of them, or
-            RegionSet. Each polygon's preparation (validation, edges, dilation by the footprint,
-            grid crossings) is cached on its coordinates, so fresh polygons equal to earlier
-            ones cost a lookup.
+        region : shapely geometry, (N, 2) vertex array, sequence of them, or RegionSet
+            Each polygon's preparation (validation, edges, dilation by the footprint, grid
+            crossings) is cached on its coordinates, so fresh polygons equal to earlier ones
+            cost a lookup. Polygons queried one by one on the previous Perception are
+            computed together, in one batched call, when the first of them is asked here.
         t : int, default=0
 
         Returns

@@ -9,7 +9,10 @@
   ``atan(a) / 2π - T(h, a)`` with Owen's T function (exact up to floating point).
 
 Both work on a :class:`RegionSet`, which extracts the edges once so that the same corridors can be
-queried against every frame.
+queried against every frame. Each region's preparation (validation, edges, dilation by a
+footprint, grid crossings) is cached on its coordinates (:mod:`perception.prepared`), so a fresh
+polygon equal to an earlier one costs a lookup; location covariances go through the one
+validation and eigenvalue floor of :mod:`perception.gaussian`.
 """
 
 from __future__ import annotations
