@@ -14,6 +14,7 @@ Build one from a BEV grid with :func:`perceive`, or directly from detections wit
 from __future__ import annotations
 
 import threading
+import weakref
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -287,33 +288,38 @@ class Perception:
 
 
 class _RecentSingles:
-    """The regions queried one by one on the latest Perception and on the one before it."""
+    """The regions queried one by one on the latest Perception and on the one before it.
+
+    The latest Perception is held by a weak reference, so this keeps no grid alive.
+    """
 
     MAX = 256
 
     def __init__(self):
         self._lock = threading.Lock()
-        self._owner = None
+        self._owner = None  # weakref.ref to the latest Perception
         self._current: dict[PreparedRegion, None] = {}
         self._previous: tuple[dict, RegionSet] | None = None
 
+    def _is_owner(self, per: Perception) -> bool:
+        return self._owner is not None and self._owner() is per
+
     def record(self, per: Perception, region: PreparedRegion) -> None:
         with self._lock:
-            if self._owner is not per:
+            if not self._is_owner(per):
                 if self._current:
                     keys = dict(self._current)
                     self._previous = (keys, RegionSet.from_prepared(list(keys)))
-                self._owner, self._current = per, {}
+                self._owner, self._current = weakref.ref(per), {}
             if len(self._current) < self.MAX:
                 self._current[region] = None
 
     def cohort(self, per: Perception):
         """(regions, their RegionSet) queried singly on the Perception before ``per``."""
         with self._lock:
-            if self._owner is per or self._owner is None:
+            if self._is_owner(per) or not self._current:
                 return self._previous
-            return (self._current, RegionSet.from_prepared(list(self._current))) \
-                if self._current else None
+            return self._current, RegionSet.from_prepared(list(self._current))
 
 
 _RECENT = _RecentSingles()
