@@ -17,6 +17,7 @@ from collections.abc import Sequence
 import numpy as np
 from shapely.geometry.base import BaseGeometry
 
+from perception import prepared
 from perception.detection import Detection
 from perception.gaussian import GaussianBatch
 from perception.grid import BEVGrid
@@ -36,8 +37,11 @@ def _regions(region, name: str = "region") -> tuple[RegionSet, bool]:
                         f"RegionSet or a sequence of polygons, got {type(region).__name__}")
     if len(region) == 0:
         raise ValueError(f"{name} must be a non-empty sequence of polygons")
+    # Cache hits first (no argument names to format); anything else is validated, named.
+    found = [prepared.cached(r) if isinstance(r, BaseGeometry) else None for r in region]
     return RegionSet.from_prepared(
-        [prepare_region(r, f"{name}[{i}]") for i, r in enumerate(region)]), False
+        [f if f is not None else prepare_region(r, f"{name}[{i}]")
+         for i, (r, f) in enumerate(zip(region, found))]), False
 
 
 def _check_detections(detections) -> list[Detection]:
