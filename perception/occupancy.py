@@ -79,16 +79,36 @@ def footprint_groups(detections: Sequence[Detection], footprint_radius: float):
     return out
 
 
+def _mass(batch: GaussianBatch, regions, radius: float) -> np.ndarray:
+    """Masses (K, M) over the regions dilated by ``radius``.
+
+    A single region that no Gaussian's 6.5-sigma box comes near is not dilated at all: its
+    masses are exactly the zeros the kernel would return (no near edge, mean outside), and new
+    geometry far from every object skips the costly dilation.
+    """
+    single = regions if isinstance(regions, PreparedRegion) else (
+        regions.prepared[0] if len(regions) == 1 else None)
+    if single is not None:
+        # The dilation lies within the bounds grown by radius / cos(pi/32) < 1.005 radius.
+        x0, y0, x1, y1 = single.bounds
+        grow = 1.01 * radius
+        near = ((batch.lox <= x1 + grow) & (batch.hix >= x0 - grow)
+                & (batch.loy <= y1 + grow) & (batch.hiy >= y0 - grow))
+        if not near.any():
+            return np.zeros((len(batch), 1))
+    return batch_mass(batch, regions.dilated(radius))
+
+
 def grouped_overlap(groups, n_detections: int, regions) -> np.ndarray:
     """p_overlap (K, M) from :func:`footprint_groups` over a RegionSet or a PreparedRegion."""
     n_reg = 1 if isinstance(regions, PreparedRegion) else len(regions)
     if len(groups) == 1 and np.array_equal(groups[0][1], np.arange(n_detections)) \
             and np.all(groups[0][2] == 1.0):
         radius, _, _, batch = groups[0]
-        return batch_mass(batch, regions.dilated(radius))  # the usual case: one disc each
+        return _mass(batch, regions, radius)  # the usual case: one disc each
     out = np.zeros((n_detections, n_reg))
     for radius, idx, weight, batch in groups:
-        mass = batch_mass(batch, regions.dilated(radius))
+        mass = _mass(batch, regions, radius)
         np.add.at(out, idx, weight[:, None] * mass)
     return np.clip(out, 0.0, 1.0)
 

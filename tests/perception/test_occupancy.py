@@ -11,11 +11,14 @@ from perception import (
     BEVGrid,
     Detection,
     Extent,
+    Perception,
+    RegionSet,
     detect_objects,
     overlap_probability,
     region_occupancy,
     undetected_probability,
 )
+from perception.occupancy import overlap_matrix
 from perception.scenes.render import render_gaussian_blobs
 
 
@@ -207,3 +210,20 @@ def test_extent_validation():
         Extent(radii=(-0.1,))
     with pytest.raises(ValueError, match="weights must be >= 0 and sum to 1"):
         Extent(radii=(0.1, 0.2), weights=(0.5, 0.6))
+
+
+def test_far_regions_skip_dilation_with_the_same_answer():
+    # A single new region far from every object is answered without dilating it; the answer
+    # must be the kernel's (zero overlap), and a near region must still be dilated.
+    from perception import prepared
+    from perception.regions import prepare_region
+
+    perc = Perception.from_detections([[detection(5, 0), detection(-20, 3)]])
+    far_region = box(40, 40, 45, 42)
+    assert perc.query(far_region).overlap.tolist() == [[0.0], [0.0]]
+    assert prepare_region(far_region)._dilated == {}  # never grown
+    near_region = box(4, -1, 6, 1)
+    direct = RegionSet.from_prepared([prepared.PreparedRegion(near_region)])
+    np.testing.assert_allclose(perc.query(near_region).overlap,
+                               overlap_matrix(perc.objects(), direct, 0.25), atol=1e-15)
+    assert 0.25 in prepare_region(near_region)._dilated
