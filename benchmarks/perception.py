@@ -163,7 +163,9 @@ def user_paths(frames, corridors, regions, ref):
     lists = {id(p): fresh_copies(corridors) for p in perceptions}
     rows = [
         ("perceive + 25 x occupancy(fresh polygon), cached", loop, frames, 3),
-        ("perceive + 25 x occupancy(new polygon), no cache", loop_new, frames[:4], 1),
+        # Every layout and object count, a few frames each (each frame re-dilates 25 polygons).
+        ("perceive + 25 x occupancy(new polygon), no cache", loop_new,
+         frames[::max(len(frames) // 8, 1)], 1),
         ("perceive + query(prepared RegionSet) (batched)", batched, frames, 3),
         ("reference extraction (paper's code)", lambda f: ref.run(f), frames, 1),
         ("occupancy(list of 25 fresh polygons)",
