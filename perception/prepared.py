@@ -105,32 +105,46 @@ class PreparedRegion:
         return found
 
 
-_CACHE: OrderedDict[BaseGeometry, PreparedRegion] = OrderedDict()
+# Keyed on hash(geometry) -> [(geometry, prepared), ...]: the geometry's hash (a pass over its
+# coordinates) is computed once per lookup, and recency bookkeeping works on the int.
+_CACHE: OrderedDict[int, list[tuple[BaseGeometry, PreparedRegion]]] = OrderedDict()
 _CACHE_LOCK = threading.Lock()
 
 
 def cached(geometry: BaseGeometry) -> PreparedRegion | None:
     """The cached preparation of ``geometry`` (equal by value), or None."""
     try:
-        with _CACHE_LOCK:
-            found = _CACHE.get(geometry)
-            if found is not None:
-                _CACHE.move_to_end(geometry)
-        return found
+        key = hash(geometry)
     except TypeError:  # an unhashable geometry (never the case for shapely >= 2)
         return None
+    with _CACHE_LOCK:
+        bucket = _CACHE.get(key)
+        if bucket is None:
+            return None
+        for geom, prepared in bucket:
+            if geom == geometry:
+                _CACHE.move_to_end(key)
+                return prepared
+    return None
 
 
 def remember(geometry: BaseGeometry, prepared: PreparedRegion) -> PreparedRegion:
     """Store ``prepared`` as the preparation of ``geometry``, evicting the oldest if full."""
     try:
-        with _CACHE_LOCK:
-            prepared = _CACHE.setdefault(geometry, prepared)
-            _CACHE.move_to_end(geometry)
-            while len(_CACHE) > CACHE_SIZE:
-                _CACHE.popitem(last=False)
+        key = hash(geometry)
     except TypeError:
-        pass
+        return prepared
+    with _CACHE_LOCK:
+        bucket = _CACHE.setdefault(key, [])
+        for geom, known in bucket:
+            if geom == geometry:
+                prepared = known
+                break
+        else:
+            bucket.append((geometry, prepared))
+        _CACHE.move_to_end(key)
+        while len(_CACHE) > CACHE_SIZE:
+            _CACHE.popitem(last=False)
     return prepared
 
 
