@@ -311,3 +311,23 @@ def test_covariance_floor_invariant():
         np.testing.assert_array_equal(regularise_covariance(cov), out)  # one rule
     regular = np.array([[0.3, 0.1], [0.1, 0.2]])
     assert regularise_covariance(regular) is regular
+
+
+def test_preparation_cache_is_keyed_on_coordinates_and_bounded(monkeypatch):
+    from perception import prepared
+    from perception.regions import prepare_region
+
+    a = box(0.5, 0.5, 3.5, 2.5)
+    same = shapely.from_wkb(shapely.to_wkb(a))  # a new object, equal coordinates
+    assert prepare_region(same) is prepare_region(a)
+    moved = box(0.5, 0.5, 3.5, 2.5 + 1e-12)
+    assert prepare_region(moved) is not prepare_region(a)
+    assert prepare_region(moved).bounds[3] == 2.5 + 1e-12
+    monkeypatch.setattr(prepared, "CACHE_SIZE", 3)
+    for i in range(6):
+        prepare_region(box(i, 0, i + 1, 1))
+    assert len(prepared._CACHE) <= 3
+    # Evicted or not, answers are the same.
+    got = cell_sums(GRID, GRID.probs[0], RegionSet([box(0, 0, 1, 1), box(5, 0, 6, 1)]))
+    inside = [shapely.contains_xy(box(x, 0, x + 1, 1), XX, YY) for x in (0, 5)]
+    np.testing.assert_allclose(got, [GRID.probs[0][m].sum() for m in inside], rtol=1e-12)
