@@ -13,6 +13,8 @@ Build one from a BEV grid with :func:`perceive`, or directly from detections wit
 
 from __future__ import annotations
 
+import threading
+import weakref
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -25,10 +27,12 @@ from perception.occupancy import (
     _check_detections,
     _regions,
     combine_occupancy,
-    overlap_matrix,
+    footprint_groups,
+    grouped_overlap,
     undetected_mass,
 )
-from perception.regions import RegionSet, cell_sums, prefix_sums
+from perception.prepared import PreparedRegion
+from perception.regions import RegionSet, cell_sums, prefix_sums, prepared_cell_sum
 from perception.validation import index, positive
 
 
@@ -49,19 +53,33 @@ class GridUndetected:
 
     def __init__(self, grid: BEVGrid, detections_per_timestep, expected_size: float = 5.0,
                  transform: Callable[[np.ndarray], np.ndarray] | None = None):
+        if not isinstance(grid, BEVGrid):
+            raise TypeError(f"grid must be a BEVGrid, got {type(grid).__name__}")
         self.grid = grid
-        self.detections_per_timestep = [list(d) for d in detections_per_timestep]
+        self.detections_per_timestep = [_check_detections(d) for d in detections_per_timestep]
+        if len(self.detections_per_timestep) != grid.n_timesteps:
+            raise ValueError(
+                f"detections_per_timestep must hold one list per timestep of the grid "
+                f"({grid.n_timesteps}), got {len(self.detections_per_timestep)}")
         self.expected_size = positive(expected_size, "expected_size")
         self.transform = transform
         self._prefix: dict[int, np.ndarray] = {}
 
+    def _prefix_sums(self, t) -> np.ndarray:
+        t = self.grid.check_t(t)
+        found = self._prefix.get(t)
+        if found is None:
+            free = undetected_mass(self.grid, self.detections_per_timestep[t], t)
+            found = self._prefix[t] = prefix_sums(free)
+        return found
+
     def raw(self, regions: RegionSet, t: int = 0) -> np.ndarray:
         """Unclipped p_uo of each region at timestep ``t``."""
-        t = self.grid.check_t(t)
-        if t not in self._prefix:
-            free = undetected_mass(self.grid, self.detections_per_timestep[t], t)
-            self._prefix[t] = prefix_sums(free)
-        return cell_sums(self.grid, None, regions, prefix=self._prefix[t]) / self.expected_size
+        prefix = self._prefix_sums(t)
+        if len(regions) == 1:  # one prepared region: its cached crossings, no concatenation
+            return np.array([prepared_cell_sum(self.grid, prefix, regions.prepared[0])
+                             / self.expected_size])
+        return cell_sums(self.grid, None, regions, prefix=prefix) / self.expected_size
 
     def many(self, regions: RegionSet, t: int = 0) -> np.ndarray:
         """p_uo in [0, 1] for each region."""
@@ -71,7 +89,8 @@ class GridUndetected:
         return np.asarray(self.transform(raw), dtype=float)
 
     def __call__(self, region, t: int = 0) -> float:
-        return float(self.many(RegionSet(region), t)[0])
+        regions, _ = _regions(region)
+        return float(self.many(regions, t)[0])
 
 
 @dataclass(frozen=True)
@@ -149,6 +168,8 @@ class Perception:
         self.dt = positive(dt, "dt")
         self.footprint_radius = positive(footprint_radius, "footprint_radius", allow_zero=True)
         self.grid = grid
+        self._prepared: dict[int, tuple] = {}
+        self._overlaps: dict[int, dict] = {}
 
     @classmethod
     def from_detections(cls, detections_per_timestep, undetected=None, *, dt: float = 0.5,
@@ -177,19 +198,76 @@ class Perception:
         return float(p[0]) if single else p
 
     def occupancy(self, region, t: int = 0):
-        """Region occupancy query: probability that ``region`` is not free at timestep ``t``."""
+        """Region occupancy query: probability that ``region`` is not free at timestep ``t``.
+
+        Parameters
+        ----------
+        region : shapely geometry, (N, 2) vertex array, sequence of them, or RegionSet
+            Each polygon's preparation (validation, edges, dilation by the footprint, grid
+            crossings) is cached on its coordinates, so fresh polygons equal to earlier ones
+            cost a lookup. Polygons queried one by one on the previous Perception are
+            computed together, in one batched call, when the first of them is asked here.
+        t : int, default=0
+
+        Returns
+        -------
+        float, or ndarray of shape (M,) for several regions.
+        """
         regions, single = _regions(region)
-        p = self.query(regions, t).occupancy
-        return float(p[0]) if single else p
+        if not single:
+            return self.query(regions, t).occupancy
+        t = self.check_t(t)
+        presence, groups = self._groups(t)
+        overlap = self._single_overlap(regions.prepared[0], t, groups, len(presence))
+        p_uo = float(self._undetected_many(regions, t)[0])
+        p_free_detected = float(np.prod(1.0 - presence * overlap)) if len(overlap) else 1.0
+        return 1.0 - (1.0 - p_uo) * p_free_detected
+
+    def _single_overlap(self, region: PreparedRegion, t: int, groups, n_det: int) -> np.ndarray:
+        """p_overlap (K,) of one prepared region, batching the planner's loop pattern.
+
+        Regions queried one by one on the previous Perception (a planner's corridors, rebuilt
+        each frame) are computed together in one batched call the first time one of them is
+        asked here, and kept on this Perception: the answers are the same numbers, the cost
+        is that of the batched path. Any other region is computed on its own.
+        """
+        if not groups:
+            return np.zeros(0)
+        memo = self._overlaps.setdefault(t, {})
+        found = memo.get(region)
+        if found is None:
+            cohort = _RECENT.cohort(self)
+            if cohort is not None and region in cohort[0]:
+                regions, order = cohort[1], cohort[0]
+                overlap = grouped_overlap(groups, n_det, regions)
+                for i, r in enumerate(order):
+                    memo.setdefault(r, overlap[:, i])
+                found = memo[region]
+            else:
+                found = memo[region] = grouped_overlap(groups, n_det, region)[:, 0]
+        _RECENT.record(self, region)
+        return found
 
     def query(self, region, t: int = 0) -> OccupancyQuery:
         """The terms of the ROQ for a batch of regions (undetected, presence, overlap)."""
         regions, _ = _regions(region)
         t = self.check_t(t)
-        dets = self._detections[t]
-        presence = np.array([d.presence_probability for d in dets], dtype=float)
-        overlap = overlap_matrix(dets, regions, self.footprint_radius)
+        presence, groups = self._groups(t)
+        if groups:
+            overlap = grouped_overlap(groups, len(presence), regions)
+        else:
+            overlap = np.zeros((0, len(regions)))
         return OccupancyQuery(self._undetected_many(regions, t), presence, overlap)
+
+    def _groups(self, t: int):
+        """Presence and whitened footprint groups of timestep ``t``, computed once."""
+        found = self._prepared.get(t)
+        if found is None:
+            dets = self._detections[t]
+            presence = np.array([d.presence_probability for d in dets], dtype=float)
+            groups = footprint_groups(dets, self.footprint_radius) if dets else []
+            found = self._prepared[t] = (presence, groups)
+        return found
 
     def _undetected_many(self, regions: RegionSet, t: int) -> np.ndarray:
         if self._undetected is None:
@@ -198,6 +276,8 @@ class Perception:
             p = np.asarray(self._undetected.many(regions, t), dtype=float)
         else:
             p = np.array([self._undetected(g, t) for g in regions.geometries], dtype=float)
+        if p.shape == (1,) and 0.0 <= p[0] <= 1.0:
+            return p
         if p.shape != (len(regions),) or not np.all((p >= 0) & (p <= 1)):
             raise ValueError(f"undetected returned values outside [0, 1] or of bad shape: {p}")
         return p
@@ -205,6 +285,44 @@ class Perception:
     def __repr__(self) -> str:
         counts = [len(d) for d in self._detections]
         return f"Perception(T={self.n_timesteps}, objects per timestep={counts}, dt={self.dt})"
+
+
+class _RecentSingles:
+    """The regions queried one by one on the latest Perception and on the one before it.
+
+    The latest Perception is held by a weak reference, so this keeps no grid alive.
+    """
+
+    MAX = 256
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._owner = None  # weakref.ref to the latest Perception
+        self._current: dict[PreparedRegion, None] = {}
+        self._previous: tuple[dict, RegionSet] | None = None
+
+    def _is_owner(self, per: Perception) -> bool:
+        return self._owner is not None and self._owner() is per
+
+    def record(self, per: Perception, region: PreparedRegion) -> None:
+        with self._lock:
+            if not self._is_owner(per):
+                if self._current:
+                    keys = dict(self._current)
+                    self._previous = (keys, RegionSet.from_prepared(list(keys)))
+                self._owner, self._current = weakref.ref(per), {}
+            if len(self._current) < self.MAX:
+                self._current[region] = None
+
+    def cohort(self, per: Perception):
+        """(regions, their RegionSet) queried singly on the Perception before ``per``."""
+        with self._lock:
+            if self._is_owner(per) or not self._current:
+                return self._previous
+            return self._current, RegionSet.from_prepared(list(self._current))
+
+
+_RECENT = _RecentSingles()
 
 
 def perceive(grid, centres=None, *, centre_threshold: float = 0.1, samples_per_unit: float = 100,
