@@ -2,15 +2,24 @@
 
 The planner side of the pipeline, one module per step::
 
-    trajectories.py   footprints, trajectory sets, swept corridors
+    trajectories.py   footprints, trajectory sets, swept corridors, braking
     risk.py           collision risk of a corridor from region occupancy queries
     plan.py           Plan and Risk (what every planner returns), the planner registry
     select.py         choose among a discrete trajectory set under a risk budget
-    chance.py         chance constraints: Gaussian tightening, risk allocation, tail bounds
-    speed.py          convex speed profile along a path (cvxpy + clarabel)
-    mpc.py            nonlinear MPC (casadi + ipopt)
-    validate.py       plans and risks against logged ground truth; risk-budget sweeps
-    cli.py            the ``calperun`` command line
+    conformal.py      a distribution-free risk budget (Learn-then-Test) for every planner
+    chance.py         chance constraints: Gaussian tightening, tail bounds, nested events
+    allocation.py     the claimed Risk and its allocation over objects and steps
+    reference.py      the reference path of the optimisers; horizon and timing checks
+    tube.py, swept.py the undetected-object tube; areas swept by planned poses
+    braking.py        braking kinematics (every planner's fallback)
+    speed.py          convex speed profile along a path (cvxpy + clarabel; speed_events.py,
+                      speed_program.py: its events and its program, compiled once)
+    mpc.py            nonlinear MPC (casadi + ipopt; mpc_frame.py, mpc_program.py,
+                      mpc_settings.py)
+    validate.py       plans and risks against logged ground truth (the Table-1 analogue)
+    sweep.py          risk-budget sweeps: verdicts, the oracle, Clopper-Pearson intervals
+    plots.py          planner figures
+    cli.py            the ``calperun`` command line (one module per command in commands/)
 
 The optimising planners and the validation pull in cvxpy, casadi and matplotlib, so their names
 are imported on first use.
@@ -42,6 +51,13 @@ _LAZY = {
     "collision_labels": "calperun_plan.validate",
     "clopper_pearson": "calperun_plan.validate",
     "simulate_collisions": "calperun_plan.validate",
+    "SweepResult": "calperun_plan.sweep",
+    "verdict": "calperun_plan.sweep",
+    "RiskGuarantee": "calperun_plan.conformal",
+    "fit_guarantee": "calperun_plan.conformal",
+    "fit_on_frames": "calperun_plan.conformal",
+    "calibration_outcomes": "calperun_plan.conformal",
+    "CalibrationOutcomes": "calperun_plan.conformal",
 }
 
 __all__ = [
