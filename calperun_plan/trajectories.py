@@ -182,7 +182,9 @@ def heading_change(h0, h1):
     Headings are angles modulo 2π: 3.1 -> -3.1 rad is a turn of +0.083 rad, not -6.2 rad.
     """
     d = np.asarray(h1, dtype=float) - np.asarray(h0, dtype=float)
-    return (d + np.pi) % (2 * np.pi) - np.pi
+    # A change already inside [-π, π) is returned as it is: the wrap's arithmetic would move it
+    # by an ulp, and corridors built from it would then differ at the vertex level.
+    return np.where((d >= -np.pi) & (d < np.pi), d, (d + np.pi) % (2 * np.pi) - np.pi)
 
 
 def _interpolate_step(p0: np.ndarray, p1: np.ndarray, fractions: np.ndarray) -> np.ndarray:
