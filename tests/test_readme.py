@@ -2,6 +2,7 @@
 '# sketch' are skipped), its quick start names a console script, extras and commands that
 exist, and every ``calperun`` command, option and choice it names is in the parser."""
 
+import argparse
 import importlib
 import re
 import shlex
@@ -25,15 +26,28 @@ DEPRECATED = {"--data": "--dataset", "--quiet": "--no-progress",
               "--calibration-fraction": "--validation-fraction"}
 
 
+def _options(parser):
+    return {s: a for a in parser._actions for s in a.option_strings}
+
+
+def _subcommands(parser):
+    """Name -> parser of a command's own subcommands (``calperun ingest nuscenes``)."""
+    return {name: p for a in parser._actions if isinstance(a, argparse._SubParsersAction)
+            for name, p in a.choices.items()}
+
+
 def _parser_options():
-    """Command -> {option string -> argparse action} of the full parser."""
+    """Command -> {option string -> argparse action} of the full parser, and command ->
+    {subcommand -> its options} for commands that have subcommands."""
     parser = cli.build_parser()
     sub = next(a for a in parser._actions if a.dest == "command")
-    return {name: {s: a for a in p._actions for s in a.option_strings}
-            for name, p in sub.choices.items()}
+    options = {name: _options(p) for name, p in sub.choices.items()}
+    nested = {name: {s: _options(q) for s, q in _subcommands(p).items()}
+              for name, p in sub.choices.items() if _subcommands(p)}
+    return options, nested
 
 
-OPTIONS = _parser_options()
+OPTIONS, SUBCOMMAND_OPTIONS = _parser_options()
 
 
 def _invocations():
@@ -63,6 +77,10 @@ def test_every_command_option_and_choice_in_the_readme_exists(where, words):
     command, *rest = words
     assert command in OPTIONS, f"{where}: no command {command!r}"
     options = OPTIONS[command]
+    if command in SUBCOMMAND_OPTIONS:
+        assert rest and rest[0] in SUBCOMMAND_OPTIONS[command], \
+            f"{where}: calperun {command} needs one of {sorted(SUBCOMMAND_OPTIONS[command])}"
+        options, rest = SUBCOMMAND_OPTIONS[command][rest[0]], rest[1:]
     for i, word in enumerate(rest):
         flag = word.strip("[]")
         if not flag.startswith("--"):
