@@ -4,20 +4,52 @@
 * :class:`BetaCalibrator` — beta calibration of presence and undetected-object probabilities;
 * :class:`QuantileCalibrator` — quantile remapping of location CDF values, per axis;
 * :class:`PerceptionCalibrator` — all of them fitted on logged validation frames, applied by
-  ``perceive(frame, method="uncal" | "pw-cal" | "obj-cal")``.
+  ``perceive(frame, method="uncal" | "pw-cal" | "obj-cal" | "roq-cal")``;
+* :class:`RegionUndetectedCalibrator`, :class:`ROQMap`, :class:`ROQCalibration` — the
+  region-level maps of "roq-cal" (beyond the paper), fitted on :class:`RegionFamily` regions
+  (:func:`default_families`: the paper's swept corridors, step boxes, tiles).
 """
 
 from perception.calibration.beta import BetaCalibrator
-from perception.calibration.bundle import PerceptionCalibrator, default_region, region_tiles
+from perception.calibration.bundle import (
+    ALL_METHODS,
+    PerceptionCalibrator,
+    default_region,
+    region_tiles,
+)
+from perception.calibration.families import (
+    RegionFamily,
+    corridor_family,
+    default_families,
+    step_boxes,
+)
 from perception.calibration.pixel import PixelCalibrator, PixelCounts
 from perception.calibration.quantile import QuantileCalibrator
+from perception.calibration.roq import RegionUndetectedCalibrator, ROQMap, region_covariates
+from perception.calibration.roq_perception import ROQCalibration, ROQPerception
+from perception.calibration.roq_samples import RegionSamples, collect_region_samples
+
+#: Every method of :meth:`PerceptionCalibrator.perceive`, the region-level "roq-cal" included.
+METHODS = ALL_METHODS
 
 __all__ = [
+    "METHODS",
     "BetaCalibrator",
     "PerceptionCalibrator",
     "PixelCalibrator",
     "PixelCounts",
     "QuantileCalibrator",
+    "ROQCalibration",
+    "ROQMap",
+    "ROQPerception",
+    "RegionFamily",
+    "RegionSamples",
+    "RegionUndetectedCalibrator",
+    "collect_region_samples",
+    "corridor_family",
+    "default_families",
     "default_region",
+    "region_covariates",
     "region_tiles",
+    "step_boxes",
 ]

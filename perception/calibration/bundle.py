@@ -7,6 +7,10 @@ Three ways to turn a BEV segmentation into a :class:`~perception.Perception` (pa
 * ``"obj-cal"`` — detect on the raw probabilities, then calibrate each output: presence by beta
   calibration, location by quantile remapping on the radial (distance) and tangential
   (direction) axes, and the undetected-object probability of any region by beta calibration.
+* ``"roq-cal"`` (beyond the paper) — obj-cal detections, the undetected-object probability
+  calibrated with region covariates, and a final monotone map of the composed ROQ per region
+  family and timestep (:mod:`perception.calibration.roq`); fitted by :meth:`PerceptionCalibrator.
+  fit_roq` (or by ``fit`` with ``roq=True``).
 
 Decisions (documented because the paper leaves them open):
 
@@ -50,19 +54,27 @@ from shapely.geometry import box, mapping, shape
 from perception.atomic import write_json
 from perception.calibration import state as st
 from perception.calibration.beta import BetaCalibrator
+from perception.calibration.families import default_families
 from perception.calibration.labels import axis_frame, axis_sds, label_timestep
 from perception.calibration.pixel import PixelCalibrator, PixelCounts
 from perception.calibration.quantile import QuantileCalibrator, remappable
+from perception.calibration.roq_perception import UNDETECTED_MODES, ROQCalibration
+from perception.calibration.roq_samples import collect_region_samples
 from perception.detection import PEDESTRIAN_RADIUS, Detection
 from perception.grid import BEVGrid
 from perception.interface import GridUndetected, Perception, perceive
 from perception.regions import RegionSet, as_region, cell_masks
-from perception.validation import check_fitted, index, positive
+from perception.validation import NotFittedError, check_fitted, frame_indices, index, positive
 
 #: Name and version written into every saved calibration, checked when loading.
 FORMAT_NAME = "calperun-perception-calibration"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: Versions :meth:`PerceptionCalibrator.load` reads (1: before the ROQ calibration existed).
+READABLE_VERSIONS = (1, 2)
+#: The method paper's three methods (those :mod:`perception.evaluation` compares).
 METHODS = ("uncal", "pw-cal", "obj-cal")
+#: Every method of :meth:`PerceptionCalibrator.perceive`, with the region-level "roq-cal".
+ALL_METHODS = METHODS + ("roq-cal",)
 AXES = ("distance", "direction")
 
 
@@ -152,6 +164,10 @@ class PerceptionCalibrator:
         classes.
     progress : bool, default=True
         Show a progress bar over the validation frames.
+    roq : bool, default=False
+        Also fit the "roq-cal" maps in :meth:`fit` (:meth:`fit_roq` with default families).
+    roq_undetected : {"region", "paper"}, default="region"
+        p_uo map of the roq-cal composition: region-aware, or the paper's map.
 
     Attributes
     ----------
@@ -162,13 +178,16 @@ class PerceptionCalibrator:
     n_timesteps_ : int
     fit_summary_ : dict
         Sample counts per timestep and which timesteps fell back to pooled maps.
+    roq_ : ROQCalibration or None
+        The roq-cal maps, after :meth:`fit_roq` (None until then).
     """
 
     def __init__(self, undetected_regions=None, *, expected_size: float = 5.0,
                  centre_threshold: float = 0.1, samples_per_unit: float = 100,
                  mask_mass: float = 0.99, footprint_radius: float | None = None,
                  undetected_fit: str = "free", min_samples: int = 20,
-                 min_class_samples: int = 10, progress: bool = True):
+                 min_class_samples: int = 10, progress: bool = True, roq: bool = False,
+                 roq_undetected: str = "region"):
         self.undetected_regions = undetected_regions
         self.expected_size = expected_size
         self.centre_threshold = centre_threshold
@@ -179,6 +198,8 @@ class PerceptionCalibrator:
         self.min_samples = min_samples
         self.min_class_samples = min_class_samples
         self.progress = progress
+        self.roq = roq
+        self.roq_undetected = roq_undetected
 
     # ----------------------------------------------------------------------------------------
     def _regions(self) -> RegionSet:
@@ -218,6 +239,11 @@ class PerceptionCalibrator:
                 or self.min_class_samples < 1):
             raise ValueError("min_class_samples must be an integer >= 1, "
                              f"got {self.min_class_samples!r}")
+        if not isinstance(self.roq, bool):
+            raise TypeError(f"roq must be a bool, got {type(self.roq).__name__}")
+        if self.roq_undetected not in UNDETECTED_MODES:
+            raise ValueError(f"roq_undetected must be one of {UNDETECTED_MODES}, "
+                             f"got {self.roq_undetected!r}")
 
     def fit(self, dataset, frames=None) -> PerceptionCalibrator:
         """Fit every map on validation frames.
@@ -335,6 +361,44 @@ class PerceptionCalibrator:
         summary["pooled_fallbacks"] = fallbacks
         self.n_timesteps_ = len(data)
         self.fit_summary_ = summary
+        self.roq_ = None
+        if self.roq:
+            self.fit_roq(dataset, indices)
+        return self
+
+    def fit_roq(self, dataset, frames=None, families=None, *,
+                label_radius: float | None = None) -> PerceptionCalibrator:
+        """Fit the "roq-cal" maps (region-aware p_uo, final ROQ map) on validation frames.
+
+        Needs the object-wise maps (:meth:`fit` first). Use the same validation frames.
+
+        Parameters
+        ----------
+        dataset : Dataset or sequence of Frame
+        frames : array_like of int, optional
+            Validation frame positions; default every frame. Never pass test frames.
+        families : sequence of RegionFamily, optional
+            Region families to fit on; default
+            :func:`~perception.calibration.families.default_families` (the paper's swept
+            corridors, step boxes, tiles) for the grid of the first frame.
+        label_radius : float, optional
+            Disc radius of ground-truth objects in the labels; default the frames' own.
+
+        Returns
+        -------
+        self
+        """
+        check_fitted(self, "pixel_")
+        self._check_settings()
+        indices = frame_indices(frames, len(dataset))
+        if indices.size == 0:
+            raise ValueError("frames must hold at least one frame index")
+        if families is None:
+            families = default_families(dataset[int(indices[0])].grid().extent,
+                                        self.n_timesteps_)
+        samples = collect_region_samples(self, dataset, indices, families,
+                                         label_radius=label_radius, progress=self.progress)
+        self.roq_ = ROQCalibration(self.roq_undetected, self.min_class_samples).fit(samples)
         return self
 
     # ----------------------------------------------------------------------------------------
@@ -414,7 +478,8 @@ class PerceptionCalibrator:
         ----------
         frame_or_grid : Frame, BEVGrid or array_like (T, H, W)
             A logged frame (its centre heatmap is used when present) or bare probabilities.
-        method : {"uncal", "pw-cal", "obj-cal"}, default="obj-cal"
+        method : {"uncal", "pw-cal", "obj-cal", "roq-cal"}, default="obj-cal"
+            "roq-cal" needs :meth:`fit_roq`.
         centres : array_like, optional
             Centre heatmap for a bare grid.
 
@@ -422,11 +487,15 @@ class PerceptionCalibrator:
         -------
         Perception
             Detections keep their 99% masks; under "obj-cal" they carry calibrated presence and
-            rescaled Gaussians, and ``undetected(region, t)`` is the calibrated p_uo.
+            rescaled Gaussians, and ``undetected(region, t)`` is the calibrated p_uo; under
+            "roq-cal" it is a :class:`~perception.calibration.roq_perception.ROQPerception`
+            (the same detections, region-aware p_uo, mapped ROQ).
         """
         check_fitted(self, "pixel_")
-        if method not in METHODS:
-            raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+        if method not in ALL_METHODS:
+            raise ValueError(f"method must be one of {ALL_METHODS}, got {method!r}")
+        if method == "roq-cal" and getattr(self, "roq_", None) is None:
+            raise NotFittedError("method 'roq-cal' needs the ROQ maps; call fit_roq first")
         dt = 0.5
         if hasattr(frame_or_grid, "grid") and callable(frame_or_grid.grid):
             grid = frame_or_grid.grid()
@@ -443,9 +512,12 @@ class PerceptionCalibrator:
         if method == "pw-cal":
             grid = BEVGrid(self.pixel_.predict(grid.probs), grid.resolution, grid.origin)
         raw = perceive(grid, centres, dt=dt, **settings)
-        if method != "obj-cal":
+        if method in ("uncal", "pw-cal"):
             return raw
-        return self.calibrate_perception(raw)
+        objcal = self.calibrate_perception(raw)
+        if method == "obj-cal":
+            return objcal
+        return self.roq_.perception(objcal, self.expected_size)
 
     def calibrate_perception(self, raw: Perception) -> Perception:
         """The obj-cal Perception of an uncalibrated one (as :func:`perception.perceive` gives).
@@ -492,6 +564,8 @@ class PerceptionCalibrator:
                 "undetected_fit": self.undetected_fit,
                 "min_samples": int(self.min_samples),
                 "min_class_samples": int(self.min_class_samples),
+                "roq": self.roq,
+                "roq_undetected": self.roq_undetected,
             },
             "n_timesteps": self.n_timesteps_,
             "footprint_radius": self.footprint_radius_,
@@ -500,6 +574,7 @@ class PerceptionCalibrator:
             "location": [{a: loc[a].to_dict() for a in AXES} for loc in self.location_],
             "undetected": [c.to_dict() for c in self.undetected_],
             "fit_summary": self.fit_summary_,
+            "roq": None if getattr(self, "roq_", None) is None else self.roq_.to_dict(),
         }
 
     @classmethod
@@ -518,9 +593,9 @@ class PerceptionCalibrator:
             raise ValueError(f"state is not a {FORMAT_NAME} document (its 'format' field "
                              f"must be {FORMAT_NAME!r})")
         version = state.get("format_version")
-        if isinstance(version, bool) or version != FORMAT_VERSION:
+        if isinstance(version, bool) or version not in READABLE_VERSIONS:
             raise ValueError(f"unknown format_version {version!r} (this library reads "
-                             f"{FORMAT_VERSION})")
+                             f"{READABLE_VERSIONS})")
         sname = st.where(name, "settings")
         s = st.obj(st.field(state, "settings", name), sname)
         rname = st.where(sname, "undetected_regions")
@@ -540,7 +615,11 @@ class PerceptionCalibrator:
                                            optional=True),
                   undetected_fit=st.choice(s, "undetected_fit", sname, ("free", "all")),
                   min_samples=st.whole(s, "min_samples", sname, minimum=2),
-                  min_class_samples=st.whole(s, "min_class_samples", sname, minimum=1))
+                  min_class_samples=st.whole(s, "min_class_samples", sname, minimum=1),
+                  # Version 1 files predate the ROQ calibration: its settings take defaults.
+                  roq=_flag(s, "roq", sname) if version >= 2 else False,
+                  roq_undetected=(st.choice(s, "roq_undetected", sname, UNDETECTED_MODES)
+                                  if version >= 2 else "region"))
         n = cal.n_timesteps_ = st.whole(state, "n_timesteps", name, minimum=1)
         cal.footprint_radius_ = st.real(state, "footprint_radius", name, minimum=0.0)
         cal.pixel_ = PixelCalibrator.from_dict(st.field(state, "pixel", name),
@@ -557,6 +636,11 @@ class PerceptionCalibrator:
                 st.field(loc, a, f"{path}[{t}]"), st.where(f"{path}[{t}]", a)) for a in AXES})
         cal.fit_summary_ = st.obj(st.field(state, "fit_summary", name),
                                   st.where(name, "fit_summary"))
+        roq = st.field(state, "roq", name) if version >= 2 else None
+        cal.roq_ = None if roq is None else ROQCalibration.from_dict(roq, st.where(name, "roq"))
+        if cal.roq_ is not None and cal.roq_.map_.n_timesteps_ != n:
+            raise ValueError(f"{st.where(name, 'roq')} covers {cal.roq_.map_.n_timesteps_} "
+                             f"timesteps, the calibration {n}")
         cal._check_settings()
         return cal
 
@@ -628,6 +712,13 @@ def _clipped_raw(values, name: str) -> np.ndarray:
     if np.any(~np.isfinite(r)) or np.any(r < 0):
         raise ValueError(f"{name} must be finite and >= 0")
     return np.minimum(r, 1.0)
+
+
+def _flag(state, key, name) -> bool:
+    value = st.field(state, key, name)
+    if not isinstance(value, bool):
+        raise ValueError(f"{st.where(name, key)} must be true or false, got {value!r}")
+    return value
 
 
 def _pooled_beta(p, y, what) -> BetaCalibrator:

@@ -168,3 +168,55 @@ def label_timestep(grid: BEVGrid, t: int, detections, gt_occupancy: np.ndarray,
                                                clip=False))
     return TimestepLabels(np.array([d.presence for d in detections], dtype=float), present,
                           q[:, 0], q[:, 1], z[:, 0], z[:, 1], raw, undetected, free)
+
+
+def touched_objects(grid: BEVGrid, detections, gt_occupancy: np.ndarray,
+                    gt_centres: np.ndarray) -> np.ndarray:
+    """Which ground-truth objects some detection mask touches (an occupied cell of theirs).
+
+    The same rule as the undetected label of :func:`label_timestep`: occupied cells belong to
+    the nearest ground-truth centre, and an object is detected when a detection mask covers
+    one of its cells.
+
+    Returns
+    -------
+    ndarray of bool (n,)
+    """
+    occupied = np.asarray(gt_occupancy, dtype=bool)
+    centres = np.asarray(gt_centres, dtype=float).reshape(-1, 2)
+    owner = _cell_owner(grid, occupied, centres)
+    touched = np.zeros(len(centres), dtype=bool)
+    for i, d in enumerate(detections):
+        if d.mask is None or d.mask.shape != grid.shape:
+            raise ValueError(f"detections[{i}] needs a mask of shape {grid.shape}")
+        hit = owner[d.mask & occupied]
+        touched[hit[hit >= 0]] = True
+    return touched
+
+
+def discs_meet(regions: RegionSet, centres, radii) -> np.ndarray:
+    """Whether some disc (centre, radius) meets each region (closed discs: distance <= radius).
+
+    Parameters
+    ----------
+    regions : RegionSet
+    centres : array_like (n, 2)
+        Disc centres, ego metres.
+    radii : array_like (n,) or float
+        Disc radii, metres.
+
+    Returns
+    -------
+    ndarray of bool (M,)
+    """
+    import shapely
+
+    centres = np.asarray(centres, dtype=float).reshape(-1, 2)
+    out = np.zeros(len(regions), dtype=bool)
+    if len(centres) == 0:
+        return out
+    radii = np.broadcast_to(np.asarray(radii, dtype=float), (len(centres),))
+    tree = shapely.STRtree(np.array(regions.geometries, dtype=object))
+    pairs = tree.query(shapely.points(centres), predicate="dwithin", distance=radii)
+    out[pairs[1]] = True
+    return out

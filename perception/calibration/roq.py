@@ -1,0 +1,374 @@
+"""Region-aware undetected-object calibration and the final monotone ROQ calibration.
+
+Object-wise calibration fixes each part of the ROQ on its own; what a planner consumes is their
+composition over its corridors, where correlated objects, masks overlapping the region and the
+region's size all bias it. Two maps act on the region level (method ``"roq-cal"``):
+
+* :class:`RegionUndetectedCalibrator` — the undetected-object probability conditioned on what
+  the region is: beta calibration with covariates,
+  ``logit p_cal = c + a ln p - b ln(1 - p) + w · z(region)``, with a, b >= 0 so that it stays
+  monotone in the raw p (``p = min(raw p_uo, 1)``) for any fixed region, and the covariates
+  ``z`` = (ln area in m², distance of the region's centroid from the ego in units of 10 m,
+  share of the region's cells inside detection masks, one indicator per timestep t >= 1).
+  Fitted by maximum likelihood (L-BFGS-B with the bounds a, b >= 0; a 1e-6 ridge per sample
+  on the covariate weights keeps separable data finite) on every region of every family.
+* :class:`ROQMap` — a beta map (a, b >= 0) per region family and timestep from the composed
+  ROQ to the observed occupancy, applied last. Monotone in the ROQ, so it never reorders the
+  regions of one family at one timestep. A (family, timestep) whose validation data hold too
+  few samples of either class uses the family's map pooled over timesteps, then the map pooled
+  over everything, then the identity (a = b = 1, c = 0). A queried region is assigned the
+  family whose fitted regions' median ln area is nearest its own (corridors, boxes and tiles
+  differ by a factor of 4-20 in area), unless the family is named.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import shapely
+from scipy.optimize import minimize
+from scipy.special import expit
+
+from perception.calibration import state as st
+from perception.calibration.beta import BetaCalibrator
+from perception.regions import RegionSet, cell_sums, prefix_sums
+from perception.validation import check_fitted, finite_array, probability_array
+
+_EPS = np.finfo(np.float64).eps
+#: Covariates of a region, in the order of :func:`region_covariates`' columns.
+COVARIATES = ("log_area", "distance", "mask_share")
+#: Ridge on the covariate weights, per unit of total sample weight.
+_RIDGE = 1e-6
+
+
+def region_covariates(grid, detections, regions: RegionSet) -> np.ndarray:
+    """Covariates (M, 3) of each region: ln area (m²), centroid distance / 10 m, mask share.
+
+    Parameters
+    ----------
+    grid : BEVGrid
+        The grid the detections came from (for the cells of each region).
+    detections : sequence of Detection
+        Detections of the timestep, with masks of the grid's shape (or none).
+    regions : RegionSet
+
+    Returns
+    -------
+    ndarray (M, 3)
+        The mask share is the fraction of the region's cells (cell centres inside it) lying in
+        the union of the detection masks; 0 for a region holding no cell centre.
+    """
+    geoms = np.array(regions.geometries, dtype=object)
+    area = shapely.area(geoms)
+    centroid = shapely.get_coordinates(shapely.centroid(geoms))
+    union = np.zeros(grid.shape)
+    for d in detections:
+        if d.mask is not None:
+            union[d.mask] = 1.0
+    cells = cell_sums(grid, np.ones(grid.shape), regions)
+    covered = cell_sums(grid, None, regions, prefix=prefix_sums(union)) if union.any() \
+        else np.zeros(len(regions))
+    share = np.divide(covered, cells, out=np.zeros(len(regions)), where=cells > 0)
+    return np.column_stack([np.log(np.maximum(area, 1e-12)),
+                            np.hypot(centroid[:, 0], centroid[:, 1]) / 10.0,
+                            np.clip(share, 0.0, 1.0)])
+
+
+def _design(p, covariates, t, n_timesteps):
+    p = np.clip(p, _EPS, 1.0 - _EPS)
+    onehot = np.zeros((p.size, max(n_timesteps - 1, 0)))
+    rows = np.flatnonzero(t > 0)
+    onehot[rows, t[rows] - 1] = 1.0
+    return np.column_stack([np.log(p), -np.log1p(-p)]), np.column_stack([covariates, onehot])
+
+
+class RegionUndetectedCalibrator:
+    """Beta calibration of p_uo with region covariates (see the module docstring).
+
+    Attributes
+    ----------
+    a_, b_, c_ : float
+        Weights of ln p, -ln(1 - p) (both >= 0) and the intercept.
+    weights_ : ndarray
+        Weights of the standardised covariates, then of the timestep indicators (t = 1..T-1).
+    centre_, scale_ : ndarray (3,)
+        Standardisation of the covariates learned in ``fit``.
+    n_timesteps_ : int
+    n_samples_ : int
+    """
+
+    def fit(self, p, covariates, t, y, n_timesteps: int | None = None):
+        """Fit on validation regions.
+
+        Parameters
+        ----------
+        p : array_like (n,)
+            Raw p_uo clipped to 1, in [0, 1].
+        covariates : array_like (n, 3)
+            :func:`region_covariates` of each region.
+        t : array_like of int (n,)
+            Timestep of each sample.
+        y : array_like (n,)
+            Undetected-object label (bool or 0/1).
+        n_timesteps : int, optional
+            Timesteps covered (default: ``max(t) + 1``).
+
+        Returns
+        -------
+        self
+        """
+        p = probability_array(p, "p").astype(float).ravel()
+        cov = finite_array(covariates, "covariates", shape=(p.size, len(COVARIATES)))
+        t = np.asarray(t)
+        if t.shape != p.shape or not np.issubdtype(t.dtype, np.integer) or np.any(t < 0):
+            raise ValueError("t must hold one non-negative integer timestep per sample")
+        y = probability_array(np.asarray(y, dtype=float), "y").ravel()
+        if y.shape != p.shape:
+            raise ValueError(f"y must have shape {p.shape}, got {y.shape}")
+        if not 0 < y.sum() < y.size:
+            raise ValueError(f"y must contain both classes to fit a calibration map "
+                             f"({int(y.sum())} positives of {y.size})")
+        n_t = int(t.max()) + 1 if n_timesteps is None else int(n_timesteps)
+        if n_t <= t.max():
+            raise ValueError(f"n_timesteps must exceed every t, got {n_t}")
+        self.centre_ = cov.mean(axis=0)
+        self.scale_ = np.where(cov.std(axis=0) > 1e-12, cov.std(axis=0), 1.0)
+        base, extra = _design(p, (cov - self.centre_) / self.scale_, t, n_t)
+        # Timesteps absent from the data keep a zero indicator weight (no information).
+        X = np.column_stack([np.ones(p.size), base, extra])
+        k = X.shape[1]
+        ridge = np.full(k, _RIDGE * p.size)
+        ridge[:3] = 0.0
+
+        def objective(theta):
+            z = X @ theta
+            loss = np.sum(np.logaddexp(0.0, z) - y * z) + 0.5 * np.dot(ridge * theta, theta)
+            grad = X.T @ (expit(z) - y) + ridge * theta
+            return loss, grad
+
+        rate = y.mean()
+        theta0 = np.zeros(k)
+        theta0[0] = np.log(rate) - np.log1p(-rate)
+        bounds = [(None, None), (0.0, None), (0.0, None)] + [(None, None)] * (k - 3)
+        res = minimize(objective, theta0, jac=True, method="L-BFGS-B", bounds=bounds,
+                       options={"maxiter": 2000, "ftol": 1e-12, "gtol": 1e-8})
+        theta = res.x
+        self.c_, self.a_, self.b_ = float(theta[0]), float(theta[1]), float(theta[2])
+        self.weights_ = np.asarray(theta[3:], dtype=float)
+        self.n_timesteps_ = n_t
+        self.n_samples_ = int(p.size)
+        return self
+
+    def decision_function(self, p, covariates, t: int) -> np.ndarray:
+        """Calibrated log-odds of raw p_uo values (clipped to 1) of regions at timestep t."""
+        check_fitted(self, "c_")
+        p = probability_array(np.minimum(np.asarray(p, dtype=float), 1.0), "p").ravel()
+        cov = finite_array(covariates, "covariates", shape=(p.size, len(COVARIATES)))
+        t = int(t)
+        if not 0 <= t < self.n_timesteps_:
+            raise ValueError(f"t must be in [0, {self.n_timesteps_ - 1}], got {t}")
+        base, extra = _design(p, (cov - self.centre_) / self.scale_,
+                              np.full(p.size, t), self.n_timesteps_)
+        z = self.c_ + extra @ self.weights_
+        # a = 0 (or b = 0) drops its feature exactly, so 0 * ln(eps) never enters.
+        if self.a_:
+            z = z + self.a_ * base[:, 0]
+        if self.b_:
+            z = z + self.b_ * base[:, 1]
+        return z
+
+    def predict(self, p, covariates, t: int) -> np.ndarray:
+        """Calibrated p_uo in [0, 1] of each region."""
+        return expit(self.decision_function(p, covariates, t))
+
+    def to_dict(self) -> dict:
+        """Learned state as plain JSON types."""
+        check_fitted(self, "c_")
+        return {"kind": "region-beta", "a": self.a_, "b": self.b_, "c": self.c_,
+                "weights": self.weights_.tolist(), "centre": self.centre_.tolist(),
+                "scale": self.scale_.tolist(), "n_timesteps": self.n_timesteps_,
+                "n_samples": self.n_samples_}
+
+    @classmethod
+    def from_dict(cls, state: dict, name: str = "state") -> RegionUndetectedCalibrator:
+        """Rebuild from :meth:`to_dict` output, every field checked (ValueError naming it)."""
+        st.kind(state, name, "region-beta", "RegionUndetectedCalibrator.to_dict")
+        cal = cls()
+        cal.a_ = st.real(state, "a", name, minimum=0.0)
+        cal.b_ = st.real(state, "b", name, minimum=0.0)
+        cal.c_ = st.real(state, "c", name)
+        cal.n_timesteps_ = st.whole(state, "n_timesteps", name, minimum=1)
+        cal.n_samples_ = st.whole(state, "n_samples", name, minimum=1)
+        k = len(COVARIATES)
+        cal.weights_ = _reals(state, "weights", name, k + cal.n_timesteps_ - 1)
+        cal.centre_ = _reals(state, "centre", name, k)
+        cal.scale_ = _reals(state, "scale", name, k)
+        if np.any(cal.scale_ <= 0):
+            raise ValueError(f"{st.where(name, 'scale')} must hold positive numbers")
+        return cal
+
+    def __repr__(self) -> str:
+        if hasattr(self, "c_"):
+            return f"RegionUndetectedCalibrator(a={self.a_:.4g}, b={self.b_:.4g})"
+        return "RegionUndetectedCalibrator()"
+
+
+def _reals(state, key, name, length) -> np.ndarray:
+    path = st.where(name, key)
+    values = st.seq(st.field(state, key, name), path)
+    if len(values) != length:
+        raise ValueError(f"{path} must hold {length} numbers, got {len(values)}")
+    return np.array([st._number(v, f"{path}[{i}]") for i, v in enumerate(values)], dtype=float)
+
+
+def identity_map() -> BetaCalibrator:
+    """The beta map with a = b = 1, c = 0: ``mu(p) = p``."""
+    cal = BetaCalibrator()
+    cal.a_, cal.b_, cal.c_, cal.n_samples_ = 1.0, 1.0, 0.0, 1
+    return cal
+
+
+class ROQMap:
+    """Final monotone ROQ calibration: a beta map per region family and timestep.
+
+    Attributes
+    ----------
+    maps_ : dict family -> list of BetaCalibrator, one per timestep
+    log_area_ : dict family -> list of float
+        Median ln area (m²) of the family's fitted regions, per timestep.
+    source_ : dict family -> list of str
+        Where each map came from: "own", "family-pooled", "pooled" or "identity".
+    n_timesteps_ : int
+    """
+
+    def fit(self, samples: dict, n_timesteps: int, min_class_samples: int = 10) -> ROQMap:
+        """Fit from ``{(family, t): (q, y, log_areas)}``: composed ROQ, label, ln areas.
+
+        Returns
+        -------
+        self
+        """
+        families = sorted({f for f, _ in samples})
+        if not families:
+            raise ValueError("samples must hold at least one (family, t) entry")
+        n_t = int(n_timesteps)
+
+        def enough(y):
+            return y.size >= 2 and min(y.sum(), y.size - y.sum()) >= min_class_samples
+
+        def beta(q, y):
+            return BetaCalibrator().fit(np.clip(q, 0.0, 1.0), y)
+
+        everything = [samples[k] for k in samples]
+        all_q = np.concatenate([s[0] for s in everything])
+        all_y = np.concatenate([s[1] for s in everything]).astype(float)
+        pooled = beta(all_q, all_y) if enough(all_y) else None
+        self.maps_, self.log_area_, self.source_ = {}, {}, {}
+        for f in families:
+            mine = [samples[(f, t)] for t in range(n_t) if (f, t) in samples]
+            fq = np.concatenate([s[0] for s in mine])
+            fy = np.concatenate([s[1] for s in mine]).astype(float)
+            fam = beta(fq, fy) if enough(fy) else None
+            areas = np.concatenate([s[2] for s in mine])
+            maps, src, logs = [], [], []
+            for t in range(n_t):
+                q, y, la = samples.get((f, t), (np.zeros(0), np.zeros(0), areas))
+                y = np.asarray(y, dtype=float)
+                logs.append(float(np.median(la)))
+                if enough(y):
+                    maps.append(beta(q, y))
+                    src.append("own")
+                elif fam is not None:
+                    maps.append(fam)
+                    src.append("family-pooled")
+                elif pooled is not None:
+                    maps.append(pooled)
+                    src.append("pooled")
+                else:
+                    maps.append(identity_map())
+                    src.append("identity")
+            self.maps_[f], self.source_[f], self.log_area_[f] = maps, src, logs
+        self.n_timesteps_ = n_t
+        return self
+
+    @property
+    def families(self) -> tuple:
+        """Names of the fitted families."""
+        check_fitted(self, "maps_")
+        return tuple(self.maps_)
+
+    def family_of(self, regions: RegionSet, t: int) -> np.ndarray:
+        """The family assigned to each region: nearest median ln area at timestep ``t``."""
+        check_fitted(self, "maps_")
+        areas = shapely.area(np.array(regions.geometries, dtype=object))
+        la = np.log(np.maximum(areas, 1e-12))
+        names = list(self.maps_)
+        ref = np.array([self.log_area_[f][t] for f in names])
+        return np.array(names, dtype=object)[np.argmin(np.abs(la[:, None] - ref[None]), axis=1)]
+
+    def predict(self, q, t: int, family=None, regions: RegionSet | None = None) -> np.ndarray:
+        """Mapped ROQ of composed ROQ values ``q`` at timestep ``t``.
+
+        Parameters
+        ----------
+        q : array_like (M,)
+            Composed ROQ values in [0, 1].
+        t : int
+        family : str, optional
+            Family whose map to use for every value. Default: assigned per region by area
+            (needs ``regions``).
+        regions : RegionSet, optional
+            The regions of ``q`` (for the assignment by area).
+        """
+        check_fitted(self, "maps_")
+        q = probability_array(q, "q").astype(float).ravel()
+        if not 0 <= t < self.n_timesteps_:
+            raise ValueError(f"t must be in [0, {self.n_timesteps_ - 1}], got {t}")
+        if family is not None:
+            if family not in self.maps_:
+                raise ValueError(f"family must be one of {tuple(self.maps_)}, got {family!r}")
+            return self.maps_[family][t].predict(q)
+        if regions is None or len(regions) != q.size:
+            raise ValueError("regions (one per value of q) are needed when family is None")
+        out = np.empty(q.size)
+        assigned = self.family_of(regions, t)
+        for f in set(assigned):
+            rows = assigned == f
+            out[rows] = self.maps_[f][t].predict(q[rows])
+        return out
+
+    def to_dict(self) -> dict:
+        """Learned state as plain JSON types."""
+        check_fitted(self, "maps_")
+        return {"kind": "roq-map", "n_timesteps": self.n_timesteps_,
+                "families": {f: {"maps": [m.to_dict() for m in self.maps_[f]],
+                                 "log_area": list(self.log_area_[f]),
+                                 "source": list(self.source_[f])} for f in self.maps_}}
+
+    @classmethod
+    def from_dict(cls, state: dict, name: str = "state") -> ROQMap:
+        """Rebuild from :meth:`to_dict` output, every field checked (ValueError naming it)."""
+        st.kind(state, name, "roq-map", "ROQMap.to_dict")
+        out = cls()
+        n = out.n_timesteps_ = st.whole(state, "n_timesteps", name, minimum=1)
+        fname = st.where(name, "families")
+        fams = st.obj(st.field(state, "families", name), fname)
+        if not fams:
+            raise ValueError(f"{fname} must hold at least one family")
+        out.maps_, out.log_area_, out.source_ = {}, {}, {}
+        for f, entry in fams.items():
+            path = st.where(fname, f)
+            mpath = st.where(path, "maps")
+            out.maps_[f] = [BetaCalibrator.from_dict(m, f"{mpath}[{t}]") for t, m in
+                            enumerate(st.seq(st.field(entry, "maps", path), mpath, n))]
+            out.log_area_[f] = _reals(entry, "log_area", path, n).tolist()
+            spath = st.where(path, "source")
+            src = st.seq(st.field(entry, "source", path), spath, n)
+            if any(s not in ("own", "family-pooled", "pooled", "identity") for s in src):
+                raise ValueError(f"{spath} holds an unknown source")
+            out.source_[f] = list(src)
+        return out
+
+    def __repr__(self) -> str:
+        if hasattr(self, "maps_"):
+            return f"ROQMap(families={list(self.maps_)}, T={self.n_timesteps_})"
+        return "ROQMap()"

@@ -1,0 +1,248 @@
+"""The ``"roq-cal"`` Perception: obj-cal detections, region-aware p_uo, final monotone ROQ map.
+
+:class:`ROQCalibration` holds the two region-level maps of :mod:`perception.calibration.roq`
+and is fitted from :class:`~perception.calibration.roq_samples.RegionSamples` of validation
+frames: first the undetected map (region-aware, or the paper's per-timestep beta map already
+in the calibrator), then the final ROQ map on the ROQ composed with it and the obj-cal
+detections. :class:`ROQPerception` applies them. It behaves as :class:`perception.Perception`
+except that
+
+* ``undetected(region, t)`` is the region-aware calibrated p_uo (or the paper's map);
+* ``occupancy(region, t)`` and ``query(region, t).occupancy`` are the final map applied to the
+  composed ROQ ``1 - (1 - p_uo) prod_k (1 - p_k o_k)``; ``query(...).detected`` and
+  ``.undetected`` stay the composition's own terms (a planner splitting the risk into them
+  gets the obj-cal detected term and the calibrated p_uo, not the mapped ROQ);
+* both take an optional ``family=`` naming the map to use (default: by region area).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from perception.calibration import state as st
+from perception.calibration.roq import RegionUndetectedCalibrator, ROQMap, region_covariates
+from perception.calibration.roq_samples import RegionSamples, compose
+from perception.detection import PEDESTRIAN_RADIUS
+from perception.interface import GridUndetected, OccupancyQuery, Perception
+from perception.occupancy import _regions
+from perception.regions import RegionSet
+from perception.validation import check_fitted
+
+#: Undetected maps the roq-cal composition can use.
+UNDETECTED_MODES = ("region", "paper")
+
+
+class RegionAwareUndetected(GridUndetected):
+    """p_uo from a grid through the region-aware maps of a :class:`ROQCalibration`."""
+
+    def __init__(self, grid, detections_per_timestep, expected_size: float,
+                 calibration: ROQCalibration):
+        super().__init__(grid, detections_per_timestep, expected_size)
+        self.calibration = calibration
+
+    def many(self, regions: RegionSet, t: int = 0) -> np.ndarray:
+        raw = np.minimum(self.raw(regions, t), 1.0)
+        cov = region_covariates(self.grid, self.detections_per_timestep[t], regions)
+        return self.calibration.predict_undetected(raw, cov, t)
+
+
+@dataclass(frozen=True)
+class MappedQuery(OccupancyQuery):
+    """An :class:`~perception.interface.OccupancyQuery` whose ``occupancy`` is the mapped ROQ.
+
+    Attributes
+    ----------
+    mapped : ndarray (M,)
+        The final map applied to the composed ROQ.
+    """
+
+    mapped: np.ndarray
+
+    @property
+    def composed(self) -> np.ndarray:
+        """The ROQ before the final map."""
+        return OccupancyQuery.occupancy.fget(self)
+
+    @property
+    def occupancy(self) -> np.ndarray:
+        """The mapped ROQ of each region, (M,)."""
+        return self.mapped
+
+
+class ROQPerception(Perception):
+    """A Perception whose ROQ passes through a final monotone map (see the module docstring).
+
+    Parameters
+    ----------
+    detections_per_timestep, undetected, dt, footprint_radius, grid :
+        As in :class:`perception.Perception`.
+    roq_map : ROQMap
+        Fitted final map.
+    """
+
+    def __init__(self, detections_per_timestep, undetected=None, *, roq_map: ROQMap,
+                 dt: float = 0.5, footprint_radius: float = PEDESTRIAN_RADIUS, grid=None):
+        super().__init__(detections_per_timestep, undetected, dt=dt,
+                         footprint_radius=footprint_radius, grid=grid)
+        check_fitted(roq_map, "maps_")
+        if self.n_timesteps > roq_map.n_timesteps_:
+            raise ValueError(f"roq_map covers {roq_map.n_timesteps_} timesteps, the "
+                             f"perception has {self.n_timesteps}")
+        self.roq_map = roq_map
+
+    def occupancy(self, region, t: int = 0, family: str | None = None):
+        """Mapped ROQ: probability that ``region`` is not free at timestep ``t``."""
+        regions, single = _regions(region)
+        p = self.query(regions, t, family).occupancy
+        return float(p[0]) if single else p
+
+    def query(self, region, t: int = 0, family: str | None = None) -> MappedQuery:
+        """The ROQ terms for a batch of regions, with the mapped ROQ as ``occupancy``."""
+        regions, _ = _regions(region)
+        q = super().query(regions, t)
+        t = self.check_t(t)
+        mapped = self.roq_map.predict(np.clip(q.occupancy, 0.0, 1.0), t, family, regions)
+        return MappedQuery(q.undetected, q.presence, q.overlap, mapped)
+
+
+class ROQCalibration:
+    """The region-level maps of method "roq-cal".
+
+    Parameters
+    ----------
+    undetected : {"region", "paper"}, default="region"
+        p_uo map of the composition: region-aware (:class:`RegionUndetectedCalibrator`) or
+        the paper's per-timestep beta map of the calibrator.
+    min_class_samples : int, default=10
+        Fewest samples of each class for a (family, t) ROQ map of its own.
+
+    Attributes
+    ----------
+    undetected_ : list of RegionUndetectedCalibrator, or None
+        One per timestep, fitted on that timestep's regions of every family; a timestep with
+        fewer than ``min_class_samples`` samples of either class uses the model pooled over
+        timesteps (with a timestep indicator). None when ``undetected="paper"``.
+    undetected_source_ : list of str
+        "own" or "pooled", per timestep.
+    map_ : ROQMap
+    """
+
+    def __init__(self, undetected: str = "region", min_class_samples: int = 10):
+        if undetected not in UNDETECTED_MODES:
+            raise ValueError(f"undetected must be one of {UNDETECTED_MODES}, got {undetected!r}")
+        self.undetected = undetected
+        self.min_class_samples = min_class_samples
+
+    def fit(self, samples: RegionSamples) -> ROQCalibration:
+        """Fit both maps on validation samples (see the module docstring)."""
+        if not isinstance(samples, RegionSamples):
+            raise TypeError(f"samples must be RegionSamples, got {type(samples).__name__}")
+        keys = sorted(samples.keys())
+        self.undetected_ = None
+        if self.undetected == "region":
+            self.undetected_, self.undetected_source_ = [], []
+            pooled = None
+            for t in range(samples.n_timesteps):
+                mine = [k for k in keys if k[1] == t]
+                y = (np.concatenate([samples.get(f, tt, "undetected") for f, tt in mine])
+                     if mine else np.zeros(0))
+                if min(y.sum(), y.size - y.sum()) >= self.min_class_samples:
+                    self.undetected_.append(_fit_undetected(samples, mine, 1))
+                    self.undetected_source_.append("own")
+                    continue
+                if pooled is None:
+                    pooled = _fit_undetected(samples, keys, samples.n_timesteps)
+                self.undetected_.append(pooled)
+                self.undetected_source_.append("pooled")
+        fit_on = {(f, t): (self.composed(samples, f, t), samples.get(f, t, "occupied"),
+                           samples.get(f, t, "log_area")) for f, t in keys}
+        self.map_ = ROQMap().fit(fit_on, samples.n_timesteps, self.min_class_samples)
+        return self
+
+    def calibrated_undetected(self, samples: RegionSamples, family: str, t: int) -> np.ndarray:
+        """The p_uo this calibration composes with, for one (family, t) of ``samples``."""
+        if self.undetected_ is None:
+            return samples.get(family, t, "uo_objcal")
+        return self.predict_undetected(samples.get(family, t, "raw_uo"),
+                                       samples.get(family, t, "covariates"), t)
+
+    def predict_undetected(self, p, covariates, t: int) -> np.ndarray:
+        """Region-aware p_uo of raw values ``p`` (clipped to 1) with their covariates at t."""
+        check_fitted(self, "undetected_")
+        if self.undetected_ is None:
+            raise ValueError("this ROQCalibration uses the paper's undetected map "
+                             "(undetected='paper')")
+        model = self.undetected_[t]
+        # A timestep's own model has no timestep indicator; the pooled one has one per t.
+        return model.predict(p, covariates, t if model.n_timesteps_ > 1 else 0)
+
+    def composed(self, samples: RegionSamples, family: str, t: int) -> np.ndarray:
+        """The ROQ before the final map, for one (family, t) of ``samples``."""
+        return compose(self.calibrated_undetected(samples, family, t),
+                       samples.get(family, t, "detected_objcal"))
+
+    def predict(self, samples: RegionSamples, family: str, t: int) -> np.ndarray:
+        """The roq-cal ROQ of one (family, t) of ``samples`` (the family's own map)."""
+        check_fitted(self, "map_")
+        return self.map_.predict(self.composed(samples, family, t), t, family)
+
+    def perception(self, objcal: Perception, expected_size: float) -> ROQPerception:
+        """The roq-cal Perception of an obj-cal one (same detections, grid and settings)."""
+        check_fitted(self, "map_")
+        per_t = [objcal.objects(t) for t in range(objcal.n_timesteps)]
+        undetected = objcal._undetected
+        if self.undetected_ is not None:
+            undetected = RegionAwareUndetected(objcal.grid, per_t, expected_size, self)
+        return ROQPerception(per_t, undetected, roq_map=self.map_, dt=objcal.dt,
+                             footprint_radius=objcal.footprint_radius, grid=objcal.grid)
+
+    def to_dict(self) -> dict:
+        """Learned state as plain JSON types."""
+        check_fitted(self, "map_")
+        return {"kind": "roq-calibration", "undetected_mode": self.undetected,
+                "min_class_samples": int(self.min_class_samples),
+                "undetected": (None if self.undetected_ is None
+                               else [m.to_dict() for m in self.undetected_]),
+                "undetected_source": (None if self.undetected_ is None
+                                      else list(self.undetected_source_)),
+                "map": self.map_.to_dict()}
+
+    @classmethod
+    def from_dict(cls, state: dict, name: str = "state") -> ROQCalibration:
+        """Rebuild from :meth:`to_dict` output, every field checked (ValueError naming it)."""
+        st.kind(state, name, "roq-calibration", "ROQCalibration.to_dict")
+        out = cls(st.choice(state, "undetected_mode", name, UNDETECTED_MODES),
+                  st.whole(state, "min_class_samples", name, minimum=1))
+        und = st.field(state, "undetected", name)
+        if (und is None) != (out.undetected == "paper"):
+            raise ValueError(f"{st.where(name, 'undetected')} must be null exactly when "
+                             "undetected_mode is 'paper'")
+        out.map_ = ROQMap.from_dict(st.field(state, "map", name), st.where(name, "map"))
+        out.undetected_ = None
+        if und is not None:
+            upath = st.where(name, "undetected")
+            out.undetected_ = [RegionUndetectedCalibrator.from_dict(m, f"{upath}[{t}]")
+                               for t, m in enumerate(st.seq(und, upath, out.map_.n_timesteps_))]
+            spath = st.where(name, "undetected_source")
+            src = st.seq(st.field(state, "undetected_source", name), spath,
+                         out.map_.n_timesteps_)
+            if any(s not in ("own", "pooled") for s in src):
+                raise ValueError(f"{spath} must hold 'own' or 'pooled' per timestep")
+            for t, (m, s) in enumerate(zip(out.undetected_, src)):
+                if (m.n_timesteps_ == 1) != (s == "own") and out.map_.n_timesteps_ > 1:
+                    raise ValueError(f"{upath}[{t}] does not match {spath}[{t}]")
+            out.undetected_source_ = list(src)
+        return out
+
+
+def _fit_undetected(samples: RegionSamples, keys, n_timesteps: int):
+    """A RegionUndetectedCalibrator on the (family, t) entries ``keys`` of ``samples``; with
+    ``n_timesteps == 1`` the timesteps are not told apart (a timestep's own model)."""
+    p = np.concatenate([samples.get(f, t, "raw_uo") for f, t in keys])
+    y = np.concatenate([samples.get(f, t, "undetected") for f, t in keys])
+    cov = np.vstack([samples.get(f, t, "covariates") for f, t in keys])
+    ts = np.concatenate([np.full(samples.get(f, t, "raw_uo").size, t if n_timesteps > 1 else 0)
+                         for f, t in keys])
+    return RegionUndetectedCalibrator().fit(p, cov, ts, y, n_timesteps=n_timesteps)

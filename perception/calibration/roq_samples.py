@@ -1,0 +1,128 @@
+"""Region-level samples of logged frames: ROQ terms per method, with their ground-truth labels.
+
+For every frame, timestep t and region of each :class:`~perception.calibration.families.
+RegionFamily`, this gathers what the region-level maps of :mod:`perception.calibration.roq` are
+fitted on and judged by:
+
+* the raw p_uo (clipped to 1) and the region's covariates (:func:`~perception.calibration.roq.
+  region_covariates`, masks of the raw detections);
+* the probability that some detected object occupies the region under uncal and under obj-cal
+  detections (``1 - prod_k (1 - p_k o_k)``), and the obj-cal (paper) p_uo;
+* two labels: ``occupied`` — some ground-truth object disc meets the region; ``undetected`` —
+  some ground-truth object touched by no detection mask (the rule of
+  :func:`~perception.calibration.labels.label_timestep`) has its disc meeting the region.
+  Discs have the frame's ``gt_radii`` unless ``label_radius`` is given.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+
+from perception.calibration.families import check_families
+from perception.calibration.labels import discs_meet, touched_objects
+from perception.calibration.roq import region_covariates
+from perception.interface import perceive
+from perception.validation import check_fitted, frame_indices, positive
+
+#: Arrays of a RegionSamples entry, one value (row) per region and frame.
+FIELDS = ("raw_uo", "covariates", "detected_uncal", "detected_objcal", "uo_objcal",
+          "occupied", "undetected", "log_area")
+
+
+@dataclass
+class RegionSamples:
+    """Samples keyed by (family name, t): a dict field name -> ndarray (see :data:`FIELDS`).
+
+    Attributes
+    ----------
+    entries : dict
+    n_frames : int
+    n_timesteps : int
+    """
+
+    entries: dict
+    n_frames: int
+    n_timesteps: int
+
+    def get(self, family: str, t: int, name: str) -> np.ndarray:
+        """One field of one (family, t)."""
+        return self.entries[(family, t)][name]
+
+    def keys(self):
+        """The (family, t) keys."""
+        return self.entries.keys()
+
+
+def collect_region_samples(calibrator, dataset, frames, families, *,
+                           label_radius: float | None = None,
+                           progress: bool = False) -> RegionSamples:
+    """Gather region-level samples (module docstring) of frames of a logged dataset.
+
+    Parameters
+    ----------
+    calibrator : PerceptionCalibrator
+        Fitted (its obj-cal maps and detection settings are used).
+    dataset : Dataset or sequence of Frame
+    frames : array_like of int, optional
+        Frame positions; None for every frame.
+    families : sequence of RegionFamily
+    label_radius : float, optional
+        Disc radius of every ground-truth object in the labels (metres); default: the frame's
+        own ``gt_radii``.
+    progress : bool, default=False
+
+    Returns
+    -------
+    RegionSamples
+    """
+    from tqdm.auto import tqdm
+
+    check_fitted(calibrator, "pixel_")
+    families = check_families(families)
+    if label_radius is not None:
+        label_radius = positive(label_radius, "label_radius")
+    indices = frame_indices(frames, len(dataset))
+    if indices.size == 0:
+        raise ValueError("frames must hold at least one frame index")
+    settings = calibrator._detect_settings()
+    store: dict = {}
+    n_t = None
+    for i in tqdm(indices, desc="region samples", disable=not progress, leave=False):
+        frame = dataset[int(i)]
+        n_t = frame.n_timesteps if n_t is None else n_t
+        if frame.n_timesteps != n_t:
+            raise ValueError(f"frame {int(i)} has {frame.n_timesteps} timesteps, the first "
+                             f"had {n_t}")
+        grid = frame.grid()
+        raw = perceive(grid, frame.centres, dt=frame.dt, **settings)
+        cal = calibrator.calibrate_perception(raw)
+        for t in range(min(n_t, calibrator.n_timesteps_)):
+            dets = raw.objects(t)
+            centres = frame.gt_objects[t]
+            radii = frame.gt_radii[t] if label_radius is None else label_radius
+            touched = touched_objects(grid, dets, frame.gt_occupancy[t], centres)
+            r_missed = radii if np.ndim(radii) == 0 else np.asarray(radii)[~touched]
+            for fam in families:
+                rs = fam.at(t)
+                q_raw, q_cal = raw.query(rs, t), cal.query(rs, t)
+                cov = region_covariates(grid, dets, rs)
+                row = {"raw_uo": q_raw.undetected, "covariates": cov,
+                       "detected_uncal": q_raw.detected, "detected_objcal": q_cal.detected,
+                       "uo_objcal": q_cal.undetected,
+                       "occupied": discs_meet(rs, centres, radii),
+                       "undetected": discs_meet(rs, centres[~touched], r_missed),
+                       "log_area": np.log(shapely.area(np.array(rs.geometries, dtype=object)))}
+                acc = store.setdefault((fam.name, t), {k: [] for k in FIELDS})
+                for k in FIELDS:
+                    acc[k].append(row[k])
+    entries = {key: {k: (np.vstack(v) if k == "covariates" else np.concatenate(v))
+                     for k, v in acc.items()} for key, acc in store.items()}
+    return RegionSamples(entries, len(indices), int(n_t))
+
+
+def compose(p_undetected, detected) -> np.ndarray:
+    """The ROQ from its two terms: ``1 - (1 - p_uo)(1 - P(detected object occupies))``."""
+    return 1.0 - (1.0 - np.asarray(p_undetected)) * (1.0 - np.asarray(detected))
