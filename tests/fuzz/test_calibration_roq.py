@@ -1,0 +1,55 @@
+"""Properties of the region-level maps of "roq-cal": the final ROQ map never reorders the
+regions of one family at one timestep, and the region-aware undetected map is monotone in the
+raw p_uo for any fixed region, whatever the data they were fitted on."""
+
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+from shapely.geometry import box
+
+from perception.calibration import RegionUndetectedCalibrator, ROQMap
+from perception.regions import RegionSet
+
+FUZZ = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+unit = st.floats(0.0, 1.0, allow_nan=False)
+
+
+@FUZZ
+@given(seed=st.integers(0, 2**32 - 1), power=st.floats(0.2, 5.0),
+       q=arrays(np.float64, st.integers(2, 60), elements=unit))
+def test_roq_map_never_reorders(seed, power, q):
+    rng = np.random.default_rng(seed)
+    fit_q = rng.uniform(size=300) ** rng.uniform(0.3, 3.0)
+    # Any relation between ROQ and label, decreasing ones included.
+    y = rng.uniform(size=300) < np.clip(fit_q ** power * rng.uniform(-1, 2), 0, 1)
+    y[:3], y[3:6] = True, False
+    m = ROQMap().fit({("corridors", 0): (fit_q, y, np.zeros(300))}, n_timesteps=1,
+                     min_class_samples=1)
+    out = m.predict(q, 0, "corridors")
+    assert np.all((out >= 0) & (out <= 1))
+    order = np.argsort(q, kind="stable")
+    assert np.all(np.diff(out[order]) >= 0)
+    # The same through the assignment by area (every region is a corridor here).
+    regions = RegionSet([box(0, 0, 1 + i % 3, 2) for i in range(q.size)])
+    np.testing.assert_array_equal(m.predict(q, 0, regions=regions), out)
+
+
+@FUZZ
+@given(seed=st.integers(0, 2**32 - 1), p=arrays(np.float64, st.integers(2, 40), elements=unit),
+       t=st.integers(0, 2))
+def test_region_undetected_is_monotone_in_p(seed, p, t):
+    rng = np.random.default_rng(seed)
+    n = 400
+    cov = np.column_stack([rng.normal(3, 1, n), rng.uniform(0, 5, n), rng.uniform(0, 1, n)])
+    fit_p = rng.uniform(size=n)
+    z = rng.normal(0, 2, 4) @ np.vstack([np.log(fit_p + 1e-3), cov.T]) / 4
+    y = rng.uniform(size=n) < 1 / (1 + np.exp(-z))
+    y[:2], y[2:4] = True, False
+    cal = RegionUndetectedCalibrator().fit(fit_p, cov, rng.integers(0, 3, n), y, n_timesteps=3)
+    assert cal.a_ >= 0 and cal.b_ >= 0
+    region = np.tile(cov[int(rng.integers(n))], (p.size, 1))
+    out = cal.predict(p, region, t)
+    order = np.argsort(p, kind="stable")
+    assert np.all(np.diff(out[order]) >= 0)
+    assert np.all((out >= 0) & (out <= 1))
