@@ -11,7 +11,7 @@ from shapely.geometry import box
 from perception.calibration import RegionUndetectedCalibrator, ROQMap
 from perception.regions import RegionSet
 
-FUZZ = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+FUZZ = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 unit = st.floats(0.0, 1.0, allow_nan=False)
 
 

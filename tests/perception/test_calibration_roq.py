@@ -207,11 +207,12 @@ def test_roq_map_corrects_a_known_miscalibration():
     bins = np.array_split(np.argsort(q_test, kind="stable"), 10)
     gap_mapped = [abs(mapped[b].mean() - truth[b].mean()) for b in bins]
     gap_stated = [abs(q_test[b].mean() - truth[b].mean()) for b in bins]
-    # 15000 fitting labels: a bin mean of the fitted map has a Monte Carlo standard error of
-    # about sqrt(0.25 / 1500) = 0.013 at worst; 0.03 allows that and the 3-parameter map's
-    # approximation of the truth.
-    assert max(gap_mapped) < 0.03
-    assert np.mean(gap_mapped) < 0.012
+    # The fit sees 15000 regions, about 600 of them occupied, so the fitted map's value in
+    # the top bins has a Monte Carlo standard error of about 0.01; 0.025 allows that and the
+    # 3-parameter map's approximation of the truth. (The lower half of the bins holds regions
+    # far from every object, where stated and true ROQ are both about 0.)
+    assert max(gap_mapped) < 0.025
+    assert np.mean(gap_mapped[5:]) < 0.012
     assert max(gap_stated) > 0.2  # the miscalibration is real and large
 
 
