@@ -514,18 +514,17 @@ class PerceptionCalibrator:
         raw = perceive(grid, centres, dt=dt, **settings)
         if method in ("uncal", "pw-cal"):
             return raw
-        objcal = self.calibrate_perception(raw)
-        if method == "obj-cal":
-            return objcal
-        return self.roq_.perception(objcal, self.expected_size)
+        return self.calibrate_perception(raw, method)
 
-    def calibrate_perception(self, raw: Perception) -> Perception:
+    def calibrate_perception(self, raw: Perception, method: str = "obj-cal") -> Perception:
         """The obj-cal Perception of an uncalibrated one (as :func:`perception.perceive` gives).
 
         Parameters
         ----------
         raw : Perception
             Detections on raw probabilities, with masks, and the grid they came from.
+        method : {"obj-cal", "roq-cal"}, default="obj-cal"
+            "roq-cal" also applies the region-level maps (needs :meth:`fit_roq`).
 
         Returns
         -------
@@ -534,6 +533,10 @@ class PerceptionCalibrator:
             probabilities.
         """
         check_fitted(self, "pixel_")
+        if method not in ("obj-cal", "roq-cal"):
+            raise ValueError(f"method must be 'obj-cal' or 'roq-cal', got {method!r}")
+        if method == "roq-cal" and getattr(self, "roq_", None) is None:
+            raise NotFittedError("method 'roq-cal' needs the ROQ maps; call fit_roq first")
         if not isinstance(raw, Perception) or raw.grid is None:
             raise ValueError("raw must be a Perception made from a grid (perception.perceive)")
         if raw.n_timesteps > self.n_timesteps_:
@@ -542,8 +545,11 @@ class PerceptionCalibrator:
         per_t = [raw.objects(t) for t in range(raw.n_timesteps)]
         calibrated = [[self.calibrate_detection(d) for d in dets] for dets in per_t]
         undetected = CalibratedUndetected(raw.grid, per_t, self.expected_size, self.undetected_)
-        return Perception(calibrated, undetected, dt=raw.dt,
-                          footprint_radius=self.footprint_radius_, grid=raw.grid)
+        objcal = Perception(calibrated, undetected, dt=raw.dt,
+                            footprint_radius=self.footprint_radius_, grid=raw.grid)
+        if method == "obj-cal":
+            return objcal
+        return self.roq_.perception(objcal, self.expected_size)
 
     # ----------------------------------------------------------------------------------------
     def to_dict(self) -> dict:

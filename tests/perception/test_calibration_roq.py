@@ -272,6 +272,15 @@ def test_methods_constant_and_unfitted_roq(frames, fitted):
         plain.perceive(frames[30], "roq-cal")
     with pytest.raises(ValueError, match="method"):
         fitted.perceive(frames[30], "roq")
+    raw = fitted.perceive(frames[30], "uncal")
+    with pytest.raises(NotFittedError, match="fit_roq"):
+        plain.calibrate_perception(raw, "roq-cal")
+    with pytest.raises(ValueError, match="method"):
+        fitted.calibrate_perception(raw, "pw-cal")
+    regions = RegionSet(corridor_family())
+    np.testing.assert_array_equal(
+        fitted.calibrate_perception(raw, "roq-cal").occupancy(regions),
+        fitted.perceive(frames[30], "roq-cal").occupancy(regions))
 
 
 def test_roq_perception_maps_only_the_occupancy(frames, fitted):
