@@ -220,6 +220,26 @@ def _reals(state, key, name, length) -> np.ndarray:
     return np.array([st._number(v, f"{path}[{i}]") for i, v in enumerate(values)], dtype=float)
 
 
+#: Where a ROQ map came from (see :class:`ROQMap`).
+SOURCES = ("own", "kept", "family-pooled", "pooled", "identity")
+
+
+def _cv_prefers_map(q, y, groups, enough, beta, n_folds: int = 5) -> bool:
+    """Whether a beta map beats the identity in cross-validation over whole groups (drives)."""
+    groups = np.asarray(groups)
+    names = np.unique(groups)
+    if names.size < 2:
+        return True  # nothing to cross-validate over: trust the fit
+    fold_of = {g: i % min(n_folds, names.size) for i, g in enumerate(names)}
+    fold = np.array([fold_of[g] for g in groups])
+    pred = np.array(q, dtype=float)
+    for k in np.unique(fold):
+        train = fold != k
+        if enough(y[train]):
+            pred[~train] = beta(q[train], y[train]).predict(np.clip(q[~train], 0.0, 1.0))
+    return float(np.sum((pred - y) ** 2)) < float(np.sum((np.asarray(q) - y) ** 2))
+
+
 def identity_map() -> BetaCalibrator:
     """The beta map with a = b = 1, c = 0: ``mu(p) = p``."""
     cal = BetaCalibrator()
@@ -236,12 +256,19 @@ class ROQMap:
     log_area_ : dict family -> list of float
         Median ln area (m²) of the family's fitted regions, per timestep.
     source_ : dict family -> list of str
-        Where each map came from: "own", "family-pooled", "pooled" or "identity".
+        Where each map came from: "own", "kept" (the own map lost to the identity in
+        cross-validation over drives), "family-pooled", "pooled" or "identity".
     n_timesteps_ : int
     """
 
     def fit(self, samples: dict, n_timesteps: int, min_class_samples: int = 10) -> ROQMap:
-        """Fit from ``{(family, t): (q, y, log_areas)}``: composed ROQ, label, ln areas.
+        """Fit from ``{(family, t): (q, y, log_areas[, groups])}``: composed ROQ, label, ln areas
+        and, optionally, the drive (sequence) of each sample as integers.
+
+        With groups, a (family, t) map of its own is kept only when it beats the identity in
+        cross-validation over drives (5 folds of whole drives, Brier score of the held-out
+        predictions); otherwise the composed ROQ is left as it is (source "kept"). Regions of
+        one frame are strongly correlated, so the drives, not the regions, are the units.
 
         Returns
         -------
@@ -271,10 +298,15 @@ class ROQMap:
             areas = np.concatenate([s[2] for s in mine])
             maps, src, logs = [], [], []
             for t in range(n_t):
-                q, y, la = samples.get((f, t), (np.zeros(0), np.zeros(0), areas))
+                entry = samples.get((f, t), (np.zeros(0), np.zeros(0), areas))
+                q, y, la = entry[:3]
                 y = np.asarray(y, dtype=float)
                 logs.append(float(np.median(la)))
                 if enough(y):
+                    if len(entry) > 3 and not _cv_prefers_map(q, y, entry[3], enough, beta):
+                        maps.append(identity_map())
+                        src.append("kept")
+                        continue
                     maps.append(beta(q, y))
                     src.append("own")
                 elif fam is not None:
@@ -363,7 +395,7 @@ class ROQMap:
             out.log_area_[f] = _reals(entry, "log_area", path, n).tolist()
             spath = st.where(path, "source")
             src = st.seq(st.field(entry, "source", path), spath, n)
-            if any(s not in ("own", "family-pooled", "pooled", "identity") for s in src):
+            if any(s not in SOURCES for s in src):
                 raise ValueError(f"{spath} holds an unknown source")
             out.source_[f] = list(src)
         return out

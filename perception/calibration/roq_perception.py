@@ -157,7 +157,8 @@ class ROQCalibration:
                 self.undetected_.append(pooled)
                 self.undetected_source_.append("pooled")
         fit_on = {(f, t): (self.composed(samples, f, t), samples.get(f, t, "occupied"),
-                           samples.get(f, t, "log_area")) for f, t in keys}
+                           samples.get(f, t, "log_area"), samples.get(f, t, "group"))
+                  for f, t in keys}
         self.map_ = ROQMap().fit(fit_on, samples.n_timesteps, self.min_class_samples)
         return self
 

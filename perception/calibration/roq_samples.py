@@ -8,6 +8,7 @@ fitted on and judged by:
   region_covariates`, masks of the raw detections);
 * the probability that some detected object occupies the region under uncal and under obj-cal
   detections (``1 - prod_k (1 - p_k o_k)``), and the obj-cal (paper) p_uo;
+* the drive (``frame.sequence``, numbered in order of appearance) of each sample;
 * two labels: ``occupied`` — some ground-truth object disc meets the region; ``undetected`` —
   some ground-truth object touched by no detection mask (the rule of
   :func:`~perception.calibration.labels.label_timestep`) has its disc meeting the region.
@@ -29,7 +30,7 @@ from perception.validation import check_fitted, frame_indices, positive
 
 #: Arrays of a RegionSamples entry, one value (row) per region and frame.
 FIELDS = ("raw_uo", "covariates", "detected_uncal", "detected_objcal", "uo_objcal",
-          "occupied", "undetected", "log_area")
+          "occupied", "undetected", "log_area", "group")
 
 
 @dataclass
@@ -89,6 +90,7 @@ def collect_region_samples(calibrator, dataset, frames, families, *,
         raise ValueError("frames must hold at least one frame index")
     settings = calibrator._detect_settings()
     store: dict = {}
+    sequences: dict[str, int] = {}
     n_t = None
     for i in tqdm(indices, desc="region samples", disable=not progress, leave=False):
         frame = dataset[int(i)]
@@ -96,6 +98,7 @@ def collect_region_samples(calibrator, dataset, frames, families, *,
         if frame.n_timesteps != n_t:
             raise ValueError(f"frame {int(i)} has {frame.n_timesteps} timesteps, the first "
                              f"had {n_t}")
+        group = sequences.setdefault(frame.sequence, len(sequences))
         grid = frame.grid()
         raw = perceive(grid, frame.centres, dt=frame.dt, **settings)
         cal = calibrator.calibrate_perception(raw)
@@ -114,7 +117,8 @@ def collect_region_samples(calibrator, dataset, frames, families, *,
                        "uo_objcal": q_cal.undetected,
                        "occupied": discs_meet(rs, centres, radii),
                        "undetected": discs_meet(rs, centres[~touched], r_missed),
-                       "log_area": np.log(shapely.area(np.array(rs.geometries, dtype=object)))}
+                       "log_area": np.log(shapely.area(np.array(rs.geometries, dtype=object))),
+                       "group": np.full(len(rs), group)}
                 acc = store.setdefault((fam.name, t), {k: [] for k in FIELDS})
                 for k in FIELDS:
                     acc[k].append(row[k])

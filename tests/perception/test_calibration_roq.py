@@ -216,6 +216,21 @@ def test_roq_map_corrects_a_known_miscalibration():
     assert max(gap_stated) > 0.2  # the miscalibration is real and large
 
 
+def test_roq_map_is_kept_only_when_it_beats_the_identity_across_drives():
+    rng = np.random.default_rng(7)
+    q = rng.uniform(size=4000) ** 2
+    groups = np.repeat(np.arange(20), 200)
+    calibrated = rng.uniform(size=4000) < q
+    overconfident = rng.uniform(size=4000) < q ** 2
+    la = np.zeros(4000)
+    m = ROQMap().fit({("a", 0): (q, calibrated, la, groups),
+                      ("b", 0): (q, overconfident, la, groups)}, n_timesteps=1)
+    assert m.source_ == {"a": ["kept"], "b": ["own"]}
+    np.testing.assert_allclose(m.predict(q, 0, "a"), q, atol=1e-12)
+    # q ** 2 is the beta map a = 2, b = 1 (logit = 2 ln q - ln(1 - q) - ln(1 + q) ~ that).
+    assert abs(m.predict(np.array([0.5]), 0, "b")[0] - 0.25) < 0.03
+
+
 def test_roq_map_fallbacks_and_identity():
     rng = np.random.default_rng(6)
     q = rng.uniform(size=400)
