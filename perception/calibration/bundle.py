@@ -427,7 +427,7 @@ class PerceptionCalibrator:
         """The obj-cal version of a raw detection: calibrated presence, rescaled Gaussian."""
         check_fitted(self, "pixel_")
         if not isinstance(detection, Detection):
-            raise ValueError(f"detection must be a Detection, got {type(detection).__name__}")
+            raise TypeError(f"detection must be a Detection, got {type(detection).__name__}")
         t = self._t(detection.t)
         u, v = axis_frame(detection.mean)
         sd_r, sd_t = axis_sds(detection)

@@ -196,7 +196,7 @@ class PixelCalibrator:
     def fit_counts(self, counts: PixelCounts) -> PixelCalibrator:
         """Fit on a :class:`PixelCounts` histogram (exactly the fit on the cells it counts)."""
         if not isinstance(counts, PixelCounts):
-            raise ValueError(f"counts must be a PixelCounts, got {type(counts).__name__}")
+            raise TypeError(f"counts must be a PixelCounts, got {type(counts).__name__}")
         values, n, pos = counts.values, counts.counts, counts.positives
         keep = n > 0
         values, n, pos = values[keep], n[keep], pos[keep]

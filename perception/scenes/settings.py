@@ -236,7 +236,7 @@ class SimulatorSettings:
                 self._check_weights(value)
             elif f.name == "centre_heatmap":
                 if not isinstance(value, bool):
-                    raise ValueError(f"centre_heatmap must be a bool, got {value!r}")
+                    raise TypeError(f"centre_heatmap must be a bool, got {value!r}")
             elif f.name in ("grid_shape", "n_future", "sequence_length"):
                 self._check_ints(f.name, value)
             elif isinstance(f.default, tuple):
@@ -379,7 +379,7 @@ class SimulatorSettings:
             On an unknown key or an invalid value.
         """
         if not isinstance(data, dict):
-            raise ValueError(f"data must be a dict, got {type(data).__name__}")
+            raise TypeError(f"data must be a dict, got {type(data).__name__}")
         known = {f.name: f for f in fields(cls)}
         unknown = sorted(set(data) - set(known))
         if unknown:

@@ -126,7 +126,7 @@ def _check_args(n_frames, source, seed, settings):
     seed = integer(seed, "seed", minimum=0)
     settings = SimulatorSettings() if settings is None else settings
     if not isinstance(settings, SimulatorSettings):
-        raise ValueError(f"settings must be a SimulatorSettings, got {type(settings).__name__}")
+        raise TypeError(f"settings must be a SimulatorSettings, got {type(settings).__name__}")
     return n_frames, seed, settings
 
 

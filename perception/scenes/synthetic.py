@@ -44,7 +44,7 @@ def random_walker_scene(rng: np.random.Generator, n_steps: int, dt: float = 0.5,
         Positions in the tile frame, ``[0, size]²``; ``start`` is 0.
     """
     if not isinstance(rng, np.random.Generator):
-        raise ValueError("rng must be a numpy.random.Generator")
+        raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
     if isinstance(n_steps, bool) or int(n_steps) != n_steps or n_steps < 1:
         raise ValueError(f"n_steps must be a positive integer, got {n_steps!r}")
     n_steps = int(n_steps)
