@@ -1,0 +1,577 @@
+"""Chance constraints for your own planning problems (cvxpy and casadi).
+
+:class:`ChanceConstraints` prepares, once per :class:`~perception.Perception`, what every
+chance-constrained formulation needs: the detected objects at every planning step with their
+Gaussians, presences and footprint radii, the grouping of nested events (one tracked object,
+one z-space direction: one event, :mod:`calperun_plan.chance`) and the undetected-object
+charge. It then writes
+
+    P(collision with any object, detected or not, in steps 1..N) <= risk_budget
+
+into a problem you built yourself:
+
+* :meth:`ChanceConstraints.cvxpy` for ego positions given as affine cvxpy expressions
+  ``x``, ``y`` (N,) -- the footprint centres at t = k dt, k = 1..N -- and fixed headings (the
+  user linearises). For every object-step a halfspace of the object's location Gaussian that
+  contains the ego footprint (grown by the object's radius) at poses k-1 and k gives
+  ``d'p + supp(d, theta) + r + sigma y <= d'm``; the tightening ``y`` of each group of nested
+  events is a decision variable and its risk enters through the convex conservative bound
+  :class:`~calperun_plan.chance.TailBound`, so the optimiser allocates risk over objects and
+  steps. Every datum is a :class:`cvxpy.Parameter`: the problem is DPP, and
+  :meth:`ChanceConstraints.update` refills it for a new perception (same slots).
+  :attr:`ChanceConstraints.risk_expression` is the cvxpy upper bound the constraints keep
+  below the budget (use it in a cost).
+* :meth:`ChanceConstraints.casadi` adds the same constraints to a :class:`casadi.Opti` with
+  symbolic positions and headings, the footprint's support smoothed from above (as
+  :mod:`calperun_plan.mpc` does) and the exact tail ``p Q(y)`` in the risk sum.
+* :meth:`ChanceConstraints.risk` re-checks a solution ((N+1) x 3 poses from t = 0) exactly:
+  per step the area the footprint sweeps (:func:`calperun_plan.swept.swept_steps`), the best
+  of several halfspaces per object, nested events counted once, and the undetected-object risk
+  of the solution's own corridor. It returns a :class:`~calperun_plan.plan.Risk` with
+  ``bound="allocation"``, the claim the built-in optimisers make.
+
+**Directions.** A halfspace direction ``d`` is fixed data of the convex program. It is chosen
+at a linearisation point (``guess`` poses; else the expressions' current values; else the
+``start`` pose held; else the headings): among rotations of the heading and the direction
+towards the object, the one with the largest standardised margin there. Any direction gives a
+valid bound; a good one gives a tight bound. Re-solve with ``guess`` set to the solution
+(sequential convex programming) for turning or lane-change problems.
+
+**Undetected objects** are never left out of the claim. ``undetected="static"`` (default)
+claims ``p_uo`` at timestep 0 of the corridor the solution sweeps, ``"per_step"`` the sum over
+steps of ``p_uo`` of step k's swept area at timestep k, and a shapely region ``R`` charges
+``p_uo(R)`` at timestep 0 inside the program (valid for every solution whose corridor stays in
+``R``; :meth:`risk` still claims the solution's own corridor, which is smaller then, and
+reports whether it stayed inside). With "static" or "per_step" the program charges the
+corridor of the linearisation poses (zero without any); the exact claim comes from
+:meth:`risk` after solving, so check ``risk(poses).total <= budget`` and re-solve from the
+solution when it is not.
+
+**Your planner in the registry.** Wrap the problem in a function
+``planner(perception, risk_budget, *, candidates=None, bound="union", **settings) -> Plan``
+that returns ``Plan(trajectory, cc.risk(poses), status, risk_budget, info)`` (braking with
+status "fallback" when the claim misses the budget) and call
+``calperun_plan.plan.register_planner("mine", planner)``; then
+``evaluate_logs(..., planner="mine")`` and ``calperun sweep/validate --planner mine`` (with
+the module imported, e.g. through ``--planner-module``) judge it against logged truth like the
+built-in planners. ``examples/your_own_planner.py`` is a complete lane change.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import shapely
+
+from calperun_plan.allocation import EventGroup, ObjectStepMode, allocation_risk
+from calperun_plan.chance import (
+    TailBound,
+    check_budget,
+    direction_key,
+    inverse_tail,
+    object_steps,
+    tail,
+    z_direction,
+)
+from calperun_plan.plan import Risk
+from calperun_plan.swept import swept_prefixes, swept_steps
+from calperun_plan.trajectories import Footprint
+from perception.regions import RegionSet
+from perception.validation import finite_array
+
+UNDETECTED_MODES = ("static", "per_step")
+#: Rotations of the heading tried as halfspace directions (every 15 degrees, all round).
+ANGLES = np.deg2rad(np.arange(0, 360, 15))
+#: Smoothing of |.| in the casadi support function (an upper bound by at most this, metres).
+SMOOTHING = 1e-3
+
+
+def support(d, theta, footprint: Footprint):
+    """How far the footprint at heading ``theta`` reaches along unit direction ``d`` (exact)."""
+    h = np.stack([np.cos(theta), np.sin(theta)], axis=-1)
+    along = np.sum(np.asarray(d) * h, axis=-1)
+    across = np.asarray(d)[..., 1] * h[..., 0] - np.asarray(d)[..., 0] * h[..., 1]
+    return footprint.length / 2 * np.abs(along) + footprint.width / 2 * np.abs(across)
+
+
+class ChanceConstraints:
+    """A perception's chance constraint, ready to put into your own problem.
+
+    Parameters
+    ----------
+    perception : Perception
+    risk_budget : float
+        Largest allowed probability of at least one collision over the horizon, in (0, 1).
+    footprint : Footprint, default=Footprint()
+        Ego footprint, centred on the pose.
+    dt : float, optional
+        Planning step; must equal ``perception.dt`` (the default): step k is compared with
+        the perception's timestep k (the last one held beyond its horizon).
+    undetected : {"static", "per_step"} or shapely geometry, default="static"
+        How undetected objects are charged (see the module docstring).
+    tail_bound : TailBound, optional
+        Piecewise-linear bound of the Gaussian tail used by :meth:`cvxpy`.
+
+    Raises
+    ------
+    TypeError
+        For a footprint that is not a Footprint, or a tail bound that is not a TailBound.
+    ValueError
+        For a budget outside (0, 1), a dt different from the perception's, or an unknown
+        undetected mode.
+    """
+
+    def __init__(self, perception, risk_budget, *, footprint: Footprint | None = None,
+                 dt: float | None = None, undetected="static",
+                 tail_bound: TailBound | None = None):
+        self.budget = check_budget(risk_budget)
+        footprint = Footprint() if footprint is None else footprint
+        if not isinstance(footprint, Footprint):
+            raise TypeError(f"footprint must be a Footprint, got {type(footprint).__name__}")
+        tail_bound = TailBound() if tail_bound is None else tail_bound
+        if not isinstance(tail_bound, TailBound):
+            raise TypeError(f"tail_bound must be a TailBound, got {type(tail_bound).__name__}")
+        if isinstance(undetected, str):
+            if undetected not in UNDETECTED_MODES:
+                raise ValueError(f"undetected must be one of {UNDETECTED_MODES} or a region, "
+                                 f"got {undetected!r}")
+        elif not isinstance(undetected, shapely.Geometry):
+            raise ValueError(f"undetected must be one of {UNDETECTED_MODES} or a shapely "
+                             f"region, got {type(undetected).__name__}")
+        self.footprint, self.tail_bound, self.undetected = footprint, tail_bound, undetected
+        self._set_perception(perception, dt)
+        self._cvx = None
+        self._directions: dict = {}
+
+    def _set_perception(self, perception, dt):
+        if not hasattr(perception, "objects") or not hasattr(perception, "undetected"):
+            raise TypeError(f"perception must be a Perception, got {type(perception).__name__}")
+        if dt is not None and abs(float(dt) - float(perception.dt)) > 1e-9:
+            raise ValueError(f"dt must equal perception.dt = {perception.dt}, got {dt}")
+        self.perception = perception
+        self.dt = float(perception.dt)
+        self._steps: dict = {}
+
+    def object_steps(self, n: int):
+        """The detected objects at steps 1..n (:func:`calperun_plan.chance.object_steps`),
+        prepared once per horizon."""
+        if n not in self._steps:
+            self._steps[n] = object_steps(self.perception, n)[0]
+        return self._steps[n]
+
+    # -- directions ------------------------------------------------------------------------
+    def _choose(self, objs, poses):
+        """Per object-step the direction with the largest standardised margin at ``poses``
+        ((N+1, 3), pose 0 the start): {object-step index: d}."""
+        # Candidates are rotations of the heading at each object's first step, shared by all
+        # its steps, so that the steps of one object keep nested events where they can.
+        out, first = {}, {}
+        for i, o in enumerate(objs):
+            k = o.step
+            th0 = first.setdefault(o.unit, poses[k, 2])
+            cands = np.stack([np.cos(th0 + ANGLES), np.sin(th0 + ANGLES)], axis=1)
+            out[i] = cands[int(np.argmax(self._margins(cands, o, poses[k - 1:k + 1])))]
+        return out
+
+    def _margins(self, cands, o, two_poses):
+        """Standardised margins of directions ``cands`` (C, 2) at the two poses of a step."""
+        sig = np.hypot(*(o.chol.T @ cands.T))
+        gap = np.full(len(cands), np.inf)
+        for p in two_poses:
+            gap = np.minimum(gap, cands @ (o.mean - p[:2]) - support(cands, p[2], self.footprint)
+                             - o.radius)
+        return gap / sig
+
+    def _linearisation(self, n, headings, guess, start, values=None):
+        if guess is not None:
+            g = finite_array(guess, "guess")
+            if g.shape == (n, 3):
+                start_pose = self._start(start, g[0])
+                g = np.vstack([start_pose, g])
+            if g.shape != (n + 1, 3):
+                raise ValueError(f"guess must have shape ({n + 1}, 3) or ({n}, 3), got "
+                                 f"{g.shape}")
+            return g
+        if values is not None:
+            xy = values
+        elif start is not None:
+            xy = np.tile(self._start(start, None)[:2], (n, 1))
+        else:
+            xy = None
+        if xy is None:
+            # No point at all: directions along the headings (an object ahead on a straight
+            # path gets the along-track halfspace, which is what gives the closed form).
+            return None
+        p0 = self._start(start, np.array([xy[0, 0], xy[0, 1], headings[0]]))
+        return np.vstack([p0, np.column_stack([xy, headings])])
+
+    @staticmethod
+    def _start(start, default):
+        if start is None:
+            if default is None:
+                raise ValueError("start is required here")
+            return np.asarray(default, dtype=float)
+        return finite_array(start, "start", shape=(3,))
+
+    def _directions_for(self, objs, n, headings, lin):
+        if lin is None:
+            return {i: np.array([np.cos(headings[o.step - 1]), np.sin(headings[o.step - 1])])
+                    for i, o in enumerate(objs)}
+        return self._choose(objs, lin)
+
+    # -- cvxpy -----------------------------------------------------------------------------
+    def cvxpy(self, x, y, headings, *, start=None, guess=None, slots: int | None = None):
+        """Chance constraints on affine cvxpy positions (DPP).
+
+        Parameters
+        ----------
+        x, y : cvxpy Expression of shape (N,)
+            Affine in the variables: footprint centres at t = k dt, k = 1..N.
+        headings : array_like of shape (N,)
+            Fixed headings at those poses, radians.
+        start : array_like of shape (3,), optional
+            Pose at t = 0; when given, step 1's halfspaces also contain the footprint there.
+        guess : array_like of shape (N, 3) or (N+1, 3), optional
+            Linearisation poses (see the module docstring).
+        slots : int, optional
+            Object-steps each step can hold (default: this perception's largest count per
+            step, rounded up to a power of two); :meth:`update` refuses more.
+
+        Returns
+        -------
+        list of cvxpy Constraint
+            Also kept: :attr:`risk_expression`, :attr:`tightenings`.
+
+        Raises
+        ------
+        TypeError
+            For ``x`` or ``y`` that are not cvxpy expressions.
+        ValueError
+            For non-affine or badly shaped expressions, headings that are not finite of
+            shape (N,), or more object-steps per step than ``slots``.
+        """
+        import cvxpy as cp
+
+        for name, e in (("x", x), ("y", y)):
+            if not isinstance(e, cp.Expression):
+                raise TypeError(f"{name} must be a cvxpy Expression, got {type(e).__name__}")
+            if not e.is_affine():
+                raise ValueError(f"{name} must be affine in the variables (linearise it)")
+            if e.ndim != 1:
+                raise ValueError(f"{name} must have shape (N,), got {e.shape}")
+        n = x.shape[0]
+        if y.shape != (n,) or n < 1:
+            raise ValueError(f"y must have the shape of x, ({n},), got {y.shape}")
+        headings = finite_array(headings, "headings", shape=(n,))
+        objs = self.object_steps(n)
+        counts = np.bincount([o.step for o in objs], minlength=n + 1)
+        need = int(counts.max()) if len(objs) else 0
+        if slots is None:
+            slots = max(1, 1 << max(need - 1, 0).bit_length())
+        elif isinstance(slots, bool) or not isinstance(slots, int) or slots < 1:
+            raise ValueError(f"slots must be a positive integer, got {slots!r}")
+        K = slots
+        S = n * K
+        lines = len(self.tail_bound.breakpoints) - 1
+        P = {"dx": cp.Parameter(S), "dy": cp.Parameter(S), "sig": cp.Parameter(S, nonneg=True),
+             "c1": cp.Parameter(S), "c0": cp.Parameter(S),
+             "member": cp.Parameter((S, S), nonneg=True), "pg": cp.Parameter(S, nonneg=True),
+             "pgb": cp.Parameter(S, nonneg=True), "ylo": cp.Parameter(S, nonneg=True),
+             "la": cp.Parameter(lines), "lb": cp.Parameter(lines),
+             "left": cp.Parameter(), "u": cp.Parameter(nonneg=True)}
+        yg = cp.Variable(S, name="tightening")  # one per group of nested events
+        r = cp.Variable(S, name="group_risk")  # in units of the budget
+        ys = cp.Variable(S, name="slot_tightening")  # each slot's group's (DPP: a variable)
+        rows = np.kron(np.eye(n), np.ones((K, 1)))  # slot (k, i) -> pose k
+        prev = np.kron(np.eye(n, k=-1), np.ones((K, 1)))  # slot (k, i) -> pose k-1 (k >= 2)
+        x_now, y_now = rows @ x, rows @ y
+        cons = [
+            ys == P["member"] @ yg,
+            cp.multiply(P["dx"], x_now) + cp.multiply(P["dy"], y_now)
+            + cp.multiply(P["sig"], ys) + P["c1"] <= 0,
+            # Pose k-1 of the same step (for step 1 the start pose is data, folded into c0).
+            cp.multiply(P["dx"], prev @ x) + cp.multiply(P["dy"], prev @ y)
+            + cp.multiply(P["sig"], ys) + P["c0"] <= 0,
+            yg >= P["ylo"], yg <= self.tail_bound.y_max,
+            cp.reshape(r, (S, 1), order="C") @ np.ones((1, lines))
+            >= np.ones((S, 1)) @ cp.reshape(P["la"], (1, lines), order="C")
+            + cp.reshape(yg, (S, 1), order="C") @ cp.reshape(P["lb"], (1, lines), order="C"),
+            P["pg"] @ r <= P["left"],
+        ]
+        self._cvx = {"n": n, "K": K, "P": P, "yg": yg, "r": r, "start": start}
+        self.risk_expression = P["pgb"] @ r + P["u"]
+        self.tightenings = yg
+        self._fill(headings, guess, start, self._values(x, y))
+        return cons
+
+    @staticmethod
+    def _values(x, y):
+        try:
+            vx, vy = x.value, y.value
+        except (ValueError, TypeError):
+            return None
+        if vx is None or vy is None:
+            return None
+        return np.column_stack([np.ravel(vx), np.ravel(vy)])
+
+    def update(self, perception=None, *, headings=None, guess=None, start=None):
+        """Refill the parameters of the cvxpy constraints built by :meth:`cvxpy` for a new
+        perception and/or linearisation (the problem is not rebuilt)."""
+        if self._cvx is None:
+            raise ValueError("update needs constraints built by cvxpy() first")
+        if perception is not None:
+            self._set_perception(perception, None)
+        c = self._cvx
+        if headings is None:
+            headings = c["headings"]
+        headings = finite_array(headings, "headings", shape=(c["n"],))
+        self._fill(headings, guess, c["start"] if start is None else start, None)
+
+    def _fill(self, headings, guess, start, values):
+        c = self._cvx
+        n, K, P = c["n"], c["K"], c["P"]
+        c["headings"] = headings
+        objs = self.object_steps(n)
+        lin = self._linearisation(n, headings, guess, start, values)
+        dirs = self._directions_for(objs, n, headings, lin)
+        v = {name: np.zeros(p.shape) for name, p in P.items()}
+        v["c1"][:] = -1.0  # empty slots: -1 <= 0
+        v["c0"][:] = -1.0
+        groups: dict = {}
+        used = np.zeros(n + 1, dtype=int)
+        fp = self.footprint
+        p0 = None if start is None else self._start(start, None)
+        for i, o in enumerate(objs):
+            k = o.step
+            if used[k] >= K:
+                raise ValueError(f"step {k} has more object-steps than slots={K}; build the "
+                                 "constraints again with a larger slots")
+            j = (k - 1) * K + used[k]
+            used[k] += 1
+            d = dirs[i]
+            sigma, u = z_direction(o.chol, d)
+            g = groups.setdefault((o.unit, direction_key(u)), len(groups))
+            v["member"][j, g] = 1.0
+            v["pg"][g] = max(v["pg"][g], o.presence)
+            v["dx"][j], v["dy"][j], v["sig"][j] = d[0], d[1], sigma
+            v["c1"][j] = float(support(d, headings[k - 1], fp)) + o.radius - float(d @ o.mean)
+            if k >= 2:
+                v["c0"][j] = (float(support(d, headings[k - 2], fp)) + o.radius
+                              - float(d @ o.mean))
+            elif p0 is not None:
+                # The start pose is data: its row reads 0 + sigma y + c0 <= 0.
+                v["c0"][j] = (float(d @ p0[:2]) + float(support(d, p0[2], fp)) + o.radius
+                              - float(d @ o.mean))
+            else:
+                v["c0"][j] = -1e6  # no start pose: step 1 binds at pose 1 only
+            self._directions[(n, i)] = d
+        b = self.budget
+        pg = v["pg"]
+        x0 = np.minimum(0.5, b / np.maximum(pg, 1e-300))
+        v["ylo"] = np.where(pg > 0, np.minimum(inverse_tail(x0), self.tail_bound.y_max), 0.0)
+        active = pg > 0
+        la, lb = self.tail_bound.chords(float(v["ylo"][active].min()) if active.any() else 0.0)
+        v["la"], v["lb"] = la / b, lb / b
+        v["pgb"] = pg * b
+        u = self._undetected_charge(lin)
+        v["u"] = u
+        c["charge"] = u
+        v["left"] = (b * (1 - 1e-6) - u) / b
+        for name, p in P.items():
+            p.value = v[name]
+
+    def _undetected_charge(self, lin) -> float:
+        """What the program charges for undetected objects (see the module docstring)."""
+        und = self.undetected
+        if not isinstance(und, str):
+            return float(self.perception.undetected(und, 0))
+        if lin is None:
+            return 0.0
+        return self._undetected_of(lin)[0]
+
+    def _undetected_of(self, poses):
+        """(total, per step) undetected risk of the corridor swept by ``poses``."""
+        n = len(poses) - 1
+        fp = self.footprint
+        perc = self.perception
+        if self.undetected == "per_step":
+            per = np.array([float(perc.undetected(region, min(k, perc.n_timesteps - 1)))
+                            for k, region in enumerate(swept_steps(poses, fp), start=1)])
+            return float(per.sum()), per
+        prefixes = swept_prefixes(poses, fp)
+        vals = np.maximum.accumulate(np.asarray(perc.undetected(RegionSet(prefixes), 0),
+                                                dtype=float))
+        shares = np.diff(vals)
+        shares[0] += vals[0]
+        return float(vals[-1]), shares[:n] if len(shares) == n else shares[-n:]
+
+    # -- casadi ----------------------------------------------------------------------------
+    def casadi(self, opti, x, y, headings, *, start=None, guess=None):
+        """Chance constraints on symbolic casadi positions and headings.
+
+        Adds, per object-step, ``d'(m - p_j) >= supp~(d, theta_j) + r + sigma y_g`` for the
+        step's poses j = k-1, k (``supp~`` the footprint's support with |.| smoothed from
+        above by :data:`SMOOTHING`), ``0 <= y_g <= y_max`` and ``sum_g p_g Q(y_g) + charge <=
+        budget`` to ``opti``.
+
+        Parameters
+        ----------
+        opti : casadi.Opti
+        x, y, headings : casadi MX of N elements
+            Poses at t = k dt, k = 1..N.
+        start : array_like of shape (3,), optional
+            Pose at t = 0 (data).
+        guess : array_like of shape (N, 3) or (N+1, 3), optional
+            Linearisation poses; default the problem's initial values (``opti.set_initial``).
+
+        Returns
+        -------
+        casadi MX
+            The risk bound the constraints keep below the budget.
+        """
+        import casadi as ca
+
+        if not isinstance(opti, ca.Opti):
+            raise TypeError(f"opti must be a casadi.Opti, got {type(opti).__name__}")
+        for name, e in (("x", x), ("y", y), ("headings", headings)):
+            if not isinstance(e, ca.MX):
+                raise TypeError(f"{name} must be a casadi MX, got {type(e).__name__}")
+        n = x.numel()
+        if y.numel() != n or headings.numel() != n or n < 1:
+            raise ValueError(f"x, y and headings must have the same number of elements, got "
+                             f"{x.numel()}, {y.numel()}, {headings.numel()}")
+        if guess is None:
+            vals = np.column_stack([np.ravel(opti.debug.value(e, opti.initial()))
+                                    for e in (x, y, headings)])
+            if not np.all(np.isfinite(vals)):
+                raise ValueError("headings: the initial values are not finite")
+            guess = vals
+        lin = self._linearisation(n, None, guess, start)
+        objs = self.object_steps(n)
+        dirs = self._choose(objs, lin)
+        fp = self.footprint
+        groups: dict = {}
+        group_p: list = []
+        ys = []
+        p0 = None if start is None else self._start(start, None)
+
+        def supp(d, th):
+            along = d[0] * ca.cos(th) + d[1] * ca.sin(th)
+            across = d[1] * ca.cos(th) - d[0] * ca.sin(th)
+            return (fp.length / 2 * ca.sqrt(along**2 + SMOOTHING**2)
+                    + fp.width / 2 * ca.sqrt(across**2 + SMOOTHING**2))
+
+        for i, o in enumerate(objs):
+            d = dirs[i]
+            self._directions[(n, i)] = d
+            sigma, u = z_direction(o.chol, d)
+            key = (o.unit, direction_key(u))
+            if key not in groups:
+                groups[key] = len(groups)
+                yv = opti.variable()
+                opti.subject_to(opti.bounded(0, yv, self.tail_bound.y_max))
+                opti.set_initial(yv, 2.0)
+                ys.append(yv)
+                group_p.append(o.presence)
+            g = groups[key]
+            group_p[g] = max(group_p[g], o.presence)
+            k = o.step
+            m = o.mean
+            opti.subject_to(d[0] * (m[0] - x[k - 1]) + d[1] * (m[1] - y[k - 1])
+                            - supp(d, headings[k - 1]) - o.radius - sigma * ys[g] >= 0)
+            if k >= 2:
+                opti.subject_to(d[0] * (m[0] - x[k - 2]) + d[1] * (m[1] - y[k - 2])
+                                - supp(d, headings[k - 2]) - o.radius - sigma * ys[g] >= 0)
+            elif p0 is not None:
+                opti.subject_to(float(d @ (m - p0[:2]) - support(d, p0[2], fp) - o.radius)
+                                - sigma * ys[g] >= 0)
+        charge = self._undetected_charge(lin)
+        # Q(y) = (1 - erf(y / sqrt 2)) / 2: casadi has no erfc.
+        risk = charge + sum((p * 0.5 * (1 - ca.erf(yv / np.sqrt(2.0)))
+                             for p, yv in zip(group_p, ys)), ca.MX(0))
+        opti.subject_to(risk <= self.budget * (1 - 1e-6))
+        return risk
+
+    # -- exact re-check --------------------------------------------------------------------
+    def risk(self, poses) -> Risk:
+        """The exact claimed risk of a solution, as the built-in optimisers claim theirs.
+
+        Parameters
+        ----------
+        poses : array_like of shape (N+1, 3)
+            (x, y, heading) at t = 0, dt, ..., N dt.
+
+        Returns
+        -------
+        Risk
+            ``bound="allocation"``; ``allocation`` has ``units``, ``delta`` (units x N),
+            ``modes``, ``undetected``, ``groups`` and ``allocated`` (None: the program's own
+            bound is not known here).
+        """
+        poses = finite_array(poses, "poses")
+        if poses.ndim != 2 or poses.shape[1] != 3 or len(poses) < 2:
+            raise ValueError(f"poses must have shape (N+1, 3) with N >= 1, got {poses.shape}")
+        n = len(poses) - 1
+        objs = self.object_steps(n)
+        regions = swept_steps(poses, self.footprint)
+        verts = [shapely.get_coordinates(shapely.get_exterior_ring(r)) if r.geom_type ==
+                 "Polygon" else shapely.get_coordinates(r) for r in regions]
+        by_unit: dict = {}
+        for i, o in enumerate(objs):
+            by_unit.setdefault(o.unit, []).append(i)
+        groups = []
+        for members in by_unit.values():
+            groups.extend(self._unit_groups(objs, members, poses, verts))
+        und, und_steps = self._undetected_of(poses)
+        items = [ObjectStepMode(o.unit, o.step, "constrained", o.presence) for o in objs]
+        risk = allocation_risk(items, groups, n, und, und_steps, None)
+        if not isinstance(self.undetected, str):
+            corridor = shapely.union_all(regions)
+            risk.allocation["undetected_region_covers"] = bool(self.undetected.covers(corridor))
+        return risk
+
+    def _unit_groups(self, objs, members, poses, verts):
+        """Event groups of one object: the cheaper of (a) one direction for all its steps and
+        (b) each step's best direction, nested events counted once in both."""
+        o0 = objs[members[0]]
+        th = poses[o0.step, 2]
+        cands = [np.array([np.cos(th + a), np.sin(th + a)]) for a in ANGLES]
+        for i in members:
+            o = objs[i]
+            to = o.mean - poses[o.step, :2]
+            if np.hypot(*to) > 1e-9:
+                cands.append(to / np.hypot(*to))
+            key = (len(poses) - 1, i)
+            if key in self._directions:
+                cands.append(self._directions[key])
+        cands = np.array(cands)
+        # c[i, j]: standardised threshold of member i's event along candidate j.
+        c = np.empty((len(members), len(cands)))
+        for a, i in enumerate(members):
+            o = objs[i]
+            reach = np.max(verts[o.step - 1] @ cands.T, axis=0)
+            sig = np.hypot(*(o.chol.T @ cands.T))
+            c[a] = (cands @ o.mean - reach - o.radius) / sig
+        options = [[int(np.argmax(c[a])) for a in range(len(members))]]
+        options += [[j] * len(members) for j in range(len(cands))]
+        best, best_total = None, np.inf
+        for choice in options:
+            gs = self._group(objs, members, cands, c, choice)
+            total = sum(g.risk for g in gs)
+            if total < best_total - 1e-15:
+                best, best_total = gs, total
+        return best
+
+    @staticmethod
+    def _group(objs, members, cands, c, choice):
+        buckets: dict = {}
+        for a, (i, j) in enumerate(zip(members, choice)):
+            _, u = z_direction(objs[i].chol, cands[j])
+            buckets.setdefault(direction_key(u), []).append((a, i, j))
+        out = []
+        for entries in buckets.values():
+            cs = [c[a, j] for a, _, j in entries]
+            at = entries[int(np.argmin(cs))][1]
+            pmax = max(objs[i].presence for _, i, _ in entries)
+            out.append(EventGroup("constrained", tuple(i for _, i, _ in entries),
+                                  min(1.0, pmax * float(tail(min(cs)))), at))
+        return out
