@@ -1,0 +1,293 @@
+"""The public chance-constraint layer in users' own problems: closed forms, the built-in speed
+optimiser, Monte Carlo on the perception's own generative model, DPP, and bad input."""
+
+import casadi as ca
+import cvxpy as cp
+import numpy as np
+import pytest
+from scipy import stats
+from shapely.geometry import box
+
+from calperun_plan.constraints import ChanceConstraints
+from calperun_plan.plan import Plan, get_planner, register_planner
+from calperun_plan.speed import SpeedLimits, SpeedSettings, optimize_speed
+from calperun_plan.trajectories import Footprint, Trajectory, constant_turn_poses
+from perception import Detection, Perception
+from perception.sampling import PoissonUndetected
+from tests.calperun_plan.test_speed import sampled_collisions
+
+N, DT, V0 = 4, 0.5, 6.0
+RADIUS = 0.25
+FOOT = Footprint()
+
+
+def static_scene(mu=14.0, sd=1.0, presence=0.8, y=0.0, n_timesteps=N + 1, undetected=None):
+    per_t = [[Detection([mu, y], np.diag([sd**2, 0.04]), presence, t=t, track_id=0)]
+             for t in range(n_timesteps)]
+    return Perception(per_t, undetected, dt=DT, footprint_radius=RADIUS)
+
+
+def crossing_scene(x=12.0, speed=1.5, presence=0.9):
+    """A static pedestrian far ahead and one crossing the lane from the right."""
+    per_t = [[Detection([30.0, 0.0], np.diag([1.0, 0.04]), 0.7, t=t, track_id=0),
+              Detection([x, -4.0 + speed * DT * t], np.diag([0.2, 0.2]) * (1 + 0.1 * t),
+                        presence, t=t, track_id=1)] for t in range(N + 1)]
+    return Perception(per_t, dt=DT, footprint_radius=RADIUS)
+
+
+def user_problem(cc, v0=V0, lane=0.0, passes=3):
+    """A user's double integrator along the x axis at lateral offset ``lane``: maximise the
+    final position under acceleration limits and the layer's chance constraints; re-solved
+    from its solution (sequential convex programming). Returns poses, problem."""
+    s, v, a = cp.Variable(N), cp.Variable(N + 1), cp.Variable(N)
+    cons = [v[0] == v0, v[1:] == v[:-1] + DT * a, a >= -6.0, a <= 2.5, v >= 0, v <= 10.0,
+            s[0] == v0 * DT + 0.5 * DT**2 * a[0]]
+    cons += [s[k] == s[k - 1] + DT * v[k] + 0.5 * DT**2 * a[k] for k in range(1, N)]
+    start = (0.0, lane, 0.0)
+    cons += cc.cvxpy(s, np.full(N, lane) + 0 * s, np.zeros(N), start=start)
+    problem = cp.Problem(cp.Maximize(s[N - 1]), cons)
+    best = None
+    for _ in range(passes):
+        problem.solve(solver=cp.CLARABEL)
+        assert problem.status == cp.OPTIMAL
+        poses = np.column_stack([np.r_[0.0, s.value], np.full(N + 1, lane), np.zeros(N + 1)])
+        if cc.risk(poses).total <= cc.budget * (1 + 1e-9):
+            best = poses
+        cc.update(guess=poses)
+    return best, problem
+
+
+def straight():
+    return Trajectory(constant_turn_poses(10.0, 0.0, N, DT), DT)
+
+
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("budget", [1e-3, 0.01, 0.1])
+def test_user_cvxpy_problem_hits_the_closed_form_and_the_built_in_optimiser(budget):
+    # One static object N(mu, sd^2) ahead, presence p: the last pose may reach
+    # s* = mu - L/2 - r - sd Q^{-1}(budget / p) (one event over the whole horizon).
+    mu, sd, p = 14.0, 1.0, 0.8
+    perc = static_scene(mu, sd, p)
+    cc = ChanceConstraints(perc, budget)
+    poses, problem = user_problem(cc, passes=1)
+    exact = mu - FOOT.length / 2 - RADIUS - sd * stats.norm.isf(budget / p)
+    loss = sd * cc.tail_bound.max_tightening_loss
+    assert exact - loss - 1e-6 <= poses[-1, 0] <= exact + 1e-6
+    assert problem.is_dpp()
+    claim = cc.risk(poses)
+    assert claim.total == pytest.approx(p * stats.norm.sf((exact - poses[-1, 0]) / sd
+                                                          + stats.norm.isf(budget / p)),
+                                        rel=1e-6)
+    assert claim.total <= budget
+    assert float(cc.risk_expression.value) >= claim.total - 1e-9
+    # The built-in optimiser, with the same kinematic freedom (no jerk limit, no braking
+    # beyond the horizon), stops at the same point.
+    plan = optimize_speed(perc, straight(), budget, initial_speed=V0,
+                          limits=SpeedLimits(jerk=None),
+                          settings=SpeedSettings(terminal_braking=False))
+    assert plan.info["arc_positions"][-1] == pytest.approx(poses[-1, 0], abs=1e-5)
+    assert plan.risk.total == pytest.approx(claim.total, rel=1e-4)
+
+
+def test_crossing_pedestrian_user_problem_is_valid_and_close_to_the_built_in():
+    perc = crossing_scene()
+    budget = 0.01
+    cc = ChanceConstraints(perc, budget)
+    poses, _ = user_problem(cc)
+    assert poses is not None
+    claim = cc.risk(poses)
+    assert claim.total <= budget
+    assert claim.allocation["delta"].sum() == pytest.approx(claim.detected)
+    plan = optimize_speed(perc, straight(), budget, initial_speed=V0,
+                          limits=SpeedLimits(jerk=None),
+                          settings=SpeedSettings(terminal_braking=False))
+    # Different halfspaces (the built-in charges the crossing pedestrian through slabs), the
+    # same chance constraint: the progress agrees to within a metre.
+    assert abs(plan.info["arc_positions"][-1] - poses[-1, 0]) < 1.0
+    # An independent check of the claim: the pedestrian at step k (mean x, y_k) meets the
+    # footprint swept in the step; Monte Carlo below certifies the whole claim.
+    hits = sampled_collisions(perc, Trajectory(poses, DT), 40_000, np.random.default_rng(3))
+    se = np.sqrt(max(claim.total, 1e-4) / 40_000)
+    assert hits.mean() <= claim.total + 3 * se
+
+
+def random_scene(rng):
+    k = int(rng.integers(1, 4))
+    tracks = []
+    for i in range(k):
+        x0 = rng.uniform(8.0, 25.0)
+        y0 = rng.uniform(-5.0, 5.0)
+        vx, vy = rng.uniform(-1.0, 1.0), rng.uniform(-1.5, 1.5)
+        sd = rng.uniform(0.3, 1.5, size=2)
+        rho = rng.uniform(-0.6, 0.6)
+        cov = np.array([[sd[0]**2, rho * sd[0] * sd[1]], [rho * sd[0] * sd[1], sd[1]**2]])
+        tracks.append((x0, y0, vx, vy, cov, rng.uniform(0.3, 1.0), i))
+    per_t = [[Detection([x0 + vx * DT * t, y0 + vy * DT * t], cov * (1 + 0.1 * t), p, t=t,
+                        track_id=i) for x0, y0, vx, vy, cov, p, i in tracks]
+             for t in range(N + 1)]
+    und = PoissonUndetected(box(0, -4, 40, 4), 2e-4, radius=RADIUS)
+    return Perception(per_t, und, dt=DT, footprint_radius=RADIUS), und
+
+
+def test_monte_carlo_certifies_the_claim_on_random_scenes():
+    rng = np.random.default_rng(7)
+    n_worlds = 20_000
+    checked = 0
+    for _ in range(6):
+        perc, und = random_scene(rng)
+        budget = float(rng.choice([0.01, 0.05, 0.1]))
+        cc = ChanceConstraints(perc, budget)
+        poses, _ = user_problem(cc, lane=float(rng.uniform(-0.5, 0.5)), passes=2)
+        if poses is None:
+            continue
+        claim = cc.risk(poses)
+        assert claim.total <= budget
+        assert claim.undetected > 0  # the corridor's undetected mass is charged
+        hits = sampled_collisions(perc, Trajectory(poses, DT), n_worlds, rng, und)
+        rate = hits.mean()
+        se = np.sqrt(max(rate * (1 - rate), 1e-6) / n_worlds)
+        assert rate <= claim.total + 3 * se, (rate, claim.total)
+        assert rate <= budget + 3 * se
+        checked += 1
+    assert checked >= 4
+
+
+def bicycle_problem(cc, v0=V0, lane_change=0.0, passes=2):
+    """A user's kinematic bicycle in casadi, maximising progress (and reaching ``lane_change``
+    laterally if asked), with the layer's constraints; re-linearised at its solution."""
+    poses = None
+    guess = None
+    for _ in range(passes):
+        opti = ca.Opti()
+        X, U = opti.variable(4, N + 1), opti.variable(2, N)
+        opti.subject_to(X[:, 0] == ca.DM([0.0, 0.0, 0.0, v0]))
+        for k in range(N):
+            x, y, th, v = X[0, k], X[1, k], X[2, k], X[3, k]
+            opti.subject_to(X[:, k + 1] == ca.vertcat(
+                x + DT * v * ca.cos(th), y + DT * v * ca.sin(th),
+                th + DT * v / 2.7 * ca.tan(U[1, k]), v + DT * U[0, k]))
+        opti.subject_to(opti.bounded(-6.0, U[0, :], 2.5))
+        opti.subject_to(opti.bounded(-0.4, U[1, :], 0.4))
+        opti.subject_to(X[3, :] >= 0)
+        for k in range(N + 1):
+            opti.set_initial(X[:, k], [k * DT * v0 / 2, 0.0, 0.0, v0] if guess is None
+                             else list(guess[k]) + [v0])
+        risk = cc.casadi(opti, X[0, 1:].T, X[1, 1:].T, X[2, 1:].T, start=(0.0, 0.0, 0.0),
+                         guess=guess)
+        opti.minimize(-X[0, N] + 0.01 * ca.sumsqr(U) + lane_change * ca.sumsqr(X[1, N] - 3.5))
+        opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes"})
+        sol = opti.solve()
+        candidate = sol.value(X)[:3].T
+        assert sol.value(risk) <= cc.budget * (1 + 1e-6)
+        if cc.risk(candidate).total <= cc.budget * (1 + 1e-9):
+            poses = candidate
+        guess = candidate
+    return poses
+
+
+def test_casadi_bicycle_hits_the_closed_form():
+    mu, sd, p, budget = 14.0, 1.0, 0.8, 0.01
+    cc = ChanceConstraints(static_scene(mu, sd, p), budget)
+    poses = bicycle_problem(cc)
+    exact = mu - FOOT.length / 2 - RADIUS - sd * stats.norm.isf(budget / p)
+    # Smoothing the support adds at most SMOOTHING * (L + W) / 2 of margin.
+    assert exact - 5e-3 <= poses[-1, 0] <= exact + 1e-6
+    assert cc.risk(poses).total <= budget
+
+
+def test_casadi_bicycle_monte_carlo_on_a_random_scene():
+    rng = np.random.default_rng(11)
+    perc, und = random_scene(rng)
+    cc = ChanceConstraints(perc, 0.05)
+    poses = bicycle_problem(cc, lane_change=0.1)
+    assert poses is not None
+    claim = cc.risk(poses)
+    hits = sampled_collisions(perc, Trajectory(poses, DT), 20_000, rng, und)
+    se = np.sqrt(max(hits.mean(), 1e-4) / 20_000)
+    assert hits.mean() <= claim.total + 3 * se
+    assert claim.total <= 0.05
+
+
+def test_problem_built_once_resolves_with_new_perception_data():
+    budget = 0.01
+    cc = ChanceConstraints(static_scene(14.0), budget)
+    _, problem = user_problem(cc, passes=1)
+    s_var = [v for v in problem.variables() if v.shape == (N,) and v.name().startswith("var")]
+    # New data into the same (DPP) problem: a farther object.
+    cc.update(static_scene(16.0))
+    problem.solve(solver=cp.CLARABEL)
+    assert problem.is_dpp()
+    fresh = ChanceConstraints(static_scene(16.0), budget)
+    poses, _ = user_problem(fresh, passes=1)
+    assert problem.value == pytest.approx(poses[-1, 0], abs=1e-6)
+    assert s_var  # the user's own variables are untouched by the layer
+
+
+def test_undetected_region_is_charged_in_the_program_and_the_claim_covers_the_corridor():
+    und = PoissonUndetected(box(0, -4, 60, 4), 1e-4, radius=RADIUS)
+    perc = static_scene(30.0, undetected=und)
+    region = box(-3, -2, 40, 2)
+    cc = ChanceConstraints(perc, 0.05, undetected=region)
+    poses, _ = user_problem(cc, passes=1)
+    claim = cc.risk(poses)
+    charged = float(und(region))
+    assert cc._cvx["charge"] == pytest.approx(charged)
+    assert claim.allocation["undetected_region_covers"]
+    # The claim is the corridor's own p_uo, which the region's bounds from above.
+    assert 0 < claim.undetected <= charged
+    assert claim.total <= 0.05
+
+
+def test_a_user_planner_joins_the_registry():
+    def mine(perception, risk_budget, *, candidates=None, bound="union", **unused):
+        cc = ChanceConstraints(perception, risk_budget)
+        poses, _ = user_problem(cc, passes=1)
+        return Plan(Trajectory(poses, DT), cc.risk(poses), "ok", risk_budget)
+
+    register_planner("test-user-double-integrator", mine)
+    plan = get_planner("test-user-double-integrator")(static_scene(), 0.01)
+    assert plan.risk.total <= 0.01 and plan.risk.bound == "allocation"
+
+
+# ---------------------------------------------------------------------------------------------
+def test_bad_input_names_the_argument():
+    cc = ChanceConstraints(static_scene(), 0.01)
+    s = cp.Variable(N)
+    with pytest.raises(ValueError, match="x must be affine"):
+        cc.cvxpy(cp.square(s), s, np.zeros(N))
+    with pytest.raises(ValueError, match="y must have the shape"):
+        cc.cvxpy(s, cp.Variable(N + 1), np.zeros(N))
+    with pytest.raises(ValueError, match="x must have shape"):
+        cc.cvxpy(cp.Variable((N, 2)), s, np.zeros(N))
+    with pytest.raises(TypeError, match="x must be a cvxpy Expression"):
+        cc.cvxpy(np.zeros(N), s, np.zeros(N))
+    with pytest.raises(ValueError, match="headings contains NaN"):
+        cc.cvxpy(s, s, np.r_[0.0, np.nan, 0.0, 0.0])
+    with pytest.raises(ValueError, match="headings must have shape"):
+        cc.cvxpy(s, s, np.zeros(N + 1))
+    with pytest.raises(ValueError, match="poses must have shape"):
+        cc.risk(np.zeros((N + 1, 2)))
+    with pytest.raises(ValueError, match="poses contains NaN"):
+        cc.risk(np.full((N + 1, 3), np.nan))
+    with pytest.raises(ValueError, match="risk_budget"):
+        ChanceConstraints(static_scene(), 1.5)
+    with pytest.raises(TypeError, match="footprint"):
+        ChanceConstraints(static_scene(), 0.1, footprint=(4.5, 2.0))
+    with pytest.raises(ValueError, match="undetected"):
+        ChanceConstraints(static_scene(), 0.1, undetected="sometimes")
+    with pytest.raises(ValueError, match="dt must equal"):
+        ChanceConstraints(static_scene(), 0.1, dt=0.1)
+    with pytest.raises(ValueError, match="update needs"):
+        ChanceConstraints(static_scene(), 0.1).update()
+    cc.cvxpy(s, s, np.zeros(N), slots=1)
+    two = Perception([[Detection([14.0, 0.0], np.eye(2), 0.5, t=t),
+                       Detection([15.0, 0.0], np.eye(2), 0.5, t=t)] for t in range(N + 1)],
+                     dt=DT, footprint_radius=RADIUS)
+    with pytest.raises(ValueError, match="slots"):
+        cc.update(two)
+    opti = ca.Opti()
+    xs = opti.variable(N)
+    with pytest.raises(TypeError, match="opti"):
+        cc.casadi(None, xs, xs, xs)
+    with pytest.raises(ValueError, match="same number of elements"):
+        cc.casadi(opti, xs, opti.variable(N + 1), xs)
