@@ -16,7 +16,9 @@ def braking_distances(speed: float, deceleration: float, steps: int, dt: float) 
     t = np.arange(steps + 1) * dt
     t_stop = speed / deceleration if deceleration > 0 else np.inf
     tc = np.minimum(t, t_stop)
-    return speed * tc - 0.5 * deceleration * tc**2
+    # As calperun_plan.trajectories.braking_distances writes it: both factors are >= 0 for
+    # tc <= v / a, so the distance is >= 0 exactly, and the two agree bit for bit.
+    return tc * (speed - 0.5 * deceleration * tc)
 
 
 def braking_speeds(speed: float, deceleration: float, steps: int, dt: float) -> np.ndarray:

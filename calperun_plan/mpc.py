@@ -86,6 +86,7 @@ from calperun_plan.reference import (
     check_dt,
     check_horizon,
     check_initial_speed,
+    guaranteed_budget,
     registry_path,
     undetected_for_bound,
 )
@@ -149,7 +150,7 @@ def _claimed(problem: MPCFrame, pairs, poses):
 
 def plan_mpc(perception, state, reference, risk_budget, horizon: int | None = None,
              dt: float | None = None, settings: MPCSettings | None = None, *,
-             warm_start: Plan | None = None) -> Plan:
+             warm_start: Plan | None = None, guarantee=None) -> Plan:
     """Chance-constrained nonlinear MPC step.
 
     Parameters
@@ -171,6 +172,11 @@ def plan_mpc(perception, state, reference, risk_budget, horizon: int | None = No
     warm_start : Plan, optional
         The previous call's plan (from the same problem size): ipopt starts from its solution
         shifted by one step.
+    guarantee : RiskGuarantee, optional
+        As for :func:`~calperun_plan.speed.optimize_speed`: plan under the internal budget it
+        certifies for ``risk_budget``, brake (status "fallback") when it certifies none;
+        ``info["internal_budget"]`` and ``info["guarantee"]`` say which and why, the plan's
+        ``budget`` stays ``risk_budget``.
 
     Returns
     -------
@@ -218,7 +224,27 @@ def plan_mpc(perception, state, reference, risk_budget, horizon: int | None = No
     state[3] = check_initial_speed(float(state[3]), "state speed", lim.speed, lim.deceleration,
                                    n, dt)
     prev = _check_warm_start(warm_start, n)
+    bound = "union" if settings.undetected == "static" else "boole"
+    internal, why = guaranteed_budget(guarantee, budget, bound, "mpc")
+    if internal is None:
+        problem = MPCFrame(perception, state, reference, n, dt, budget, settings)
+        poses = problem.fallback_poses()
+        pairs = problem.pairs(poses)
+        groups, detected, und, per_step = _claimed(problem, pairs, poses)
+        plan = _make_plan(problem, pairs, poses, groups, detected, und, per_step, "fallback",
+                          None, {"planner": "mpc", "source": "braking", "fallback_reason": why,
+                                 "held_steps": problem.held})
+    else:
+        plan = _plan(perception, state, reference, n, dt, internal, settings, prev, t_start)
+    if guarantee is not None:
+        plan = Plan(plan.trajectory, plan.risk, plan.status, budget,
+                    dict(plan.info, internal_budget=internal, guarantee=why))
+    plan.info["total_time"] = time.perf_counter() - t_start
+    return plan
 
+
+def _plan(perception, state, reference, n, dt, budget, settings, prev, t_start) -> Plan:
+    """The MPC plan under ``budget`` (the requested or the certified internal one)."""
     problem = MPCFrame(perception, state, reference, n, dt, budget, settings)
     info = {"planner": "mpc", "source": "mpc", "held_steps": problem.held, "iterations": 0,
             "solve_time": 0.0, "solver": "ipopt", "setup_time": 0.0}
@@ -303,7 +329,6 @@ def plan_mpc(perception, state, reference, risk_budget, horizon: int | None = No
         info["fallback_reason"] = f"{mpc_reason}; {guide_reason}"
         plan = _make_plan(problem, pairs, poses, groups, detected, und, per_step, "fallback",
                           None, info)
-    plan.info["total_time"] = time.perf_counter() - t_start
     return plan
 
 
@@ -588,7 +613,7 @@ def _guide_infeasibility(problem: MPCFrame, guide: Plan) -> str | None:
 # ---------------------------------------------------------------------------------------------
 def mpc_planner(perception, risk_budget, *, candidates=None, bound: str = "union",
                 reference: Trajectory | None = None, state=None,
-                settings: MPCSettings | None = None, **unused) -> Plan:
+                settings: MPCSettings | None = None, guarantee=None, **unused) -> Plan:
     """Planner-registry entry for :func:`plan_mpc`.
 
     Follows ``reference`` (default: the straightest trajectory of ``candidates``, or a straight
@@ -608,7 +633,8 @@ def mpc_planner(perception, risk_budget, *, candidates=None, bound: str = "union
     if state is None:
         p0 = reference.poses[0]
         state = (p0[0], p0[1], p0[2], float(reference.step_lengths[0] / reference.dt))
-    return plan_mpc(perception, state, reference, risk_budget, horizon, settings=settings)
+    return plan_mpc(perception, state, reference, risk_budget, horizon, settings=settings,
+                    guarantee=guarantee)
 
 
 register_planner("mpc", mpc_planner)

@@ -16,7 +16,7 @@ from scipy.spatial import cKDTree
 
 from calperun_plan.cache import BoundedCache
 from calperun_plan.risk import check_bound, check_timing
-from calperun_plan.trajectories import Trajectory
+from calperun_plan.trajectories import Trajectory, heading_change
 from perception.validation import integer, positive
 
 
@@ -60,7 +60,7 @@ class ReferencePath:
             c = float(np.hypot(*chord))
             if c < 1e-9:
                 continue
-            half = 0.5 * (p1[2] - p0[2])
+            half = 0.5 * float(heading_change(p0[2], p1[2]))  # the shorter way round
             arc = c if abs(half) < 1e-9 else c * half / np.sin(half)
             n = max(int(np.ceil(arc / spacing)), 1)
             f = np.arange(1, n + 1) / n
@@ -292,3 +292,23 @@ def undetected_for_bound(settings, bound: str):
     if check_bound(bound) == "boole" and settings.undetected == "static":
         return replace(settings, undetected="per_step")
     return settings
+
+
+def guaranteed_budget(guarantee, risk_budget: float, bound: str, planner: str):
+    """The budget an optimiser plans under: ``risk_budget`` itself without a guarantee, else
+    the internal budget a fitted :class:`calperun_plan.conformal.RiskGuarantee` certifies for
+    it (None when it certifies none: the optimiser then brakes), with the reason.
+
+    ``bound`` is the optimiser's undetected-object charge in the select planner's terms
+    ("union" for static, "boole" for per step), checked against the guarantee's metadata, as
+    is ``planner`` where the metadata records one.
+    """
+    if guarantee is None:
+        return risk_budget, None
+    from calperun_plan.conformal import check_guarantee
+
+    g = check_guarantee(guarantee, None, bound)
+    fitted = g.metadata.get("planner", planner)
+    if fitted != planner:
+        raise ValueError(f"guarantee was fitted for planner {fitted!r}, not {planner!r}")
+    return g.internal_budget(risk_budget)

@@ -88,6 +88,7 @@ from calperun_plan.reference import (  # noqa: F401  (registry helpers re-export
     check_dt,
     check_horizon,
     check_initial_speed,
+    guaranteed_budget,
     path_poses,
     registry_path,
     straightest,
@@ -287,7 +288,7 @@ class _Evaluator:
 def optimize_speed(perception, path, risk_budget, horizon: int | None = None,
                    dt: float | None = None, limits: SpeedLimits | None = None, *,
                    initial_speed: float | None = None,
-                   settings: SpeedSettings | None = None) -> Plan:
+                   settings: SpeedSettings | None = None, guarantee=None) -> Plan:
     """Fastest speed profile along ``path`` whose collision probability meets ``risk_budget``.
 
     Parameters
@@ -310,6 +311,13 @@ def optimize_speed(perception, path, risk_budget, horizon: int | None = None,
         Current speed along the path, m/s (default: the path's first step speed when it is a
         Trajectory; required for a pose array).
     settings : SpeedSettings, optional
+    guarantee : RiskGuarantee, optional
+        A distribution-free budget map fitted on calibration frames
+        (:mod:`calperun_plan.conformal`), taken as :func:`~calperun_plan.select.select_trajectory`
+        takes it: the profile is planned under the certified internal budget for
+        ``risk_budget``; a budget it does not certify brakes (status "fallback"). The plan's
+        ``budget`` stays ``risk_budget``; ``info["internal_budget"]`` and
+        ``info["guarantee"]`` (why) say what was used.
 
     Returns
     -------
@@ -359,7 +367,31 @@ def optimize_speed(perception, path, risk_budget, horizon: int | None = None,
         initial_speed = default_v0
     v0 = check_initial_speed(initial_speed, "initial_speed", limits.speed, limits.deceleration,
                              n_steps, dt)
+    requested = budget
+    bound = "union" if settings.undetected == "static" else "boole"
+    internal, why = guaranteed_budget(guarantee, budget, bound, "speed")
+    if internal is None:
+        plan = _braking_plan(perception, poses, n_steps, dt, v0, limits, settings, budget, why)
+    else:
+        plan = _optimize(perception, poses, n_steps, dt, v0, limits, settings, internal, t_start)
+    if guarantee is not None:
+        info = dict(plan.info, internal_budget=internal, guarantee=why)
+        plan = Plan(plan.trajectory, plan.risk, plan.status, requested, info)
+    plan.info["total_time"] = time.perf_counter() - t_start
+    return plan
 
+
+def _braking_plan(perception, poses, n_steps, dt, v0, limits, settings, budget, reason) -> Plan:
+    """The braking fallback, when no budget is certified."""
+    frame = SpeedFrame(perception, poses, n_steps, dt, v0, limits, settings, budget)
+    info = {"planner": "speed", "held_steps": frame.held, "n_object_steps": len(frame.pairs),
+            "fallback_reason": reason, "modes": _mode_counts(frame.pairs)}
+    return _make_plan(frame, _Evaluator(frame, perception), _braking_profile(frame), budget,
+                      "fallback", info, allocated=None)
+
+
+def _optimize(perception, poses, n_steps, dt, v0, limits, settings, budget, t_start) -> Plan:
+    """The profile under ``budget`` (the requested or the certified internal one)."""
     frame = SpeedFrame(perception, poses, n_steps, dt, v0, limits, settings, budget)
     evaluator = _Evaluator(frame, perception)
     info = {"planner": "speed", "held_steps": frame.held, "n_object_steps": len(frame.pairs),
@@ -401,7 +433,6 @@ def optimize_speed(perception, path, risk_budget, horizon: int | None = None,
                                        "after the final re-evaluation")
             plan = _make_plan(frame, evaluator, _braking_profile(frame), budget, "fallback",
                               info, allocated=None)
-    plan.info["total_time"] = time.perf_counter() - t_start
     return plan
 
 
@@ -616,7 +647,7 @@ def _make_plan(frame, evaluator, s, budget, status, info, allocated) -> Plan:
 def speed_planner(perception, risk_budget, *, candidates=None, bound: str = "union",
                   path=None, limits: SpeedLimits | None = None,
                   settings: SpeedSettings | None = None, initial_speed: float | None = None,
-                  **unused) -> Plan:
+                  guarantee=None, **unused) -> Plan:
     """Planner-registry entry for :func:`optimize_speed`.
 
     Follows ``path`` (default: the straightest trajectory of ``candidates``, or a straight
@@ -634,7 +665,7 @@ def speed_planner(perception, risk_budget, *, candidates=None, bound: str = "uni
                     else SpeedSettings(footprint=candidates.footprint))
     settings = undetected_for_bound(settings, bound)
     return optimize_speed(perception, path, risk_budget, horizon, limits=limits,
-                          initial_speed=initial_speed, settings=settings)
+                          initial_speed=initial_speed, settings=settings, guarantee=guarantee)
 
 
 register_planner("speed", speed_planner)

@@ -322,10 +322,11 @@ def braking_poses(speed, deceleration, steps, dt, start=(0.0, 0.0, 0.0)) -> np.n
     start = np.asarray(start, dtype=float)
     if start.shape != (3,) or not np.all(np.isfinite(start)):
         raise ValueError(f"start must be a finite pose (x, y, heading), got {start}")
-    s = braking_distances(speed, deceleration, np.arange(steps + 1) * dt)
-    th = start[2]
-    return np.stack([start[0] + s * np.cos(th), start[1] + s * np.sin(th),
-                     np.full_like(s, th)], axis=1)
+    from calperun_plan.braking import straight_braking_poses
+
+    v = positive(speed, "speed", allow_zero=True)
+    a = positive(deceleration, "deceleration")
+    return straight_braking_poses(start, v, a, steps, dt)
 
 
 #: The method paper's per-step turn rates: -0.3 to 0.3 rad in steps of 0.025 (25 values).

@@ -369,3 +369,22 @@ def test_registry_entry_follows_the_straightest_candidate():
         get_planner("mpc")(perc, 0.05, candidates=cs, objective="progress")
     with pytest.raises(ValueError, match="bound must be one of"):
         get_planner("mpc")(perc, 0.05, candidates=cs, bound="max")
+
+
+def test_guarantee_plans_under_the_internal_budget_and_brakes_when_uncertified():
+    from tests.calperun_plan.test_speed import made_guarantee
+
+    perc = static_object(mu=40.0, presence=0.8)
+    state = (0.0, 0.0, 0.0, 10.0)
+    g = made_guarantee()
+    plan = plan_mpc(perc, state, reference(), 0.01, guarantee=g)
+    inner = plan_mpc(perc, state, reference(), 0.004)
+    assert plan.budget == 0.01 and plan.info["internal_budget"] == 0.004
+    assert plan.status == inner.status == "ok"
+    np.testing.assert_allclose(plan.trajectory.poses, inner.trajectory.poses, atol=1e-6)
+    assert plan.risk.total <= 0.004 * (1 + 1e-9)
+    brake = plan_mpc(perc, state, reference(), 0.1, guarantee=g)
+    assert brake.status == "fallback" and brake.trajectory.braking
+    assert "do not certify" in brake.info["guarantee"]
+    with pytest.raises(ValueError, match="planner"):
+        plan_mpc(perc, state, reference(), 0.01, guarantee=made_guarantee(planner="speed"))

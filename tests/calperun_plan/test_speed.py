@@ -463,3 +463,61 @@ def test_registry_path_defaults_and_the_bound_charge():
     assert undetected_for_bound(SpeedSettings(), "union").undetected == "static"
     per_step = SpeedSettings(undetected="per_step")
     assert undetected_for_bound(per_step, "union") is per_step
+
+
+# ---------------------------------------------------------------------------------------------
+def made_guarantee(internal=(0.004, np.nan), bound="union", planner=None):
+    """A RiskGuarantee certifying budget 0.01 with internal budget ``internal[0]`` and not
+    certifying 0.1 (built directly: what the planner does with it is under test)."""
+    from calperun_plan.conformal import RiskGuarantee
+
+    meta = {"bound": bound}
+    if planner is not None:
+        meta["planner"] = planner
+    z = np.zeros(2, dtype=int)
+    return RiskGuarantee(0.1, np.array([0.01, 0.1]), np.array(internal, dtype=float), z, z,
+                         np.array([0.01, 0.5]), np.array([0, 500]), 100,
+                         np.array([0.001, 0.004, 0.01]), np.array([0.001, 0.01]), meta)
+
+
+def test_guarantee_plans_under_the_certified_internal_budget():
+    perc = static_object(mu=40.0, presence=0.8)
+    g = made_guarantee()
+    plan = optimize_speed(perc, straight(), 0.01, guarantee=g)
+    inner = optimize_speed(perc, straight(), 0.004)
+    assert plan.status == "ok" and plan.budget == 0.01
+    assert plan.info["internal_budget"] == 0.004
+    assert "certified internal budget" in plan.info["guarantee"]
+    np.testing.assert_allclose(plan.info["arc_positions"], inner.info["arc_positions"])
+    assert plan.risk.total == pytest.approx(inner.risk.total)
+    # An uncertified budget brakes, saying why.
+    brake = optimize_speed(perc, straight(), 0.1, guarantee=g)
+    assert brake.status == "fallback" and brake.info["internal_budget"] is None
+    assert "do not certify" in brake.info["guarantee"]
+    assert brake.info["fallback_reason"] == brake.info["guarantee"]
+    np.testing.assert_allclose(brake.info["speeds"][0], 10.0 - 6.0 * 0.25)
+
+
+def test_guarantee_of_another_bound_or_planner_or_type_is_refused():
+    perc = static_object()
+    with pytest.raises(ValueError, match="bound"):
+        optimize_speed(perc, straight(), 0.01, guarantee=made_guarantee(bound="boole"))
+    with pytest.raises(ValueError, match="planner"):
+        optimize_speed(perc, straight(), 0.01, guarantee=made_guarantee(planner="select"))
+    with pytest.raises(TypeError, match="guarantee"):
+        optimize_speed(perc, straight(), 0.01, guarantee={"internal": 0.01})
+
+
+def test_reference_path_heading_crossing_pi_is_the_same_path_as_unwrapped():
+    # Driving towards -x and turning left through heading pi: logged headings wrap from
+    # +3.1 to -3.1. The path must be the one of the unwrapped headings, not a loop.
+    poses = constant_turn_poses(8.0, 0.05, 8, 0.5, start=(0.0, 0.0, np.pi - 0.12))
+    wrapped = poses.copy()
+    wrapped[:, 2] = np.angle(np.exp(1j * poses[:, 2]))
+    assert np.any(wrapped[:, 2] < 0) and np.any(wrapped[:, 2] > 0)
+    a, b = ReferencePath(poses, 40.0), ReferencePath(wrapped, 40.0)
+    np.testing.assert_allclose(b.s, a.s, atol=1e-9)
+    np.testing.assert_allclose(b.xy, a.xy, atol=1e-9)
+    np.testing.assert_allclose(np.angle(np.exp(1j * (b.heading - a.heading))), 0.0, atol=1e-9)
+    # ... and it passes through the logged positions, 4 m of arc apart (CTRV steps).
+    np.testing.assert_allclose(b.pose(4.0 * np.arange(9))[:, :2], poses[:, :2], atol=1e-3)
