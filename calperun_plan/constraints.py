@@ -52,9 +52,11 @@ solution when it is not.
 that returns ``Plan(trajectory, cc.risk(poses), status, risk_budget, info)`` (braking with
 status "fallback" when the claim misses the budget) and call
 ``calperun_plan.plan.register_planner("mine", planner)``; then
-``evaluate_logs(..., planner="mine")`` and ``calperun sweep/validate --planner mine`` (with
-the module imported, e.g. through ``--planner-module``) judge it against logged truth like the
-built-in planners. ``examples/your_own_planner.py`` is a complete lane change.
+``evaluate_logs(..., planner="mine")`` judges it against logged truth like the built-in
+planners, and so does ``calperun sweep/validate --planner mine`` run in the process that
+registered it (``calperun_plan.cli.main([...])``: the command line lists the planners
+registered when it parses its arguments). ``examples/your_own_planner.py`` is a complete
+lane change.
 """
 
 from __future__ import annotations
@@ -313,18 +315,28 @@ class ChanceConstraints:
             return None
         return np.column_stack([np.ravel(vx), np.ravel(vy)])
 
-    def update(self, perception=None, *, headings=None, guess=None, start=None):
+    def update(self, perception=None, *, risk_budget=None, headings=None, guess=None,
+               start=None):
         """Refill the parameters of the cvxpy constraints built by :meth:`cvxpy` for a new
-        perception and/or linearisation (the problem is not rebuilt)."""
+        perception, budget and/or linearisation (the problem is not rebuilt: DPP).
+
+        ``perception`` must have the same dt; ``headings``, ``start`` default to the last
+        ones; ``guess`` as in :meth:`cvxpy` (default: none, directions along the headings or
+        from the start pose).
+        """
         if self._cvx is None:
             raise ValueError("update needs constraints built by cvxpy() first")
         if perception is not None:
-            self._set_perception(perception, None)
+            self._set_perception(perception, self.dt)
+        if risk_budget is not None:
+            self.budget = check_budget(risk_budget)
         c = self._cvx
         if headings is None:
             headings = c["headings"]
         headings = finite_array(headings, "headings", shape=(c["n"],))
-        self._fill(headings, guess, c["start"] if start is None else start, None)
+        if start is not None:
+            c["start"] = start
+        self._fill(headings, guess, c["start"], None)
 
     def _fill(self, headings, guess, start, values):
         c = self._cvx

@@ -150,6 +150,23 @@ def test_validate_against_logs(tmp_path, capsys):
     assert_png(tmp_path / "reliability_boole.png")
 
 
+def test_your_own_planner(tmp_path, capsys):
+    example = load("your_own_planner")
+    out = tmp_path / "summary.json"
+    assert example.main(["--quick", "--out", str(out)]) == 0
+    assert "collision rate" in capsys.readouterr().out
+    from calperun_plan.plan import planner_names
+
+    assert example.NAME in planner_names()
+    doc = json.loads(out.read_text())
+    assert doc["frame"]["status"] == "ok" and doc["frame"]["risk"] <= 0.05
+    for row in doc["sweep"]:
+        assert is_probability(row["collision_rate"]) and is_probability(row["fallback_rate"])
+        # Every plan the user's planner calls ok meets its budget by its exact claim.
+        assert row["max_claimed_ok"] <= row["budget"] + 1e-9
+        assert row["mean_progress"] > 0
+
+
 # ------------------------------------------------------------------------------------------------
 @pytest.mark.parametrize(("name", "argv"), [
     ("quickstart", ["--budget", "1.5"]),
