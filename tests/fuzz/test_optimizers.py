@@ -241,3 +241,43 @@ def test_bounded_cache_keeps_the_most_recently_used():
     assert built == ["a", "b", "c"]
     with pytest.raises(ValueError, match="maxsize"):
         BoundedCache(0)
+
+
+# ---------------------------------------------------------------------------------------------
+# The public constraints layer in a user's problem: the program's own risk bound covers the
+# exact claim, and a verified solution meets the budget, on arbitrary scenes.
+@FUZZ
+@given(st.lists(st.tuples(st.floats(3.0, 30.0), st.floats(-6.0, 6.0), st.floats(0.2, 2.0),
+                          st.floats(0.05, 1.0), st.floats(-1.5, 1.5)), min_size=1, max_size=4),
+       st.floats(-1.0, 1.0), st.sampled_from([1e-3, 0.01, 0.1]))
+def test_constraints_layer_risk_expression_bounds_the_exact_claim(objects, lane, budget):
+    import cvxpy as cp
+
+    from calperun_plan.constraints import ChanceConstraints
+
+    n, dt, v0 = 4, 0.5, 5.0
+    per_t = [[Detection([x, y + vy * dt * t], np.diag([sd**2, (0.5 * sd)**2]), p, t=t,
+                        track_id=i) for i, (x, y, sd, p, vy) in enumerate(objects)]
+             for t in range(n + 1)]
+    perc = Perception(per_t, dt=dt, footprint_radius=0.25)
+    cc = ChanceConstraints(perc, budget)
+    s, a = cp.Variable(n), cp.Variable(n)
+    v = v0 + dt * cp.cumsum(a)
+    cons = [a >= -6.0, a <= 2.5, v >= 0, s[0] == v0 * dt + 0.5 * dt**2 * a[0]]
+    cons += [s[k] == s[k - 1] + dt * v[k - 1] + 0.5 * dt**2 * a[k] for k in range(1, n)]
+    cons += cc.cvxpy(s, lane + 0 * s, np.zeros(n), start=(0.0, lane, 0.0),
+                     guess=np.column_stack([v0 * dt * np.arange(n + 1) / 4,
+                                            np.full(n + 1, lane), np.zeros(n + 1)]))
+    problem = cp.Problem(cp.Maximize(s[n - 1]), cons)
+    assert problem.is_dpp()
+    problem.solve(solver=cp.CLARABEL)
+    if problem.status != cp.OPTIMAL:
+        return  # e.g. an object under the nose: no plan meets the budget
+    poses = np.column_stack([np.r_[0.0, s.value], np.full(n + 1, lane), np.zeros(n + 1)])
+    claim = cc.risk(poses)
+    assert 0.0 <= claim.total <= 1.0
+    assert claim.per_step.sum() == pytest.approx(claim.total, abs=1e-9)
+    # Straight motion: the swept area is the hull of the two footprints the program keeps in
+    # its halfspaces, and its chords lie above the tail, so its bound covers the claim.
+    assert claim.total <= float(cc.risk_expression.value) + 1e-7
+    assert claim.total <= budget * (1 + 1e-6)
