@@ -77,6 +77,7 @@ from calperun_plan.chance import (
 from calperun_plan.plan import Risk
 from calperun_plan.swept import swept_prefixes, swept_steps
 from calperun_plan.trajectories import Footprint
+from calperun_plan.tube import step_undetected
 from perception.regions import RegionSet
 from perception.validation import finite_array
 
@@ -406,8 +407,7 @@ class ChanceConstraints:
         fp = self.footprint
         perc = self.perception
         if self.undetected == "per_step":
-            per = np.array([float(perc.undetected(region, min(k, perc.n_timesteps - 1)))
-                            for k, region in enumerate(swept_steps(poses, fp), start=1)])
+            per = step_undetected(perc, poses, fp)
             return float(per.sum()), per
         prefixes = swept_prefixes(poses, fp)
         vals = np.maximum.accumulate(np.asarray(perc.undetected(RegionSet(prefixes), 0),

@@ -93,8 +93,9 @@ from calperun_plan.reference import (
 from calperun_plan.risk import check_bound
 from calperun_plan.speed import SpeedLimits, SpeedSettings, optimize_speed
 from calperun_plan.speed_program import capacity
-from calperun_plan.swept import swept_steps, swept_union
+from calperun_plan.swept import swept_union
 from calperun_plan.trajectories import Trajectory
+from calperun_plan.tube import step_undetected
 from perception.validation import finite_array
 
 
@@ -141,9 +142,7 @@ def _claimed(problem: MPCFrame, pairs, poses):
             und_steps = (shares * (und_total / total_knots) if total_knots > 0
                          else np.eye(1, n)[0] * und_total)
         else:
-            for k, region in enumerate(swept_steps(poses, fp), start=1):
-                t = min(k, problem.perception.n_timesteps - 1)
-                und_steps[k - 1] = float(problem.perception.undetected(region, t))
+            und_steps = step_undetected(problem.perception, poses, fp)
             und_total = float(und_steps.sum())
     return groups, detected, und_total, und_steps
 

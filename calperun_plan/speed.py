@@ -97,9 +97,11 @@ from calperun_plan.reference import (  # noqa: F401  (registry helpers re-export
 from calperun_plan.risk import check_bound
 from calperun_plan.speed_events import SpeedFrame, ahead_groups, constant_groups
 from calperun_plan.speed_program import capacity, speed_program
-from calperun_plan.swept import swept_steps
 from calperun_plan.trajectories import Footprint, Trajectory
-from calperun_plan.tube import stop_corridors  # noqa: F401  (public helper re-exported)
+from calperun_plan.tube import (
+    step_undetected,
+    stop_corridors,  # noqa: F401  (public helper re-exported)
+)
 from perception.validation import positive
 
 UNDETECTED_MODES = ("static", "per_step")
@@ -275,11 +277,11 @@ class _Evaluator:
             shares = np.diff(knots)
             shares[0] += knots[0]
             return total, shares * (total / knots[-1] if knots[-1] > 0 else 0.0)
-        per = np.zeros(n)
-        for k, region in enumerate(swept_steps(trajectory.poses, fp), start=1):
-            t = min(k, self.perception.n_timesteps - 1)
-            per[k - 1] = min(float(self.perception.undetected(region, t)),
-                             float(f.tube.bound(float(s[k - 1]), t)))
+        # Per step the smaller of two valid bounds: the step's swept area, the tube's knots.
+        last = self.perception.n_timesteps - 1
+        per = np.minimum(step_undetected(self.perception, trajectory.poses, fp),
+                         [float(f.tube.bound(float(s[k - 1]), min(k, last)))
+                          for k in range(1, n + 1)])
         return float(per.sum()), per
 
 

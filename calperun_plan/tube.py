@@ -139,3 +139,11 @@ def undetected_tube(perception, path, start: float, length: float, footprint: Fo
     values = np.stack([np.maximum.accumulate(np.asarray(perception.undetected(region_set, t),
                                                         dtype=float)) for t in timesteps])
     return UndetectedTube(stops, float(step), timesteps, values, tuple(regions))
+
+
+def step_undetected(perception, poses, footprint: Footprint) -> np.ndarray:
+    """``p_uo`` of the area swept in each step k = 1..N at timestep k (the last one held),
+    (N,): the per-step undetected-object charge every planner claims for ``"per_step"``."""
+    last = perception.n_timesteps - 1
+    return np.array([float(perception.undetected(region, min(k, last)))
+                     for k, region in enumerate(swept_steps(poses, footprint), start=1)])

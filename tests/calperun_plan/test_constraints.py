@@ -49,7 +49,9 @@ def user_problem(cc, v0=V0, lane=0.0, passes=3):
     best = None
     for _ in range(passes):
         problem.solve(solver=cp.CLARABEL)
-        assert problem.status == cp.OPTIMAL
+        if problem.status != cp.OPTIMAL:
+            # E.g. the corridor's undetected charge at the last solution leaves no room.
+            break
         poses = np.column_stack([np.r_[0.0, s.value], np.full(N + 1, lane), np.zeros(N + 1)])
         if cc.risk(poses).total <= cc.budget * (1 + 1e-9):
             best = poses
@@ -70,6 +72,7 @@ def test_user_cvxpy_problem_hits_the_closed_form_and_the_built_in_optimiser(budg
     perc = static_scene(mu, sd, p)
     cc = ChanceConstraints(perc, budget)
     poses, problem = user_problem(cc, passes=1)
+    assert problem.status == cp.OPTIMAL
     exact = mu - FOOT.length / 2 - RADIUS - sd * stats.norm.isf(budget / p)
     loss = sd * cc.tail_bound.max_tightening_loss
     assert exact - loss - 1e-6 <= poses[-1, 0] <= exact + 1e-6
@@ -133,10 +136,11 @@ def test_monte_carlo_certifies_the_claim_on_random_scenes():
     rng = np.random.default_rng(7)
     n_worlds = 20_000
     checked = 0
-    for _ in range(6):
+    for i in range(6):
         perc, und = random_scene(rng)
         budget = float(rng.choice([0.01, 0.05, 0.1]))
-        cc = ChanceConstraints(perc, budget)
+        # Both undetected charges: static (exact for this Poisson field) and per step (Boole).
+        cc = ChanceConstraints(perc, budget, undetected=("static", "per_step")[i % 2])
         poses, _ = user_problem(cc, lane=float(rng.uniform(-0.5, 0.5)), passes=2)
         if poses is None:
             continue
