@@ -242,7 +242,8 @@ class ChanceConstraints:
         Returns
         -------
         list of cvxpy Constraint
-            Also kept: :attr:`risk_expression`, :attr:`tightenings`.
+            Also kept: :attr:`risk_expression`, :attr:`tightenings`. One formulation per
+            instance: calling this again replaces what :meth:`update` refills.
 
         Raises
         ------
