@@ -1,0 +1,82 @@
+"""The constraints layer's DPP re-solve against building the user's problem afresh.
+
+A user's double integrator (N = 4) with :class:`calperun_plan.constraints.ChanceConstraints`
+on random scenes of one to three tracked pedestrians: per scene, (a) build the problem and
+solve it, (b) refill the problem built once (``cc.update``) and re-solve. Both give the same
+optimum (checked); reported are medians over all repeats, in one process, and their ratio.
+
+Run::
+
+    python benchmarks/constraints_layer.py [--scenes 15] [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+# Run as a script, this file's folder comes first on sys.path and the sibling benchmark named
+# perception.py would shadow the package.
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+
+import cvxpy as cp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from calperun_plan.constraints import ChanceConstraints  # noqa: E402
+from perception import Detection, Perception  # noqa: E402
+
+N, DT, V0 = 4, 0.5, 6.0
+
+
+def scene(rng) -> Perception:
+    tracks = [(rng.uniform(8, 25), rng.uniform(-5, 5), rng.uniform(-1.5, 1.5),
+               np.diag(rng.uniform(0.1, 2.0, size=2)), rng.uniform(0.3, 1.0))
+              for _ in range(int(rng.integers(1, 4)))]
+    per_t = [[Detection([x, y + vy * DT * t], cov * (1 + 0.1 * t), p, t=t, track_id=i)
+              for i, (x, y, vy, cov, p) in enumerate(tracks)] for t in range(N + 1)]
+    return Perception(per_t, dt=DT)
+
+
+def build(perc):
+    cc = ChanceConstraints(perc, 0.05)
+    s, a = cp.Variable(N), cp.Variable(N)
+    v = V0 + DT * cp.cumsum(a)
+    cons = [a >= -6, a <= 2.5, v >= 0, s[0] == V0 * DT + 0.5 * DT**2 * a[0]]
+    cons += [s[k] == s[k - 1] + DT * v[k - 1] + 0.5 * DT**2 * a[k] for k in range(1, N)]
+    cons += cc.cvxpy(s, 0 * s, np.zeros(N), start=(0.0, 0.0, 0.0), slots=4)
+    return cc, cp.Problem(cp.Maximize(s[N - 1]), cons)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--scenes", type=int, default=15)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args(argv)
+    rng = np.random.default_rng(0)
+    scenes = [scene(rng) for _ in range(args.scenes)]
+    cc, problem = build(scenes[0])
+    problem.solve(solver=cp.CLARABEL)  # compile once
+    fresh, reuse = [], []
+    for _ in range(args.repeats):
+        for perc in scenes:
+            t = time.perf_counter()
+            _, other = build(perc)
+            other.solve(solver=cp.CLARABEL)
+            fresh.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            cc.update(perc)
+            problem.solve(solver=cp.CLARABEL)
+            reuse.append(time.perf_counter() - t)
+            if other.status == cp.OPTIMAL:
+                assert abs(problem.value - other.value) < 1e-6, (problem.value, other.value)
+    f, r = np.median(fresh), np.median(reuse)
+    print(f"median over {len(fresh)}: build + solve {1e3 * f:.1f} ms, update + re-solve "
+          f"{1e3 * r:.1f} ms, ratio {f / r:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
