@@ -4,7 +4,9 @@ The pipeline, one module per step::
 
     grid.py          BEVGrid: probabilities and ego-frame geometry
     detect.py        centres + weighted Gaussian mixture -> Detection list
-    detection.py     Detection (location, presence, mask, extent, track) and Extent
+    classes.py       ObjectClass: PEDESTRIAN, VEHICLE (sizes, thresholds, footprint model)
+    detection.py     Detection (location, presence, mask, extent, track, class) and Extent
+    boxes.py         BoxExtent: oriented-box footprints and their exact overlap
     regions.py       polygons -> cell sums and exact Gaussian masses
     occupancy.py     overlap, undetected probability, region occupancy query (ROQ)
     interface.py     Perception (the one object a planner sees) and perceive()
@@ -21,6 +23,8 @@ The calibration, data and plotting layers are imported on first use.
 
 import importlib
 
+from perception.boxes import BoxExtent
+from perception.classes import PEDESTRIAN, VEHICLE, ObjectClass
 from perception.detect import detect_objects, find_centres, fit_weighted_gmm
 from perception.detection import PEDESTRIAN_RADIUS, Detection, Extent
 from perception.grid import BEVGrid
@@ -42,13 +46,17 @@ _LAZY = {
 
 __all__ = [
     "BEVGrid",
+    "BoxExtent",
     "Detection",
     "Extent",
     "GridUndetected",
+    "ObjectClass",
     "OccupancyQuery",
+    "PEDESTRIAN",
     "PEDESTRIAN_RADIUS",
     "Perception",
     "RegionSet",
+    "VEHICLE",
     "cell_mask",
     "detect_objects",
     "find_centres",

@@ -14,6 +14,8 @@ Pipeline per timestep:
 3. **Mask and presence**: the cells whose centres lie inside a component's ``mask_mass``
    iso-contour (Mahalanobis² <= chi²₂ quantile) form its mask; the presence score is the sum of
    the probabilities in the mask divided by the expected object size in cells.
+4. **Box** (classes with box footprints, e.g. vehicles): the heading, length and width of an
+   oriented box from the second moments of the component's mass (:func:`box_from_blob`).
 """
 
 from __future__ import annotations
@@ -23,6 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from perception.boxes import BoxExtent
+from perception.classes import object_class as as_object_class
 from perception.detection import Detection
 from perception.grid import BEVGrid, as_numpy
 from perception.validation import finite_array, integer, positive, probability, real_number
@@ -410,10 +414,65 @@ def gaussian_cell_mask(shape, mean, cov, threshold: float) -> np.ndarray:
     return mask
 
 
+#: Largest heading standard deviation reported for a box (radians). A round blob says nothing
+#: about the heading; at 2 rad the wrapped normal over the period π is uniform within 1e-4.
+MAX_HEADING_SD = 2.0
+
+
+def box_from_blob(cov, mass: float, resolution: float, blur_sd: float = 0.0) -> BoxExtent:
+    """An oriented box from the second moments of a blob's mass.
+
+    A uniform box of side L has variance L²/12 along that side. The blob is taken to be the
+    box, blurred by an isotropic Gaussian of ``blur_sd`` metres and binned into cells of
+    ``resolution`` metres (each cell holding the mass over its area), so each eigenvalue λ of
+    the mass covariance is ``L²/12 + blur_sd² + resolution²/12`` (the last term Sheppard's
+    binning correction), and ``L = sqrt(12 (λ - blur_sd²) - resolution²)``. Sides come out no
+    smaller than one cell (what a grid can resolve).
+
+    The heading is the axis of the larger eigenvalue, in (-π/2, π/2]: a blob's moments cannot
+    tell front from back. Its standard deviation is the asymptotic one of the principal axis
+    of n samples of a 2-D distribution, ``sqrt(λ1 λ2 / n) / (λ1 - λ2)`` with the blob's mass
+    (in cells) as n, capped at :data:`MAX_HEADING_SD`: a heuristic that grows as the blob
+    turns round and is for the calibration to correct.
+
+    Parameters
+    ----------
+    cov : ndarray of shape (2, 2)
+        Mass covariance in square metres (the fitted component's covariance).
+    mass : float
+        The blob's mass in cells (> 0).
+    resolution : float
+        Cell side in metres.
+    blur_sd : float, default=0.0
+        Standard deviation of the blur the segmentation adds to a footprint, metres.
+
+    Returns
+    -------
+    BoxExtent
+    """
+    evals, evecs = np.linalg.eigh(np.asarray(cov, dtype=float))
+    lam2, lam1 = float(evals[0]), float(evals[1])
+    axis = evecs[:, 1]
+    heading = float(np.arctan2(axis[1], axis[0]))
+    if heading <= -np.pi / 2:
+        heading += np.pi
+    elif heading > np.pi / 2:
+        heading -= np.pi
+
+    def side(lam):
+        return float(np.sqrt(max(12.0 * (lam - blur_sd**2) - resolution**2, resolution**2)))
+
+    gap = lam1 - lam2
+    n = max(float(mass), 1.0)
+    sd = MAX_HEADING_SD if gap <= 0 else min(np.sqrt(lam1 * lam2 / n) / gap, MAX_HEADING_SD)
+    return BoxExtent(side(lam1), side(lam2), heading, sd)
+
+
 def detect_objects(grid: BEVGrid, t: int = 0, centres=None, *, centre_threshold: float = 0.1,
                    samples_per_unit: float = 100, expected_size: float = 5.0,
                    mask_mass: float = 0.99, support: str = "connected", tol: float = 1e-3,
-                   max_iter: int = 100, reg_covar: float = 1e-6) -> list[Detection]:
+                   max_iter: int = 100, reg_covar: float = 1e-6,
+                   object_class="pedestrian", box_blur: float = 0.0) -> list[Detection]:
     """Detect objects in one timestep of a BEV segmentation.
 
     Parameters
@@ -443,6 +502,14 @@ def detect_objects(grid: BEVGrid, t: int = 0, centres=None, *, centre_threshold:
     tol, max_iter, reg_covar : float, int, float
         EM settings, scikit-learn's defaults: ``tol >= 0``, an integer ``max_iter >= 1``,
         ``reg_covar >= 0``.
+    object_class : ObjectClass or str, default="pedestrian"
+        Class of the grid's objects: each detection carries its name, and a class with box
+        footprints (``perception.VEHICLE``) gets a :class:`~perception.boxes.BoxExtent` per
+        detection from :func:`box_from_blob`. The sizes above are not taken from it (see
+        :func:`perception.perceive`, which does).
+    box_blur : float, default=0.0
+        Blur (standard deviation, metres) the segmentation adds to a footprint, removed from
+        the box sizes.
 
     Returns
     -------
@@ -462,6 +529,8 @@ def detect_objects(grid: BEVGrid, t: int = 0, centres=None, *, centre_threshold:
     if support not in SUPPORTS:
         raise ValueError(f"support must be one of {SUPPORTS}, got {support!r}")
     tol, max_iter, reg_covar = _em_settings(tol, max_iter, reg_covar)
+    cls = as_object_class(object_class)
+    box_blur = positive(box_blur, "box_blur", allow_zero=True)
     probs = grid.probs[t]
     heat = probs if centres is None else _centre_frame(centres, grid, t)
 
@@ -482,8 +551,12 @@ def detect_objects(grid: BEVGrid, t: int = 0, centres=None, *, centre_threshold:
     detections = []
     for k in range(len(peaks)):
         mask = gaussian_cell_mask(grid.shape, fit.means[k], fit.covariances[k], threshold)
-        presence = float(probs[mask].sum(dtype=np.float64)) / expected_size
-        detections.append(Detection._from_fit(means_m[k], covs_m[k], presence, mask, t))
+        mass = float(probs[mask].sum(dtype=np.float64))
+        extent = None
+        if cls.footprint == "box":
+            extent = box_from_blob(covs_m[k], mass, grid.resolution, box_blur)
+        detections.append(Detection._from_fit(means_m[k], covs_m[k], mass / expected_size, mask,
+                                              t, extent, cls.name))
     return detections
 
 

@@ -2,7 +2,8 @@
 
 A :class:`Detection` carries the four kinds of object uncertainty of the method paper (§3):
 presence (``presence``), location (``mean``/``cov``, a Gaussian over the object's centre), shape
-(``extent``, a distribution over disc footprints) and trajectory (a detection at ``t > 0`` is the
+(``extent``, a distribution over disc footprints, or an oriented box with an uncertain heading,
+:class:`~perception.boxes.BoxExtent`) and trajectory (a detection at ``t > 0`` is the
 object's predicted location at that future timestep, so one object's trajectory is the sequence of
 its detections over ``t``).
 """
@@ -14,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from perception.boxes import BoxExtent
 from perception.gaussian import regularise_covariance
 from perception.validation import finite_array, positive, real_number
 
@@ -80,11 +82,14 @@ class Detection:
         Grid cells inside the detection's 99% iso-contour (None for synthetic detections).
     t : int, default=0
         Timestep the detection belongs to (0 = now, t > 0 = predicted location).
-    extent : Extent, optional
-        Footprint distribution; None means "use the footprint radius given to the query".
+    extent : Extent or BoxExtent, optional
+        Footprint: a distribution over discs, or an oriented box (vehicles); None means "use
+        the footprint radius given to the query".
     track_id : int, optional
         Identity of the object across timesteps: detections of one object at different t share
         it (a trajectory). None when the detector gives no association.
+    object_class : str, default="pedestrian"
+        Name of the object's class (:mod:`perception.classes`).
     """
 
     mean: np.ndarray
@@ -92,8 +97,9 @@ class Detection:
     presence: float
     mask: np.ndarray | None = field(default=None, repr=False)
     t: int = 0
-    extent: Extent | None = None
+    extent: Extent | BoxExtent | None = None
     track_id: int | None = None
+    object_class: str = "pedestrian"
 
     def __post_init__(self):
         mean = finite_array(self.mean, "mean", shape=(2,))
@@ -108,15 +114,20 @@ class Detection:
             object.__setattr__(self, "mask", mask)
         if isinstance(self.t, bool) or int(self.t) != self.t or self.t < 0:
             raise ValueError(f"t must be a non-negative integer, got {self.t!r}")
-        if self.extent is not None and not isinstance(self.extent, Extent):
-            raise ValueError(f"extent must be an Extent, got {type(self.extent).__name__}")
+        if self.extent is not None and not isinstance(self.extent, Extent | BoxExtent):
+            raise ValueError(f"extent must be an Extent or a BoxExtent, "
+                             f"got {type(self.extent).__name__}")
+        if not isinstance(self.object_class, str) or not self.object_class:
+            raise ValueError(f"object_class must be a non-empty class name, "
+                             f"got {self.object_class!r}")
         object.__setattr__(self, "mean", mean)
         object.__setattr__(self, "cov", cov)
         object.__setattr__(self, "presence", presence)
         object.__setattr__(self, "t", int(self.t))
 
     @classmethod
-    def _from_fit(cls, mean, cov, presence, mask, t) -> Detection:
+    def _from_fit(cls, mean, cov, presence, mask, t, extent=None,
+                  object_class: str = "pedestrian") -> Detection:
         """Construct without re-validating what the detector computed itself (hot path).
 
         Only the covariance goes through the floor (a scalar check, nearly free), so that the
@@ -132,7 +143,8 @@ class Detection:
                              "resolution overflow float64 when squared?") from exc
         d = object.__new__(cls)
         for name, value in (("mean", mean), ("cov", cov), ("presence", float(presence)),
-                            ("mask", mask), ("t", int(t)), ("extent", None), ("track_id", None)):
+                            ("mask", mask), ("t", int(t)), ("extent", extent), ("track_id", None),
+                            ("object_class", object_class)):
             object.__setattr__(d, name, value)
         return d
 
@@ -145,5 +157,6 @@ class Detection:
         sd = np.sqrt(np.diag(self.cov))
         return (
             f"Detection(t={self.t}, mean=({self.mean[0]:.2f}, {self.mean[1]:.2f}) m, "
-            f"sd=({sd[0]:.2f}, {sd[1]:.2f}) m, presence={self.presence:.3f})"
+            f"sd=({sd[0]:.2f}, {sd[1]:.2f}) m, presence={self.presence:.3f}"
+            + ("" if self.object_class == "pedestrian" else f", {self.object_class}") + ")"
         )

@@ -7,12 +7,14 @@ It answers three questions per timestep t (0 = now, t > 0 = predicted):
 * ``occupancy(region, t)`` — the region occupancy query (ROQ), the probability the region is
   not free.
 
-Build one from a BEV grid with :func:`perceive`, or directly from detections with
-:meth:`Perception.from_detections` (for planners tested on synthetic worlds).
+Build one from a BEV grid with :func:`perceive` (one object class per grid), or directly from
+detections with :meth:`Perception.from_detections` (for planners tested on synthetic worlds);
+:meth:`Perception.merge` combines the Perceptions of several classes into one.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import weakref
 from collections.abc import Callable, Sequence
@@ -20,8 +22,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from perception.classes import PEDESTRIAN, ObjectClass
+from perception.classes import object_class as as_object_class
 from perception.detect import detect_objects
-from perception.detection import PEDESTRIAN_RADIUS, Detection
+from perception.detection import PEDESTRIAN_RADIUS, Detection, Extent
 from perception.grid import BEVGrid
 from perception.occupancy import (
     _check_detections,
@@ -138,10 +142,14 @@ class Perception:
         Disc footprint (metres) of detections that carry no ``extent``.
     grid : BEVGrid, optional
         The grid the detections came from, when there is one.
+    object_class : ObjectClass or str, optional
+        The class this Perception is about (:func:`perceive` sets it); None for detections of
+        any class.
     """
 
     def __init__(self, detections_per_timestep, undetected=None, *, dt: float = 0.5,
-                 footprint_radius: float = PEDESTRIAN_RADIUS, grid: BEVGrid | None = None):
+                 footprint_radius: float = PEDESTRIAN_RADIUS, grid: BEVGrid | None = None,
+                 object_class: ObjectClass | str | None = None):
         if isinstance(detections_per_timestep, Detection) or not isinstance(
             detections_per_timestep, Sequence
         ):
@@ -168,14 +176,18 @@ class Perception:
         self.dt = positive(dt, "dt")
         self.footprint_radius = positive(footprint_radius, "footprint_radius", allow_zero=True)
         self.grid = grid
+        self.object_class = None if object_class is None else as_object_class(object_class).name
+        self._parts: tuple[Perception, ...] = ()
         self._prepared: dict[int, tuple] = {}
         self._overlaps: dict[int, dict] = {}
 
     @classmethod
     def from_detections(cls, detections_per_timestep, undetected=None, *, dt: float = 0.5,
-                        footprint_radius: float = PEDESTRIAN_RADIUS) -> Perception:
+                        footprint_radius: float = PEDESTRIAN_RADIUS,
+                        object_class: ObjectClass | str | None = None) -> Perception:
         """A Perception from known detections, e.g. a synthetic world for planner tests."""
-        return cls(detections_per_timestep, undetected, dt=dt, footprint_radius=footprint_radius)
+        return cls(detections_per_timestep, undetected, dt=dt, footprint_radius=footprint_radius,
+                   object_class=object_class)
 
     # ----------------------------------------------------------------------------------------
     @property
@@ -187,15 +199,125 @@ class Perception:
         """Validate a timestep index, raising ``ValueError`` naming ``t``."""
         return index(t, "t", self.n_timesteps)
 
-    def objects(self, t: int = 0) -> list[Detection]:
-        """Detected objects at timestep ``t``."""
-        return list(self._detections[self.check_t(t)])
+    @property
+    def parts(self) -> tuple[Perception, ...]:
+        """The per-class Perceptions a :meth:`merge` combined (empty for any other)."""
+        return self._parts
 
-    def undetected(self, region, t: int = 0):
-        """Probability of undetected objects in ``region`` (a float, or an array for many)."""
+    @classmethod
+    def merge(cls, perceptions: Sequence[Perception]) -> Perception:
+        """One Perception over several object classes, each class independent of the others.
+
+        ``objects(t)`` lists every class's detections; ``undetected`` and ``occupancy``
+        combine the classes as independent, ``1 - prod_c (1 - p_c)``, which is what the ROQ
+        of all detections together with the combined undetected probability gives.
+
+        Parameters
+        ----------
+        perceptions : sequence of Perception
+            One per class (a class may appear more than once: they are combined all the same),
+            with equal ``n_timesteps`` and ``dt``. A detection without an ``extent`` keeps its
+            own Perception's ``footprint_radius`` (as an explicit disc extent where the radii
+            differ).
+
+        Returns
+        -------
+        Perception
+            Its ``grid`` is None and ``parts`` holds ``perceptions``.
+
+        Raises
+        ------
+        TypeError
+            When ``perceptions`` is not a sequence of Perception (naming the element).
+        ValueError
+            When it is empty or the timesteps or ``dt`` differ.
+        """
+        if isinstance(perceptions, Perception) or not isinstance(perceptions, Sequence):
+            raise TypeError("perceptions must be a sequence of Perception, "
+                            f"got {type(perceptions).__name__}")
+        perceptions = list(perceptions)
+        if not perceptions:
+            raise ValueError("perceptions must hold at least one Perception")
+        for i, p in enumerate(perceptions):
+            if not isinstance(p, Perception):
+                raise TypeError(f"perceptions[{i}] must be a Perception, got {type(p).__name__}")
+        first = perceptions[0]
+        for i, p in enumerate(perceptions[1:], 1):
+            if p.n_timesteps != first.n_timesteps:
+                raise ValueError(f"perceptions[{i}] has {p.n_timesteps} timesteps, "
+                                 f"perceptions[0] has {first.n_timesteps}")
+            if p.dt != first.dt:
+                raise ValueError(f"perceptions[{i}] has dt={p.dt}, perceptions[0] has "
+                                 f"dt={first.dt}")
+        radius = first.footprint_radius
+        per_t = []
+        for t in range(first.n_timesteps):
+            dets = []
+            for p in perceptions:
+                for d in p._detections[t]:
+                    if d.extent is None and p.footprint_radius != radius:
+                        d = dataclasses.replace(d, extent=Extent.disc(p.footprint_radius))
+                    dets.append(d)
+            per_t.append(dets)
+        merged = cls(per_t, _MergedUndetected(perceptions), dt=first.dt,
+                     footprint_radius=radius)
+        merged._parts = tuple(perceptions)
+        return merged
+
+    def objects(self, t: int = 0, object_class: ObjectClass | str | None = None
+                ) -> list[Detection]:
+        """Detected objects at timestep ``t``, all or those of ``object_class`` only.
+
+        Raises
+        ------
+        ValueError
+            Naming ``object_class`` when it is a string that names no known class.
+        """
+        dets = self._detections[self.check_t(t)]
+        if object_class is None:
+            return list(dets)
+        name = as_object_class(object_class).name
+        return [d for d in dets if d.object_class == name]
+
+    def undetected(self, region, t: int = 0,
+                   object_class: ObjectClass | str | None = None):
+        """Probability of undetected objects in ``region`` (a float, or an array for many).
+
+        With ``object_class``, the undetected probability of that class alone: on a merged
+        Perception the combination of its parts of that class, on any other the Perception's
+        own value when its class matches.
+
+        Raises
+        ------
+        ValueError
+            Naming ``object_class`` when this Perception holds no such class.
+        """
+        if object_class is not None:
+            name = as_object_class(object_class).name
+            if self._parts:
+                parts = [p for p in self._parts if name in p.classes]
+                if not parts:
+                    raise ValueError(f"object_class {name!r} is not among this Perception's "
+                                     f"classes {self.classes}")
+                if len(parts) > 1:
+                    return Perception.merge(parts).undetected(region, t)
+                return parts[0].undetected(region, t, object_class=name)
+            if self.object_class is not None and name != self.object_class:
+                raise ValueError(f"object_class {name!r} is not among this Perception's "
+                                 f"classes {self.classes}")
         regions, single = _regions(region)
         p = self._undetected_many(regions, self.check_t(t))
         return float(p[0]) if single else p
+
+    @property
+    def classes(self) -> tuple[str, ...]:
+        """Names of the classes this Perception covers (its parts' for a merged one; its
+        detections' when it was built without an ``object_class``)."""
+        if self._parts:
+            return tuple(dict.fromkeys(c for p in self._parts for c in p.classes))
+        if self.object_class is not None:
+            return (self.object_class,)
+        return tuple(sorted({d.object_class for dets in self._detections for d in dets}))
 
     def occupancy(self, region, t: int = 0):
         """Region occupancy query: probability that ``region`` is not free at timestep ``t``.
@@ -287,6 +409,23 @@ class Perception:
         return f"Perception(T={self.n_timesteps}, objects per timestep={counts}, dt={self.dt})"
 
 
+class _MergedUndetected:
+    """The undetected probability of independent classes: ``1 - prod_c (1 - p_uo,c)``."""
+
+    def __init__(self, perceptions: Sequence[Perception]):
+        self.perceptions = tuple(perceptions)
+
+    def many(self, regions: RegionSet, t: int = 0) -> np.ndarray:
+        free = np.ones(len(regions))
+        for p in self.perceptions:
+            free *= 1.0 - p._undetected_many(regions, t)
+        return 1.0 - free
+
+    def __call__(self, region, t: int = 0) -> float:
+        regions, _ = _regions(region)
+        return float(self.many(regions, t)[0])
+
+
 class _RecentSingles:
     """The regions queried one by one on the latest Perception and on the one before it.
 
@@ -325,37 +464,58 @@ class _RecentSingles:
 _RECENT = _RecentSingles()
 
 
-def perceive(grid, centres=None, *, centre_threshold: float = 0.1, samples_per_unit: float = 100,
-             expected_size: float = 5.0, mask_mass: float = 0.99, support: str = "connected",
-             dt: float = 0.5, footprint_radius: float = PEDESTRIAN_RADIUS,
-             **em_settings) -> Perception:
+def perceive(grid, centres=None, *, object_class: ObjectClass | str = PEDESTRIAN,
+             centre_threshold: float | None = None, samples_per_unit: float = 100,
+             expected_size: float | None = None, mask_mass: float = 0.99,
+             support: str = "connected", dt: float = 0.5,
+             footprint_radius: float = PEDESTRIAN_RADIUS, **em_settings) -> Perception:
     """Uncalibrated perception of a BEV segmentation: detect every timestep, keep p_uo.
 
     Parameters
     ----------
     grid : BEVGrid or array_like of shape (H, W) or (T, H, W)
+        One class's segmentation.
     centres : array_like, optional
         Centre heatmap of the same shape as ``grid.probs``.
-    centre_threshold, samples_per_unit, expected_size, mask_mass, support :
+    object_class : ObjectClass or str, default=PEDESTRIAN
+        The class of the grid's objects: supplies the defaults of ``centre_threshold`` and
+        ``expected_size``, tags every detection, and for ``VEHICLE`` gives each detection an
+        oriented-box extent estimated from its blob (:func:`perception.detect.box_from_blob`).
+    centre_threshold, expected_size : float, optional
+        As in :func:`perception.detect_objects`; None takes the class's values (pedestrians:
+        0.1 and 5 cells; vehicles: 0.1 and 34 cells).
+    samples_per_unit, mask_mass, support :
         As in :func:`perception.detect_objects`.
     dt : float, default=0.5
         Seconds between timesteps.
     footprint_radius : float, default=0.25
-        Disc footprint of each detected object in metres.
+        Disc footprint in metres of each detection without an extent.
     **em_settings
-        ``tol``, ``max_iter``, ``reg_covar`` of the mixture fit.
+        ``tol``, ``max_iter``, ``reg_covar`` of the mixture fit, and ``box_blur`` of the box
+        estimate.
 
     Returns
     -------
     Perception
+
+    Raises
+    ------
+    ValueError
+        Naming ``object_class`` for an unknown class name.
     """
+    cls = as_object_class(object_class)
+    if centre_threshold is None:
+        centre_threshold = cls.centre_threshold
+    if expected_size is None:
+        expected_size = cls.expected_size
     if not isinstance(grid, BEVGrid):
         grid = BEVGrid(grid)
     per_t = [
         detect_objects(grid, t, centres, centre_threshold=centre_threshold,
                        samples_per_unit=samples_per_unit, expected_size=expected_size,
-                       mask_mass=mask_mass, support=support, **em_settings)
+                       mask_mass=mask_mass, support=support, object_class=cls, **em_settings)
         for t in range(grid.n_timesteps)
     ]
     undetected = GridUndetected(grid, per_t, expected_size)
-    return Perception(per_t, undetected, dt=dt, footprint_radius=footprint_radius, grid=grid)
+    return Perception(per_t, undetected, dt=dt, footprint_radius=footprint_radius, grid=grid,
+                      object_class=cls)

@@ -6,8 +6,9 @@ The ROQ of a region R is
 
 the probability that at least one object, detected or not, occupies R, treating the undetected
 mass and the detected objects as independent. ``p_overlap,k(R)`` is the probability that object k's
-footprint meets R: its centre (Gaussian) lies in R grown by the footprint (a disc, or a mixture
-of discs for shape uncertainty).
+footprint meets R: its centre (Gaussian) lies in R grown by the footprint (a disc, a mixture
+of discs for shape uncertainty, or an oriented box with an uncertain heading,
+:mod:`perception.boxes`).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 from shapely.geometry.base import BaseGeometry
 
 from perception import prepared
+from perception.boxes import BoxExtent, BoxGroup
 from perception.detection import Detection
 from perception.gaussian import GaussianBatch
 from perception.grid import BEVGrid
@@ -57,14 +59,19 @@ def footprint_groups(detections: Sequence[Detection], footprint_radius: float):
 
     Returns
     -------
-    list of (radius, index, weight, GaussianBatch)
+    list of (radius, index, weight, GaussianBatch or BoxGroup)
         ``index`` (n,) and ``weight`` (n,) say which detection each Gaussian of the batch is
-        and with which probability it has that radius (1 without an Extent).
+        and with which probability it has that radius (1 without an Extent). Detections with
+        a :class:`~perception.boxes.BoxExtent` form one last group with radius None and a
+        :class:`~perception.boxes.BoxGroup` in place of the batch.
     """
     groups: dict[float, list[tuple[int, float]]] = {}
+    boxed: list[int] = []
     for i, d in enumerate(detections):
         if d.extent is None:
             groups.setdefault(footprint_radius, []).append((i, 1.0))
+        elif isinstance(d.extent, BoxExtent):
+            boxed.append(i)
         else:
             for radius, weight in zip(d.extent.radii, d.extent.weights):
                 groups.setdefault(radius, []).append((i, weight))
@@ -76,16 +83,24 @@ def footprint_groups(detections: Sequence[Detection], footprint_radius: float):
         batch = GaussianBatch(np.stack([detections[i].mean for i in idx]),
                               np.stack([detections[i].cov for i in idx]))
         out.append((radius, idx, weight, batch))
+    if boxed:
+        idx = np.array(boxed)
+        out.append((None, idx, np.ones(idx.size),
+                    BoxGroup(np.stack([detections[i].mean for i in idx]),
+                             np.stack([detections[i].cov for i in idx]),
+                             [detections[i].extent for i in idx])))
     return out
 
 
-def _mass(batch: GaussianBatch, regions, radius: float) -> np.ndarray:
-    """Masses (K, M) over the regions dilated by ``radius``.
+def _mass(batch, regions, radius: float | None) -> np.ndarray:
+    """Masses (K, M) over the regions dilated by ``radius`` (a BoxGroup's overlaps for None).
 
     A single region that no Gaussian's 6.5-sigma box comes near is not dilated at all: its
     masses are exactly the zeros the kernel would return (no near edge, mean outside), and new
     geometry far from every object skips the costly dilation.
     """
+    if radius is None:
+        return batch.overlap(regions)
     single = regions if isinstance(regions, PreparedRegion) else (
         regions.prepared[0] if len(regions) == 1 else None)
     if single is not None:
@@ -117,8 +132,9 @@ def overlap_matrix(detections: Sequence[Detection], regions: RegionSet,
                    footprint_radius: float = 0.0) -> np.ndarray:
     """p_overlap for every detection and region, shape (K, M).
 
-    A detection with an :class:`~perception.detection.Extent` uses its own radius distribution;
-    the others use ``footprint_radius``.
+    A detection with an :class:`~perception.detection.Extent` uses its own radius distribution,
+    one with a :class:`~perception.boxes.BoxExtent` its box; the others use
+    ``footprint_radius``.
     """
     footprint_radius = positive(footprint_radius, "footprint_radius", allow_zero=True)
     if not isinstance(regions, RegionSet):
@@ -136,6 +152,11 @@ def overlap_probability(detection: Detection, region, footprint_radius: float = 
     lies in ``region`` dilated by the footprint (a disc of ``footprint_radius`` metres, or the
     detection's own :class:`~perception.detection.Extent` when it has one). Computed in closed
     form (Owen's T), accurate to about 1e-9 in absolute terms.
+
+    For a :class:`~perception.boxes.BoxExtent` it is the probability that the box around the
+    Gaussian centre, at its Gaussian heading, meets the region: exact (the mass of the exact
+    Minkowski sum of the region with the box) for a fixed heading, and a quadrature over the
+    heading otherwise, within about 1e-3 (:func:`perception.boxes.heading_nodes`).
 
     Parameters
     ----------

@@ -1,0 +1,258 @@
+"""Oriented-box footprints with heading uncertainty, and their exact overlap probability.
+
+A vehicle's footprint is a ``length`` x ``width`` rectangle centred on the object's centre and
+turned by ``heading`` (radians, from the ego x axis towards y). The probability that the box
+around a Gaussian centre meets a region R is, for a fixed heading, the Gaussian mass of the
+Minkowski sum R ⊕ (−B) of R with the reflected box. The box is centrally symmetric (−B = B), and
+
+    R ⊕ B = R ∪ ⋃_edges (edge ⊕ B),
+
+because a point r + b outside R reaches R along the segment towards r, crossing R's boundary at
+r + s b with s b in B (B is convex and holds the origin). Each ``edge ⊕ B`` is convex: the hull
+of the edge's end points moved by the box's four corners. So the sum is a union of convex
+hulls, built by shapely, exact for concave regions and holes alike; its Gaussian mass is the
+exact Owen's-T polygon mass of :mod:`perception.regions`.
+
+An uncertain heading, θ ~ N(heading, heading_sd²), is integrated by quadrature over θ
+(:func:`heading_nodes`): Gauss-Hermite for small standard deviations, and, where the Gaussian
+spreads over a sizeable part of the box's period π, the periodic midpoint rule over one period
+against the wrapped normal density.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+from shapely.geometry import Polygon
+
+from perception.gaussian import GaussianBatch
+from perception.prepared import PreparedRegion, oriented_edges
+from perception.validation import positive, real_number
+
+#: Largest heading standard deviation (radians, about 8.6°) integrated by Gauss-Hermite; wider
+#: ones use the periodic rule.
+GAUSS_HERMITE_MAX_SD = 0.15
+
+#: Nodes of the periodic rule over one period (π) of the box's heading.
+PERIODIC_NODES = 64
+
+
+@dataclass(frozen=True)
+class BoxExtent:
+    """An oriented-box footprint with a Gaussian heading, in ego metres and radians.
+
+    Parameters
+    ----------
+    length, width : float
+        Side lengths in metres (> 0); ``length`` runs along ``heading``.
+    heading : float
+        Direction of the box's long axis, radians from the ego x axis towards y. The box is
+        symmetric, so ``heading`` and ``heading + π`` give the same footprint.
+    heading_sd : float, default=0.0
+        Standard deviation of the heading, radians (>= 0).
+
+    Notes
+    -----
+    For code written for disc footprints, ``radii``/``weights`` describe the circumscribed
+    disc (a conservative stand-in); the ROQ uses the box itself.
+    """
+
+    length: float
+    width: float
+    heading: float
+    heading_sd: float = 0.0
+
+    def __post_init__(self):
+        object.__setattr__(self, "length", positive(self.length, "length"))
+        object.__setattr__(self, "width", positive(self.width, "width"))
+        object.__setattr__(self, "heading", real_number(self.heading, "heading"))
+        object.__setattr__(self, "heading_sd",
+                           positive(self.heading_sd, "heading_sd", allow_zero=True))
+
+    @property
+    def circumscribed_radius(self) -> float:
+        """Radius of the smallest disc about the centre holding the box (half the diagonal)."""
+        return 0.5 * math.hypot(self.length, self.width)
+
+    @property
+    def inscribed_radius(self) -> float:
+        """Radius of the largest disc about the centre inside the box."""
+        return 0.5 * min(self.length, self.width)
+
+    @property
+    def radii(self) -> tuple[float, ...]:
+        """The circumscribed disc, for code that only knows disc footprints."""
+        return (self.circumscribed_radius,)
+
+    @property
+    def weights(self) -> tuple[float, ...]:
+        return (1.0,)
+
+    def corners(self, heading: float | None = None) -> np.ndarray:
+        """The box's four corners (4, 2) about the origin, counter-clockwise."""
+        theta = self.heading if heading is None else heading
+        return box_corners(self.length, self.width, theta)
+
+    def polygon(self, centre=(0.0, 0.0), heading: float | None = None) -> Polygon:
+        """The footprint as a shapely polygon around ``centre``."""
+        return Polygon(self.corners(heading) + np.asarray(centre, dtype=float))
+
+    def heading_nodes(self) -> tuple[np.ndarray, np.ndarray]:
+        """Quadrature headings and weights for this box; see :func:`heading_nodes`."""
+        return heading_nodes(self.heading, self.heading_sd)
+
+
+def box_corners(length: float, width: float, heading: float) -> np.ndarray:
+    """Corners (4, 2) of a centred ``length`` x ``width`` box turned by ``heading``."""
+    c, s = math.cos(heading), math.sin(heading)
+    half = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], dtype=float) * [length / 2, width / 2]
+    return half @ np.array([[c, s], [-s, c]])
+
+
+def gauss_hermite_nodes(heading_sd: float) -> int:
+    """Gauss-Hermite node count for a heading standard deviation (radians): ``ceil(3 + 80 sd)``.
+
+    4 nodes at 0.01 rad, 11 at 0.1, 15 at 0.15. The n-node rule integrates polynomials of
+    degree 2n - 1 exactly, with remainder ``sd^(2n) n! / (2n)! f^(2n)(ξ)`` for a smooth
+    overlap f(θ). But f has kinks: its first derivative jumps where a side of the box turns
+    parallel to an edge of the region, so the error decays only algebraically there. This
+    count keeps it below 1e-3 (worst 9e-4, a thin corridor beside the car's long side at
+    sd = 0.15) against an 800-node periodic reference over headings 0.05-0.6 rad in the
+    thin, far and concave regions of the tests; expect errors of that order near such
+    alignments and far smaller elsewhere.
+    """
+    return int(math.ceil(3.0 + 80.0 * heading_sd))
+
+
+def heading_nodes(heading: float, heading_sd: float) -> tuple[np.ndarray, np.ndarray]:
+    """Headings and weights that integrate a π-periodic function of θ ~ N(heading, sd²).
+
+    Parameters
+    ----------
+    heading : float
+    heading_sd : float
+        0 gives the single node ``heading``; up to :data:`GAUSS_HERMITE_MAX_SD`, the
+        Gauss-Hermite rule of :func:`gauss_hermite_nodes` nodes; beyond, the midpoint rule with
+        :data:`PERIODIC_NODES` nodes over one period against the wrapped normal density
+        (spectrally accurate for smooth periodic integrands, second order across the kinks of
+        :func:`gauss_hermite_nodes`; at sd > 0.15 the wrapped density is smooth on the node
+        spacing π/64, and the error stayed below 4e-4 in the same check).
+
+    Returns
+    -------
+    angles, weights : ndarray
+        Weights are positive and sum to 1.
+    """
+    heading = real_number(heading, "heading")
+    heading_sd = positive(heading_sd, "heading_sd", allow_zero=True)
+    if heading_sd == 0.0:
+        return np.array([heading]), np.array([1.0])
+    if heading_sd <= GAUSS_HERMITE_MAX_SD:
+        x, w = np.polynomial.hermite_e.hermegauss(gauss_hermite_nodes(heading_sd))
+        return heading + heading_sd * x, w / w.sum()
+    n = PERIODIC_NODES
+    offsets = (np.arange(n) + 0.5) * (np.pi / n) - np.pi / 2
+    # Wrapped normal density on a period of π: the images within 8 sd carry all the mass.
+    k = np.arange(-int(8 * heading_sd / np.pi) - 2, int(8 * heading_sd / np.pi) + 3)
+    z = (offsets[:, None] + np.pi * k[None, :]) / heading_sd
+    density = np.exp(-0.5 * z * z).sum(axis=1)
+    return heading + offsets, density / density.sum()
+
+
+def box_dilation(geometry, length: float, width: float, heading: float):
+    """The Minkowski sum of a region with the centred box turned by ``heading`` (exact).
+
+    The union of the region and, per edge, the convex hull of the edge's end points moved by
+    the box's corners (see the module notes). Collinear points left where pieces meet are
+    dropped (moving the boundary by under 1e-10 m).
+    """
+    edges = oriented_edges(geometry)
+    corners = box_corners(length, width, heading)
+    pts = np.concatenate([edges[:, None, :2] + corners[None], edges[:, None, 2:] + corners[None]],
+                         axis=1)  # (E, 8, 2)
+    hulls = shapely.convex_hull(shapely.multipoints(
+        pts.reshape(-1, 2), indices=np.repeat(np.arange(len(edges)), 8)))
+    grown = shapely.union_all([geometry, *np.atleast_1d(hulls)])
+    return shapely.simplify(grown, 1e-10, preserve_topology=True)
+
+
+_CACHE: OrderedDict[tuple, PreparedRegion] = OrderedDict()
+_CACHE_LOCK = threading.Lock()
+_CACHE_SIZE = 4096
+
+
+def box_dilated(region: PreparedRegion, length: float, width: float,
+                heading: float) -> PreparedRegion:
+    """:func:`box_dilation` of a prepared region, prepared and kept (a bounded LRU).
+
+    The key is the region's identity and the box's exact numbers, so a Perception queried
+    again with the same regions reuses every quadrature node's sum.
+    """
+    key = (region, length, width, heading)
+    with _CACHE_LOCK:
+        found = _CACHE.get(key)
+        if found is not None:
+            _CACHE.move_to_end(key)
+            return found
+    found = PreparedRegion(box_dilation(region.geometry, length, width, heading))
+    with _CACHE_LOCK:
+        found = _CACHE.setdefault(key, found)
+        _CACHE.move_to_end(key)
+        while len(_CACHE) > _CACHE_SIZE:
+            _CACHE.popitem(last=False)
+    return found
+
+
+class BoxGroup:
+    """Detections with box footprints, whitened once, for overlap queries over many regions.
+
+    Parameters
+    ----------
+    means : ndarray (K, 2)
+    covs : ndarray (K, 2, 2)
+        Regularised centre covariances (``Detection.cov``).
+    boxes : sequence of BoxExtent
+    """
+
+    def __init__(self, means, covs, boxes):
+        self.batch = GaussianBatch(means, covs)
+        self.boxes = list(boxes)
+        self.nodes = [b.heading_nodes() for b in self.boxes]
+        self._single = [GaussianBatch(m, c) for m, c in zip(np.asarray(means).reshape(-1, 2),
+                                                              np.asarray(covs).reshape(-1, 2, 2))]
+
+    def __len__(self) -> int:
+        return len(self.boxes)
+
+    def overlap(self, regions) -> np.ndarray:
+        """p_overlap (K, M) of each box detection with each region.
+
+        ``regions`` is a :class:`~perception.regions.RegionSet` or one PreparedRegion. A region
+        farther than the box's half diagonal from a Gaussian's 6.5-sigma box gets 0 without
+        building its Minkowski sum (the kernel would return 0 there too, up to 4e-10 an edge).
+        """
+        from perception.regions import batch_mass  # regions imports the occupancy layers
+
+        prepared = [regions] if isinstance(regions, PreparedRegion) else list(regions.prepared)
+        bounds = np.stack([p.bounds for p in prepared])
+        b = self.batch
+        out = np.zeros((len(self.boxes), len(prepared)))
+        for k, box in enumerate(self.boxes):
+            grow = 1.01 * box.circumscribed_radius
+            near = np.flatnonzero((b.lox[k] <= bounds[:, 2] + grow)
+                                  & (b.hix[k] >= bounds[:, 0] - grow)
+                                  & (b.loy[k] <= bounds[:, 3] + grow)
+                                  & (b.hiy[k] >= bounds[:, 1] - grow))
+            angles, weights = self.nodes[k]
+            for m in near:
+                total = 0.0
+                for theta, w in zip(angles.tolist(), weights.tolist()):
+                    grown = box_dilated(prepared[m], box.length, box.width, theta)
+                    total += w * float(batch_mass(self._single[k], grown)[0, 0])
+                out[k, m] = total
+        return np.clip(out, 0.0, 1.0)
