@@ -35,6 +35,13 @@ class ObjectClass:
         its blob.
     region_family : str
         Name of the region family its calibration maps are fitted on by default.
+    centre_smoothing : float, default=0.0
+        Standard deviation (metres) of a Gaussian the segmentation is smoothed with before its
+        peaks are taken as centres, when no centre heatmap is given (>= 0). A vehicle's blob
+        has a flat top (probabilities near 1 over its whole box), and rounding in that plateau
+        makes several local maxima, i.e. several components for one car; the box smoothed by
+        a Gaussian is log-concave, so it has one peak. 0 (pedestrians) leaves peak finding as
+        it was.
     """
 
     name: str
@@ -42,6 +49,7 @@ class ObjectClass:
     centre_threshold: float = 0.1
     footprint: str = "disc"
     region_family: str = "tiles"
+    centre_smoothing: float = 0.0
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name:
@@ -51,6 +59,8 @@ class ObjectClass:
                            positive(self.centre_threshold, "centre_threshold"))
         if self.footprint not in FOOTPRINTS:
             raise ValueError(f"footprint must be one of {FOOTPRINTS}, got {self.footprint!r}")
+        object.__setattr__(self, "centre_smoothing",
+                           positive(self.centre_smoothing, "centre_smoothing", allow_zero=True))
         if not isinstance(self.region_family, str) or not self.region_family:
             raise ValueError(f"region_family must be a non-empty string, "
                              f"got {self.region_family!r}")
@@ -61,9 +71,10 @@ PEDESTRIAN = ObjectClass("pedestrian", expected_size=5.0, centre_threshold=0.1,
                          footprint="disc", region_family="tiles")
 
 #: Vehicles: a 4.5 m x 1.9 m car covers 8.55 m², i.e. 34.2 cells of 0.25 m² at 0.5 m
-#: resolution, so S_exp = 34; oriented-box footprints.
+#: resolution, so S_exp = 34; oriented-box footprints; centres from the segmentation smoothed
+#: over half a car's width (0.95 m), so that one flat-topped blob gives one peak.
 VEHICLE = ObjectClass("vehicle", expected_size=34.0, centre_threshold=0.1,
-                      footprint="box", region_family="tiles")
+                      footprint="box", region_family="tiles", centre_smoothing=0.95)
 
 #: The known classes by name.
 CLASSES = {c.name: c for c in (PEDESTRIAN, VEHICLE)}

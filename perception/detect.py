@@ -503,10 +503,11 @@ def detect_objects(grid: BEVGrid, t: int = 0, centres=None, *, centre_threshold:
         EM settings, scikit-learn's defaults: ``tol >= 0``, an integer ``max_iter >= 1``,
         ``reg_covar >= 0``.
     object_class : ObjectClass or str, default="pedestrian"
-        Class of the grid's objects: each detection carries its name, and a class with box
+        Class of the grid's objects: each detection carries its name, a class with box
         footprints (``perception.VEHICLE``) gets a :class:`~perception.boxes.BoxExtent` per
-        detection from :func:`box_from_blob`. The sizes above are not taken from it (see
-        :func:`perception.perceive`, which does).
+        detection from :func:`box_from_blob`, and without ``centres`` the peaks are found on
+        the segmentation smoothed by the class's ``centre_smoothing``. The sizes above are not
+        taken from it (see :func:`perception.perceive`, which does).
     box_blur : float, default=0.0
         Blur (standard deviation, metres) the segmentation adds to a footprint, removed from
         the box sizes.
@@ -532,7 +533,13 @@ def detect_objects(grid: BEVGrid, t: int = 0, centres=None, *, centre_threshold:
     cls = as_object_class(object_class)
     box_blur = positive(box_blur, "box_blur", allow_zero=True)
     probs = grid.probs[t]
-    heat = probs if centres is None else _centre_frame(centres, grid, t)
+    if centres is not None:
+        heat = _centre_frame(centres, grid, t)
+    elif cls.centre_smoothing > 0:
+        heat = ndimage.gaussian_filter(np.asarray(probs, dtype=np.float64),
+                                       cls.centre_smoothing / grid.resolution, mode="constant")
+    else:
+        heat = probs
 
     peaks = find_centres(heat, centre_threshold)
     if len(peaks) == 0:
