@@ -20,10 +20,16 @@ objects one by one (equal coordinates every frame, as a planner builds them: the
 cache hits; and with the cache cleared, truly new geometry), and on a list of them, each as a
 ratio against the reference and the batched prepared path in the same process.
 
+A third table times two classes: 5 vehicles (rendered 4.5 x 1.9 m boxes, blurred) on a vehicle
+grid and 5 pedestrians on a pedestrian grid, in the corridors' fan: ``perceive`` of each with
+its class, ``Perception.merge`` and the ROQ of the 25 corridors (batched and one by one), as a
+ratio against the pedestrian grid alone in the same process.
+
 Usage::
 
     python benchmarks/perception.py            # full run (about two minutes)
     python benchmarks/perception.py --quick    # a smoke run
+    python benchmarks/perception.py --vehicles # the two-class table only
 """
 
 from __future__ import annotations
@@ -46,6 +52,7 @@ import warnings  # noqa: E402
 
 import numpy as np  # noqa: E402
 import shapely  # noqa: E402
+from scipy import ndimage  # noqa: E402
 from scipy.stats import multivariate_normal  # noqa: E402
 from sklearn.mixture import GaussianMixture  # noqa: E402
 
@@ -192,6 +199,81 @@ def user_paths(frames, corridors, regions, ref):
           "same kind (one thread, same process).")
 
 
+def render_cars(cars, shape=(200, 200), resolution=0.5, origin=(99.5, 99.5), blur=0.4, sub=4):
+    """Cars (x, y, heading, length, width) as supersampled cell coverage, Gaussian-blurred."""
+    offs = ((np.arange(sub) + 0.5) / sub - 0.5) * resolution
+    xs = ((origin[0] - np.arange(shape[0]))[:, None] * resolution - offs).ravel()
+    ys = ((origin[1] - np.arange(shape[1]))[:, None] * resolution - offs).ravel()
+    cover = np.zeros((xs.size, ys.size))
+    for x, y, heading, length, width in cars:
+        c, s = np.cos(heading), np.sin(heading)
+        dx, dy = xs[:, None] - x, ys[None, :] - y
+        cover = np.maximum(cover, (np.abs(dx * c + dy * s) <= length / 2)
+                           & (np.abs(dy * c - dx * s) <= width / 2))
+    cells = cover.reshape(shape[0], sub, shape[1], sub).mean(axis=(1, 3))
+    return np.clip(ndimage.gaussian_filter(cells, blur / resolution, mode="constant"), 0, 1)
+
+
+def vehicle_frames(rng, n_frames):
+    """(pedestrian grid, vehicle grid) pairs: 5 of each in the corridors' 0-30 m fan."""
+    out = []
+    for _ in range(n_frames):
+        # Cars on a jittered lattice so that no two touch; pedestrians anywhere in the fan.
+        slots = rng.permutation([(x, y) for x in (6.0, 14.0, 22.0, 30.0) for y in (-7.0, 0.0, 7.0)])
+        cars = [(x + rng.uniform(-1, 1), y + rng.uniform(-1, 1), rng.uniform(-np.pi, np.pi),
+                 rng.uniform(4.0, 5.0), rng.uniform(1.7, 2.1)) for x, y in slots[:5]]
+        veh = render_cars(cars) + rng.uniform(1e-6, 1e-3, (200, 200))
+        means = np.column_stack([rng.uniform(2, 30, 5), rng.uniform(-9, 9, 5)])
+        sds = rng.uniform(0.5, 1.0, (5, 2))
+        covs = np.array([np.diag(sd**2) for sd in sds])
+        ped = render_gaussian_blobs(means, covs, rng.uniform(0.3, 4.0, 5))
+        ped += rng.uniform(1e-6, 1e-3, ped.shape)
+        out.append((np.clip(ped, 0, 1), np.clip(veh, 0, 1)))
+    return out
+
+
+def vehicle_rows(rng, n_frames, corridors, regions):
+    """Two classes against the pedestrian grid alone, timed side by side in this process."""
+    frames = vehicle_frames(rng, n_frames)
+    copies = {id(f): fresh_copies(corridors) for f in frames}
+
+    def ped_only(f):
+        return perception.perceive(f[0]).query(regions).occupancy
+
+    def both(f):
+        ped = perception.perceive(f[0], object_class=perception.PEDESTRIAN)
+        veh = perception.perceive(f[1], object_class=perception.VEHICLE, box_blur=0.4)
+        return perception.Perception.merge([ped, veh])
+
+    def merged_batched(f):
+        return both(f).query(regions).occupancy
+
+    def merged_loop(f):
+        per = both(f)
+        return [per.occupancy(c) for c in copies[id(f)]]
+
+    def veh_perceive(f):
+        return perception.perceive(f[1], object_class=perception.VEHICLE, box_blur=0.4)
+
+    rows = [
+        ("pedestrians only: perceive + query(25) (baseline)", ped_only),
+        ("vehicles only: perceive(VEHICLE)", veh_perceive),
+        ("both: perceive x2 + merge + query(25)", merged_batched),
+        ("both: perceive x2 + merge + 25 x occupancy(fresh)", merged_loop),
+    ]
+    merged_loop(frames[0])  # warm the preparation caches, as a planner's first frame does
+    results = {name: time_stats(fn, frames, 3) for name, fn in rows}
+    base = results[rows[0][0]][0]
+    print(f"\n{'5 vehicles + 5 pedestrians, 25 corridors':<52} {'median [ms]':>11} "
+          f"{'p90 [ms]':>9} {'vs baseline':>12}")
+    for name, (med, p90) in results.items():
+        print(f"{name:<52} {med * 1e3:>11.3f} {p90 * 1e3:>9.3f} {med / base:>11.2f}x")
+    found = [len(veh_perceive(f).objects(0)) for f in frames]
+    worst = max(np.abs(np.array(merged_loop(f)) - merged_batched(f)).max() for f in frames)
+    print(f"vehicles detected per frame (5 rendered): min {min(found)}, max {max(found)}; "
+          f"max |ROQ one-by-one - batched|: {worst:.2e}")
+
+
 def median_time(fn, frames, repeat=3):
     best = []
     for f in frames:
@@ -208,6 +290,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="few frames, for a smoke run")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--vehicles", action="store_true", help="only the two-class table")
     args = ap.parse_args(argv)
     n_frames = 4 if args.quick else 30
     rng = np.random.default_rng(args.seed)
@@ -215,6 +298,9 @@ def main(argv=None):
     corridors = [t.corridor(Footprint()) for t in paper_trajectories(include_braking=False)]
     regions = perception.RegionSet(corridors)
     regions.dilated(0.25)
+    if args.vehicles:
+        vehicle_rows(rng, max(n_frames // 3, 2), corridors, regions)
+        return
     ref = Reference((200, 200), corridors)
 
     def ours(probs):
@@ -261,6 +347,7 @@ def main(argv=None):
     frames = [make_frame(rng, n_obj, layout) for layout in ("spread", "ahead")
               for n_obj in (1, 5, 10, 15) for _ in range(max(n_frames // 6, 1))]
     user_paths(frames, corridors, regions, ref)
+    vehicle_rows(rng, max(n_frames // 3, 2), corridors, regions)
 
 
 if __name__ == "__main__":

@@ -181,25 +181,44 @@ def box_dilation(geometry, length: float, width: float, heading: float):
     return shapely.simplify(grown, 1e-10, preserve_topology=True)
 
 
-_CACHE: OrderedDict[tuple, PreparedRegion] = OrderedDict()
+_CACHE: OrderedDict[tuple, PreparedRegion | None] = OrderedDict()
 _CACHE_LOCK = threading.Lock()
 _CACHE_SIZE = 4096
 
 
-def box_dilated(region: PreparedRegion, length: float, width: float,
-                heading: float) -> PreparedRegion:
+def box_dilated(region: PreparedRegion, length: float, width: float, heading: float,
+                window: tuple[float, float, float, float] | None = None
+                ) -> PreparedRegion | None:
     """:func:`box_dilation` of a prepared region, prepared and kept (a bounded LRU).
 
-    The key is the region's identity and the box's exact numbers, so a Perception queried
-    again with the same regions reuses every quadrature node's sum.
+    With ``window`` (x_min, y_min, x_max, y_max), the region is first clipped to the window
+    grown by the box's half diagonal: the sum is then exact inside the window (any point
+    there that the box reaches from R, it reaches from R's part within a half diagonal), and
+    building it costs the edges near the object only. None when nothing of the region is
+    left. The key is the region's identity, the box's exact numbers and the window, so a
+    Perception queried again with the same regions reuses every quadrature node's sum.
     """
-    key = (region, length, width, heading)
+    key = (region, length, width, heading, window)
     with _CACHE_LOCK:
-        found = _CACHE.get(key)
-        if found is not None:
+        if key in _CACHE:
             _CACHE.move_to_end(key)
-            return found
-    found = PreparedRegion(box_dilation(region.geometry, length, width, heading))
+            return _CACHE[key]
+    geometry = region.geometry
+    if window is not None:
+        grow = 0.5 * math.hypot(length, width) * 1.001
+        x0, y0, x1, y1 = window
+        rx0, ry0, rx1, ry1 = region.bounds
+        if not (rx0 >= x0 - grow and ry0 >= y0 - grow and rx1 <= x1 + grow
+                and ry1 <= y1 + grow):
+            geometry = shapely.clip_by_rect(geometry, x0 - grow, y0 - grow, x1 + grow,
+                                            y1 + grow)
+    found = None
+    if not geometry.is_empty and geometry.area > 0:
+        # Clipping may leave slivers of lower dimension in a collection: keep the polygons.
+        if geometry.geom_type == "GeometryCollection":
+            geometry = shapely.union_all([g for g in geometry.geoms
+                                          if g.geom_type in ("Polygon", "MultiPolygon")])
+        found = PreparedRegion(box_dilation(geometry, length, width, heading))
     with _CACHE_LOCK:
         found = _CACHE.setdefault(key, found)
         _CACHE.move_to_end(key)
@@ -234,7 +253,10 @@ class BoxGroup:
 
         ``regions`` is a :class:`~perception.regions.RegionSet` or one PreparedRegion. A region
         farther than the box's half diagonal from a Gaussian's 6.5-sigma box gets 0 without
-        building its Minkowski sum (the kernel would return 0 there too, up to 4e-10 an edge).
+        building its Minkowski sum (the kernel would return 0 there too, up to 4e-10 an edge),
+        and the others are clipped near that box before their sums are built
+        (:func:`box_dilated`): the sums are exact inside it, and the Gaussian puts at most
+        4 Φ(-6.5) = 1.6e-10 of its mass outside.
         """
         from perception.regions import batch_mass  # regions imports the occupancy layers
 
@@ -249,10 +271,12 @@ class BoxGroup:
                                   & (b.loy[k] <= bounds[:, 3] + grow)
                                   & (b.hiy[k] >= bounds[:, 1] - grow))
             angles, weights = self.nodes[k]
+            window = (float(b.lox[k]), float(b.loy[k]), float(b.hix[k]), float(b.hiy[k]))
             for m in near:
                 total = 0.0
                 for theta, w in zip(angles.tolist(), weights.tolist()):
-                    grown = box_dilated(prepared[m], box.length, box.width, theta)
-                    total += w * float(batch_mass(self._single[k], grown)[0, 0])
+                    grown = box_dilated(prepared[m], box.length, box.width, theta, window)
+                    if grown is not None:
+                        total += w * float(batch_mass(self._single[k], grown)[0, 0])
                 out[k, m] = total
         return np.clip(out, 0.0, 1.0)
