@@ -149,13 +149,25 @@ def test_any_resolution_is_the_unit_grid_scaled_or_a_value_error(probs, log10_re
         assert "resolution" in str(exc)
         assert res < 1.5e-154 or res * max(probs.shape) > 1e150
         return
-    per = perceive(grid)
+    try:
+        per = perceive(grid)
+    except ValueError as exc:
+        # Location variances above 1e30 m² (a standard deviation of 1e15 m) are refused by the
+        # covariance rule (perception.gaussian), naming the resolution as the likely cause.
+        assert "resolution" in str(exc)
+        assert res > 1e13
+        return
     for t in range(unit.n_timesteps):
         for a, b in zip(unit.objects(t), per.objects(t), strict=True):
-            np.testing.assert_allclose(b.mean, a.mean * res, rtol=1e-12, atol=0)
-            np.testing.assert_allclose(b.cov, a.cov * res**2, rtol=1e-12, atol=0)
             assert b.presence == a.presence
             np.testing.assert_array_equal(b.mask, a.mask)
+            np.testing.assert_allclose(b.mean, a.mean * res, rtol=1e-12, atol=0)
+            if res >= 1e-6:
+                # Below a micrometre per cell the covariance floor (1e-12 m², a micrometre
+                # standard deviation) dominates, so only the scale-free parts compare there.
+                np.testing.assert_allclose(b.cov, a.cov * res**2, rtol=1e-12, atol=0)
+            else:
+                assert np.all(np.linalg.eigvalsh(b.cov) >= 1e-12 * (1 - 1e-4))
 
 
 @FUZZ
