@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from perception.detection import PEDESTRIAN_RADIUS
-from perception.grid import BEVGrid
+from perception.grid import BEVGrid, as_numpy
 from perception.validation import finite_array, positive, probability_array
 
 _INT64_MAX = np.iinfo(np.int64).max
@@ -22,7 +22,9 @@ class Frame:
     ----------
     probs : array_like of shape (T, H, W)
         Segmentation probabilities for the current frame (t = 0) and T - 1 future timesteps,
-        in [0, 1]. Stored as float32.
+        in [0, 1]; a numpy array or a torch tensor (any device and float dtype, with or
+        without grad: copied to the host once). Kept as float32 (a store keeps them as its
+        encoding says: :mod:`perception.store.encoding`).
     gt_occupancy : array_like of bool, shape (T, H, W)
         Cells overlapped by a ground-truth object at each timestep.
     gt_objects : sequence of array_like of shape (n_t, 2)
@@ -33,7 +35,8 @@ class Frame:
     ego_speed : float
         Ego speed at t = 0 in m/s (>= 0).
     centres : array_like of shape (T, H, W), optional
-        Centre heatmap (e.g. FIERY's centerness) in [0, 1]. Stored as float32.
+        Centre heatmap (e.g. FIERY's centerness) in [0, 1], numpy or torch like ``probs``.
+        Kept as float32.
     gt_radii : sequence of array_like of shape (n_t,), optional
         Footprint disc radius of each ground-truth object, metres. Default: the pedestrian
         radius of :data:`perception.PEDESTRIAN_RADIUS` for every object.
@@ -72,12 +75,12 @@ class Frame:
     dt: float = 0.5
 
     def __post_init__(self):
-        probs = probability_array(self.probs, "probs", ndim=3)
+        probs = probability_array(as_numpy(self.probs, "probs"), "probs", ndim=3)
         if 0 in probs.shape:
             raise ValueError(f"probs must not be empty, got shape {probs.shape}")
         self.probs = probs.astype(np.float32, copy=False)
         shape = self.probs.shape
-        occ = np.asarray(self.gt_occupancy)
+        occ = np.asarray(as_numpy(self.gt_occupancy, "gt_occupancy"))
         if occ.dtype != bool:
             raise ValueError(f"gt_occupancy must be a bool array, got dtype {occ.dtype}")
         if occ.shape != shape:
@@ -112,7 +115,7 @@ class Frame:
             raise ValueError("sequence must be a non-empty string, got ''")
         self.ego_speed = positive(self.ego_speed, "ego_speed", allow_zero=True)
         if self.centres is not None:
-            centres = probability_array(self.centres, "centres", ndim=3)
+            centres = probability_array(as_numpy(self.centres, "centres"), "centres", ndim=3)
             if centres.shape != shape:
                 raise ValueError(f"centres must have shape {shape} like probs, "
                                  f"got {centres.shape}")

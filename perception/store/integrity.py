@@ -16,8 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
+from perception.store.encoding import ENCODINGS
 from perception.store.errors import StoreError
-from perception.store.layout import FORMAT_NAME, FORMAT_VERSION, FRAME_ARRAYS
+from perception.store.layout import FORMAT_NAME, FRAME_ARRAYS, READ_VERSIONS
 
 
 def where(path) -> str:
@@ -39,6 +40,7 @@ class StoreMeta:
     sequences: list[str]
     has_centres: bool
     has_ego_poses: bool
+    encoding: str
 
 
 def _field(path, attrs: dict, key: str, check, want: str, inside: dict | None = None,
@@ -75,9 +77,13 @@ def check_identity(path, attrs: dict) -> None:
         raise StoreError(f"{where(path)} is not a {FORMAT_NAME} store (format={fmt!r})",
                          path=path, field="format")
     version = attrs.get("format_version")
-    if version != FORMAT_VERSION:
+    if not _is_int(version, 1) or version not in READ_VERSIONS:
+        known = " and ".join(map(str, READ_VERSIONS))
         raise StoreError(f"{where(path)} has format version {version!r}; this library reads "
-                         f"version {FORMAT_VERSION}", path=path, field="format_version")
+                         f"versions {known}. A newer release of calperun-plan wrote it: "
+                         "upgrade to read it (a store that release writes with "
+                         "encoding='float32' is version 1, which every release reads)",
+                         path=path, field="format_version")
     if attrs.get("complete") is not True:
         raise StoreError(f"{where(path)} is incomplete (its write did not finish: metadata "
                          "field 'complete' is not true)", path=path, field="complete")
@@ -101,8 +107,16 @@ def read_meta(path, attrs: dict) -> StoreMeta:
     has_c = _field(path, attrs, "has_centres", lambda v: isinstance(v, bool), "true or false")
     has_p = _field(path, attrs, "has_ego_poses", lambda v: isinstance(v, bool),
                    "true or false")
+    version = attrs["format_version"]
+    if version == 1:
+        encoding = "float32"  # before the attribute existed (and was free for user metadata)
+    else:
+        encoding = _field(path, attrs, "encoding", lambda v: isinstance(v, str)
+                          and ENCODINGS.get(v) == version,
+                          " or ".join(repr(e) for e, v in ENCODINGS.items() if v == version))
     return StoreMeta(int(n), int(n_t), (int(shape[0]), int(shape[1])), float(resolution),
-                     (float(origin[0]), float(origin[1])), float(dt), list(names), has_c, has_p)
+                     (float(origin[0]), float(origin[1])), float(dt), list(names), has_c, has_p,
+                     encoding)
 
 
 # ---- arrays ---------------------------------------------------------------------------------

@@ -2,8 +2,8 @@
 
 A dataset is a directory holding a Zarr (v3) group::
 
-    probs          (N, T, H, W) float32   segmentation probabilities, chunk = one frame
-    centres        (N, T, H, W) float32   optional centre heatmap, chunk = one frame
+    probs          (N, T, H, W) float16   segmentation probabilities as logits, chunk = one frame
+    centres        (N, T, H, W) float16   optional centre heatmap as logits, chunk = one frame
     gt_occupancy   (N, T, H, W) bool      ground-truth occupancy rasters, chunk = one frame
     gt_offsets     (N * T + 1,) int64     row range of frame i, timestep t in the flat GT arrays:
                                           offsets[i * T + t] : offsets[i * T + t + 1]
@@ -14,6 +14,13 @@ A dataset is a directory holding a Zarr (v3) group::
     sequence       (N,) int32             index into the ``sequences`` attribute
     ego_poses      (N, T, 3) float64      optional ego (x, y, yaw) per timestep in the t = 0 frame
 
+This is format version 2, with the group attribute ``encoding = "logit16"``: probabilities are
+kept as float16 logits, every array is compressed with zstd after a byte shuffle (see
+:mod:`perception.store.encoding` for the precision kept). Format version 1, written with
+``encoding="float32"`` and by earlier releases, has the same arrays with ``probs`` and
+``centres`` as float32 probabilities, lz4 instead of zstd, and no ``encoding`` attribute; both
+versions are read.
+
 Every chunk of every array is written (also one equal to the fill value) and carries a CRC-32C
 checksum, so a missing chunk file and a damaged one are both detectable. The group's attributes
 carry the format name and version (written first, so even a partial store is recognisable), the
@@ -22,17 +29,24 @@ grid geometry, ``dt``, the sequence names, user metadata and, written last, ``co
 
 from __future__ import annotations
 
+from perception.store.encoding import DISK_DTYPE
+
 #: Name written into every store, checked on reading.
 FORMAT_NAME = "calperun-dataset"
-#: Version of the on-disk layout described in this module's docstring.
-FORMAT_VERSION = 1
+#: Version of the on-disk layout described in this module's docstring, written by default.
+FORMAT_VERSION = 2
+#: The versions this library reads (1: float32 probabilities, as written by earlier releases).
+READ_VERSIONS = (1, 2)
 
 #: Attributes of the library; user metadata must not use these keys.
 RESERVED = frozenset({"format", "format_version", "complete", "n_frames", "n_timesteps", "grid",
-                      "dt", "sequences", "has_centres", "has_ego_poses"})
+                      "dt", "sequences", "has_centres", "has_ego_poses", "encoding"})
 
-#: Arrays chunked by frame: shape (N, T, H, W), chunk (1, T, H, W). name -> dtype.
+#: Arrays chunked by frame: shape (N, T, H, W), chunk (1, T, H, W). name -> dtype (that of the
+#: probability arrays depends on the encoding: :data:`perception.store.encoding.DISK_DTYPE`).
 FRAME_ARRAYS = {"probs": "float32", "gt_occupancy": "bool", "centres": "float32"}
+#: The frame arrays holding probabilities, encoded as the store's ``encoding`` says.
+PROBABILITY_ARRAYS = ("probs", "centres")
 #: Arrays read whole when a store is opened. name -> dtype.
 INDEX_ARRAYS = {"gt_offsets": "int64", "gt_centres": "float64", "gt_radii": "float64",
                 "gt_ids": "int64", "ego_speed": "float64", "sequence": "int32",
@@ -47,13 +61,16 @@ WRITE_BATCH = 16
 ARRAY_CONFIG = {"write_empty_chunks": True}
 
 
-def compressors():
-    """The codecs of every array: lz4 (byte shuffle), then a CRC-32C checksum."""
+def compressors(encoding: str = "logit16"):
+    """The codecs of every array: zstd (v2) or lz4 (v1) with byte shuffle, then a CRC-32C."""
     from zarr.codecs import BloscCodec, Crc32cCodec
 
-    # lz4 with byte shuffle: fastest of the lossless options at a similar ratio to zstd. The
-    # checksum turns a damaged chunk into a read error instead of garbage numbers.
-    return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle"), Crc32cCodec()]
+    # Version 2: zstd level 5 is about 20 % smaller than lz4 on float16 logits (and 3x on the
+    # occupancy rasters) and still decodes a 200x200x5 frame in about a millisecond. Version 1
+    # keeps its lz4 so that what it writes is what earlier releases wrote. The checksum turns
+    # a damaged chunk into a read error instead of garbage numbers.
+    cname = "lz4" if encoding == "float32" else "zstd"
+    return [BloscCodec(cname=cname, clevel=5, shuffle="shuffle"), Crc32cCodec()]
 
 
 def expected_arrays(meta, n_rows: int) -> dict[str, tuple[tuple[int, ...], str]]:
@@ -68,5 +85,7 @@ def expected_arrays(meta, n_rows: int) -> dict[str, tuple[tuple[int, ...], str]]
               "ego_poses": (n, t, 3)}
     present = {"centres": meta.has_centres, "ego_poses": meta.has_ego_poses}
     dtypes = {**FRAME_ARRAYS, **INDEX_ARRAYS}
+    for name in PROBABILITY_ARRAYS:
+        dtypes[name] = DISK_DTYPE[meta.encoding]
     return {name: (shape, dtypes[name]) for name, shape in shapes.items()
             if present.get(name, True)}

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from perception.grid import as_numpy
+from perception.store.encoding import DEFAULT_ENCODING
 from perception.store.frame import Frame
 from perception.store.writer import check_path, write_dataset
 from perception.validation import finite_array, integer
@@ -15,9 +17,14 @@ ORDER = "(N, T, H, W)"
 
 
 def _to_numpy(value, name: str) -> np.ndarray:
-    """An array from numpy, torch (``.detach().cpu().numpy()``) or anything with ``__array__``."""
+    """An array from numpy, torch (:func:`perception.grid.as_numpy`), another tensor type
+    with ``.detach().cpu().numpy()``, or anything with ``__array__``."""
     if value is None or isinstance(value, str | bytes | dict | set):
         raise TypeError(f"{name} must be an array, got {type(value).__name__}")
+    # A torch tensor is detached and copied to the host once, float16/bfloat16 widened to
+    # float32; other tensor types are handled by their detach/cpu/numpy methods if they have
+    # them.
+    value = as_numpy(value, name)
     if hasattr(value, "detach") and callable(value.detach):
         value = value.detach()
     if hasattr(value, "cpu") and callable(value.cpu):
@@ -91,11 +98,12 @@ def write_model_outputs(path, probs, gt_occupancy, gt_objects, sequences, ego_sp
                         resolution: float = 0.5, origin=(99.5, 99.5), dt: float = 0.5,
                         n_timesteps: int | None = None, grid_shape=None,
                         metadata: dict | None = None, overwrite: bool = False,
-                        progress: bool = False) -> Path:
+                        progress: bool = False, encoding: str = DEFAULT_ENCODING) -> Path:
     """Write the outputs of your own BEV model, with ground truth, as a logged dataset.
 
-    Arrays may be numpy arrays, torch tensors (on any device; they are detached and copied to
-    the CPU, torch itself is not needed by this library) or anything with ``__array__``. Axes
+    Arrays may be numpy arrays, torch tensors (on any device, any float dtype, with or without
+    grad: each is detached and copied to the host once, float16 and bfloat16 widened to
+    float32; torch itself is not needed by this library) or anything with ``__array__``. Axes
     are never reordered or reshaped: each array must have its axes in the documented order,
     and every length is checked against the others (N against ``sequences``, ``ego_speeds``
     and ``gt_objects``; T against each frame's ``gt_objects`` and ``ego_poses``; T, H, W
@@ -136,6 +144,8 @@ def write_model_outputs(path, probs, gt_occupancy, gt_objects, sequences, ego_sp
         JSON-serialisable metadata to store (e.g. the model's name and checkpoint).
     overwrite, progress : bool
         As in :func:`write_dataset`.
+    encoding : {"logit16", "float32"}, default="logit16"
+        How probabilities are kept, as in :func:`write_dataset`.
 
     Returns
     -------
@@ -226,4 +236,4 @@ def write_model_outputs(path, probs, gt_occupancy, gt_objects, sequences, ego_sp
                         resolution=resolution, origin=origin, dt=dt)
 
     return write_dataset(path, frames(), metadata, overwrite=overwrite, progress=progress,
-                         total=n)
+                         total=n, encoding=encoding)

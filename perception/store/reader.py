@@ -9,9 +9,15 @@ from pathlib import Path
 import numpy as np
 
 from perception.store import integrity as ig
+from perception.store.encoding import decode
 from perception.store.errors import StoreError
 from perception.store.frame import Frame
-from perception.store.layout import FRAME_ARRAYS, INDEX_ARRAYS, expected_arrays
+from perception.store.layout import (
+    FRAME_ARRAYS,
+    INDEX_ARRAYS,
+    PROBABILITY_ARRAYS,
+    expected_arrays,
+)
 from perception.store.replace import recover
 from perception.store.writer import check_path
 
@@ -44,6 +50,14 @@ class Dataset:
         """Format version, grid geometry, dt, timesteps and the metadata given when writing."""
         out = {k: v for k, v in self._attrs.items() if k not in ("complete", "sequences")}
         return json.loads(json.dumps(out))
+
+    @property
+    def encoding(self) -> str:
+        """How the store keeps probabilities: ``"logit16"`` or ``"float32"`` (version 1).
+
+        See :mod:`perception.store.encoding` for the precision of each.
+        """
+        return self._meta.encoding
 
     @property
     def n_timesteps(self) -> int:
@@ -105,8 +119,11 @@ class Dataset:
     def _read(self, i: int) -> Frame:
         arrays = {name: ig.read_frame(self._path, arr, name, i)
                   for name, arr in self._arrays.items() if name in FRAME_ARRAYS}
-        for name in ("probs", "centres"):
-            if name in arrays and np.isnan(arrays[name]).any():
+        for name in PROBABILITY_ARRAYS:
+            if name not in arrays:
+                continue
+            arrays[name] = decode(arrays[name], self._meta.encoding)
+            if np.isnan(arrays[name]).any():
                 raise StoreError(f"{ig.where(self._path)}: array {name!r}, frame {i}, holds "
                                  "NaN (missing data)", path=self._path, array=name, frame=i)
         n_t = self._meta.n_timesteps
@@ -154,6 +171,10 @@ class Dataset:
 def open_dataset(path) -> Dataset:
     """Open a dataset written by :func:`write_dataset` (lazily: frames are read on indexing).
 
+    Both format versions are read: 2 (float16 logits, the default) and 1 (float32, as written
+    by earlier releases and with ``encoding="float32"``). To convert a version-1 store to the
+    smaller encoding: ``write_dataset(new_path, open_dataset(old_path))``.
+
     Opening checks the metadata, the layout and checksum codec of every array, that every
     chunk of every array is present, and reads (with checksums) the small index arrays. A
     frame's own chunks are checked when it is read (:meth:`Dataset.verify` reads them all).
@@ -173,10 +194,11 @@ def open_dataset(path) -> Dataset:
     TypeError
         If ``path`` is not a str or path-like.
     StoreError
-        A ``ValueError``: if ``path`` is not a dataset store, has another format version, was
-        not completely written, has a metadata field missing or invalid, or an array missing,
-        of the wrong shape, dtype or chunks, with chunks missing or failing their checksum.
-        The message names the store and the array or field.
+        A ``ValueError``: if ``path`` is not a dataset store, has a format version other than
+        1 and 2 (the message says to upgrade the library), was not completely written, has a
+        metadata field missing or invalid, or an array missing, of the wrong shape, dtype or
+        chunks, with chunks missing or failing their checksum. The message names the store
+        and the array or field.
     """
     import zarr
 

@@ -10,12 +10,19 @@ from pathlib import Path
 import numpy as np
 
 from perception.store import replace
+from perception.store.encoding import (
+    DEFAULT_ENCODING,
+    DISK_DTYPE,
+    ENCODINGS,
+    check_encoding,
+    encode,
+)
 from perception.store.errors import write_error
 from perception.store.frame import Frame
 from perception.store.layout import (
     ARRAY_CONFIG,
     FORMAT_NAME,
-    FORMAT_VERSION,
+    PROBABILITY_ARRAYS,
     RESERVED,
     WRITE_BATCH,
     compressors,
@@ -66,8 +73,8 @@ def _check_parent(path: Path) -> None:
 
 
 def write_dataset(path, frames: Iterable[Frame], metadata: dict | None = None, *,
-                  overwrite: bool = False, progress: bool = False, total: int | None = None
-                  ) -> Path:
+                  overwrite: bool = False, progress: bool = False, total: int | None = None,
+                  encoding: str = DEFAULT_ENCODING) -> Path:
     """Write frames to a Zarr store at ``path``, atomically.
 
     The store is written in a hidden sibling folder and renamed into place once complete, so
@@ -92,6 +99,12 @@ def write_dataset(path, frames: Iterable[Frame], metadata: dict | None = None, *
         Show a progress bar.
     total : int, optional
         Expected number of frames, for the progress bar only.
+    encoding : {"logit16", "float32"}, default="logit16"
+        How probabilities (``probs``, ``centres``) are kept. ``"logit16"``: float16 logits,
+        about 3× smaller, relative error of p and of 1 - p at most ``|logit p| / 2048``
+        (0.2 % for p in [3.4e-4, 1 - 3.4e-4], 0.4 % down to 1.2e-7). ``"float32"``: exact,
+        written as format version 1, which earlier releases read. See
+        :mod:`perception.store.encoding`.
 
     Returns
     -------
@@ -102,12 +115,12 @@ def write_dataset(path, frames: Iterable[Frame], metadata: dict | None = None, *
     ------
     TypeError
         If ``path`` is not a str or path-like, ``frames`` is not an iterable, a frame is not a
-        :class:`Frame`, or ``metadata`` is not a dict.
+        :class:`Frame`, ``metadata`` is not a dict or ``encoding`` not a str.
     ValueError
         If ``path`` exists (without ``overwrite``) or is not a store of this library (with
         it), its parent folder is missing, there are no frames, a frame does not match the
-        first, or ``metadata`` is not JSON-serialisable. Any error while consuming ``frames``
-        removes the partial store and propagates.
+        first, ``metadata`` is not JSON-serialisable or ``encoding`` is unknown. Any error
+        while consuming ``frames`` removes the partial store and propagates.
     WriteError
         If the operating system refuses the write (read-only folder, disk full, ...); the
         message names ``path``.
@@ -120,6 +133,7 @@ def write_dataset(path, frames: Iterable[Frame], metadata: dict | None = None, *
             or not isinstance(frames, Iterable):
         raise TypeError(f"frames must be an iterable of Frame, got {type(frames).__name__}")
     user_meta = _check_metadata(metadata)
+    encoding = check_encoding(encoding)
     _check_parent(path)
     partial = Partial(path, bool(overwrite))
     bar = tqdm(total=total, desc="writing frames", unit="frame", disable=not progress)
@@ -127,9 +141,11 @@ def write_dataset(path, frames: Iterable[Frame], metadata: dict | None = None, *
         tmp = partial.begin()
         root = _os_errors(path, zarr.open_group, tmp, mode="w")
         # The format first: even a partial store says whose it is.
-        _os_errors(path, root.attrs.update,
-                   {"format": FORMAT_NAME, "format_version": FORMAT_VERSION})
-        writer = _Writer(root)
+        identity = {"format": FORMAT_NAME, "format_version": ENCODINGS[encoding]}
+        if identity["format_version"] >= 2:  # version 1 (float32) has no such attribute
+            identity["encoding"] = encoding
+        _os_errors(path, root.attrs.update, identity)
+        writer = _Writer(root, encoding)
         for i, frame in enumerate(frames):  # errors of the frames' source propagate as they are
             _os_errors(path, writer.add, frame, i)
             bar.update(1)
@@ -147,8 +163,9 @@ def write_dataset(path, frames: Iterable[Frame], metadata: dict | None = None, *
 class _Writer:
     """Streams frames into the arrays of an open group in batches of ``WRITE_BATCH``."""
 
-    def __init__(self, root):
+    def __init__(self, root, encoding: str):
         self.root = root
+        self.encoding = encoding
         self.first: Frame | None = None
         self.n = 0
         self.batch: list[Frame] = []
@@ -163,16 +180,17 @@ class _Writer:
 
     def _create(self, frame: Frame) -> None:
         t, h, w = frame.probs.shape
-        kw = dict(shape=(0, t, h, w), chunks=(1, t, h, w), compressors=compressors(),
-                  config=ARRAY_CONFIG)
+        kw = dict(shape=(0, t, h, w), chunks=(1, t, h, w),
+                  compressors=compressors(self.encoding), config=ARRAY_CONFIG)
+        disk = DISK_DTYPE[self.encoding]
         # Keep the array objects: their write_empty_chunks setting is not stored on disk.
         self.arrays = {
-            "probs": self.root.create_array("probs", dtype="float32", fill_value=np.nan, **kw),
+            "probs": self.root.create_array("probs", dtype=disk, fill_value=np.nan, **kw),
             "gt_occupancy": self.root.create_array("gt_occupancy", dtype="bool",
                                                    fill_value=False, **kw),
         }
         if frame.centres is not None:
-            self.arrays["centres"] = self.root.create_array("centres", dtype="float32",
+            self.arrays["centres"] = self.root.create_array("centres", dtype=disk,
                                                             fill_value=np.nan, **kw)
 
     def add(self, frame: Frame, i: int) -> None:
@@ -203,7 +221,8 @@ class _Writer:
         a, b = self.n, self.n + len(self.batch)
         for name, arr in self.arrays.items():
             arr.resize((b, *arr.shape[1:]))
-            arr[a:b] = np.stack([getattr(f, name) for f in self.batch])
+            data = np.stack([getattr(f, name) for f in self.batch])
+            arr[a:b] = encode(data, self.encoding) if name in PROBABILITY_ARRAYS else data
         self.n = b
         self.batch = []
 
@@ -227,7 +246,8 @@ class _Writer:
         for name, data in small.items():
             chunks = (max(min(len(data), 1 << 16), 1), *data.shape[1:])
             arr = self.root.create_array(name, shape=data.shape, chunks=chunks,
-                                         dtype=data.dtype, compressors=compressors(),
+                                         dtype=data.dtype,
+                                         compressors=compressors(self.encoding),
                                          config=ARRAY_CONFIG)
             if data.size:
                 arr[...] = data

@@ -25,6 +25,12 @@ import numpy as np
 import pytest
 
 from perception.io import Frame, open_dataset, write_dataset
+from perception.store.encoding import DEFAULT_ENCODING, decode, encode
+
+
+def stored(probs):
+    """What a store of the default encoding reads back for ``probs``."""
+    return decode(encode(probs, DEFAULT_ENCODING), DEFAULT_ENCODING)
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork and SIGKILL")
 
@@ -158,8 +164,9 @@ def store_content(path: Path, expected: dict[str, list[Frame]]) -> str:
     assert len(ds) == len(frames)
     for i in (0, len(ds) // 2, len(ds) - 1):
         got, want = ds[i], frames[i]
-        np.testing.assert_array_equal(got.probs, want.probs)
-        np.testing.assert_array_equal(got.centres, want.centres)
+        # Read back as the default encoding stores them (bit for bit).
+        np.testing.assert_array_equal(got.probs, stored(want.probs))
+        np.testing.assert_array_equal(got.centres, stored(want.centres))
         np.testing.assert_array_equal(got.gt_occupancy, want.gt_occupancy)
         for t in range(T):
             np.testing.assert_array_equal(got.gt_objects[t], want.gt_objects[t])

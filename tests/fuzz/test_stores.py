@@ -15,11 +15,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, event, given, settings
+from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 
 from perception.io import Frame, StoreError, open_dataset, write_dataset
 from perception.store import replace
+from perception.store.encoding import decode, encode
 
 FRAME_ARRAYS = ("probs", "gt_occupancy", "centres")
 FUZZ = settings(max_examples=20, deadline=None, derandomize=True,
@@ -37,7 +38,13 @@ def store_specs(draw):
         "poses": draw(st.booleans()),
         "max_objects": draw(st.integers(0, 3)),
         "seed": draw(st.integers(0, 2**32 - 1)),
+        "encoding": draw(st.sampled_from(["logit16", "float32"])),
     }
+
+
+def stored(probs, encoding):
+    """What a store of ``encoding`` reads back for ``probs`` (bit for bit)."""
+    return decode(encode(probs, encoding), encoding)
 
 
 def make_frames(spec) -> list[Frame]:
@@ -59,11 +66,13 @@ def make_frames(spec) -> list[Frame]:
     return frames
 
 
-def same(a: Frame, b: Frame) -> bool:
-    arrays = [(a.probs, b.probs), (a.gt_occupancy, b.gt_occupancy)]
+def same(a: Frame, b: Frame, encoding: str) -> bool:
+    """Frame ``a``, read back from a store of ``encoding``, is frame ``b`` as it was written."""
+    arrays = [(a.probs, stored(b.probs, encoding)), (a.gt_occupancy, b.gt_occupancy)]
     arrays += list(zip(a.gt_objects, b.gt_objects)) + list(zip(a.gt_radii, b.gt_radii))
     arrays += list(zip(a.gt_ids, b.gt_ids))
-    for x, y in ((a.centres, b.centres), (a.ego_poses, b.ego_poses)):
+    b_centres = None if b.centres is None else stored(b.centres, encoding)
+    for x, y in ((a.centres, b_centres), (a.ego_poses, b.ego_poses)):
         if (x is None) != (y is None):
             return False
         if x is not None:
@@ -86,8 +95,8 @@ def chunk_files(path: Path, name: str) -> list[Path]:
 def test_damaged_chunks_of_any_array_are_errors_naming_it(spec, data):
     frames = make_frames(spec)
     with tempfile.TemporaryDirectory() as tmp:
-        path = write_dataset(Path(tmp) / "d.zarr", frames)
-        assert all(same(a, b) for a, b in zip(read_all(path), frames))
+        path = write_dataset(Path(tmp) / "d.zarr", frames, encoding=spec["encoding"])
+        assert all(same(a, b, spec["encoding"]) for a, b in zip(read_all(path), frames))
         arrays = sorted(p.name for p in path.iterdir()
                         if p.is_dir() and chunk_files(path, p.name))
         name = data.draw(st.sampled_from(arrays), label="array")
@@ -116,7 +125,7 @@ def test_damaged_chunks_of_any_array_are_errors_naming_it(spec, data):
             if kind != "delete":  # found when read: every other frame still reads right
                 ds = open_dataset(path)
                 others = [i for i in range(len(ds)) if i != frame]
-                assert all(same(ds[i], frames[i]) for i in others)
+                assert all(same(ds[i], frames[i], spec["encoding"]) for i in others)
 
 
 WRONG_VALUES = st.one_of(st.none(), st.booleans(), st.integers(-3, 3), st.floats(-2, 2),
@@ -124,16 +133,17 @@ WRONG_VALUES = st.one_of(st.none(), st.booleans(), st.integers(-3, 3), st.floats
                          st.dictionaries(st.text(max_size=2), st.integers(), max_size=2))
 FIELDS = ["n_frames", "n_timesteps", "grid", "grid.shape", "grid.resolution", "grid.origin",
           "dt", "sequences", "has_centres", "has_ego_poses", "format", "format_version",
-          "complete"]
+          "complete", "encoding"]
 
 
 @FUZZ
 @given(spec=store_specs(), field=st.sampled_from(FIELDS), remove=st.booleans(),
        value=WRONG_VALUES)
 def test_missing_or_changed_metadata_is_right_or_a_clear_error(spec, field, remove, value):
+    assume(field != "encoding" or spec["encoding"] == "logit16")  # version 1 has no such field
     frames = make_frames(spec)
     with tempfile.TemporaryDirectory() as tmp:
-        path = write_dataset(Path(tmp) / "d.zarr", frames)
+        path = write_dataset(Path(tmp) / "d.zarr", frames, encoding=spec["encoding"])
         meta = json.loads((path / "zarr.json").read_text())
         node = meta["attributes"]
         *parents, key = field.split(".")
@@ -160,7 +170,7 @@ def test_missing_or_changed_metadata_is_right_or_a_clear_error(spec, field, remo
         assert not remove  # every field is required
         assert len(got) == len(frames)
         for a, b in zip(got, frames):
-            assert np.array_equal(a.probs, b.probs)
+            assert np.array_equal(a.probs, stored(b.probs, spec["encoding"]))
             assert np.array_equal(a.gt_occupancy, b.gt_occupancy)
         if field == "dt":
             assert all(f.dt == float(value) for f in got)
@@ -207,13 +217,14 @@ def test_crashed_overwrites_leave_the_old_or_the_new_store(monkeypatch, specs, c
         m.setattr(replace, "_checkpoint", checkpoint)
         m.setattr(replace.Partial, "abort", dead_abort)
         path = Path(tmp) / "d.zarr"
-        write_dataset(path, contents[0], {"k": 0})
+        write_dataset(path, contents[0], {"k": 0}, encoding=specs[0]["encoding"])
         current = 0
         for k, step in enumerate(crashes):
             other = 1 - current
             state["step"] = step
             try:
-                write_dataset(path, contents[other], {"k": other}, overwrite=True)
+                write_dataset(path, contents[other], {"k": other}, overwrite=True,
+                              encoding=specs[other]["encoding"])
                 assert step is None or step == "recovered"
             except Killed:
                 assert step is not None
@@ -225,7 +236,8 @@ def test_crashed_overwrites_leave_the_old_or_the_new_store(monkeypatch, specs, c
             event(f"overwrite {'crashed at ' + step if step else 'finished'}: path holds the "
                   f"{'new' if held == other else 'old'} store")
             assert ds.verify() == len(contents[held])
-            assert all(same(ds[i], contents[held][i]) for i in range(len(ds)))
+            assert all(same(ds[i], contents[held][i], specs[held]["encoding"])
+                       for i in range(len(ds)))
             current = held
         write_dataset(path, contents[1 - current], {"k": 1 - current}, overwrite=True)
         assert sorted(p.name for p in Path(tmp).iterdir()) == ["d.zarr"]

@@ -20,6 +20,7 @@ from perception.io import (
     write_dataset,
     write_model_outputs,
 )
+from perception.store.encoding import relative_error_bound
 
 T, H, W = 3, 12, 16
 
@@ -40,12 +41,28 @@ def make_frame(rng, sequence="seq-a", *, centres=True, poses=True, n_objects=(2,
     )
 
 
-def assert_same_frame(a: Frame, b: Frame):
-    np.testing.assert_array_equal(a.probs, b.probs)
+def assert_within_documented_error(read, original):
+    """``read`` is within the logit16 bound of ``original``, in p and in 1 - p."""
+    p = np.asarray(original, dtype=np.float64)
+    q = np.asarray(read, dtype=np.float64)
+    assert q.dtype == p.dtype and q.shape == p.shape
+    bound = relative_error_bound(p)
+    err = np.abs(q - p)
+    ok = (err <= bound * p) & (err <= bound * (1 - p) + 2.0 ** -25)
+    ok |= (p == q)  # 0 and 1 are exact (their bound is infinite times zero)
+    assert ok.all(), f"{(~ok).sum()} values outside the documented error, e.g. " \
+                     f"{p[~ok][:3]} read as {q[~ok][:3]}"
+
+
+def assert_same_frame(a: Frame, b: Frame, exact: bool = False):
+    """Frame ``a`` read back equals ``b``: probabilities exactly or within the logit16 bound."""
+    same = np.testing.assert_array_equal if exact else assert_within_documented_error
+    assert a.probs.dtype == np.float32
+    same(a.probs, b.probs)
     np.testing.assert_array_equal(a.gt_occupancy, b.gt_occupancy)
     assert (a.centres is None) == (b.centres is None)
     if a.centres is not None:
-        np.testing.assert_array_equal(a.centres, b.centres)
+        same(a.centres, b.centres)
     assert len(a.gt_objects) == len(b.gt_objects)
     for t in range(a.n_timesteps):
         np.testing.assert_array_equal(a.gt_objects[t], b.gt_objects[t])
@@ -551,8 +568,8 @@ def test_write_model_outputs_from_tensors(tmp_path):
     assert ds.metadata["model"] == "mine"
     for i in range(n):
         f = ds[i]
-        np.testing.assert_array_equal(f.probs, probs[i])
-        np.testing.assert_array_equal(f.centres, probs[n - 1 - i])
+        assert_within_documented_error(f.probs, probs[i])
+        assert_within_documented_error(f.centres, probs[n - 1 - i])
         np.testing.assert_array_equal(f.gt_occupancy, occ[i])
         for t in range(T):
             np.testing.assert_array_equal(f.gt_objects[t], objects[i][t])
@@ -630,7 +647,8 @@ def test_write_model_outputs_checks_timesteps_and_grid_when_given(tmp_path):
         write_model_outputs(tmp_path / "m.zarr", probs, occ, objects, seqs, speeds,
                             ego_poses=np.zeros((3, 2, 3)))
     path = write_model_outputs(tmp_path / "m.zarr", probs, occ, objects, seqs, speeds,
-                               n_timesteps=T, grid_shape=(H, W), origin=(5.5, 7.5))
+                               n_timesteps=T, grid_shape=(H, W), origin=(5.5, 7.5),
+                               encoding="float32")
     np.testing.assert_array_equal(open_dataset(path)[2].probs, probs[2])
 
 
