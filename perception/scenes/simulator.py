@@ -91,7 +91,8 @@ def _frames(n_frames, source, seed, settings, scenes) -> Iterator[Frame]:
 
 def simulate_dataset(path, n_frames: int, source: str = "eth-ucy", seed: int = 0,
                      settings: SimulatorSettings | None = None, data_dir=None, *,
-                     progress: bool = False, overwrite: bool = False) -> Path:
+                     progress: bool = False, overwrite: bool = False,
+                     encoding: str = "logit16") -> Path:
     """Simulate frames and write them as a logged dataset (see :mod:`perception.io`).
 
     The metadata holds the source, seed and ``settings.to_dict()``, so
@@ -107,6 +108,8 @@ def simulate_dataset(path, n_frames: int, source: str = "eth-ucy", seed: int = 0
         Show a progress bar.
     overwrite : bool, default=False
         Replace an existing store.
+    encoding : {"logit16", "float32"}, default="logit16"
+        How probabilities are stored (see :func:`perception.io.write_dataset`).
 
     Returns
     -------
@@ -116,7 +119,7 @@ def simulate_dataset(path, n_frames: int, source: str = "eth-ucy", seed: int = 0
     frames = simulate_frames(n_frames, source, seed, settings, data_dir)
     meta = {"source": source, "seed": seed, "simulator": settings.to_dict()}
     return write_dataset(path, frames, meta, overwrite=overwrite, progress=progress,
-                         total=n_frames)
+                         total=n_frames, encoding=encoding)
 
 
 def _check_args(n_frames, source, seed, settings):

@@ -45,10 +45,11 @@ def assert_within_documented_error(read, original):
     """``read`` is within the logit16 bound of ``original``, in p and in 1 - p."""
     p = np.asarray(original, dtype=np.float64)
     q = np.asarray(read, dtype=np.float64)
-    assert q.dtype == p.dtype and q.shape == p.shape
+    assert q.shape == p.shape
     bound = relative_error_bound(p)
     err = np.abs(q - p)
-    ok = (err <= bound * p) & (err <= bound * (1 - p) + 2.0 ** -25)
+    with np.errstate(invalid="ignore"):  # inf * 0 at p = 0 and p = 1, which must be exact
+        ok = (err <= bound * p) & (err <= bound * (1 - p) + 2.0 ** -25)
     ok |= (p == q)  # 0 and 1 are exact (their bound is infinite times zero)
     assert ok.all(), f"{(~ok).sum()} values outside the documented error, e.g. " \
                      f"{p[~ok][:3]} read as {q[~ok][:3]}"
