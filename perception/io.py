@@ -11,6 +11,12 @@ The public face of :mod:`perception.store`; every name is importable from here:
 - :class:`StoreError` (a ``ValueError``) for damaged stores, :class:`WriteError` (an ``OSError``
   and a ``ValueError``) for output the operating system refused.
 
+Probabilities are kept as float16 logits by default (``encoding="logit16"``, format version 2:
+about 3× smaller, relative error of p and of 1 - p at most ``|logit p| / 2048``, e.g. 0.2 %
+for p in [3.4e-4, 1 - 3.4e-4] and 0.4 % down to 1.2e-7), or exactly as float32
+(``encoding="float32"``, format version 1, the layout of earlier releases); both versions are
+read. See :mod:`perception.store.encoding`.
+
 The layout on disk is described in :mod:`perception.store.layout`. Every array of a store is
 covered by the integrity checks: a missing chunk (which Zarr would read as zeros), a flipped or
 truncated one (caught by its CRC-32C checksum) and a missing or invalid metadata field each

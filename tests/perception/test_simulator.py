@@ -23,6 +23,7 @@ from perception.io import open_dataset
 from perception.scenes import SimulatorSettings, simulate_dataset, simulate_frames
 from perception.scenes.render import render_gaussian_blobs, render_gaussian_intensity
 from perception.scenes.synthetic import random_walker_scene
+from perception.store.encoding import decode, encode
 
 N_FRAMES = 320  # 8 sequences of 40 frames
 
@@ -448,7 +449,8 @@ def test_random_walkers_stay_in_their_tile_at_their_speed():
 # ---- dataset and command line ------------------------------------------------------------------
 def test_simulate_dataset_writes_frames_and_settings(tmp_path):
     st = SimulatorSettings(sequence_length=3, n_future=2)
-    path = simulate_dataset(tmp_path / "sim.zarr", 5, source="synthetic", seed=3, settings=st)
+    path = simulate_dataset(tmp_path / "sim.zarr", 5, source="synthetic", seed=3, settings=st,
+                            encoding="float32")  # exact, to compare bit for bit
     ds = open_dataset(path)
     assert len(ds) == 5 and ds.n_timesteps == 3
     meta = ds.metadata
@@ -466,6 +468,9 @@ def test_cli_simulate(tmp_path, capsys):
     assert "wrote 4 frames" in capsys.readouterr().out
     ds = open_dataset(out)
     for a, b in zip(ds, simulate_frames(4, "synthetic", 2)):
+        # The default store keeps float16 logits: compare with what that encoding reads back.
+        b.probs, b.centres = (decode(encode(x, ds.encoding), ds.encoding)
+                              for x in (b.probs, b.centres))
         assert_frames_equal(a, b)
     assert cli_main(argv) == 2  # exists already
     assert "already exists" in capsys.readouterr().err
