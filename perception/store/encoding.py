@@ -61,11 +61,11 @@ def decode(stored: np.ndarray, encoding: str) -> np.ndarray:
     """Probabilities (float32) from the stored values; NaN (the fill value) stays NaN."""
     if encoding == "float32":
         return np.asarray(stored, dtype=np.float32)
-    x = np.asarray(stored, dtype=np.float64)
-    # Sigmoid written so that neither branch overflows: exp of a non-positive number only.
-    e = np.exp(-np.abs(x))
-    p = np.where(x >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
-    return p.astype(np.float32)
+    from scipy.special import expit
+
+    # In float64: float32 would flush probabilities below about 1e-38 to zero. expit is one
+    # pass and exact at the ends (0 at -inf, 1 at +inf, NaN stays NaN).
+    return expit(np.asarray(stored, dtype=np.float64)).astype(np.float32)
 
 
 def relative_error_bound(probs) -> np.ndarray:
