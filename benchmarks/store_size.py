@@ -155,8 +155,10 @@ def precision_table(frames, ds) -> None:
 
 def read_times(paths, repeats: int) -> dict[str, float]:
     times = {enc: [] for enc in paths}
-    for _ in range(repeats):
-        for enc, path in paths.items():
+    for path in paths.values():  # warm up: imports, codec set-up, file cache
+        open_dataset(path)[0]
+    for r in range(repeats):
+        for enc, path in (paths.items() if r % 2 == 0 else reversed(paths.items())):
             ds = open_dataset(path)
             start = time.perf_counter()
             for i in range(len(ds)):
@@ -216,7 +218,7 @@ def main(argv=None) -> int:
     parser.add_argument("--frames", type=int, default=None, help="frames (default 200)")
     parser.add_argument("--quick", action="store_true", help="60 frames")
     parser.add_argument("--demo", action="store_true", help="also the demo's tables")
-    parser.add_argument("--repeats", type=int, default=3, help="repeats of the read timing")
+    parser.add_argument("--repeats", type=int, default=5, help="repeats of the read timing")
     parser.add_argument("--jitter", action="store_true",
                         help="also evaluate the float32 frames with 1e-4 relative noise")
     args = parser.parse_args(argv)
