@@ -23,6 +23,16 @@ Two encodings of the probability arrays (``probs`` and ``centres``) exist:
     library read these stores too.
 
 Ground truth, speeds, poses and the index arrays are lossless in both.
+
+Effect on evaluation (``benchmarks/store_size.py``, 160 simulated frames): pixel ECE and every
+number of the planning table and risk sweep agree with float32 storage within 1 % relative or
+1e-4 absolute. Some object-level numbers do not: location-calibration areas and gaps,
+presence ECE of the object calibration, and undetected-object scores with few positives move
+by up to about 15 % relative. These numbers move about as much under any perturbation of the
+probabilities (a relative noise of 1e-4, 40× below this encoding's error, or rounding logits to
+14 bits instead of 11): they hinge on discrete steps (peaks, bins, iterative fits), so no
+lossy encoding keeps them. Use ``"float32"`` where such numbers must be reproduced bit for
+bit.
 """
 
 from __future__ import annotations
