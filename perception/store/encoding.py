@@ -28,10 +28,11 @@ Effect on evaluation (``benchmarks/store_size.py``, 160 simulated frames): pixel
 number of the planning table and risk sweep agree with float32 storage within 1 % relative or
 1e-4 absolute. Some object-level numbers do not: location-calibration areas and gaps,
 presence ECE of the object calibration, and undetected-object scores with few positives move
-by up to about 15 % relative. These numbers move about as much under any perturbation of the
-probabilities (a relative noise of 1e-4, 40× below this encoding's error, or rounding logits to
-14 bits instead of 11): they hinge on discrete steps (peaks, bins, iterative fits), so no
-lossy encoding keeps them. Use ``"float32"`` where such numbers must be reproduced bit for
+by up to about 15 % relative (23 of the 396 numbers of ``calperun evaluate``). They hinge on
+discrete steps (peaks, bins, iterative fits) and many move under far smaller perturbations too:
+8 of those 23 leave the 1 % under a relative noise of 1e-4 (40× below this encoding's error),
+and 10 numbers do with logits rounded to 14 bits instead of 11, so no lossy encoding of the
+size wanted keeps them all. Use ``"float32"`` where such numbers must be reproduced bit for
 bit.
 """
 
