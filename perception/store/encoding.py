@@ -30,9 +30,8 @@ number of the planning table and risk sweep agree with float32 storage within 1 
 presence ECE of the object calibration, and undetected-object scores with few positives move
 by up to about 15 % relative (23 of the 396 numbers of ``calperun evaluate``). They hinge on
 discrete steps (peaks, bins, iterative fits) and many move under far smaller perturbations too:
-8 of those 23 leave the 1 % under a relative noise of 1e-4 (40× below this encoding's error),
-and 10 numbers do with logits rounded to 14 bits instead of 11, so no lossy encoding of the
-size wanted keeps them all. Use ``"float32"`` where such numbers must be reproduced bit for
+8 of those 23 leave the 1 % under a relative noise of 1e-4 (40× below this encoding's error)
+of the float32 probabilities. Use ``"float32"`` where such numbers must be reproduced bit for
 bit.
 """
 
