@@ -27,6 +27,7 @@ from perception.nuscenes import (
     to_fiery_layout,
 )
 from tests.perception import test_nuscenes_tiny as tiny
+from tests.perception.test_io import assert_within_documented_error
 
 VERSION = "v1.0-tiny"
 N_FUTURE = 4
@@ -262,7 +263,9 @@ def test_fiery_layout_round_trip_through_the_store(release, store):
         for k in (0, 5):
             token = tiny.sample_token(scene, k)
             frame = ds[frame_index(ds, scene, k)]
-            np.testing.assert_allclose(frame.probs, convert_layout(truth[token]), atol=1e-5)
+            # within the store's documented precision (float16 logits by default)
+            assert_within_documented_error(
+                frame.probs, np.asarray(convert_layout(truth[token]), dtype=np.float32))
             # the detected pedestrians' cells (p > 0.5, less the false blob) and the missed one's
             # faint cells are exactly the ground truth: the FIERY layout met the store's
             hot = frame.probs > 0.5
@@ -444,4 +447,5 @@ def test_store_keeps_instance_center_in_our_layout(release, store):
     _, ds = store
     token = tiny.sample_token("scene-turn", 3)
     frame = ds[frame_index(ds, "scene-turn", 3)]
-    np.testing.assert_allclose(frame.centres, truth[token][:, ::-1, ::-1], atol=1e-6)
+    assert_within_documented_error(
+        frame.centres, np.asarray(truth[token][:, ::-1, ::-1], dtype=np.float32))
