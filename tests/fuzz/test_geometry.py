@@ -4,7 +4,7 @@ TypeError/ValueError naming the region."""
 import numpy as np
 import pytest
 import shapely
-from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import HealthCheck, Phase, example, given, settings
 from hypothesis import strategies as st
 from shapely.geometry import GeometryCollection, LineString, MultiPolygon, Point, Polygon, box
 
@@ -63,8 +63,11 @@ def geometries(draw):
 
 
 def independent_p_uo(geom):
-    inside = shapely.contains_xy(geom, XX, YY)
-    return float(GRID.probs[0][inside].sum() / 5.0)
+    """Cell sums by point-in-polygon, as (open, closed) region: the library counts a centre on
+    the boundary on one side only (half-open scanlines, so that tiles partition the cells)."""
+    strict = shapely.contains_xy(geom, XX, YY)
+    closed = shapely.intersects_xy(geom, XX, YY)
+    return (float(GRID.probs[0][strict].sum() / 5.0), float(GRID.probs[0][closed].sum() / 5.0))
 
 
 def independent_overlap(geom, n=4000):
@@ -80,6 +83,7 @@ def independent_overlap(geom, n=4000):
 
 @SETTINGS
 @given(geometries())
+@example(box(1.25, 8.698, 11.175, 9.798))  # a side through a column of cell centres
 def test_any_region_gets_a_right_answer_or_a_named_error(region):
     try:
         geom = as_region(region)
@@ -91,7 +95,11 @@ def test_any_region_gets_a_right_answer_or_a_named_error(region):
         return
     # p_uo against per-cell point-in-polygon sums.
     got = cell_sums(GRID, GRID.probs[0], RegionSet(geom))[0] / 5.0
-    assert got == pytest.approx(independent_p_uo(geom), abs=1e-9)
+    lo, hi = independent_p_uo(geom)
+    if lo == hi:  # no cell centre on the boundary: one right answer
+        assert got == pytest.approx(lo, abs=1e-9)
+    else:
+        assert lo - 1e-9 <= got <= hi + 1e-9
     # Overlap against Monte Carlo (4000 samples: 4 standard errors, plus the 0.5%-of-radius
     # corner bulge of the dilation, worth at most a few 1e-3 here).
     q = PERC.query(geom)
