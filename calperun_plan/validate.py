@@ -397,10 +397,129 @@ def _check_calibrator(calibrator):
     return calibrator
 
 
+@dataclass(frozen=True)
+class _LogJob:
+    """What every frame of :func:`evaluate_logs` is planned with; picklable, sent with each
+    task."""
+
+    candidates: CorridorSet
+    methods: tuple[str, ...]
+    calibrator: object
+    budgets: np.ndarray
+    bound: str
+    planner: str
+    planner_settings: dict
+    cost_maps: bool
+
+
+def _frame_outcomes(job: _LogJob, frame, i: int) -> dict:
+    """Labels, predictions and the plans of every budget of one frame (small arrays only).
+
+    Returns a dict: ``labels`` (M,) bool; ``oracle`` (collided, fallback, progress);
+    ``predictions`` name -> (M,); ``plans`` name -> (collided, fallback, claimed, progress),
+    each (B,), in the order the names were first recorded.
+    """
+    from calperun_plan.plan import get_planner
+    from calperun_plan.select import objective_costs, select_index
+    from perception.evaluation import check_frame
+
+    check_frame(frame)
+    cs, budgets, bound = job.candidates, job.budgets, job.bound
+    if frame.n_timesteps < cs.n_steps + 1:
+        raise ValueError(f"frame {i} has {frame.n_timesteps} timesteps; the candidates "
+                         f"need {cs.n_steps + 1}")
+    progress_costs = objective_costs(cs.trajectories, "progress")
+    progress_m = np.array([t.progress for t in cs.trajectories])
+    position = {id(t): k for k, t in enumerate(cs.trajectories)}
+    # The select planner's rule on a frame's risk table; other planners are called.
+    table_rule = job.planner == "select" and not job.planner_settings
+    n_b = budgets.size
+    labels = collision_labels(cs, frame.gt_objects, frame.gt_radii).any(axis=1)
+    j, fell_back = oracle_choice(labels, progress_m, cs.braking_index)
+    out = {"labels": labels, "oracle": (bool(labels[j]), bool(fell_back), progress_m[j]),
+           "predictions": {}, "plans": {}}
+    predictions, plans = out["predictions"], out["plans"]
+
+    def new_plans(name):
+        plans[name] = (np.zeros(n_b, dtype=bool), np.zeros(n_b, dtype=bool), np.zeros(n_b),
+                       np.zeros(n_b))
+        return plans[name]
+
+    def record_rule(name, risk):
+        collided, fallback, claimed, prog = new_plans(name)
+        for b, budget in enumerate(budgets):
+            j, status = select_index(risk, progress_costs, budget, cs.braking_index)
+            collided[b], fallback[b] = labels[j], status == "fallback"
+            claimed[b], prog[b] = risk[j], progress_m[j]
+
+    perceptions = _perceive_all(frame, job.methods, job.calibrator)
+    for method in job.methods:
+        perc = perceptions[method]
+        tables = {b_name: candidate_risks(perc, cs, b_name) for b_name in BOUNDS}
+        for b_name, table in tables.items():
+            predictions[f"{method} ROQ {b_name}"] = table.total
+        if job.cost_maps and method in ("uncal", "pw-cal"):
+            risk = cost_map_risk(perc.grid, cs)
+            predictions[f"{method} cost map"] = risk
+            record_rule(f"{method} cost map", risk)
+        if table_rule:
+            # select_trajectory's choice, claimed risk and progress, without building the
+            # Plan (its per-step split is not recorded).
+            record_rule(f"{method} ROQ", tables[bound].total)
+            continue
+        plan_fn = get_planner(job.planner)
+        collided, fallback, claimed, prog = new_plans(f"{method} ROQ")
+        for b, budget in enumerate(budgets):
+            plan = plan_fn(perc, budget, candidates=cs, bound=bound, **job.planner_settings)
+            k = position.get(id(plan.trajectory))
+            if k is None:  # a planner that builds its own trajectory
+                hit = collision_labels([plan.trajectory], frame.gt_objects,
+                                       frame.gt_radii, cs.footprint).any()
+            else:
+                hit = labels[k]
+            collided[b], fallback[b] = bool(hit), plan.status == "fallback"
+            claimed[b], prog[b] = plan.risk.total, plan.progress
+    return out
+
+
+def _log_frame_task(job: _LogJob, dataset, i: int) -> dict:
+    """The Dask task body of :func:`evaluate_logs`: frame ``i`` of the store."""
+    return _frame_outcomes(job, dataset[i], i)
+
+
+def _merge_outcomes(job: _LogJob, per_frame, n_f: int, confidence: float):
+    """Stack per-frame outcomes in frame order into the labels, predictions and sweep."""
+    n_b, m = job.budgets.size, len(job.candidates)
+    labels = np.zeros((n_f, m), dtype=bool)
+    preds: dict[str, np.ndarray] = {}
+    sweep = SweepResult(job.budgets, confidence=confidence,
+                        oracle_collided=np.zeros(n_f, dtype=bool),
+                        oracle_fallback=np.zeros(n_f, dtype=bool),
+                        oracle_progress=np.zeros(n_f))
+    for f, result in enumerate(per_frame):
+        labels[f] = result["labels"]
+        (sweep.oracle_collided[f], sweep.oracle_fallback[f],
+         sweep.oracle_progress[f]) = result["oracle"]
+        for name, p in result["predictions"].items():
+            if name not in preds:
+                preds[name] = np.zeros((n_f, m))
+            preds[name][f] = p
+        for name, values in result["plans"].items():
+            if name not in sweep.collided:
+                sweep.collided[name] = np.zeros((n_b, n_f), dtype=bool)
+                sweep.fallback[name] = np.zeros((n_b, n_f), dtype=bool)
+                sweep.claimed[name] = np.zeros((n_b, n_f))
+                sweep.progress[name] = np.zeros((n_b, n_f))
+            for kind, v in zip(("collided", "fallback", "claimed", "progress"), values):
+                getattr(sweep, kind)[name][:, f] = v
+    return labels, preds, sweep
+
+
 def evaluate_logs(dataset, frames=None, calibrator=None, *, methods=METHODS,
                   budgets=DEFAULT_BUDGETS, bound: str = "union", candidates=None,
                   planner: str = "select", cost_maps: bool = True, confidence: float = 0.99,
-                  progress: bool = True, **planner_settings) -> ValidationReport:
+                  progress: bool = True, client=None, chunk_size: int | None = None,
+                  **planner_settings) -> ValidationReport:
     """Plan every frame with each perception method and judge it against the logged truth.
 
     For each frame: collision labels of every candidate (:func:`collision_labels`); each
@@ -436,6 +555,14 @@ def evaluate_logs(dataset, frames=None, calibrator=None, *, methods=METHODS,
         Of the Clopper-Pearson intervals.
     progress : bool, default=True
         Progress bar over frames.
+    client : distributed.Client, optional
+        Plan the frames as tasks on this cluster (:func:`perception.parallel.map_frames`;
+        ``dataset`` must then be a Dataset, opened by path on the workers, and the calibrator
+        and planner settings picklable). The per-frame outcomes are merged in frame order, so
+        the report equals the serial run's exactly for any number of workers and chunk size.
+        None (default): serially in this process, without importing Dask.
+    chunk_size : int, optional
+        Frames per task with a client (default: about four tasks per worker).
     **planner_settings
         Passed to the planner.
 
@@ -450,16 +577,18 @@ def evaluate_logs(dataset, frames=None, calibrator=None, *, methods=METHODS,
         calibrator protocol, or non-integer ``frames``.
     ValueError
         For bad methods, budgets, bound, planner, frames or candidates.
+    perception.parallel.FrameTaskError
+        With a client, when a frame fails (it names the frame and the error).
     """
     from tqdm.auto import tqdm
 
     from calperun_plan.chance import check_budget
     from calperun_plan.plan import get_planner
-    from calperun_plan.select import objective_costs, paper_candidates, select_index
-    from perception.evaluation import check_dataset, check_frame
+    from calperun_plan.select import paper_candidates
+    from perception.evaluation import check_dataset, check_store
     from perception.validation import frame_indices, real_number
 
-    dataset = check_dataset(dataset)
+    dataset = check_store(check_dataset(dataset), client)
     calibrator = _check_calibrator(calibrator)
     methods = _check_methods(methods, calibrator)
     bound = check_bound(bound)
@@ -474,80 +603,24 @@ def evaluate_logs(dataset, frames=None, calibrator=None, *, methods=METHODS,
         cs = CorridorSet(cs)
     if cs.braking_index is None:
         raise ValueError("candidates must include a braking trajectory")
-    plan_fn = get_planner(planner)
+    get_planner(planner)  # checks the name
     indices = frame_indices(frames, len(dataset))
     if indices.size == 0:
         raise ValueError("frames must hold at least one frame index")
-    progress_costs = objective_costs(cs.trajectories, "progress")
-    progress_m = np.array([t.progress for t in cs.trajectories])
-    position = {id(t): i for i, t in enumerate(cs.trajectories)}
-    # The select planner's rule on a frame's risk table; other planners are called.
-    table_rule = planner == "select" and not planner_settings
+    n_f = indices.size
+    job = _LogJob(cs, methods, calibrator, budgets, bound, planner, dict(planner_settings),
+                  bool(cost_maps))
+    if client is None:
+        per_frame = (_frame_outcomes(job, dataset[int(i)], int(i))
+                     for i in tqdm(indices, desc="frames", disable=not progress, leave=False))
+    else:
+        from functools import partial
 
-    n_f, n_b = indices.size, budgets.size
-    labels = np.zeros((n_f, len(cs)), dtype=bool)
-    preds: dict[str, np.ndarray] = {}
-    sweep = SweepResult(budgets, confidence=confidence,
-                        oracle_collided=np.zeros(n_f, dtype=bool),
-                        oracle_fallback=np.zeros(n_f, dtype=bool),
-                        oracle_progress=np.zeros(n_f))
+        from perception.parallel import map_frames
 
-    def record(name, f, b, collided, fallback, claimed, prog):
-        if name not in sweep.collided:
-            sweep.collided[name] = np.zeros((n_b, n_f), dtype=bool)
-            sweep.fallback[name] = np.zeros((n_b, n_f), dtype=bool)
-            sweep.claimed[name] = np.zeros((n_b, n_f))
-            sweep.progress[name] = np.zeros((n_b, n_f))
-        sweep.collided[name][b, f] = collided
-        sweep.fallback[name][b, f] = fallback
-        sweep.claimed[name][b, f] = claimed
-        sweep.progress[name][b, f] = prog
-
-    def record_rule(name, f, risk):
-        for b, budget in enumerate(budgets):
-            j, status = select_index(risk, progress_costs, budget, cs.braking_index)
-            record(name, f, b, labels[f, j], status == "fallback", risk[j], progress_m[j])
-
-    def predict(name, f, p):
-        if name not in preds:
-            preds[name] = np.zeros((n_f, len(cs)))
-        preds[name][f] = p
-
-    for f, i in enumerate(tqdm(indices, desc="frames", disable=not progress, leave=False)):
-        frame = check_frame(dataset[int(i)])
-        if frame.n_timesteps < cs.n_steps + 1:
-            raise ValueError(f"frame {int(i)} has {frame.n_timesteps} timesteps; the candidates "
-                             f"need {cs.n_steps + 1}")
-        per_step = collision_labels(cs, frame.gt_objects, frame.gt_radii)
-        labels[f] = per_step.any(axis=1)
-        j, fell_back = oracle_choice(labels[f], progress_m, cs.braking_index)
-        sweep.oracle_collided[f], sweep.oracle_fallback[f] = labels[f, j], fell_back
-        sweep.oracle_progress[f] = progress_m[j]
-        perceptions = _perceive_all(frame, methods, calibrator)
-        for method in methods:
-            perc = perceptions[method]
-            tables = {b_name: candidate_risks(perc, cs, b_name) for b_name in BOUNDS}
-            for b_name, table in tables.items():
-                predict(f"{method} ROQ {b_name}", f, table.total)
-            if cost_maps and method in ("uncal", "pw-cal"):
-                risk = cost_map_risk(perc.grid, cs)
-                predict(f"{method} cost map", f, risk)
-                record_rule(f"{method} cost map", f, risk)
-            if table_rule:
-                # select_trajectory's choice, claimed risk and progress, without building the
-                # Plan (its per-step split is not recorded).
-                record_rule(f"{method} ROQ", f, tables[bound].total)
-                continue
-            for b, budget in enumerate(budgets):
-                plan = plan_fn(perc, budget, candidates=cs, bound=bound, **planner_settings)
-                j = position.get(id(plan.trajectory))
-                if j is None:  # a planner that builds its own trajectory
-                    hit = collision_labels([plan.trajectory], frame.gt_objects,
-                                           frame.gt_radii, cs.footprint).any()
-                else:
-                    hit = labels[f, j]
-                record(f"{method} ROQ", f, b, bool(hit), plan.status == "fallback",
-                       plan.risk.total, plan.progress)
+        per_frame = map_frames(partial(_log_frame_task, job), dataset, indices, client=client,
+                               chunk_size=chunk_size, progress=progress, desc="frames")
+    labels, preds, sweep = _merge_outcomes(job, per_frame, n_f, confidence)
     order = [f"{m} cost map" for m in methods if cost_maps and m in ("uncal", "pw-cal")]
     order += [f"{m} ROQ {b}" for b in ("union", "boole") for m in methods]
     evaluation = PlanningEvaluation({n: preds[n] for n in order}, labels, indices)

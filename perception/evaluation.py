@@ -21,7 +21,7 @@ as PNG and the fitted ``calibration.json`` into an output folder. Computing
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -92,12 +92,6 @@ class TestStatistics:
     pixel_frames: int = 0
 
 
-def _append(store: dict, key, *values):
-    lists = store.setdefault(key, tuple([] for _ in values))
-    for acc, v in zip(lists, values):
-        acc.append(np.atleast_1d(np.asarray(v)))
-
-
 def check_dataset(dataset, name: str = "dataset"):
     """Check that ``dataset`` is a logged dataset or a sequence of frames.
 
@@ -129,6 +123,16 @@ def check_dataset(dataset, name: str = "dataset"):
     return dataset
 
 
+def check_store(dataset, client, name: str = "dataset"):
+    """With a ``client``, ``dataset`` must be a store on disk that workers can open by path."""
+    from perception.io import Dataset
+
+    if client is not None and not isinstance(dataset, Dataset):
+        raise TypeError(f"{name} must be a Dataset (perception.io.open_dataset) to run on a "
+                        f"Dask client, got {type(dataset).__name__}")
+    return dataset
+
+
 def check_frame(frame, name: str = "dataset"):
     """``frame`` if it is a :class:`perception.io.Frame`, else a TypeError naming ``name``."""
     from perception.io import Frame
@@ -151,9 +155,106 @@ def _detect(grid: BEVGrid, heat, settings) -> list:
     return [detect_objects(grid, j, heat, **settings) for j in range(grid.n_timesteps)]
 
 
+@dataclass(frozen=True)
+class _TestJob:
+    """What every test frame is evaluated with; small and picklable, sent with each task.
+
+    ``cells_key`` is the grid geometry of the first test frame (shape, resolution, origin): the
+    region masks are computed on it once per process (:func:`_region_cells`), as the serial
+    loop computes them once on the first frame.
+    """
+
+    calibrator: PerceptionCalibrator
+    settings: dict
+    timesteps: tuple[int, ...]
+    regions: RegionSet
+    families: dict
+    cells_key: tuple
+    pixel_frames: frozenset = frozenset()
+
+
+# The region masks of the job last used in this process (one entry: a run uses one job).
+_CELLS: dict = {}
+
+
+def _region_cells(job: _TestJob) -> np.ndarray:
+    key = (job.cells_key, tuple(g.wkb for g in job.regions.geometries))
+    cells = _CELLS.get(key)
+    if cells is None:
+        shape, resolution, origin = job.cells_key
+        grid = BEVGrid(np.zeros((1, *shape), dtype=np.float32), resolution, origin)
+        _CELLS.clear()
+        cells = _CELLS[key] = cell_masks(grid, job.regions)
+    return cells
+
+
+def _frame_statistics(job: _TestJob, frame, i: int, pixels: bool) -> dict:
+    """One test frame's statistics: per key of each store, a tuple of 1-D arrays to append.
+
+    ``pixels``: also return this frame's cells as one BinaryHistogram per timestep (else None).
+    The arrays are the frame's detections and regions, never its grids.
+    """
+    check_frame(frame)
+    ts = job.timesteps
+    if frame.n_timesteps - 1 != ts[-1]:
+        raise ValueError(f"frame {i} has {frame.n_timesteps} timesteps, the first "
+                         f"test frame {ts[-1] + 1}")
+    calibrator, settings = job.calibrator, job.settings
+    cells = _region_cells(job)
+    out = {"presence": {}, "location": {}, "undetected": {}, "pixels": None}
+    # Detection is per timestep: a grid of the evaluated timesteps only spares detecting
+    # (and validating) the others.
+    grid = BEVGrid(frame.probs[list(ts)], frame.resolution, frame.origin)
+    heat = None if frame.centres is None else frame.centres[list(ts)]
+    raw = _detect(grid, heat, settings)
+    pw_grid = BEVGrid(calibrator.calibrate_probs(grid.probs), grid.resolution, grid.origin)
+    pw = _detect(pw_grid, heat, settings)
+    if pixels:
+        out["pixels"] = {}
+    presence, location, undetected = out["presence"], out["location"], out["undetected"]
+    for j, t in enumerate(ts):
+        if pixels:
+            out["pixels"][t] = hist = BinaryHistogram()
+            hist.add(frame.probs[t], frame.gt_occupancy[t])
+        args = (frame.gt_occupancy[t], frame.gt_objects[t], job.regions,
+                calibrator.expected_size, cells)
+        lab = label_timestep(grid, j, raw[j], *args)
+        lab_pw = label_timestep(pw_grid, j, pw[j], *args)
+        tp, tp_pw = lab.present, lab_pw.present
+        presence[("uncal", t)] = (np.minimum(lab.presence_raw, 1.0), tp)
+        presence[("pw-cal", t)] = (np.minimum(lab_pw.presence_raw, 1.0), tp_pw)
+        presence[("obj-cal", t)] = (calibrator.calibrate_presence(lab.presence_raw, t), tp)
+        loc = calibrator.location_[t]
+        for axis, q, z, q_pw in ((AXES[0], lab.q_distance, lab.z_distance, lab_pw.q_distance),
+                                 (AXES[1], lab.q_direction, lab.z_direction,
+                                  lab_pw.q_direction)):
+            location[("uncal", t, axis)] = (q[tp],)
+            location[("pw-cal", t, axis)] = (q_pw[tp_pw],)
+            location[("obj-cal", t, axis)] = (loc[axis].predict(q[tp]),)
+            location[("obj-cal (Gaussian)", t, axis)] = (loc[axis].gaussian_cdf(z[tp]),)
+        for name, part in job.families.items():
+            raw_u, raw_pw = lab.undetected_raw[part], lab_pw.undetected_raw[part]
+            undetected[(name, "uncal", t)] = (np.minimum(raw_u, 1.0), lab.undetected[part],
+                                              lab.region_free[part])
+            undetected[(name, "pw-cal", t)] = (np.minimum(raw_pw, 1.0), lab_pw.undetected[part],
+                                               lab_pw.region_free[part])
+            undetected[(name, "obj-cal", t)] = (calibrator.calibrate_undetected(raw_u, t),
+                                                lab.undetected[part], lab.region_free[part])
+    for store in (presence, location, undetected):
+        for key, values in store.items():
+            store[key] = tuple(np.atleast_1d(np.asarray(v)) for v in values)
+    return out
+
+
+def _test_frame_task(job: _TestJob, dataset, i: int) -> dict:
+    """The Dask task body of :func:`collect_statistics`: frame ``i`` of the store."""
+    return _frame_statistics(job, dataset[i], i, i in job.pixel_frames)
+
+
 def collect_statistics(dataset, frames, calibrator: PerceptionCalibrator, region=None, *,
                        tiles: bool = True, max_pixel_frames: int | None = 400,
-                       progress: bool = True) -> TestStatistics:
+                       progress: bool = True, client=None,
+                       chunk_size: int | None = None) -> TestStatistics:
     """Run the three methods on test frames and gather predictions with their labels.
 
     Each method's detections are made once per frame and evaluated timestep (``obj-cal``
@@ -163,6 +264,7 @@ def collect_statistics(dataset, frames, calibrator: PerceptionCalibrator, region
     Parameters
     ----------
     dataset : Dataset or sequence of Frame
+        With a ``client``, a Dataset (its store is opened by path on the workers).
     frames : array_like of int or None
         Test frame positions (never the frames the calibrator was fitted on); None: all.
     calibrator : PerceptionCalibrator
@@ -177,14 +279,25 @@ def collect_statistics(dataset, frames, calibrator: PerceptionCalibrator, region
         Pixel metrics use at most this many test frames, evenly spaced (every test frame when
         None); each adds 2 × H × W cells to an exact histogram.
     progress : bool, default=True
+    client : distributed.Client, optional
+        Evaluate the frames as tasks on this cluster (:func:`perception.parallel.map_frames`);
+        the statistics are merged in frame order, so they equal the serial run's exactly for
+        any number of workers and chunk size. None (default): serially in this process.
+    chunk_size : int, optional
+        Frames per task with a client (default: about four tasks per worker).
 
     Returns
     -------
     TestStatistics
+
+    Raises
+    ------
+    perception.parallel.FrameTaskError
+        With a client, when a frame fails (it names the frame and the error).
     """
     from tqdm.auto import tqdm
 
-    dataset = check_dataset(dataset)
+    dataset = check_store(check_dataset(dataset), client)
     _check_calibrator(calibrator)
     check_fitted(calibrator, "pixel_")
     box_region = as_region(default_region() if region is None else region, "region")
@@ -195,75 +308,59 @@ def collect_statistics(dataset, frames, calibrator: PerceptionCalibrator, region
         max_pixel_frames = integer(max_pixel_frames, "max_pixel_frames", minimum=1)
     settings = calibrator._detect_settings()
     settings.pop("footprint_radius")  # a Perception setting, not a detection one
-    stats = None
-    families: dict[str, slice] = {}
-    regions = cells = None
     pixel_every = 1
     if max_pixel_frames is not None:
         pixel_every = max(1, int(np.ceil(indices.size / max_pixel_frames)))
-    for k, i in enumerate(tqdm(indices, desc="test frames", disable=not progress,
-                               leave=False)):
-        frame = check_frame(dataset[int(i)])
-        if stats is None:
-            last = frame.n_timesteps - 1
-            stats = TestStatistics(timesteps=(0,) if last == 0 else (0, last))
-            stats.pixels = {t: BinaryHistogram() for t in stats.timesteps}
-        ts = stats.timesteps
-        if frame.n_timesteps - 1 != ts[-1]:
-            raise ValueError(f"frame {int(i)} has {frame.n_timesteps} timesteps, the first "
-                             f"test frame {ts[-1] + 1}")
-        # Detection is per timestep: a grid of the evaluated timesteps only spares detecting
-        # (and validating) the others.
-        grid = BEVGrid(frame.probs[list(ts)], frame.resolution, frame.origin)
-        heat = None if frame.centres is None else frame.centres[list(ts)]
-        raw = _detect(grid, heat, settings)
-        if regions is None:
-            geoms = [box_region]
-            families["box"] = slice(0, 1)
-            if tiles:
-                geoms += region_tiles(grid.extent)
-                families["tiles"] = slice(1, len(geoms))
-            regions = RegionSet(geoms)
-            cells = cell_masks(grid, regions)
-        pw_grid = BEVGrid(calibrator.calibrate_probs(grid.probs), grid.resolution, grid.origin)
-        pw = _detect(pw_grid, heat, settings)
-        for j, t in enumerate(ts):
-            if k % pixel_every == 0:
-                stats.pixels[t].add(frame.probs[t], frame.gt_occupancy[t])
-            args = (frame.gt_occupancy[t], frame.gt_objects[t], regions,
-                    calibrator.expected_size, cells)
-            lab = label_timestep(grid, j, raw[j], *args)
-            lab_pw = label_timestep(pw_grid, j, pw[j], *args)
-            tp, tp_pw = lab.present, lab_pw.present
-            _append(stats.presence, ("uncal", t), np.minimum(lab.presence_raw, 1.0), tp)
-            _append(stats.presence, ("pw-cal", t), np.minimum(lab_pw.presence_raw, 1.0), tp_pw)
-            _append(stats.presence, ("obj-cal", t),
-                    calibrator.calibrate_presence(lab.presence_raw, t), tp)
-            loc = calibrator.location_[t]
-            for axis, q, z, q_pw in ((AXES[0], lab.q_distance, lab.z_distance,
-                                      lab_pw.q_distance),
-                                     (AXES[1], lab.q_direction, lab.z_direction,
-                                      lab_pw.q_direction)):
-                _append(stats.location, ("uncal", t, axis), q[tp])
-                _append(stats.location, ("pw-cal", t, axis), q_pw[tp_pw])
-                _append(stats.location, ("obj-cal", t, axis), loc[axis].predict(q[tp]))
-                _append(stats.location, ("obj-cal (Gaussian)", t, axis),
-                        loc[axis].gaussian_cdf(z[tp]))
-            for name, part in families.items():
-                raw_u, raw_pw = lab.undetected_raw[part], lab_pw.undetected_raw[part]
-                _append(stats.undetected, (name, "uncal", t), np.minimum(raw_u, 1.0),
-                        lab.undetected[part], lab.region_free[part])
-                _append(stats.undetected, (name, "pw-cal", t), np.minimum(raw_pw, 1.0),
-                        lab_pw.undetected[part], lab_pw.region_free[part])
-                _append(stats.undetected, (name, "obj-cal", t),
-                        calibrator.calibrate_undetected(raw_u, t), lab.undetected[part],
-                        lab.region_free[part])
+    pixel_positions = np.arange(indices.size) % pixel_every == 0
+    # The first test frame fixes the timesteps and the regions (as the loop always did).
+    first = check_frame(dataset[int(indices[0])])
+    last = first.n_timesteps - 1
+    timesteps = (0,) if last == 0 else (0, last)
+    geoms = [box_region]
+    families = {"box": slice(0, 1)}
+    if tiles:
+        geoms += region_tiles(first.grid().extent)
+        families["tiles"] = slice(1, len(geoms))
+    job = _TestJob(calibrator, settings, timesteps, RegionSet(geoms), families,
+                   (first.shape, first.resolution, tuple(np.asarray(first.origin).tolist())))
+    if client is None:
+        per_frame = (_frame_statistics(job, dataset[int(i)], int(i), bool(pixel_positions[k]))
+                     for k, i in enumerate(tqdm(indices, desc="test frames",
+                                                disable=not progress, leave=False)))
+    else:
+        from functools import partial
+
+        from perception.parallel import map_frames
+
+        store_indices = np.asarray(dataset.indices)[indices]
+        job = replace(job, pixel_frames=frozenset(store_indices[pixel_positions].tolist()))
+        per_frame = map_frames(partial(_test_frame_task, job), dataset, indices, client=client,
+                               chunk_size=chunk_size, progress=progress, desc="test frames")
+    return _merge_statistics(job.timesteps, per_frame, pixel_positions)
+
+
+def _merge_statistics(timesteps, per_frame, pixel_positions) -> TestStatistics:
+    """Concatenate per-frame statistics in frame order (exactly what one loop would build)."""
+    stats = TestStatistics(timesteps=timesteps)
+    stats.pixels = {t: BinaryHistogram() for t in timesteps}
+    lists: dict[str, dict] = {"presence": {}, "location": {}, "undetected": {}}
+    for k, result in enumerate(per_frame):
+        for name, store in lists.items():
+            for key, values in result[name].items():
+                acc = store.setdefault(key, tuple([] for _ in values))
+                for a, v in zip(acc, values):
+                    a.append(v)
+        # A frame listed twice is counted as often as its positions ask for.
+        if pixel_positions[k]:
+            for t, hist in result["pixels"].items():
+                stats.pixels[t].merge(hist)
         stats.n_frames += 1
-    stats.pixel_frames = len(range(0, indices.size, pixel_every))
-    for store in (stats.presence, stats.location, stats.undetected):
-        for key, lists in store.items():
-            arrays = tuple(np.concatenate(v) for v in lists)
-            store[key] = arrays[0] if len(arrays) == 1 else arrays
+    stats.pixel_frames = int(np.count_nonzero(pixel_positions))
+    for name, store in lists.items():
+        merged = getattr(stats, name)
+        for key, acc in store.items():
+            arrays = tuple(np.concatenate(v) for v in acc)
+            merged[key] = arrays[0] if len(arrays) == 1 else arrays
     return stats
 
 
@@ -476,7 +573,7 @@ class Evaluation:
 def evaluate(dataset, out_dir, *, calibrator: PerceptionCalibrator | None = None,
              validation_fraction: float = 0.2, seed: int = 0, region=None, n_bins: int = 10,
              pixel_bins: int = 15, tiles: bool = True, max_pixel_frames: int | None = 400,
-             progress: bool = True) -> Evaluation:
+             progress: bool = True, client=None, chunk_size: int | None = None) -> Evaluation:
     """The paper's calibration comparison on a logged dataset; writes the report.
 
     Parameters
@@ -504,14 +601,26 @@ def evaluate(dataset, out_dir, *, calibrator: PerceptionCalibrator | None = None
         As in :func:`collect_statistics`.
     progress : bool, default=True
         Progress bars.
+    client : distributed.Client, optional
+        Evaluate the test frames on this cluster (see :func:`collect_statistics`); every
+        number written equals the serial run's. The calibrator is fitted in this process.
+    chunk_size : int, optional
+        Test frames per task with a client.
 
     Returns
     -------
     Evaluation
+
+    Notes
+    -----
+    Every file is written atomically, and only once every frame has been evaluated: a run that
+    fails (e.g. with :class:`perception.parallel.FrameTaskError`) leaves no new file behind.
+    ``metrics.json`` holds results only (no timings, hosts or worker counts), so runs on
+    different clusters can be compared file to file.
     """
     from perception.io import split_by_sequence
 
-    dataset = check_dataset(dataset)
+    dataset = check_store(check_dataset(dataset), client)
     if calibrator is not None:
         _check_calibrator(calibrator)
     validation_fraction = real_number(validation_fraction, "validation_fraction")
@@ -527,10 +636,10 @@ def evaluate(dataset, out_dir, *, calibrator: PerceptionCalibrator | None = None
         calibrator = PerceptionCalibrator(region_tiles(dataset[int(val[0])].grid().extent),
                                           progress=progress)
     calibrator.fit(dataset, val)
-    files = {"calibration": calibrator.save(out / "calibration.json")}
-
     stats = collect_statistics(dataset, test, calibrator, region, tiles=tiles,
-                               max_pixel_frames=max_pixel_frames, progress=progress)
+                               max_pixel_frames=max_pixel_frames, progress=progress,
+                               client=client, chunk_size=chunk_size)
+    files = {"calibration": calibrator.save(out / "calibration.json")}
     metrics = summarise(stats, calibrator, n_bins=n_bins, pixel_bins=pixel_bins)
     metrics["split"] = {"seed": seed, "validation_fraction": validation_fraction,
                         "validation_frames": int(len(val)), "test_frames": int(len(test)),

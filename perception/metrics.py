@@ -434,6 +434,17 @@ class BinaryHistogram:
         self._chunks.append(key)
         self._merged = None
 
+    def merge(self, other: BinaryHistogram) -> None:
+        """Add every cell of ``other`` (a histogram built elsewhere, e.g. on a worker).
+
+        The result is exactly that of adding the same cells here: the cells are kept as
+        integer keys and counted by one sort, whatever the order of ``add`` and ``merge``.
+        """
+        if not isinstance(other, BinaryHistogram):
+            raise TypeError(f"other must be a BinaryHistogram, got {type(other).__name__}")
+        self._chunks.extend(other._chunks)
+        self._merged = None
+
     def _histogram(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if self._merged is not None:
             return self._merged
