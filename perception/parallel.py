@@ -204,7 +204,8 @@ def dask_client(workers: int | None = None, scheduler: str | None = None, *,
     ----------
     workers : int, optional
         Start a local cluster of this many worker processes (one thread each, bound to
-        127.0.0.1, no dashboard); it is shut down when the block exits, also on Ctrl-C.
+        127.0.0.1, no dashboard, no profiler); it is shut down when the block exits, also on
+        Ctrl-C.
     scheduler : str, optional
         Address of a running scheduler, e.g. ``tcp://10.0.0.5:8786``.
     timeout : float
@@ -220,6 +221,7 @@ def dask_client(workers: int | None = None, scheduler: str | None = None, *,
         yield None
         return
     try:
+        import dask
         from distributed import Client, LocalCluster
     except ImportError as exc:  # the extra is optional
         raise ValueError("a Dask cluster needs the dask extra: pip install "
@@ -237,6 +239,13 @@ def dask_client(workers: int | None = None, scheduler: str | None = None, *,
             client.close()
         return
     n = integer(workers, "workers", minimum=1)
-    with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      dashboard_address=None) as cluster, Client(cluster) as client:
+    # No dashboard; the scheduler's HTTP routes (health checks) still listen, on a free port of
+    # 127.0.0.1 rather than 8787, so that several clusters on one machine do not collide. The
+    # workers' statistical profiler (it feeds the dashboard) samples every thread each 10 ms
+    # and cost about a fifth of a worker's CPU time on evaluate_logs (benchmarks/scale.py).
+    with dask.config.set({"distributed.worker.profile.enabled": False}), \
+            LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                         dashboard_address=None,
+                         scheduler_kwargs={"dashboard_address": "127.0.0.1:0"}) as cluster, \
+            Client(cluster) as client:
         yield client

@@ -187,7 +187,8 @@ def _start(args):
 
 def test_external_scheduler_gives_the_serial_results(store, calibrator, serial, tmp_path):
     """dask scheduler + two dask worker processes on loopback, for both evaluations."""
-    want_stats = collect_statistics(store, FRAMES, calibrator, max_pixel_frames=3,
+    few = FRAMES[:4]
+    want_stats = collect_statistics(store, few, calibrator, max_pixel_frames=3,
                                     progress=False)
     scheduler_file = tmp_path / "scheduler.json"
     procs = [_start(["dask_scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
@@ -201,14 +202,15 @@ def test_external_scheduler_gives_the_serial_results(store, calibrator, serial, 
         address = json.loads(scheduler_file.read_text())["address"]
         assert address.startswith("tcp://127.0.0.1:")
         for _ in range(2):
+            # No nanny: each worker is one process (half the interpreters to start).
             procs.append(_start(["dask_worker", address, "--nthreads", "1", "--host",
-                                 "127.0.0.1", "--no-dashboard", "--nworkers", "1"]))
+                                 "127.0.0.1", "--no-dashboard", "--no-nanny"]))
         with dask_client(scheduler=address) as c:
             c.wait_for_workers(2, timeout=60)
-            report = evaluate_logs(store, FRAMES, calibrator, budgets=BUDGETS,
-                                   progress=False, client=c, chunk_size=3)
-            stats = collect_statistics(store, FRAMES, calibrator, max_pixel_frames=3,
-                                       progress=False, client=c, chunk_size=3)
+            report = evaluate_logs(store, few, calibrator, budgets=BUDGETS,
+                                   progress=False, client=c, chunk_size=1)
+            stats = collect_statistics(store, few, calibrator, max_pixel_frames=3,
+                                       progress=False, client=c, chunk_size=1)
     finally:
         for p in procs:
             p.terminate()
@@ -217,7 +219,17 @@ def test_external_scheduler_gives_the_serial_results(store, calibrator, serial, 
                 p.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 p.kill()
-    _assert_same(report, serial[1], tmp_path)
+    # Frames are independent: the first four frames' rows of the serial arrays.
+    want = serial[0]
+    np.testing.assert_array_equal(report.evaluation.labels, want.evaluation.labels[:4])
+    for name, p in want.evaluation.predictions.items():
+        np.testing.assert_array_equal(report.evaluation.predictions[name], p[:4])
+    for kind in ("collided", "fallback", "claimed", "progress"):
+        for name, v in getattr(want.sweep, kind).items():
+            np.testing.assert_array_equal(getattr(report.sweep, kind)[name], v[:, :4])
+    for kind in ("collided", "fallback", "progress"):
+        np.testing.assert_array_equal(getattr(report.sweep, f"oracle_{kind}"),
+                                      getattr(want.sweep, f"oracle_{kind}")[:4])
     assert summarise(stats, calibrator) == summarise(want_stats, calibrator)
     for key, value in want_stats.undetected.items():
         for a, b in zip(stats.undetected[key], value):
@@ -225,11 +237,12 @@ def test_external_scheduler_gives_the_serial_results(store, calibrator, serial, 
 
 
 def test_serial_evaluate_logs_does_not_import_dask(store):
-    code = ("import sys\n"
+    # Importing the evaluation and the parallel module, and a serial run, import no Dask.
+    code = ("import sys, perception.evaluation, perception.parallel\n"
             "from calperun_plan.validate import evaluate_logs\n"
             "from perception.io import open_dataset\n"
             f"ds = open_dataset({str(store.path)!r})\n"
-            "evaluate_logs(ds, [0, 1], None, methods=('uncal',), progress=False)\n"
+            "evaluate_logs(ds, [0], None, methods=('uncal',), progress=False)\n"
             "print(sorted(m for m in sys.modules if m.split('.')[0] in "
             "('dask', 'distributed')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

@@ -7,7 +7,6 @@ bound to 127.0.0.1 and shut down by the fixtures.
 """
 
 import json
-import subprocess
 import sys
 import warnings
 
@@ -175,15 +174,6 @@ def test_a_client_needs_a_store_on_disk(store, fitted, client):
         collect_statistics(frames, None, fitted, progress=False, client=client)
     with pytest.raises(ValueError, match="chunk_size must be a positive integer"):
         collect_statistics(store, [0, 1], fitted, progress=False, client=client, chunk_size=0)
-
-
-def test_importing_the_evaluation_does_not_import_dask():
-    code = ("import sys, perception.evaluation, perception.parallel\n"
-            "print(sorted(m for m in sys.modules if m.split('.')[0] in "
-            "('dask', 'distributed')))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True, timeout=120)
-    assert out.stdout.strip() == "[]"
 
 
 def test_merged_histograms_equal_one_histogram_of_all_cells():

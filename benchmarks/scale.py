@@ -1,0 +1,205 @@
+"""Frames per second of ``evaluate_logs`` and of the evaluation's test statistics, serially
+and on local Dask clusters of 1 and 2 worker processes, and the cost of one Dask task.
+
+One process runs everything, interleaved round by round (serial, 1 worker, 2 workers, for each
+workload) so that load from other processes hits every mode alike; each mode's time per round
+is one sample, and the table gives medians over ``--repeats`` rounds and the speed-up as the
+ratio of medians against the serial run of the same rounds. Every distributed result is
+checked to equal the serial one (``identical``). The clusters are started once, before the
+rounds, and warmed up by one untimed run (their start-up and the workers' first imports are
+reported apart: they are paid once per run, not per frame).
+
+Workloads (frames simulated with the default settings: ETH/UCY tracks, 200×200 cells, t = 0..4;
+the calibrator is fitted once, serially, on a separate part of the frames):
+
+* ``evaluate_logs``: select planner, default budgets, the three methods and the cost maps;
+* ``collect_statistics``: the test statistics of ``perception.evaluation.evaluate`` (the
+  three methods at t = 0 and the last timestep, box and tiles, the pixels of every frame);
+* ``task overhead``: ``map_frames`` of a task that only returns its frame index, one frame per
+  task: the cost of scheduling, sending and gathering one task (per task, not per frame).
+
+CPU seconds per frame (this process, which also runs the local scheduler, plus its workers)
+tell more work apart from waiting for a core on a loaded machine; the peak memory of a worker
+process is reported for sizing clusters.
+
+Usage::
+
+    python benchmarks/scale.py            # 48 frames, 3 rounds (several minutes)
+    python benchmarks/scale.py --quick    # 12 frames, 1 round (a smoke run)
+    python benchmarks/scale.py --json out.json
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+# Run as a script, this file's folder comes first on sys.path and the sibling perception.py
+# would shadow the `perception` package; drop it.
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+import warnings  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from calperun_plan.validate import evaluate_logs  # noqa: E402
+from perception.calibration import PerceptionCalibrator, region_tiles  # noqa: E402
+from perception.evaluation import collect_statistics, summarise  # noqa: E402
+from perception.io import open_dataset  # noqa: E402
+from perception.parallel import dask_client, map_frames  # noqa: E402
+from perception.scenes import simulate_dataset  # noqa: E402
+
+
+def frame_index(dataset, i):
+    """The cheapest task: no reading, no computing (measures the per-task overhead)."""
+    return i
+
+
+def _cpu_seconds():
+    """CPU time of this process (user + system), seconds."""
+    t = os.times()
+    return t.user + t.system
+
+
+def _peak_rss_mb():
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # kB on Linux
+
+
+def _cpu(client) -> float:
+    """CPU seconds of this process plus, with a client, of its workers."""
+    own = _cpu_seconds()
+    if client is None:
+        return own
+    return own + sum(client.run(_cpu_seconds).values())
+
+
+def _workloads(ds, cal, test):
+    """name -> (run(client) -> comparable result)."""
+
+    def logs(client):
+        rep = evaluate_logs(ds, test, cal, progress=False, client=client)
+        return json.dumps(rep.to_dict(), sort_keys=True)
+
+    def stats(client):
+        s = collect_statistics(ds, test, cal, max_pixel_frames=None, progress=False,
+                               client=client)
+        return json.dumps(summarise(s, cal), sort_keys=True, default=str)
+
+    return {"evaluate_logs": logs, "collect_statistics": stats}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="12 frames, 1 round")
+    ap.add_argument("--frames", type=int, default=None, help="test frames (default 48)")
+    ap.add_argument("--repeats", type=int, default=None, help="rounds (default 3)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
+    args = ap.parse_args(argv)
+    n_test = args.frames or (12 if args.quick else 48)
+    repeats = args.repeats or (1 if args.quick else 3)
+    load_before = os.getloadavg()
+
+    with tempfile.TemporaryDirectory() as tmp:
+        n_val = 8
+        path = simulate_dataset(Path(tmp) / "ds.zarr", n_val + n_test, seed=args.seed)
+        ds = open_dataset(path)
+        val, test = np.arange(n_val), np.arange(n_val, n_val + n_test)
+        cal = PerceptionCalibrator(region_tiles(ds[0].grid().extent), progress=False)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # pooled fallbacks on few validation frames
+            cal.fit(ds, val)
+        workloads = _workloads(ds, cal, test)
+        times: dict[tuple[str, str], list[float]] = {}
+        cpu: dict[tuple[str, str], list[float]] = {}
+        startup = {}
+        identical = {}
+        with dask_client(workers=1) as c1, dask_client(workers=2) as c2:
+            clients = {"serial": None, "1 worker": c1, "2 workers": c2}
+            for mode, c in clients.items():
+                if c is None:
+                    continue
+                t0 = time.perf_counter()
+                c.wait_for_workers(int(mode[0]), timeout=120)
+                # Warm-up: the workers import the packages and open the store once.
+                warm = test[:2]
+                evaluate_logs(ds, warm, cal, progress=False, client=c)
+                collect_statistics(ds, warm, cal, progress=False, client=c)
+                startup[mode] = time.perf_counter() - t0
+            reference = {}
+            for r in range(repeats):
+                for name, run in workloads.items():
+                    for mode, c in clients.items():
+                        cpu0, t0 = _cpu(c), time.perf_counter()
+                        out = run(c)
+                        times.setdefault((name, mode), []).append(time.perf_counter() - t0)
+                        cpu.setdefault((name, mode), []).append(_cpu(c) - cpu0)
+                        if c is None:
+                            reference.setdefault(name, out)
+                        else:
+                            identical[(name, mode)] = identical.get((name, mode), True) and (
+                                out == reference[name])
+                # Per-task overhead: one frame per task, a task that does nothing.
+                for mode, c in clients.items():
+                    t0 = time.perf_counter()
+                    got = map_frames(frame_index, ds, test, client=c, chunk_size=1)
+                    times.setdefault(("task overhead", mode), []).append(
+                        time.perf_counter() - t0)
+                    assert got == list(test)
+                print(f"round {r + 1}/{repeats} done", file=sys.stderr)
+            worker_rss = {mode: max(c.run(_peak_rss_mb).values())
+                          for mode, c in clients.items() if c is not None}
+    load_after = os.getloadavg()
+
+    rows = []
+    for name in ("evaluate_logs", "collect_statistics"):
+        base = float(np.median(times[(name, "serial")]))
+        for mode in ("serial", "1 worker", "2 workers"):
+            med = float(np.median(times[(name, mode)]))
+            rows.append({"workload": name, "mode": mode, "frames": n_test,
+                         "median_s": med, "frames_per_s": n_test / med,
+                         "speedup": base / med,
+                         "cpu_s_per_frame": float(np.median(cpu[(name, mode)])) / n_test,
+                         "identical": True if mode == "serial" else identical[(name, mode)]})
+    overhead = {mode: float(np.median(times[("task overhead", mode)])) / n_test
+                for mode in ("serial", "1 worker", "2 workers")}
+    print(f"{n_test} test frames, {repeats} round(s), {os.cpu_count()} CPUs; load average "
+          f"before {load_before[0]:.2f} / after {load_after[0]:.2f} (1 min)")
+    print(f"{'workload':<20} {'mode':<10} {'median s':>9} {'frames/s':>9} {'speed-up':>9} "
+          f"{'CPU s/frame':>12} identical")
+    for r in rows:
+        print(f"{r['workload']:<20} {r['mode']:<10} {r['median_s']:9.2f} "
+              f"{r['frames_per_s']:9.2f} {r['speedup']:9.2f} {r['cpu_s_per_frame']:12.3f} "
+              f"{r['identical']}")
+    print("task overhead (a task that returns its index, 1 frame per task): "
+          + ", ".join(f"{m} {1e3 * v:.2f} ms/task" for m, v in overhead.items()))
+    print("cluster start + warm-up (once per run): "
+          + ", ".join(f"{m} {v:.1f} s" for m, v in startup.items()))
+    print("peak memory of one worker process: "
+          + ", ".join(f"{m} {v:.0f} MB" for m, v in worker_rss.items())
+          + f"; this process {_peak_rss_mb():.0f} MB")
+    if args.json is not None:
+        args.json.write_text(json.dumps(
+            {"rows": rows, "task_overhead_s": overhead, "startup_s": startup,
+             "worker_peak_rss_mb": worker_rss,
+             "load_average": {"before": load_before, "after": load_after},
+             "cpus": os.cpu_count(), "repeats": repeats}, indent=1))
+    if not all(r["identical"] for r in rows):
+        print("DISTRIBUTED RESULTS DIFFER FROM THE SERIAL ONES", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
