@@ -18,6 +18,9 @@ the calibrator is fitted once, serially, on a separate part of the frames):
 * ``task overhead``: ``map_frames`` of a task that only returns its frame index, one frame per
   task: the cost of scheduling, sending and gathering one task (per task, not per frame).
 
+A control measures what the machine can give two processes at the time (a busy loop in 2
+processes against 1): on a shared machine the speed-up of 2 workers is bounded by it.
+
 CPU seconds per frame (this process, which also runs the local scheduler, plus its workers)
 tell more work apart from waiting for a core on a loaded machine; the peak memory of a worker
 process is reported for sizing clusters.
@@ -62,6 +65,30 @@ from perception.scenes import simulate_dataset  # noqa: E402
 def frame_index(dataset, i):
     """The cheapest task: no reading, no computing (measures the per-task overhead)."""
     return i
+
+
+def spin(n: int) -> float:
+    """A pure-Python busy loop; its seconds."""
+    t0, acc = time.perf_counter(), 0
+    for i in range(n):
+        acc += i * i
+    return time.perf_counter() - t0
+
+
+def machine_scaling(n: int = 10_000_000) -> float:
+    """Throughput of the same busy loop in 2 processes over 1: what this machine can give two
+    workers right now (about 2 on two idle cores; near 1 when other load takes the second)."""
+    import multiprocessing
+
+    t0 = time.perf_counter()
+    spin(n)
+    one = time.perf_counter() - t0
+    with multiprocessing.get_context("spawn").Pool(2) as pool:
+        pool.map(spin, [1000, 1000])  # start-up outside the timing
+        t0 = time.perf_counter()
+        pool.map(spin, [n, n])
+        two = time.perf_counter() - t0
+    return 2 * one / two
 
 
 def _cpu_seconds():
@@ -110,6 +137,7 @@ def main(argv=None):
     n_test = args.frames or (12 if args.quick else 48)
     repeats = args.repeats or (1 if args.quick else 3)
     load_before = os.getloadavg()
+    scaling = [machine_scaling()]
 
     with tempfile.TemporaryDirectory() as tmp:
         n_val = 8
@@ -160,6 +188,7 @@ def main(argv=None):
                 print(f"round {r + 1}/{repeats} done", file=sys.stderr)
             worker_rss = {mode: max(c.run(_peak_rss_mb).values())
                           for mode, c in clients.items() if c is not None}
+    scaling.append(machine_scaling())
     load_after = os.getloadavg()
 
     rows = []
@@ -176,6 +205,9 @@ def main(argv=None):
                 for mode in ("serial", "1 worker", "2 workers")}
     print(f"{n_test} test frames, {repeats} round(s), {os.cpu_count()} CPUs; load average "
           f"before {load_before[0]:.2f} / after {load_after[0]:.2f} (1 min)")
+    print("control: a busy loop in 2 processes ran "
+          + " / ".join(f"{x:.2f}" for x in scaling)
+          + "x as fast as in 1 (before / after the rounds): the most 2 workers could gain")
     print(f"{'workload':<20} {'mode':<10} {'median s':>9} {'frames/s':>9} {'speed-up':>9} "
           f"{'CPU s/frame':>12} identical")
     for r in rows:
@@ -194,6 +226,7 @@ def main(argv=None):
             {"rows": rows, "task_overhead_s": overhead, "startup_s": startup,
              "worker_peak_rss_mb": worker_rss,
              "load_average": {"before": load_before, "after": load_after},
+             "machine_scaling_2_over_1": scaling,
              "cpus": os.cpu_count(), "repeats": repeats}, indent=1))
     if not all(r["identical"] for r in rows):
         print("DISTRIBUTED RESULTS DIFFER FROM THE SERIAL ONES", file=sys.stderr)

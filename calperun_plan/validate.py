@@ -9,6 +9,10 @@ Two kinds of ground truth:
 
 An object collides with a region when its disc footprint meets it:
 ``distance(region, centre) <= radius``.
+
+:func:`evaluate_logs` runs serially, or with ``client=`` a ``distributed.Client`` as one Dask
+task per chunk of frames (:func:`perception.parallel.map_frames`); per-frame outcomes are merged
+in frame order, so the report is the same either way.
 """
 
 from __future__ import annotations

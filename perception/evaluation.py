@@ -17,6 +17,11 @@ three methods on the test part:
 It writes ``report.md`` (the tables), ``metrics.json`` (every number, versioned), the figures
 as PNG and the fitted ``calibration.json`` into an output folder. Computing
 (:func:`collect_statistics`, :func:`summarise`) is separate from drawing (:func:`make_figures`).
+
+With a ``distributed.Client`` (``client=``), the test frames are evaluated as Dask tasks
+(:func:`perception.parallel.map_frames`): each returns one frame's compact statistics, and they
+are merged in frame order, so every number equals the serial run's for any number of workers
+and chunk size. Without a client nothing of Dask is imported.
 """
 
 from __future__ import annotations
