@@ -17,6 +17,7 @@ in frame order, so the report is the same either way.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -414,6 +415,17 @@ class _LogJob:
     planner: str
     planner_settings: dict
     cost_maps: bool
+
+    def __reduce__(self):
+        # A CorridorSet keeps the corridors it has built once used (about 850 kB for the
+        # paper's set): send its trajectories and footprint, and let each task rebuild it.
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        cs = fields.pop("candidates")
+        return _rebuild_log_job, (cs.trajectories, cs.footprint, fields)
+
+
+def _rebuild_log_job(trajectories, footprint, fields) -> _LogJob:
+    return _LogJob(CorridorSet(trajectories, footprint), **fields)
 
 
 def _frame_outcomes(job: _LogJob, frame, i: int) -> dict:
