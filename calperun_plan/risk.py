@@ -1,8 +1,8 @@
 """Collision risk of trajectories from region occupancy queries (ROQ).
 
 A trajectory's risk is the probability of at least one collision with a pedestrian, detected or
-not, while the ego footprint sweeps its corridor. The ROQ (DESIGN §4) gives the probability that
-a region is occupied; two ways of turning it into a trajectory risk are offered.
+not, while the ego footprint sweeps its corridor. The ROQ (docs/design.md §5.3) gives the
+probability that a region is occupied; two ways of turning it into a trajectory risk are offered.
 
 ``bound="union"`` (static world)
     One ROQ of the swept union corridor (every footprint from t = 0 to N dt) against the

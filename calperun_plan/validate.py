@@ -122,7 +122,7 @@ REPORT_FORMAT = "calperun-plan-validation"
 #: 2: sweep rows carry a verdict, ``ok_plans``, ``progress`` and ``progress_share``, and
 #: the oracle's rows follow the planning methods'.
 REPORT_VERSION = 2
-#: Perception methods (DESIGN §4 / the method paper §5).
+#: Perception methods (docs/design.md §6 / the method paper §5).
 METHODS = ("uncal", "pw-cal", "obj-cal")
 #: Budgets of the risk sweep (the issue's list).
 DEFAULT_BUDGETS = (0.001, 0.01, 0.05, 0.1, 0.2)

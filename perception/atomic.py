@@ -1,10 +1,10 @@
 """Atomic file writes: a temporary file in the target's folder, flushed to disk, then renamed.
 
-A reader sees the old file or the new one, never a half-written one (DESIGN §3: saved artefacts
-are written atomically). The rename is one step of the filesystem, atomic because the temporary
-file lies in the same folder: a process killed at any point, even by SIGKILL, leaves the old
-file or the new one at the path. A failed write removes its temporary file; one left by a killed
-writer (``.NAME.<hex>.tmp`` beside the target) is removed by the next write to that path. Each
+A reader sees the old file or the new one, never a half-written one (docs/design.md §3.6: saved
+artefacts are written atomically). The rename is one step of the filesystem, atomic because the
+temporary file lies in the same folder: a process killed at any point, even by SIGKILL, leaves the
+old file or the new one at the path. A failed write removes its temporary file; one left by a
+killed writer (``.NAME.<hex>.tmp`` beside the target) is removed by the next write to that path. Each
 writer holds a lock on its own temporary file, so a live writer's file is never taken for a
 leftover. An error of the operating system (a folder where the file belongs, a parent that is a
 file, a read-only folder) raises :class:`WriteError` naming the path.

@@ -66,7 +66,7 @@ class ObjectClass:
                              f"got {self.region_family!r}")
 
 
-#: Pedestrians: S_exp = 5 cells of 0.5 m (DESIGN §4), disc footprints, the paper's tiles.
+#: Pedestrians: S_exp = 5 cells of 0.5 m (docs/design.md §4.4), disc footprints, the paper's tiles.
 PEDESTRIAN = ObjectClass("pedestrian", expected_size=5.0, centre_threshold=0.1,
                          footprint="disc", region_family="tiles")
 

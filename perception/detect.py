@@ -1,4 +1,4 @@
-"""From a probabilistic BEV segmentation to detected objects (method paper §4.1, DESIGN §4).
+"""From a probabilistic BEV segmentation to detected objects (paper §4.1, docs/design.md §4).
 
 Pipeline per timestep:
 

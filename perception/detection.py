@@ -21,7 +21,8 @@ from perception.validation import finite_array, positive, real_number
 
 #: Default footprint radius of a pedestrian in metres (about half an adult's shoulder width).
 #: Such a disc touches four 0.5 m cells in most placements; pass the radius of your data where
-#: it differs (the simulator's pedestrians, 0.29-0.37 m, touch five, the S_exp of DESIGN §4).
+#: it differs (the simulator's pedestrians, 0.29-0.37 m, touch five, the S_exp of
+#: docs/design.md §4.4).
 PEDESTRIAN_RADIUS = 0.25
 
 
@@ -150,7 +151,7 @@ class Detection:
 
     @property
     def presence_probability(self) -> float:
-        """Presence clipped to [0, 1], as the ROQ uses it (DESIGN §4)."""
+        """Presence clipped to [0, 1], as the ROQ uses it (docs/design.md §4.4)."""
         return min(max(self.presence, 0.0), 1.0)
 
     def __repr__(self) -> str:

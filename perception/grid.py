@@ -1,9 +1,9 @@
 """BEV probability grids and their ego-frame geometry.
 
-Conventions (DESIGN §3): arrays are ``probs[..., row, col]``; the ego sits at the fractional cell
-coordinate ``origin`` (FIERY: (99.5, 99.5), between the four centre cells of a 200×200 grid); x
-points forward and y to the left (ISO 8855), both in metres. Row index decreases as x grows and
-column index decreases as y grows, so the centre of cell ``(i, j)`` is at
+Conventions (docs/design.md §3.1): arrays are ``probs[..., row, col]``; the ego sits at the
+fractional cell coordinate ``origin`` (FIERY: (99.5, 99.5), between the four centre cells of a
+200×200 grid); x points forward and y to the left (ISO 8855), both in metres. Row index
+decreases as x grows and column index decreases as y grows, so the centre of cell ``(i, j)`` is at
 
     x = (origin_row - i) * resolution,    y = (origin_col - j) * resolution.
 """

@@ -1,4 +1,4 @@
-"""Calibration metrics for probabilities and for predicted CDF values (DESIGN §4, Evaluation).
+"""Calibration metrics for probabilities and for predicted CDF values (docs/design.md §9.5).
 
 Binary events (presence, undetected objects, pixels) are judged by
 

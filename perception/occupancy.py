@@ -1,4 +1,4 @@
-"""Overlap, undetected-object probability and the region occupancy query (DESIGN §4).
+"""Overlap, undetected-object probability and the region occupancy query (docs/design.md §5).
 
 The ROQ of a region R is
 

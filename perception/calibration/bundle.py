@@ -712,8 +712,8 @@ class PerceptionCalibrator:
 
 
 def _clipped_raw(values, name: str) -> np.ndarray:
-    """Raw presence or p_uo values (finite, >= 0, possibly above 1: DESIGN §4) clipped to 1,
-    as the beta maps take them."""
+    """Raw presence or p_uo values (finite, >= 0, possibly above 1: docs/design.md §3.8)
+    clipped to 1, as the beta maps take them."""
     r = np.asarray(values, dtype=float)
     if np.any(~np.isfinite(r)) or np.any(r < 0):
         raise ValueError(f"{name} must be finite and >= 0")

@@ -1,4 +1,4 @@
-"""Ground-truth labels for calibration (DESIGN §4): presence, location CDF values, undetected.
+"""Ground-truth labels for calibration (docs/design.md §6.7): presence, location, undetected.
 
 Per timestep of a logged frame, given the detections made on it:
 

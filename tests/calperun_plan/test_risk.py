@@ -18,7 +18,7 @@ from perception import Detection, Perception
 from perception.sampling import PoissonUndetected, sample_detected
 
 RADIUS = 0.25
-#: Regions are grown by a polygon that circumscribes the footprint disc (DESIGN: never
+#: Regions are grown by a polygon that circumscribes the footprint disc (docs/design.md §5.2: never
 #: under-estimate overlap), which pushes straight edges out by this instead of RADIUS.
 GROWN = RADIUS / np.cos(np.pi / 32)
 
