@@ -4,8 +4,8 @@ A reader sees the old file or the new one, never a half-written one (docs/design
 artefacts are written atomically). The rename is one step of the filesystem, atomic because the
 temporary file lies in the same folder: a process killed at any point, even by SIGKILL, leaves the
 old file or the new one at the path. A failed write removes its temporary file; one left by a
-killed writer (``.NAME.<hex>.tmp`` beside the target) is removed by the next write to that path. Each
-writer holds a lock on its own temporary file, so a live writer's file is never taken for a
+killed writer (``.NAME.<hex>.tmp`` beside the target) is removed by the next write to that path.
+Each writer holds a lock on its own temporary file, so a live writer's file is never taken for a
 leftover. An error of the operating system (a folder where the file belongs, a parent that is a
 file, a read-only folder) raises :class:`WriteError` naming the path.
 """
