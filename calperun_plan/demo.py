@@ -29,6 +29,67 @@ from calperun_plan.validate import DEFAULT_BUDGETS
 BUDGETS = DEFAULT_BUDGETS
 
 
+def simulate_scene_mix(path, n_frames: int, presets=("default",), *, source: str = "eth-ucy",
+                       seed: int = 0, sequence_length: int | None = None, data_dir=None,
+                       progress: bool = False) -> Path:
+    """Simulate a dataset whose drives cycle through simulator presets, and write it.
+
+    Drive k is drive k of :func:`perception.scenes.simulator.simulate_sequence` under preset
+    ``presets[k % len(presets)]`` (so it is the same drive whatever else is simulated), its
+    sequence name prefixed with the preset (``"dense-crowd/eth-ucy-s0-0003"``). The default
+    preset's sparse sidewalks rarely make a budget bind; "dense-crowd" and "crossing-traffic"
+    put pedestrians in the candidates' way, so fallback and collision rates move with the
+    budget.
+
+    Parameters
+    ----------
+    path : path-like
+        Store to create (replaced when it exists).
+    n_frames : int
+        Frames in all; drives of ``sequence_length`` frames, the last one cut.
+    presets : sequence of str, default=("default",)
+        Names from :data:`perception.scenes.settings.PRESETS`.
+    source : {"eth-ucy", "synthetic"}, default="eth-ucy"
+    seed : int, default=0
+    sequence_length : int, optional
+        Frames per drive (default: the simulator's).
+    data_dir : path-like, optional
+        ETH/UCY files (default: the simulator's).
+    progress : bool, default=False
+
+    Returns
+    -------
+    pathlib.Path
+    """
+    from perception.io import write_dataset
+    from perception.scenes import SimulatorSettings
+    from perception.scenes.eth_ucy import load_scenes
+    from perception.scenes.simulator import simulate_sequence
+    from perception.validation import integer
+
+    n_frames = integer(n_frames, "n_frames", minimum=1)
+    presets = tuple(presets)
+    if not presets:
+        raise ValueError("presets must name at least one preset")
+    changes = {} if sequence_length is None else {"sequence_length": sequence_length}
+    settings = [SimulatorSettings.preset(name, **changes) for name in presets]
+    length = settings[0].sequence_length
+    scenes = load_scenes(settings[0].dt, data_dir) if source == "eth-ucy" else None
+
+    def frames():
+        for k in range(math.ceil(n_frames / length)):
+            i = k % len(presets)
+            for frame in simulate_sequence(k, min(length, n_frames - k * length), source, seed,
+                                           settings[i], scenes):
+                frame.sequence = f"{presets[i]}/{frame.sequence}"
+                yield frame
+
+    meta = {"source": source, "seed": seed, "presets": list(presets),
+            "simulator": {name: st.to_dict() for name, st in zip(presets, settings)}}
+    return write_dataset(path, frames(), meta, overwrite=True, progress=progress,
+                         total=n_frames)
+
+
 @dataclass(frozen=True)
 class DemoSettings:
     """Size and seed of a demo run.
