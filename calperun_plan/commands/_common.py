@@ -232,3 +232,37 @@ def add_deprecated(group, old: str, new: str, dest: str, *, const=None, **kwargs
     group.add_argument(old, dest=dest, action=_Deprecated, new=new, const_value=const,
                        help=argparse.SUPPRESS, **kwargs)
 
+
+
+# ---------------------------------------------------------------------------------------------
+# Guarantees saved beside a calibration
+def guarantee_beside(calibration, method: str, bound: str, option: str = "--calibration"):
+    """The risk guarantee saved next to a calibration JSON (``X.json`` ->
+    ``X.guarantee.json``, written by ``calperun validate|sweep --conformal``) for ``method``.
+
+    Returns
+    -------
+    guarantee : RiskGuarantee or None
+        None when there is no such file, it holds no guarantee for ``method``, or it was
+        fitted with another bound.
+    note : str or None
+        What was loaded, or why a file there is not used.
+    """
+    from calperun_plan.conformal_sweep import guarantee_path, guarantees_from_dict
+
+    path = guarantee_path(calibration)
+    if not path.exists():
+        return None, None
+    data = read_json(path, option)
+    try:
+        guarantees = guarantees_from_dict(data)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{option}: {_quoted(path)} is not a saved guarantee ({exc})") from exc
+    g = guarantees.get(method)
+    if g is None:
+        return None, f"{path} holds no guarantee for {method} (has {sorted(guarantees)})"
+    fitted = g.metadata.get("bound", bound)
+    if fitted != bound:
+        return None, (f"{path}: the {method} guarantee was fitted with bound {fitted!r}, "
+                      f"not {bound!r}; planning without it")
+    return g, f"loaded guarantee {path} (delta {g.delta:g}, {method})"

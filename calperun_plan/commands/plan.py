@@ -5,7 +5,9 @@ The frame is either frame ``--frame`` of a logged dataset (``--dataset``; calibr
 pedestrians (``--seed``, :func:`perception.scenes.generators.walking_frame`). The planner
 (``--planner``, from :mod:`calperun_plan.plan`'s registry) plans under ``--budget``; the
 candidates' corridors are drawn over the BEV probabilities, coloured by their claimed risk
-(:func:`calperun_plan.plots.plot_plan`).
+(:func:`calperun_plan.plots.plot_plan`). When a risk guarantee was saved beside the calibration
+(``X.json`` -> ``X.guarantee.json``, by ``calperun validate|sweep --conformal``) and was fitted
+for this method and bound, the planner plans under it.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from dataclasses import dataclass
 
 from calperun_plan.commands._common import (
     count,
+    guarantee_beside,
     library_names,
     load_calibration,
     open_dataset,
@@ -116,13 +119,23 @@ def run(args) -> int:
     count(args.objects, "--objects", minimum=0)
     plot = output_file(args.plot, "--plot") if args.plot else None
     perc, title = load_perception(args)
-    report = plan_frame(perc, planner=args.planner, budget=args.budget, bound=args.bound)
+    settings = {}
+    if args.calibration:  # a guarantee saved beside the calibration is used when present
+        guarantee, note = guarantee_beside(args.calibration, args.method, args.bound)
+        if note:
+            print(note)
+        if guarantee is not None:
+            settings["guarantee"] = guarantee
+    report = plan_frame(perc, planner=args.planner, budget=args.budget, bound=args.bound,
+                        **settings)
     plan = report.plan
     print(f"{title}: {len(perc.objects(0))} detections at t = 0")
     print(report_table(report))
     print(f"\nplan: {plan.trajectory.name} status={plan.status} risk={plan.risk.total:.4g} "
           f"(detected {plan.risk.detected:.4g}, undetected {plan.risk.undetected:.4g}, "
           f"{plan.risk.bound}) budget={plan.budget:g} progress={plan.progress:.2f} m")
+    if "guarantee" in plan.info:
+        print(f"guarantee: {plan.info['guarantee']}")
     if plot is not None:
         fig = plot_plan(perc, plan, report.corridors, report.risks, title=title)
         print(f"plot: {save_figure(fig, plot)}")
@@ -136,7 +149,9 @@ def add_arguments(p) -> None:
 
     p.add_argument("--dataset", help="logged dataset (default: a generated frame)")
     p.add_argument("--frame", type=int, default=0, help="frame index in the dataset")
-    p.add_argument("--calibration", help="saved calibration (JSON) for pw-cal / obj-cal")
+    p.add_argument("--calibration", help="saved calibration (JSON) for pw-cal / obj-cal; a "
+                                         "guarantee saved beside it (X.guarantee.json, by "
+                                         "validate|sweep --conformal) is used when present")
     p.add_argument("--method", choices=METHODS, default="uncal",
                    help="perception method (default uncal)")
     p.add_argument("--seed", type=int, default=0, help="seed of the generated frame")
