@@ -1,13 +1,18 @@
 """The whole pipeline on embedded data, end to end: what ``calperun demo`` runs.
 
 1. **Simulate** a logged dataset from the real pedestrian tracks packaged with the library
-   (ETH/UCY sample; no network, no files outside the package).
+   (ETH/UCY sample; no network, no files outside the package), its drives cycling through the
+   simulator presets "default", "dense-crowd" and "crossing-traffic": on the default sidewalks
+   alone budgets hardly bind, in the crowd and the crossings fallback and collision rates move
+   with the budget.
 2. **Calibrate and evaluate perception**: split by sequence, fit every calibrator on the
    validation drives only, and compare uncalibrated, pixel-wise and object-wise calibrated
    uncertainty on the test drives (the method paper's calibration tables).
 3. **Plan and validate**: on the test drives, the Table-1 comparison (predicted collision
    probability of the 25 candidate trajectories against the logged collisions) and a risk
-   budget sweep, whose plans are judged against the logged ground truth.
+   budget sweep, whose plans are judged against the logged ground truth; and the
+   distribution-free budget (:mod:`calperun_plan.conformal`), fitted on test drives split off
+   by sequence, its rows ``"<method> ROQ conformal"`` judged on the remaining ones.
 4. **Report**: ``report.md`` with every table, the figures (PNG) and the fitted calibrations
    (JSON) in one folder.
 
@@ -115,19 +120,34 @@ class DemoSettings:
     planner : str
         A name from the planner registry (:func:`calperun_plan.plan.planner_names`):
         ``"select"`` (discrete set), ``"speed"``, ``"mpc"`` or one registered by the user.
+    presets : tuple of str
+        Simulator presets the drives cycle through (:func:`simulate_scene_mix`).
+    conformal_delta : float or None
+        δ of the distribution-free budget (None: no conformal rows). It is fitted on the
+        select planner's decisions, so other planners get no conformal rows.
+    conformal_fraction : float
+        Share of the calibration comparison's test frames (whole drives) that fit the
+        guarantee; the planning sweep runs on the rest. They are disjoint by drive from the
+        drives the perception calibration was fitted on, as the guarantee needs.
+    conformal_methods : tuple of str
+        Perception methods that get a guarantee and conformal rows.
     """
 
     n_frames: int = 700
-    sequence_length: int = 10
+    sequence_length: int = 5
     validation_fraction: float = 0.3
     seed: int = 0
     budgets: tuple = BUDGETS
     bound: str = "boole"
     planner: str = "select"
+    presets: tuple = ("default", "dense-crowd", "crossing-traffic")
+    conformal_delta: float | None = 0.1
+    conformal_fraction: float = 0.5
+    conformal_methods: tuple = ("uncal", "obj-cal")
 
 
 #: A small run for a first look and for CI (about a minute on two cores).
-QUICK = DemoSettings(n_frames=160, sequence_length=8)
+QUICK = DemoSettings(n_frames=160, sequence_length=4)
 
 
 @dataclass
@@ -145,6 +165,8 @@ class DemoResult:
         Everything written, by name.
     timings : dict of str to float
         Seconds per stage.
+    guarantees : dict of str to RiskGuarantee
+        The distribution-free budget of each conformal method (empty without).
     """
 
     out_dir: Path
@@ -152,6 +174,7 @@ class DemoResult:
     planning: object
     files: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
+    guarantees: dict = field(default_factory=dict)
 
 
 def run_demo(out_dir, settings: DemoSettings = DemoSettings(), *, progress: bool = True,
@@ -174,12 +197,19 @@ def run_demo(out_dir, settings: DemoSettings = DemoSettings(), *, progress: bool
     """
     import warnings
 
+    from calperun_plan.conformal_sweep import (
+        add_conformal_rows,
+        fit_guarantees,
+        guarantee_path,
+        save_guarantees,
+        split_calibration,
+        uncertified_notes,
+    )
     from calperun_plan.select import paper_candidates
     from calperun_plan.validate import evaluate_logs, planning_calibrator
     from perception.atomic import atomic_write_text
     from perception.evaluation import evaluate
     from perception.io import open_dataset
-    from perception.scenes import SimulatorSettings, simulate_dataset
     from perception.scenes.eth_ucy import packaged_data_dir
     from perception.tables import format_table
 
@@ -190,12 +220,12 @@ def run_demo(out_dir, settings: DemoSettings = DemoSettings(), *, progress: bool
 
     # 1. Simulate ------------------------------------------------------------------------
     echo(f"[1/4] Simulating {settings.n_frames} frames over the packaged ETH/UCY tracks "
-         f"(seed {settings.seed})")
+         f"(seed {settings.seed}; presets {', '.join(settings.presets)})")
     start = time.perf_counter()
-    sim = SimulatorSettings(sequence_length=settings.sequence_length)
-    path = simulate_dataset(out / "dataset", settings.n_frames, source="eth-ucy",
-                            seed=settings.seed, settings=sim, data_dir=packaged_data_dir(),
-                            progress=progress, overwrite=True)
+    path = simulate_scene_mix(out / "dataset", settings.n_frames, settings.presets,
+                              source="eth-ucy", seed=settings.seed,
+                              sequence_length=settings.sequence_length,
+                              data_dir=packaged_data_dir(), progress=progress)
     ds = open_dataset(path)
     timings["simulate"] = time.perf_counter() - start
     n_seq = len(set(ds.sequences))
@@ -229,11 +259,36 @@ def run_demo(out_dir, settings: DemoSettings = DemoSettings(), *, progress: bool
     echo(f"[3/4] Planning the test frames ({settings.planner} planner, {settings.bound} bound) "
          "and checking every plan against the logged ground truth")
     start = time.perf_counter()
-    planning = evaluate_logs(ds, calibration.test_frames, calibration.calibrator,
+    conformal = settings.conformal_delta is not None and settings.planner == "select"
+    test_frames, guarantee_frames = calibration.test_frames, None
+    if conformal:
+        test_frames, guarantee_frames = split_calibration(
+            ds.sequences, calibration.test_frames, settings.conformal_fraction, settings.seed)
+        echo(f"      guarantee: {len(guarantee_frames)} frames in "
+             f"{len({ds.sequences[i] for i in guarantee_frames})} drives; planning: "
+             f"{len(test_frames)} frames in {len({ds.sequences[i] for i in test_frames})} "
+             "drives (split by drive)")
+    elif settings.conformal_delta is not None:
+        echo(f"      note: no conformal rows: the guarantee is fitted on the select planner's "
+             f"decisions, not {settings.planner!r}'s")
+    planning = evaluate_logs(ds, test_frames, calibration.calibrator,
                              budgets=tuple(settings.budgets), bound=settings.bound,
                              planner=settings.planner, candidates=candidates,
                              progress=progress)
     timings["plan"] = time.perf_counter() - start
+    guarantees = {}
+    if conformal:
+        start = time.perf_counter()
+        guarantees = fit_guarantees(ds, guarantee_frames, calibration.calibrator,
+                                    methods=settings.conformal_methods,
+                                    budgets=settings.budgets, delta=settings.conformal_delta,
+                                    bound=settings.bound, candidates=candidates,
+                                    progress=progress)
+        add_conformal_rows(planning, ds, calibration.calibrator, guarantees,
+                           planner=settings.planner, candidates=candidates, progress=progress)
+        timings["conformal"] = time.perf_counter() - start
+        for line in uncertified_notes(guarantees, settings.budgets):
+            echo(f"      note: {line}")
     ev = planning.evaluation
     echo(f"      {len(ev.frames)} frames x {ev.labels.shape[1]} candidates, logged collision "
          f"rate {ev.labels.mean():.4f}, {int(ev.mixed.sum())} frames with both outcomes")
@@ -245,12 +300,22 @@ def run_demo(out_dir, settings: DemoSettings = DemoSettings(), *, progress: bool
     start = time.perf_counter()
     files = {f"planning_{k}": v for k, v in planning.save(out / "planning").items()}
     files.update({f"calibration_{k}": v for k, v in calibration.files.items()})
+    if guarantees:
+        extra = {"split": "guarantee frames: test drives of the calibration comparison split "
+                          "off by sequence; disjoint from the perception calibration's drives "
+                          "and from the planning test drives",
+                 "guarantee_frames": [int(i) for i in guarantee_frames],
+                 "test_frames": [int(i) for i in test_frames]}
+        files["planning_guarantee"] = save_guarantees(out / "planning" / "guarantee.json",
+                                                      guarantees, **extra)
+        files["calibration_guarantee"] = save_guarantees(
+            guarantee_path(files["calibration_calibration"]), guarantees, **extra)
     files["report"] = out / "report.md"
     timings["report"] = time.perf_counter() - start
     atomic_write_text(files["report"], _report(settings, ds, calibration, planning, files, out,
-                                               timings))
+                                               timings, guarantees))
     echo(f"      {files['report']}")
-    return DemoResult(out, calibration, planning, files, timings)
+    return DemoResult(out, calibration, planning, files, timings, guarantees)
 
 
 def check_settings(settings: DemoSettings) -> DemoSettings:
@@ -271,6 +336,7 @@ def check_settings(settings: DemoSettings) -> DemoSettings:
     from calperun_plan.chance import check_budget
     from calperun_plan.plan import planner_names
     from calperun_plan.risk import check_bound
+    from perception.scenes.settings import PRESETS
     from perception.validation import integer
 
     if not isinstance(settings, DemoSettings):
@@ -281,10 +347,12 @@ def check_settings(settings: DemoSettings) -> DemoSettings:
     if not 0 < settings.validation_fraction < 1:
         raise ValueError("validation_fraction must lie in (0, 1), "
                          f"got {settings.validation_fraction!r}")
-    if settings.n_frames // settings.sequence_length < 4:
-        raise ValueError(f"n_frames must give at least 4 drives of sequence_length="
+    drives = 6 if settings.conformal_delta is not None else 4
+    if settings.n_frames // settings.sequence_length < drives:
+        raise ValueError(f"n_frames must give at least {drives} drives of sequence_length="
                          f"{settings.sequence_length} frames (to split validation and test by "
-                         f"drive), got {settings.n_frames}")
+                         f"drive, and with a guarantee the test drives again), got "
+                         f"{settings.n_frames}")
     if len(settings.budgets) == 0:
         raise ValueError("budgets must hold at least one budget")
     for b in settings.budgets:
@@ -293,6 +361,27 @@ def check_settings(settings: DemoSettings) -> DemoSettings:
         except ValueError:
             raise ValueError(f"budgets must lie in (0, 1), got {b!r}") from None
     check_bound(settings.bound)
+    if not isinstance(settings.presets, tuple) or not settings.presets:
+        raise ValueError(f"presets must be a non-empty tuple of preset names, got "
+                         f"{settings.presets!r}")
+    unknown = [p for p in settings.presets if p not in PRESETS]
+    if unknown:
+        raise ValueError(f"presets must be names from {sorted(PRESETS)}, got {unknown}")
+    if settings.conformal_delta is not None:
+        from calperun_plan.conformal import check_delta
+
+        try:
+            check_delta(settings.conformal_delta)
+        except ValueError:
+            raise ValueError(f"conformal_delta must lie in (0, 1) or be None, got "
+                             f"{settings.conformal_delta!r}") from None
+        if not 0 < settings.conformal_fraction < 1:
+            raise ValueError("conformal_fraction must lie in (0, 1), "
+                             f"got {settings.conformal_fraction!r}")
+        bad = [m for m in settings.conformal_methods if m not in ("uncal", "pw-cal", "obj-cal")]
+        if bad or not settings.conformal_methods:
+            raise ValueError(f"conformal_methods must be a non-empty selection of uncal, "
+                             f"pw-cal, obj-cal, got {settings.conformal_methods!r}")
     if settings.planner not in planner_names():
         raise ValueError(f"planner must be one of {planner_names()}, got {settings.planner!r}")
     return settings
@@ -324,7 +413,8 @@ def _sweep_summary(summary: list[dict], confidence: float):
     rows = [[r["method"], f"{r['budget']:g}", r["fallback_rate"], r["mean_progress"],
              r["progress_share"],
              f"{r['ok_rate']:.4f} [{r['ok_rate_lo']:.4f}, {r['ok_rate_hi']:.4f}]", r["verdict"]]
-            for r in summary if r["method"].endswith("ROQ") or r["method"] == ORACLE]
+            for r in summary if r["method"].endswith(("ROQ", "ROQ conformal"))
+            or r["method"] == ORACLE]
     return (["method", "budget", "fallback", "progress [m]", "share of oracle",
              f"collision rate of ok plans [{pct}% CP]", "verdict"], rows)
 
@@ -335,7 +425,40 @@ def _markdown(headers, rows, floatfmt=".4g") -> str:
     return format_table(headers, rows, floatfmt, markdown=True)
 
 
-def _report(settings, ds, calibration, planning, files, out, timings) -> str:
+def _guarantee_section(settings, guarantees, rel) -> list[str]:
+    """The report's section on the distribution-free budget."""
+    if not guarantees:
+        return []
+    g0 = next(iter(guarantees.values()))
+    unit = "drives" if g0.metadata.get("unit") == "group" else "frames"
+    lines = [
+        "## 4. Distribution-free budget (Learn-then-Test)",
+        "",
+        f"Fitted on {g0.n_frames} frames ({g0.metadata.get('n_units')} {unit}) split off the "
+        "test drives by sequence, disjoint from the drives the perception calibration saw and "
+        f"from the drives the sweep above is judged on. With probability at least "
+        f"1 - δ = {1 - g0.delta:g} over the draw of those drives, ok plans under the certified "
+        "internal budget collide at a rate of at most the requested budget (drives as the "
+        "exchangeable units). A budget the drives cannot certify brakes on every frame: its "
+        "*conformal* rows above are all fallback.",
+        "",
+    ]
+    for method, g in guarantees.items():
+        rows = []
+        for i, b in enumerate(g.budgets):
+            rows.append([f"{b:g}", f"{g.internal[i]:.4g}" if g.certified[i] else "none",
+                         int(g.n_ok[i]), int(g.collisions[i]), f"{g.p_values[i]:.3g}",
+                         "" if g.certified[i] else int(g.frames_needed[i])])
+        lines += [f"### {method}", "",
+                  _markdown(["budget", "certified internal budget", "ok plans", "collisions",
+                             "p", f"{unit} needed"], rows), ""]
+    lines += [f"Guarantee: [{rel['planning_guarantee']}]({rel['planning_guarantee']}), also "
+              f"beside the calibration as [{rel['calibration_guarantee']}]"
+              f"({rel['calibration_guarantee']}) (`calperun plan --calibration` loads it).", ""]
+    return lines
+
+
+def _report(settings, ds, calibration, planning, files, out, timings, guarantees=None) -> str:
     from perception.evaluation import report_tables
 
     rel = {k: Path(v).relative_to(out).as_posix() for k, v in files.items()}
@@ -350,10 +473,14 @@ def _report(settings, ds, calibration, planning, files, out, timings) -> str:
         "",
         f"{len(ds)} simulated frames in {len(set(ds.sequences))} drives of "
         f"{settings.sequence_length} frames, over the ETH/UCY pedestrian tracks packaged with "
-        f"the library. Split by drive: {split['validation_frames']} validation frames "
-        f"({split['validation_sequences']} drives) to fit every calibration, "
-        f"{split['test_frames']} test frames ({split['test_sequences']} drives) for every "
-        "number below. Dataset: `dataset/`.",
+        f"the library, the drives cycling through the simulator presets "
+        f"{', '.join(settings.presets)}. Split by drive: {split['validation_frames']} "
+        f"validation frames ({split['validation_sequences']} drives) to fit every "
+        f"calibration, {split['test_frames']} test frames ({split['test_sequences']} drives) "
+        "for every number below"
+        + (f" ({len(planning.evaluation.frames)} of them for sections 2 and 3, the other "
+           "drives fit the guarantee of section 4)" if guarantees else "")
+        + ". Dataset: `dataset/`.",
         "",
         "## 1. Calibration of perception uncertainty",
         "",
@@ -408,6 +535,7 @@ def _report(settings, ds, calibration, planning, files, out, timings) -> str:
                          "verdict", "fallback", "progress [m]", "share of oracle",
                          "collision rate (all plans)"], rows),
               "", f"![sweep]({rel['planning_sweep']})", "",
+              *_guarantee_section(settings, guarantees or {}, rel),
               "## Run time", "",
               _markdown(["stage", "seconds"], [[k, v] for k, v in timings.items()],
                         floatfmt=".1f"), ""]

@@ -67,6 +67,11 @@ def check(args) -> None:
     if args.conformal is not None:
         open_unit(args.conformal, "--conformal")
         open_unit(args.conformal_fraction, "--conformal-fraction")
+        if args.planner != "select":
+            # calibration_outcomes replays the select rule: its guarantee is about that
+            # planner's decisions, not another's.
+            raise ValueError(f"--conformal: the guarantee is fitted on the select planner's "
+                             f"decisions; use --planner select, not {args.planner!r}")
     if args.sequence_length is not None:
         count(args.sequence_length, "--sequence-length", minimum=1)
     if args.dataset is not None and (args.presets != ["default"] or args.sequence_length):

@@ -21,7 +21,13 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
         (dict(n_frames=10), "n_frames"),
         (dict(validation_fraction=1.0), "validation_fraction"),
         (dict(validation_fraction=math.nan), "validation_fraction"),
-        (dict(n_frames=30, sequence_length=10), "at least 4 drives"),
+        (dict(n_frames=30, sequence_length=10), "at least 6 drives"),
+        (dict(n_frames=30, sequence_length=10, conformal_delta=None), "at least 4 drives"),
+        (dict(conformal_delta=1.0), "conformal_delta"),
+        (dict(conformal_fraction=0.0), "conformal_fraction"),
+        (dict(conformal_methods=("cost map",)), "conformal_methods"),
+        (dict(presets=("rush-hour",)), "presets"),
+        (dict(presets=()), "presets"),
         (dict(budgets=(0.1, 1.0)), "budgets"),
         (dict(budgets=()), "budgets"),
         (dict(seed=-1), "seed"),
@@ -86,7 +92,7 @@ def test_small_demo_run_reports_what_it_wrote(tmp_path):
         assert any(line.startswith(stage) for line in echoed), stage
 
     # Files: present, non-empty, of their kind.
-    assert set(result.timings) == {"simulate", "calibrate", "plan", "report"}
+    assert set(result.timings) == {"simulate", "calibrate", "plan", "conformal", "report"}
     for name, path in result.files.items():
         assert path.is_file() and path.stat().st_size > 0, name
         if path.suffix == ".png":
@@ -106,18 +112,31 @@ def test_small_demo_run_reports_what_it_wrote(tmp_path):
     saved = PerceptionCalibrator.load(result.files["calibration_calibration"])
     assert saved.fit_summary_["n_frames"] == len(val)
 
-    # The planning arrays: the test frames, 26 candidates, and a sweep summary that follows
-    # from the per-frame outcomes.
+    # The guarantee: fitted on test drives of the calibration comparison split off by drive;
+    # the planning sweep runs on the other test drives.
+    from calperun_plan.conformal_sweep import guarantees_from_dict
+
+    gdoc = json.loads(result.files["planning_guarantee"].read_text())
+    assert gdoc == json.loads(result.files["calibration_guarantee"].read_text())
+    assert result.files["calibration_guarantee"].name == "calibration.guarantee.json"
+    guarantees = guarantees_from_dict(gdoc)
+    assert list(guarantees) == list(settings.conformal_methods)
+    g_frames, plan_frames = gdoc["guarantee_frames"], gdoc["test_frames"]
+    assert sorted(g_frames + plan_frames) == sorted(test.tolist())
+    assert not {ds.sequences[i] for i in g_frames} & {ds.sequences[i] for i in plan_frames}
+
+    # The planning arrays: the planning test frames, 26 candidates, and a sweep summary that
+    # follows from the per-frame outcomes.
     doc = json.loads(result.files["planning_json"].read_text())
     arrays = np.load(result.files["planning_npz"])
-    assert np.array_equal(arrays["frames"], test)
+    assert arrays["frames"].tolist() == plan_frames
     labels = arrays["labels"]
     braking = paper_candidates().braking_index
-    assert labels.shape == (len(test), 26)
+    assert labels.shape == (len(plan_frames), 26)
     assert doc["settings"]["budgets"] == list(settings.budgets)
     rows = doc["sweep"]
-    # 3 ROQ methods + 2 cost maps, then the oracle, per budget
-    assert len(rows) == 6 * len(settings.budgets)
+    # 3 ROQ methods + 2 cost maps + 2 conformal rows, then the oracle, per budget
+    assert len(rows) == 8 * len(settings.budgets)
     assert [r["method"] for r in rows[-len(settings.budgets):]] == [ORACLE] * len(
         settings.budgets)
     confidence = doc["settings"]["confidence"]
@@ -127,7 +146,7 @@ def test_small_demo_run_reports_what_it_wrote(tmp_path):
         hit, fb = (arrays[f"sweep/{kind}/{r['method']}"] for kind in ("collided", "fallback"))
         if r["method"] != ORACLE:
             hit, fb = hit[b], fb[b]
-        assert r["n"] == len(test) and r["collisions"] == int(hit.sum())
+        assert r["n"] == len(plan_frames) and r["collisions"] == int(hit.sum())
         assert r["n_ok"] == int((~fb).sum())
         assert r["fallback_rate"] == pytest.approx(fb.mean())
         # A fallback plan is the braking trajectory: it collides when braking does.
@@ -135,6 +154,10 @@ def test_small_demo_run_reports_what_it_wrote(tmp_path):
         if r["method"].endswith("ROQ"):  # ok plans claim what the budget allows
             claimed = arrays[f"sweep/claimed/{r['method']}"][b]
             assert np.all(claimed[~fb] <= r["budget"] + 1e-12)
+        if r["method"].endswith("conformal"):  # ... or what the guarantee certifies
+            internal, _ = guarantees[r["method"].split()[0]].internal_budget(r["budget"])
+            claimed = arrays[f"sweep/claimed/{r['method']}"][b]
+            assert fb.all() if internal is None else np.all(claimed[~fb] <= internal + 1e-12)
         if r["method"] == ORACLE:  # it never picks a colliding candidate it could avoid
             assert np.array_equal(hit, labels.all(axis=1) & labels[:, braking])
         lo, hi = _clopper_pearson(r["collisions"], r["n"], confidence)
@@ -160,7 +183,7 @@ def test_small_demo_run_reports_what_it_wrote(tmp_path):
     for r in rows:
         assert f"| {r['method']} | {r['budget']:g} | {r['n_ok']} |" in report, r
     for heading in ("## 1. Calibration", "## 2. Trajectory collision probability",
-                    "## 3. Risk-budget sweep"):
+                    "## 3. Risk-budget sweep", "## 4. Distribution-free budget"):
         assert heading in report
 
 

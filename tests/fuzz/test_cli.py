@@ -168,6 +168,17 @@ for _command in ("validate", "sweep"):
         ([_command, "--dataset", "{ds}", "--calibration", "{list}"],
          ["--calibration", "{list}"]),
         ([_command, "--dataset", "{ds}", "--planner", "rrt"], ["--planner"]),
+        ([_command, "--dataset", "{ds}", "--conformal", "0"], ["--conformal", "(0, 1)"]),
+        ([_command, "--dataset", "{ds}", "--conformal", "1"], ["--conformal", "(0, 1)"]),
+        ([_command, "--dataset", "{ds}", "--conformal", "nan"], ["--conformal"]),
+        ([_command, "--dataset", "{ds}", "--conformal", "x"], ["--conformal"]),
+        ([_command, "--dataset", "{ds}", "--conformal", "0.1", "--conformal-fraction", "1"],
+         ["--conformal-fraction"]),
+        ([_command, "--dataset", "{ds}", "--conformal", "0.1", "--planner", "speed"],
+         ["--conformal", "select"]),
+        ([_command, "--dataset", "{ds}", "--presets", "dense-crowd"], ["--presets"]),
+        ([_command, "--simulate", "4", "--presets", "rush-hour"], ["--presets"]),
+        ([_command, "--simulate", "4", "--sequence-length", "0"], ["--sequence-length"]),
     ]
 # Outputs that cannot be written: a file where the folder should be, a folder under a file.
 for _command, _args in WRITES.items():
