@@ -147,7 +147,7 @@ class DemoSettings:
 
 
 #: A small run for a first look and for CI (about a minute on two cores).
-QUICK = DemoSettings(n_frames=160, sequence_length=4)
+QUICK = DemoSettings(n_frames=120, sequence_length=4)
 
 
 @dataclass

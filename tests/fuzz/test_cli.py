@@ -76,7 +76,7 @@ CASES = [
     (["demo", "--frames", "5"], ["--frames"]),
     (["demo", "--frames", "-3"], ["--frames"]),
     (["demo", "--frames", "abc"], ["--frames"]),
-    (["demo", "--quick", "--frames", "30"], ["--frames"]),
+    (["demo", "--quick", "--frames", "22"], ["--frames"]),  # 5 drives of 4: too few
     (["demo", "--seed", "-1"], ["--seed"]),
     (["demo", "--planner", "no-such"], ["--planner"]),
     (["demo", "--bound", "max"], ["--bound"]),
