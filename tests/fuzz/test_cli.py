@@ -122,6 +122,8 @@ CASES = [
     (["evaluate", "--dataset", "{ds}", "--out", "{root}/ev", "--undetected-fit", "some"],
      ["--undetected-fit"]),
     (["evaluate", "--dataset", "{ds}", "--data", "{ds}", "--out", "{root}/ev"], ["--data"]),
+    # ingest
+    (["ingest"], ["source"]),  # its nuscenes options: tests/calperun_plan/test_ingest_cli.py
     # plan
     (["plan", "--budget", "nan", "--plot", ""], ["--budget"]),
     (["plan", "--budget", "0", "--plot", ""], ["--budget"]),
