@@ -105,8 +105,8 @@ class DemoSettings:
         Frames to simulate.
     sequence_length : int
         Frames per drive. Calibration is judged on drives it never saw, and its maps are only as
-        good as the number of validation drives, so the demo uses short drives (5 s) to have
-        many of them.
+        good as the number of validation drives, so the demo uses short drives (2.5 s) to have
+        many of them; the guarantee takes drives as its units and needs many more.
     validation_fraction : float
         Share of the frames (whole drives) the calibrators are fitted on.
     seed : int
