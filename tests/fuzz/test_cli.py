@@ -76,7 +76,7 @@ CASES = [
     (["demo", "--frames", "5"], ["--frames"]),
     (["demo", "--frames", "-3"], ["--frames"]),
     (["demo", "--frames", "abc"], ["--frames"]),
-    (["demo", "--quick", "--frames", "30"], ["--frames"]),
+    (["demo", "--quick", "--frames", "22"], ["--frames"]),  # 5 drives of 4: too few
     (["demo", "--seed", "-1"], ["--seed"]),
     (["demo", "--planner", "no-such"], ["--planner"]),
     (["demo", "--bound", "max"], ["--bound"]),
@@ -122,6 +122,8 @@ CASES = [
     (["evaluate", "--dataset", "{ds}", "--out", "{root}/ev", "--undetected-fit", "some"],
      ["--undetected-fit"]),
     (["evaluate", "--dataset", "{ds}", "--data", "{ds}", "--out", "{root}/ev"], ["--data"]),
+    # ingest
+    (["ingest"], ["source"]),  # its nuscenes options: tests/calperun_plan/test_ingest_cli.py
     # plan
     (["plan", "--budget", "nan", "--plot", ""], ["--budget"]),
     (["plan", "--budget", "0", "--plot", ""], ["--budget"]),
@@ -168,6 +170,17 @@ for _command in ("validate", "sweep"):
         ([_command, "--dataset", "{ds}", "--calibration", "{list}"],
          ["--calibration", "{list}"]),
         ([_command, "--dataset", "{ds}", "--planner", "rrt"], ["--planner"]),
+        ([_command, "--dataset", "{ds}", "--conformal", "0"], ["--conformal", "(0, 1)"]),
+        ([_command, "--dataset", "{ds}", "--conformal", "1"], ["--conformal", "(0, 1)"]),
+        ([_command, "--dataset", "{ds}", "--conformal", "nan"], ["--conformal"]),
+        ([_command, "--dataset", "{ds}", "--conformal", "x"], ["--conformal"]),
+        ([_command, "--dataset", "{ds}", "--conformal", "0.1", "--conformal-fraction", "1"],
+         ["--conformal-fraction"]),
+        ([_command, "--dataset", "{ds}", "--conformal", "0.1", "--planner", "speed"],
+         ["--conformal", "select"]),
+        ([_command, "--dataset", "{ds}", "--presets", "dense-crowd"], ["--presets"]),
+        ([_command, "--simulate", "4", "--presets", "rush-hour"], ["--presets"]),
+        ([_command, "--simulate", "4", "--sequence-length", "0"], ["--sequence-length"]),
     ]
 # Outputs that cannot be written: a file where the folder should be, a folder under a file.
 for _command, _args in WRITES.items():
