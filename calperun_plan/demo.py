@@ -178,7 +178,7 @@ class DemoResult:
 
 
 def run_demo(out_dir, settings: DemoSettings = DemoSettings(), *, progress: bool = True,
-             echo: Callable[[str], None] = print) -> DemoResult:
+             echo: Callable[[str], None] = print, client=None) -> DemoResult:
     """Run the pipeline and write the report into ``out_dir``.
 
     Parameters
@@ -190,6 +190,9 @@ def run_demo(out_dir, settings: DemoSettings = DemoSettings(), *, progress: bool
         Progress bars.
     echo : callable, default=print
         Where stage headers and summary tables go.
+    client : distributed.Client, optional
+        Run the per-frame evaluation and validation on this Dask cluster (the results are
+        identical to the serial run); ``None``: serially, in this process.
 
     Returns
     -------
@@ -245,7 +248,7 @@ def run_demo(out_dir, settings: DemoSettings = DemoSettings(), *, progress: bool
         warnings.simplefilter("always")
         calibration = evaluate(ds, out / "calibration", calibrator=calibrator,
                                validation_fraction=settings.validation_fraction,
-                               seed=settings.seed, progress=progress)
+                               seed=settings.seed, progress=progress, client=client)
     timings["calibrate"] = time.perf_counter() - start
     split = calibration.metrics["split"]
     echo(f"      validation: {split['validation_frames']} frames in "
@@ -274,7 +277,7 @@ def run_demo(out_dir, settings: DemoSettings = DemoSettings(), *, progress: bool
     planning = evaluate_logs(ds, test_frames, calibration.calibrator,
                              budgets=tuple(settings.budgets), bound=settings.bound,
                              planner=settings.planner, candidates=candidates,
-                             progress=progress)
+                             progress=progress, client=client)
     timings["plan"] = time.perf_counter() - start
     guarantees = {}
     if conformal:

@@ -200,6 +200,34 @@ def add_progress_options(parser) -> None:
     return group
 
 
+def add_cluster_options(parser) -> None:
+    """``--workers N`` / ``--scheduler ADDRESS``: run the per-frame work on a Dask cluster (a
+    local one of N single-threaded processes on 127.0.0.1, or a running scheduler). Without
+    either, everything runs serially in this process and dask is not imported."""
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("--workers", type=int, default=None, metavar="N",
+                       help="start a local Dask cluster of N worker processes (one thread "
+                            "each, on 127.0.0.1) for the per-frame work; results are "
+                            "identical to the serial run")
+    group.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                       help="connect to a running Dask scheduler, e.g. tcp://10.0.0.5:8786 "
+                            "(every worker must read the dataset at the same path)")
+
+
+def cluster_client(args):
+    """The ``perception.parallel.dask_client`` context the cluster options ask for (it yields
+    None, serial, when neither is given)."""
+    from perception.parallel import dask_client
+
+    workers = getattr(args, "workers", None)
+    if workers is not None:
+        workers = count(workers, "--workers", minimum=1)
+    scheduler = getattr(args, "scheduler", None)
+    if scheduler is not None and not scheduler.strip():
+        raise ValueError("--scheduler must be an address such as tcp://HOST:8786, got ''")
+    return dask_client(workers=workers, scheduler=scheduler)
+
+
 def progress_enabled(args) -> bool:
     """Whether the command draws progress bars."""
     if args.progress is not None:

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 from calperun_plan.commands._common import (
+    add_cluster_options,
     add_progress_options,
+    cluster_client,
     library_names,
     output_folder,
     progress_enabled,
@@ -36,6 +38,7 @@ def add_arguments(p) -> None:
     p.add_argument("--bound", choices=BOUNDS,
                    help=f"risk bound of the planner (default {default.bound})")
     add_progress_options(p)
+    add_cluster_options(p)
 
 
 def run(args) -> int:
@@ -50,7 +53,8 @@ def run(args) -> int:
     with library_names(OPTIONS):
         check_settings(settings)
     out = output_folder(args.out, "--out")
-    result = run_demo(out, settings, progress=progress_enabled(args))
+    with cluster_client(args) as client:
+        result = run_demo(out, settings, progress=progress_enabled(args), client=client)
     total = sum(result.timings.values())
     print(f"\nDone in {total:.0f} s. Report: {result.files['report']}")
     return 0

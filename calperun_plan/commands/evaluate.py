@@ -8,8 +8,10 @@ uncal / pw-cal / obj-cal on the test part and writes ``report.md``, ``metrics.js
 from __future__ import annotations
 
 from calperun_plan.commands._common import (
+    add_cluster_options,
     add_deprecated,
     add_progress_options,
+    cluster_client,
     count,
     open_dataset,
     open_unit,
@@ -42,8 +44,9 @@ def run(args) -> int:
     progress = progress_enabled(args)
     calibrator = PerceptionCalibrator(family, undetected_fit=args.undetected_fit,
                                       progress=progress)
-    result = evaluate(ds, out, calibrator=calibrator, validation_fraction=fraction, seed=seed,
-                      n_bins=n_bins, progress=progress)
+    with cluster_client(args) as client:
+        result = evaluate(ds, out, calibrator=calibrator, validation_fraction=fraction,
+                          seed=seed, n_bins=n_bins, progress=progress, client=client)
     split = result.metrics["split"]
     print(f"Calibration comparison on {args.dataset}: {split['validation_frames']} validation "
           f"frames, {split['test_frames']} test frames (split by sequence, seed {seed})")
@@ -71,3 +74,4 @@ def add_arguments(p) -> None:
                    help="fit the undetected map on regions free of detection masks (the "
                         "paper) or on all of them (default free)")
     add_progress_options(p)
+    add_cluster_options(p)

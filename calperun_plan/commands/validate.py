@@ -25,9 +25,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from calperun_plan.commands._common import (
+    add_cluster_options,
     add_deprecated,
     add_progress_options,
     budgets,
+    cluster_client,
     count,
     library_names,
     load_calibration,
@@ -172,10 +174,11 @@ def evaluate(args):
     for n in prep.notes:
         print(n)
     progress = progress_enabled(args)
-    report = evaluate_logs(prep.dataset, prep.test, prep.calibrator,
-                           methods=tuple(args.methods), budgets=args.budgets,
-                           bound=args.bound, planner=args.planner,
-                           confidence=args.confidence, progress=progress)
+    with cluster_client(args) as client:
+        report = evaluate_logs(prep.dataset, prep.test, prep.calibrator,
+                               methods=tuple(args.methods), budgets=args.budgets,
+                               bound=args.bound, planner=args.planner,
+                               confidence=args.confidence, progress=progress, client=client)
     if args.conformal is not None:
         conformal(args, prep, report, progress)
     return report
@@ -283,3 +286,4 @@ def add_arguments(p, out: str = "validation") -> None:
                            "budget map (default 0.5)")
     p.add_argument("--out", default=out, help=f"output folder (default {out})")
     add_progress_options(p)
+    add_cluster_options(p)

@@ -198,3 +198,30 @@ def test_plot_plan_rejects_mismatched_input():
     with pytest.raises(TypeError, match="corridors"):
         plot_plan(report.perception, report.plan, list(report.corridors.trajectories),
                   report.risks)
+
+
+@pytest.mark.parametrize("command", ["demo", "evaluate", "validate", "sweep"])
+def test_cluster_options_are_exclusive_and_checked(command, capsys):
+    parser = cli.build_parser(only=(command,))
+    with pytest.raises(SystemExit):
+        parser.parse_args([command, "--workers", "2", "--scheduler", "tcp://127.0.0.1:1"])
+    assert "not allowed with argument" in capsys.readouterr().err
+
+
+def test_sweep_on_a_local_cluster_writes_what_the_serial_run_writes(tmp_path, capsys):
+    """``--workers`` changes where frames are computed, never what is written."""
+    pytest.importorskip("distributed")
+    from perception.scenes import SimulatorSettings, simulate_dataset
+
+    store = tmp_path / "ds.zarr"
+    simulate_dataset(store, 12, seed=5, settings=SimulatorSettings(sequence_length=3))
+    common = ["sweep", "--dataset", str(store), "--methods", "uncal", "--budgets", "0.01", "0.1",
+              "--no-progress"]
+    assert cli.main([*common, "--out", str(tmp_path / "serial")]) == 0
+    assert cli.main([*common, "--out", str(tmp_path / "cluster"), "--workers", "1"]) == 0
+    capsys.readouterr()
+    serial, cluster = (json.loads((tmp_path / name / "sweep.json").read_text())
+                       for name in ("serial", "cluster"))
+    assert serial == cluster and serial["sweep"]
+    assert cli.main([*common, "--out", str(tmp_path / "bad"), "--workers", "0"]) == 2
+    assert "--workers" in capsys.readouterr().err
