@@ -311,7 +311,7 @@ def collect_statistics(dataset, frames, calibrator: PerceptionCalibrator, region
         raise ValueError("frames must hold at least one frame index")
     if max_pixel_frames is not None:
         max_pixel_frames = integer(max_pixel_frames, "max_pixel_frames", minimum=1)
-    settings = calibrator._detect_settings()
+    settings = calibrator.detect_settings()
     settings.pop("footprint_radius")  # a Perception setting, not a detection one
     pixel_every = 1
     if max_pixel_frames is not None:
@@ -658,7 +658,8 @@ def evaluate(dataset, out_dir, *, calibrator: PerceptionCalibrator | None = None
     notes = [f"split by sequence (seed {seed}): {len(val)} validation frames in "
              f"{metrics['split']['validation_sequences']} sequences, {len(test)} test frames in "
              f"{metrics['split']['test_sequences']} sequences",
-             f"undetected map fitted on a family of {len(calibrator._regions())} regions, "
+             "undetected map fitted on a family of "
+             f"{len(calibrator.undetected_region_set())} regions, "
              + ("using those free of detection masks" if calibrator.undetected_fit == "free"
                 else "using all of them")]
     files["report"] = atomic_write_text(out / "report.md",

@@ -28,8 +28,8 @@ from perception.detect import detect_objects
 from perception.detection import PEDESTRIAN_RADIUS, Detection, Extent
 from perception.grid import BEVGrid
 from perception.occupancy import (
-    _check_detections,
-    _regions,
+    as_region_set,
+    check_detections,
     combine_occupancy,
     footprint_groups,
     grouped_overlap,
@@ -60,7 +60,7 @@ class GridUndetected:
         if not isinstance(grid, BEVGrid):
             raise TypeError(f"grid must be a BEVGrid, got {type(grid).__name__}")
         self.grid = grid
-        self.detections_per_timestep = [_check_detections(d) for d in detections_per_timestep]
+        self.detections_per_timestep = [check_detections(d) for d in detections_per_timestep]
         if len(self.detections_per_timestep) != grid.n_timesteps:
             raise ValueError(
                 f"detections_per_timestep must hold one list per timestep of the grid "
@@ -93,7 +93,7 @@ class GridUndetected:
         return np.asarray(self.transform(raw), dtype=float)
 
     def __call__(self, region, t: int = 0) -> float:
-        regions, _ = _regions(region)
+        regions, _ = as_region_set(region)
         return float(self.many(regions, t)[0])
 
 
@@ -162,7 +162,7 @@ class Perception:
                 raise ValueError(
                     f"detections_per_timestep[{t}] must be a list of Detection, got a Detection"
                 )
-            dets = _check_detections(dets)
+            dets = check_detections(dets)
             for i, d in enumerate(dets):
                 if d.t != t:
                     raise ValueError(
@@ -305,7 +305,7 @@ class Perception:
             if self.object_class is not None and name != self.object_class:
                 raise ValueError(f"object_class {name!r} is not among this Perception's "
                                  f"classes {self.classes}")
-        regions, single = _regions(region)
+        regions, single = as_region_set(region)
         p = self._undetected_many(regions, self.check_t(t))
         return float(p[0]) if single else p
 
@@ -335,7 +335,7 @@ class Perception:
         -------
         float, or ndarray of shape (M,) for several regions.
         """
-        regions, single = _regions(region)
+        regions, single = as_region_set(region)
         if not single:
             return self.query(regions, t).occupancy
         t = self.check_t(t)
@@ -372,7 +372,7 @@ class Perception:
 
     def query(self, region, t: int = 0) -> OccupancyQuery:
         """The terms of the ROQ for a batch of regions (undetected, presence, overlap)."""
-        regions, _ = _regions(region)
+        regions, _ = as_region_set(region)
         t = self.check_t(t)
         presence, groups = self._groups(t)
         if groups:
@@ -422,7 +422,7 @@ class _MergedUndetected:
         return 1.0 - free
 
     def __call__(self, region, t: int = 0) -> float:
-        regions, _ = _regions(region)
+        regions, _ = as_region_set(region)
         return float(self.many(regions, t)[0])
 
 

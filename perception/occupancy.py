@@ -28,8 +28,9 @@ from perception.regions import RegionSet, _is_vertex_array, batch_mass, cell_sum
 from perception.validation import positive, probability
 
 
-def _regions(region, name: str = "region") -> tuple[RegionSet, bool]:
-    """A RegionSet and whether the caller passed a single region (to return a scalar)."""
+def as_region_set(region, name: str = "region") -> tuple[RegionSet, bool]:
+    """A RegionSet of ``region`` (one geometry, a vertex array, a sequence of them or a
+    RegionSet) and whether the caller passed a single region (to return a scalar)."""
     if isinstance(region, RegionSet):
         return region, False
     if isinstance(region, BaseGeometry | PreparedRegion) or _is_vertex_array(region):
@@ -46,11 +47,11 @@ def _regions(region, name: str = "region") -> tuple[RegionSet, bool]:
          for i, (r, f) in enumerate(zip(region, found))]), False
 
 
-def _check_detections(detections) -> list[Detection]:
+def check_detections(detections) -> list[Detection]:
     detections = list(detections)
     for i, d in enumerate(detections):
         if not isinstance(d, Detection):
-            raise ValueError(f"detections[{i}] must be a Detection, got {type(d).__name__}")
+            raise TypeError(f"detections[{i}] must be a Detection, got {type(d).__name__}")
     return detections
 
 
@@ -138,7 +139,7 @@ def overlap_matrix(detections: Sequence[Detection], regions: RegionSet,
     """
     footprint_radius = positive(footprint_radius, "footprint_radius", allow_zero=True)
     if not isinstance(regions, RegionSet):
-        regions, _ = _regions(regions, "regions")
+        regions, _ = as_region_set(regions, "regions")
     if len(detections) == 0:
         return np.zeros((0, len(regions)))
     return grouped_overlap(footprint_groups(detections, footprint_radius), len(detections),
@@ -169,8 +170,8 @@ def overlap_probability(detection: Detection, region, footprint_radius: float = 
     -------
     float in [0, 1]
     """
-    (detection,) = _check_detections([detection])
-    regions, _ = _regions(region)
+    (detection,) = check_detections([detection])
+    regions, _ = as_region_set(region)
     return float(overlap_matrix([detection], regions, footprint_radius)[0, 0])
 
 
@@ -178,7 +179,7 @@ def undetected_mass(grid: BEVGrid, detections: Sequence[Detection], t: int = 0) 
     """Probabilities of timestep ``t`` with every detection mask of that timestep zeroed."""
     t = grid.check_t(t)
     free = np.array(grid.probs[t], dtype=np.float64)
-    for i, d in enumerate(_check_detections(detections)):
+    for i, d in enumerate(check_detections(detections)):
         if d.t != t:
             continue
         if d.mask is None or d.mask.shape != grid.shape:
@@ -213,7 +214,7 @@ def undetected_probability(grid: BEVGrid, detections: Sequence[Detection], regio
     if not isinstance(grid, BEVGrid):
         raise TypeError(f"grid must be a BEVGrid, got {type(grid).__name__}")
     expected_size = positive(expected_size, "expected_size")
-    regions, single = _regions(region)
+    regions, single = as_region_set(region)
     p = cell_sums(grid, undetected_mass(grid, detections, t), regions) / expected_size
     if clip:
         p = np.minimum(p, 1.0)
@@ -244,8 +245,8 @@ def region_occupancy(region, detections: Sequence[Detection], p_undetected,
     -------
     float, or ndarray of shape (M,) for several regions.
     """
-    detections = _check_detections(detections)
-    regions, single = _regions(region)
+    detections = check_detections(detections)
+    regions, single = as_region_set(region)
     p_uo = np.asarray(p_undetected, dtype=float)
     if p_uo.ndim == 0:
         p_uo = np.full(len(regions), probability(p_uo, "p_undetected"))

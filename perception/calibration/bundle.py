@@ -202,7 +202,8 @@ class PerceptionCalibrator:
         self.roq_undetected = roq_undetected
 
     # ----------------------------------------------------------------------------------------
-    def _regions(self) -> RegionSet:
+    def undetected_region_set(self) -> RegionSet:
+        """The regions the undetected-object map is fitted on, as a RegionSet."""
         regions = self.undetected_regions
         if regions is None:
             regions = [default_region()]
@@ -212,7 +213,8 @@ class PerceptionCalibrator:
             regions = [regions]
         return RegionSet([as_region(r, "undetected_regions") for r in regions])
 
-    def _detect_settings(self) -> dict:
+    def detect_settings(self) -> dict:
+        """The detection settings every method perceives with (and the footprint radius)."""
         return {"centre_threshold": self.centre_threshold,
                 "samples_per_unit": self.samples_per_unit,
                 "expected_size": self.expected_size, "mask_mass": self.mask_mass,
@@ -265,7 +267,7 @@ class PerceptionCalibrator:
         from tqdm.auto import tqdm
 
         self._check_settings()
-        regions = self._regions()
+        regions = self.undetected_region_set()
         indices = np.arange(len(dataset)) if frames is None else np.asarray(frames)
         if indices.ndim != 1 or indices.size == 0 or not np.issubdtype(indices.dtype, np.integer):
             raise ValueError("frames must be a non-empty 1-D array of frame indices")
@@ -290,7 +292,7 @@ class PerceptionCalibrator:
             if frame.gt_radii is not None:
                 gt_radii.extend(np.concatenate([np.ravel(r) for r in frame.gt_radii]).tolist())
             grid = frame.grid()
-            perc = perceive(grid, frame.centres, dt=frame.dt, **self._detect_settings())
+            perc = perceive(grid, frame.centres, dt=frame.dt, **self.detect_settings())
             if region_cells is None:
                 region_cells = cell_masks(grid, regions)
             for t in range(n_t):
@@ -508,7 +510,7 @@ class PerceptionCalibrator:
         if grid.n_timesteps > self.n_timesteps_:
             raise ValueError(f"frame_or_grid has {grid.n_timesteps} timesteps, the calibration "
                              f"covers {self.n_timesteps_}")
-        settings = self._detect_settings()
+        settings = self.detect_settings()
         if method == "pw-cal":
             grid = BEVGrid(self.pixel_.predict(grid.probs), grid.resolution, grid.origin)
         raw = perceive(grid, centres, dt=dt, **settings)
@@ -555,7 +557,7 @@ class PerceptionCalibrator:
     def to_dict(self) -> dict:
         """Settings and learned state as plain JSON types."""
         check_fitted(self, "pixel_")
-        regions = self._regions()
+        regions = self.undetected_region_set()
         return {
             "format": FORMAT_NAME,
             "format_version": FORMAT_VERSION,

@@ -26,7 +26,7 @@ from perception.calibration.roq import RegionUndetectedCalibrator, ROQMap, regio
 from perception.calibration.roq_samples import RegionSamples, compose
 from perception.detection import PEDESTRIAN_RADIUS
 from perception.interface import GridUndetected, OccupancyQuery, Perception
-from perception.occupancy import _regions
+from perception.occupancy import as_region_set
 from perception.regions import RegionSet
 from perception.validation import check_fitted
 
@@ -94,13 +94,13 @@ class ROQPerception(Perception):
 
     def occupancy(self, region, t: int = 0, family: str | None = None):
         """Mapped ROQ: probability that ``region`` is not free at timestep ``t``."""
-        regions, single = _regions(region)
+        regions, single = as_region_set(region)
         p = self.query(regions, t, family).occupancy
         return float(p[0]) if single else p
 
     def query(self, region, t: int = 0, family: str | None = None) -> MappedQuery:
         """The ROQ terms for a batch of regions, with the mapped ROQ as ``occupancy``."""
-        regions, _ = _regions(region)
+        regions, _ = as_region_set(region)
         q = super().query(regions, t)
         t = self.check_t(t)
         mapped = self.roq_map.predict(np.clip(q.occupancy, 0.0, 1.0), t, family, regions)

@@ -88,7 +88,7 @@ def collect_region_samples(calibrator, dataset, frames, families, *,
     indices = frame_indices(frames, len(dataset))
     if indices.size == 0:
         raise ValueError("frames must hold at least one frame index")
-    settings = calibrator._detect_settings()
+    settings = calibrator.detect_settings()
     store: dict = {}
     sequences: dict[str, int] = {}
     n_t = None

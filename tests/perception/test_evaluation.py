@@ -204,7 +204,8 @@ def test_cli_evaluate(small_run, tmp_path, capsys):
     assert "Object presence" in out and "obj-cal" in out
     assert (tmp_path / "out" / "report.md").exists()
     saved = PerceptionCalibrator.load(tmp_path / "out" / "calibration.json")
-    assert saved.undetected_fit == "all" and len(saved._regions()) == len(region_tiles(EXTENT))
+    assert saved.undetected_fit == "all"
+    assert len(saved.undetected_region_set()) == len(region_tiles(EXTENT))
     assert main(["evaluate", "--data", str(tmp_path / "missing"), "--out",
                  str(tmp_path / "x")]) == 2
 

@@ -174,7 +174,7 @@ def test_bad_inputs_name_the_argument():
         region_occupancy(region, [d], 1.2)
     with pytest.raises(ValueError, match="p_undetected"):
         region_occupancy([region, region], [d], [0.1, 0.2, 0.3])
-    with pytest.raises(ValueError, match=r"detections\[0\]"):
+    with pytest.raises(TypeError, match=r"detections\[0\] must be a Detection"):
         region_occupancy(region, ["not a detection"], 0.1)
     with pytest.raises(TypeError, match="grid must be a BEVGrid"):
         undetected_probability(np.zeros((10, 10)), [], region)
