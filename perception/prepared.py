@@ -71,6 +71,14 @@ class PreparedRegion:
         self._crossings: dict[tuple, tuple] = {}
         self._lock = threading.Lock()
 
+    # Prepared regions travel to worker processes (a calibrator's region family, a Dask task):
+    # the lock and the lazily filled caches stay behind and are rebuilt there.
+    def __getstate__(self):
+        return {"geometry": self.geometry}
+
+    def __setstate__(self, state):
+        self.__init__(state["geometry"])
+
     def dilated(self, radius: float) -> PreparedRegion:
         """The region grown by a disc of ``radius`` metres (>= 0, validated by the caller)."""
         if radius == 0.0:

@@ -46,6 +46,7 @@ def _guarantee(budgets, internal, bound="union", frames=()):
 def test_scene_mix_cycles_presets_by_drive(dataset):
     from perception.scenes import SimulatorSettings
     from perception.scenes.simulator import simulate_sequence
+    from perception.store.encoding import relative_error_bound
 
     seqs = list(dict.fromkeys(dataset.sequences))
     assert len(dataset) == 24 and len(seqs) == 12
@@ -55,7 +56,10 @@ def test_scene_mix_cycles_presets_by_drive(dataset):
                                  SimulatorSettings.preset(PRESETS[1], sequence_length=2)))
     rows = [i for i, s in enumerate(dataset.sequences) if s == seqs[3]]
     for frame, i in zip(ref, rows):
-        np.testing.assert_allclose(dataset[i].probs, frame.probs, atol=1e-6)
+        # stored as float16 logits by default: within the encoding's documented bound
+        rel = relative_error_bound(frame.probs)  # infinite at 0 and 1, stored exactly
+        bound = np.where(np.isfinite(rel), rel, 0.0) * np.minimum(frame.probs, 1 - frame.probs)
+        assert np.all(np.abs(dataset[i].probs - frame.probs) <= bound + 1e-7)
         assert dataset[i].sequence == f"{PRESETS[1]}/{frame.sequence}"
     assert dataset.metadata["presets"] == list(PRESETS)
 
