@@ -6,12 +6,10 @@ processes on 127.0.0.1, must give an identical ``validation.json`` and identical
 failing frame stops the run naming the frame. Everything is bound to 127.0.0.1 and shut down.
 """
 
-import json
 import os
 import signal
 import subprocess
 import sys
-import time
 import warnings
 
 import numpy as np
@@ -23,6 +21,7 @@ from perception.evaluation import collect_statistics, summarise
 from perception.io import open_dataset
 from perception.parallel import FrameTaskError, dask_client
 from perception.scenes import SimulatorSettings, simulate_dataset
+from tests.cluster import external_scheduler
 
 distributed = pytest.importorskip("distributed")
 cloudpickle = pytest.importorskip("cloudpickle")
@@ -180,45 +179,19 @@ def test_a_client_needs_a_store_on_disk(store, client):
                       client=client)
 
 
-def _start(args):
-    return subprocess.Popen([sys.executable, "-m", "distributed.cli." + args[0], *args[1:]],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-
-
 def test_external_scheduler_gives_the_serial_results(store, calibrator, serial, tmp_path):
     """dask scheduler + two dask worker processes on loopback, for both evaluations."""
     few = FRAMES[:4]
     want_stats = collect_statistics(store, few, calibrator, max_pixel_frames=3,
                                     progress=False)
-    scheduler_file = tmp_path / "scheduler.json"
-    procs = [_start(["dask_scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
-                     "--scheduler-file", str(scheduler_file)])]
-    try:
-        deadline = time.monotonic() + 60
-        while not scheduler_file.exists():
-            assert time.monotonic() < deadline, "scheduler did not start"
-            time.sleep(0.2)
-        time.sleep(0.2)
-        address = json.loads(scheduler_file.read_text())["address"]
-        assert address.startswith("tcp://127.0.0.1:")
-        for _ in range(2):
-            # No nanny: each worker is one process (half the interpreters to start).
-            procs.append(_start(["dask_worker", address, "--nthreads", "1", "--host",
-                                 "127.0.0.1", "--no-dashboard", "--no-nanny"]))
-        with dask_client(scheduler=address) as c:
-            c.wait_for_workers(2, timeout=60)
-            report = evaluate_logs(store, few, calibrator, budgets=BUDGETS,
+    # No nanny: each worker is one process (half the interpreters to start).
+    with external_scheduler(tmp_path, worker_args=("--no-nanny",)) as address, \
+            dask_client(scheduler=address) as c:
+        c.wait_for_workers(2, timeout=60)
+        report = evaluate_logs(store, few, calibrator, budgets=BUDGETS,
+                               progress=False, client=c, chunk_size=1)
+        stats = collect_statistics(store, few, calibrator, max_pixel_frames=3,
                                    progress=False, client=c, chunk_size=1)
-            stats = collect_statistics(store, few, calibrator, max_pixel_frames=3,
-                                       progress=False, client=c, chunk_size=1)
-    finally:
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                p.kill()
     # Frames are independent: the first four frames' rows of the serial arrays.
     want = serial[0]
     np.testing.assert_array_equal(report.evaluation.labels, want.evaluation.labels[:4])

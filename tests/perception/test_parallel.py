@@ -3,10 +3,8 @@
 Clusters are bound to 127.0.0.1, time-limited and shut down by the fixtures.
 """
 
-import json
 import os
 import signal
-import subprocess
 import sys
 import threading
 import time
@@ -17,6 +15,7 @@ import pytest
 from perception.io import open_dataset
 from perception.parallel import FrameTaskError, chunk_frames, dask_client, map_frames
 from perception.scenes import SimulatorSettings, simulate_dataset
+from tests.cluster import external_scheduler
 
 distributed = pytest.importorskip("distributed")
 cloudpickle = pytest.importorskip("cloudpickle")
@@ -118,35 +117,8 @@ def test_a_killed_worker_changes_nothing(store):
         assert pids[0] not in c.run(os.getpid).values()
 
 
-def _start(args, **kwargs):
-    return subprocess.Popen([sys.executable, "-m", "distributed.cli." + args[0], *args[1:]],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, **kwargs)
-
-
 def test_external_scheduler_and_workers_as_processes(store, tmp_path):
-    scheduler_file = tmp_path / "scheduler.json"
-    procs = [_start(["dask_scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
-                     "--scheduler-file", str(scheduler_file)])]
-    try:
-        deadline = time.monotonic() + 60
-        while not scheduler_file.exists():
-            assert time.monotonic() < deadline, "scheduler did not start"
-            time.sleep(0.2)
-        time.sleep(0.2)
-        address = json.loads(scheduler_file.read_text())["address"]
-        assert address.startswith("tcp://127.0.0.1:")
-        for _ in range(2):
-            procs.append(_start(["dask_worker", address, "--nthreads", "1", "--host",
-                                 "127.0.0.1", "--no-dashboard", "--nworkers", "1"]))
-        with dask_client(scheduler=address) as c:
-            c.wait_for_workers(2, timeout=60)
-            got = map_frames(frame_summary, store, client=c, chunk_size=3)
-        assert got == reference(store, range(N_FRAMES))
-    finally:
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                p.kill()
+    with external_scheduler(tmp_path) as address, dask_client(scheduler=address) as c:
+        c.wait_for_workers(2, timeout=60)
+        got = map_frames(frame_summary, store, client=c, chunk_size=3)
+    assert got == reference(store, range(N_FRAMES))
