@@ -88,6 +88,18 @@ DEFAULT_BUDGETS = (0.001, 0.01, 0.05, 0.1, 0.2)
 
 
 
+
+def check_format(data, format_name: str, version: int) -> None:
+    """Check that ``data`` is a dict saved as ``format_name`` at ``version`` (for from_dict)."""
+    if not isinstance(data, dict):
+        raise TypeError(f"data must be a dict, got {type(data).__name__}")
+    if data.get("format") != format_name:
+        raise ValueError(f"data is not a {format_name!r} document (format "
+                         f"{data.get('format')!r})")
+    if data.get("format_version") != version:
+        raise ValueError(f"unknown format_version {data.get('format_version')!r} (this "
+                         f"version reads {version})")
+
 def _binomial_cdf(k, n, p):
     """P(Bin(n, p) <= k), through scipy.special so that planning never loads scipy.stats
     (``bdtr`` is NaN for k > n, where the probability is 1)."""
@@ -394,14 +406,7 @@ class RiskGuarantee:
         ValueError
             On another format, an unknown version, or missing or inconsistent fields.
         """
-        if not isinstance(data, dict):
-            raise TypeError(f"data must be a dict, got {type(data).__name__}")
-        if data.get("format") != GUARANTEE_FORMAT:
-            raise ValueError(f"data is not a {GUARANTEE_FORMAT!r} dict (format "
-                             f"{data.get('format')!r})")
-        if data.get("format_version") != GUARANTEE_VERSION:
-            raise ValueError(f"unknown format_version {data.get('format_version')!r} "
-                             f"(this version reads {GUARANTEE_VERSION})")
+        check_format(data, GUARANTEE_FORMAT, GUARANTEE_VERSION)
         keys = ("delta", "budgets", "internal", "n_ok", "collisions", "p_values",
                 "frames_needed", "n_frames", "internal_budgets", "first_tested")
         missing = [k for k in keys if k not in data]

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calperun_plan.conformal import RiskGuarantee, fit_on_frames
+from calperun_plan.conformal import RiskGuarantee, check_format, fit_on_frames
 
 #: Name and version of the document :func:`save_guarantees` writes.
 GUARANTEES_FORMAT = "calperun-plan-risk-guarantees"
@@ -273,14 +273,7 @@ def guarantees_from_dict(data) -> dict[str, RiskGuarantee]:
     ValueError
         On another format or version, or a guarantee that does not read.
     """
-    if not isinstance(data, dict):
-        raise TypeError(f"data must be a dict, got {type(data).__name__}")
-    if data.get("format") != GUARANTEES_FORMAT:
-        raise ValueError(f"data is not a {GUARANTEES_FORMAT!r} document (format "
-                         f"{data.get('format')!r})")
-    if data.get("format_version") != GUARANTEES_VERSION:
-        raise ValueError(f"unknown format_version {data.get('format_version')!r} (this "
-                         f"version reads {GUARANTEES_VERSION})")
+    check_format(data, GUARANTEES_FORMAT, GUARANTEES_VERSION)
     entries = data.get("guarantees")
     if not isinstance(entries, dict):
         raise ValueError("data lacks its 'guarantees' object")
