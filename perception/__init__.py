@@ -35,6 +35,7 @@ from perception.regions import RegionSet, cell_mask
 _LAZY = {
     "PerceptionCalibrator": "perception.calibration",
     "Frame": "perception.io",
+    "MultiClassFrame": "perception.io",
     "open_dataset": "perception.io",
     "write_dataset": "perception.io",
     "write_model_outputs": "perception.io",

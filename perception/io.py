@@ -2,7 +2,8 @@
 
 The public face of :mod:`perception.store`; every name is importable from here:
 
-- :class:`Frame`: one logged frame (``perception.store.frame``);
+- :class:`Frame`: one logged frame of one object class, :class:`MultiClassFrame` one with
+  several (``perception.store.frame``);
 - :func:`write_dataset`, :func:`write_model_outputs`: write a store, atomically and crash-safe
   (``perception.store.writer``, ``.model_outputs``, ``.replace``);
 - :func:`open_dataset`, :class:`Dataset`: read one lazily, every array checked
@@ -27,12 +28,13 @@ of the path, and ``overwrite=True`` replaces only a store of this library.
 """
 
 from perception.store.errors import StoreError, WriteError
-from perception.store.frame import Frame
+from perception.store.frame import Frame, MultiClassFrame
 from perception.store.layout import FORMAT_NAME, FORMAT_VERSION
 from perception.store.model_outputs import write_model_outputs
 from perception.store.reader import Dataset, open_dataset
 from perception.store.splits import split_by_sequence
 from perception.store.writer import write_dataset
 
-__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "Dataset", "Frame", "StoreError", "WriteError",
+__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "Dataset", "Frame", "MultiClassFrame", "StoreError",
+           "WriteError",
            "open_dataset", "split_by_sequence", "write_dataset", "write_model_outputs"]

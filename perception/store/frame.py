@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from perception.classes import object_class as as_object_class
 from perception.detection import PEDESTRIAN_RADIUS
 from perception.grid import BEVGrid, as_numpy
 from perception.validation import finite_array, positive, probability_array
@@ -51,6 +52,15 @@ class Frame:
         Fractional (row, col) of the ego in the grid (see :class:`perception.BEVGrid`).
     dt : float, default=0.5
         Seconds between timesteps.
+    object_class : str, default="pedestrian"
+        Name of the object class these probabilities and ground truth are of (one of
+        :data:`perception.classes.CLASSES`). Several classes of one frame are held by a
+        :class:`MultiClassFrame`.
+    gt_boxes : sequence of array_like of shape (n_t, 3), optional
+        Oriented-box shape of each ground-truth object, rows (heading rad, length m, width m)
+        in the ego frame of t = 0, one array per timestep like ``gt_objects``. None: the
+        objects are discs of ``gt_radii`` (pedestrians). Given, ``gt_radii`` defaults to each
+        box's circumscribed radius (half its diagonal).
 
     Raises
     ------
@@ -73,6 +83,8 @@ class Frame:
     resolution: float = 0.5
     origin: tuple[float, float] = field(default=(99.5, 99.5))
     dt: float = 0.5
+    object_class: str = "pedestrian"
+    gt_boxes: list[np.ndarray] | None = None
 
     def __post_init__(self):
         probs = probability_array(as_numpy(self.probs, "probs"), "probs", ndim=3)
@@ -103,6 +115,11 @@ class Frame:
             for t, o in enumerate(objects)
         ]
         counts = [len(o) for o in self.gt_objects]
+        self.object_class = as_object_class(self.object_class).name
+        if self.gt_boxes is not None:
+            self.gt_boxes = _boxes_per_timestep(self.gt_boxes, counts)
+            if self.gt_radii is None:
+                self.gt_radii = [0.5 * np.hypot(b[:, 1], b[:, 2]) for b in self.gt_boxes]
         self.gt_radii = _per_timestep(self.gt_radii, "gt_radii", counts, float,
                                       PEDESTRIAN_RADIUS)
         for t, r in enumerate(self.gt_radii):
@@ -149,8 +166,128 @@ class Frame:
     def __repr__(self) -> str:
         t, h, w = self.probs.shape
         counts = [len(o) for o in self.gt_objects]
+        cls = "" if self.object_class == "pedestrian" else f", class={self.object_class}"
         return (f"Frame(sequence={self.sequence!r}, T={t}, H={h}, W={w}, "
-                f"ego_speed={self.ego_speed:.2f}, gt objects per timestep={counts})")
+                f"ego_speed={self.ego_speed:.2f}, gt objects per timestep={counts}{cls})")
+
+
+#: Fields every class layer of a :class:`MultiClassFrame` must share.
+_SHARED = ("sequence", "ego_speed", "resolution", "origin", "dt")
+
+
+class MultiClassFrame:
+    """One logged frame with several object classes: one :class:`Frame` per class.
+
+    Each layer holds one class's probabilities (and centre heatmap) and that class's ground
+    truth; the layers share the drive, the ego state and the grid geometry. Code written for one
+    class keeps working on ``frame.for_class(name)``; nothing here combines the classes (that is
+    :meth:`perception.Perception.merge`'s job, with classes independent).
+
+    Parameters
+    ----------
+    layers : sequence of Frame
+        One frame per class, distinct ``object_class`` names, at least one; the same
+        ``sequence``, ``ego_speed``, ``resolution``, ``origin``, ``dt``, probability shape and
+        ``ego_poses``.
+
+    Raises
+    ------
+    TypeError
+        If ``layers`` is not a sequence of :class:`Frame`.
+    ValueError
+        If it is empty, names a class twice, or its layers disagree on what they share.
+    """
+
+    def __init__(self, layers):
+        if not isinstance(layers, Sequence) or isinstance(layers, str) or isinstance(layers, Frame):
+            raise TypeError(f"layers must be a sequence of Frame, got {type(layers).__name__}")
+        layers = list(layers)
+        if not layers:
+            raise ValueError("layers must hold at least one Frame")
+        for k, layer in enumerate(layers):
+            if not isinstance(layer, Frame):
+                raise TypeError(f"layers[{k}] must be a Frame, got {type(layer).__name__}")
+        names = [layer.object_class for layer in layers]
+        if len(set(names)) != len(names):
+            raise ValueError(f"layers must name each object class once, got {names}")
+        first = layers[0]
+        for k, layer in enumerate(layers[1:], start=1):
+            for name in _SHARED:
+                if getattr(layer, name) != getattr(first, name):
+                    raise ValueError(f"layers[{k}].{name} = {getattr(layer, name)!r} differs "
+                                     f"from layers[0].{name} = {getattr(first, name)!r}")
+            if layer.probs.shape != first.probs.shape:
+                raise ValueError(f"layers[{k}].probs has shape {layer.probs.shape}, "
+                                 f"layers[0].probs {first.probs.shape}")
+            if (layer.ego_poses is None) != (first.ego_poses is None) or (
+                    layer.ego_poses is not None
+                    and not np.array_equal(layer.ego_poses, first.ego_poses)):
+                raise ValueError(f"layers[{k}].ego_poses differs from layers[0].ego_poses")
+        self._layers = {layer.object_class: layer for layer in layers}
+
+    @property
+    def classes(self) -> tuple[str, ...]:
+        """Class names, in the order the layers were given."""
+        return tuple(self._layers)
+
+    @property
+    def layers(self) -> tuple[Frame, ...]:
+        """The per-class frames, in the order of :attr:`classes`."""
+        return tuple(self._layers.values())
+
+    def for_class(self, name) -> Frame:
+        """The frame of one class (a :class:`Frame`: everything single-class code reads).
+
+        Raises
+        ------
+        ValueError
+            Naming ``name`` and the classes this frame holds, if it holds no such class.
+        """
+        key = as_object_class(name).name
+        if key not in self._layers:
+            raise ValueError(f"name {key!r} is not a class of this frame; it holds "
+                             f"{list(self._layers)}")
+        return self._layers[key]
+
+    def _first(self) -> Frame:
+        return next(iter(self._layers.values()))
+
+    sequence = property(lambda self: self._first().sequence, doc="Drive identity.")
+    ego_speed = property(lambda self: self._first().ego_speed, doc="Ego speed at t = 0, m/s.")
+    ego_poses = property(lambda self: self._first().ego_poses, doc="Ego poses (T, 3) or None.")
+    resolution = property(lambda self: self._first().resolution, doc="Cell side, metres.")
+    origin = property(lambda self: self._first().origin, doc="Fractional (row, col) of the ego.")
+    dt = property(lambda self: self._first().dt, doc="Seconds between timesteps.")
+    n_timesteps = property(lambda self: self._first().n_timesteps, doc="Timesteps T.")
+    shape = property(lambda self: self._first().shape, doc="Spatial grid shape (H, W).")
+
+    def __len__(self) -> int:
+        return len(self._layers)
+
+    def __repr__(self) -> str:
+        first = self._first()
+        t, h, w = first.probs.shape
+        return (f"MultiClassFrame(sequence={first.sequence!r}, classes={list(self._layers)}, "
+                f"T={t}, H={h}, W={w}, ego_speed={first.ego_speed:.2f})")
+
+
+def _boxes_per_timestep(values, counts) -> list[np.ndarray]:
+    if not isinstance(values, Sequence | np.ndarray) or isinstance(values, str):
+        raise TypeError(f"gt_boxes must be a list of {len(counts)} arrays of shape (n, 3), one "
+                        f"per timestep, got {type(values).__name__}")
+    if len(values) != len(counts):
+        raise ValueError(f"gt_boxes must be a list of {len(counts)} arrays, one per timestep")
+    out = []
+    for t, (v, n) in enumerate(zip(values, counts)):
+        arr = (finite_array(v, f"gt_boxes[{t}]").reshape(-1, 3) if np.size(v) == 0
+               else finite_array(v, f"gt_boxes[{t}]", shape=(None, 3)))
+        if arr.shape[0] != n:
+            raise ValueError(f"gt_boxes[{t}] must have {n} rows like gt_objects[{t}], "
+                             f"got {arr.shape[0]}")
+        if np.any(arr[:, 1:] <= 0):
+            raise ValueError(f"gt_boxes[{t}] lengths and widths must be > 0")
+        out.append(arr)
+    return out
 
 
 def _per_timestep(values, name, counts, dtype, default) -> list[np.ndarray]:
