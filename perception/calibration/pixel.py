@@ -21,17 +21,17 @@ from sklearn.isotonic import isotonic_regression
 
 from perception.calibration import state as st
 from perception.grid import as_numpy
+from perception.metrics import BinaryHistogram
 from perception.validation import check_fitted, finite_array, probability_array
 
 
 class PixelCounts:
     """Histogram of validation cells by distinct predicted value, built incrementally.
 
-    Cells with 0/1 labels and no weights are kept as two plain arrays of predictions (occupied
-    and free cells); everything is sorted and counted once, when the histogram is first read.
-    A plain sort of the values needs no index array, unlike ``np.unique(...,
-    return_inverse=True)``; at tens of millions of cells, most of them distinct float32 values,
-    that is the bulk of the work.
+    Cells with 0/1 labels and no weights go into a
+    :class:`perception.metrics.BinaryHistogram` (the evaluation's exact histogram: one integer
+    key per cell, counted by one sort when first read); pre-aggregated cells (label fractions,
+    or weights) are counted per distinct value as they come. Reading merges both.
 
     Examples
     --------
@@ -43,8 +43,8 @@ class PixelCounts:
     """
 
     def __init__(self):
-        self._occupied: list[np.ndarray] = []
-        self._free: list[np.ndarray] = []
+        self._binary = BinaryHistogram()
+        self._has_binary = False
         self._weighted: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         self._merged: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
@@ -60,13 +60,12 @@ class PixelCounts:
             y = probability_array(y, "y")
         if y.shape != p.shape:
             raise ValueError(f"y must have the shape of p {p.shape}, got {y.shape}")
-        p, y = p.ravel(), y.ravel()
         binary = y.dtype == bool or bool(np.all((y == 0) | (y == 1)))
         if sample_weight is None and binary:
-            hit = y.astype(bool)
-            self._occupied.append(p[hit].copy())
-            self._free.append(p[~hit].copy())
+            self._binary.add(p, y.astype(bool, copy=False))
+            self._has_binary = True
         else:
+            p, y = p.ravel(), y.ravel()
             if sample_weight is None:
                 w = np.ones(p.size)
             else:
@@ -75,7 +74,8 @@ class PixelCounts:
                     raise ValueError(f"sample_weight must have one weight per cell ({p.size})")
                 if np.any(w < 0):
                     raise ValueError("sample_weight must be non-negative")
-            values, inverse = np.unique(p.astype(np.float64), return_inverse=True)
+            # +0.0 for -0.0, as the binary histogram keys do.
+            values, inverse = np.unique(np.abs(p.astype(np.float64)), return_inverse=True)
             n = np.bincount(inverse, weights=w, minlength=values.size)
             pos = np.bincount(inverse, weights=w * y.astype(np.float64), minlength=values.size)
             self._weighted.append((values, n, pos))
@@ -84,24 +84,25 @@ class PixelCounts:
     def _histogram(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if self._merged is not None:
             return self._merged
-        parts = []  # (sorted distinct values, counts, positives)
-        for arrays, positive in ((self._occupied, True), (self._free, False)):
-            if arrays:
-                v, n = _run_lengths(np.sort(np.concatenate(arrays)).astype(np.float64))
-                parts.append((v, n, n if positive else np.zeros_like(n)))
-        parts.extend(self._weighted)
+        parts = list(self._weighted)  # (sorted distinct values, counts, positives)
+        if self._has_binary:
+            parts.append((self._binary.values, self._binary.counts, self._binary.positives))
         if not parts:
             raise ValueError("no cells were added to these counts")
-        values = np.concatenate([q[0] for q in parts])
-        uniq, _ = _run_lengths(np.sort(values))
-        where = np.searchsorted(uniq, values)
-        n = np.bincount(where, np.concatenate([q[1] for q in parts]), uniq.size)
-        pos = np.bincount(where, np.concatenate([q[2] for q in parts]), uniq.size)
+        if len(parts) == 1:
+            merged = parts[0]
+        else:
+            values = np.concatenate([q[0] for q in parts])
+            uniq = np.unique(values)
+            where = np.searchsorted(uniq, values)
+            n = np.bincount(where, np.concatenate([q[1] for q in parts]), uniq.size)
+            pos = np.bincount(where, np.concatenate([q[2] for q in parts]), uniq.size)
+            merged = (uniq, n, pos)
         # Keep the merged histogram only: it replaces the raw chunks.
-        self._occupied, self._free = [], []
-        self._weighted = [(uniq, n, pos)]
-        self._merged = (uniq, n, pos)
-        return self._merged
+        self._binary, self._has_binary = BinaryHistogram(), False
+        self._weighted = [merged]
+        self._merged = merged
+        return merged
 
     @property
     def values(self) -> np.ndarray:
@@ -122,15 +123,6 @@ class PixelCounts:
     def n_cells(self) -> float:
         """Total number (weight) of cells added."""
         return float(self.counts.sum())
-
-
-def _run_lengths(sorted_values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Distinct values of a sorted array and how often each occurs (float64 counts)."""
-    if sorted_values.size == 0:
-        return sorted_values, np.zeros(0)
-    starts = np.flatnonzero(np.r_[True, sorted_values[1:] != sorted_values[:-1]])
-    counts = np.diff(np.r_[starts, sorted_values.size]).astype(np.float64)
-    return sorted_values[starts], counts
 
 
 class PixelCalibrator:

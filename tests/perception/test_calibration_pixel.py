@@ -144,3 +144,23 @@ def test_predict_takes_torch_tensors_like_their_numpy_values():
         host = tensor.detach().to(torch.float64 if dtype == torch.float64
                                   else torch.float32).numpy()
         np.testing.assert_array_equal(cal.predict(tensor), cal.predict(host))
+
+
+def test_counts_of_binary_and_weighted_cells_match_a_direct_count():
+    # The binary cells go through the evaluation's histogram, the weighted ones are counted
+    # per value; together they must equal one np.unique over every cell with its weight.
+    rng = np.random.default_rng(3)
+    p = np.round(rng.random((3, 20, 20)), 2).astype(np.float32)
+    y = rng.random(p.shape) < p
+    pw, yw, w = np.round(rng.random(50), 2), rng.random(50), rng.random(50)
+    counts = PixelCounts()
+    counts.add(p[:2], y[:2])
+    counts.add(pw, yw, sample_weight=w)
+    counts.add(p[2:], y[2:])
+    allp = np.r_[p.ravel().astype(np.float64), pw]
+    ally = np.r_[y.ravel().astype(float), yw]
+    allw = np.r_[np.ones(p.size), w]
+    values, inverse = np.unique(allp, return_inverse=True)
+    np.testing.assert_array_equal(counts.values, values)
+    np.testing.assert_allclose(counts.counts, np.bincount(inverse, allw), rtol=1e-12)
+    np.testing.assert_allclose(counts.positives, np.bincount(inverse, allw * ally), rtol=1e-12)
