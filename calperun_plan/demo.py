@@ -23,12 +23,35 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from calperun_plan.chance import check_budget
+from calperun_plan.conformal import check_delta
+from calperun_plan.conformal_sweep import (
+    add_conformal_rows,
+    fit_guarantees,
+    guarantee_path,
+    save_guarantees,
+    split_calibration,
+    uncertified_notes,
+)
+from calperun_plan.plan import planner_names
+from calperun_plan.risk import check_bound
+from calperun_plan.select import paper_candidates
 from calperun_plan.sweep import ORACLE
-from calperun_plan.validate import DEFAULT_BUDGETS
+from calperun_plan.validate import DEFAULT_BUDGETS, evaluate_logs, planning_calibrator
+from perception.atomic import atomic_write_text
+from perception.evaluation import evaluate, report_tables
+from perception.io import open_dataset, write_dataset
+from perception.scenes import SimulatorSettings
+from perception.scenes.eth_ucy import load_scenes, packaged_data_dir
+from perception.scenes.settings import PRESETS
+from perception.scenes.simulator import simulate_sequence
+from perception.tables import format_table
+from perception.validation import integer
 
 #: Budgets of the risk sweep: the validation's defaults.
 BUDGETS = DEFAULT_BUDGETS
@@ -66,11 +89,6 @@ def simulate_scene_mix(path, n_frames: int, presets=("default",), *, source: str
     -------
     pathlib.Path
     """
-    from perception.io import write_dataset
-    from perception.scenes import SimulatorSettings
-    from perception.scenes.eth_ucy import load_scenes
-    from perception.scenes.simulator import simulate_sequence
-    from perception.validation import integer
 
     n_frames = integer(n_frames, "n_frames", minimum=1)
     presets = tuple(presets)
@@ -198,23 +216,6 @@ def run_demo(out_dir, settings: DemoSettings = DemoSettings(), *, progress: bool
     -------
     DemoResult
     """
-    import warnings
-
-    from calperun_plan.conformal_sweep import (
-        add_conformal_rows,
-        fit_guarantees,
-        guarantee_path,
-        save_guarantees,
-        split_calibration,
-        uncertified_notes,
-    )
-    from calperun_plan.select import paper_candidates
-    from calperun_plan.validate import evaluate_logs, planning_calibrator
-    from perception.atomic import atomic_write_text
-    from perception.evaluation import evaluate
-    from perception.io import open_dataset
-    from perception.scenes.eth_ucy import packaged_data_dir
-    from perception.tables import format_table
 
     check_settings(settings)
     out = Path(out_dir)
@@ -336,11 +337,6 @@ def check_settings(settings: DemoSettings) -> DemoSettings:
     DemoSettings
         ``settings``, unchanged.
     """
-    from calperun_plan.chance import check_budget
-    from calperun_plan.plan import planner_names
-    from calperun_plan.risk import check_bound
-    from perception.scenes.settings import PRESETS
-    from perception.validation import integer
 
     if not isinstance(settings, DemoSettings):
         raise TypeError(f"settings must be a DemoSettings, got {type(settings).__name__}")
@@ -371,7 +367,6 @@ def check_settings(settings: DemoSettings) -> DemoSettings:
     if unknown:
         raise ValueError(f"presets must be names from {sorted(PRESETS)}, got {unknown}")
     if settings.conformal_delta is not None:
-        from calperun_plan.conformal import check_delta
 
         try:
             check_delta(settings.conformal_delta)
@@ -423,7 +418,6 @@ def _sweep_summary(summary: list[dict], confidence: float):
 
 
 def _markdown(headers, rows, floatfmt=".4g") -> str:
-    from perception.tables import format_table
 
     return format_table(headers, rows, floatfmt, markdown=True)
 
@@ -462,7 +456,6 @@ def _guarantee_section(settings, guarantees, rel) -> list[str]:
 
 
 def _report(settings, ds, calibration, planning, files, out, timings, guarantees=None) -> str:
-    from perception.evaluation import report_tables
 
     rel = {k: Path(v).relative_to(out).as_posix() for k, v in files.items()}
     split = calibration.metrics["split"]

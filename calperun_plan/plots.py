@@ -1,5 +1,7 @@
-"""Planner figures, drawn on a bare matplotlib Figure (nothing global is touched; matplotlib is
-imported on use, so importing this module stays cheap).
+"""Planner figures, drawn on a bare matplotlib Figure (nothing global is touched).
+
+This module imports matplotlib; the library imports it only where a figure is asked for
+(``SweepResult.figure``, ``calperun plan``), so ``import calperun_plan`` stays cheap.
 
     plot_plan      one frame: BEV probabilities, detections, candidate corridors by risk, the plan;
                    and the candidates' claimed risks against the budget
@@ -9,7 +11,15 @@ imported on use, so importing this module stays cheap).
 
 from __future__ import annotations
 
+import matplotlib
 import numpy as np
+import shapely
+from matplotlib import cm, colors
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+
+from calperun_plan.plan import Plan, Risk
+from calperun_plan.risk import CorridorSet
 
 #: Marker colour of each sweep verdict.
 VERDICT_COLOURS = {"held": "tab:green", "not refuted": "tab:orange", "violated": "tab:red",
@@ -32,8 +42,6 @@ def sweep_figure(sweep):
     -------
     matplotlib.figure.Figure
     """
-    from matplotlib.figure import Figure
-    from matplotlib.lines import Line2D
 
     fig = Figure(figsize=(11, 8), layout="constrained")
     (ax_rate, ax_ok), (ax_prog, ax_fb) = fig.subplots(2, 2)
@@ -129,14 +137,6 @@ def plot_plan(perception, plan, corridors, risks, *, title: str = ""):
     -------
     matplotlib.figure.Figure
     """
-    import matplotlib
-    import shapely
-    from matplotlib import cm, colors
-    from matplotlib.figure import Figure
-
-    from calperun_plan.plan import Plan, Risk
-    from calperun_plan.risk import CorridorSet
-
     if not isinstance(plan, Plan):
         raise TypeError(f"plan must be a Plan, got {type(plan).__name__}")
     if not isinstance(corridors, CorridorSet):
