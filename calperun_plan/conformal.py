@@ -76,6 +76,7 @@ import numpy as np
 from scipy import special
 
 from calperun_plan.chance import check_budget
+from perception.progress import progress_bar
 from perception.validation import integer, real_number
 
 #: Name and version of :meth:`RiskGuarantee.to_dict` output.
@@ -665,12 +666,8 @@ def calibration_outcomes(frames, perceive: Callable | None = None, candidates=No
     ok = np.zeros((rows.size, grid.size), dtype=bool)
     hit, prog = np.zeros_like(ok), np.zeros(ok.shape)
     groups = []
-    iterator = rows
-    if progress:
-        from tqdm.auto import tqdm
-
-        iterator = tqdm(rows, desc="calibration frames", leave=False)
-    for f, i in enumerate(iterator):
+    for f, i in enumerate(progress_bar(rows, enabled=bool(progress), desc="calibration frames",
+                                       leave=False)):
         frame = frames[int(i)]
         groups.append(getattr(frame, "sequence", None))
         if frame.gt_radii is None:

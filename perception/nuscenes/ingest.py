@@ -41,6 +41,7 @@ from perception.nuscenes.ground_truth import (
 )
 from perception.nuscenes.predictions import LAYOUTS, load_prediction, prediction_path
 from perception.nuscenes.tables import NuScenesTables
+from perception.progress import progress_bar
 from perception.validation import integer, positive
 
 SKIP_TOO_FEW_FUTURE = "fewer future keyframes in the scene than --future"
@@ -257,16 +258,14 @@ def ingest_nuscenes(dataroot, version: str, predictions, out, *,
 
     # pass 1 (JSON only, cheap): ground truth, prediction files and instance ids, so that the
     # store's metadata is complete before any frame is written
-    from tqdm.auto import tqdm
-
     todo: list[tuple[KeyframeGroundTruth, Path]] = []
     lengths = [len(tables.scene_samples(s)) for s in chosen]
     summary.keyframes = sum(lengths)
     truth = nuscenes_ground_truth(tables, n_future, classes=prefixes,
                                   drop_visibility=drop_visibility,
                                   scenes=[s["name"] for s in chosen], skipped=skipped)
-    bar = tqdm(truth, total=sum(max(n - n_future, 0) for n in lengths), unit="keyframe",
-               desc="ground truth", disable=not progress)
+    bar = progress_bar(truth, total=sum(max(n - n_future, 0) for n in lengths), unit="keyframe",
+                       desc="ground truth", enabled=progress)
     for gt, _ in bar:
         token = gt.sample_tokens[0]
         try:
