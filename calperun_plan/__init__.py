@@ -55,8 +55,8 @@ _LAZY = {
     "verdict": "calperun_plan.sweep",
     "RiskGuarantee": "calperun_plan.conformal",
     "fit_guarantee": "calperun_plan.conformal",
-    "fit_on_frames": "calperun_plan.conformal",
-    "calibration_outcomes": "calperun_plan.conformal",
+    "fit_on_frames": "calperun_plan.conformal_frames",
+    "calibration_outcomes": "calperun_plan.conformal_frames",
     "CalibrationOutcomes": "calperun_plan.conformal",
 }
 
