@@ -15,6 +15,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from calperun_plan.cache import BoundedCache
+from calperun_plan.conformal import check_guarantee
 from calperun_plan.risk import check_bound, check_timing
 from calperun_plan.trajectories import Trajectory, heading_change
 from perception.validation import integer, positive
@@ -305,7 +306,6 @@ def guaranteed_budget(guarantee, risk_budget: float, bound: str, planner: str):
     """
     if guarantee is None:
         return risk_budget, None
-    from calperun_plan.conformal import check_guarantee
 
     g = check_guarantee(guarantee, None, bound)
     fitted = g.metadata.get("planner", planner)

@@ -15,6 +15,7 @@ import numpy as np
 import shapely
 from shapely.geometry import Polygon
 
+from calperun_plan.braking import straight_braking_poses
 from perception.validation import integer, positive
 
 #: Sub-steps per trajectory step when sweeping the footprint. The swept area is the union of
@@ -324,7 +325,6 @@ def braking_poses(speed, deceleration, steps, dt, start=(0.0, 0.0, 0.0)) -> np.n
     start = np.asarray(start, dtype=float)
     if start.shape != (3,) or not np.all(np.isfinite(start)):
         raise ValueError(f"start must be a finite pose (x, y, heading), got {start}")
-    from calperun_plan.braking import straight_braking_poses
 
     v = positive(speed, "speed", allow_zero=True)
     a = positive(deceleration, "deceleration")
