@@ -1,9 +1,10 @@
 """The ``calperun`` command line.
 
 Each subcommand is a module of :mod:`calperun_plan.commands` (its name is the command's name)
-with ``HELP`` (one line for ``calperun --help``), ``DESCRIPTION``, ``add_arguments(parser)``
-and ``run(args) -> int``. Only the command being run gets its arguments added, so
-``calperun --help`` imports none of the heavy modules (solvers, plotting, the store).
+with ``DESCRIPTION``, ``add_arguments(parser)`` and ``run(args) -> int``; its one-line help is
+in :data:`calperun_plan.commands.SUMMARIES`. Only the module of the command being run is
+imported, so ``calperun --help`` imports none of the library's heavy modules (solvers,
+plotting, the store, the calibration stack).
 
 Every failure ends in one line on standard error, ``calperun <command>: error: <message>``,
 and a non-zero exit status, never a traceback: 2 for bad arguments or input (argparse errors,
@@ -17,10 +18,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
-import pkgutil
 import sys
 
 from calperun_plan import commands
+from calperun_plan.commands import SUMMARIES
 
 EPILOG = ("Exit status: 0 on success, 2 for bad arguments or input, 1 for a failure while "
           "running, 130 when interrupted. Every error is one line on standard error.")
@@ -38,13 +39,14 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {_one_line(message)} (see {self.prog} --help)\n")
 
 
+def command_module(name: str):
+    """The module of command ``name`` (imported here, on use: see the module docstring)."""
+    return importlib.import_module(f"{commands.__name__}.{name}")
+
+
 def command_modules() -> dict:
-    """Every subcommand module by command name (cheap: they import their needs on use)."""
-    found = {}
-    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
-        if not info.name.startswith("_"):
-            found[info.name] = importlib.import_module(f"{commands.__name__}.{info.name}")
-    return found
+    """Every subcommand module by command name (imports them all)."""
+    return {name: command_module(name) for name in SUMMARIES}
 
 
 def build_parser(only=None) -> argparse.ArgumentParser:
@@ -53,19 +55,21 @@ def build_parser(only=None) -> argparse.ArgumentParser:
     Parameters
     ----------
     only : collection of str, optional
-        Commands whose arguments are added (default: every command's). The others are still
-        listed, with their one-line help.
+        Commands whose modules are imported and arguments added (default: every command's).
+        The others are still listed, with their one-line help.
     """
     parser = _Parser(
         prog="calperun", epilog=EPILOG,
         description="Calibrated BEV perception uncertainty and chance-constrained planning.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, module in command_modules().items():
-        p = sub.add_parser(name, help=module.HELP, description=module.DESCRIPTION,
-                           epilog=EPILOG)
-        p.set_defaults(func=module.run, command_parser=p)
+    for name, summary in SUMMARIES.items():
+        p = sub.add_parser(name, help=summary, epilog=EPILOG)
+        p.set_defaults(command_parser=p)
         if only is None or name in only:
+            module = command_module(name)
+            p.description = module.DESCRIPTION
+            p.set_defaults(func=module.run)
             module.add_arguments(p)
     return parser
 

@@ -2,8 +2,9 @@
 progress bars and deprecated option names.
 
 Every check raises ``ValueError`` (or ``TypeError``) with a message that starts with the option
-it is about; :func:`calperun_plan.cli.main` prints it as one line. Nothing here imports a heavy
-module at import time (``calperun --help`` imports every command module).
+it is about; :func:`calperun_plan.cli.main` prints it as one line. Only the command being run
+imports this module (``calperun --help`` imports none), so it imports the library at its top;
+dask is still imported only when a cluster is asked for (in :mod:`perception.parallel`).
 """
 
 from __future__ import annotations
@@ -15,19 +16,24 @@ import sys
 from contextlib import contextmanager
 from pathlib import Path
 
+from calperun_plan.chance import check_budget
+from calperun_plan.conformal_sweep import guarantee_path, guarantees_from_dict
+from perception.calibration import PerceptionCalibrator
+from perception.io import open_dataset as open_store
+from perception.parallel import dask_client
+from perception.validation import integer, real_number
+
 
 # ---------------------------------------------------------------------------------------------
 # Values
 def count(value, option: str, minimum: int = 0) -> int:
     """``value`` as an integer >= ``minimum`` (a frame count, a seed, an index)."""
-    from perception.validation import integer
 
     return integer(value, option, minimum=minimum)
 
 
 def open_unit(value, option: str) -> float:
     """``value`` as a finite number strictly between 0 and 1 (a fraction, a confidence)."""
-    from perception.validation import real_number
 
     x = real_number(value, option)
     if not 0.0 < x < 1.0:
@@ -37,7 +43,6 @@ def open_unit(value, option: str) -> float:
 
 def budgets(values, option: str) -> tuple[float, ...]:
     """Risk budgets checked by the planners' own rule, before any work is done."""
-    from calperun_plan.chance import check_budget
 
     if not values:
         raise ValueError(f"{option} needs at least one budget")
@@ -161,7 +166,6 @@ def read_json(path, option: str):
 
 def open_dataset(path, option: str = "--dataset"):
     """:func:`perception.io.open_dataset`, its errors prefixed with the option."""
-    from perception.io import open_dataset as open_store
 
     path = Path(path)
     if not path.exists():
@@ -174,7 +178,6 @@ def open_dataset(path, option: str = "--dataset"):
 
 def load_calibration(path, option: str = "--calibration"):
     """A saved :class:`perception.calibration.PerceptionCalibrator`; errors name the option."""
-    from perception.calibration import PerceptionCalibrator
 
     state = read_json(path, option)
     try:
@@ -217,7 +220,6 @@ def add_cluster_options(parser) -> None:
 def cluster_client(args):
     """The ``perception.parallel.dask_client`` context the cluster options ask for (it yields
     None, serial, when neither is given)."""
-    from perception.parallel import dask_client
 
     workers = getattr(args, "workers", None)
     if workers is not None:
@@ -276,7 +278,6 @@ def guarantee_beside(calibration, method: str, bound: str, option: str = "--cali
     note : str or None
         What was loaded, or why a file there is not used.
     """
-    from calperun_plan.conformal_sweep import guarantee_path, guarantees_from_dict
 
     path = guarantee_path(calibration)
     if not path.exists():

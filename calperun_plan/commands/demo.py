@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 from calperun_plan.commands._common import (
     add_cluster_options,
     add_progress_options,
@@ -10,8 +12,10 @@ from calperun_plan.commands._common import (
     output_folder,
     progress_enabled,
 )
+from calperun_plan.demo import QUICK, DemoSettings, check_settings, run_demo
+from calperun_plan.plan import planner_names
+from calperun_plan.risk import BOUNDS
 
-HELP = "simulate, calibrate, evaluate, plan and validate on embedded data"
 DESCRIPTION = ("Run the whole pipeline on data simulated from the packaged pedestrian tracks: "
                "calibration tables, the Table-1 planning comparison, a risk budget sweep "
                "validated against the logged ground truth; writes report.md, figures and the "
@@ -22,10 +26,6 @@ OPTIONS = {"n_frames": "--frames", "seed": "--seed", "planner": "--planner", "bo
 
 
 def add_arguments(p) -> None:
-    from calperun_plan.demo import QUICK, DemoSettings
-    from calperun_plan.plan import planner_names
-    from calperun_plan.risk import BOUNDS
-
     default = DemoSettings()
     p.add_argument("--out", default="demo-output", help="output folder (default demo-output)")
     p.add_argument("--quick", action="store_true", help="a small run (about a minute)")
@@ -42,10 +42,6 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    import dataclasses
-
-    from calperun_plan.demo import QUICK, DemoSettings, check_settings, run_demo
-
     base = QUICK if args.quick else DemoSettings()
     changes = {field: getattr(args, option[2:]) for field, option in OPTIONS.items()
                if getattr(args, option[2:]) is not None}

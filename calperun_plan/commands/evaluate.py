@@ -19,7 +19,6 @@ from calperun_plan.commands._common import (
     progress_enabled,
 )
 
-HELP = "compare uncalibrated, pixel-wise and object-wise calibrated perception"
 DESCRIPTION = ("Split a logged dataset by sequence, fit every calibration map on the "
                "validation part and compare uncal / pw-cal / obj-cal on the test part; writes "
                "report.md, metrics.json, calibration.json and figures into --out.")

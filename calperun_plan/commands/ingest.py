@@ -5,9 +5,11 @@ and a folder of FIERY-style model-output files (one per sample token) into a log
 
 from __future__ import annotations
 
-from calperun_plan.commands._common import add_progress_options, output_store, progress_enabled
+import argparse
 
-HELP = "read real logs (nuScenes + model outputs) into a logged dataset"
+from calperun_plan.commands._common import add_progress_options, output_store, progress_enabled
+from perception.nuscenes import ingest_nuscenes
+
 DESCRIPTION = ("Read a logged dataset from real logs. Sources: nuscenes (nuScenes-format tables "
                "+ FIERY-style model-output files). See calperun ingest nuscenes --help.")
 
@@ -20,8 +22,6 @@ def run(args) -> int:
 
 
 def run_nuscenes(args) -> int:
-    from perception.nuscenes import ingest_nuscenes
-
     progress = progress_enabled(args)
     output_store(args.out, "--out", overwrite=args.overwrite)
     summary = ingest_nuscenes(
@@ -36,8 +36,6 @@ def run_nuscenes(args) -> int:
 
 
 def _future(text: str) -> int:
-    import argparse
-
     try:
         value = int(text)
     except ValueError:

@@ -14,6 +14,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
+import perception
+from calperun_plan.chance import check_budget
 from calperun_plan.commands._common import (
     count,
     guarantee_beside,
@@ -22,8 +26,15 @@ from calperun_plan.commands._common import (
     open_dataset,
     output_file,
 )
+from calperun_plan.plan import get_planner, planner_names
+from calperun_plan.plots import plot_plan
+from calperun_plan.risk import BOUNDS, corridor_risks
+from calperun_plan.select import paper_candidates
+from perception.atomic import save_figure
+from perception.calibration.bundle import METHODS
+from perception.scenes.generators import walking_frame
+from perception.tables import format_table
 
-HELP = "plan one frame and show every candidate's risk"
 DESCRIPTION = ("Plan one frame, logged (--dataset, --frame) or generated (--seed, --objects), "
                "print every candidate trajectory's claimed risk and draw the corridors.")
 
@@ -57,9 +68,6 @@ def plan_frame(perception, *, planner: str = "select", budget: float = DEFAULT_B
     **settings
         Passed to the planner.
     """
-    from calperun_plan.plan import get_planner
-    from calperun_plan.risk import corridor_risks
-    from calperun_plan.select import paper_candidates
 
     corridors = paper_candidates() if candidates is None else candidates
     plan = get_planner(planner)(perception, budget, candidates=corridors, bound=bound,
@@ -69,7 +77,6 @@ def plan_frame(perception, *, planner: str = "select", budget: float = DEFAULT_B
 
 def report_table(report: PlanReport) -> str:
     """Every candidate's progress and risks, the chosen one marked."""
-    from perception.tables import format_table
 
     chosen = report.plan.trajectory
     rows = []
@@ -83,14 +90,11 @@ def report_table(report: PlanReport) -> str:
 
 def load_perception(args):
     """The Perception of the frame the arguments name, and a title for it."""
-    import numpy as np
 
-    import perception
 
     if args.dataset is None:
         if args.method != "uncal" or args.calibration:
             raise ValueError("--method and --calibration need a --dataset frame")
-        from perception.scenes.generators import walking_frame
 
         probs = walking_frame(np.random.default_rng(args.seed), args.objects)
         return perception.perceive(probs), f"generated frame (seed {args.seed}, uncal)"
@@ -108,10 +112,6 @@ def load_perception(args):
 
 
 def run(args) -> int:
-    from calperun_plan.chance import check_budget
-    from calperun_plan.plots import plot_plan
-    from perception.atomic import save_figure
-
     with library_names({"risk_budget": "--budget"}):
         check_budget(args.budget)
     count(args.frame, "--frame", minimum=0)
@@ -143,10 +143,6 @@ def run(args) -> int:
 
 
 def add_arguments(p) -> None:
-    from calperun_plan.plan import planner_names
-    from calperun_plan.risk import BOUNDS
-    from perception.calibration.bundle import METHODS
-
     p.add_argument("--dataset", help="logged dataset (default: a generated frame)")
     p.add_argument("--frame", type=int, default=0, help="frame index in the dataset")
     p.add_argument("--calibration", help="saved calibration (JSON) for pw-cal / obj-cal; a "

@@ -14,7 +14,6 @@ from calperun_plan.commands._common import (
     read_json,
 )
 
-HELP = "simulate BEV perception over pedestrian tracks and write a dataset"
 DESCRIPTION = ("Simulate a probabilistic BEV segmentation (with the failure modes of a real "
                "model) over real ETH/UCY pedestrian tracks or synthetic random walkers, and "
                "write frames with ground truth as a Zarr dataset.")

@@ -13,7 +13,6 @@ from pathlib import Path
 
 from calperun_plan.commands import validate
 
-HELP = "realized collision rate vs risk budget"
 DESCRIPTION = ("Plan every test frame under each risk budget with each perception method and "
                "compare the realized collision rate with the budget; writes sweep.json and "
                "sweep.png. Data, split and calibration options as in calperun validate.")

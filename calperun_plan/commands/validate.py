@@ -39,7 +39,6 @@ from calperun_plan.commands._common import (
     progress_enabled,
 )
 
-HELP = "plans vs logged ground truth: Table-1 analogue and sweep"
 DESCRIPTION = ("Predicted collision probability of every candidate against the logged "
                "collisions (the Table-1 analogue), and a risk-budget sweep whose plans are "
                "judged against the logged ground truth, on a logged or simulated dataset.")

@@ -49,6 +49,19 @@ def test_help_imports_no_heavy_module():
         assert command in proc.stdout
 
 
+def test_every_command_module_is_listed_once():
+    # The listing of `calperun --help` is a table, so that it imports no command module: a
+    # command module missing from it could never run, an entry without a module would crash.
+    import pkgutil
+
+    from calperun_plan import commands
+
+    found = {m.name for m in pkgutil.iter_modules(commands.__path__) if not m.name.startswith("_")}
+    assert set(commands.SUMMARIES) == found
+    for name in found:
+        assert not hasattr(cli.command_module(name), "HELP"), name  # one home for the summary
+
+
 def test_only_the_command_run_gets_its_arguments():
     parser = cli.build_parser(only=("plan",))
     commands = subparsers(parser)
