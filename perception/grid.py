@@ -55,6 +55,52 @@ def as_numpy(value, name: str):
                         f"({value.dtype}, {value.device}): {exc}") from exc
 
 
+def grid_extent(shape, resolution: float, origin) -> tuple[float, float, float, float]:
+    """Metric bounds ``(x_min, x_max, y_min, y_max)`` of the outer cell edges of a grid."""
+    h, w = shape
+    r0, c0 = origin
+    return ((r0 - h + 0.5) * resolution, (r0 + 0.5) * resolution,
+            (c0 - w + 0.5) * resolution, (c0 + 0.5) * resolution)
+
+
+def grid_geometry(resolution, origin, shape) -> tuple[float, tuple[float, float]]:
+    """Check the geometry of an (H, W) grid: the one home of these checks.
+
+    :class:`BEVGrid` and the logged :class:`perception.io.Frame` both call it, so a frame is
+    refused for the same geometry a grid would refuse.
+
+    Parameters
+    ----------
+    resolution : float
+        Cell side in metres: positive, and its square (the cell area) a normal float64.
+    origin : array_like of shape (2,)
+        Fractional (row, col) cell coordinate of the ego: finite.
+    shape : tuple of int
+        The grid's (H, W); with ``resolution`` and ``origin`` its extent must lie within
+        +-1e150 m, so that squared distances stay finite.
+
+    Returns
+    -------
+    resolution : float
+    origin : tuple of float
+
+    Raises
+    ------
+    TypeError, ValueError
+        Naming ``resolution`` or ``origin`` (both where their combination is out of range).
+    """
+    resolution = positive(resolution, "resolution")
+    origin = tuple(finite_array(origin, "origin", shape=(2,)).tolist())
+    # Metric coordinates, cell areas and covariances in m² must stay finite and nonzero.
+    if resolution < _MIN_RESOLUTION:
+        raise ValueError(f"resolution must be >= {_MIN_RESOLUTION:.3g} (its square, the "
+                         f"cell area, must be a normal float64), got {resolution}")
+    if not max(abs(v) for v in grid_extent(shape, resolution, origin)) <= _MAX_METRES:
+        raise ValueError(f"resolution={resolution} and origin={origin} put the "
+                         f"grid's extent beyond +-{_MAX_METRES:g} m")
+    return resolution, origin
+
+
 def grid_probabilities(value, name: str = "probs") -> np.ndarray:
     """Check and convert a (T, H, W) or (H, W) grid of probabilities.
 
@@ -116,15 +162,7 @@ class BEVGrid:
 
     def __init__(self, probs, resolution: float = 0.5, origin=(99.5, 99.5)):
         self.probs = grid_probabilities(probs, "probs")
-        self.resolution = positive(resolution, "resolution")
-        self.origin = tuple(finite_array(origin, "origin", shape=(2,)).tolist())
-        # Metric coordinates, cell areas and covariances in m² must stay finite and nonzero.
-        if self.resolution < _MIN_RESOLUTION:
-            raise ValueError(f"resolution must be >= {_MIN_RESOLUTION:.3g} (its square, the "
-                             f"cell area, must be a normal float64), got {self.resolution}")
-        if not max(abs(v) for v in self.extent) <= _MAX_METRES:
-            raise ValueError(f"resolution={self.resolution} and origin={self.origin} put the "
-                             f"grid's extent beyond +-{_MAX_METRES:g} m")
+        self.resolution, self.origin = grid_geometry(resolution, origin, self.shape)
 
     # ----------------------------------------------------------------------------------------
     @property
@@ -145,10 +183,7 @@ class BEVGrid:
     @property
     def extent(self) -> tuple[float, float, float, float]:
         """Metric bounds ``(x_min, x_max, y_min, y_max)`` of the grid's outer cell edges."""
-        h, w = self.shape
-        r0, c0 = self.origin
-        res = self.resolution
-        return ((r0 - h + 0.5) * res, (r0 + 0.5) * res, (c0 - w + 0.5) * res, (c0 + 0.5) * res)
+        return grid_extent(self.shape, self.resolution, self.origin)
 
     def frame(self, t: int = 0) -> np.ndarray:
         """Return the H×W probabilities of timestep ``t``."""

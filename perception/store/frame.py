@@ -9,7 +9,7 @@ import numpy as np
 
 from perception.classes import object_class as as_object_class
 from perception.detection import PEDESTRIAN_RADIUS
-from perception.grid import BEVGrid, as_numpy
+from perception.grid import BEVGrid, as_numpy, grid_geometry
 from perception.validation import finite_array, positive, probability_array
 
 _INT64_MAX = np.iinfo(np.int64).max
@@ -139,8 +139,8 @@ class Frame:
             self.centres = centres.astype(np.float32, copy=False)
         if self.ego_poses is not None:
             self.ego_poses = finite_array(self.ego_poses, "ego_poses", shape=(n_t, 3))
-        self.resolution = positive(self.resolution, "resolution")
-        self.origin = tuple(finite_array(self.origin, "origin", shape=(2,)).tolist())
+        # The grid's own checks, so that frame.grid() never refuses a frame's geometry.
+        self.resolution, self.origin = grid_geometry(self.resolution, self.origin, shape[1:])
         self.dt = positive(self.dt, "dt")
 
     @property

@@ -127,6 +127,22 @@ def test_frame_rejects_bad_input_naming_the_argument(change, name):
         Frame(**base)
 
 
+@pytest.mark.parametrize("resolution, origin", [
+    (1e-200, (5.5, 7.5)), (1e300, (5.5, 7.5)), (1.0, (1e200, 0.0)), (0.5, (1.0, np.nan)),
+    (-0.5, (5.5, 7.5)), (0.5, (1.0, 2.0, 3.0)),
+])
+def test_frame_refuses_the_geometry_a_grid_refuses_with_the_same_message(resolution, origin):
+    # One home for the geometry checks: a Frame whose grid() would fail is refused when built.
+    probs = np.zeros((T, H, W))
+    with pytest.raises(ValueError) as grid_error:
+        BEVGrid(probs, resolution, origin)
+    with pytest.raises(ValueError) as frame_error:
+        Frame(probs, np.zeros((T, H, W), bool), [np.zeros((0, 2))] * T, "s", 1.0,
+              resolution=resolution, origin=origin)
+    assert str(frame_error.value) == str(grid_error.value)
+    assert "resolution" in str(frame_error.value) or "origin" in str(frame_error.value)
+
+
 @pytest.mark.parametrize("change, name", [
     (dict(sequence=3), "sequence"),
     (dict(gt_objects=None), "gt_objects"),
