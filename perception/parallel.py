@@ -65,7 +65,7 @@ def chunk_frames(frames: Sequence[int], chunk_size: int | None) -> list[np.ndarr
 _OPENED: dict[tuple, object] = {}
 
 
-def _open(path: str):
+def _open(path: str, object_class: str | None = None):
     st = os.stat(path)
     key = (path, st.st_ino, st.st_mtime_ns)
     ds = _OPENED.get(key)
@@ -74,12 +74,14 @@ def _open(path: str):
 
         _OPENED.clear()
         ds = _OPENED[key] = open_dataset(path)
-    return ds
+    # A view of one class of a multi-class store travels as its class (Dataset.object_class).
+    return ds if object_class is None else ds.for_class(object_class)
 
 
-def _run_chunk(task: Callable, path: str, chunk: np.ndarray) -> list:
+def _run_chunk(task: Callable, path: str, chunk: np.ndarray,
+               object_class: str | None = None) -> list:
     """Run ``task(dataset, i)`` for each frame ``i`` of ``chunk`` (the body of one Dask task)."""
-    dataset = _open(path)
+    dataset = _open(path, object_class)
     out = []
     for i in chunk:
         try:
@@ -112,7 +114,8 @@ def map_frames(task: Callable, dataset, frames=None, *, client=None,
         result small (statistics, not frame arrays).
     dataset : perception.io.Dataset or path-like
         The store. Workers open it again by its path, so the path must be readable from every
-        worker.
+        worker. A view of one class (``Dataset.for_class``) stays that class's view: ``task``
+        receives the whole store's view of that class.
     frames : sequence of int, optional
         Positions of the frames in ``dataset`` (all when omitted). ``task`` always receives the
         whole store and the frame's index in it, so a view (``ds[10:20]``) and the store give
@@ -144,11 +147,12 @@ def map_frames(task: Callable, dataset, frames=None, *, client=None,
     path = _store_path(dataset)
     if not hasattr(dataset, "indices"):
         dataset = _open(path)
+    object_class = getattr(dataset, "object_class", None)
     store_frames = dataset.indices[frame_indices(frames, len(dataset))]
     if client is None:
         # In-process: a view whose frames are the store's first ones indexes like the store.
         whole = np.array_equal(dataset.indices, np.arange(len(dataset)))
-        store = dataset if whole else _open(path)
+        store = dataset if whole else _open(path, object_class)
         return [_serial_one(task, store, int(i))
                 for i in tqdm(store_frames, desc=desc, disable=not show)]
 
@@ -157,7 +161,8 @@ def map_frames(task: Callable, dataset, frames=None, *, client=None,
         n_workers = max(len(client.scheduler_info().get("workers", {})), 1)
         chunk_size = max(1, -(-frames.size // (4 * n_workers)))
     chunks = chunk_frames(frames, chunk_size)
-    return _gather_in_order(client, task, path, chunks, show, desc, frames.size)
+    return _gather_in_order(client, task, (path, object_class), chunks, show, desc,
+                            frames.size)
 
 
 def _serial_one(task, dataset, i):
@@ -167,13 +172,15 @@ def _serial_one(task, dataset, i):
         raise FrameTaskError(i, f"{type(exc).__name__}: {exc}") from exc
 
 
-def _gather_in_order(client, task, path, chunks, show, desc, n_frames) -> list:
+def _gather_in_order(client, task, store, chunks, show, desc, n_frames) -> list:
     from distributed import as_completed
     from tqdm.auto import tqdm
 
     # pure=False: identical chunks of two runs must not be served from the scheduler's memory of
     # an earlier run with a different task body.
-    futures = [client.submit(_run_chunk, task, path, chunk, pure=False, retries=0)
+    path, object_class = store
+    futures = [client.submit(_run_chunk, task, path, chunk, object_class, pure=False,
+                             retries=0)
                for chunk in chunks]
     position = {f.key: k for k, f in enumerate(futures)}
     results: list = [None] * len(futures)

@@ -16,9 +16,15 @@ from pathlib import Path
 
 import numpy as np
 
+from perception.classes import CLASSES
 from perception.store.encoding import ENCODINGS
 from perception.store.errors import StoreError
-from perception.store.layout import FORMAT_NAME, FRAME_ARRAYS, READ_VERSIONS
+from perception.store.layout import (
+    FORMAT_NAME,
+    FRAME_ARRAYS,
+    MULTI_CLASS_VERSION,
+    READ_VERSIONS,
+)
 
 
 def where(path) -> str:
@@ -41,6 +47,14 @@ class StoreMeta:
     has_centres: bool
     has_ego_poses: bool
     encoding: str
+    version: int = 2
+    classes: tuple[str, ...] = ("pedestrian",)
+    box_classes: tuple[str, ...] = ()
+
+    @property
+    def multi_class(self) -> bool:
+        """Whether the store has the class axis of format version 3."""
+        return self.version >= MULTI_CLASS_VERSION
 
 
 def _field(path, attrs: dict, key: str, check, want: str, inside: dict | None = None,
@@ -78,7 +92,7 @@ def check_identity(path, attrs: dict) -> None:
                          path=path, field="format")
     version = attrs.get("format_version")
     if not _is_int(version, 1) or version not in READ_VERSIONS:
-        known = " and ".join(map(str, READ_VERSIONS))
+        known = ", ".join(map(str, READ_VERSIONS[:-1])) + f" and {READ_VERSIONS[-1]}"
         raise StoreError(f"{where(path)} has format version {version!r}; this library reads "
                          f"versions {known}. A newer release of calperun-plan wrote it: "
                          "upgrade to read it (a store that release writes with "
@@ -108,15 +122,43 @@ def read_meta(path, attrs: dict) -> StoreMeta:
     has_p = _field(path, attrs, "has_ego_poses", lambda v: isinstance(v, bool),
                    "true or false")
     version = attrs["format_version"]
+    multi = version >= MULTI_CLASS_VERSION
     if version == 1:
         encoding = "float32"  # before the attribute existed (and was free for user metadata)
     else:
+        # Version 3 keeps either encoding; versions 1 and 2 are each one encoding.
+        allowed = [e for e, v in ENCODINGS.items() if multi or v == version]
         encoding = _field(path, attrs, "encoding", lambda v: isinstance(v, str)
-                          and ENCODINGS.get(v) == version,
-                          " or ".join(repr(e) for e, v in ENCODINGS.items() if v == version))
+                          and v in allowed, " or ".join(map(repr, allowed)))
+    classes, boxes = _classes(path, attrs, multi)
     return StoreMeta(int(n), int(n_t), (int(shape[0]), int(shape[1])), float(resolution),
                      (float(origin[0]), float(origin[1])), float(dt), list(names), has_c, has_p,
-                     encoding)
+                     encoding, int(version), classes, boxes)
+
+
+def _classes(path, attrs: dict, multi: bool) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """The ``object_classes`` and ``box_classes`` of a store, checked.
+
+    Version 3 must have both; versions 1 and 2 have them only where they are not pedestrian
+    discs (one class), as the writer leaves them out otherwise.
+    """
+    def known_names(v, at_least):
+        return (isinstance(v, list) and len(v) >= at_least and len(set(map(str, v))) == len(v)
+                and all(isinstance(x, str) and x in CLASSES for x in v))
+
+    if multi or "object_classes" in attrs:
+        want = ("a list of distinct known class names " + ("(at least one)" if multi
+                else "(exactly one)") + f", known: {sorted(CLASSES)}")
+        classes = _field(path, attrs, "object_classes", lambda v: known_names(v, 1)
+                         and (multi or len(v) == 1), want)
+    else:
+        classes = ["pedestrian"]
+    if multi or "box_classes" in attrs:
+        boxes = _field(path, attrs, "box_classes", lambda v: known_names(v, 0)
+                       and set(v) <= set(classes), f"a list of distinct names of {classes}")
+    else:
+        boxes = []
+    return tuple(classes), tuple(boxes)
 
 
 # ---- arrays ---------------------------------------------------------------------------------
@@ -147,9 +189,11 @@ def check_layout(path: Path, arr, name: str, shape: tuple, dtype: str) -> None:
     if arr.dtype != np.dtype(dtype):
         raise StoreError(f"{where(path)}: array {name!r} has dtype {arr.dtype}, expected "
                          f"{dtype}", path=path, array=name)
-    if name in FRAME_ARRAYS and tuple(arr.chunks) != (1, *shape[1:]):
+    # One frame per chunk (version 3: one frame of one class).
+    chunks = (1,) * (len(shape) - 3) + tuple(shape[-3:])
+    if name in FRAME_ARRAYS and tuple(arr.chunks) != chunks:
         raise StoreError(f"{where(path)}: array {name!r} has chunks {tuple(arr.chunks)}, "
-                         f"expected one frame {(1, *shape[1:])}", path=path, array=name)
+                         f"expected one frame {chunks}", path=path, array=name)
     if not any(type(c).__name__ == "Crc32cCodec" for c in arr.metadata.codecs):
         raise StoreError(f"{where(path)}: array {name!r} has no checksum codec, so damage "
                          "could not be detected", path=path, array=name)
@@ -167,7 +211,7 @@ def check_chunks_present(path: Path, arr, name: str) -> None:
         return
     first = missing[0][0]
     if name in FRAME_ARRAYS:
-        frames = [c[0] for c in missing]
+        frames = sorted({c[0] for c in missing})
         shown = ", ".join(map(str, frames[:10])) + (", ..." if len(frames) > 10 else "")
         raise StoreError(f"{where(path)}: array {name!r} is missing the chunks of "
                          f"{len(frames)} frame(s): {shown} (damaged or truncated store)",
@@ -194,14 +238,22 @@ def read_whole(path: Path, arr, name: str) -> np.ndarray:
     return out
 
 
-def read_frame(path: Path, arr, name: str, i: int) -> np.ndarray:
-    """Read frame ``i`` of a frame array: its chunk must exist and pass its checksum."""
-    if not chunk_file(path, arr, name, (i,) + (0,) * (arr.ndim - 1)).is_file():
-        raise StoreError(f"{where(path)}: array {name!r} is missing the chunk of frame {i} "
-                         "(damaged store)", path=path, array=name, frame=i)
+def read_frame(path: Path, arr, name: str, i: int, layer: tuple[int, str] | None = None
+               ) -> np.ndarray:
+    """Read frame ``i`` of a frame array: its chunk must exist and pass its checksum.
+
+    ``layer`` is ``(c, class name)`` for the class axis of a version-3 store: the chunk of
+    frame ``i``, class ``c`` is read, and messages name the class.
+    """
+    key = (i,) if layer is None else (i, layer[0])
+    of = f"frame {i}" if layer is None else f"frame {i}, class {layer[1]!r},"
+    coords = key + (0,) * (arr.ndim - len(key))
+    if not chunk_file(path, arr, name, coords).is_file():
+        raise StoreError(f"{where(path)}: array {name!r} is missing the chunk of "
+                         f"{of.rstrip(',')} (damaged store)", path=path, array=name, frame=i)
     try:
-        return arr[i]
+        return arr[key]
     except Exception as exc:  # checksum mismatch, codec error of a damaged chunk
-        raise StoreError(f"{where(path)}: array {name!r}, frame {i}, could not be read "
+        raise StoreError(f"{where(path)}: array {name!r}, {of} could not be read "
                          f"({type(exc).__name__}: {exc})", path=path, array=name,
                          frame=i) from exc

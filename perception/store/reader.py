@@ -11,7 +11,7 @@ import numpy as np
 from perception.store import integrity as ig
 from perception.store.encoding import decode
 from perception.store.errors import StoreError
-from perception.store.frame import Frame
+from perception.store.frame import Frame, MultiClassFrame
 from perception.store.layout import (
     FRAME_ARRAYS,
     INDEX_ARRAYS,
@@ -25,20 +25,31 @@ from perception.store.writer import check_path
 class Dataset:
     """A logged dataset opened with :func:`open_dataset`, or a view of some of its frames.
 
-    ``len(ds)`` counts frames, ``ds[i]`` reads frame i as a :class:`Frame`, ``ds[a:b]`` and
-    ``ds[[i, j, ...]]`` return views (nothing is read until a frame is indexed), and iterating
-    yields frames in order. Reading a frame whose chunks are missing or fail their checksum
-    raises :class:`StoreError` naming the store, the array and the frame.
+    ``len(ds)`` counts frames, ``ds[i]`` reads frame i, ``ds[a:b]`` and ``ds[[i, j, ...]]``
+    return views (nothing is read until a frame is indexed), and iterating yields frames in
+    order. A frame is a :class:`Frame` for a single-class store and a
+    :class:`MultiClassFrame` for a store of several classes (format version 3);
+    :meth:`for_class` gives the view whose frames are one class's :class:`Frame`. Reading a
+    frame whose chunks are missing or fail their checksum raises :class:`StoreError` naming
+    the store, the array and the frame.
+
+    A dataset pickles as its path, class and frame positions, and is opened again (with every
+    check) where it is unpickled.
     """
 
     def __init__(self, path: Path, arrays: dict, attrs: dict, meta: ig.StoreMeta,
-                 small: dict, indices: np.ndarray):
+                 small: dict, indices: np.ndarray, layer: str | None = None):
         self._path = path
         self._arrays = arrays
         self._attrs = attrs
         self._meta = meta
         self._small = small
         self._indices = indices
+        # The class this view is restricted to (version 3 only; None: every class).
+        self._layer = layer
+
+    def __reduce__(self):
+        return _reopen, (str(self._path), self._layer, self._indices.copy())
 
     @property
     def path(self) -> Path:
@@ -53,11 +64,33 @@ class Dataset:
 
     @property
     def encoding(self) -> str:
-        """How the store keeps probabilities: ``"logit16"`` or ``"float32"`` (version 1).
+        """How the store keeps probabilities: ``"logit16"`` or ``"float32"``.
 
         See :mod:`perception.store.encoding` for the precision of each.
         """
         return self._meta.encoding
+
+    @property
+    def classes(self) -> tuple[str, ...]:
+        """Names of the object classes of this view's frames, in the store's order.
+
+        ``("pedestrian",)`` for stores written before classes were recorded; one name for a
+        single-class store and for a view of :meth:`for_class`.
+        """
+        return self._meta.classes if self._layer is None else (self._layer,)
+
+    @property
+    def object_class(self) -> str | None:
+        """The class of this view's frames when each is one :class:`Frame`, else None.
+
+        The store's class for a single-class store, the chosen class for a view of
+        :meth:`for_class`; None for a store of several classes (version 3) viewed whole,
+        whose frames are :class:`MultiClassFrame`. ``ds.for_class(ds.object_class)`` is
+        ``ds`` again wherever it is not None.
+        """
+        if self._layer is not None:
+            return self._layer
+        return None if self._meta.multi_class else self._meta.classes[0]
 
     @property
     def n_timesteps(self) -> int:
@@ -79,6 +112,43 @@ class Dataset:
     def indices(self) -> np.ndarray:
         """Positions of this view's frames in the whole store."""
         return self._indices.copy()
+
+    def for_class(self, name) -> Dataset:
+        """The view of one class: the same frames, each read as that class's :class:`Frame`.
+
+        Everything written for single-class datasets works on it unchanged (indexing,
+        slicing, ``sequences``, ``ego_speeds``, :meth:`verify`, pickling, opening again by
+        path in :func:`perception.parallel.map_frames`); only that class's chunks are read.
+
+        Parameters
+        ----------
+        name : str or perception.ObjectClass
+            A class of this view (:attr:`classes`).
+
+        Returns
+        -------
+        Dataset
+
+        Raises
+        ------
+        TypeError
+            If ``name`` is neither a str nor an ObjectClass.
+        ValueError
+            Naming ``name`` and the classes of the store, if it holds no such class.
+        """
+        from perception.classes import ObjectClass
+
+        if isinstance(name, ObjectClass):
+            name = name.name
+        if not isinstance(name, str):
+            raise TypeError(f"name must be a class name (str) or an ObjectClass, got "
+                            f"{type(name).__name__}")
+        if name not in self.classes:
+            raise ValueError(f"name {name!r} is not a class of {ig.where(self._path)}; it "
+                             f"holds {list(self.classes)}")
+        layer = name if self._meta.multi_class else None
+        return Dataset(self._path, self._arrays, self._attrs, self._meta, self._small,
+                       self._indices, layer)
 
     def __len__(self) -> int:
         return len(self._indices)
@@ -114,22 +184,43 @@ class Dataset:
 
     def _view(self, indices) -> Dataset:
         return Dataset(self._path, self._arrays, self._attrs, self._meta, self._small,
-                       np.asarray(indices, dtype=np.int64))
+                       np.asarray(indices, dtype=np.int64), self._layer)
 
-    def _read(self, i: int) -> Frame:
-        arrays = {name: ig.read_frame(self._path, arr, name, i)
-                  for name, arr in self._arrays.items() if name in FRAME_ARRAYS}
-        for name in PROBABILITY_ARRAYS:
-            if name not in arrays:
+    def _read(self, i: int) -> Frame | MultiClassFrame:
+        meta = self._meta
+        if not meta.multi_class:
+            return self._read_layer(i, None)
+        if self._layer is not None:
+            return self._read_layer(i, meta.classes.index(self._layer))
+        layers = [self._read_layer(i, c) for c in range(len(meta.classes))]
+        try:
+            return MultiClassFrame(layers)
+        except (TypeError, ValueError) as exc:
+            raise StoreError(f"{ig.where(self._path)}: frame {i} is invalid ({exc})",
+                             path=self._path, frame=i) from exc
+
+    def _read_layer(self, i: int, c: int | None) -> Frame:
+        """Frame ``i`` of a single-class store (``c`` None) or its class ``c`` (version 3)."""
+        meta, s = self._meta, self._small
+        name = meta.classes[0 if c is None else c]
+        layer = None if c is None else (c, name)
+        arrays = {key: ig.read_frame(self._path, arr, key, i, layer)
+                  for key, arr in self._arrays.items() if key in FRAME_ARRAYS}
+        of = "" if c is None else f", class {name!r}"
+        for key in PROBABILITY_ARRAYS:
+            if key not in arrays:
                 continue
-            arrays[name] = decode(arrays[name], self._meta.encoding)
-            if np.isnan(arrays[name]).any():
-                raise StoreError(f"{ig.where(self._path)}: array {name!r}, frame {i}, holds "
-                                 "NaN (missing data)", path=self._path, array=name, frame=i)
-        n_t = self._meta.n_timesteps
-        off = self._small["gt_offsets"][i * n_t: (i + 1) * n_t + 1]
+            arrays[key] = decode(arrays[key], meta.encoding)
+            if np.isnan(arrays[key]).any():
+                raise StoreError(f"{ig.where(self._path)}: array {key!r}, frame {i}{of}, "
+                                 "holds NaN (missing data)", path=self._path, array=key,
+                                 frame=i)
+        n_t = meta.n_timesteps
+        block = i if c is None else i * len(meta.classes) + c
+        off = s["gt_offsets"][block * n_t: (block + 1) * n_t + 1]
         rows = [slice(int(off[t]), int(off[t + 1])) for t in range(n_t)]
-        s, meta = self._small, self._meta
+        boxes = ([s["gt_boxes"][r].copy() for r in rows] if name in meta.box_classes
+                 else None)
         poses = s["ego_poses"][i].copy() if meta.has_ego_poses else None
         try:
             return Frame(
@@ -141,13 +232,16 @@ class Dataset:
                 gt_radii=[s["gt_radii"][r].copy() for r in rows],
                 gt_ids=[s["gt_ids"][r].copy() for r in rows],
                 ego_poses=poses, resolution=meta.resolution, origin=meta.origin, dt=meta.dt,
+                object_class=name, gt_boxes=boxes,
             )
         except (TypeError, ValueError) as exc:
-            raise StoreError(f"{ig.where(self._path)}: frame {i} is invalid ({exc})",
+            raise StoreError(f"{ig.where(self._path)}: frame {i}{of} is invalid ({exc})",
                              path=self._path, frame=i) from exc
 
     def verify(self) -> int:
         """Read every frame of this view, checking each chunk's presence and checksum.
+
+        A view of :meth:`for_class` reads (and checks) that class's chunks only.
 
         Returns
         -------
@@ -164,15 +258,23 @@ class Dataset:
         return len(self._indices)
 
     def __repr__(self) -> str:
+        classes = "" if self.classes == ("pedestrian",) else f", classes={list(self.classes)}"
         return (f"Dataset({str(self._path)!r}, frames={len(self)}, "
-                f"sequences={len(set(self.sequences))}, T={self.n_timesteps})")
+                f"sequences={len(set(self.sequences))}, T={self.n_timesteps}{classes})")
+
+
+def _reopen(path: str, layer: str | None, indices) -> Dataset:
+    """A dataset unpickled: the store opened again by its path, then the same view."""
+    ds = open_dataset(path)._view(indices)
+    return ds if layer is None else ds.for_class(layer)
 
 
 def open_dataset(path) -> Dataset:
     """Open a dataset written by :func:`write_dataset` (lazily: frames are read on indexing).
 
-    Both format versions are read: 2 (float16 logits, the default) and 1 (float32, as written
-    by earlier releases and with ``encoding="float32"``). To convert a version-1 store to the
+    Every format version is read: 2 (float16 logits, the default) and 1 (float32, as written
+    by earlier releases and with ``encoding="float32"``) of one class, and 3, several classes
+    (written from :class:`MultiClassFrame` records). To convert a version-1 store to the
     smaller encoding: ``write_dataset(new_path, open_dataset(old_path))``.
 
     Opening checks the metadata, the layout and checksum codec of every array, that every
@@ -195,7 +297,7 @@ def open_dataset(path) -> Dataset:
         If ``path`` is not a str or path-like.
     StoreError
         A ``ValueError``: if ``path`` is not a dataset store, has a format version other than
-        1 and 2 (the message says to upgrade the library), was not completely written, has a
+        1, 2 and 3 (the message says to upgrade the library), was not completely written, has a
         metadata field missing or invalid, or an array missing, of the wrong shape, dtype or
         chunks, with chunks missing or failing their checksum. The message names the store
         and the array or field.
@@ -240,3 +342,22 @@ def _check_index(path: Path, meta: ig.StoreMeta, small: dict) -> None:
     if codes.min() < 0 or codes.max() >= len(meta.sequences):
         raise StoreError(f"{where}: array 'sequence' holds codes outside the "
                          f"{len(meta.sequences)} sequence names", path=path, array="sequence")
+    n_classes = len(meta.classes)
+    if meta.multi_class:
+        # Each row's class is the class of its block (frame, class, timestep) of the offsets.
+        blocks = np.arange(len(off) - 1)
+        want = np.repeat((blocks // meta.n_timesteps) % n_classes, np.diff(off))
+        if not np.array_equal(small["gt_class"], want):
+            raise StoreError(f"{where}: array 'gt_class' disagrees with the classes of the "
+                             "rows given by 'gt_offsets'", path=path, array="gt_class")
+        classes = want
+    else:
+        classes = np.zeros(m, dtype=np.int64)
+    if meta.box_classes:
+        # Rows of classes without boxes (discs) are NaN; the boxes themselves are checked
+        # (finite, positive sizes) when their frame is read.
+        disc = ~np.isin(classes, [meta.classes.index(c) for c in meta.box_classes])
+        if not np.isnan(small["gt_boxes"][disc]).all():
+            raise StoreError(f"{where}: array 'gt_boxes' holds values for objects of classes "
+                             f"without boxes (rows must be NaN outside {list(meta.box_classes)})",
+                             path=path, array="gt_boxes")

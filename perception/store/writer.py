@@ -18,10 +18,11 @@ from perception.store.encoding import (
     encode,
 )
 from perception.store.errors import write_error
-from perception.store.frame import Frame
+from perception.store.frame import Frame, MultiClassFrame
 from perception.store.layout import (
     ARRAY_CONFIG,
     FORMAT_NAME,
+    MULTI_CLASS_VERSION,
     PROBABILITY_ARRAYS,
     RESERVED,
     WRITE_BATCH,
@@ -72,7 +73,7 @@ def _check_parent(path: Path) -> None:
     raise ValueError(f"path {str(path)!r}: parent directory does not exist")
 
 
-def write_dataset(path, frames: Iterable[Frame], metadata: dict | None = None, *,
+def write_dataset(path, frames: Iterable[Frame | MultiClassFrame], metadata: dict | None = None, *,
                   overwrite: bool = False, progress: bool = False, total: int | None = None,
                   encoding: str = DEFAULT_ENCODING) -> Path:
     """Write frames to a Zarr store at ``path``, atomically.
@@ -85,9 +86,15 @@ def write_dataset(path, frames: Iterable[Frame], metadata: dict | None = None, *
     ----------
     path : str or path-like
         Directory of the store to create (conventionally ending in ``.zarr``).
-    frames : iterable of Frame
+    frames : iterable of Frame, or iterable of MultiClassFrame
         The frames, consumed once (a generator is fine). All must share timesteps, grid shape,
-        geometry, ``dt`` and which optional arrays (``centres``, ``ego_poses``) they carry.
+        geometry, ``dt`` and which optional arrays (``centres``, ``ego_poses``, ``gt_boxes``)
+        they carry. :class:`Frame` records of one class give a single-class store (format
+        version 2, or 1 with ``encoding="float32"``; a class other than pedestrian, and boxes,
+        are recorded in its metadata). :class:`MultiClassFrame` records, all of the same
+        classes in the same order, give a store of several classes (format version 3, a class
+        axis on the probability and occupancy arrays, the class of each ground-truth object;
+        every layer with centres or none). See :mod:`perception.store.layout`.
     metadata : dict, optional
         JSON-serialisable extra metadata (e.g. ``{"simulator": settings.to_dict(),
         "seed": 0}``), returned by ``Dataset.metadata``.
@@ -103,7 +110,8 @@ def write_dataset(path, frames: Iterable[Frame], metadata: dict | None = None, *
         How probabilities (``probs``, ``centres``) are kept. ``"logit16"``: float16 logits,
         about 3× smaller, relative error of p and of 1 - p at most ``|logit p| / 2048``
         (0.2 % for p in [3.4e-4, 1 - 3.4e-4], 0.4 % down to 1.2e-7). ``"float32"``: exact,
-        written as format version 1, which earlier releases read. See
+        written as format version 1 (which earlier releases read) for single-class frames.
+        A version-3 store records either encoding. See
         :mod:`perception.store.encoding`.
 
     Returns
@@ -114,12 +122,15 @@ def write_dataset(path, frames: Iterable[Frame], metadata: dict | None = None, *
     Raises
     ------
     TypeError
-        If ``path`` is not a str or path-like, ``frames`` is not an iterable, a frame is not a
-        :class:`Frame`, ``metadata`` is not a dict or ``encoding`` not a str.
+        If ``path`` is not a str or path-like, ``frames`` is not an iterable, a frame is
+        neither a :class:`Frame` nor a :class:`MultiClassFrame`, ``metadata`` is not a dict
+        or ``encoding`` not a str.
     ValueError
         If ``path`` exists (without ``overwrite``) or is not a store of this library (with
         it), its parent folder is missing, there are no frames, a frame does not match the
-        first, ``metadata`` is not JSON-serialisable or ``encoding`` is unknown. Any error
+        first (``frames[i]`` named: a Frame among MultiClassFrames or the reverse, other
+        classes or class order, another class of single-class frames, other optional
+        arrays), ``metadata`` is not JSON-serialisable or ``encoding`` is unknown. Any error
         while consuming ``frames`` removes the partial store and propagates.
     WriteError
         If the operating system refuses the write (read-only folder, disk full, ...); the
@@ -129,9 +140,10 @@ def write_dataset(path, frames: Iterable[Frame], metadata: dict | None = None, *
     from tqdm.auto import tqdm
 
     path = check_path(path)
-    if frames is None or isinstance(frames, str | bytes | Frame) \
+    if frames is None or isinstance(frames, str | bytes | Frame | MultiClassFrame) \
             or not isinstance(frames, Iterable):
-        raise TypeError(f"frames must be an iterable of Frame, got {type(frames).__name__}")
+        raise TypeError("frames must be an iterable of Frame or of MultiClassFrame, got "
+                        f"{type(frames).__name__}")
     user_meta = _check_metadata(metadata)
     encoding = check_encoding(encoding)
     _check_parent(path)
@@ -140,11 +152,6 @@ def write_dataset(path, frames: Iterable[Frame], metadata: dict | None = None, *
     try:
         tmp = partial.begin()
         root = _os_errors(path, zarr.open_group, tmp, mode="w")
-        # The format first: even a partial store says whose it is.
-        identity = {"format": FORMAT_NAME, "format_version": ENCODINGS[encoding]}
-        if identity["format_version"] >= 2:  # version 1 (float32) has no such attribute
-            identity["encoding"] = encoding
-        _os_errors(path, root.attrs.update, identity)
         writer = _Writer(root, encoding)
         for i, frame in enumerate(frames):  # errors of the frames' source propagate as they are
             _os_errors(path, writer.add, frame, i)
@@ -160,27 +167,57 @@ def write_dataset(path, frames: Iterable[Frame], metadata: dict | None = None, *
     return path
 
 
+def _layers(frame) -> tuple[Frame, ...]:
+    return frame.layers if isinstance(frame, MultiClassFrame) else (frame,)
+
+
 class _Writer:
-    """Streams frames into the arrays of an open group in batches of ``WRITE_BATCH``."""
+    """Streams frames into the arrays of an open group in batches of ``WRITE_BATCH``.
+
+    The first frame decides the layout: a :class:`Frame` gives a single-class store (format
+    version 1 or 2, as the encoding says), a :class:`MultiClassFrame` one with a class axis
+    (version 3); see :mod:`perception.store.layout`.
+    """
 
     def __init__(self, root, encoding: str):
         self.root = root
         self.encoding = encoding
-        self.first: Frame | None = None
+        self.first: Frame | MultiClassFrame | None = None
+        self.multi = False
+        self.classes: tuple[str, ...] = ()
+        self.box_classes: tuple[str, ...] = ()
         self.n = 0
-        self.batch: list[Frame] = []
+        self.batch: list = []
         self.centres_rows: list[np.ndarray] = []
         self.radii_rows: list[np.ndarray] = []
         self.ids_rows: list[np.ndarray] = []
+        self.boxes_rows: list[np.ndarray] = []
+        self.class_rows: list[np.ndarray] = []
         self.counts: list[int] = []
         self.speeds: list[float] = []
         self.sequence_codes: list[int] = []
         self.sequence_names: dict[str, int] = {}
         self.poses: list[np.ndarray] = []
 
-    def _create(self, frame: Frame) -> None:
-        t, h, w = frame.probs.shape
-        kw = dict(shape=(0, t, h, w), chunks=(1, t, h, w),
+    def _create(self, frame) -> None:
+        self.multi = isinstance(frame, MultiClassFrame)
+        layers = _layers(frame)
+        self.classes = tuple(layer.object_class for layer in layers)
+        self.box_classes = tuple(layer.object_class for layer in layers
+                                 if layer.gt_boxes is not None)
+        if self.multi and len({layer.centres is None for layer in layers}) > 1:
+            raise ValueError("frames[0] has centres for some classes but not for all; a store "
+                             "keeps centres for every class or for none")
+        # The format first: even a partial store says whose it is.
+        version = MULTI_CLASS_VERSION if self.multi else ENCODINGS[self.encoding]
+        identity = {"format": FORMAT_NAME, "format_version": version}
+        if version >= 2:  # version 1 (float32) has no such attribute
+            identity["encoding"] = self.encoding
+        self.root.attrs.update(identity)
+        t, h, w = frame.n_timesteps, *frame.shape
+        # Version 3: a class axis after the frame axis, one chunk per frame and class.
+        axis, chunk = ((len(layers),), (1,)) if self.multi else ((), ())
+        kw = dict(shape=(0, *axis, t, h, w), chunks=(1, *chunk, t, h, w),
                   compressors=compressors(self.encoding), config=ARRAY_CONFIG)
         disk = DISK_DTYPE[self.encoding]
         # Keep the array objects: their write_empty_chunks setting is not stored on disk.
@@ -189,24 +226,31 @@ class _Writer:
             "gt_occupancy": self.root.create_array("gt_occupancy", dtype="bool",
                                                    fill_value=False, **kw),
         }
-        if frame.centres is not None:
+        if layers[0].centres is not None:
             self.arrays["centres"] = self.root.create_array("centres", dtype=disk,
                                                             fill_value=np.nan, **kw)
 
-    def add(self, frame: Frame, i: int) -> None:
-        if not isinstance(frame, Frame):
-            raise TypeError(f"frames[{i}] must be a Frame, got {type(frame).__name__}")
+    def add(self, frame, i: int) -> None:
+        if not isinstance(frame, Frame | MultiClassFrame):
+            raise TypeError(f"frames[{i}] must be a Frame or a MultiClassFrame, got "
+                            f"{type(frame).__name__}")
         if self.first is None:
-            self.first = frame
             self._create(frame)
+            self.first = frame
         else:
             _check_same_layout(self.first, frame, i)
         self.batch.append(frame)
-        for t in range(frame.n_timesteps):
-            self.centres_rows.append(frame.gt_objects[t])
-            self.radii_rows.append(frame.gt_radii[t])
-            self.ids_rows.append(frame.gt_ids[t])
-            self.counts.append(len(frame.gt_objects[t]))
+        for c, layer in enumerate(_layers(frame)):
+            for t in range(layer.n_timesteps):
+                n = len(layer.gt_objects[t])
+                self.centres_rows.append(layer.gt_objects[t])
+                self.radii_rows.append(layer.gt_radii[t])
+                self.ids_rows.append(layer.gt_ids[t])
+                self.class_rows.append(np.full(n, c, dtype=np.int32))
+                if self.box_classes:  # NaN rows: objects of a class without boxes (discs)
+                    self.boxes_rows.append(np.full((n, 3), np.nan) if layer.gt_boxes is None
+                                           else layer.gt_boxes[t])
+                self.counts.append(n)
         self.speeds.append(frame.ego_speed)
         code = self.sequence_names.setdefault(frame.sequence, len(self.sequence_names))
         self.sequence_codes.append(code)
@@ -221,7 +265,11 @@ class _Writer:
         a, b = self.n, self.n + len(self.batch)
         for name, arr in self.arrays.items():
             arr.resize((b, *arr.shape[1:]))
-            data = np.stack([getattr(f, name) for f in self.batch])
+            if self.multi:
+                data = np.stack([np.stack([getattr(layer, name) for layer in f.layers])
+                                 for f in self.batch])
+            else:
+                data = np.stack([getattr(f, name) for f in self.batch])
             arr[a:b] = encode(data, self.encoding) if name in PROBABILITY_ARRAYS else data
         self.n = b
         self.batch = []
@@ -238,9 +286,13 @@ class _Writer:
             "gt_centres": np.concatenate(self.centres_rows).reshape(m, 2),
             "gt_radii": np.concatenate(self.radii_rows).astype(np.float64),
             "gt_ids": np.concatenate(self.ids_rows).astype(np.int64),
-            "ego_speed": np.asarray(self.speeds, dtype=np.float64),
-            "sequence": np.asarray(self.sequence_codes, dtype=np.int32),
         }
+        if self.box_classes:
+            small["gt_boxes"] = np.concatenate(self.boxes_rows).reshape(m, 3).astype(np.float64)
+        if self.multi:
+            small["gt_class"] = np.concatenate(self.class_rows).astype(np.int32)
+        small["ego_speed"] = np.asarray(self.speeds, dtype=np.float64)
+        small["sequence"] = np.asarray(self.sequence_codes, dtype=np.int32)
         if first.ego_poses is not None:
             small["ego_poses"] = np.stack(self.poses)
         for name, data in small.items():
@@ -258,24 +310,49 @@ class _Writer:
                      "origin": list(first.origin)},
             "dt": first.dt,
             "sequences": list(self.sequence_names),
-            "has_centres": first.centres is not None,
+            "has_centres": "centres" in self.arrays,
             "has_ego_poses": first.ego_poses is not None,
-            **user_meta,
         }
-        self.root.attrs.update(attrs)
+        # A single-class store names its class and boxes only where they are not pedestrian
+        # discs, so that such a store is, file for file, what earlier releases wrote.
+        if self.multi or self.classes != ("pedestrian",):
+            attrs["object_classes"] = list(self.classes)
+        if self.multi or self.box_classes:
+            attrs["box_classes"] = list(self.box_classes)
+        self.root.attrs.update({**attrs, **user_meta})
         # Written last: only a store whose every array is in place says it is complete.
         self.root.attrs["complete"] = True
 
 
-def _check_same_layout(first: Frame, frame: Frame, i: int) -> None:
-    checks = [
-        ("probs shape", first.probs.shape, frame.probs.shape),
-        ("resolution", first.resolution, frame.resolution),
-        ("origin", first.origin, frame.origin),
-        ("dt", first.dt, frame.dt),
-        ("centres (present)", first.centres is not None, frame.centres is not None),
-        ("ego_poses (present)", first.ego_poses is not None, frame.ego_poses is not None),
-    ]
-    for what, want, got in checks:
-        if want != got:
-            raise ValueError(f"frames[{i}] differs from frames[0] in {what}: {got} vs {want}")
+def _kind(frame) -> str:
+    return type(frame).__name__
+
+
+def _check_same_layout(first, frame, i: int) -> None:
+    if type(frame) is not type(first):
+        raise ValueError(f"frames[{i}] is a {_kind(frame)} but frames[0] a {_kind(first)}: a "
+                         "store holds single-class Frames or MultiClassFrames, not both")
+    want = [layer.object_class for layer in _layers(first)]
+    got = [layer.object_class for layer in _layers(frame)]
+    if got != want:
+        if isinstance(first, Frame):
+            raise ValueError(f"frames[{i}] is of class {got[0]!r} but frames[0] of "
+                             f"{want[0]!r}; write frames of several classes as "
+                             "MultiClassFrame")
+        raise ValueError(f"frames[{i}] holds the classes {got} but frames[0] {want}: every "
+                         "frame of a store holds the same classes in the same order")
+    for a, b in zip(_layers(first), _layers(frame)):
+        of = f" of class {a.object_class!r}" if isinstance(first, MultiClassFrame) else ""
+        checks = [
+            ("probs shape", a.probs.shape, b.probs.shape),
+            ("resolution", a.resolution, b.resolution),
+            ("origin", a.origin, b.origin),
+            ("dt", a.dt, b.dt),
+            ("centres (present)", a.centres is not None, b.centres is not None),
+            ("ego_poses (present)", a.ego_poses is not None, b.ego_poses is not None),
+            ("gt_boxes (present)", a.gt_boxes is not None, b.gt_boxes is not None),
+        ]
+        for what, want_v, got_v in checks:
+            if want_v != got_v:
+                raise ValueError(f"frames[{i}] differs from frames[0] in {what}{of}: "
+                                 f"{got_v} vs {want_v}")

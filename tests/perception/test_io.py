@@ -21,6 +21,7 @@ from perception.io import (
     write_model_outputs,
 )
 from perception.store.encoding import relative_error_bound
+from perception.store.layout import READ_VERSIONS
 
 T, H, W = 3, 12, 16
 
@@ -299,7 +300,7 @@ def _set_attr(path, key, value):
 
 
 @pytest.mark.parametrize("damage, message", [
-    (lambda p: _set_attr(p, "format_version", FORMAT_VERSION + 1), "format version"),
+    (lambda p: _set_attr(p, "format_version", max(READ_VERSIONS) + 1), "format version"),
     (lambda p: _set_attr(p, "format", "something-else"), "not a calperun-dataset"),
     (lambda p: _set_attr(p, "complete", None), "incomplete"),
     (lambda p: (p / "zarr.json").unlink(), "not a Zarr store"),
