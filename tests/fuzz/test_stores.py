@@ -18,7 +18,7 @@ import pytest
 from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 
-from perception.io import Frame, StoreError, open_dataset, write_dataset
+from perception.io import Frame, MultiClassFrame, StoreError, open_dataset, write_dataset
 from perception.store import replace
 from perception.store.encoding import decode, encode
 
@@ -39,6 +39,10 @@ def store_specs(draw):
         "max_objects": draw(st.integers(0, 3)),
         "seed": draw(st.integers(0, 2**32 - 1)),
         "encoding": draw(st.sampled_from(["logit16", "float32"])),
+        # None: single-class Frames (format version 1 or 2); a tuple: MultiClassFrames of
+        # these classes (version 3), vehicles with boxes.
+        "classes": draw(st.sampled_from([None, None, ("pedestrian", "vehicle"),
+                                         ("vehicle", "pedestrian"), ("vehicle",)])),
     }
 
 
@@ -47,27 +51,50 @@ def stored(probs, encoding):
     return decode(encode(probs, encoding), encoding)
 
 
-def make_frames(spec) -> list[Frame]:
-    rng = np.random.default_rng(spec["seed"])
+def _layer(rng, spec, i, object_class, speed, poses) -> Frame:
     t, h, w = spec["t"], spec["h"], spec["w"]
+    counts = rng.integers(0, spec["max_objects"] + 1, size=t)
+    boxes = None
+    if object_class == "vehicle":
+        boxes = [np.column_stack([rng.uniform(-4, 4, k), rng.uniform(0.5, 6, k),
+                                  rng.uniform(0.5, 3, k)]) for k in counts]
+    return Frame(
+        probs=rng.random((t, h, w)).astype(np.float32),
+        gt_occupancy=rng.random((t, h, w)) < 0.3,
+        gt_objects=[rng.normal(size=(k, 2)) for k in counts], sequence=f"s{i % 3}",
+        ego_speed=speed,
+        centres=rng.random((t, h, w)).astype(np.float32) if spec["centres"] else None,
+        gt_radii=[rng.uniform(0.1, 1.0, size=k) for k in counts],
+        gt_ids=[rng.integers(-1, 2**62, size=k) for k in counts],
+        ego_poses=poses, origin=(h / 2, w / 2), object_class=object_class, gt_boxes=boxes)
+
+
+def make_frames(spec) -> list:
+    rng = np.random.default_rng(spec["seed"])
     frames = []
     for i in range(spec["n"]):
-        counts = rng.integers(0, spec["max_objects"] + 1, size=t)
-        frames.append(Frame(
-            probs=rng.random((t, h, w)).astype(np.float32),
-            gt_occupancy=rng.random((t, h, w)) < 0.3,
-            gt_objects=[rng.normal(size=(k, 2)) for k in counts], sequence=f"s{i % 3}",
-            ego_speed=float(rng.uniform(0, 10)),
-            centres=rng.random((t, h, w)).astype(np.float32) if spec["centres"] else None,
-            gt_radii=[rng.uniform(0.1, 1.0, size=k) for k in counts],
-            gt_ids=[rng.integers(-1, 2**62, size=k) for k in counts],
-            ego_poses=rng.normal(size=(t, 3)) if spec["poses"] else None,
-            origin=(h / 2, w / 2)))
+        speed = float(rng.uniform(0, 10))
+        poses = rng.normal(size=(spec["t"], 3)) if spec["poses"] else None
+        if spec["classes"] is None:
+            frames.append(_layer(rng, spec, i, "pedestrian", speed, poses))
+        else:
+            frames.append(MultiClassFrame([_layer(rng, spec, i, c, speed, poses)
+                                           for c in spec["classes"]]))
     return frames
 
 
-def same(a: Frame, b: Frame, encoding: str) -> bool:
+def layers(frame) -> tuple[Frame, ...]:
+    return frame.layers if isinstance(frame, MultiClassFrame) else (frame,)
+
+
+def same(a, b, encoding: str) -> bool:
     """Frame ``a``, read back from a store of ``encoding``, is frame ``b`` as it was written."""
+    if type(a) is not type(b) or len(layers(a)) != len(layers(b)):
+        return False
+    return all(_same_layer(x, y, encoding) for x, y in zip(layers(a), layers(b)))
+
+
+def _same_layer(a: Frame, b: Frame, encoding: str) -> bool:
     arrays = [(a.probs, stored(b.probs, encoding)), (a.gt_occupancy, b.gt_occupancy)]
     arrays += list(zip(a.gt_objects, b.gt_objects)) + list(zip(a.gt_radii, b.gt_radii))
     arrays += list(zip(a.gt_ids, b.gt_ids))
@@ -77,8 +104,12 @@ def same(a: Frame, b: Frame, encoding: str) -> bool:
             return False
         if x is not None:
             arrays.append((x, y))
+    if (a.gt_boxes is None) != (b.gt_boxes is None):
+        return False
+    if b.gt_boxes is not None:
+        arrays += list(zip(a.gt_boxes, b.gt_boxes))
     return (all(np.array_equal(x, y) for x, y in arrays) and a.sequence == b.sequence
-            and a.ego_speed == b.ego_speed)
+            and a.ego_speed == b.ego_speed and a.object_class == b.object_class)
 
 
 def read_all(path: Path) -> list[Frame]:
@@ -112,6 +143,8 @@ def test_damaged_chunks_of_any_array_are_errors_naming_it(spec, data):
         else:
             chunk.write_bytes(raw[:data.draw(st.integers(0, len(raw) - 1), label="length")])
         frame = int(chunk.relative_to(path / name / "c").parts[0])
+        event("store of several classes (version 3)" if spec["classes"] else
+              "single-class store (version 1 or 2)")
         with pytest.raises(StoreError) as info:
             read_all(path)
         err = info.value
@@ -133,15 +166,19 @@ WRONG_VALUES = st.one_of(st.none(), st.booleans(), st.integers(-3, 3), st.floats
                          st.dictionaries(st.text(max_size=2), st.integers(), max_size=2))
 FIELDS = ["n_frames", "n_timesteps", "grid", "grid.shape", "grid.resolution", "grid.origin",
           "dt", "sequences", "has_centres", "has_ego_poses", "format", "format_version",
-          "complete", "encoding"]
+          "complete", "encoding", "object_classes", "box_classes"]
 
 
 @FUZZ
 @given(spec=store_specs(), field=st.sampled_from(FIELDS), remove=st.booleans(),
        value=WRONG_VALUES)
 def test_missing_or_changed_metadata_is_right_or_a_clear_error(spec, field, remove, value):
-    assume(field != "encoding" or spec["encoding"] == "logit16")  # version 1 has no such field
+    # Version 1 has no encoding field; single-class pedestrian stores have no class fields.
+    assume(field != "encoding" or spec["encoding"] == "logit16" or spec["classes"])
+    assume(field not in ("object_classes", "box_classes") or spec["classes"])
     frames = make_frames(spec)
+    event("store of several classes (version 3)" if spec["classes"] else
+          "single-class store (version 1 or 2)")
     with tempfile.TemporaryDirectory() as tmp:
         path = write_dataset(Path(tmp) / "d.zarr", frames, encoding=spec["encoding"])
         meta = json.loads((path / "zarr.json").read_text())
@@ -170,16 +207,19 @@ def test_missing_or_changed_metadata_is_right_or_a_clear_error(spec, field, remo
         assert not remove  # every field is required
         assert len(got) == len(frames)
         for a, b in zip(got, frames):
-            assert np.array_equal(a.probs, stored(b.probs, spec["encoding"]))
-            assert np.array_equal(a.gt_occupancy, b.gt_occupancy)
+            for x, y in zip(layers(a), layers(b), strict=True):
+                assert np.array_equal(x.probs, stored(y.probs, spec["encoding"]))
+                assert np.array_equal(x.gt_occupancy, y.gt_occupancy)
         if field == "dt":
             assert all(f.dt == float(value) for f in got)
         elif field in ("grid.resolution",):
             assert all(f.resolution == float(value) for f in got)
         elif field == "has_centres":
-            assert value is False and all(f.centres is None for f in got)
+            assert value is False and all(g.centres is None for f in got for g in layers(f))
         elif field == "has_ego_poses":
             assert value is False and all(f.ego_poses is None for f in got)
+        elif field == "box_classes":  # boxes dropped: every object reads as a disc
+            assert value == [] and all(g.gt_boxes is None for f in got for g in layers(f))
         elif field == "grid.origin":
             assert all(list(f.origin) == [float(v) for v in value] for f in got)
         elif field == "sequences":
