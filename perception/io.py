@@ -7,7 +7,8 @@ The public face of :mod:`perception.store`; every name is importable from here:
 - :func:`write_dataset`, :func:`write_model_outputs`: write a store, atomically and crash-safe
   (``perception.store.writer``, ``.model_outputs``, ``.replace``);
 - :func:`open_dataset`, :class:`Dataset`: read one lazily, every array checked
-  (``perception.store.reader``, ``.integrity``);
+  (``perception.store.reader``, ``.integrity``); ``Dataset.classes`` names its object classes
+  and ``Dataset.for_class(name)`` is the view whose frames are one class's :class:`Frame`;
 - :func:`split_by_sequence`: parts that never separate a drive (``perception.store.splits``);
 - :class:`StoreError` (a ``ValueError``) for damaged stores, :class:`WriteError` (an ``OSError``
   and a ``ValueError``) for output the operating system refused.
@@ -17,6 +18,14 @@ about 3× smaller, relative error of p and of 1 - p at most ``|logit p| / 2048``
 for p in [3.4e-4, 1 - 3.4e-4] and 0.4 % down to 1.2e-7), or exactly as float32
 (``encoding="float32"``, format version 1, the layout of earlier releases); both versions are
 read. See :mod:`perception.store.encoding`.
+
+Several object classes: :class:`MultiClassFrame` records give a store of format version 3
+(either encoding), with a class axis on the probability, centre and occupancy arrays (one chunk
+per frame and class) and the class, centre, radius, id and oriented box (heading, length,
+width; NaN for disc classes) of every ground-truth object; reading it gives
+:class:`MultiClassFrame` records. Single-class :class:`Frame` records keep versions 1 and 2,
+written exactly as before for pedestrians; another class and ground-truth boxes are recorded in
+the metadata (``object_classes``, ``box_classes``) and an optional ``gt_boxes`` array.
 
 The layout on disk is described in :mod:`perception.store.layout`. Every array of a store is
 covered by the integrity checks: a missing chunk (which Zarr would read as zeros), a flipped or
@@ -29,12 +38,12 @@ of the path, and ``overwrite=True`` replaces only a store of this library.
 
 from perception.store.errors import StoreError, WriteError
 from perception.store.frame import Frame, MultiClassFrame
-from perception.store.layout import FORMAT_NAME, FORMAT_VERSION
+from perception.store.layout import FORMAT_NAME, FORMAT_VERSION, MULTI_CLASS_VERSION
 from perception.store.model_outputs import write_model_outputs
 from perception.store.reader import Dataset, open_dataset
 from perception.store.splits import split_by_sequence
 from perception.store.writer import write_dataset
 
-__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "Dataset", "Frame", "MultiClassFrame", "StoreError",
-           "WriteError",
-           "open_dataset", "split_by_sequence", "write_dataset", "write_model_outputs"]
+__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "MULTI_CLASS_VERSION", "Dataset", "Frame",
+           "MultiClassFrame", "StoreError", "WriteError", "open_dataset", "split_by_sequence",
+           "write_dataset", "write_model_outputs"]
