@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from perception.classes import object_class as as_object_class
 from perception.grid import as_numpy
 from perception.store.encoding import DEFAULT_ENCODING
 from perception.store.frame import Frame
@@ -94,7 +95,8 @@ def _sequence_names(sequences, n: int, p_shape) -> list[str]:
 
 
 def write_model_outputs(path, probs, gt_occupancy, gt_objects, sequences, ego_speeds,
-                        centres=None, *, gt_radii=None, gt_ids=None, ego_poses=None,
+                        centres=None, *, gt_radii=None, gt_ids=None, gt_boxes=None,
+                        ego_poses=None, object_class: str = "pedestrian",
                         resolution: float = 0.5, origin=(99.5, 99.5), dt: float = 0.5,
                         n_timesteps: int | None = None, grid_shape=None,
                         metadata: dict | None = None, overwrite: bool = False,
@@ -130,12 +132,18 @@ def write_model_outputs(path, probs, gt_occupancy, gt_objects, sequences, ego_sp
     gt_radii, gt_ids : sequence of N sequences of T arrays (n,), optional
         Footprint radii and stable identities of the ground-truth objects. Ids are kept as
         int64: an unsigned id above the int64 range is refused, not wrapped.
+    gt_boxes : sequence of N sequences of T arrays (n, 3), optional
+        Oriented boxes of the ground-truth objects, rows (heading rad, length m, width m) in
+        the t = 0 ego frame (vehicles). None: discs of ``gt_radii``.
     ego_poses : array_like of shape (N, T, 3), optional
         Ego (x, y, yaw) per timestep in the t = 0 frame.
     resolution, origin : float, tuple
         Grid geometry (see :class:`perception.BEVGrid`).
     dt : float, default=0.5
         Seconds between timesteps.
+    object_class : str, default="pedestrian"
+        The class your model's probabilities are of (one of
+        :data:`perception.classes.CLASSES`), recorded in the store.
     n_timesteps : int, optional
         The number of timesteps T your model predicts; checked against ``probs``.
     grid_shape : tuple of int, optional
@@ -221,19 +229,23 @@ def write_model_outputs(path, probs, gt_occupancy, gt_objects, sequences, ego_sp
     objects = _per_frame(gt_objects, "gt_objects", n, p.shape)
     radii = _per_frame(gt_radii, "gt_radii", n, p.shape)
     ids = _per_frame(gt_ids, "gt_ids", n, p.shape)
+    boxes = _per_frame(gt_boxes, "gt_boxes", n, p.shape)
     names = _sequence_names(sequences, n, p.shape)
     per_frame = [[_timesteps(v, name, i, p.shape) for name, v in
-                  (("gt_objects", objects), ("gt_radii", radii), ("gt_ids", ids))]
+                  (("gt_objects", objects), ("gt_radii", radii), ("gt_ids", ids),
+                   ("gt_boxes", boxes))]
                  for i in range(n)]  # checked before the store is begun
+    object_class = as_object_class(object_class).name
 
     def frames():
         for i in range(n):
-            obj, rad, idx = per_frame[i]
+            obj, rad, idx, box = per_frame[i]
             yield Frame(probs=p[i], gt_occupancy=occ[i], gt_objects=obj, sequence=names[i],
                         ego_speed=float(speeds[i]), centres=None if c is None else c[i],
-                        gt_radii=rad, gt_ids=idx,
+                        gt_radii=rad, gt_ids=idx, gt_boxes=box,
                         ego_poses=None if poses is None else poses[i],
-                        resolution=resolution, origin=origin, dt=dt)
+                        resolution=resolution, origin=origin, dt=dt,
+                        object_class=object_class)
 
     return write_dataset(path, frames(), metadata, overwrite=overwrite, progress=progress,
                          total=n, encoding=encoding)

@@ -136,6 +136,33 @@ def test_write_model_outputs_still_writes_a_pedestrian_store(tmp_path):
     assert ds.classes == ("pedestrian",) and ds[1].object_class == "pedestrian"
 
 
+def test_write_model_outputs_of_a_vehicle_model_with_boxes(tmp_path):
+    rng = np.random.default_rng(2)
+    probs = rng.random((3, T, H, W)).astype(np.float32)
+    counts = [[1, 0, 2], [0, 0, 0], [2, 1, 1]]
+    objects = [[rng.normal(size=(k, 2)) for k in c] for c in counts]
+    boxes = [[np.column_stack([rng.uniform(-1, 1, k), np.full(k, 4.5), np.full(k, 1.9)])
+              for k in c] for c in counts]
+    path = write_model_outputs(tmp_path / "v.zarr", probs, probs > 0.5, objects, ["a"] * 3,
+                               [1.0, 2.0, 3.0], gt_boxes=boxes, object_class="vehicle",
+                               origin=(4.5, 5.5))
+    ds = open_dataset(path)
+    assert ds.classes == ("vehicle",) and ds.metadata["format_version"] == 2
+    for i, f in enumerate(ds):
+        assert f.object_class == "vehicle"
+        for t in range(T):
+            np.testing.assert_array_equal(f.gt_boxes[t], boxes[i][t])
+            np.testing.assert_allclose(f.gt_radii[t], 0.5 * np.hypot(4.5, 1.9))
+    args = (probs, probs > 0.5, objects, ["a"] * 3, [1.0, 2.0, 3.0])
+    with pytest.raises(ValueError, match="object_class 'cyclist'"):
+        write_model_outputs(tmp_path / "x.zarr", *args, object_class="cyclist")
+    with pytest.raises(TypeError, match="object_class"):
+        write_model_outputs(tmp_path / "x.zarr", *args, object_class=3)
+    with pytest.raises(ValueError, match="gt_boxes has 2 entries"):
+        write_model_outputs(tmp_path / "x.zarr", *args, gt_boxes=boxes[:2])
+    assert not (tmp_path / "x.zarr").exists()
+
+
 # ---- single-class stores of another class ------------------------------------------------------
 @pytest.mark.parametrize("encoding", ENCODINGS)
 def test_a_single_class_vehicle_store_keeps_its_version_and_records_class_and_boxes(
@@ -422,3 +449,13 @@ def test_a_missing_chunk_of_one_class_is_found_on_opening(tmp_path, name):
                                          "class 'vehicle'") as info:
         ds.for_class("vehicle")[3]
     assert info.value.frame == 3
+
+
+def test_a_multi_class_store_converts_to_the_other_encoding_by_rewriting(tmp_path):
+    frames = mixed_frames(n=3)
+    old = open_dataset(write_dataset(tmp_path / "f32.zarr", frames, encoding="float32"))
+    new = open_dataset(write_dataset(tmp_path / "l16.zarr", old))
+    assert (old.encoding, new.encoding) == ("float32", "logit16")
+    assert new.classes == old.classes and new.metadata["format_version"] == 3
+    for a, b in zip(new, frames):
+        assert_same(a, b, "logit16")  # logit16 of the exact float32 values
