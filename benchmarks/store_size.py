@@ -17,6 +17,13 @@ Simulates N frames (``perception.scenes.simulate_frames``: the packaged ETH/UCY 
   and whether all agree within 1 % relative or 1e-4 absolute; with ``--jitter``, next to the
   same metrics on the float32 frames times (1 + 1e-4 N(0, 1)), a perturbation 40× below the
   encoding's error, to tell numbers the encoding moves from numbers anything moves;
+* with ``--mixed``: the size per frame of stores of two classes (format version 3): each
+  simulated pedestrian frame with a vehicle layer (the probabilities of another simulated
+  frame, for the simulator's model-like background, and its centre heatmap, with six
+  rendered car blobs added as
+  independent occupancy, ``1 - (1 - a)(1 - b)``; their boxes as ground truth, rasterised),
+  written with both encodings, next to the pedestrian layer alone; and the time to read a
+  frame of both classes against one class's view (``Dataset.for_class``);
 * with ``--demo``: also the demo's pipeline (its planning calibrator, ``evaluate`` and the
   planning table and risk sweep of ``evaluate_logs``) on both stores, compared the same way.
 
@@ -26,6 +33,7 @@ Usage::
     python benchmarks/store_size.py --quick       # 60 frames
     python benchmarks/store_size.py --demo        # plus the demo's tables (slower)
     python benchmarks/store_size.py --jitter      # plus evaluate under 1e-4 relative noise
+    python benchmarks/store_size.py --mixed       # stores of two classes (sizes only)
 """
 
 from __future__ import annotations
@@ -213,6 +221,93 @@ def run_demo_tables(path: Path, out: Path) -> dict:
     return {"calibration": calibration.metrics, "table": doc["table"], "sweep": doc["sweep"]}
 
 
+def vehicle_layer(rng, frame, texture):
+    """A vehicle Frame for ``frame``'s drive: six car blobs over another frame's texture."""
+    from perception.io import Frame
+    from perception.scenes.render import render_gaussian_blobs
+
+    t, h, w = frame.probs.shape
+    grid = frame.grid()
+    x0, x1, y0, y1 = grid.extent
+    n = 6
+    centre = np.column_stack([rng.uniform(x0 + 10, x1 - 10, n), rng.uniform(y0 + 10, y1 - 10, n)])
+    heading = rng.uniform(-np.pi, np.pi, n)
+    speed = rng.uniform(0, 12, n) * (rng.random(n) < 0.7)  # some parked
+    length, width = rng.uniform(4.0, 5.0, n), rng.uniform(1.7, 2.0, n)
+    xx, yy = np.meshgrid(grid.row_x(), grid.col_y(), indexing="ij")
+    probs, occ, objects, boxes = [], [], [], []
+    for k in range(t):
+        c = centre + (speed * k * frame.dt)[:, None] * np.column_stack([np.cos(heading),
+                                                                      np.sin(heading)])
+        rot = np.stack([[np.cos(heading), -np.sin(heading)], [np.sin(heading), np.cos(heading)]])
+        rot = rot.transpose(2, 0, 1)
+        sd = np.stack([np.diag([(lk / 3.2) ** 2, (wk / 3.2) ** 2]) for lk, wk in
+                       zip(length, width)])
+        covs = rot @ sd @ rot.transpose(0, 2, 1) + 0.1 * np.eye(2) * (1 + k)
+        # Each car a blob peaking below 1, combined with the texture as independent occupancy.
+        free = 1 - texture.probs[k].astype(np.float64)
+        for j in range(n):
+            free *= 1 - render_gaussian_blobs(c[j:j + 1], covs[j:j + 1],
+                                              [0.6 * length[j] * width[j] / grid.cell_area],
+                                              (h, w), grid.resolution, grid.origin)
+        probs.append(1 - free)
+        inside = np.zeros((h, w), bool)
+        for j in range(n):  # cells whose centre lies in the box
+            u = (xx - c[j, 0]) * np.cos(heading[j]) + (yy - c[j, 1]) * np.sin(heading[j])
+            v = -(xx - c[j, 0]) * np.sin(heading[j]) + (yy - c[j, 1]) * np.cos(heading[j])
+            inside |= (np.abs(u) <= length[j] / 2) & (np.abs(v) <= width[j] / 2)
+        occ.append(inside)
+        objects.append(c)
+        boxes.append(np.column_stack([heading, length, width]))
+    return Frame(probs=np.stack(probs).astype(np.float32), gt_occupancy=np.stack(occ),
+                 gt_objects=objects, sequence=frame.sequence, ego_speed=frame.ego_speed,
+                 centres=texture.centres, gt_ids=[np.arange(n)] * t, ego_poses=frame.ego_poses,
+                 resolution=frame.resolution, origin=frame.origin, dt=frame.dt,
+                 object_class="vehicle", gt_boxes=boxes)
+
+
+def mixed_sizes(frames, tmp: Path, repeats: int) -> None:
+    """Size per frame of two-class stores against the pedestrian layer alone, both encodings."""
+    from perception.io import MultiClassFrame
+
+    rng = np.random.default_rng(0)
+    n = len(frames)
+    mixed = [MultiClassFrame([f, vehicle_layer(rng, f, frames[(i + 1) % n])])
+             for i, f in enumerate(frames)]
+    t, h, w = frames[0].probs.shape
+    print(f"\n{n} frames of two classes (pedestrian, vehicle), T = {t}, {h}x{w} cells")
+    paths, sizes = {}, {}
+    for enc in ENCODINGS:
+        paths[enc] = write_dataset(tmp / f"mixed-{enc}.zarr", mixed, encoding=enc)
+        sizes[enc] = store_bytes(paths[enc])
+        sizes[f"ped-{enc}"] = store_bytes(paths[enc].parent / f"{enc}.zarr")
+    names = sorted(set().union(*sizes.values()))
+    cols = [f"ped-{e}" for e in ENCODINGS] + list(ENCODINGS)
+    rows = [(name, *(sizes[c].get(name, 0) / n / 1e6 for c in cols)) for name in names]
+    totals = {c: sum(sizes[c].values()) / n / 1e6 for c in cols}
+    rows.append(("total", *(totals[c] for c in cols)))
+    print("MB per frame:")
+    print(format_table(["array", "pedestrians float32 (v1)", "pedestrians logit16 (v2)",
+                        "two classes float32 (v3)", "two classes logit16 (v3)"], rows,
+                       floatfmt=".4f"))
+    for enc in ENCODINGS:
+        print(f"{enc}: two classes / pedestrians alone {totals[enc] / totals['ped-' + enc]:.2f}x")
+    print(f"two classes, float32 / logit16: {totals['float32'] / totals['logit16']:.2f}x")
+    ds = open_dataset(paths["logit16"])
+    view = ds.for_class("vehicle")
+    ds[0], view[0]  # warm up
+    both, one = [], []
+    for r in range(repeats):
+        for which, sink in ((ds, both), (view, one)) if r % 2 == 0 else ((view, one), (ds, both)):
+            start = time.perf_counter()
+            for i in range(len(which)):
+                which[i]
+            sink.append((time.perf_counter() - start) / len(which))
+    print(f"read per frame, logit16 (median of {repeats}): both classes "
+          f"{np.median(both) * 1e3:.1f} ms, one class's view {np.median(one) * 1e3:.1f} ms, "
+          f"ratio {np.median(both) / np.median(one):.2f}")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--frames", type=int, default=None, help="frames (default 200)")
@@ -221,6 +316,8 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=5, help="repeats of the read timing")
     parser.add_argument("--jitter", action="store_true",
                         help="also evaluate the float32 frames with 1e-4 relative noise")
+    parser.add_argument("--mixed", action="store_true",
+                        help="only the store sizes, of pedestrians and of two classes")
     args = parser.parse_args(argv)
     n = args.frames or (60 if args.quick else 200)
 
@@ -246,6 +343,9 @@ def main(argv=None) -> int:
         print(f"ratio float32 / logit16: {totals['float32'] / totals['logit16']:.2f}x")
 
         precision_table(frames, open_dataset(paths["logit16"]))
+        if args.mixed:
+            mixed_sizes(frames, tmp, args.repeats)
+            return 0
         rt = read_times(paths, args.repeats)
         print(f"\nread per frame (median of {args.repeats}): float32 {rt['float32'] * 1e3:.1f} "
               f"ms, logit16 {rt['logit16'] * 1e3:.1f} ms, ratio logit16 / float32 "
