@@ -27,6 +27,10 @@ width; NaN for disc classes) of every ground-truth object; reading it gives
 written exactly as before for pedestrians; another class and ground-truth boxes are recorded in
 the metadata (``object_classes``, ``box_classes``) and an optional ``gt_boxes`` array.
 
+Stores are written to local folders (a path or a ``file://`` URL) and read from there or, once
+copied as they are to object storage, by any fsspec URL (``open_dataset("s3://bucket/d.zarr")``,
+``"memory://d.zarr"``) with the same checks: :mod:`perception.store.location`.
+
 The layout on disk is described in :mod:`perception.store.layout`. Every array of a store is
 covered by the integrity checks: a missing chunk (which Zarr would read as zeros), a flipped or
 truncated one (caught by its CRC-32C checksum) and a missing or invalid metadata field each

@@ -66,8 +66,11 @@ _OPENED: dict[tuple, object] = {}
 
 
 def _open(path: str, object_class: str | None = None):
-    st = os.stat(path)
-    key = (path, st.st_ino, st.st_mtime_ns)
+    if "://" in path:  # a store opened by URL (object storage): read-only, kept as opened
+        key = (path,)
+    else:
+        st = os.stat(path)
+        key = (path, st.st_ino, st.st_mtime_ns)
     ds = _OPENED.get(key)
     if ds is None:
         from perception.io import open_dataset
@@ -98,7 +101,10 @@ def _store_path(dataset) -> str:
             raise TypeError("dataset must be a Dataset (perception.io.open_dataset) or the path "
                             f"of a store, got {type(dataset).__name__}")
         path = dataset
-    return os.fspath(Path(path).resolve())
+    from perception.store.location import store_location
+
+    where = store_location(path, "dataset")  # a local Path, or a URL kept as it is
+    return os.fspath(where.resolve()) if isinstance(where, Path) else str(where)
 
 
 def map_frames(task: Callable, dataset, frames=None, *, client=None,
@@ -112,10 +118,10 @@ def map_frames(task: Callable, dataset, frames=None, *, client=None,
         ``task(dataset, i) -> result`` for one frame index ``i`` of the whole store. With a client
         it must be picklable (a module-level function or a ``functools.partial`` of one) and its
         result small (statistics, not frame arrays).
-    dataset : perception.io.Dataset or path-like
-        The store. Workers open it again by its path, so the path must be readable from every
-        worker. A view of one class (``Dataset.for_class``) stays that class's view: ``task``
-        receives the whole store's view of that class.
+    dataset : perception.io.Dataset, path-like or URL
+        The store. Workers open it again by its path (or URL, e.g. ``s3://...``), so it must be
+        readable from every worker. A view of one class (``Dataset.for_class``) stays that
+        class's view: ``task`` receives the whole store's view of that class.
     frames : sequence of int, optional
         Positions of the frames in ``dataset`` (all when omitted). ``task`` always receives the
         whole store and the frame's index in it, so a view (``ds[10:20]``) and the store give

@@ -25,6 +25,7 @@ from perception.store.layout import (
     MULTI_CLASS_VERSION,
     READ_VERSIONS,
 )
+from perception.store.location import UrlPath
 
 
 def where(path) -> str:
@@ -169,10 +170,15 @@ def open_array(path: Path, name: str):
     if not (path / name / "zarr.json").is_file():
         raise StoreError(f"{where(path)} lacks the array {name!r}", path=path, array=name)
     try:
-        return zarr.open_array(path / name, mode="r")
+        return zarr.open_array(zarr_target(path / name), mode="r")
     except Exception as exc:  # unreadable JSON, unknown codec, ...
         raise StoreError(f"{where(path)}: the metadata of array {name!r} could not be read "
                          f"({type(exc).__name__}: {exc})", path=path, array=name) from exc
+
+
+def zarr_target(path):
+    """What zarr opens for a store location: a local Path as it is, a URL as its string."""
+    return str(path) if isinstance(path, UrlPath) else path
 
 
 def chunk_file(path: Path, arr, name: str, coords) -> Path:
@@ -205,8 +211,12 @@ def _chunk_grid(arr):
 
 def check_chunks_present(path: Path, arr, name: str) -> None:
     """Raise if a chunk file of the array is missing (it would read as the fill value)."""
-    missing = [coords for coords in itertools.product(*_chunk_grid(arr))
-               if not chunk_file(path, arr, name, coords).is_file()]
+    grid = itertools.product(*_chunk_grid(arr))
+    if isinstance(path, UrlPath):  # one listing instead of a request per chunk
+        present = (path / name).files()
+        missing = [c for c in grid if arr.metadata.encode_chunk_key(tuple(c)) not in present]
+    else:
+        missing = [c for c in grid if not chunk_file(path, arr, name, c).is_file()]
     if not missing:
         return
     first = missing[0][0]

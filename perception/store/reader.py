@@ -18,8 +18,8 @@ from perception.store.layout import (
     PROBABILITY_ARRAYS,
     expected_arrays,
 )
+from perception.store.location import store_location
 from perception.store.replace import recover
-from perception.store.writer import check_path
 
 
 class Dataset:
@@ -52,8 +52,9 @@ class Dataset:
         return _reopen, (str(self._path), self._layer, self._indices.copy())
 
     @property
-    def path(self) -> Path:
-        """Where the store lives."""
+    def path(self):
+        """Where the store lives: a ``pathlib.Path``, or for a store opened by URL a
+        :class:`perception.store.location.UrlPath` (``str()`` gives the URL)."""
         return self._path
 
     @property
@@ -285,7 +286,10 @@ def open_dataset(path) -> Dataset:
 
     Parameters
     ----------
-    path : str or path-like
+    path : str, path-like or URL
+        The store's folder, a ``file://`` URL of it, or the URL of a copy on any file system
+        fsspec knows (``s3://``, ``gs://``, ``memory://``, ...), read with the same checks;
+        see :mod:`perception.store.location`.
 
     Returns
     -------
@@ -295,6 +299,9 @@ def open_dataset(path) -> Dataset:
     ------
     TypeError
         If ``path`` is not a str or path-like.
+    ValueError
+        If ``path`` is a URL whose protocol fsspec cannot open (unknown, or its package
+        missing).
     StoreError
         A ``ValueError``: if ``path`` is not a dataset store, has a format version other than
         1, 2 and 3 (the message says to upgrade the library), was not completely written, has a
@@ -304,13 +311,14 @@ def open_dataset(path) -> Dataset:
     """
     import zarr
 
-    path = check_path(path)
-    recover(path)
+    path = store_location(path)
+    if isinstance(path, Path):  # an object store has no interrupted renames to undo
+        recover(path)
     where = ig.where(path)
     if not (path / "zarr.json").is_file():
         raise StoreError(f"{where} is not a Zarr store (no zarr.json)", path=path)
     try:
-        root = zarr.open_group(path, mode="r")
+        root = zarr.open_group(ig.zarr_target(path), mode="r")
         attrs = dict(root.attrs)
     except Exception as exc:
         raise StoreError(f"{where} could not be opened ({type(exc).__name__}: {exc})",

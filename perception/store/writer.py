@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -28,17 +27,16 @@ from perception.store.layout import (
     WRITE_BATCH,
     compressors,
 )
+from perception.store.location import local_path
 from perception.store.replace import Partial
 
 
 def check_path(path, name: str = "path") -> Path:
-    """``path`` as a Path; TypeError unless it is a str or path-like."""
-    if not isinstance(path, str | os.PathLike):
-        raise TypeError(f"{name} must be a str or path-like, got {type(path).__name__}")
-    path = Path(path)
-    if not path.name or path.name in (".", ".."):
-        raise ValueError(f"{name} {str(path)!r} does not name a store directory")
-    return path
+    """``path`` as a local Path (a ``file://`` URL too); TypeError unless a str or path-like.
+
+    Other URLs are refused with ``ValueError``: see :mod:`perception.store.location`.
+    """
+    return local_path(path, name)
 
 
 def _check_metadata(metadata) -> dict:

@@ -718,3 +718,81 @@ def test_write_model_outputs_wrong_types_raise_type_error(tmp_path, change, name
 def test_split_by_sequence_wrong_types(dataset):
     with pytest.raises(TypeError, match="dataset"):
         split_by_sequence(dataset, (0.5, 0.5))
+
+
+# ---- stores addressed by URL -----------------------------------------------------------------
+@pytest.fixture
+def memory_fs():
+    fsspec = pytest.importorskip("fsspec")
+    fs = fsspec.filesystem("memory")
+    made = []
+
+    def upload(local, name):
+        fs.put(str(local), f"/{name}", recursive=True)
+        made.append(f"/{name}")
+        return f"memory://{name}"
+
+    yield fs, upload
+    for key in made:
+        if fs.exists(key):
+            fs.rm(key, recursive=True)
+
+
+def test_file_urls_read_and_write_like_paths(tmp_path, frames):
+    url = "file://" + str(tmp_path / "u.zarr")
+    path = write_dataset(url, frames[:3])
+    assert path == tmp_path / "u.zarr"
+    ds = open_dataset(url)
+    assert ds.path == path
+    for a, b in zip(ds, frames[:3]):
+        assert_same_frame(a, b)
+    with pytest.raises(ValueError, match="file:// URL must name a local path"):
+        open_dataset("file://elsewhere/u.zarr")
+
+
+def test_a_store_copied_to_object_storage_opens_by_url_with_every_check(tmp_path, frames,
+                                                                        memory_fs):
+    import pickle
+
+    from perception.parallel import map_frames
+
+    fs, upload = memory_fs
+    local = write_dataset(tmp_path / "d.zarr", frames)
+    url = upload(local, "copy-a.zarr")
+    ds = open_dataset(url)
+    assert str(ds.path) == url and ds.verify() == len(frames)
+    for a, b in zip(ds, frames):
+        assert_same_frame(a, b)
+    back = pickle.loads(pickle.dumps(ds[2:5]))
+    assert str(back.path) == url and back.indices.tolist() == [2, 3, 4]
+    assert map_frames(_speed, ds) == [f.ego_speed for f in frames]
+    # Damage in the object store: a missing chunk found on opening, a flipped one when read.
+    url_b = upload(local, "copy-b.zarr")
+    fs.rm(f"/copy-b.zarr/gt_occupancy/c/{DAMAGED_FRAME}/0/0/0")
+    with pytest.raises(StoreError, match=rf"'gt_occupancy' is missing .*: {DAMAGED_FRAME} "):
+        open_dataset(url_b)
+    url_c = upload(local, "copy-c.zarr")
+    key = f"/copy-c.zarr/probs/c/{DAMAGED_FRAME}/0/0/0"
+    data = bytearray(fs.cat_file(key))
+    data[len(data) // 2] ^= 0xFF
+    fs.pipe_file(key, bytes(data))
+    damaged = open_dataset(url_c)
+    assert_same_frame(damaged[0], frames[0])
+    with pytest.raises(StoreError, match=rf"'probs', frame {DAMAGED_FRAME}") as info:
+        damaged[DAMAGED_FRAME]
+    assert info.value.path == url_c
+
+
+def _speed(dataset, i):
+    return dataset[i].ego_speed
+
+
+def test_urls_that_cannot_be_used_are_errors_naming_the_path(tmp_path, frames, memory_fs):
+    with pytest.raises(ValueError, match="path 'memory://new.zarr': stores are written to "
+                                         "local folders"):
+        write_dataset("memory://new.zarr", frames)
+    with pytest.raises(ValueError, match="path 'nosuch://x.zarr': its protocol"):
+        open_dataset("nosuch://x.zarr")
+    with pytest.raises(StoreError, match="not a Zarr store"):
+        open_dataset("memory://absent.zarr")
+    assert not memory_fs[0].exists("/new.zarr")

@@ -459,3 +459,18 @@ def test_a_multi_class_store_converts_to_the_other_encoding_by_rewriting(tmp_pat
     assert new.classes == old.classes and new.metadata["format_version"] == 3
     for a, b in zip(new, frames):
         assert_same(a, b, "logit16")  # logit16 of the exact float32 values
+
+
+def test_a_multi_class_store_opens_by_url(tmp_path):
+    fsspec = pytest.importorskip("fsspec")
+    fs = fsspec.filesystem("memory")
+    frames = mixed_frames(n=3)
+    fs.put(str(write_dataset(tmp_path / "m.zarr", frames)), "/mixed-url.zarr", recursive=True)
+    try:
+        ds = open_dataset("memory://mixed-url.zarr")
+        assert ds.classes == ("pedestrian", "vehicle") and ds.verify() == 3
+        view = pickle.loads(pickle.dumps(ds.for_class("vehicle")))
+        for a, f in zip(view, frames, strict=True):
+            assert_same_layer(a, f.for_class("vehicle"), "logit16")
+    finally:
+        fs.rm("/mixed-url.zarr", recursive=True)
