@@ -474,3 +474,51 @@ def test_a_multi_class_store_opens_by_url(tmp_path):
             assert_same_layer(a, f.for_class("vehicle"), "logit16")
     finally:
         fs.rm("/mixed-url.zarr", recursive=True)
+
+
+# Every array of a version-3 store (all optional ones present): chunked by frame or not.
+V3_ARRAYS = {"probs": True, "gt_occupancy": True, "centres": True, "gt_offsets": False,
+             "gt_centres": False, "gt_radii": False, "gt_ids": False, "gt_boxes": False,
+             "gt_class": False, "ego_speed": False, "sequence": False, "ego_poses": False}
+
+
+def _damage(chunk, kind):
+    data = chunk.read_bytes()
+    if kind == "delete":
+        chunk.unlink()
+    elif kind == "flip":
+        chunk.write_bytes(data[:len(data) // 2] + bytes([data[len(data) // 2] ^ 0xFF])
+                          + data[len(data) // 2 + 1:])
+    else:
+        chunk.write_bytes(data[:len(data) - 3])
+
+
+def test_the_damage_fixture_has_every_version_3_array(tmp_path):
+    path = write_dataset(tmp_path / "m.zarr", mixed_frames(n=4))
+    assert sorted(zarr.open_group(path, mode="r").array_keys()) == sorted(V3_ARRAYS)
+
+
+@pytest.mark.parametrize("kind", ["delete", "flip", "truncate"])
+@pytest.mark.parametrize("name", list(V3_ARRAYS))
+def test_damage_to_any_version_3_array_is_a_store_error_naming_it(tmp_path, name, kind):
+    frames = mixed_frames(n=4)
+    path = write_dataset(tmp_path / "m.zarr", frames)
+    if V3_ARRAYS[name]:
+        chunk = path / name / "c" / "2" / "1" / "0" / "0" / "0"  # frame 2, vehicle
+    else:
+        chunk = sorted(p for p in (path / name / "c").rglob("*") if p.is_file())[0]
+    _damage(chunk, kind)
+    if V3_ARRAYS[name] and kind != "delete":
+        ds = open_dataset(path)  # found when the frame's vehicle layer is read
+        assert_same(ds[1], frames[1], "logit16")
+        assert_same_layer(ds.for_class("pedestrian")[2], frames[2].for_class("pedestrian"),
+                          "logit16")
+        with pytest.raises(StoreError) as info:
+            ds[2]
+    else:
+        with pytest.raises(StoreError) as info:
+            open_dataset(path)
+    err = info.value
+    assert str(path) in str(err) and repr(name) in str(err) and err.array == name, str(err)
+    if V3_ARRAYS[name]:
+        assert err.frame == 2 and "2" in str(err)
