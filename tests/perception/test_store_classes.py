@@ -522,3 +522,21 @@ def test_damage_to_any_version_3_array_is_a_store_error_naming_it(tmp_path, name
     assert str(path) in str(err) and repr(name) in str(err) and err.array == name, str(err)
     if V3_ARRAYS[name]:
         assert err.frame == 2 and "2" in str(err)
+
+
+@pytest.mark.slow  # a local cluster's start: about 50 s on a loaded 2-core machine
+def test_a_class_view_stays_one_class_on_dask_workers(tmp_path):
+    # Workers open the store again by path: the class travels with it (Dataset.object_class).
+    pytest.importorskip("distributed")
+    from perception.parallel import dask_client
+
+    frames = mixed_frames(n=5)
+    ds = open_dataset(write_dataset(tmp_path / "m.zarr", frames))
+    with dask_client(workers=1) as client:
+        for name in ds.classes:
+            serial = map_frames(_layer_sum, ds.for_class(name))
+            assert [c for c, _ in serial] == [name] * 5
+            assert map_frames(_layer_sum, ds.for_class(name), client=client,
+                              chunk_size=2) == serial
+            assert map_frames(_layer_sum, ds.for_class(name)[1:4], client=client,
+                              chunk_size=1) == serial[1:4]
