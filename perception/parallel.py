@@ -65,21 +65,26 @@ def chunk_frames(frames: Sequence[int], chunk_size: int | None) -> list[np.ndarr
 _OPENED: dict[tuple, object] = {}
 
 
-def _open(path: str):
-    st = os.stat(path)
-    key = (path, st.st_ino, st.st_mtime_ns)
+def _open(path: str, object_class: str | None = None):
+    if "://" in path:  # a store opened by URL (object storage): read-only, kept as opened
+        key = (path,)
+    else:
+        st = os.stat(path)
+        key = (path, st.st_ino, st.st_mtime_ns)
     ds = _OPENED.get(key)
     if ds is None:
         from perception.io import open_dataset
 
         _OPENED.clear()
         ds = _OPENED[key] = open_dataset(path)
-    return ds
+    # A view of one class of a multi-class store travels as its class (Dataset.object_class).
+    return ds if object_class is None else ds.for_class(object_class)
 
 
-def _run_chunk(task: Callable, path: str, chunk: np.ndarray) -> list:
+def _run_chunk(task: Callable, path: str, chunk: np.ndarray,
+               object_class: str | None = None) -> list:
     """Run ``task(dataset, i)`` for each frame ``i`` of ``chunk`` (the body of one Dask task)."""
-    dataset = _open(path)
+    dataset = _open(path, object_class)
     out = []
     for i in chunk:
         try:
@@ -96,7 +101,10 @@ def _store_path(dataset) -> str:
             raise TypeError("dataset must be a Dataset (perception.io.open_dataset) or the path "
                             f"of a store, got {type(dataset).__name__}")
         path = dataset
-    return os.fspath(Path(path).resolve())
+    from perception.store.location import store_location
+
+    where = store_location(path, "dataset")  # a local Path, or a URL kept as it is
+    return os.fspath(where.resolve()) if isinstance(where, Path) else str(where)
 
 
 def map_frames(task: Callable, dataset, frames=None, *, client=None,
@@ -110,9 +118,10 @@ def map_frames(task: Callable, dataset, frames=None, *, client=None,
         ``task(dataset, i) -> result`` for one frame index ``i`` of the whole store. With a client
         it must be picklable (a module-level function or a ``functools.partial`` of one) and its
         result small (statistics, not frame arrays).
-    dataset : perception.io.Dataset or path-like
-        The store. Workers open it again by its path, so the path must be readable from every
-        worker.
+    dataset : perception.io.Dataset, path-like or URL
+        The store. Workers open it again by its path (or URL, e.g. ``s3://...``), so it must be
+        readable from every worker. A view of one class (``Dataset.for_class``) stays that
+        class's view: ``task`` receives the whole store's view of that class.
     frames : sequence of int, optional
         Positions of the frames in ``dataset`` (all when omitted). ``task`` always receives the
         whole store and the frame's index in it, so a view (``ds[10:20]``) and the store give
@@ -144,11 +153,12 @@ def map_frames(task: Callable, dataset, frames=None, *, client=None,
     path = _store_path(dataset)
     if not hasattr(dataset, "indices"):
         dataset = _open(path)
+    object_class = getattr(dataset, "object_class", None)
     store_frames = dataset.indices[frame_indices(frames, len(dataset))]
     if client is None:
         # In-process: a view whose frames are the store's first ones indexes like the store.
         whole = np.array_equal(dataset.indices, np.arange(len(dataset)))
-        store = dataset if whole else _open(path)
+        store = dataset if whole else _open(path, object_class)
         return [_serial_one(task, store, int(i))
                 for i in tqdm(store_frames, desc=desc, disable=not show)]
 
@@ -157,7 +167,8 @@ def map_frames(task: Callable, dataset, frames=None, *, client=None,
         n_workers = max(len(client.scheduler_info().get("workers", {})), 1)
         chunk_size = max(1, -(-frames.size // (4 * n_workers)))
     chunks = chunk_frames(frames, chunk_size)
-    return _gather_in_order(client, task, path, chunks, show, desc, frames.size)
+    return _gather_in_order(client, task, (path, object_class), chunks, show, desc,
+                            frames.size)
 
 
 def _serial_one(task, dataset, i):
@@ -167,13 +178,15 @@ def _serial_one(task, dataset, i):
         raise FrameTaskError(i, f"{type(exc).__name__}: {exc}") from exc
 
 
-def _gather_in_order(client, task, path, chunks, show, desc, n_frames) -> list:
+def _gather_in_order(client, task, store, chunks, show, desc, n_frames) -> list:
     from distributed import as_completed
     from tqdm.auto import tqdm
 
     # pure=False: identical chunks of two runs must not be served from the scheduler's memory of
     # an earlier run with a different task body.
-    futures = [client.submit(_run_chunk, task, path, chunk, pure=False, retries=0)
+    path, object_class = store
+    futures = [client.submit(_run_chunk, task, path, chunk, object_class, pure=False,
+                             retries=0)
                for chunk in chunks]
     position = {f.key: k for k, f in enumerate(futures)}
     results: list = [None] * len(futures)

@@ -21,6 +21,7 @@ from perception.io import (
     write_model_outputs,
 )
 from perception.store.encoding import relative_error_bound
+from perception.store.layout import READ_VERSIONS
 
 T, H, W = 3, 12, 16
 
@@ -125,6 +126,22 @@ def test_frame_rejects_bad_input_naming_the_argument(change, name):
     base.update(change)
     with pytest.raises(ValueError, match=name):
         Frame(**base)
+
+
+@pytest.mark.parametrize("resolution, origin", [
+    (1e-200, (5.5, 7.5)), (1e300, (5.5, 7.5)), (1.0, (1e200, 0.0)), (0.5, (1.0, np.nan)),
+    (-0.5, (5.5, 7.5)), (0.5, (1.0, 2.0, 3.0)),
+])
+def test_frame_refuses_the_geometry_a_grid_refuses_with_the_same_message(resolution, origin):
+    # One home for the geometry checks: a Frame whose grid() would fail is refused when built.
+    probs = np.zeros((T, H, W))
+    with pytest.raises(ValueError) as grid_error:
+        BEVGrid(probs, resolution, origin)
+    with pytest.raises(ValueError) as frame_error:
+        Frame(probs, np.zeros((T, H, W), bool), [np.zeros((0, 2))] * T, "s", 1.0,
+              resolution=resolution, origin=origin)
+    assert str(frame_error.value) == str(grid_error.value)
+    assert "resolution" in str(frame_error.value) or "origin" in str(frame_error.value)
 
 
 @pytest.mark.parametrize("change, name", [
@@ -283,7 +300,7 @@ def _set_attr(path, key, value):
 
 
 @pytest.mark.parametrize("damage, message", [
-    (lambda p: _set_attr(p, "format_version", FORMAT_VERSION + 1), "format version"),
+    (lambda p: _set_attr(p, "format_version", max(READ_VERSIONS) + 1), "format version"),
     (lambda p: _set_attr(p, "format", "something-else"), "not a calperun-dataset"),
     (lambda p: _set_attr(p, "complete", None), "incomplete"),
     (lambda p: (p / "zarr.json").unlink(), "not a Zarr store"),
@@ -701,3 +718,81 @@ def test_write_model_outputs_wrong_types_raise_type_error(tmp_path, change, name
 def test_split_by_sequence_wrong_types(dataset):
     with pytest.raises(TypeError, match="dataset"):
         split_by_sequence(dataset, (0.5, 0.5))
+
+
+# ---- stores addressed by URL -----------------------------------------------------------------
+@pytest.fixture
+def memory_fs():
+    fsspec = pytest.importorskip("fsspec")
+    fs = fsspec.filesystem("memory")
+    made = []
+
+    def upload(local, name):
+        fs.put(str(local), f"/{name}", recursive=True)
+        made.append(f"/{name}")
+        return f"memory://{name}"
+
+    yield fs, upload
+    for key in made:
+        if fs.exists(key):
+            fs.rm(key, recursive=True)
+
+
+def test_file_urls_read_and_write_like_paths(tmp_path, frames):
+    url = "file://" + str(tmp_path / "u.zarr")
+    path = write_dataset(url, frames[:3])
+    assert path == tmp_path / "u.zarr"
+    ds = open_dataset(url)
+    assert ds.path == path
+    for a, b in zip(ds, frames[:3]):
+        assert_same_frame(a, b)
+    with pytest.raises(ValueError, match="file:// URL must name a local path"):
+        open_dataset("file://elsewhere/u.zarr")
+
+
+def test_a_store_copied_to_object_storage_opens_by_url_with_every_check(tmp_path, frames,
+                                                                        memory_fs):
+    import pickle
+
+    from perception.parallel import map_frames
+
+    fs, upload = memory_fs
+    local = write_dataset(tmp_path / "d.zarr", frames)
+    url = upload(local, "copy-a.zarr")
+    ds = open_dataset(url)
+    assert str(ds.path) == url and ds.verify() == len(frames)
+    for a, b in zip(ds, frames):
+        assert_same_frame(a, b)
+    back = pickle.loads(pickle.dumps(ds[2:5]))
+    assert str(back.path) == url and back.indices.tolist() == [2, 3, 4]
+    assert map_frames(_speed, ds) == [f.ego_speed for f in frames]
+    # Damage in the object store: a missing chunk found on opening, a flipped one when read.
+    url_b = upload(local, "copy-b.zarr")
+    fs.rm(f"/copy-b.zarr/gt_occupancy/c/{DAMAGED_FRAME}/0/0/0")
+    with pytest.raises(StoreError, match=rf"'gt_occupancy' is missing .*: {DAMAGED_FRAME} "):
+        open_dataset(url_b)
+    url_c = upload(local, "copy-c.zarr")
+    key = f"/copy-c.zarr/probs/c/{DAMAGED_FRAME}/0/0/0"
+    data = bytearray(fs.cat_file(key))
+    data[len(data) // 2] ^= 0xFF
+    fs.pipe_file(key, bytes(data))
+    damaged = open_dataset(url_c)
+    assert_same_frame(damaged[0], frames[0])
+    with pytest.raises(StoreError, match=rf"'probs', frame {DAMAGED_FRAME}") as info:
+        damaged[DAMAGED_FRAME]
+    assert info.value.path == url_c
+
+
+def _speed(dataset, i):
+    return dataset[i].ego_speed
+
+
+def test_urls_that_cannot_be_used_are_errors_naming_the_path(tmp_path, frames, memory_fs):
+    with pytest.raises(ValueError, match="path 'memory://new.zarr': stores are written to "
+                                         "local folders"):
+        write_dataset("memory://new.zarr", frames)
+    with pytest.raises(ValueError, match="path 'nosuch://x.zarr': its protocol"):
+        open_dataset("nosuch://x.zarr")
+    with pytest.raises(StoreError, match="not a Zarr store"):
+        open_dataset("memory://absent.zarr")
+    assert not memory_fs[0].exists("/new.zarr")
