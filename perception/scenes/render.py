@@ -168,3 +168,138 @@ def render_gaussian_intensity(means, covs, masses, shape=(200, 200), resolution:
         vals = density * masses[sel, None, None]
         out += np.bincount(idx[ok], weights=vals[ok], minlength=size)
     return out.reshape(shape)
+
+
+def box_patches(means_rc, headings, lengths, widths, blur, shape, t: int = 0, *,
+                n_sd: float = 4.0):
+    """Oriented boxes blurred by isotropic Gaussians, on square patches around their centres.
+
+    A ``length`` x ``width`` box convolved with an isotropic Gaussian of standard deviation
+    ``blur`` is separable in the box's own axes: at offset (u, v) from its centre along and
+    across its long axis the value is ``[Φ((l/2 - u)/σ) - Φ((-l/2 - u)/σ)] ·
+    [Φ((w/2 - v)/σ) - Φ((-w/2 - v)/σ)]``, in [0, 1] (1 deep inside a box much larger than its
+    blur). All lengths are in cells; a heading is the angle in the metric (x, y) frame, which
+    is the (row, col) frame turned by π, so the box looks the same in both.
+
+    Parameters
+    ----------
+    means_rc : ndarray (K, 2)
+        Fractional (row, col) of the box centres.
+    headings : ndarray (K,)
+        Long-axis directions, radians (metric frame).
+    lengths, widths : ndarray (K,)
+        Box sides, cells (> 0).
+    blur : ndarray (K,)
+        Gaussian standard deviation, cells (> 0).
+    shape : tuple of int
+        Grid shape (H, W).
+    t : int, default=0
+        Timestep; flat indices address a (T, H, W) array at ``t``.
+    n_sd : float, default=4.0
+        The patch reaches ``n_sd`` blur deviations beyond the box's corners.
+
+    Yields
+    ------
+    sel : ndarray of int (n,)
+        Which boxes this group holds.
+    idx : ndarray of int (n, P, P)
+        Flat index of each patch cell, -1 where off the grid.
+    coverage : ndarray (n, P, P)
+        The blurred box at the cell centres.
+    """
+    from scipy.special import ndtr
+
+    h, w = shape
+    means_rc = np.asarray(means_rc, dtype=float).reshape(-1, 2)
+    if len(means_rc) == 0:
+        return
+    headings = np.broadcast_to(np.asarray(headings, dtype=float), len(means_rc))
+    lengths = np.broadcast_to(np.asarray(lengths, dtype=float), len(means_rc))
+    widths = np.broadcast_to(np.asarray(widths, dtype=float), len(means_rc))
+    blur = np.broadcast_to(np.asarray(blur, dtype=float), len(means_rc))
+    reach = 0.5 * np.hypot(lengths, widths) + n_sd * blur
+    buckets = np.array(PATCH_HALF_SIZES)
+    halves = np.ceil(reach)
+    pos = np.minimum(np.searchsorted(buckets, halves), len(buckets) - 1)
+    halves = np.maximum(buckets[pos], halves).astype(np.int64)
+    for half in np.unique(halves):
+        sel = np.flatnonzero(halves == half)
+        rc = means_rc[sel]
+        off = np.arange(-half, half + 1)
+        base = np.rint(rc).astype(np.int64)
+        rows = base[:, 0, None] + off
+        cols = base[:, 1, None] + off
+        dr = (rows - rc[:, 0, None])[:, :, None]
+        dc = (cols - rc[:, 1, None])[:, None, :]
+        c = np.cos(headings[sel])[:, None, None]
+        s = np.sin(headings[sel])[:, None, None]
+        u = dr * c + dc * s
+        v = -dr * s + dc * c
+        sd = blur[sel][:, None, None]
+        hl = 0.5 * lengths[sel][:, None, None]
+        hw = 0.5 * widths[sel][:, None, None]
+        cover = ((ndtr((hl - u) / sd) - ndtr((-hl - u) / sd))
+                 * (ndtr((hw - v) / sd) - ndtr((-hw - v) / sd)))
+        inside = (((rows >= 0) & (rows < h))[:, :, None]
+                  & ((cols >= 0) & (cols < w))[:, None, :])
+        idx = np.where(inside, t * h * w + rows[:, :, None] * w + cols[:, None, :], -1)
+        yield sel, idx, cover
+
+
+def render_boxes(centres, headings, lengths, widths, peaks, blur, shape=(200, 200),
+                 resolution: float = 0.5, origin=(99.5, 99.5)) -> np.ndarray:
+    """Blurred oriented boxes as a probability grid, overlapping boxes as independent sources.
+
+    Box k occupies each cell with probability ``peaks[k] * coverage_k`` (the blurred box of
+    :func:`box_patches`), and the cell's probability is ``1 - Π_k (1 - peaks[k] coverage_k)``,
+    in [0, 1] without clipping.
+
+    Parameters
+    ----------
+    centres : array_like (K, 2)
+        Box centres in ego metres.
+    headings : array_like (K,)
+        Long-axis directions, radians from the x axis towards y.
+    lengths, widths : array_like (K,)
+        Sides, metres (> 0).
+    peaks : array_like (K,)
+        Probability deep inside each box, in [0, 1).
+    blur : float
+        Standard deviation of the blur, metres (> 0).
+    shape, resolution, origin :
+        Grid geometry (see :class:`perception.BEVGrid`).
+
+    Returns
+    -------
+    ndarray of shape ``shape``
+
+    Raises
+    ------
+    ValueError
+        On non-finite values, mismatched lengths, non-positive sides or blur, or a peak
+        outside [0, 1).
+    """
+    from perception.validation import positive
+
+    centres = finite_array(centres, "centres").reshape(-1, 2)
+    headings = finite_array(headings, "headings").reshape(-1)
+    lengths = finite_array(lengths, "lengths").reshape(-1)
+    widths = finite_array(widths, "widths").reshape(-1)
+    peaks = finite_array(peaks, "peaks").reshape(-1)
+    if not len(centres) == len(headings) == len(lengths) == len(widths) == len(peaks):
+        raise ValueError("centres, headings, lengths, widths and peaks must have the same length")
+    for name, arr in (("lengths", lengths), ("widths", widths)):
+        if np.any(arr <= 0):
+            raise ValueError(f"{name} must be > 0")
+    if np.any(peaks < 0) or np.any(peaks >= 1):
+        raise ValueError("peaks must lie in [0, 1)")
+    blur = positive(blur, "blur")
+    grid = BEVGrid(np.zeros((1, *shape)), resolution, origin)
+    size = shape[0] * shape[1]
+    log_free = np.zeros(size)
+    for sel, idx, cover in box_patches(grid.to_cell(centres), headings, lengths / resolution,
+                                       widths / resolution, blur / resolution, shape):
+        ok = idx >= 0
+        log_free += np.bincount(idx[ok], weights=np.log1p(-(cover * peaks[sel, None, None])[ok]),
+                                minlength=size)
+    return -np.expm1(log_free).reshape(shape)

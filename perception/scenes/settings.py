@@ -12,7 +12,7 @@ import json
 import math
 from dataclasses import dataclass, field, fields
 
-from perception.validation import positive
+from perception.validation import integer, positive
 
 Pair = tuple[float, float]
 
@@ -22,6 +22,225 @@ KNOWN_SCENES = ("biwi_eth", "biwi_hotel", "crowds_zara01", "crowds_zara02", "stu
 #: students001 is a campus crowd (about 50 people at once, ten times the other scenes); drawn
 #: less often so that it does not dominate every frame.
 DEFAULT_SCENE_WEIGHTS = {"students001": 0.2}
+
+#: Integer fields of :class:`VehicleSettings` and their largest values.
+_VEHICLE_INTS = {"same_direction_lanes": 8, "oncoming_lanes": 8, "parked_sides": 2,
+                 "crossing_vehicles": 10}
+
+
+@dataclass(frozen=True)
+class VehicleSettings:
+    """Vehicles of :mod:`perception.scenes.vehicles`: lanes, motion and the model's errors.
+
+    Distances in metres, speeds in m/s, angles in radians; ``q(d) = base + growth * d`` with
+    ``d`` the distance from the ego, as in :class:`SimulatorSettings`.
+
+    **Road layout** (the ego drives in its own lane at lateral offset 0)
+
+    lane_width : float
+        Distance between lane centres.
+    same_direction_lanes : int
+        Lanes of traffic in the ego's direction, to its right (offsets -1, -2, ... lane widths).
+    oncoming_lanes : int
+        Lanes of oncoming traffic, to its left (offsets +1, +2, ... lane widths).
+    moving_speed : (float, float)
+        Speed of each moving lane (every car of a lane drives at it), drawn uniformly; also
+        ``crossing_speed`` for the crossing streets.
+    moving_spacing : (float, float)
+        Centre-to-centre gap between consecutive cars of a lane (and of a crossing platoon).
+    lane_jitter : float
+        Standard deviation of a car's constant sideways offset from its lane centre (and a
+        parked car's from its kerb line).
+    parked_sides : int
+        0: no parked cars; 1: along the right kerb (beyond the same-direction lanes); 2: along
+        both kerbs (the left one beyond the oncoming lanes, cars facing the oncoming way).
+    parked_spacing : (float, float)
+        Centre-to-centre gap between parked cars (at least the longest car).
+    parked_offset : float
+        Parked car centre beyond the outer edge of the outermost lane.
+    parked_heading_sd : float
+        Standard deviation of a parked car's heading about the kerb's direction.
+    crossing_spacing : (float, float)
+        Gap along the road between crossing streets.
+    crossing_vehicles : int
+        Largest platoon per crossing street (1 to this many cars, uniformly).
+    crossing_speed : (float, float)
+        Speed of a crossing platoon.
+    crossing_lead : (float, float)
+        Seconds before the ego reaches a crossing street that its first car crosses the ego's
+        path (so it passes ahead of the ego).
+    crossing_clearance : float
+        No parked car within this distance along the road of a crossing street.
+    length, width : (float, float)
+        Box sides of each car, drawn uniformly (4.2-4.8 m by 1.8-2.0 m).
+
+    **Detection**
+
+    detect_probability, detect_range, detect_falloff : float
+        ``p_det(d) = detect_probability / (1 + exp((d - detect_range) / detect_falloff))``
+        for an unoccluded car at distance d (cars are seen farther than pedestrians).
+    occlusion_factor : float
+        Detection probability is multiplied by ``1 - occlusion_factor`` per nearer car whose
+        angular shadow (as wide as the car) covers this one.
+    detection_persistence : float
+        Correlation (0..1) of a car's detection between frames of one sequence.
+
+    **The rendered box** (a detected car: its box, blurred, at a displaced centre)
+
+    confidence_near, confidence_far : float
+        Median probability deep inside a detected car's box at 0 m and at 50 m (linear in
+        between), in (0, 1).
+    confidence_spread : float
+        Standard deviation of that probability on the logit scale.
+    blur_sd, blur_growth : float
+        Standard deviation of the isotropic blur of the box (the model's own spread).
+    heading_error_sd, heading_error_growth : float
+        Standard deviation of the rendered box's heading error.
+    size_error_sd : float
+        Standard deviation of the rendered box's length and width errors.
+
+    **Location error** (larger along the car's heading than across it)
+
+    along_error_sd, along_error_growth : float
+        Standard deviation of the centre error along the car's heading.
+    across_error_sd, across_error_growth : float
+        Standard deviation of the centre error across it.
+    outlier_probability, outlier_scale : float
+        Share of cars whose error is ``outlier_scale`` times larger.
+
+    **False positives, missed cars**
+
+    false_positive_rate : float
+        Expected number of false-positive car boxes per frame (anywhere within 50 m, random
+        heading, standing still).
+    fp_confidence : float
+        Median probability inside a false positive's box, in (0, 1).
+    missed_peak : (float, float)
+        Peak of the faint box left by a missed car, log-uniform in this range.
+    missed_spread_scale : float
+        A missed car's faint box is blurred this much more than a detected one.
+
+    **Future timesteps**
+
+    velocity_error_sd : float
+        Error of the velocity the model extrapolates a car with, per axis.
+    spread_growth : float
+        Added blur per future timestep (in quadrature).
+    confidence_decay : float
+        Box probability factor per future timestep.
+    """
+
+    # road layout
+    lane_width: float = 3.5
+    same_direction_lanes: int = 1
+    oncoming_lanes: int = 1
+    moving_speed: Pair = (5.0, 15.0)
+    moving_spacing: Pair = (25.0, 70.0)
+    lane_jitter: float = 0.15
+    parked_sides: int = 1
+    parked_spacing: Pair = (5.5, 20.0)
+    parked_offset: float = 1.2
+    parked_heading_sd: float = 0.04
+    crossing_spacing: Pair = (120.0, 300.0)
+    crossing_vehicles: int = 2
+    crossing_speed: Pair = (5.0, 12.0)
+    crossing_lead: Pair = (1.0, 5.0)
+    crossing_clearance: float = 8.0
+    length: Pair = (4.2, 4.8)
+    width: Pair = (1.8, 2.0)
+    # detection
+    detect_probability: float = 0.98
+    detect_range: float = 45.0
+    detect_falloff: float = 6.0
+    occlusion_factor: float = 0.4
+    detection_persistence: float = 0.7
+    # rendered box
+    confidence_near: float = 0.97
+    confidence_far: float = 0.85
+    confidence_spread: float = 0.6
+    blur_sd: float = 0.35
+    blur_growth: float = 0.006
+    heading_error_sd: float = 0.03
+    heading_error_growth: float = 0.001
+    size_error_sd: float = 0.12
+    # location error
+    along_error_sd: float = 0.25
+    along_error_growth: float = 0.015
+    across_error_sd: float = 0.08
+    across_error_growth: float = 0.004
+    outlier_probability: float = 0.03
+    outlier_scale: float = 3.0
+    # false positives, missed cars
+    false_positive_rate: float = 0.3
+    fp_confidence: float = 0.5
+    missed_peak: Pair = (1e-3, 0.05)
+    missed_spread_scale: float = 1.5
+    # future
+    velocity_error_sd: float = 0.6
+    spread_growth: float = 0.3
+    confidence_decay: float = 0.92
+
+    def __post_init__(self):
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name in _VEHICLE_INTS:
+                minimum = 1 if f.name == "crossing_vehicles" else 0
+                object.__setattr__(self, f.name, integer(value, f.name, minimum=minimum,
+                                                         maximum=_VEHICLE_INTS[f.name]))
+            elif isinstance(f.default, tuple):
+                object.__setattr__(self, f.name, SimulatorSettings._check_pair(f.name, value))
+            else:
+                object.__setattr__(self, f.name, positive(value, f.name, allow_zero=True))
+        for name in ("detect_probability", "occlusion_factor", "detection_persistence",
+                     "outlier_probability"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must lie in [0, 1], got {getattr(self, name)}")
+        for name in ("confidence_near", "confidence_far", "fp_confidence"):
+            if not 0.0 < getattr(self, name) < 1.0:
+                raise ValueError(f"{name} must lie in (0, 1), got {getattr(self, name)}")
+        if not 0.0 < self.confidence_decay <= 1.0:
+            raise ValueError(f"confidence_decay must lie in (0, 1], got {self.confidence_decay}")
+        lo, hi = self.missed_peak
+        if not 0.0 < lo <= hi < 1.0:
+            raise ValueError(f"missed_peak must satisfy 0 < low <= high < 1, got {(lo, hi)}")
+        for name in ("lane_width", "detect_range", "detect_falloff", "blur_sd",
+                     "missed_spread_scale", "outlier_scale"):
+            positive(getattr(self, name), name)
+        for name in ("moving_spacing", "crossing_spacing", "length", "width"):
+            if getattr(self, name)[0] <= 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.parked_spacing[0] < self.length[1]:
+            raise ValueError(f"parked_spacing must start at or above the longest car "
+                             f"({self.length[1]} m), got {self.parked_spacing}")
+
+    def replace(self, **changes) -> VehicleSettings:
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        """Plain JSON-compatible dict of every field (tuples become lists)."""
+        return json.loads(json.dumps({f.name: list(v) if isinstance(v, tuple) else v
+                                      for f in fields(self) for v in [getattr(self, f.name)]}))
+
+    @classmethod
+    def from_dict(cls, data: dict) -> VehicleSettings:
+        """Settings from :meth:`to_dict` output.
+
+        Raises
+        ------
+        TypeError
+            If ``data`` is not a dict.
+        ValueError
+            On an unknown key or an invalid value.
+        """
+        if not isinstance(data, dict):
+            raise TypeError(f"vehicles must be a dict, got {type(data).__name__}")
+        known = {f.name: f for f in fields(cls)}
+        unknown = sorted(set(data) - set(known))
+        if unknown:
+            raise ValueError(f"vehicles has unknown settings {unknown}")
+        return cls(**{k: tuple(v) if isinstance(known[k].default, tuple)
+                      and isinstance(v, list) else v for k, v in data.items()})
 
 
 @dataclass(frozen=True)
@@ -159,6 +378,16 @@ class SimulatorSettings:
         Also produce a centre heatmap (FIERY's centerness).
     centre_sd : float
         Standard deviation of a heatmap peak, metres.
+
+    **Vehicles**
+
+    vehicles : VehicleSettings or None
+        None (the default): pedestrians only, and every frame is a
+        :class:`~perception.io.Frame`. Given: lanes of cars around the ego as well (see
+        :mod:`perception.scenes.vehicles`), and every frame a
+        :class:`~perception.io.MultiClassFrame` of a pedestrian and a vehicle layer; the
+        pedestrian layer is the same frame the settings without vehicles give. A dict (the
+        :meth:`VehicleSettings.to_dict` form) is accepted too.
     """
 
     # grid and time
@@ -228,12 +457,20 @@ class SimulatorSettings:
     # relative frequency of each scene as a tile (unlisted scenes: 1)
     scene_weights: dict[str, float] | None = field(
         default_factory=lambda: dict(DEFAULT_SCENE_WEIGHTS))
+    # vehicles (None: pedestrians only)
+    vehicles: VehicleSettings | None = None
 
     def __post_init__(self):
         for f in fields(self):
             value = getattr(self, f.name)
             if f.name == "scene_weights":
                 self._check_weights(value)
+            elif f.name == "vehicles":
+                if isinstance(value, dict):
+                    object.__setattr__(self, "vehicles", VehicleSettings.from_dict(value))
+                elif value is not None and not isinstance(value, VehicleSettings):
+                    raise TypeError(f"vehicles must be a VehicleSettings, a dict or None, "
+                                    f"got {type(value).__name__}")
             elif f.name == "centre_heatmap":
                 if not isinstance(value, bool):
                     raise TypeError(f"centre_heatmap must be a bool, got {value!r}")
@@ -325,6 +562,14 @@ class SimulatorSettings:
             A city street at 8-14 m/s (30-50 km/h): pedestrians crossing ahead every 20-60 m,
             up to 6 m either side of the path, sidewalks 5-12 m out.
 
+        ``"mixed-traffic"``
+            Pedestrians and cars on a two-lane city street at 8-14 m/s: the pedestrians of
+            ``"crossing-traffic"`` (crossing ahead every 30-80 m), an oncoming lane at +3.5 m
+            (cars every 20-50 m at 5-15 m/s), cars parked along both kerbs (every 5.5-15 m,
+            the right kerb's 2.95 m right of the ego's path) and a crossing street every
+            60-150 m whose one or two cars pass 1-5 s ahead of the ego. Frames are
+            :class:`~perception.io.MultiClassFrame` s.
+
         Measured on 200 frames (seed 0, sequences of 10 frames, the paper's candidates and
         the select planner on uncalibrated perception): in the defaults the fallback share
         falls from 0.72 at budget 0.001 to 0.015 at 0.01 and then stays, and no ok plan
@@ -365,6 +610,12 @@ class SimulatorSettings:
         out = {}
         for f in fields(self):
             v = getattr(self, f.name)
+            if f.name == "vehicles":
+                # Left out when None, so that pedestrian-only settings write the same dict
+                # (and the same store metadata) as before vehicles existed.
+                if v is not None:
+                    out[f.name] = v.to_dict()
+                continue
             out[f.name] = list(v) if isinstance(v, tuple) else (dict(v) if isinstance(v, dict)
                                                                   else v)
         return json.loads(json.dumps(out))
@@ -408,5 +659,14 @@ PRESETS: dict[str, dict] = {
         "sidewalk_offset": (5.0, 12.0),
         "crossing_spacing": (20.0, 60.0),
         "crossing_offset": 6.0,
+    },
+    "mixed-traffic": {
+        "ego_speed_range": (8.0, 14.0),
+        "sidewalk_offset": (5.0, 12.0),
+        "crossing_spacing": (30.0, 80.0),
+        "crossing_offset": 6.0,
+        "vehicles": VehicleSettings(same_direction_lanes=0, oncoming_lanes=1, parked_sides=2,
+                                    moving_spacing=(20.0, 50.0), parked_spacing=(5.5, 15.0),
+                                    crossing_spacing=(60.0, 150.0)),
     },
 }

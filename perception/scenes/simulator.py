@@ -35,11 +35,12 @@ import numpy as np
 from scipy.special import ndtr
 
 from perception.grid import BEVGrid
-from perception.io import Frame, write_dataset
+from perception.io import Frame, MultiClassFrame, write_dataset
 from perception.scenes.eth_ucy import SceneTracks, load_scenes
 from perception.scenes.render import gaussian_patches
 from perception.scenes.settings import KNOWN_SCENES, SimulatorSettings
 from perception.scenes.synthetic import random_walker_scene
+from perception.scenes.vehicles import build_vehicle_world, path_point, vehicle_layer
 from perception.validation import integer
 
 #: Scene sources :func:`simulate_frames` accepts.
@@ -51,7 +52,8 @@ _N_SYNTHETIC_SCENES = 4
 
 # ------------------------------------------------------------------------------------------------
 def simulate_frames(n_frames: int, source: str = "eth-ucy", seed: int = 0,
-                    settings: SimulatorSettings | None = None, data_dir=None) -> Iterator[Frame]:
+                    settings: SimulatorSettings | None = None, data_dir=None
+                    ) -> Iterator[Frame | MultiClassFrame]:
     """Simulated frames with ground truth, sequence after sequence.
 
     Parameters
@@ -69,7 +71,9 @@ def simulate_frames(n_frames: int, source: str = "eth-ucy", seed: int = 0,
 
     Returns
     -------
-    iterator of perception.io.Frame
+    iterator of perception.io.Frame or perception.io.MultiClassFrame
+        Frames of pedestrians; with ``settings.vehicles`` set, multi-class frames of a
+        pedestrian and a vehicle layer (``frame.for_class("vehicle")``), sharing the ego.
 
     Raises
     ------
@@ -82,7 +86,7 @@ def simulate_frames(n_frames: int, source: str = "eth-ucy", seed: int = 0,
     return _frames(n_frames, source, seed, settings, scenes)
 
 
-def _frames(n_frames, source, seed, settings, scenes) -> Iterator[Frame]:
+def _frames(n_frames, source, seed, settings, scenes) -> Iterator[Frame | MultiClassFrame]:
     length = settings.sequence_length
     for k in range(math.ceil(n_frames / length)):
         n = min(length, n_frames - k * length)
@@ -164,13 +168,7 @@ class _World:
         return _path_point(s, self.curvature), self.curvature * s
 
 
-def _path_point(s, curvature):
-    """Point at arc length ``s`` of the path of constant ``curvature`` from the origin along x."""
-    s = np.asarray(s, dtype=float)
-    k = curvature
-    if abs(k) < 1e-9:
-        return np.stack([s, np.zeros_like(s)], axis=-1)
-    return np.stack([np.sin(k * s) / k, (1.0 - np.cos(k * s)) / k], axis=-1)
+_path_point = path_point  # the road geometry lives with the vehicles' lanes
 
 
 def _rotation(theta):
@@ -184,8 +182,7 @@ def _build_world(rng, n_rows, source, settings, scenes) -> _World:
     curvature = 0.0
     if rng.random() >= st.straight_fraction:
         curvature = float(rng.uniform(-st.max_curvature, st.max_curvature))
-    h, w = st.grid_shape
-    half_diag = 0.5 * math.hypot(h, w) * st.resolution + _VIEW_MARGIN
+    half_diag = _reach(st)
     s_lo, s_hi = -half_diag, speed * st.dt * n_rows + half_diag
 
     placements = []  # (s, lateral)
@@ -249,7 +246,7 @@ def _build_world(rng, n_rows, source, settings, scenes) -> _World:
 def simulate_sequence(index: int, n_frames: int, source: str = "eth-ucy", seed: int = 0,
                       settings: SimulatorSettings | None = None,
                       scenes: list[SceneTracks] | None = None, data_dir=None
-                      ) -> Iterator[Frame]:
+                      ) -> Iterator[Frame | MultiClassFrame]:
     """The first ``n_frames`` frames of sequence ``index`` (see :func:`simulate_frames`).
 
     Parameters
@@ -265,7 +262,7 @@ def simulate_sequence(index: int, n_frames: int, source: str = "eth-ucy", seed: 
 
     Yields
     ------
-    perception.io.Frame
+    perception.io.Frame or perception.io.MultiClassFrame
     """
     n_frames, seed, settings = _check_args(n_frames, source, seed, settings)
     index = integer(index, "index", minimum=0)
@@ -277,7 +274,8 @@ def simulate_sequence(index: int, n_frames: int, source: str = "eth-ucy", seed: 
     return _sequence_frames(index, n_frames, source, seed, settings, scenes)
 
 
-def _sequence_frames(index, n_frames, source, seed, settings, scenes) -> Iterator[Frame]:
+def _sequence_frames(index, n_frames, source, seed, settings, scenes
+                     ) -> Iterator[Frame | MultiClassFrame]:
     n_t = settings.n_timesteps
     # One row before frame 0 (for velocities), then frames and their future timesteps.
     n_rows = settings.sequence_length + n_t
@@ -285,9 +283,28 @@ def _sequence_frames(index, n_frames, source, seed, settings, scenes) -> Iterato
                          scenes)
     name = f"{source}-s{seed}-{index:04d}"
     renderer = _Renderer.get(settings)
+    vehicles = None
+    if settings.vehicles is not None:
+        # Streams of their own, so that the pedestrian layer is the frame without vehicles.
+        vehicles = build_vehicle_world(np.random.default_rng([seed, index, 2]), n_rows,
+                                       world.speed, world.curvature, settings.dt,
+                                       _reach(settings), settings.vehicles)
     for i in range(n_frames):
         rng = np.random.default_rng([seed, index, 1, i])
-        yield _simulate_frame(world, i, rng, settings, renderer, name)
+        frame = _simulate_frame(world, i, rng, settings, renderer, name)
+        if vehicles is not None:
+            pos, yaw = world.ego_pose(i)
+            layer = vehicle_layer(vehicles, i, np.random.default_rng([seed, index, 3, i]),
+                                  settings, renderer, name, pos, float(yaw), frame.ego_poses,
+                                  world.speed)
+            frame = MultiClassFrame([frame, layer])
+        yield frame
+
+
+def _reach(st: SimulatorSettings) -> float:
+    """Metres around the ego that a drive's world is simulated for."""
+    h, w = st.grid_shape
+    return 0.5 * math.hypot(h, w) * st.resolution + _VIEW_MARGIN
 
 
 # ------------------------------------------------------------------------------------------------
@@ -505,16 +522,25 @@ class _Renderer:
         a = math.sqrt(time_corr)
         return a * base + math.sqrt(1 - a * a) * rng.standard_normal((n_t, *shape))
 
+    def background(self, rng) -> np.ndarray:
+        """Background probabilities (T, H, W): log-uniform between their bounds, smooth."""
+        st = self.st
+        nodes = ndtr(self._field(rng, self.bg_rows, self.bg_cols, st.n_timesteps,
+                                 st.background_time_correlation))
+        u = self.bg_cols(self.bg_rows(nodes, axis=1), axis=2)  # convex: u stays in (0, 1)
+        lo, hi = np.log(st.background_range)
+        return np.exp(lo + (hi - lo) * u)
+
+    @staticmethod
+    def scatter(indices, values, size) -> np.ndarray:
+        """Sum ``values`` into a flat array of ``size`` at ``indices`` (lists of 1-D arrays)."""
+        return _scatter(indices, values, size)
+
     def render(self, blobs: _Blobs, rng):
         st = self.st
         n_t = st.n_timesteps
         h, w = self.shape
-        # background: log-uniform between its bounds, smooth in space
-        nodes = ndtr(self._field(rng, self.bg_rows, self.bg_cols, n_t,
-                                 st.background_time_correlation))
-        u = self.bg_cols(self.bg_rows(nodes, axis=1), axis=2)  # convex: u stays in (0, 1)
-        lo, hi = np.log(st.background_range)
-        background = np.exp(lo + (hi - lo) * u)
+        background = self.background(rng)
 
         texture = None
         if st.halo_fraction > 0 and st.halo_texture > 0:

@@ -83,6 +83,31 @@ def test_a_sequence_does_not_depend_on_how_many_frames_follow():
         "synthetic-s1-0001"] * 4 + ["synthetic-s1-0002"]
 
 
+def _digest(frames) -> str:
+    """SHA-256 (16 hex digits) of every array and scalar of some frames."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for f in frames:
+        for a in (f.probs, f.centres, f.gt_occupancy, f.ego_poses):
+            h.update(np.ascontiguousarray(a).tobytes())
+        for t in range(f.n_timesteps):
+            for a in (f.gt_objects[t], f.gt_ids[t], f.gt_radii[t]):
+                h.update(np.ascontiguousarray(a).tobytes())
+        h.update(f"{f.sequence}{f.ego_speed!r}".encode())
+    return h.hexdigest()[:16]
+
+
+def test_pedestrian_only_frames_are_unchanged_since_vehicles_were_added():
+    """Digests of frames simulated before the vehicle source existed (same seeds): settings
+    without vehicles give bit-identical frames."""
+    assert _digest(simulate_frames(3, "eth-ucy", 7)) == "ea34bcb4b37cb920"
+    assert _digest(simulate_frames(3, "synthetic", 2, SimulatorSettings(sequence_length=2))
+                   ) == "a261cc5a65d8f745"
+    assert _digest(simulate_frames(2, "eth-ucy", 3, SimulatorSettings.preset(
+        "crossing-traffic"))) == "3271f052c9470270"
+
+
 @pytest.mark.parametrize("kwargs, name", [
     (dict(n_frames=0), "n_frames"),
     (dict(n_frames=2.5), "n_frames"),
@@ -514,7 +539,7 @@ def test_renderers_check_their_blobs_alike(render, means, covs, masses, message)
 def test_presets_are_the_defaults_with_their_documented_changes():
     from perception.scenes.settings import PRESETS
 
-    assert set(PRESETS) == {"default", "dense-crowd", "crossing-traffic"}
+    assert set(PRESETS) == {"default", "dense-crowd", "crossing-traffic", "mixed-traffic"}
     assert SimulatorSettings.preset("default") == SimulatorSettings()
     for name, changes in PRESETS.items():
         st = SimulatorSettings.preset(name)
