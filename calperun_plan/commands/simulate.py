@@ -14,7 +14,7 @@ from calperun_plan.commands._common import (
     read_json,
 )
 
-HELP = "simulate BEV perception over pedestrian tracks and write a dataset"
+HELP = "simulate BEV perception over pedestrian tracks (and cars) and write a dataset"
 DESCRIPTION = ("Simulate a probabilistic BEV segmentation (with the failure modes of a real "
                "model) over real ETH/UCY pedestrian tracks or synthetic random walkers, and "
                "write frames with ground truth as a Zarr dataset.")
@@ -35,6 +35,10 @@ def run(args) -> int:
         except (TypeError, ValueError) as exc:
             kind = TypeError if isinstance(exc, TypeError) else ValueError
             raise kind(f"--settings {args.settings!r}: {exc}") from exc
+    if args.vehicles and settings.vehicles is None:
+        from perception.scenes.settings import VehicleSettings
+
+        settings = settings.replace(vehicles=VehicleSettings())
     if args.data_dir is not None:
         input_folder(args.data_dir, "--data-dir")
     out = output_store(args.out, "--out", overwrite=args.overwrite)
@@ -84,6 +88,10 @@ def add_arguments(p) -> None:
     p.add_argument("--data-dir", default=None,
                    help="folder of ETH/UCY track files (default: the full data set next to a "
                         "source checkout, else the packaged sample)")
+    p.add_argument("--vehicles", action="store_true",
+                   help="add cars (a lane each way, parked cars, crossing streets; "
+                        "VehicleSettings defaults unless --settings has 'vehicles'): every "
+                        "frame then holds a pedestrian and a vehicle class")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     progress = add_progress_options(p)
     add_deprecated(progress, "--quiet", "--no-progress", "progress", const=False)

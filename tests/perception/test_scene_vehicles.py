@@ -367,15 +367,81 @@ def test_vehicle_settings_round_trip_and_reject_bad_values():
         SimulatorSettings(vehicles={"warp": 1})
 
 
+def box_polygons(centres, boxes):
+    out = []
+    for (x, y), (heading, length, width) in zip(centres, boxes):
+        c, s = math.cos(heading), math.sin(heading)
+        out.append(shapely.Polygon([(x + c * a - s * b, y + s * a + c * b)
+                                    for a, b in ((length / 2, width / 2),
+                                                 (-length / 2, width / 2),
+                                                 (-length / 2, -width / 2),
+                                                 (length / 2, -width / 2))]))
+    return np.array(out)
+
+
 def test_mixed_traffic_preset_puts_cars_where_the_planner_drives():
-    st = SimulatorSettings.preset("mixed-traffic", sequence_length=2)
+    from calperun_plan.trajectories import Footprint, paper_trajectories
+
+    st = SimulatorSettings.preset("mixed-traffic", sequence_length=4)
     assert st.vehicles is not None and st.vehicles.parked_sides == 2
+    trajectories = paper_trajectories(include_braking=False)
+    corridors = [tr.step_corridors(Footprint()) for tr in trajectories]
+    frames = list(simulate_frames(40, "eth-ucy", 5, st))
     near, parked_right = [], []
-    for f in simulate_frames(30, "eth-ucy", 5, st):
-        xy = f.for_class("vehicle").gt_objects[0]
+    hit = np.zeros((len(frames), len(trajectories)), bool)
+    for i, f in enumerate(frames):
+        v = f.for_class("vehicle")
+        xy = v.gt_objects[0]
         ahead = (xy[:, 0] > -3) & (xy[:, 0] < 25)
         near.append(np.sum(ahead & (np.abs(xy[:, 1]) < 4)))
         parked_right.append(np.sum(ahead & (np.abs(xy[:, 1] + 2.95) < 0.6)))
-    # 15 short drives (seed 5): about 2-3 parked cars right of the path and the oncoming
-    # lane's cars within 4 m of the path ahead in every frame.
+        for t in range(1, 5):
+            cars = box_polygons(v.gt_objects[t], v.gt_boxes[t])
+            for k, steps in enumerate(corridors):
+                hit[i, k] |= bool(shapely.intersects(steps[t - 1], cars).any())
+    # Ten drives (seed 5): 2-3 parked cars right of the path and oncoming cars within 4 m
+    # of it ahead in every frame; about 3 in 4 of the paper's candidates run into a car
+    # (measured 0.75 over 80 frames), yet the straight one never does on a straight road
+    # (the ego's lane is free; on a curved road it leaves the lane) and nearly every frame
+    # leaves a free candidate.
     assert np.mean(near) > 1.5 and np.mean(parked_right) > 1.0, (near, parked_right)
+    assert hit.mean() > 0.5 and (~hit).any(axis=1).mean() > 0.9
+    straight_road = np.array([abs(f.ego_poses[-1, 2]) < 1e-9 for f in frames])
+    assert straight_road.any() and not hit[straight_road, len(trajectories) // 2].any()
+
+
+store_has_classes = pytest.mark.skipif(
+    not hasattr(__import__("perception.io", fromlist=["Dataset"]).Dataset, "for_class"),
+    reason="the store does not hold several classes yet")
+
+
+@store_has_classes
+def test_simulate_dataset_writes_mixed_frames(tmp_path):
+    from perception.io import open_dataset
+    from perception.scenes import simulate_dataset
+
+    st = SimulatorSettings(sequence_length=3, n_future=2, vehicles=VehicleSettings())
+    path = simulate_dataset(tmp_path / "mixed.zarr", 4, "synthetic", 1, st, encoding="float32")
+    ds = open_dataset(path)
+    assert ds.classes == ("pedestrian", "vehicle")
+    assert SimulatorSettings.from_dict(ds.metadata["simulator"]) == st
+    for got, want in zip(ds.for_class("vehicle"), simulate_frames(4, "synthetic", 1, st)):
+        want = want.for_class("vehicle")
+        np.testing.assert_array_equal(got.probs, want.probs)
+        np.testing.assert_array_equal(got.gt_occupancy, want.gt_occupancy)
+        for t in range(want.n_timesteps):
+            np.testing.assert_allclose(got.gt_boxes[t], want.gt_boxes[t])
+
+
+@store_has_classes
+def test_cli_simulate_with_vehicles(tmp_path, capsys):
+    from calperun_plan.cli import main as cli_main
+    from perception.io import open_dataset
+
+    out = tmp_path / "cli.zarr"
+    assert cli_main(["simulate", "--source", "synthetic", "--frames", "3", "--vehicles",
+                     "--out", str(out), "--no-progress"]) == 0
+    assert "wrote 3 frames" in capsys.readouterr().out
+    ds = open_dataset(out)
+    assert ds.classes == ("pedestrian", "vehicle")
+    assert SimulatorSettings.from_dict(ds.metadata["simulator"]).vehicles == VehicleSettings()
