@@ -81,8 +81,8 @@ def gaussian_patches(means_rc, covs_cells, shape, t: int = 0, *, n_sd: float = 4
         Covariances in cell units (row, col).
     shape : tuple of int
         Grid shape (H, W).
-    t : int, default=0
-        Timestep; flat indices address a (T, H, W) array at ``t``.
+    t : int or ndarray of int (K,), default=0
+        Timestep (of every blob, or of each); flat indices address a (T, H, W) array at ``t``.
     n_sd : float, default=4.0
         Patch half-size in standard deviations.
     max_half : int, default=40
@@ -126,7 +126,8 @@ def gaussian_patches(means_rc, covs_cells, shape, t: int = 0, *, n_sd: float = 4
         density = peak_shape / (2 * np.pi * np.sqrt(det))[:, None, None]
         inside = (((rows >= 0) & (rows < h))[:, :, None]
                   & ((cols >= 0) & (cols < w))[:, None, :])
-        idx = np.where(inside, t * h * w + rows[:, :, None] * w + cols[:, None, :], -1)
+        t0 = t if np.ndim(t) == 0 else np.asarray(t)[sel][:, None, None]
+        idx = np.where(inside, t0 * h * w + rows[:, :, None] * w + cols[:, None, :], -1)
         yield sel, idx, density, peak_shape
 
 
@@ -193,8 +194,8 @@ def box_patches(means_rc, headings, lengths, widths, blur, shape, t: int = 0, *,
         Gaussian standard deviation, cells (> 0).
     shape : tuple of int
         Grid shape (H, W).
-    t : int, default=0
-        Timestep; flat indices address a (T, H, W) array at ``t``.
+    t : int or ndarray of int (K,), default=0
+        Timestep (of every box, or of each); flat indices address a (T, H, W) array at ``t``.
     n_sd : float, default=4.0
         The patch reaches ``n_sd`` blur deviations beyond the box's corners.
 
@@ -242,7 +243,8 @@ def box_patches(means_rc, headings, lengths, widths, blur, shape, t: int = 0, *,
                  * (ndtr((hw - v) / sd) - ndtr((-hw - v) / sd)))
         inside = (((rows >= 0) & (rows < h))[:, :, None]
                   & ((cols >= 0) & (cols < w))[:, None, :])
-        idx = np.where(inside, t * h * w + rows[:, :, None] * w + cols[:, None, :], -1)
+        t0 = t if np.ndim(t) == 0 else np.asarray(t)[sel][:, None, None]
+        idx = np.where(inside, t0 * h * w + rows[:, :, None] * w + cols[:, None, :], -1)
         yield sel, idx, cover
 
 

@@ -380,7 +380,11 @@ def vehicle_layer(world: VehicleWorld, i: int, rng, st, renderer, name: str, ego
 
 
 def _render(renderer, st, boxes, rng):
-    """Probabilities ``1 - (1 - b) exp(-lambda)`` and the centre heatmap of the boxes."""
+    """Probabilities ``1 - (1 - b) exp(-lambda)`` and the centre heatmap of the boxes.
+
+    Every box at every timestep goes through one :func:`box_patches` call (and one
+    :func:`gaussian_patches` call for the heatmap), grouped there by patch size.
+    """
     from perception.scenes.render import box_patches, gaussian_patches
 
     vs = st.vehicles
@@ -388,8 +392,8 @@ def _render(renderer, st, boxes, rng):
     h, w = renderer.shape
     res = st.resolution
     background = renderer.background(rng)
-    lam_idx, lam_val, heat_idx, heat_val = [], [], [], []
-    heat_cov = np.eye(2) * (st.centre_sd / res) ** 2
+    cols = {key: [] for key in ("mean", "heading", "length", "width", "blur", "level", "t",
+                                "heat")}
     for centre0, vel, hd, length, width, peak, blur_scale, heat in boxes:
         if len(centre0) == 0:
             continue
@@ -398,21 +402,33 @@ def _render(renderer, st, boxes, rng):
             d = np.hypot(mean[:, 0], mean[:, 1])
             blur = blur_scale * np.sqrt((vs.blur_sd + vs.blur_growth * d) ** 2
                                         + (vs.spread_growth * t) ** 2)
-            level = peak * vs.confidence_decay ** t
-            rc = renderer.grid.to_cell(mean)
-            for sel, idx, cover in box_patches(rc, hd, length / res, width / res,
-                                               np.sqrt(blur ** 2 + res ** 2 / 12) / res,
-                                               (h, w), t):
-                ok = idx >= 0
-                lam_idx.append(idx[ok])
-                lam_val.append(-np.log1p(-(cover * level[sel, None, None])[ok]))
-            if heat and st.centre_heatmap:
-                covs = np.broadcast_to(heat_cov, (len(mean), 2, 2))
-                for sel, idx, _, shape in gaussian_patches(rc, covs, (h, w), t):
-                    ok = idx >= 0
-                    heat_idx.append(idx[ok])
-                    heat_val.append(np.log1p(-(shape * 0.95 * level[sel, None, None])[ok]))
+            for key, value in (("mean", mean), ("heading", hd), ("length", length),
+                               ("width", width), ("blur", blur),
+                               ("level", peak * vs.confidence_decay ** t),
+                               ("t", np.full(len(mean), t)),
+                               ("heat", np.full(len(mean), heat))):
+                cols[key].append(value)
     size = n_t * h * w
+    lam_idx, lam_val, heat_idx, heat_val = [], [], [], []
+    if cols["mean"]:
+        a = {key: np.concatenate(v) for key, v in cols.items()}
+        rc = renderer.grid.to_cell(a["mean"])
+        # The blur plus the cell's own width (a box filter of variance res^2 / 12), so the
+        # blob's second moments are those detect.box_from_blob inverts.
+        blur_cells = np.sqrt(a["blur"] ** 2 + res ** 2 / 12) / res
+        for sel, idx, cover in box_patches(rc, a["heading"], a["length"] / res,
+                                           a["width"] / res, blur_cells, (h, w), a["t"]):
+            ok = idx >= 0
+            lam_idx.append(idx[ok])
+            lam_val.append(-np.log1p(-(cover * a["level"][sel, None, None])[ok]))
+        hot = np.flatnonzero(a["heat"])
+        if st.centre_heatmap and len(hot):
+            covs = np.broadcast_to(np.eye(2) * (st.centre_sd / res) ** 2, (len(hot), 2, 2))
+            level = 0.95 * a["level"][hot]
+            for sel, idx, _, shape in gaussian_patches(rc[hot], covs, (h, w), a["t"][hot]):
+                ok = idx >= 0
+                heat_idx.append(idx[ok])
+                heat_val.append(np.log1p(-(shape * level[sel, None, None])[ok]))
     lam = renderer.scatter(lam_idx, lam_val, size).reshape(n_t, h, w)
     probs = (1.0 - (1.0 - background) * np.exp(-lam)).astype(np.float32)
     centres = None
