@@ -219,10 +219,8 @@ def box_patches(means_rc, headings, lengths, widths, blur, shape, t: int = 0, *,
     widths = np.broadcast_to(np.asarray(widths, dtype=float), len(means_rc))
     blur = np.broadcast_to(np.asarray(blur, dtype=float), len(means_rc))
     reach = 0.5 * np.hypot(lengths, widths) + n_sd * blur
-    buckets = np.array(PATCH_HALF_SIZES)
-    halves = np.ceil(reach)
-    pos = np.minimum(np.searchsorted(buckets, halves), len(buckets) - 1)
-    halves = np.maximum(buckets[pos], halves).astype(np.int64)
+    # Patch half-sizes rounded up to even cells: a few groups, little wasted area.
+    halves = (2 * np.ceil(reach / 2)).astype(np.int64)
     for half in np.unique(halves):
         sel = np.flatnonzero(halves == half)
         rc = means_rc[sel]
