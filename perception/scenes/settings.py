@@ -568,7 +568,12 @@ class SimulatorSettings:
             (cars every 20-50 m at 5-15 m/s), cars parked along both kerbs (every 5.5-15 m,
             the right kerb's 2.95 m right of the ego's path) and a crossing street every
             60-150 m whose one or two cars pass 1-5 s ahead of the ego. Frames are
-            :class:`~perception.io.MultiClassFrame` s.
+            :class:`~perception.io.MultiClassFrame` s. Measured on 80 frames (seed 5, drives
+            of 4 frames): 75% of the paper's 25 candidates run into a car's ground-truth box
+            within 2 s in an average frame, every frame has such a candidate, the straight
+            candidate never hits a car on a straight road (the ego's lane is free) and does
+            in 19% of frames on a curved one (it leaves the lane), and 99% of frames leave
+            at least one free candidate.
 
         Measured on 200 frames (seed 0, sequences of 10 frames, the paper's candidates and
         the select planner on uncalibrated perception): in the defaults the fallback share

@@ -16,12 +16,19 @@ predictions, and a simulated model output with the failure modes of a real one (
   spatially correlated background;
 * future timesteps extrapolated with a noisy velocity, with growing spread and fading mass.
 
+With ``settings.vehicles`` set, the drive also has cars (:mod:`perception.scenes.vehicles`:
+lanes each way, parked cars, crossing streets), and every frame is a
+:class:`~perception.io.MultiClassFrame` of the pedestrian frame above and a vehicle frame
+(blurred boxes, location errors larger along a car's heading than across it, missed far
+cars, false positives; ground-truth boxes), sharing the ego poses.
+
 Blob intensities ``lambda`` add up and become probabilities as ``p = 1 - (1 - b) exp(-lambda)``
 (b the background), so overlapping blobs saturate below 1 instead of being clipped. Blobs are
 rendered on local patches and scattered with one ``bincount`` per frame; correlated fields are
 low-resolution noise upsampled bilinearly.
 
-Randomness: frame i of sequence k depends only on ``(seed, k, i)``.
+Randomness: frame i of sequence k depends only on ``(seed, k, i)``; the vehicles draw from
+streams of their own, so turning them on leaves the pedestrian layer as it was.
 """
 
 from __future__ import annotations
@@ -101,6 +108,8 @@ def simulate_dataset(path, n_frames: int, source: str = "eth-ucy", seed: int = 0
 
     The metadata holds the source, seed and ``settings.to_dict()``, so
     ``SimulatorSettings.from_dict(open_dataset(path).metadata["simulator"])`` recovers them.
+    With ``settings.vehicles`` set the frames are multi-class (pedestrian and vehicle layers),
+    which needs a store that holds several classes.
 
     Parameters
     ----------
