@@ -12,7 +12,7 @@ SUMMARIES = {
     "evaluate": "compare uncalibrated, pixel-wise and object-wise calibrated perception",
     "ingest": "read real logs (nuScenes + model outputs) into a logged dataset",
     "plan": "plan one frame and show every candidate's risk",
-    "simulate": "simulate BEV perception over pedestrian tracks and write a dataset",
+    "simulate": "simulate BEV perception over pedestrian tracks (and cars) and write a dataset",
     "sweep": "realized collision rate vs risk budget",
     "validate": "plans vs logged ground truth: Table-1 analogue and sweep",
 }

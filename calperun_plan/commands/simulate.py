@@ -13,6 +13,10 @@ from calperun_plan.commands._common import (
     progress_enabled,
     read_json,
 )
+from perception.io import open_dataset
+from perception.scenes import SimulatorSettings, simulate_dataset
+from perception.scenes.settings import VehicleSettings
+from perception.scenes.simulator import SOURCES
 
 DESCRIPTION = ("Simulate a probabilistic BEV segmentation (with the failure modes of a real "
                "model) over real ETH/UCY pedestrian tracks or synthetic random walkers, and "
@@ -20,9 +24,6 @@ DESCRIPTION = ("Simulate a probabilistic BEV segmentation (with the failure mode
 
 
 def run(args) -> int:
-    from perception.io import open_dataset
-    from perception.scenes import SimulatorSettings, simulate_dataset
-
     settings = SimulatorSettings()
     if args.settings is not None:
         data = read_json(args.settings, "--settings")
@@ -34,6 +35,8 @@ def run(args) -> int:
         except (TypeError, ValueError) as exc:
             kind = TypeError if isinstance(exc, TypeError) else ValueError
             raise kind(f"--settings {args.settings!r}: {exc}") from exc
+    if args.vehicles and settings.vehicles is None:
+        settings = settings.replace(vehicles=VehicleSettings())
     if args.data_dir is not None:
         input_folder(args.data_dir, "--data-dir")
     out = output_store(args.out, "--out", overwrite=args.overwrite)
@@ -69,8 +72,6 @@ seed_int = _integer_at_least(0, "a non-negative integer")
 
 
 def add_arguments(p) -> None:
-    from perception.scenes.simulator import SOURCES
-
     p.add_argument("--source", choices=SOURCES, default=SOURCES[0],
                    help=f"pedestrian tracks: real ETH/UCY scenes or random walkers "
                         f"(default {SOURCES[0]})")
@@ -83,6 +84,10 @@ def add_arguments(p) -> None:
     p.add_argument("--data-dir", default=None,
                    help="folder of ETH/UCY track files (default: the full data set next to a "
                         "source checkout, else the packaged sample)")
+    p.add_argument("--vehicles", action="store_true",
+                   help="add cars (a lane each way, parked cars, crossing streets; "
+                        "VehicleSettings defaults unless --settings has 'vehicles'): every "
+                        "frame then holds a pedestrian and a vehicle class")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     progress = add_progress_options(p)
     add_deprecated(progress, "--quiet", "--no-progress", "progress", const=False)
