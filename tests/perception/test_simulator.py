@@ -21,6 +21,7 @@ from calperun_plan.trajectories import Footprint, paper_trajectories
 from perception.detect import detect_objects
 from perception.io import open_dataset
 from perception.scenes import SimulatorSettings, simulate_dataset, simulate_frames
+from perception.scenes.eth_ucy import packaged_data_dir
 from perception.scenes.render import render_gaussian_blobs, render_gaussian_intensity
 from perception.scenes.synthetic import random_walker_scene
 from perception.store.encoding import decode, encode
@@ -101,11 +102,14 @@ def _digest(frames) -> str:
 def test_pedestrian_only_frames_are_unchanged_since_vehicles_were_added():
     """Digests of frames simulated before the vehicle source existed (same seeds): settings
     without vehicles give bit-identical frames."""
-    assert _digest(simulate_frames(3, "eth-ucy", 7)) == "ea34bcb4b37cb920"
+    # The packaged track sample, not the default folder: a source checkout may have the full
+    # data set beside it, which gives other (equally valid) frames.
+    data = packaged_data_dir()
+    assert _digest(simulate_frames(3, "eth-ucy", 7, data_dir=data)) == "ea34bcb4b37cb920"
     assert _digest(simulate_frames(3, "synthetic", 2, SimulatorSettings(sequence_length=2))
                    ) == "a261cc5a65d8f745"
     assert _digest(simulate_frames(2, "eth-ucy", 3, SimulatorSettings.preset(
-        "crossing-traffic"))) == "3271f052c9470270"
+        "crossing-traffic"), data_dir=data)) == "3271f052c9470270"
 
 
 @pytest.mark.parametrize("kwargs, name", [
