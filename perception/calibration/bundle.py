@@ -36,41 +36,60 @@ Decisions (documented because the paper leaves them open):
   s_t)): each axis variance scaled by s², the correlation kept. The ROQ integrates that
   Gaussian; the exact remapped CDF stays available through :meth:`location_cdf` for
   evaluation.
-* Masks, the undetected mass and the objects' track ids are those of the raw detections.
+* Masks, the undetected mass and the objects' track ids and classes are those of the raw
+  detections.
+* **Object class.** A calibrator is about one :class:`~perception.ObjectClass` (default
+  pedestrians): the class supplies S_exp and the centre threshold unless they are given
+  explicitly (an explicit value wins, as in :func:`perception.perceive`), and its footprint
+  model and centre smoothing drive detection. A class with box footprints also gets its box
+  extents (length, width, heading spread) calibrated from the validation frames' ``gt_boxes``
+  (:mod:`perception.calibration.extent`). Several classes: :class:`~perception.calibration.
+  MultiClassCalibrator`, one calibrator per class.
 """
 
 from __future__ import annotations
 
-import json
-import os
 import warnings
 from pathlib import Path
 
 import numpy as np
-import shapely
 from scipy.stats import norm
-from shapely.geometry import box, mapping, shape
+from shapely.geometry import mapping
 
-from perception.atomic import write_json
+from perception.boxes import BoxExtent
+from perception.calibration import files
 from perception.calibration import state as st
+from perception.calibration.apply import CalibratedUndetected, calibrate_detections
 from perception.calibration.beta import BetaCalibrator
+from perception.calibration.extent import BoxExtentCalibrator, BoxSamples, box_samples
 from perception.calibration.families import default_families
 from perception.calibration.labels import axis_frame, axis_sds, label_timestep
 from perception.calibration.pixel import PixelCalibrator, PixelCounts
 from perception.calibration.quantile import QuantileCalibrator, remappable
+from perception.calibration.region_sets import (  # noqa: F401  (re-exported from here)
+    REGION_NAMES,
+    default_region,
+    region_set,
+    region_tiles,
+)
 from perception.calibration.roq_perception import UNDETECTED_MODES, ROQCalibration
 from perception.calibration.roq_samples import collect_region_samples
+from perception.classes import CLASSES, PEDESTRIAN, ObjectClass
+from perception.classes import object_class as as_object_class
 from perception.detection import PEDESTRIAN_RADIUS, Detection
 from perception.grid import BEVGrid
-from perception.interface import GridUndetected, Perception, perceive
-from perception.regions import RegionSet, as_region, cell_masks
+from perception.interface import Perception, perceive
+from perception.regions import RegionSet, cell_masks
 from perception.validation import NotFittedError, check_fitted, frame_indices, index, positive
 
 #: Name and version written into every saved calibration, checked when loading.
 FORMAT_NAME = "calperun-perception-calibration"
-FORMAT_VERSION = 2
-#: Versions :meth:`PerceptionCalibrator.load` reads (1: before the ROQ calibration existed).
-READABLE_VERSIONS = (1, 2)
+#: Format name of a calibration of several classes (:class:`MultiClassCalibrator`).
+MULTI_FORMAT_NAME = "calperun-multiclass-calibration"
+FORMAT_VERSION = 3
+#: Versions :meth:`PerceptionCalibrator.load` reads (1: before the ROQ calibration existed;
+#: 2: before object classes, read as pedestrians without box extents).
+READABLE_VERSIONS = (1, 2, 3)
 #: The method paper's three methods (those :mod:`perception.evaluation` compares).
 METHODS = ("uncal", "pw-cal", "obj-cal")
 #: Every method of :meth:`PerceptionCalibrator.perceive`, with the region-level "roq-cal".
@@ -78,71 +97,30 @@ ALL_METHODS = METHODS + ("roq-cal",)
 AXES = ("distance", "direction")
 
 
-def default_region():
-    """The paper's safety-critical region: 20 m ahead of the ego, 10 m wide (x in [0, 20],
-    y in [-5, 5])."""
-    return box(0.0, -5.0, 20.0, 5.0)
-
-
-def region_tiles(extent=(-50.0, 50.0, -50.0, 50.0), length: float = 20.0,
-                 width: float = 10.0) -> list:
-    """Copies of the 10×20 m box tiling a grid: every lattice box lying wholly inside it.
-
-    The lattice is anchored on :func:`default_region` (x from 0 in steps of ``length``, y from
-    -5 in steps of ``width``), so the paper's box is one of the tiles.
-
-    Parameters
-    ----------
-    extent : (x_min, x_max, y_min, y_max), default=(-50, 50, -50, 50)
-        Metric bounds, e.g. :attr:`perception.BEVGrid.extent`.
-    length, width : float, default=20, 10
-        Tile size along x and y, metres.
-
-    Returns
-    -------
-    list of shapely Polygon
-    """
-    x_min, x_max, y_min, y_max = (float(v) for v in extent)
-    length, width = positive(length, "length"), positive(width, "width")
-    y_anchor = -width / 2
-    xs = np.arange(np.ceil(x_min / length), np.floor(x_max / length)) * length
-    ys = y_anchor + np.arange(np.ceil((y_min - y_anchor) / width),
-                              np.floor((y_max - y_anchor) / width)) * width
-    return [box(x, y, x + length, y + width) for x in xs for y in ys
-            if x + length <= x_max + 1e-9 and y + width <= y_max + 1e-9]
-
-
-class CalibratedUndetected(GridUndetected):
-    """Undetected-object probability from a grid, passed through a per-timestep beta map.
-
-    Parameters
-    ----------
-    grid, detections_per_timestep, expected_size :
-        As in :class:`perception.GridUndetected`.
-    calibrators : sequence of BetaCalibrator
-        One per timestep; each maps ``min(raw p_uo, 1)`` to a probability.
-    """
-
-    def __init__(self, grid: BEVGrid, detections_per_timestep, expected_size: float,
-                 calibrators):
-        super().__init__(grid, detections_per_timestep, expected_size)
-        self.calibrators = list(calibrators)
-
-    def many(self, regions: RegionSet, t: int = 0) -> np.ndarray:
-        raw = self.raw(regions, t)
-        return self.calibrators[t].predict(np.minimum(raw, 1.0))
-
-
 class PerceptionCalibrator:
     """Pixel, presence, location and undetected-object calibration of a BEV perception.
 
     Parameters
     ----------
-    undetected_regions : shapely geometry or sequence of them, optional
-        Region family the undetected-object map is fitted on. Default: :func:`default_region`.
-    expected_size : float, default=5.0
-        S_exp in cells (presence and p_uo).
-    centre_threshold, samples_per_unit, mask_mass :
+    undetected_regions : shapely geometry, sequence of them, or str, optional
+        Region family the undetected-object map is fitted on, or its name: "box" (the paper's
+        :func:`default_region`), "tiles" (:func:`region_tiles` of the first validation frame's
+        grid; before a fit, of the 100 × 100 m default grid) or "corridors" (the paper's swept
+        corridors, :func:`~perception.calibration.corridor_family`). Default None: "box" for
+        pedestrians (the paper's choice, as before classes existed, so their calibrations are
+        unchanged), the class's ``region_family`` for any other class (vehicles: "tiles").
+    object_class : ObjectClass or str, default=PEDESTRIAN
+        The class calibrated (:mod:`perception.classes`): its footprint model (discs, or
+        oriented boxes whose extents are calibrated too) and centre smoothing drive detection,
+        and it supplies the defaults below. Unknown names: ``ValueError`` naming the argument.
+    expected_size : float, optional
+        S_exp in cells (presence and p_uo). Default None: the class's (pedestrians 5,
+        vehicles 34). An explicit value wins over the class's, as in
+        :func:`perception.perceive`; it is what :attr:`expected_size` holds after
+        construction.
+    centre_threshold : float, optional
+        Peak threshold of detection. Default None: the class's (0.1); an explicit value wins.
+    samples_per_unit, mask_mass :
         Detection settings, as in :func:`perception.perceive`.
     footprint_radius : float, optional
         Disc footprint (metres) of detected objects in the returned Perceptions, a shape prior
@@ -171,6 +149,8 @@ class PerceptionCalibrator:
 
     Attributes
     ----------
+    object_class : ObjectClass
+        The class (a name given is resolved at construction).
     pixel_ : PixelCalibrator
     presence_ : list of BetaCalibrator, one per timestep
     location_ : list of dict, one per timestep, axis name -> QuantileCalibrator
@@ -180,17 +160,27 @@ class PerceptionCalibrator:
         Sample counts per timestep and which timesteps fell back to pooled maps.
     roq_ : ROQCalibration or None
         The roq-cal maps, after :meth:`fit_roq` (None until then).
+    extent_ : BoxExtentCalibrator or None
+        Box length, width and heading-spread maps, for a class with box footprints whose
+        validation frames hold ``gt_boxes`` (None otherwise: extents are left as detected).
+    undetected_regions_ : RegionSet
+        The regions the undetected map was fitted on (names resolved).
     """
 
-    def __init__(self, undetected_regions=None, *, expected_size: float = 5.0,
-                 centre_threshold: float = 0.1, samples_per_unit: float = 100,
+    def __init__(self, undetected_regions=None, *, object_class: ObjectClass | str = PEDESTRIAN,
+                 expected_size: float | None = None, centre_threshold: float | None = None,
+                 samples_per_unit: float = 100,
                  mask_mass: float = 0.99, footprint_radius: float | None = None,
                  undetected_fit: str = "free", min_samples: int = 20,
                  min_class_samples: int = 10, progress: bool = True, roq: bool = False,
                  roq_undetected: str = "region"):
         self.undetected_regions = undetected_regions
-        self.expected_size = expected_size
-        self.centre_threshold = centre_threshold
+        self.object_class = as_object_class(object_class)
+        # The class supplies what is not given; an explicit value wins (as in perceive).
+        self.expected_size = (self.object_class.expected_size if expected_size is None
+                              else expected_size)
+        self.centre_threshold = (self.object_class.centre_threshold if centre_threshold is None
+                                 else centre_threshold)
         self.samples_per_unit = samples_per_unit
         self.mask_mass = mask_mass
         self.footprint_radius = footprint_radius
@@ -202,20 +192,27 @@ class PerceptionCalibrator:
         self.roq_undetected = roq_undetected
 
     # ----------------------------------------------------------------------------------------
-    def undetected_region_set(self) -> RegionSet:
-        """The regions the undetected-object map is fitted on, as a RegionSet."""
+    def undetected_region_set(self, extent=None) -> RegionSet:
+        """The regions the undetected-object map is fitted on, as a RegionSet.
+
+        After :meth:`fit`, those it was fitted on. Before, ``undetected_regions`` resolved:
+        a name of :data:`REGION_NAMES` with the grid bounds ``extent`` for "tiles" (default
+        the 100 × 100 m grid).
+        """
+        if hasattr(self, "undetected_regions_"):
+            return self.undetected_regions_
+        return self._resolve_regions(extent)
+
+    def _resolve_regions(self, extent) -> RegionSet:
         regions = self.undetected_regions
         if regions is None:
-            regions = [default_region()]
-        elif isinstance(regions, RegionSet):
-            return regions
-        elif not isinstance(regions, list | tuple):
-            regions = [regions]
-        return RegionSet([as_region(r, "undetected_regions") for r in regions])
+            regions = ("box" if self.object_class.name == PEDESTRIAN.name
+                       else self.object_class.region_family)
+        return region_set(regions, extent, "undetected_regions")
 
     def detect_settings(self) -> dict:
         """The detection settings every method perceives with (and the footprint radius)."""
-        return {"centre_threshold": self.centre_threshold,
+        return {"object_class": self.object_class, "centre_threshold": self.centre_threshold,
                 "samples_per_unit": self.samples_per_unit,
                 "expected_size": self.expected_size, "mask_mass": self.mask_mass,
                 "footprint_radius": self._footprint()}
@@ -227,7 +224,9 @@ class PerceptionCalibrator:
         return PEDESTRIAN_RADIUS if self.footprint_radius is None else self.footprint_radius
 
     def _check_settings(self):
+        as_object_class(self.object_class)
         positive(self.expected_size, "expected_size")
+        positive(self.centre_threshold, "centre_threshold")
         if self.footprint_radius is not None:
             positive(self.footprint_radius, "footprint_radius", allow_zero=True)
         if self.undetected_fit not in ("free", "all"):
@@ -267,7 +266,7 @@ class PerceptionCalibrator:
         from tqdm.auto import tqdm
 
         self._check_settings()
-        regions = self.undetected_region_set()
+        self._resolve_regions(None)  # a bad setting fails before any frame is read
         indices = np.arange(len(dataset)) if frames is None else np.asarray(frames)
         if indices.ndim != 1 or indices.size == 0 or not np.issubdtype(indices.dtype, np.integer):
             raise ValueError("frames must be a non-empty 1-D array of frame indices")
@@ -279,12 +278,15 @@ class PerceptionCalibrator:
         region_cells = None
         per_t: list[dict[str, list]] = []
         gt_radii = []
+        boxes = self.object_class.footprint == "box"
+        box_parts: list[list] = []
         for i in tqdm(indices, desc="calibration frames", disable=not self.progress,
                       leave=False):
             frame = dataset[int(i)]
             if n_t is None:
                 n_t = frame.n_timesteps
                 per_t = [{k: [] for k in ("p", "y", "qr", "qt", "u", "uy")} for _ in range(n_t)]
+                box_parts = [[] for _ in range(n_t)]
             elif frame.n_timesteps != n_t:
                 raise ValueError(f"frame {int(i)} has {frame.n_timesteps} timesteps, "
                                  f"the first had {n_t}")
@@ -294,8 +296,13 @@ class PerceptionCalibrator:
             grid = frame.grid()
             perc = perceive(grid, frame.centres, dt=frame.dt, **self.detect_settings())
             if region_cells is None:
+                regions = self._resolve_regions(grid.extent)
                 region_cells = cell_masks(grid, regions)
             for t in range(n_t):
+                if boxes and frame.gt_boxes is not None:
+                    box_parts[t].append(box_samples(grid, perc.objects(t),
+                                                    frame.gt_occupancy[t],
+                                                    frame.gt_objects[t], frame.gt_boxes[t]))
                 lab = label_timestep(grid, t, perc.objects(t), frame.gt_occupancy[t],
                                      frame.gt_objects[t], regions, self.expected_size,
                                      region_cells)
@@ -357,16 +364,32 @@ class PerceptionCalibrator:
                     entry[f"location_{axis}_pooled"] = True
             self.location_.append(loc)
             summary["timesteps"].append(entry)
+        self.extent_ = None
+        if boxes:
+            summary["box_extent"] = self._fit_extent(box_parts, fallbacks)
         if fallbacks:
             warnings.warn("too little validation data for per-timestep maps, pooled maps used "
                           f"for: {', '.join(fallbacks)}", stacklevel=2)
         summary["pooled_fallbacks"] = fallbacks
+        self.undetected_regions_ = regions
         self.n_timesteps_ = len(data)
         self.fit_summary_ = summary
         self.roq_ = None
         if self.roq:
             self.fit_roq(dataset, indices)
         return self
+
+    def _fit_extent(self, box_parts, fallbacks) -> dict:
+        """Fit :attr:`extent_` on the matched box samples of each timestep; a summary."""
+        samples = [BoxSamples.concatenate(parts) for parts in box_parts]
+        if not any(box_parts):
+            warnings.warn(f"the validation frames of class {self.object_class.name!r} hold no "
+                          "gt_boxes: box extents are left as detected", stacklevel=3)
+            return {"fitted": False, "matched": [0] * len(samples)}
+        self.extent_ = BoxExtentCalibrator(self.min_samples).fit(samples)
+        fallbacks.extend(f"box extent at t={t}" for t, p in enumerate(self.extent_.pooled_)
+                         if p)
+        return {"fitted": True, "matched": [len(s) for s in samples]}
 
     def fit_roq(self, dataset, frames=None, families=None, *,
                 label_radius: float | None = None) -> PerceptionCalibrator:
@@ -426,7 +449,11 @@ class PerceptionCalibrator:
         return index(t, "t", self.n_timesteps_)
 
     def calibrate_detection(self, detection: Detection) -> Detection:
-        """The obj-cal version of a raw detection: calibrated presence, rescaled Gaussian."""
+        """The obj-cal version of a raw detection: calibrated presence, rescaled Gaussian, and
+        (with :attr:`extent_`) a calibrated box extent; mask, track id and class kept.
+
+        :meth:`calibrate_perception` computes the same numbers for a whole timestep at once.
+        """
         check_fitted(self, "pixel_")
         if not isinstance(detection, Detection):
             raise TypeError(f"detection must be a Detection, got {type(detection).__name__}")
@@ -441,8 +468,12 @@ class PerceptionCalibrator:
         cov = scale @ detection.cov @ scale.T
         mean = detection.mean + m_r * sd_r * u + m_t * sd_t * v
         presence = float(self.calibrate_presence(detection.presence, t))
+        extent = detection.extent
+        if isinstance(extent, BoxExtent) and getattr(self, "extent_", None) is not None:
+            extent = self.extent_.calibrate([extent], t)[0]
         return Detection(mean=mean, cov=cov, presence=presence, mask=detection.mask, t=t,
-                         extent=detection.extent, track_id=detection.track_id)
+                         extent=extent, track_id=detection.track_id,
+                         object_class=detection.object_class)
 
     def location_cdf(self, detection: Detection, point, calibrated: bool = True) -> np.ndarray:
         """CDF values of ``point`` under a raw detection's location, per axis.
@@ -545,24 +576,35 @@ class PerceptionCalibrator:
             raise ValueError(f"raw has {raw.n_timesteps} timesteps, the calibration covers "
                              f"{self.n_timesteps_}")
         per_t = [raw.objects(t) for t in range(raw.n_timesteps)]
-        calibrated = [[self.calibrate_detection(d) for d in dets] for dets in per_t]
+        extent = getattr(self, "extent_", None)
+        calibrated = [calibrate_detections(dets, t, self.presence_[t], self.location_[t], extent)
+                      for t, dets in enumerate(per_t)]
         undetected = CalibratedUndetected(raw.grid, per_t, self.expected_size, self.undetected_)
         objcal = Perception(calibrated, undetected, dt=raw.dt,
-                            footprint_radius=self.footprint_radius_, grid=raw.grid)
+                            footprint_radius=self.footprint_radius_, grid=raw.grid,
+                            object_class=raw.object_class)
         if method == "obj-cal":
             return objcal
-        return self.roq_.perception(objcal, self.expected_size)
+        roq = self.roq_.perception(objcal, self.expected_size)
+        roq.object_class = objcal.object_class  # ROQPerception is built without a class
+        return roq
 
     # ----------------------------------------------------------------------------------------
     def to_dict(self) -> dict:
         """Settings and learned state as plain JSON types."""
         check_fitted(self, "pixel_")
         regions = self.undetected_region_set()
+        name = self.object_class.name
+        if CLASSES.get(name) != self.object_class:
+            raise ValueError(f"object_class {name!r} is not one of the known classes "
+                             f"{sorted(CLASSES)} (with their settings); only those are saved")
+        extent = getattr(self, "extent_", None)
         return {
             "format": FORMAT_NAME,
             "format_version": FORMAT_VERSION,
             "settings": {
                 "undetected_regions": [mapping(g) for g in regions.geometries],
+                "object_class": name,
                 "expected_size": float(self.expected_size),
                 "centre_threshold": float(self.centre_threshold),
                 "samples_per_unit": float(self.samples_per_unit),
@@ -583,6 +625,7 @@ class PerceptionCalibrator:
             "undetected": [c.to_dict() for c in self.undetected_],
             "fit_summary": self.fit_summary_,
             "roq": None if getattr(self, "roq_", None) is None else self.roq_.to_dict(),
+            "box_extent": None if extent is None else extent.to_dict(),
         }
 
     @classmethod
@@ -607,11 +650,14 @@ class PerceptionCalibrator:
         sname = st.where(name, "settings")
         s = st.obj(st.field(state, "settings", name), sname)
         rname = st.where(sname, "undetected_regions")
-        geoms = [_geometry(g, f"{rname}[{i}]")
+        geoms = [files.geometry(g, f"{rname}[{i}]")
                  for i, g in enumerate(st.seq(st.field(s, "undetected_regions", sname), rname))]
         if not geoms:
             raise ValueError(f"{rname} must hold at least one region")
-        cal = cls(geoms,
+        # Files written before object classes are pedestrians.
+        klass = (st.choice(s, "object_class", sname, tuple(CLASSES)) if version >= 3
+                 else PEDESTRIAN.name)
+        cal = cls(geoms, object_class=klass,
                   expected_size=st.real(s, "expected_size", sname, minimum=0.0, strict=True),
                   centre_threshold=st.real(s, "centre_threshold", sname, minimum=0.0,
                                            strict=True),
@@ -649,6 +695,9 @@ class PerceptionCalibrator:
         if cal.roq_ is not None and cal.roq_.map_.n_timesteps_ != n:
             raise ValueError(f"{st.where(name, 'roq')} covers {cal.roq_.map_.n_timesteps_} "
                              f"timesteps, the calibration {n}")
+        extent = st.field(state, "box_extent", name) if version >= 3 else None
+        cal.extent_ = (None if extent is None else BoxExtentCalibrator.from_dict(
+            extent, st.where(name, "box_extent"), n))
         cal._check_settings()
         return cal
 
@@ -667,13 +716,7 @@ class PerceptionCalibrator:
         """
         state = self.to_dict()
         self.from_dict(state)
-        path = _as_path(path)
-        _check_target(path)
-        try:
-            return write_json(path, state, indent=1)
-        except OSError as exc:
-            raise ValueError(f"cannot write the calibration to path {str(path)!r}: "
-                             f"{exc.strerror or exc}") from exc
+        return files.write_document(path, state)
 
     @classmethod
     def load(cls, path) -> PerceptionCalibrator:
@@ -686,31 +729,17 @@ class PerceptionCalibrator:
             a FIFO), cannot be read, or is not UTF-8 JSON; naming the field for bad content
             (see :meth:`from_dict`).
         """
-        path = _as_path(path)
-        try:
-            if not path.exists():
-                raise ValueError(f"path {str(path)!r} does not exist")
-            if not path.is_file():  # never open a FIFO or a device: a read could block
-                raise ValueError(f"path {str(path)!r} is not a regular file")
-            text = path.read_text(encoding="utf-8")
-        except OSError as exc:
-            raise ValueError(f"cannot read the calibration at path {str(path)!r}: "
-                             f"{exc.strerror or exc}") from exc
-        except UnicodeDecodeError as exc:
-            raise ValueError(f"path {str(path)!r} is not UTF-8 text: {exc}") from exc
-        try:
-            state = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"path {str(path)!r} is not valid JSON: {exc}") from exc
-        except RecursionError as exc:
-            raise ValueError(f"path {str(path)!r} is nested too deeply to be a "
-                             "calibration") from exc
+        state = files.read_document(path)
+        if isinstance(state, dict) and state.get("format") == MULTI_FORMAT_NAME:
+            raise ValueError(f"path {str(path)!r} holds a calibration of several classes; "
+                             "read it with MultiClassCalibrator.load")
         return cls.from_dict(state)
 
     def __repr__(self) -> str:
+        cls = "" if self.object_class.name == PEDESTRIAN.name else f"{self.object_class.name}, "
         if hasattr(self, "pixel_"):
-            return f"PerceptionCalibrator(fitted, T={self.n_timesteps_})"
-        return "PerceptionCalibrator()"
+            return f"PerceptionCalibrator({cls}fitted, T={self.n_timesteps_})"
+        return f"PerceptionCalibrator({cls.rstrip(', ')})"
 
 
 def _clipped_raw(values, name: str) -> np.ndarray:
@@ -736,34 +765,3 @@ def _pooled_beta(p, y, what) -> BetaCalibrator:
                          f"({int(y.sum())} positives of {y.size}); cannot calibrate {what} "
                          "(use more validation frames or a larger region family)")
     return BetaCalibrator().fit(p, y)
-
-
-def _geometry(value, name: str):
-    """A region read back from GeoJSON, checked as :func:`perception.regions.as_region` does."""
-    try:
-        geom = shape(value)
-    except (KeyError, TypeError, ValueError, AttributeError, IndexError,
-            shapely.errors.GeometryTypeError, shapely.errors.ShapelyError) as exc:
-        raise ValueError(f"{name} is not a GeoJSON polygon: {exc!r}") from exc
-    return as_region(geom, name)
-
-
-def _check_target(path: Path) -> None:
-    """Refuse to write over a folder or a special file, or under a regular file."""
-    if path.is_dir():
-        raise ValueError(f"path {str(path)!r} is a folder, not a file")
-    if path.exists() and not path.is_file():
-        raise ValueError(f"path {str(path)!r} is a special file (device, FIFO or socket); "
-                         "refusing to replace it")
-    for parent in path.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise ValueError(f"path {str(path)!r} lies under {str(parent)!r}, "
-                                 "which is not a folder")
-            break
-
-
-def _as_path(path) -> Path:
-    if not isinstance(path, str | os.PathLike):
-        raise TypeError(f"path must be a str or os.PathLike, got {type(path).__name__}")
-    return Path(path)

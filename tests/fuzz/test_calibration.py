@@ -98,8 +98,8 @@ def _harmless(path, edit, before):
         return True  # None means "no ceiling"
     if path == ("settings", "roq") and edit == "bool":
         return True  # also fit the roq-cal maps: a valid setting
-    if path == ("roq",) and edit == "null":
-        return True  # no roq-cal maps, as the unedited state
+    if path in (("roq",), ("box_extent",)) and edit == "null":
+        return True  # no roq-cal maps / no box-extent maps, as the unedited state
     return before == "same"
 
 
@@ -150,7 +150,7 @@ def test_key_fields_with_every_edit(path):
             _check(state, path, edit)
 
 
-@pytest.mark.parametrize("version", [0, 3, "1", 1.5, True, None, math.nan])
+@pytest.mark.parametrize("version", [0, 4, "1", 1.5, True, None, math.nan])
 def test_unknown_versions_are_refused(version):
     state = copy.deepcopy(STATE)
     state["format_version"] = version

@@ -296,12 +296,12 @@ def test_save_and_load_name_the_path_for_folders_files_and_special_files(tmp_pat
 
 
 def test_unwritable_folder_is_a_value_error_naming_the_path(tmp_path, fitted, monkeypatch):
-    import perception.calibration.bundle as bundle
+    import perception.calibration.files as files
 
     def refuse(*args, **kwargs):
         raise PermissionError(13, "Permission denied")
 
-    monkeypatch.setattr(bundle, "write_json", refuse)
+    monkeypatch.setattr(files, "write_json", refuse)
     target = tmp_path / "cal.json"
     with pytest.raises(ValueError, match="Permission denied") as info:
         fitted.save(target)
