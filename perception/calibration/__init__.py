@@ -3,8 +3,11 @@
 * :class:`PixelCalibrator` — isotonic regression of cell probabilities (floored at 1/n_val);
 * :class:`BetaCalibrator` — beta calibration of presence and undetected-object probabilities;
 * :class:`QuantileCalibrator` — quantile remapping of location CDF values, per axis;
-* :class:`PerceptionCalibrator` — all of them fitted on logged validation frames, applied by
-  ``perceive(frame, method="uncal" | "pw-cal" | "obj-cal" | "roq-cal")``;
+* :class:`PerceptionCalibrator` — all of them fitted on logged validation frames of one object
+  class, applied by ``perceive(frame, method="uncal" | "pw-cal" | "obj-cal" | "roq-cal")``;
+* :class:`BoxExtentCalibrator` — length, width and heading-spread maps of box detections
+  (vehicles), fitted from ground-truth boxes inside ``PerceptionCalibrator.fit``;
+* :class:`MultiClassCalibrator` — one PerceptionCalibrator per class, Perceptions merged;
 * :class:`RegionUndetectedCalibrator`, :class:`ROQMap`, :class:`ROQCalibration` — the
   region-level maps of "roq-cal" (beyond the paper), fitted on :class:`RegionFamily` regions
   (:func:`default_families`: the paper's swept corridors, step boxes, tiles).
@@ -17,6 +20,8 @@ from perception.calibration.bundle import (
     default_region,
     region_tiles,
 )
+from perception.calibration.classes import MultiClassCalibrator
+from perception.calibration.extent import BoxExtentCalibrator
 from perception.calibration.families import (
     RegionFamily,
     corridor_family,
@@ -35,6 +40,8 @@ METHODS = ALL_METHODS
 __all__ = [
     "METHODS",
     "BetaCalibrator",
+    "BoxExtentCalibrator",
+    "MultiClassCalibrator",
     "PerceptionCalibrator",
     "PixelCalibrator",
     "PixelCounts",

@@ -77,6 +77,9 @@ def region_set(regions, extent=None, name: str = "regions") -> RegionSet:
             regions = [default_region()]
         elif regions == "tiles":
             regions = region_tiles() if extent is None else region_tiles(extent)
+            if not regions:
+                raise ValueError(f"{name} 'tiles': no 20 × 10 m tile fits in the grid "
+                                 f"extent {tuple(extent)}; pass the regions themselves")
         else:
             from perception.calibration.families import corridor_family
 
