@@ -9,10 +9,13 @@ detection, written separately, and the two agree to rounding (tested to 1e-12).
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from perception.boxes import BoxExtent
 from perception.detection import Detection
+from perception.gaussian import regularise_covariances
 from perception.grid import BEVGrid
 from perception.interface import GridUndetected
 from perception.regions import RegionSet
@@ -87,7 +90,13 @@ def calibrate_detections(detections, t: int, presence_map, location: dict,
     if boxes and extent_map is not None:
         for i, e in zip(boxes, extent_map.calibrate([extents[i] for i in boxes], t)):
             extents[i] = e
-    return [Detection(mean=new_means[k], cov=new_covs[k], presence=float(presence[k]),
-                      mask=d.mask, t=t, extent=extents[k], track_id=d.track_id,
-                      object_class=d.object_class)
-            for k, d in enumerate(detections)]
+    # One vectorised pass of the covariance rule Detection applies to each (symmetrised,
+    # eigenvalue floor): the same numbers, and each Detection then takes its scalar fast path.
+    new_covs = regularise_covariances(new_covs)
+    out = []
+    for k, d in enumerate(detections):
+        # Built without re-validating what was computed here from validated detections.
+        c = Detection._from_fit(new_means[k], new_covs[k], float(presence[k]), d.mask, t,
+                                extents[k], d.object_class)
+        out.append(c if d.track_id is None else dataclasses.replace(c, track_id=d.track_id))
+    return out

@@ -6,6 +6,7 @@ so the tests know the truth the calibration should recover.
 """
 
 import copy
+import dataclasses
 import json
 import math
 import warnings
@@ -15,7 +16,7 @@ import pytest
 from scipy import ndimage
 from shapely.geometry import box
 
-from perception import PEDESTRIAN, VEHICLE, BoxExtent
+from perception import PEDESTRIAN, VEHICLE, BoxExtent, Perception
 from perception.calibration import (
     BoxExtentCalibrator,
     MultiClassCalibrator,
@@ -354,6 +355,16 @@ def test_one_pass_per_timestep_equals_the_per_detection_path(frames, multi, name
                 assert f.mask is d.mask and f.track_id == d.track_id
                 n += 1
     assert n > 30
+    # Track ids (from a tracker) survive both paths.
+    raw = cal.perceive(frames[TEST[0]].for_class(name), "uncal")
+    tracked = [[dataclasses.replace(d, track_id=100 * t + k) for k, d in enumerate(raw.objects(t))]
+               for t in range(N_T)]
+    raw = Perception(tracked, raw._undetected, grid=raw.grid, object_class=name)
+    fast = cal.calibrate_perception(raw)
+    for t in range(N_T):
+        assert [d.track_id for d in fast.objects(t)] == [d.track_id for d in tracked[t]]
+        assert [cal.calibrate_detection(d).track_id for d in tracked[t]] == [
+            d.track_id for d in tracked[t]]
 
 
 # -------------------------------------------------------------------------- merged perceive
