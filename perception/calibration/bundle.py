@@ -262,6 +262,14 @@ class PerceptionCalibrator:
         Returns
         -------
         self
+
+        Raises
+        ------
+        ValueError
+            Naming ``frames`` when empty or out of range; naming the frame when it is of
+            another class than :attr:`object_class` or holds several classes (fit a
+            :class:`~perception.calibration.MultiClassCalibrator`, or pass
+            ``dataset.for_class(name)``).
         """
         from tqdm.auto import tqdm
 
@@ -282,7 +290,7 @@ class PerceptionCalibrator:
         box_parts: list[list] = []
         for i in tqdm(indices, desc="calibration frames", disable=not self.progress,
                       leave=False):
-            frame = dataset[int(i)]
+            frame = self._own_frame(dataset[int(i)], f"dataset[{int(i)}]")
             if n_t is None:
                 n_t = frame.n_timesteps
                 per_t = [{k: [] for k in ("p", "y", "qr", "qt", "u", "uy")} for _ in range(n_t)]
@@ -299,7 +307,7 @@ class PerceptionCalibrator:
                 regions = self._resolve_regions(grid.extent)
                 region_cells = cell_masks(grid, regions)
             for t in range(n_t):
-                if boxes and frame.gt_boxes is not None:
+                if boxes and getattr(frame, "gt_boxes", None) is not None:
                     box_parts[t].append(box_samples(grid, perc.objects(t),
                                                     frame.gt_occupancy[t],
                                                     frame.gt_objects[t], frame.gt_boxes[t]))
@@ -378,6 +386,19 @@ class PerceptionCalibrator:
         if self.roq:
             self.fit_roq(dataset, indices)
         return self
+
+    def _own_frame(self, frame, name: str):
+        """``frame`` if it is a frame of this calibrator's class (ValueError naming ``name``
+        for another class's frame, or for a frame of several classes)."""
+        if hasattr(frame, "for_class"):
+            raise ValueError(f"{name} holds several classes {list(frame.classes)}; pass its "
+                             f"layer frame.for_class({self.object_class.name!r}) or use a "
+                             "MultiClassCalibrator")
+        found = getattr(frame, "object_class", self.object_class.name)
+        if found != self.object_class.name:
+            raise ValueError(f"{name} is a frame of class {found!r}; this calibrator "
+                             f"calibrates {self.object_class.name!r}")
+        return frame
 
     def _fit_extent(self, box_parts, fallbacks) -> dict:
         """Fit :attr:`extent_` on the matched box samples of each timestep; a summary."""
@@ -522,7 +543,13 @@ class PerceptionCalibrator:
             Detections keep their 99% masks; under "obj-cal" they carry calibrated presence and
             rescaled Gaussians, and ``undetected(region, t)`` is the calibrated p_uo; under
             "roq-cal" it is a :class:`~perception.calibration.roq_perception.ROQPerception`
-            (the same detections, region-aware p_uo, mapped ROQ).
+            (the same detections, region-aware p_uo, mapped ROQ). Its ``object_class`` and
+            every detection's class are the calibrator's.
+
+        Raises
+        ------
+        ValueError
+            Naming ``frame_or_grid`` for a frame of another class or of several classes.
         """
         check_fitted(self, "pixel_")
         if method not in ALL_METHODS:
@@ -530,7 +557,10 @@ class PerceptionCalibrator:
         if method == "roq-cal" and getattr(self, "roq_", None) is None:
             raise NotFittedError("method 'roq-cal' needs the ROQ maps; call fit_roq first")
         dt = 0.5
+        if hasattr(frame_or_grid, "for_class"):
+            self._own_frame(frame_or_grid, "frame_or_grid")  # refused: several classes
         if hasattr(frame_or_grid, "grid") and callable(frame_or_grid.grid):
+            frame_or_grid = self._own_frame(frame_or_grid, "frame_or_grid")
             grid = frame_or_grid.grid()
             centres = frame_or_grid.centres if centres is None else centres
             dt = frame_or_grid.dt

@@ -460,6 +460,18 @@ def test_fit_needs_every_class_and_some_frames(frames):
         cal.fit(only_peds)
     with pytest.raises(ValueError, match="frames"):
         cal.fit(frames, [])
+    veh = PerceptionCalibrator(object_class="vehicle", progress=False)
+    with pytest.raises(ValueError, match=r"dataset\[0\] is a frame of class 'pedestrian'"):
+        veh.fit(peds)
+    with pytest.raises(ValueError, match=r"dataset\[1\] holds several classes"):
+        veh.fit(frames, [1])
+
+
+def test_a_calibrator_refuses_frames_of_another_class(frames, multi):
+    with pytest.raises(ValueError, match="frame_or_grid is a frame of class 'vehicle'"):
+        multi.for_class("pedestrian").perceive(frames[20].for_class("vehicle"))
+    with pytest.raises(ValueError, match="frame_or_grid holds several classes"):
+        multi.for_class("pedestrian").perceive(frames[20])
 
 
 def test_per_class_evaluation_counts_each_class_on_the_test_frames(frames, multi):
