@@ -501,3 +501,23 @@ def test_per_class_evaluation_counts_each_class_on_the_test_frames(frames, multi
     row = rows[[r[0] for r in rows].index("vehicle")]
     assert row[2] == pytest.approx(metrics["vehicle"]["presence"]["uncal"]["0"]["ece_width"])
     assert header[0] == "class" and len(header) == len(row)
+
+
+def test_calibrated_heading_spread_covers_held_out_errors(frames, multi):
+    """90% intervals of the calibrated heading (mod π) hold about 90% of held-out errors
+    (binomial SE over the matched test detections; small spreads, so the wrap is negligible)."""
+    from perception.calibration.extent import box_samples
+
+    veh = multi.for_class("vehicle")
+    inside = []
+    for i in TEST:
+        layer = frames[i].for_class("vehicle")
+        raw = veh.perceive(layer, "uncal")
+        for t in range(N_T):
+            s = box_samples(layer.grid(), raw.objects(t), layer.gt_occupancy[t],
+                            layer.gt_objects[t], layer.gt_boxes[t])
+            sd = np.minimum(veh.extent_.heading_scale_[t] * s.heading_sd, MAX_HEADING_SD)
+            inside.extend(np.abs(wrap_heading(s.true_heading - s.heading)) <= 1.645 * sd)
+    n = len(inside)
+    assert n >= 40
+    assert np.mean(inside) == pytest.approx(0.9, abs=4 * math.sqrt(0.9 * 0.1 / n))
