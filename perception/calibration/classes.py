@@ -258,7 +258,10 @@ class MultiClassCalibrator:
             if not isinstance(c, str):
                 raise ValueError(f"{path}[{i}] must be a class name, got {c!r}")
         cpath = st.where(name, "calibrators")
-        states = st.seq(st.field(state, "calibrators", name), cpath, len(classes))
+        states = st.seq(st.field(state, "calibrators", name), cpath)
+        if len(states) != len(classes):
+            raise ValueError(f"{cpath} holds {len(states)} calibrations, {path} names "
+                             f"{len(classes)} classes")
         cals = []
         for i, (c, s) in enumerate(zip(classes, states)):
             try:
