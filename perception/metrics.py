@@ -458,6 +458,10 @@ class BinaryHistogram:
             keys = np.sort(np.concatenate([_widen(c) for c in self._chunks]))
             pattern = keys >> np.uint64(1)
             as_float = np.float64
+        if keys.size == 0:  # only empty chunks were added: an empty histogram
+            empty = np.zeros(0)
+            self._merged = (empty, empty, empty)
+            return self._merged
         starts = np.flatnonzero(np.r_[True, pattern[1:] != pattern[:-1]])
         counts = np.diff(np.r_[starts, keys.size]).astype(np.float64)
         positives = np.add.reduceat((keys & 1).astype(np.float64), starts)
