@@ -252,7 +252,20 @@ class MultiClassFrame:
     def _first(self) -> Frame:
         return next(iter(self._layers.values()))
 
-    sequence = property(lambda self: self._first().sequence, doc="Drive identity.")
+    @property
+    def sequence(self) -> str:
+        """Drive identity (the same in every layer; setting it renames every layer's)."""
+        return self._first().sequence
+
+    @sequence.setter
+    def sequence(self, name: str) -> None:
+        if not isinstance(name, str):
+            raise TypeError(f"sequence must be a str, got {type(name).__name__}")
+        if not name:
+            raise ValueError("sequence must be a non-empty string, got ''")
+        for layer in self._layers.values():
+            layer.sequence = name
+
     ego_speed = property(lambda self: self._first().ego_speed, doc="Ego speed at t = 0, m/s.")
     ego_poses = property(lambda self: self._first().ego_poses, doc="Ego poses (T, 3) or None.")
     resolution = property(lambda self: self._first().resolution, doc="Cell side, metres.")

@@ -56,3 +56,11 @@ def test_layers_that_disagree_are_refused():
         MultiClassFrame([])
     with pytest.raises(TypeError, match="layers"):
         MultiClassFrame(_frame())
+
+
+def test_renaming_the_drive_renames_every_layer():
+    mc = MultiClassFrame([_frame(), _frame("vehicle")])
+    mc.sequence = "crowd/s"
+    assert [layer.sequence for layer in mc.layers] == ["crowd/s", "crowd/s"]
+    with pytest.raises(ValueError, match="sequence"):
+        mc.sequence = ""
