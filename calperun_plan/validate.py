@@ -59,9 +59,10 @@ def simulate_collisions(perception, corridors: CorridorSet, n_worlds: int,
     """Sample worlds from the perception's generative model and record which corridors are hit.
 
     Detected objects are drawn with :func:`perception.sampling.sample_detected` (presence,
-    Gaussian centre, footprint radius; coupled across timesteps along ``track_id``); undetected
-    objects with ``undetected.sample`` (e.g. a :class:`perception.sampling.PoissonUndetected`,
-    static over the horizon).
+    Gaussian centre, footprint radius or, for a box, heading; coupled across timesteps along
+    ``track_id``; boxes meet corridors as boxes); undetected objects with
+    ``undetected.sample`` (e.g. a :class:`perception.sampling.PoissonUndetected`, static over
+    the horizon).
 
     Parameters
     ----------
@@ -97,9 +98,8 @@ def simulate_collisions(perception, corridors: CorridorSet, n_worlds: int,
         u_centres, u_world, u_radius = np.zeros((0, 2)), np.zeros(0, dtype=int), 0.0
 
     def hits(region, t):
-        s = detected[t]
-        world, obj = np.nonzero(s.present)
-        out = _world_hits(region, s.centres[world, obj], s.radii[world, obj], world, n_worlds)
+        # Discs by distance, box objects (vehicles) as boxes (SampledObjects.hits).
+        out = detected[t].hits(region)
         return out | _world_hits(region, u_centres, u_radius, u_world, n_worlds)
 
     m = len(corridors)
@@ -132,13 +132,15 @@ DEFAULT_BUDGETS = (0.001, 0.01, 0.05, 0.1, 0.2)
 NLL_EPS = 1e-15
 
 
-def collision_labels(trajectories, gt_objects, gt_radii, footprint=None) -> np.ndarray:
-    """Which trajectories collide with logged pedestrians, per step.
+def collision_labels(trajectories, gt_objects, gt_radii, footprint=None, *,
+                     gt_boxes=None) -> np.ndarray:
+    """Which trajectories collide with logged objects, per step.
 
-    Step k = 1..N collides when the ego footprint at pose k meets the disc of a ground-truth
-    pedestrian at timestep k (``distance(footprint, centre) <= radius``). Pose 0 (now) is left
-    out: every candidate shares it, so a pedestrian already touching the ego is no outcome of
-    the plan.
+    Step k = 1..N collides when the ego footprint at pose k meets a ground-truth object at
+    timestep k: its disc (``distance(footprint, centre) <= radius``), or, with ``gt_boxes``,
+    its oriented box (exact polygon intersection; touching counts, as for discs). Pose 0 (now)
+    is left out: every candidate shares it, so an object already touching the ego is no
+    outcome of the plan.
 
     Parameters
     ----------
@@ -147,13 +149,22 @@ def collision_labels(trajectories, gt_objects, gt_radii, footprint=None) -> np.n
     gt_objects : sequence of array_like (n_t, 2)
         Ground-truth centres per timestep t = 0..T-1 (ego frame at t = 0), T >= N + 1.
     gt_radii : sequence of array_like (n_t,)
-        Their disc radii, metres.
+        Their disc radii, metres (read only where ``gt_boxes`` is None).
     footprint : Footprint, optional
         Default: the CorridorSet's, or 4.5 × 2.0 m.
+    gt_boxes : sequence of array_like (n_t, 3), optional
+        Oriented boxes of the objects, rows (heading rad, length m, width m) per timestep like
+        ``gt_objects`` (``Frame.gt_boxes``). None: the objects are discs of ``gt_radii``.
 
     Returns
     -------
     ndarray of bool, shape (M, N)
+
+    Raises
+    ------
+    ValueError
+        If an argument has the wrong number of timesteps or rows, non-finite values, or
+        radii, lengths or widths <= 0 (the message names it).
     """
     from calperun_plan.trajectories import Footprint
 
@@ -166,20 +177,80 @@ def collision_labels(trajectories, gt_objects, gt_radii, footprint=None) -> np.n
     if len(gt_objects) < n + 1 or len(gt_radii) != len(gt_objects):
         raise ValueError(f"gt_objects and gt_radii must hold one entry per timestep 0..{n} "
                          f"(at least {n + 1}), got {len(gt_objects)} and {len(gt_radii)}")
+    if gt_boxes is not None and len(gt_boxes) != len(gt_objects):
+        raise ValueError(f"gt_boxes must hold one entry per timestep like gt_objects "
+                         f"({len(gt_objects)}), got {len(gt_boxes)}")
     poses = np.stack([t.poses for t in cs.trajectories])  # (M, N+1, 3)
     boxes = shapely.polygons(footprint.corners(poses[:, 1:]))  # (M, N)
     out = np.zeros(boxes.shape, dtype=bool)
     for k in range(1, n + 1):
         centres = np.asarray(gt_objects[k], dtype=float).reshape(-1, 2)
+        if len(centres) and not np.all(np.isfinite(centres)):
+            raise ValueError(f"gt_objects[{k}] must be finite")
+        if gt_boxes is not None:
+            rows = _box_rows(gt_boxes[k], len(centres), k)
+            if len(centres):
+                out[:, k - 1] = _boxes_meet(boxes[:, k - 1], centres, rows)
+            continue
         radii = np.asarray(gt_radii[k], dtype=float).reshape(-1)
         if len(radii) != len(centres):
             raise ValueError(f"gt_radii[{k}] must have one radius per object of gt_objects[{k}]")
         if len(centres) == 0:
             continue
-        if not np.all(np.isfinite(centres)) or not np.all(radii > 0):
+        if not np.all(radii > 0):
             raise ValueError(f"gt_objects[{k}] / gt_radii[{k}] must be finite, radii > 0")
         d = shapely.distance(boxes[:, k - 1, None], shapely.points(centres)[None, :])
         out[:, k - 1] = np.any(d <= radii[None, :], axis=1)
+    return out
+
+
+def _box_rows(rows, n_objects: int, k: int) -> np.ndarray:
+    """``gt_boxes[k]`` checked: (n_objects, 3) finite rows with positive length and width."""
+    rows = np.asarray(rows, dtype=float)
+    if rows.size == 0 and n_objects == 0:
+        return np.zeros((0, 3))
+    if rows.ndim != 2 or rows.shape != (n_objects, 3):
+        raise ValueError(f"gt_boxes[{k}] must have shape ({n_objects}, 3) (heading, length, "
+                         f"width per object of gt_objects[{k}]), got {rows.shape}")
+    if not np.all(np.isfinite(rows)) or np.any(rows[:, 1:] <= 0):
+        raise ValueError(f"gt_boxes[{k}] must be finite with lengths and widths > 0")
+    return rows
+
+
+def _boxes_meet(footprints, centres, rows) -> np.ndarray:
+    """Whether each ego footprint polygon (M,) meets any of the oriented boxes (centres (n, 2),
+    rows (n, 3) heading, length, width): exact (:func:`perception.boxes.boxes_meet` on every
+    pair)."""
+    from perception.boxes import boxes_meet
+
+    m, n = len(footprints), len(centres)
+    i, j = np.repeat(np.arange(m), n), np.tile(np.arange(n), m)
+    hit = boxes_meet(footprints[i], centres[j], rows[j, 1], rows[j, 2], rows[j, 0])
+    return hit.reshape(m, n).any(axis=1)
+
+
+def frame_collision_labels(trajectories, frame, footprint=None) -> np.ndarray:
+    """:func:`collision_labels` against every ground-truth object of a logged frame.
+
+    Parameters
+    ----------
+    trajectories : sequence of Trajectory or CorridorSet
+    frame : Frame or MultiClassFrame
+        A :class:`~perception.io.Frame` (its ``gt_boxes`` where it has them, else discs of its
+        ``gt_radii``), or a :class:`~perception.io.MultiClassFrame`: a step collides when it
+        meets an object of any class.
+    footprint : Footprint, optional
+
+    Returns
+    -------
+    ndarray of bool, shape (M, N)
+    """
+    layers = frame.layers if hasattr(frame, "layers") else (frame,)
+    out = None
+    for layer in layers:
+        labels = collision_labels(trajectories, layer.gt_objects, layer.gt_radii, footprint,
+                                  gt_boxes=getattr(layer, "gt_boxes", None))
+        out = labels if out is None else out | labels
     return out
 
 
@@ -450,7 +521,7 @@ def _frame_outcomes(job: _LogJob, frame, i: int) -> dict:
     # The select planner's rule on a frame's risk table; other planners are called.
     table_rule = job.planner == "select" and not job.planner_settings
     n_b = budgets.size
-    labels = collision_labels(cs, frame.gt_objects, frame.gt_radii).any(axis=1)
+    labels = frame_collision_labels(cs, frame).any(axis=1)
     j, fell_back = oracle_choice(labels, progress_m, cs.braking_index)
     out = {"labels": labels, "oracle": (bool(labels[j]), bool(fell_back), progress_m[j]),
            "predictions": {}, "plans": {}}
@@ -489,8 +560,7 @@ def _frame_outcomes(job: _LogJob, frame, i: int) -> dict:
             plan = plan_fn(perc, budget, candidates=cs, bound=bound, **job.planner_settings)
             k = position.get(id(plan.trajectory))
             if k is None:  # a planner that builds its own trajectory
-                hit = collision_labels([plan.trajectory], frame.gt_objects,
-                                       frame.gt_radii, cs.footprint).any()
+                hit = frame_collision_labels([plan.trajectory], frame, cs.footprint).any()
             else:
                 hit = labels[k]
             collided[b], fallback[b] = bool(hit), plan.status == "fallback"

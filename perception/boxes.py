@@ -114,6 +114,105 @@ def box_corners(length: float, width: float, heading: float) -> np.ndarray:
     return half @ np.array([[c, s], [-s, c]])
 
 
+def box_corners_many(lengths, widths, headings) -> np.ndarray:
+    """Corners (..., 4, 2) of centred boxes, counter-clockwise; :func:`box_corners` of each
+    element of the broadcast ``lengths``, ``widths``, ``headings``."""
+    lengths, widths, headings = np.broadcast_arrays(np.asarray(lengths, dtype=float),
+                                                    np.asarray(widths, dtype=float),
+                                                    np.asarray(headings, dtype=float))
+    signs = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], dtype=float)
+    hx = signs[:, 0] * lengths[..., None] / 2  # (..., 4)
+    hy = signs[:, 1] * widths[..., None] / 2
+    c, s = np.cos(headings)[..., None], np.sin(headings)[..., None]
+    return np.stack([c * hx - s * hy, s * hx + c * hy], axis=-1)
+
+
+def box_support(length, width, heading, directions, spread=0.0) -> np.ndarray:
+    """How far a centred box reaches along unit directions, worst case over a heading interval.
+
+    For a fixed heading θ the support function of the ``length`` x ``width`` box along a unit
+    vector d is ``h(d; θ) = |d·u| L/2 + |d·v| W/2`` (u, v the box's axes). With the heading
+    anywhere in ``[heading - spread, heading + spread]`` this returns ``max_θ h(d; θ)``, in
+    closed form: writing α = angle(d) − θ, h = (L/2)|cos α| + (W/2)|sin α| peaks at the
+    half diagonal R when d points at a corner (α ≡ ±atan(W/L) mod π) and, between two such
+    corner directions, has no interior maximum (it falls to a face normal and rises again).
+    So the maximum is R if the interval of α holds a corner direction, else the larger of its
+    two end values.
+
+    Parameters
+    ----------
+    length, width, heading : float or array_like
+        Broadcast against ``directions[..., 0]``.
+    directions : array_like of shape (..., 2)
+        Unit vectors.
+    spread : float or array_like, default=0.0
+        Half-width of the heading interval, radians (>= 0); 0 gives the exact ``h(d; θ)``.
+
+    Returns
+    -------
+    ndarray of shape ``directions.shape[:-1]`` (broadcast)
+    """
+    d = np.asarray(directions, dtype=float)
+    a, b = np.asarray(length, dtype=float) / 2, np.asarray(width, dtype=float) / 2
+    theta, spread = np.asarray(heading, dtype=float), np.asarray(spread, dtype=float)
+
+    def h(angle):
+        return a * np.abs(np.cos(angle)) + b * np.abs(np.sin(angle))
+
+    alpha = np.arctan2(d[..., 1], d[..., 0]) - theta
+    lo, hi = alpha - spread, alpha + spread
+    out = np.maximum(h(lo), h(hi))
+    beta = np.arctan2(b, a)
+    corner = np.zeros(np.broadcast(out, beta).shape, dtype=bool)
+    for target in (beta, -beta):
+        first = target + np.pi * np.ceil((lo - target) / np.pi)  # first corner direction >= lo
+        corner |= first <= hi
+    return np.where(corner, np.hypot(a, b), out)
+
+
+def boxes_meet(regions, centres, lengths, widths, headings) -> np.ndarray:
+    """Whether oriented boxes meet regions, exactly (touching counts), vectorised.
+
+    Parameters
+    ----------
+    regions : shapely geometry or array_like of geometries (n,)
+        One region for all boxes, or one per box.
+    centres : array_like of shape (n, 2)
+    lengths, widths, headings : float or array_like (n,)
+        The boxes (:class:`BoxExtent` fields), broadcast over the n boxes.
+
+    Returns
+    -------
+    ndarray of bool, shape (n,)
+
+    Notes
+    -----
+    A box lies within its circumscribed disc and holds its inscribed disc, so a region farther
+    from the centre than the half diagonal misses it and one within the inscribed radius meets
+    it; shapely intersects only the boxes in between.
+    """
+    centres = np.asarray(centres, dtype=float).reshape(-1, 2)
+    n = len(centres)
+    lengths, widths, headings = (np.broadcast_to(np.asarray(v, dtype=float), (n,))
+                                 for v in (lengths, widths, headings))
+    if n == 0:
+        return np.zeros(0, dtype=bool)
+    dist = shapely.distance(regions, shapely.points(centres))
+    dist = np.broadcast_to(dist, (n,))
+    out = dist <= 0.5 * np.minimum(lengths, widths)
+    maybe = np.flatnonzero(~out & (dist <= 0.5 * np.hypot(lengths, widths)))
+    if len(maybe):
+        corners = (box_corners_many(lengths[maybe], widths[maybe], headings[maybe])
+                   + centres[maybe, None, :])
+        if isinstance(regions, shapely.Geometry):
+            region = regions
+        else:
+            region = np.broadcast_to(np.asarray(regions, dtype=object), (n,))[maybe]
+        out = out.copy()
+        out[maybe] = shapely.intersects(region, shapely.polygons(corners))
+    return out
+
+
 def gauss_hermite_nodes(heading_sd: float) -> int:
     """Gauss-Hermite node count for a heading standard deviation (radians): ``ceil(3 + 80 sd)``.
 

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 
+from perception.boxes import BoxExtent, boxes_meet
 from perception.detection import PEDESTRIAN_RADIUS
 from perception.regions import RegionSet, as_region
 from perception.validation import integer, positive
@@ -31,16 +32,60 @@ class SampledObjects:
     present : ndarray of bool, shape (n_worlds, K)
     centres : ndarray of shape (n_worlds, K, 2)
     radii : ndarray of shape (n_worlds, K)
-        Footprint radius of each object (drawn from its extent distribution).
+        Footprint radius of each object (drawn from its extent distribution); for a box its
+        circumscribed radius (half the diagonal).
+    headings : ndarray of shape (n_worlds, K), optional
+        Sampled heading of each box object, NaN for disc objects (None: no boxes).
+    lengths, widths : ndarray of shape (K,), optional
+        Box sides, NaN for disc objects (None: no boxes).
     """
 
     present: np.ndarray
     centres: np.ndarray
     radii: np.ndarray
+    headings: np.ndarray | None = None
+    lengths: np.ndarray | None = None
+    widths: np.ndarray | None = None
+
+    @property
+    def is_box(self) -> np.ndarray:
+        """(K,) bool: which objects have box footprints."""
+        if self.lengths is None:
+            return np.zeros(self.present.shape[1], dtype=bool)
+        return ~np.isnan(self.lengths)
+
+    def meets(self, region) -> np.ndarray:
+        """(n_worlds, K) bool: present objects whose footprint meets ``region`` (a shapely
+        geometry): discs by ``distance <= radius``, boxes by exact polygon intersection
+        (:func:`perception.boxes.boxes_meet`); touching counts for both."""
+        out = np.zeros(self.present.shape, dtype=bool)
+        world, obj = np.nonzero(self.present)
+        if len(world) == 0:
+            return out
+        box = self.is_box[obj]
+        disc = ~box
+        if disc.any():
+            d = shapely.distance(region, shapely.points(self.centres[world[disc], obj[disc]]))
+            out[world[disc], obj[disc]] = d <= self.radii[world[disc], obj[disc]]
+        if box.any():
+            w, o = world[box], obj[box]
+            out[w, o] = boxes_meet(region, self.centres[w, o], self.lengths[o], self.widths[o],
+                                   self.headings[w, o])
+        return out
+
+    def hits(self, region) -> np.ndarray:
+        """(n_worlds,) bool: whether any present object of each world meets ``region``."""
+        return self.meets(region).any(axis=1)
 
 
 def sample_detected(perception, n_worlds: int, rng: np.random.Generator) -> list[SampledObjects]:
     """Sample the detected objects of ``n_worlds`` worlds, one entry per timestep.
+
+    Box objects (:class:`perception.BoxExtent`) are sampled as boxes: the centre from the
+    Gaussian, the heading from N(heading, heading_sd²). A track draws its heading deviation
+    once, ``heading_t = heading_t + heading_sd_t w`` with one standard normal ``w`` for all
+    its timesteps, as it draws its centre's ``z``. Scenes without boxes draw exactly what they
+    drew before boxes existed (the same random stream).
 
     Parameters
     ----------
@@ -60,6 +105,7 @@ def sample_detected(perception, n_worlds: int, rng: np.random.Generator) -> list
     if not isinstance(rng, np.random.Generator):
         raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
     shared: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    shared_heading: dict[int, np.ndarray] = {}
 
     def draws(track_id):
         if track_id is None:
@@ -68,6 +114,13 @@ def sample_detected(perception, n_worlds: int, rng: np.random.Generator) -> list
             shared[track_id] = (rng.random(n_worlds), rng.standard_normal((n_worlds, 2)))
         return shared[track_id]
 
+    def heading_draw(track_id):
+        if track_id is None:
+            return rng.standard_normal(n_worlds)
+        if track_id not in shared_heading:
+            shared_heading[track_id] = rng.standard_normal(n_worlds)
+        return shared_heading[track_id]
+
     out = []
     for t in range(perception.n_timesteps):
         dets = perception.objects(t)
@@ -75,15 +128,25 @@ def sample_detected(perception, n_worlds: int, rng: np.random.Generator) -> list
         present = np.zeros((n_worlds, k), dtype=bool)
         centres = np.zeros((n_worlds, k, 2))
         radii = np.full((n_worlds, k), perception.footprint_radius)
+        boxes = any(isinstance(d.extent, BoxExtent) for d in dets)
+        headings = np.full((n_worlds, k), np.nan) if boxes else None
+        lengths = np.full(k, np.nan) if boxes else None
+        widths = np.full(k, np.nan) if boxes else None
         for i, d in enumerate(dets):
             u, z = draws(d.track_id)
             present[:, i] = u < d.presence_probability
             # Detection.cov carries the eigenvalue floor: the Gaussian the ROQ integrates.
             chol = np.linalg.cholesky(d.cov)
             centres[:, i] = d.mean + z @ chol.T
-            if d.extent is not None:
+            if isinstance(d.extent, BoxExtent):
+                e = d.extent
+                radii[:, i] = e.circumscribed_radius
+                lengths[i], widths[i] = e.length, e.width
+                headings[:, i] = (e.heading + e.heading_sd * heading_draw(d.track_id)
+                                  if e.heading_sd > 0 else e.heading)
+            elif d.extent is not None:
                 radii[:, i] = rng.choice(d.extent.radii, size=n_worlds, p=d.extent.weights)
-        out.append(SampledObjects(present, centres, radii))
+        out.append(SampledObjects(present, centres, radii, headings, lengths, widths))
     return out
 
 

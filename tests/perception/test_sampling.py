@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 import shapely
-from shapely.geometry import Point, box
+from shapely.geometry import Point, Polygon, box
 
-from perception import Detection, Extent, Perception
-from perception.sampling import PoissonUndetected, sample_detected
+from perception import BoxExtent, Detection, Extent, Perception
+from perception.sampling import PoissonUndetected, SampledObjects, sample_detected
 
 
 def test_poisson_undetected_probability_matches_its_samples():
@@ -56,3 +56,92 @@ def test_bad_arguments():
             sample_detected(bad, 10, np.random.default_rng(0))
     with pytest.raises(ValueError, match="intensity"):
         PoissonUndetected(box(0, 0, 1, 1), intensity=-1)
+
+
+def old_sample_detected(perception, n_worlds, rng):
+    """The sampler as it was before boxes: the reference that disc scenes draw the same."""
+    shared = {}
+
+    def draws(track_id):
+        if track_id is None:
+            return rng.random(n_worlds), rng.standard_normal((n_worlds, 2))
+        if track_id not in shared:
+            shared[track_id] = (rng.random(n_worlds), rng.standard_normal((n_worlds, 2)))
+        return shared[track_id]
+
+    out = []
+    for t in range(perception.n_timesteps):
+        dets = perception.objects(t)
+        present = np.zeros((n_worlds, len(dets)), dtype=bool)
+        centres = np.zeros((n_worlds, len(dets), 2))
+        radii = np.full((n_worlds, len(dets)), perception.footprint_radius)
+        for i, d in enumerate(dets):
+            u, z = draws(d.track_id)
+            present[:, i] = u < d.presence_probability
+            centres[:, i] = d.mean + z @ np.linalg.cholesky(d.cov).T
+            if d.extent is not None:
+                radii[:, i] = rng.choice(d.extent.radii, size=n_worlds, p=d.extent.weights)
+        out.append((present, centres, radii))
+    return out
+
+
+def test_disc_scenes_draw_what_they_drew_before_boxes():
+    cov = np.diag([0.3, 0.2])
+    dets = [[Detection([5, 0], cov, 0.7, t=t, track_id=3), Detection([9, 2], cov, 0.4, t=t),
+             Detection([3, -1], cov, 0.9, t=t, extent=Extent((0.2, 0.6), (0.3, 0.7)))]
+            for t in range(3)]
+    perc = Perception.from_detections(dets)
+    new = sample_detected(perc, 500, np.random.default_rng(9))
+    old = old_sample_detected(perc, 500, np.random.default_rng(9))
+    for s, (present, centres, radii) in zip(new, old):
+        np.testing.assert_array_equal(s.present, present)
+        np.testing.assert_array_equal(s.centres, centres)
+        np.testing.assert_array_equal(s.radii, radii)
+        assert s.headings is None and not s.is_box.any()
+
+
+def box_corners_by_hand(length, width, heading, centre):
+    c, s = np.cos(heading), np.sin(heading)
+    half = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]]) * [length / 2, width / 2]
+    return half @ np.array([[c, s], [-s, c]]) + centre
+
+
+def test_boxes_are_sampled_as_boxes_with_their_heading():
+    car0 = BoxExtent(4.5, 1.9, heading=0.3, heading_sd=0.2)
+    car1 = BoxExtent(4.5, 1.9, heading=0.5, heading_sd=0.1)
+    fixed = BoxExtent(3.0, 1.5, heading=-1.0)
+    cov = np.diag([0.4, 0.2])
+    dets = [[Detection([6, 1], cov, 0.8, track_id=1, extent=car0),
+             Detection([2, -3], cov, 0.6, extent=fixed), Detection([0, 3], cov, 0.9)],
+            [Detection([7, 1], cov, 0.7, t=1, track_id=1, extent=car1)]]
+    perc = Perception.from_detections(dets)
+    n = 100_000
+    s0, s1 = sample_detected(perc, n, np.random.default_rng(2))
+    np.testing.assert_array_equal(s0.is_box, [True, True, False])
+    assert s0.headings[:, 0].mean() == pytest.approx(0.3, abs=0.005)
+    assert s0.headings[:, 0].std() == pytest.approx(0.2, rel=0.02)
+    assert np.all(s0.headings[:, 1] == -1.0) and np.all(np.isnan(s0.headings[:, 2]))
+    # One heading deviation per track, as one z moves its centre.
+    np.testing.assert_allclose((s0.headings[:, 0] - 0.3) / 0.2, (s1.headings[:, 0] - 0.5) / 0.1,
+                               atol=1e-9)
+    assert s0.radii[0, 0] == pytest.approx(car0.circumscribed_radius)
+    assert np.all(s0.radii[:, 2] == perc.footprint_radius)
+    # meets/hits against building every world's footprint by hand.
+    region = box(3.0, -1.0, 5.0, 0.2)
+    m = 4000
+    want = np.zeros((m, 3), dtype=bool)
+    for w in range(m):
+        for i in range(3):
+            if not s0.present[w, i]:
+                continue
+            if s0.is_box[i]:
+                poly = Polygon(box_corners_by_hand(s0.lengths[i], s0.widths[i],
+                                                   s0.headings[w, i], s0.centres[w, i]))
+                want[w, i] = poly.intersects(region)
+            else:
+                want[w, i] = region.distance(Point(s0.centres[w, i])) <= s0.radii[w, i]
+    head = SampledObjects(s0.present[:m], s0.centres[:m], s0.radii[:m], s0.headings[:m],
+                          s0.lengths, s0.widths)
+    np.testing.assert_array_equal(head.meets(region), want)
+    np.testing.assert_array_equal(head.hits(region), want.any(axis=1))
+    assert want[:, 0].any() and want[:, 1].any() and not want[:, 0].all()
