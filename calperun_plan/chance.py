@@ -13,6 +13,17 @@ each event by a halfspace of the object's location Gaussian:
 * The tightening ``y`` (the distance to keep, in standard deviations) is the decision variable
   and its risk ``Q(y)`` is charged to the budget: the allocation of risk over objects and steps
   is part of the optimisation, not a fixed split.
+* A vehicle's footprint is an oriented box (:class:`perception.BoxExtent`). The grown
+  footprint's reach along ``d`` is then the ego's support plus the box's support
+  ``h(d) = |d'u| L/2 + |d'v| W/2`` (u, v the box's axes) rather than the circumscribed radius
+  (:meth:`ObjectStep.reach`). An uncertain heading θ ~ N(heading, sd²) is covered by the
+  largest ``h`` over ``heading ± HEADING_SIGMAS sd`` (closed form,
+  :func:`perception.boxes.box_support`). The bound: with the heading inside that interval the
+  event is contained in the halfspace as above; outside it (probability ``2 Q(k)``, 5.7e-7
+  for k = 5) it is not counted, so a box object's claimed risk can miss its true risk by at
+  most ``p_obj 2 Q(k)`` in all (the sampler draws one heading deviation per object,
+  :mod:`perception.sampling`, so this is once per object, not per step). Discs keep their
+  radius exactly.
 * Events that are *nested* count once. The perception's generative model
   (:mod:`perception.sampling`) moves a tracked object with one standard normal vector ``z``
   (``x_t = mean_t + L_t z``, ``L_t`` the Cholesky factor of ``cov_t``) and decides its presence
@@ -36,11 +47,17 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import ndtr, ndtri
 
+from perception.boxes import BoxExtent, box_support
+
 #: Jitter added to a covariance before its Cholesky factor, as the world sampler does.
 COV_JITTER = 1e-12
 #: Two directions in z-space within this distance are treated as the same direction (nested
 #: events); anything farther apart is kept as separate events (Boole), which is always valid.
 DIRECTION_TOLERANCE = 1e-9
+#: A box object's heading is covered over its mean ± this many standard deviations (see the
+#: module notes: the claim leaves out a heading-tail probability of 2 Q(5) = 5.7e-7 per box
+#: object).
+HEADING_SIGMAS = 5.0
 
 
 def tail(y):
@@ -266,7 +283,12 @@ class ObjectStep:
         Clipped presence probability.
     radius : float
         Footprint radius; the largest radius of the detection's extent distribution (the
-        collision region only grows with the radius, so this is conservative).
+        collision region only grows with the radius, so this is conservative); for a box its
+        circumscribed radius (half the diagonal), a bound in every direction.
+    box : tuple of float, optional
+        (length, width, heading, spread) of a box footprint, ``spread`` the half-width of the
+        heading interval covered (``HEADING_SIGMAS`` heading standard deviations); None for
+        disc footprints.
     """
 
     unit: Hashable
@@ -277,6 +299,22 @@ class ObjectStep:
     chol: np.ndarray
     presence: float
     radius: float
+    box: tuple[float, float, float, float] | None = None
+
+    def reach(self, directions) -> np.ndarray | float:
+        """How far the footprint reaches from the centre along unit ``directions`` (..., 2).
+
+        ``radius`` for a disc; for a box the largest support over its heading interval
+        (:func:`perception.boxes.box_support`), never more than ``radius``. A float for one
+        direction (2,), else an array of shape ``directions.shape[:-1]``.
+        """
+        d = np.asarray(directions, dtype=float)
+        if self.box is None:
+            out = np.full(d.shape[:-1], self.radius)
+        else:
+            length, width, heading, spread = self.box
+            out = box_support(length, width, heading, d, spread)
+        return float(out) if d.ndim == 1 else out
 
 
 def location_factor(cov) -> np.ndarray:
@@ -318,11 +356,40 @@ def object_steps(perception, n_steps: int) -> tuple[list[ObjectStep], list[int]]
         for i, d in enumerate(perception.objects(t)):
             unit = ("track", d.track_id) if d.track_id is not None else ("detection", t, i)
             radius = perception.footprint_radius if d.extent is None else max(d.extent.radii)
+            box = None
+            if isinstance(d.extent, BoxExtent):
+                e = d.extent
+                box = (e.length, e.width, e.heading, HEADING_SIGMAS * e.heading_sd)
             chol = location_factor(d.cov)
             out.append(ObjectStep(unit, k, t, d.mean, d.cov, chol, d.presence_probability,
-                                  float(radius)))
+                                  float(radius), box))
     held = [k for k in range(1, n_steps + 1) if k > last]
     return out, held
+
+
+def reaches(objects, directions) -> np.ndarray:
+    """:meth:`ObjectStep.reach` of many object-steps at once.
+
+    Parameters
+    ----------
+    objects : sequence of ObjectStep (K,)
+    directions : array_like of shape (K, ..., 2)
+        Unit directions, the first axis per object.
+
+    Returns
+    -------
+    ndarray of shape (K, ...)
+        The radius for disc objects (exactly), the box support bound for box objects.
+    """
+    d = np.asarray(directions, dtype=float)
+    radius = np.array([o.radius for o in objects], dtype=float)
+    out = np.broadcast_to(radius.reshape((-1,) + (1,) * (d.ndim - 2)), d.shape[:-1]).copy()
+    rows = [i for i, o in enumerate(objects) if o.box is not None]
+    if rows:
+        box = np.array([objects[i].box for i in rows]).reshape((len(rows), 4)
+                                                              + (1,) * (d.ndim - 2))
+        out[rows] = box_support(box[:, 0], box[:, 1], box[:, 2], d[rows], box[:, 3])
+    return out
 
 
 def z_direction(chol: np.ndarray, d) -> tuple[float, np.ndarray]:

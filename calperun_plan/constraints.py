@@ -181,7 +181,7 @@ class ChanceConstraints:
         gap = np.full(len(cands), np.inf)
         for p in two_poses:
             gap = np.minimum(gap, cands @ (o.mean - p[:2]) - support(cands, p[2], self.footprint)
-                             - o.radius)
+                             - o.reach(cands))
         return gap / sig
 
     def _linearisation(self, n, headings, guess, start, values=None):
@@ -367,13 +367,14 @@ class ChanceConstraints:
             v["member"][j, g] = 1.0
             v["pg"][g] = max(v["pg"][g], o.presence)
             v["dx"][j], v["dy"][j], v["sig"][j] = d[0], d[1], sigma
-            v["c1"][j] = float(support(d, headings[k - 1], fp)) + o.radius - float(d @ o.mean)
+            r = o.reach(d)  # the object's footprint along d (its radius for a disc)
+            v["c1"][j] = float(support(d, headings[k - 1], fp)) + r - float(d @ o.mean)
             if k >= 2:
-                v["c0"][j] = (float(support(d, headings[k - 2], fp)) + o.radius
+                v["c0"][j] = (float(support(d, headings[k - 2], fp)) + r
                               - float(d @ o.mean))
             elif p0 is not None:
                 # The start pose is data: its row reads 0 + sigma y + c0 <= 0.
-                v["c0"][j] = (float(d @ p0[:2]) + float(support(d, p0[2], fp)) + o.radius
+                v["c0"][j] = (float(d @ p0[:2]) + float(support(d, p0[2], fp)) + r
                               - float(d @ o.mean))
             else:
                 v["c0"][j] = -1e6  # no start pose: step 1 binds at pose 1 only
@@ -489,13 +490,14 @@ class ChanceConstraints:
             group_p[g] = max(group_p[g], o.presence)
             k = o.step
             m = o.mean
+            r = o.reach(d)
             opti.subject_to(d[0] * (m[0] - x[k - 1]) + d[1] * (m[1] - y[k - 1])
-                            - supp(d, headings[k - 1]) - o.radius - sigma * ys[g] >= 0)
+                            - supp(d, headings[k - 1]) - r - sigma * ys[g] >= 0)
             if k >= 2:
                 opti.subject_to(d[0] * (m[0] - x[k - 2]) + d[1] * (m[1] - y[k - 2])
-                                - supp(d, headings[k - 2]) - o.radius - sigma * ys[g] >= 0)
+                                - supp(d, headings[k - 2]) - r - sigma * ys[g] >= 0)
             elif p0 is not None:
-                opti.subject_to(float(d @ (m - p0[:2]) - support(d, p0[2], fp) - o.radius)
+                opti.subject_to(float(d @ (m - p0[:2]) - support(d, p0[2], fp) - r)
                                 - sigma * ys[g] >= 0)
         charge = self._undetected_charge(lin)
         # Q(y) = (1 - erf(y / sqrt 2)) / 2: casadi has no erfc.
@@ -563,7 +565,7 @@ class ChanceConstraints:
             o = objs[i]
             reach = np.max(verts[o.step - 1] @ cands.T, axis=0)
             sig = np.hypot(*(o.chol.T @ cands.T))
-            c[a] = (cands @ o.mean - reach - o.radius) / sig
+            c[a] = (cands @ o.mean - reach - o.reach(cands)) / sig
         options = [[int(np.argmax(c[a])) for a in range(len(members))]]
         options += [[j] * len(members) for j in range(len(cands))]
         best, best_total = None, np.inf

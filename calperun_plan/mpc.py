@@ -120,7 +120,7 @@ def _claimed(problem: MPCFrame, pairs, poses):
             o, d = p.obj, p.direction
             k = o.step
             c = min(float(d @ (poses[j, :2] - o.mean)) - float(support(d, poses[j, 2], fp, 0.0))
-                    - o.radius for j in (k - 1, k)) / p.sigma
+                    - o.reach(d) for j in (k - 1, k)) / p.sigma
             cs.append(c)
         pmax = max(pairs[i].obj.presence for i in members)
         groups.append(EventGroup("constrained", tuple(members),
@@ -448,7 +448,8 @@ def _solve_once(problem: MPCFrame, pairs, start, lam, info):
         p = pairs[i]
         c = (p.obj.step - 1) * slots + j
         col[i] = c
-        pair_par[:6, c] = [*p.direction, *p.obj.mean, p.obj.radius, p.sigma]
+        # The object's reach along the (fixed) direction: its radius, or a box's support.
+        pair_par[:6, c] = [*p.direction, *p.obj.mean, p.obj.reach(p.direction), p.sigma]
     lbg, ubg = prog.lbg.copy(), prog.ubg.copy()
     # No group can afford less tightening than Q^{-1}(budget / p): its risk alone would
     # exceed the budget; every slot of a run gets its run's bound.

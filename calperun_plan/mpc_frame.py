@@ -9,7 +9,7 @@ import numpy as np
 
 from calperun_plan.braking import straight_braking_poses
 from calperun_plan.cache import BoundedCache
-from calperun_plan.chance import direction_keys, object_steps, tail, z_directions
+from calperun_plan.chance import direction_keys, object_steps, reaches, tail, z_directions
 from calperun_plan.mpc_program import support
 from calperun_plan.mpc_settings import MPCSettings
 from calperun_plan.plan import Plan
@@ -120,7 +120,6 @@ class MPCFrame:
         means = np.stack([o.mean for o in objs])
         chol = np.stack([o.chol for o in objs])
         cov = np.stack([o.cov for o in objs])
-        radii = np.array([o.radius for o in objs])
         steps = np.array([o.step for o in objs])
         _, _, tangent, normal = self.path.project(means)
         # Constant "clear" event: the footprint stays within reach + circumradius of the
@@ -128,7 +127,9 @@ class MPCFrame:
         d0 = self.state[:2] - means
         dist = np.hypot(d0[:, 0], d0[:, 1])
         away = dist > 1e-9
-        sig0, _ = z_directions(chol, d0 / np.where(away, dist, 1.0)[:, None])
+        towards = d0 / np.where(away, dist, 1.0)[:, None]
+        sig0, _ = z_directions(chol, towards)
+        radii = reaches(objs, towards)  # the object's footprint towards the start
         radius = self.reach[steps - 1] + fp.circumradius
         if st.terminal_braking:
             radius = radius + np.where(steps == self.n,
@@ -159,8 +160,8 @@ class MPCFrame:
                                 rot], axis=1)  # (K, 13, 2)
         usable = np.concatenate([np.ones((len(objs), 4), bool), valid,
                                  np.ones((len(objs), 6), bool)], axis=1)
-        margin = np.where(usable, _margins_many(cands, poses, means, cov, radii, fp, eps),
-                          -np.inf)
+        margin = np.where(usable, _margins_many(cands, poses, means, cov, reaches(objs, cands),
+                                                fp, eps), -np.inf)
         best = cands[np.arange(len(objs)), np.argmax(margin, axis=1)]
         static_items: dict = {}
         for i, o in enumerate(objs):
@@ -215,12 +216,13 @@ def margins(cands, poses, o, footprint, eps) -> np.ndarray:
     out = np.full(len(cands), np.inf)
     for pose in poses:
         supp = support(cands.T, pose[2], footprint, eps)
-        out = np.minimum(out, cands @ (pose[:2] - o.mean) - supp - o.radius)
+        out = np.minimum(out, cands @ (pose[:2] - o.mean) - supp - o.reach(cands))
     return out / sig
 
 
 def _margins_many(cands, poses, means, cov, radii, footprint, eps) -> np.ndarray:
-    """:func:`margins` of K object-steps at once: candidates (K, C, 2), poses (K, 2, 3)."""
+    """:func:`margins` of K object-steps at once: candidates (K, C, 2), poses (K, 2, 3),
+    ``radii`` (K, C) the objects' reach along each candidate."""
     # (d' cov d can round below zero for a singular covariance of a large scale)
     sig = np.sqrt(np.maximum(np.einsum("kci,kij,kcj->kc", cands, cov, cands), 0.0) + 1e-12)
     out = np.full(cands.shape[:2], np.inf)
@@ -232,7 +234,7 @@ def _margins_many(cands, poses, means, cov, radii, footprint, eps) -> np.ndarray
         supp = (footprint.length / 2 * np.sqrt(along**2 + eps**2)
                 + footprint.width / 2 * np.sqrt(across**2 + eps**2))
         gap = np.einsum("kcd,kd->kc", cands, poses[:, j, :2] - means)
-        out = np.minimum(out, gap - supp - radii[:, None])
+        out = np.minimum(out, gap - supp - radii)
     return out / sig
 
 

@@ -19,6 +19,7 @@ from calperun_plan.chance import (
     direction_keys,
     inverse_tail,
     object_steps,
+    reaches,
     tail,
     z_directions,
 )
@@ -136,16 +137,17 @@ class SpeedFrame:
         eta_all = np.einsum("ij,ij->i", normal, means - q)
         normal = normal * np.where(eta_all < 0, -1.0, 1.0)[:, None]  # towards the object
         slab = self.settings.slab_sigmas
-        radii = np.array([o.radius for o in objs])
         # Footprint corners along each object's tangent and normal, for every grid pose:
         # (K, M, 4), relative to the object's projection q.
         m = len(self.grid)
         centre_t, reach_t = self._extent(tangent)  # (M, K) each
         centre_n, reach_n = self._extent(normal)
-        grow = radii + self.margin
+        # The object's reach along the tangent and the normal: its radius, or a box's support.
+        grow = reaches(objs, tangent) + self.margin
+        grow_n = reaches(objs, normal) + self.margin
         hi_all = (centre_t + reach_t - np.einsum("kd,kd->k", q, tangent) + grow).T  # (K, M)
         lo_all = (centre_t - reach_t - np.einsum("kd,kd->k", q, tangent) - grow).T
-        across_max = (centre_n + reach_n - np.einsum("kd,kd->k", q, normal) + grow).T
+        across_max = (centre_n + reach_n - np.einsum("kd,kd->k", q, normal) + grow_n).T
         g_all = np.maximum.accumulate(hi_all, axis=1)
         # Every object-step at once: standard deviations and z-space directions along the
         # tangent and the normal, reach, and the thresholds of the constant events.
@@ -257,13 +259,13 @@ class SpeedFrame:
         objs = [pairs[i].obj for i in members]
         chol = np.stack([o.chol for o in objs])
         mean = np.stack([o.mean for o in objs])
-        radius = np.array([o.radius for o in objs])
         x = np.minimum(0.5, self.budget / np.maximum([o.presence for o in objs], 1e-300))
         y = np.minimum(inverse_tail(x), tb.y_max)
         cand = dirs[unit_of]  # (P, C, 2)
+        radius = reaches(objs, cand)  # (P, C): the objects' reach along each candidate
         g = np.einsum("pji,pcj->pci", chol, cand)
         sig = np.hypot(g[..., 0], g[..., 1])  # (P, C)
-        limit = (np.einsum("pcd,pd->pc", cand, mean) - (radius + self.margin)[:, None]
+        limit = (np.einsum("pcd,pd->pc", cand, mean) - (radius + self.margin)
                  - sig * y[:, None])
         smax = self.smax[[o.step - 1 for o in objs]]
         # Grid index of the last point each candidate lets the ego reach (the reach is
@@ -283,7 +285,7 @@ class SpeedFrame:
         keys = direction_keys(-u)
         # collision ⊆ {d'(x - m) <= G(s)}, G = farthest grown footprint along d.
         g_grid = (own[:, rows, best].T - np.einsum("pd,pd->p", d, mean)[:, None]
-                  + (radius + self.margin)[:, None])
+                  + (radius[rows, best] + self.margin)[:, None])
         for n_, i in enumerate(members):
             p = pairs[i]
             p.g_grid = g_grid[n_]
