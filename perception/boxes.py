@@ -11,7 +11,10 @@ because a point r + b outside R reaches R along the segment towards r, crossing 
 r + s b with s b in B (B is convex and holds the origin). Each ``edge ⊕ B`` is convex: the hull
 of the edge's end points moved by the box's four corners. So the sum is a union of convex
 hulls, built by shapely, exact for concave regions and holes alike; its Gaussian mass is the
-exact Owen's-T polygon mass of :mod:`perception.regions`.
+exact Owen's-T polygon mass of :mod:`perception.regions`. Consecutive edges whose hull lies in
+R can share one piece, the hull of their vertices moved by the corners (:func:`covered_runs`):
+the overlap query builds its sums that way, for all quadrature headings at once
+(:func:`box_dilations`).
 
 An uncertain heading, θ ~ N(heading, heading_sd²), is integrated by quadrature over θ
 (:func:`heading_nodes`): Gauss-Hermite for small standard deviations, and, where the Gaussian
@@ -29,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 from shapely.geometry import Polygon
+from shapely.geometry.polygon import orient
 
 from perception.gaussian import GaussianBatch
 from perception.prepared import PreparedRegion, oriented_edges
@@ -40,6 +44,17 @@ GAUSS_HERMITE_MAX_SD = 0.15
 
 #: Nodes of the periodic rule over one period (π) of the box's heading.
 PERIODIC_NODES = 64
+
+#: The overlap query leaves out the quadrature's smallest weights while they add up to at most
+#: this (and spreads their weight over the others): the overlap lies in [0, 1], so this moves
+#: it by at most twice as much, far below the quadrature's own error (see
+#: :func:`gauss_hermite_nodes`), and it halves the nodes of the periodic rule just above
+#: ``GAUSS_HERMITE_MAX_SD`` (64 -> 32 at sd = 0.16), whose far nodes carry almost no weight.
+DROPPED_WEIGHT = 1e-6
+
+#: From this many headings on, :func:`box_dilations` builds its pieces from runs of the
+#: boundary (:func:`covered_runs`) rather than one per edge.
+RUNS_FROM_NODES = 4
 
 
 @dataclass(frozen=True)
@@ -263,6 +278,21 @@ def heading_nodes(heading: float, heading_sd: float) -> tuple[np.ndarray, np.nda
     return heading + offsets, density / density.sum()
 
 
+def query_nodes(angles, weights, dropped: float = DROPPED_WEIGHT):
+    """The nodes the overlap query uses: :func:`heading_nodes` less its smallest weights
+    while they add up to at most ``dropped``, the rest rescaled to sum to 1.
+
+    For an integrand f in [0, 1] the result moves by at most ``2 * dropped``.
+    """
+    angles, weights = np.asarray(angles, dtype=float), np.asarray(weights, dtype=float)
+    order = np.argsort(weights, kind="stable")
+    drop = order[np.cumsum(weights[order]) <= dropped]
+    if len(drop) == 0:
+        return angles, weights
+    keep = np.setdiff1d(np.arange(len(weights)), drop)
+    return angles[keep], weights[keep] / weights[keep].sum()
+
+
 def box_dilation(geometry, length: float, width: float, heading: float):
     """The Minkowski sum of a region with the centred box turned by ``heading`` (exact).
 
@@ -277,6 +307,83 @@ def box_dilation(geometry, length: float, width: float, heading: float):
     hulls = shapely.convex_hull(shapely.multipoints(
         pts.reshape(-1, 2), indices=np.repeat(np.arange(len(edges)), 8)))
     grown = shapely.union_all([geometry, *np.atleast_1d(hulls)])
+    return shapely.simplify(grown, 1e-10, preserve_topology=True)
+
+
+def covered_runs(geometry) -> list[np.ndarray]:
+    """The region's boundary as runs of consecutive vertices whose convex hull lies in it.
+
+    Each ring (interior on the left: exteriors counter-clockwise, holes clockwise) is cut at
+    its reflex vertices, so every run turns one way, towards the interior; a run whose hull
+    the region does not cover (a convex chain that meets another part of the boundary) is
+    halved until it is. A run of two vertices is one edge, always covered.
+
+    Returns
+    -------
+    list of ndarray (n_i, 2)
+    """
+    parts = geometry.geoms if geometry.geom_type == "MultiPolygon" else [geometry]
+    runs = []
+    for part in parts:
+        part = orient(part, sign=1.0)
+        for ring in [part.exterior, *part.interiors]:
+            v = shapely.get_coordinates(ring)[:-1]
+            e = np.roll(v, -1, axis=0) - v
+            before = np.roll(e, 1, axis=0)
+            # Turn at vertex i, from edge i - 1 to edge i; <= 0 is reflex (or straight).
+            turn = before[:, 0] * e[:, 1] - before[:, 1] * e[:, 0]
+            reflex = np.flatnonzero(turn <= 0)
+            start = int(reflex[0]) if len(reflex) else 0
+            order = np.r_[np.arange(start, len(v)), np.arange(0, start), start]
+            run = [order[0]]
+            for i in order[1:]:
+                run.append(i)
+                if turn[i] <= 0 or len(run) == len(order):
+                    runs.append(v[run])
+                    run = [i]
+    out, stack = [], runs
+    while stack:
+        run = stack.pop()
+        if len(run) <= 2 or geometry.covers(shapely.convex_hull(shapely.multipoints(run))):
+            out.append(run)
+        else:
+            half = len(run) // 2
+            stack += [run[:half + 1], run[half:]]
+    return out
+
+
+def box_dilations(geometry, length: float, width: float, headings) -> np.ndarray:
+    """:func:`box_dilation` of one region at many headings, in a few vectorised shapely calls.
+
+    With the boundary cut into runs whose hulls lie in the region (:func:`covered_runs`),
+
+        R ⊕ B = R ∪ ⋃_runs (hull(run) ⊕ B),  hull(run) ⊕ B = hull(run's vertices ⊕ corners),
+
+    exactly (each run's hull lies in R, and covers the run's edges, whose sums with B make up
+    R ⊕ B with R; see the module notes): fewer and larger convex pieces than one per edge,
+    and one union per heading. Below :data:`RUNS_FROM_NODES` headings each edge is its own
+    run (finding the runs would cost more than it saves).
+
+    Returns
+    -------
+    ndarray of shapely geometries, shape (len(headings),)
+    """
+    headings = np.atleast_1d(np.asarray(headings, dtype=float))
+    if len(headings) >= RUNS_FROM_NODES:
+        runs = covered_runs(geometry)
+    else:  # too few unions to repay finding the runs: one piece per edge, as box_dilation
+        runs = list(oriented_edges(geometry).reshape(-1, 2, 2))
+    corners = box_corners_many(length, width, headings)  # (n, 4, 2)
+    n, n_r = len(headings), len(runs)
+    vertices = np.concatenate(runs)  # (V, 2)
+    pts = vertices[None, :, None, :] + corners[:, None, :, :]  # (n, V, 4, 2)
+    run_of = np.repeat(np.arange(n_r), 4 * np.array([len(r) for r in runs]))
+    hulls = shapely.convex_hull(shapely.multipoints(
+        pts.reshape(-1, 2), indices=(np.arange(n)[:, None] * n_r + run_of[None]).ravel()))
+    pieces = np.concatenate([np.full((n, 1), geometry, dtype=object), hulls.reshape(n, n_r)],
+                            axis=1)
+    grown = shapely.union_all(pieces, axis=1)
+    # As box_dilation: collinear points left where pieces meet are dropped (< 1e-10 m).
     return shapely.simplify(grown, 1e-10, preserve_topology=True)
 
 
@@ -326,6 +433,56 @@ def box_dilated(region: PreparedRegion, length: float, width: float, heading: fl
     return found
 
 
+def box_dilated_nodes(region: PreparedRegion, length: float, width: float, headings,
+                      window: tuple[float, float, float, float] | None = None):
+    """:func:`box_dilated` at every heading of a quadrature at once: a RegionSet of the
+    sums (one per heading), or None when nothing of the region is left near ``window``.
+
+    Kept in a bounded LRU keyed on the region's identity, the box, the headings and the
+    window, like :func:`box_dilated`.
+    """
+    from perception.regions import RegionSet  # regions imports the occupancy layers
+
+    headings = tuple(float(h) for h in np.atleast_1d(headings))
+    key = ("nodes", region, length, width, headings, window)
+    with _CACHE_LOCK:
+        if key in _CACHE:
+            _CACHE.move_to_end(key)
+            return _CACHE[key]
+    geometry = _clipped(region, length, width, window)
+    found = None
+    if geometry is not None:
+        grown = box_dilations(geometry, length, width, headings)
+        found = RegionSet.from_prepared([PreparedRegion(g) for g in grown])
+    with _CACHE_LOCK:
+        found = _CACHE.setdefault(key, found)
+        _CACHE.move_to_end(key)
+        while len(_CACHE) > _CACHE_SIZE:
+            _CACHE.popitem(last=False)
+    return found
+
+
+def _clipped(region: PreparedRegion, length: float, width: float, window):
+    """The region's geometry clipped to ``window`` grown by the box's half diagonal (see
+    :func:`box_dilated`), or None when no area is left."""
+    geometry = region.geometry
+    if window is not None:
+        grow = 0.5 * math.hypot(length, width) * 1.001
+        x0, y0, x1, y1 = window
+        rx0, ry0, rx1, ry1 = region.bounds
+        if not (rx0 >= x0 - grow and ry0 >= y0 - grow and rx1 <= x1 + grow
+                and ry1 <= y1 + grow):
+            geometry = shapely.clip_by_rect(geometry, x0 - grow, y0 - grow, x1 + grow,
+                                            y1 + grow)
+    if geometry.is_empty or geometry.area <= 0:
+        return None
+    # Clipping may leave slivers of lower dimension in a collection: keep the polygons.
+    if geometry.geom_type == "GeometryCollection":
+        geometry = shapely.union_all([g for g in geometry.geoms
+                                      if g.geom_type in ("Polygon", "MultiPolygon")])
+    return geometry
+
+
 class BoxGroup:
     """Detections with box footprints, whitened once, for overlap queries over many regions.
 
@@ -340,7 +497,7 @@ class BoxGroup:
     def __init__(self, means, covs, boxes):
         self.batch = GaussianBatch(means, covs)
         self.boxes = list(boxes)
-        self.nodes = [b.heading_nodes() for b in self.boxes]
+        self.nodes = [query_nodes(*b.heading_nodes()) for b in self.boxes]
         self._single = [GaussianBatch(m, c) for m, c in zip(np.asarray(means).reshape(-1, 2),
                                                               np.asarray(covs).reshape(-1, 2, 2))]
 
@@ -354,8 +511,11 @@ class BoxGroup:
         farther than the box's half diagonal from a Gaussian's 6.5-sigma box gets 0 without
         building its Minkowski sum (the kernel would return 0 there too, up to 4e-10 an edge),
         and the others are clipped near that box before their sums are built
-        (:func:`box_dilated`): the sums are exact inside it, and the Gaussian puts at most
-        4 Φ(-6.5) = 1.6e-10 of its mass outside.
+        (:func:`box_dilated_nodes`): the sums are exact inside it, and the Gaussian puts at
+        most 4 Φ(-6.5) = 1.6e-10 of its mass outside. The sums of all quadrature nodes of one
+        detection and region are built together (:func:`box_dilations`) and integrated in one
+        mass call; the nodes are :func:`query_nodes` (the smallest weights, at most
+        :data:`DROPPED_WEIGHT` in all, left out).
         """
         from perception.regions import batch_mass  # regions imports the occupancy layers
 
@@ -372,10 +532,8 @@ class BoxGroup:
             angles, weights = self.nodes[k]
             window = (float(b.lox[k]), float(b.loy[k]), float(b.hix[k]), float(b.hiy[k]))
             for m in near:
-                total = 0.0
-                for theta, w in zip(angles.tolist(), weights.tolist()):
-                    grown = box_dilated(prepared[m], box.length, box.width, theta, window)
-                    if grown is not None:
-                        total += w * float(batch_mass(self._single[k], grown)[0, 0])
-                out[k, m] = total
+                # Every quadrature node's sum at once (one union per node, one mass call).
+                grown = box_dilated_nodes(prepared[m], box.length, box.width, angles, window)
+                if grown is not None:
+                    out[k, m] = float(batch_mass(self._single[k], grown)[0] @ weights)
         return np.clip(out, 0.0, 1.0)

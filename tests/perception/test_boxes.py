@@ -5,10 +5,19 @@ import math
 import numpy as np
 import pytest
 import shapely
+import shapely.affinity
 from shapely.geometry import Point, Polygon, box
 
 from perception import BoxExtent, Detection, Extent, overlap_probability
-from perception.boxes import box_dilation, heading_nodes
+from perception.boxes import (
+    DROPPED_WEIGHT,
+    box_dilation,
+    box_dilations,
+    covered_runs,
+    heading_nodes,
+    query_nodes,
+)
+from perception.prepared import oriented_edges
 
 RNG_SEED = 20261215
 
@@ -184,3 +193,65 @@ def test_box_offers_its_circumscribed_disc_to_disc_only_code():
     extent = BoxExtent(4.0, 3.0, 1.0)
     assert extent.radii == (2.5,) and extent.weights == (1.0,)
     assert extent.inscribed_radius == 1.5
+
+
+# ---------------------------------------------------------------------------------------------
+# The vectorised quadrature (box_dilations, covered_runs, query_nodes) against the per-node path
+HOLED = Polygon([(0, 0), (10, 0), (10, 8), (6, 8), (6, 3), (0, 3)],
+                holes=[[(7, 1), (9, 1), (9, 2), (7, 2)]])
+ARC = Polygon([(0, 0), (4, 0.5), (8, 2), (11, 4.5), (13, 8), (11, 8.6), (9.2, 5.8),
+               (6.8, 3.9), (3.6, 2.6), (0, 2)])  # a corridor-like turn: convex and concave sides
+
+
+@pytest.mark.parametrize("region", [CONCAVE, HOLED, ARC, box(0, 0, 3, 1)])
+def test_runs_cover_every_edge_once_and_lie_in_the_region(region):
+    runs = covered_runs(region)
+    edges = {tuple(np.round(np.r_[r[i], r[i + 1]], 12)) for r in runs for i in range(len(r) - 1)}
+    want = {tuple(np.round(e, 12)) for e in oriented_edges(region)}
+    assert edges == want and sum(len(r) - 1 for r in runs) == len(want)
+    for r in runs:
+        assert region.covers(shapely.convex_hull(shapely.multipoints(r)))
+    if region is ARC:
+        assert len(runs) < len(want)  # the convex side is one piece
+
+
+@pytest.mark.parametrize("region", [CONCAVE, HOLED, ARC])
+def test_vectorised_sums_equal_the_edge_by_edge_sum(region):
+    headings = np.linspace(-1.4, 1.9, 9)
+    grown = box_dilations(region, 2.6, 0.9, headings)
+    for g, theta in zip(grown, headings):
+        ref = box_dilation(region, 2.6, 0.9, theta)
+        assert g.symmetric_difference(ref).area < 1e-9
+        assert abs(g.area - ref.area) < 1e-9
+
+
+def per_node(mean, cov, extent, region):
+    """The overlap node by node over the full quadrature of heading_nodes."""
+    angles, weights = heading_nodes(extent.heading, extent.heading_sd)
+    return sum(w * _fixed_heading(mean, cov, region, a) for a, w in zip(angles, weights))
+
+
+@pytest.mark.parametrize("heading_sd", [0.0, 0.08, 0.16])
+def test_box_group_overlap_equals_the_per_node_quadrature(heading_sd):
+    # Each region partly reached: beside the arc, the holed L's end, a strip above.
+    regions = [ARC, shapely.affinity.translate(HOLED, 12.3, 0), box(-10.0, 3.6, 10.0, 3.9)]
+    mean, cov = np.array([9.5, 0.5]), np.array([[0.6, 0.1], [0.1, 0.3]])
+    extent = BoxExtent(**CAR, heading=0.7, heading_sd=heading_sd)
+    from perception import RegionSet
+    from perception.boxes import BoxGroup
+
+    got = BoxGroup(mean[None], cov[None], [extent]).overlap(RegionSet(regions))[0]
+    want = np.array([per_node(mean, cov, extent, r) for r in regions])
+    assert np.all((want > 1e-3) & (want < 0.999))
+    # Fixed headings: the same sum; uncertain ones: the dropped weights (at most 1e-6) apart.
+    tol = 1e-9 if heading_sd == 0.0 else 2 * DROPPED_WEIGHT
+    np.testing.assert_allclose(got, want, rtol=0, atol=tol)
+
+
+def test_query_nodes_drop_at_most_their_weight():
+    for sd in (0.05, 0.1, 0.16, 0.3):
+        angles, weights = heading_nodes(0.2, sd)
+        a, w = query_nodes(angles, weights)
+        assert w.sum() == pytest.approx(1.0, abs=1e-12) and np.all(np.isin(a, angles))
+        assert 1.0 - weights[np.isin(angles, a)].sum() <= DROPPED_WEIGHT
+    assert len(query_nodes(*heading_nodes(0.0, 0.16))[0]) == 32  # of 64
