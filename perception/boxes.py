@@ -344,7 +344,7 @@ def covered_runs(geometry) -> list[np.ndarray]:
     out, stack = [], runs
     while stack:
         run = stack.pop()
-        if len(run) <= 2 or geometry.covers(shapely.convex_hull(shapely.multipoints(run))):
+        if len(run) <= 2 or geometry.covers(shapely.convex_hull(shapely.linestrings(run))):
             out.append(run)
         else:
             half = len(run) // 2
@@ -378,7 +378,9 @@ def box_dilations(geometry, length: float, width: float, headings) -> np.ndarray
     vertices = np.concatenate(runs)  # (V, 2)
     pts = vertices[None, :, None, :] + corners[:, None, :, :]  # (n, V, 4, 2)
     run_of = np.repeat(np.arange(n_r), 4 * np.array([len(r) for r in runs]))
-    hulls = shapely.convex_hull(shapely.multipoints(
+    # Hulls of point sets held as line strings: one coordinate sequence per hull rather than
+    # one point geometry per coordinate (the same hull, built faster).
+    hulls = shapely.convex_hull(shapely.linestrings(
         pts.reshape(-1, 2), indices=(np.arange(n)[:, None] * n_r + run_of[None]).ravel()))
     pieces = np.concatenate([np.full((n, 1), geometry, dtype=object), hulls.reshape(n, n_r)],
                             axis=1)
