@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from calperun_plan.conformal import RiskGuarantee, check_format, fit_on_frames
+from perception.calibration import PAPER_METHODS
 
 #: Name and version of the document :func:`save_guarantees` writes.
 GUARANTEES_FORMAT = "calperun-plan-risk-guarantees"
@@ -31,8 +32,9 @@ GUARANTEES_VERSION = 1
 GUARANTEE_SUFFIX = ".guarantee.json"
 #: Suffix of the conformal sweep rows.
 CONFORMAL = "conformal"
-#: Methods that get conformal rows by default (those that need no cost map to plan).
-DEFAULT_METHODS = ("uncal", "pw-cal", "obj-cal")
+#: Methods that get conformal rows by default: the paper's three (no cost map needed to plan;
+#: "roq-cal" is accepted when asked, with a calibrator fitted with ``fit_roq``).
+DEFAULT_METHODS = PAPER_METHODS
 
 
 def split_calibration(sequences, frames, fraction: float = 0.5, seed: int = 0
@@ -87,6 +89,12 @@ def method_perceive(method: str, calibrator=None):
         raise ValueError(f"method {method!r} needs a fitted calibrator")
     if method == "obj-cal":
         return lambda frame: calibrator.calibrate_perception(calibrator.perceive(frame, "uncal"))
+    if method == "roq-cal":
+        if getattr(calibrator, "roq_", None) is None:
+            raise ValueError("method 'roq-cal' needs a calibrator with the ROQ maps (fit them "
+                             "with PerceptionCalibrator.fit_roq, or fit with roq=True)")
+        return lambda frame: calibrator.calibrate_perception(calibrator.perceive(frame, "uncal"),
+                                                             "roq-cal")
     return lambda frame: calibrator.perceive(frame, method)
 
 

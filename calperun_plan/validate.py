@@ -35,6 +35,8 @@ from calperun_plan.sweep import (  # noqa: F401  (public names of this module)
     verdict,
 )
 from perception.atomic import atomic_write, save_figure, write_json
+from perception.calibration import METHODS as CALIBRATION_METHODS
+from perception.calibration import PAPER_METHODS
 
 
 def disc_hits(region, centres: np.ndarray, radii) -> np.ndarray:
@@ -122,8 +124,11 @@ REPORT_FORMAT = "calperun-plan-validation"
 #: 2: sweep rows carry a verdict, ``ok_plans``, ``progress`` and ``progress_share``, and
 #: the oracle's rows follow the planning methods'.
 REPORT_VERSION = 2
-#: Perception methods (docs/design.md §6 / the method paper §5).
-METHODS = ("uncal", "pw-cal", "obj-cal")
+#: Perception methods: every one :mod:`perception.calibration` has (the paper's three, §5, and
+#: the region-level "roq-cal"); evaluated by default: the paper's three (``DEFAULT_METHODS``),
+#: since "roq-cal" needs a calibrator fitted with ``fit_roq``.
+METHODS = CALIBRATION_METHODS
+DEFAULT_METHODS = PAPER_METHODS
 #: Budgets of the risk sweep (the issue's list).
 DEFAULT_BUDGETS = (0.001, 0.01, 0.05, 0.1, 0.2)
 #: NLL is computed on predictions clipped to [EPS, 1 - EPS], as scikit-learn's ``log_loss``
@@ -206,6 +211,9 @@ def _check_methods(methods, calibrator) -> tuple[str, ...]:
         raise ValueError(f"methods must be a non-empty selection of {METHODS}, got {methods}")
     if calibrator is None and any(m != "uncal" for m in methods):
         raise ValueError("methods other than 'uncal' need a fitted calibrator")
+    if "roq-cal" in methods and getattr(calibrator, "roq_", None) is None:
+        raise ValueError("methods: 'roq-cal' needs a calibrator with the ROQ maps (fit them "
+                         "with PerceptionCalibrator.fit_roq, or fit with roq=True)")
     return methods
 
 
@@ -241,8 +249,8 @@ def planning_calibrator(candidates: CorridorSet | None = None,
 
 
 def _perceive_all(frame, methods, calibrator) -> dict:
-    """Each method's Perception of one frame; obj-cal calibrates the uncal detections instead
-    of detecting again (both detect on the raw probabilities)."""
+    """Each method's Perception of one frame; obj-cal and roq-cal calibrate the uncal detections
+    instead of detecting again (all three detect on the raw probabilities)."""
     import perception
 
     if calibrator is None:
@@ -250,10 +258,11 @@ def _perceive_all(frame, methods, calibrator) -> dict:
     out = {}
     raw = None
     for method in methods:
-        if method in ("uncal", "obj-cal"):
+        if method in ("uncal", "obj-cal", "roq-cal"):
             if raw is None:
                 raw = calibrator.perceive(frame, "uncal")
-            out[method] = raw if method == "uncal" else calibrator.calibrate_perception(raw)
+            out[method] = (raw if method == "uncal" else calibrator.calibrate_perception(raw)
+                           if method == "obj-cal" else calibrator.calibrate_perception(raw, method))
         else:
             out[method] = calibrator.perceive(frame, method)
     return out
@@ -531,7 +540,7 @@ def _merge_outcomes(job: _LogJob, per_frame, n_f: int, confidence: float):
     return labels, preds, sweep
 
 
-def evaluate_logs(dataset, frames=None, calibrator=None, *, methods=METHODS,
+def evaluate_logs(dataset, frames=None, calibrator=None, *, methods=DEFAULT_METHODS,
                   budgets=DEFAULT_BUDGETS, bound: str = "union", candidates=None,
                   planner: str = "select", cost_maps: bool = True, confidence: float = 0.99,
                   progress: bool = True, client=None, chunk_size: int | None = None,
@@ -558,6 +567,8 @@ def evaluate_logs(dataset, frames=None, calibrator=None, *, methods=METHODS,
     calibrator : PerceptionCalibrator, optional
         Fitted; needed for "pw-cal" and "obj-cal".
     methods : sequence of str, default=("uncal", "pw-cal", "obj-cal")
+        From :data:`METHODS`; "roq-cal" needs a calibrator fitted with ``fit_roq`` (its
+        plans and "roq-cal ROQ" predictions use the mapped ROQ, through ``query``).
     budgets : sequence of float, default=(0.001, 0.01, 0.05, 0.1, 0.2)
     bound : {"union", "boole"}, default="union"
         Bound the planner plans with.

@@ -145,7 +145,7 @@ def run(args) -> int:
 def add_arguments(p) -> None:
     from calperun_plan.plan import planner_names
     from calperun_plan.risk import BOUNDS
-    from perception.calibration.bundle import METHODS
+    from perception.calibration import METHODS
 
     p.add_argument("--dataset", help="logged dataset (default: a generated frame)")
     p.add_argument("--frame", type=int, default=0, help="frame index in the dataset")

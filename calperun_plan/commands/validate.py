@@ -149,7 +149,7 @@ def prepare(args) -> Prepared:
         notes.append(f"loaded calibration {args.calibration}")
     elif needs_fit:
         calibrator = planning_calibrator(paper_candidates(), ds[0].grid().extent,
-                                         progress=progress)
+                                         progress=progress, roq="roq-cal" in methods)
         calibrator.fit(ds, fit_part)
         calibration_path = calibrator.save(Path(out) / "calibration.json")
         notes.append(f"fitted calibration on {len(fit_part)} frames "
@@ -240,7 +240,7 @@ def add_arguments(p, out: str = "validation") -> None:
     from calperun_plan.plan import planner_names
     from calperun_plan.risk import BOUNDS
     from calperun_plan.validate import DEFAULT_BUDGETS
-    from perception.calibration.bundle import METHODS
+    from perception.calibration import METHODS, PAPER_METHODS
     from perception.scenes.settings import PRESETS
     from perception.scenes.simulator import SOURCES
 
@@ -265,8 +265,9 @@ def add_arguments(p, out: str = "validation") -> None:
                                "(default 0.3)")
     add_deprecated(fraction, "--calibration-fraction", "--validation-fraction",
                    "validation_fraction", type=float)
-    p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS),
-                   help="perception methods")
+    p.add_argument("--methods", nargs="+", choices=METHODS, default=list(PAPER_METHODS),
+                   help="perception methods (default: the paper's three; roq-cal fits or "
+                        "needs the region-level ROQ maps)")
     p.add_argument("--budgets", nargs="+", type=float, default=list(DEFAULT_BUDGETS),
                    help="risk budgets")
     p.add_argument("--bound", choices=BOUNDS, default="union", help="risk bound of the planner")

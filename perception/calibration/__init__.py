@@ -17,6 +17,7 @@ from perception.calibration.bundle import (
     default_region,
     region_tiles,
 )
+from perception.calibration.bundle import METHODS as PAPER_METHODS
 from perception.calibration.families import (
     RegionFamily,
     corridor_family,
@@ -29,11 +30,16 @@ from perception.calibration.roq import RegionUndetectedCalibrator, ROQMap, regio
 from perception.calibration.roq_perception import ROQCalibration, ROQPerception
 from perception.calibration.roq_samples import RegionSamples, collect_region_samples
 
-#: Every method of :meth:`PerceptionCalibrator.perceive`, the region-level "roq-cal" included.
+#: Every method of :meth:`PerceptionCalibrator.perceive`, the region-level "roq-cal" included:
+#: the one list of method names (commands and reports take theirs from here).
 METHODS = ALL_METHODS
+#: The method paper's three (the defaults where "roq-cal" would need :meth:`PerceptionCalibrator.
+#: fit_roq`): ``METHODS`` without "roq-cal".
+PAPER_METHODS = PAPER_METHODS
 
 __all__ = [
     "METHODS",
+    "PAPER_METHODS",
     "BetaCalibrator",
     "PerceptionCalibrator",
     "PixelCalibrator",

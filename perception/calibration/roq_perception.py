@@ -9,10 +9,19 @@ except that
 
 * ``undetected(region, t)`` is the region-aware calibrated p_uo (or the paper's map);
 * ``occupancy(region, t)`` and ``query(region, t).occupancy`` are the final map applied to the
-  composed ROQ ``1 - (1 - p_uo) prod_k (1 - p_k o_k)``; ``query(...).detected`` and
-  ``.undetected`` stay the composition's own terms (a planner splitting the risk into them
-  gets the obj-cal detected term and the calibrated p_uo, not the mapped ROQ);
+  composed ROQ ``1 - (1 - p_uo) prod_k (1 - p_k o_k)``;
+* ``query(region, t).detected`` and ``.undetected`` are the composition's two terms rescaled
+  so that they combine into the mapped ROQ, ``1 - (1 - undetected)(1 - detected) = mapped``
+  (see :func:`split_mapped`): a planner that splits the risk into them (the select planner,
+  :func:`calperun_plan.risk.candidate_risks`) plans on the mapped ROQ with no change. The
+  terms before the map stay available as ``.composed_detected`` / ``.composed_undetected``;
+  ``presence`` and ``overlap`` are the obj-cal objects' own;
 * both take an optional ``family=`` naming the map to use (default: by region area).
+
+Planners that constrain every detected object on its own (the convex speed profile, the MPC)
+read ``objects(t)`` and ``undetected(region, t)``, not the ROQ: under roq-cal they get the
+obj-cal objects and the region-aware p_uo, without the final map (a map of the whole ROQ does
+not say which object it corrects).
 """
 
 from __future__ import annotations
@@ -26,7 +35,7 @@ from perception.calibration.roq import RegionUndetectedCalibrator, ROQMap, regio
 from perception.calibration.roq_samples import RegionSamples, compose
 from perception.detection import PEDESTRIAN_RADIUS
 from perception.interface import GridUndetected, OccupancyQuery, Perception
-from perception.occupancy import as_region_set
+from perception.occupancy import as_region_set, combine_occupancy
 from perception.regions import RegionSet
 from perception.validation import check_fitted
 
@@ -48,22 +57,93 @@ class RegionAwareUndetected(GridUndetected):
         return self.calibration.predict_undetected(raw, cov, t)
 
 
+def split_mapped(undetected, detected, mapped) -> tuple[np.ndarray, np.ndarray]:
+    """Rescale the two ROQ terms so that they combine into the mapped ROQ.
+
+    Each term is turned into a hazard, ``h = -ln(1 - p)``; both hazards are multiplied by the
+    one factor ``ln(1 - mapped) / ln((1 - undetected)(1 - detected))``, so each keeps its share
+    of the region's total hazard and ``1 - (1 - u')(1 - d') = mapped`` (to rounding). Where the
+    composed ROQ is 0 and the map is not, nothing says which term the map found: the whole of
+    it goes to the undetected term (the mass the detector did not see). A term that is exactly
+    1 has an infinite hazard; where both are finite the split above is used, otherwise the
+    mapped ROQ is shared among the terms equal to 1.
+
+    Parameters
+    ----------
+    undetected, detected, mapped : array_like (M,)
+        The composition's terms and the mapped ROQ, in [0, 1].
+
+    Returns
+    -------
+    undetected, detected : ndarray (M,)
+        In [0, 1].
+    """
+    u = np.clip(np.asarray(undetected, dtype=float), 0.0, 1.0)
+    d = np.clip(np.asarray(detected, dtype=float), 0.0, 1.0)
+    m = np.clip(np.asarray(mapped, dtype=float), 0.0, 1.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        hu, hd, hm = -np.log1p(-u), -np.log1p(-d), -np.log1p(-m)
+        total = hu + hd
+        factor = hm / total
+        u_out = -np.expm1(-factor * hu)
+        d_out = -np.expm1(-factor * hd)
+    nothing = total == 0.0
+    u_out[nothing], d_out[nothing] = m[nothing], 0.0
+    # Infinite hazards: a term equal to 1 (it carries the mapped ROQ; two such terms share it
+    # as 1 - sqrt(1 - m) each), or a mapped ROQ of 1 (every term above 0 becomes 1).
+    ones = (np.isinf(total) | np.isinf(hm)) & ~nothing
+    if ones.any():
+        carry_u = np.where(np.isinf(total), u == 1.0, hu > 0)
+        carry_d = np.where(np.isinf(total), d == 1.0, hd > 0)
+        share = np.where(carry_u & carry_d, 1.0 - np.sqrt(1.0 - m), m)
+        u_out[ones] = np.where(carry_u, share, 0.0)[ones]
+        d_out[ones] = np.where(carry_d, share, 0.0)[ones]
+    return np.clip(u_out, 0.0, 1.0), np.clip(d_out, 0.0, 1.0)
+
+
 @dataclass(frozen=True)
 class MappedQuery(OccupancyQuery):
-    """An :class:`~perception.interface.OccupancyQuery` whose ``occupancy`` is the mapped ROQ.
+    """An :class:`~perception.interface.OccupancyQuery` whose terms combine into the mapped ROQ.
+
+    ``undetected`` and ``detected`` are the rescaled terms of :func:`split_mapped`;
+    ``presence`` and ``overlap`` the obj-cal objects' own.
 
     Attributes
     ----------
     mapped : ndarray (M,)
         The final map applied to the composed ROQ.
+    detected_term : ndarray (M,)
+        The rescaled detected term (what ``detected`` returns).
+    composed_undetected : ndarray (M,)
+        p_uo of the composition, before the final map.
     """
 
     mapped: np.ndarray
+    detected_term: np.ndarray
+    composed_undetected: np.ndarray
+
+    @classmethod
+    def of(cls, query: OccupancyQuery, mapped) -> MappedQuery:
+        """The mapped query of a composition's ``query`` and its mapped ROQ."""
+        mapped = np.asarray(mapped, dtype=float)
+        u, d = split_mapped(query.undetected, query.detected, mapped)
+        return cls(u, query.presence, query.overlap, mapped, d,
+                   np.asarray(query.undetected, dtype=float))
+
+    @property
+    def detected(self) -> np.ndarray:
+        """The rescaled detected term, (M,)."""
+        return self.detected_term
+
+    @property
+    def composed_detected(self) -> np.ndarray:
+        """Probability that some detected object occupies each region, before the map."""
+        return OccupancyQuery.detected.fget(self)
 
     @property
     def composed(self) -> np.ndarray:
         """The ROQ before the final map."""
-        return OccupancyQuery.occupancy.fget(self)
+        return combine_occupancy(self.composed_undetected, self.presence, self.overlap)
 
     @property
     def occupancy(self) -> np.ndarray:
@@ -99,12 +179,13 @@ class ROQPerception(Perception):
         return float(p[0]) if single else p
 
     def query(self, region, t: int = 0, family: str | None = None) -> MappedQuery:
-        """The ROQ terms for a batch of regions, with the mapped ROQ as ``occupancy``."""
+        """The ROQ terms for a batch of regions: the mapped ROQ as ``occupancy``, and ``detected``
+        and ``undetected`` rescaled to combine into it (:func:`split_mapped`)."""
         regions, _ = as_region_set(region)
         q = super().query(regions, t)
         t = self.check_t(t)
         mapped = self.roq_map.predict(np.clip(q.occupancy, 0.0, 1.0), t, family, regions)
-        return MappedQuery(q.undetected, q.presence, q.overlap, mapped)
+        return MappedQuery.of(q, mapped)
 
 
 class ROQCalibration:

@@ -63,7 +63,7 @@ def test_choices_come_from_their_one_home(monkeypatch):
     from calperun_plan.demo import BUDGETS
     from calperun_plan.risk import BOUNDS
     from calperun_plan.validate import DEFAULT_BUDGETS
-    from perception.calibration.bundle import METHODS
+    from perception.calibration import METHODS, PAPER_METHODS
     from perception.scenes.simulator import SOURCES
 
     monkeypatch.setitem(registry._PLANNERS, "my-planner", lambda *a, **k: None)
@@ -74,6 +74,7 @@ def test_choices_come_from_their_one_home(monkeypatch):
         assert tuple(option(command, "--bound", parser).choices) == BOUNDS
     for command in ("validate", "sweep"):
         assert tuple(option(command, "--methods", parser).choices) == METHODS
+        assert tuple(option(command, "--methods", parser).default) == PAPER_METHODS
         assert tuple(option(command, "--budgets", parser).default) == DEFAULT_BUDGETS
         assert tuple(option(command, "--source", parser).choices) == SOURCES
     assert tuple(option("plan", "--method", parser).choices) == METHODS

@@ -306,10 +306,13 @@ def test_roq_perception_maps_only_the_occupancy(frames, fitted):
     regions = RegionSet(corridor_family())
     for t in (0, 4):
         q = roq.query(regions, t)
-        np.testing.assert_allclose(q.detected, obj.query(regions, t).detected)
-        np.testing.assert_allclose(q.undetected, roq.undetected(regions, t))
-        composed = 1 - (1 - q.undetected) * (1 - q.detected)
+        np.testing.assert_allclose(q.composed_detected, obj.query(regions, t).detected)
+        np.testing.assert_allclose(q.composed_undetected, roq.undetected(regions, t))
+        composed = 1 - (1 - q.composed_undetected) * (1 - q.composed_detected)
         np.testing.assert_allclose(q.composed, composed)
+        # The split a planner reads combines into the mapped ROQ.
+        np.testing.assert_allclose(1 - (1 - q.undetected) * (1 - q.detected), q.occupancy,
+                                   rtol=0, atol=1e-12)
         # Each region goes through the map of the family nearest its area.
         family = fitted.roq_.map_.family_of(regions, t)
         assert (family == "corridors").sum() >= 20
