@@ -12,6 +12,9 @@ braking trajectory (6 m/s² from 10 m/s), with a 4.5×2 m ego footprint centred 
   (the same regions at every timestep);
 * ``"boxes"`` — the footprint at pose k of each trajectory, asked at timestep t = k (at t = 0,
   and beyond the last pose, the footprint at the nearest pose: pose 1, or the last);
+* ``"steps"`` — the area each trajectory's footprint sweeps during step k (poses k-1 to k),
+  asked at timestep t = k (at t = 0, step 1): the regions of the planner's time-indexed
+  (Boole) bound;
 * ``"tiles"`` — copies of the paper's 10×20 m box tiling the grid
   (:func:`perception.calibration.region_tiles`).
 
@@ -32,7 +35,7 @@ from perception.regions import RegionSet, as_region
 from perception.validation import index, integer
 
 #: Names of the default families, in the order :func:`default_families` returns them.
-FAMILY_NAMES = ("corridors", "boxes", "tiles")
+FAMILY_NAMES = ("corridors", "boxes", "steps", "tiles")
 #: The method paper's per-step turn rates, radians.
 PAPER_TURN_RATES = tuple(np.round(np.arange(-12, 13) * 0.025, 10))
 #: Sub-steps per step when sweeping the footprint.
@@ -115,6 +118,12 @@ def step_boxes(k: int, include_braking: bool = True) -> list[Polygon]:
     return [footprint(p[k]) for p in paper_poses(include_braking)]
 
 
+def step_corridors(k: int, include_braking: bool = True) -> list[Polygon]:
+    """Areas swept during step ``k`` (1..4, poses k-1 to k) of the paper's trajectories."""
+    k = integer(k, "k", minimum=1, maximum=4)
+    return [swept_corridor(p[k - 1:k + 1]) for p in paper_poses(include_braking)]
+
+
 @dataclass(frozen=True)
 class RegionFamily:
     """A named family of regions, one RegionSet per timestep.
@@ -175,8 +184,9 @@ def default_families(extent=(-50.0, 50.0, -50.0, 50.0), n_timesteps: int = 5) ->
 
     n_timesteps = integer(n_timesteps, "n_timesteps", minimum=1)
     boxes = tuple(RegionSet(step_boxes(min(max(t, 1), 4))) for t in range(n_timesteps))
+    steps = tuple(RegionSet(step_corridors(min(max(t, 1), 4))) for t in range(n_timesteps))
     return [RegionFamily.constant("corridors", RegionSet(corridor_family())),
-            RegionFamily("boxes", boxes),
+            RegionFamily("boxes", boxes), RegionFamily("steps", steps),
             RegionFamily.constant("tiles", RegionSet(region_tiles(extent)))]
 
 
@@ -196,7 +206,22 @@ def check_families(families) -> list:
 
 
 def median_log_area(regions: RegionSet) -> float:
-    """Median of ln(area in m²) over a RegionSet (how a queried region is matched to a family)."""
+    """Median of ln(area in m²) over a RegionSet."""
     areas = shapely.area(np.array(regions.geometries, dtype=object))
     return float(np.median(np.log(np.maximum(areas, 1e-12))))
+
+
+def shape_features(regions: RegionSet) -> np.ndarray:
+    """(M, 2) shape of each region: ln area (m²) and ln(perimeter² / area).
+
+    The second is scale-free: about 2.9 for a 2:1 rectangle (the paper's tiles, the ego
+    footprint), 3.3 for a step corridor, 4 for a 25 m swept corridor. A queried region is
+    matched to the family whose fitted regions' median features are nearest
+    (:meth:`perception.calibration.ROQMap.family_of`): area alone puts the step corridors
+    (19 m²) as near the boxes (9 m²) as the corridors (50 m²).
+    """
+    geoms = np.array(regions.geometries, dtype=object)
+    area = np.maximum(shapely.area(geoms), 1e-12)
+    perimeter = shapely.length(geoms)
+    return np.column_stack([np.log(area), np.log(np.maximum(perimeter ** 2 / area, 1e-12))])
 

@@ -14,11 +14,14 @@ region's size all bias it. Two maps act on the region level (method ``"roq-cal"`
   on the covariate weights keeps separable data finite) on every region of every family.
 * :class:`ROQMap` — a beta map (a, b >= 0) per region family and timestep from the composed
   ROQ to the observed occupancy, applied last. Monotone in the ROQ, so it never reorders the
-  regions of one family at one timestep. A (family, timestep) whose validation data hold too
-  few samples of either class uses the family's map pooled over timesteps, then the map pooled
-  over everything, then the identity (a = b = 1, c = 0). A queried region is assigned the
-  family whose fitted regions' median ln area is nearest its own (corridors, boxes and tiles
-  differ by a factor of 4-20 in area), unless the family is named.
+  regions of one family at one timestep. Each (family, timestep) takes, among the identity
+  and the maps fitted on itself, on the family's timesteps t >= 2 pooled, on all the family's
+  timesteps and on everything, the one that scores best in cross-validation over whole
+  drives (so a map is used only where it beats leaving the ROQ as it is on drives it did not
+  see). A queried region is assigned the family whose fitted regions' median shape (ln area
+  and ln(perimeter² / area)) is nearest its own, unless the family is named: corridors,
+  step corridors, boxes and tiles differ in area by factors of 2-20 and the step corridors,
+  between boxes and corridors in area, are told apart by their elongation.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from scipy.special import expit
 
 from perception.calibration import state as st
 from perception.calibration.beta import BetaCalibrator
+from perception.calibration.families import shape_features
 from perception.regions import RegionSet, cell_sums, prefix_sums
 from perception.validation import check_fitted, finite_array, probability_array
 
@@ -220,24 +224,68 @@ def _reals(state, key, name, length) -> np.ndarray:
     return np.array([st._number(v, f"{path}[{i}]") for i, v in enumerate(values)], dtype=float)
 
 
+def _shapes(state, name, log_area) -> list:
+    """The ``shapes`` field of a ROQMap family (see :attr:`ROQMap.shapes_`); absent (files
+    written before it existed): one shape per timestep, its median ln area, matched by area."""
+    if "shapes" not in state:
+        return [np.array([[a, np.nan]]) for a in log_area]
+    path = st.where(name, "shapes")
+    per_t = st.seq(state["shapes"], path, len(log_area))
+    out = []
+    for t, rows in enumerate(per_t):
+        rpath = f"{path}[{t}]"
+        rows = st.seq(rows, rpath)
+        if not rows:
+            raise ValueError(f"{rpath} must hold at least one shape")
+        arr = np.empty((len(rows), 2))
+        for i, row in enumerate(rows):
+            row = st.seq(row, f"{rpath}[{i}]", 2)
+            arr[i, 0] = st._number(row[0], f"{rpath}[{i}][0]")
+            arr[i, 1] = np.nan if row[1] is None else st._number(row[1], f"{rpath}[{i}][1]")
+        out.append(arr)
+    return out
+
+
+def _distinct(features) -> np.ndarray:
+    """The distinct rows of (n, 2) shape features (to 1e-9), NaN (area only) kept."""
+    f = np.round(np.asarray(features, dtype=float), 9)
+    # np.unique tells NaNs apart: stand them in with +inf, then put them back.
+    rows = np.unique(np.where(np.isnan(f), np.inf, f), axis=0)
+    return np.where(np.isinf(rows), np.nan, rows)
+
+
 #: Where a ROQ map came from (see :class:`ROQMap`).
-SOURCES = ("own", "kept", "family-pooled", "pooled", "identity")
+SOURCES = ("own", "kept", "late-pooled", "family-pooled", "pooled", "identity")
+#: Timesteps from which a family's "late-pooled" map pools (the predicted timesteps whose
+#: occupancy differs little from one to the next, each with few positives of its own).
+LATE_T = 2
 
 
-def _cv_prefers_map(q, y, groups, enough, beta, n_folds: int = 5) -> bool:
-    """Whether a beta map beats the identity in cross-validation over whole groups (drives)."""
-    groups = np.asarray(groups)
+def _folds(groups, n_folds: int = 5):
+    """Fold of each sample: whole groups (drives) dealt round-robin; None for < 2 groups."""
     names = np.unique(groups)
     if names.size < 2:
-        return True  # nothing to cross-validate over: trust the fit
+        return None
     fold_of = {g: i % min(n_folds, names.size) for i, g in enumerate(names)}
-    fold = np.array([fold_of[g] for g in groups])
+    return np.array([fold_of[g] for g in groups])
+
+
+def _cv_brier(q, y, groups, train_on, fit, enough, n_folds: int = 5) -> float:
+    """Cross-validated Brier score of a map on one (family, t), whole drives held out.
+
+    ``train_on(held_out_groups) -> (q, y)`` gives the training data of a fold (the (family, t)
+    itself, or a pool of several, without the held-out drives). A fold whose training data
+    cannot be fitted predicts the composed ROQ unchanged.
+    """
+    fold = _folds(groups, n_folds)
     pred = np.array(q, dtype=float)
     for k in np.unique(fold):
-        train = fold != k
-        if enough(y[train]):
-            pred[~train] = beta(q[train], y[train]).predict(np.clip(q[~train], 0.0, 1.0))
-    return float(np.sum((pred - y) ** 2)) < float(np.sum((np.asarray(q) - y) ** 2))
+        held = np.unique(groups[fold == k])
+        tq, ty = train_on(held)
+        if enough(ty):
+            rows = fold == k
+            pred[rows] = fit(tq, ty).predict(np.clip(q[rows], 0.0, 1.0))
+    return float(np.mean((pred - y) ** 2))
 
 
 def identity_map() -> BetaCalibrator:
@@ -245,6 +293,14 @@ def identity_map() -> BetaCalibrator:
     cal = BetaCalibrator()
     cal.a_, cal.b_, cal.c_, cal.n_samples_ = 1.0, 1.0, 0.0, 1
     return cal
+
+
+def _features(entry) -> np.ndarray:
+    """(n, 2) shape features of a fit entry's regions (NaN compactness when only areas)."""
+    f = np.asarray(entry[2], dtype=float)
+    if f.ndim == 1:
+        return np.column_stack([f, np.full(f.size, np.nan)])
+    return f
 
 
 class ROQMap:
@@ -255,20 +311,32 @@ class ROQMap:
     maps_ : dict family -> list of BetaCalibrator, one per timestep
     log_area_ : dict family -> list of float
         Median ln area (m²) of the family's fitted regions, per timestep.
+    shapes_ : dict family -> list of ndarray (k, 2)
+        The distinct shapes (ln area, ln(perimeter² / area)) of the family's fitted regions,
+        per timestep (second column NaN where the fit was given areas only, or for files
+        written before shapes were saved: such a family is matched by area alone).
     source_ : dict family -> list of str
-        Where each map came from: "own", "kept" (the own map lost to the identity in
-        cross-validation over drives), "family-pooled", "pooled" or "identity".
+        Where each map came from: "own" (fitted on the (family, t) itself), "late-pooled"
+        (on the family's timesteps >= 2), "family-pooled" (on all its timesteps), "pooled"
+        (on everything), "kept" (the identity: no map beat it in cross-validation over
+        drives) or "identity" (nothing to fit on).
     n_timesteps_ : int
     """
 
     def fit(self, samples: dict, n_timesteps: int, min_class_samples: int = 10) -> ROQMap:
-        """Fit from ``{(family, t): (q, y, log_areas[, groups])}``: composed ROQ, label, ln areas
-        and, optionally, the drive (sequence) of each sample as integers.
+        """Fit from ``{(family, t): (q, y, features[, groups])}``: composed ROQ, label, region
+        shape (ln areas (n,), or :func:`~perception.calibration.families.shape_features`
+        (n, 2)) and, optionally, the drive (sequence) of each sample as integers.
 
-        With groups, a (family, t) map of its own is kept only when it beats the identity in
-        cross-validation over drives (5 folds of whole drives, Brier score of the held-out
-        predictions); otherwise the composed ROQ is left as it is (source "kept"). Regions of
-        one frame are strongly correlated, so the drives, not the regions, are the units.
+        With groups, each (family, t) takes, among the identity and the maps that can be
+        fitted (its own, the family's late-pooled for t >= 2, the family-pooled, the pooled),
+        the one of lowest Brier score in cross-validation over drives (5 folds of whole drives,
+        every candidate refitted without the held-out drives and judged on that (family, t)
+        only); a tie goes to the earlier candidate in that order, the identity first. Regions
+        of one frame are strongly correlated, so the drives, not the regions, are the units.
+        Without groups:
+        its own map when it has ``min_class_samples`` of each class, else the family-pooled,
+        the pooled, the identity.
 
         Returns
         -------
@@ -285,42 +353,87 @@ class ROQMap:
         def beta(q, y):
             return BetaCalibrator().fit(np.clip(q, 0.0, 1.0), y)
 
-        everything = [samples[k] for k in samples]
-        all_q = np.concatenate([s[0] for s in everything])
-        all_y = np.concatenate([s[1] for s in everything]).astype(float)
-        pooled = beta(all_q, all_y) if enough(all_y) else None
-        self.maps_, self.log_area_, self.source_ = {}, {}, {}
+        def pool(keys):
+            """Concatenated (q, y, groups) of ``keys`` (groups -1 where none were given)."""
+            es = [samples[k] for k in keys]
+            if not es:
+                return np.zeros(0), np.zeros(0), np.zeros(0, dtype=int)
+            return (np.concatenate([np.asarray(e[0], dtype=float) for e in es]),
+                    np.concatenate([np.asarray(e[1], dtype=float) for e in es]),
+                    np.concatenate([np.asarray(e[3]) if len(e) > 3
+                                    else np.full(len(e[0]), -1) for e in es]))
+
+        def pools_of(f, t):
+            """Candidate pools of (f, t), simplest first: name -> keys."""
+            mine = [(f, tt) for tt in range(n_t) if (f, tt) in samples]
+            out = {"own": [(f, t)]}
+            late = [k for k in mine if k[1] >= LATE_T]
+            if t >= LATE_T and len(late) > 1:
+                out["late-pooled"] = late
+            if len(mine) > 1:
+                out["family-pooled"] = mine
+            if len(samples) > len(mine):
+                out["pooled"] = list(samples)
+            return out
+
+        fitted: dict = {}
+
+        def fit_pool(name, keys):
+            key = tuple(keys)
+            if key not in fitted:
+                q, y, _ = pool(keys)
+                fitted[key] = beta(q, y) if enough(y) else None
+            return fitted[key]
+
+        self.maps_, self.log_area_, self.shapes_, self.source_ = {}, {}, {}, {}
         for f in families:
             mine = [samples[(f, t)] for t in range(n_t) if (f, t) in samples]
-            fq = np.concatenate([s[0] for s in mine])
-            fy = np.concatenate([s[1] for s in mine]).astype(float)
-            fam = beta(fq, fy) if enough(fy) else None
-            areas = np.concatenate([s[2] for s in mine])
-            maps, src, logs = [], [], []
+            feats = np.vstack([_features(e) for e in mine])
+            maps, src, logs, shapes = [], [], [], []
             for t in range(n_t):
-                entry = samples.get((f, t), (np.zeros(0), np.zeros(0), areas))
-                q, y, la = entry[:3]
-                y = np.asarray(y, dtype=float)
-                logs.append(float(np.median(la)))
-                if enough(y):
-                    if len(entry) > 3 and not _cv_prefers_map(q, y, entry[3], enough, beta):
-                        maps.append(identity_map())
-                        src.append("kept")
-                        continue
-                    maps.append(beta(q, y))
-                    src.append("own")
-                elif fam is not None:
-                    maps.append(fam)
-                    src.append("family-pooled")
-                elif pooled is not None:
-                    maps.append(pooled)
-                    src.append("pooled")
+                entry = samples.get((f, t))
+                ft = feats if entry is None else _features(entry)
+                logs.append(float(np.median(ft[:, 0])))
+                shapes.append(_distinct(ft))
+                pools = pools_of(f, t) if entry is not None else {
+                    k: v for k, v in pools_of(f, t).items() if k != "own"}
+                has_groups = entry is not None and len(entry) > 3
+                if has_groups and _folds(np.asarray(entry[3])) is not None:
+                    name, m = self._choose(entry, pools, pool, beta, enough, fit_pool)
                 else:
-                    maps.append(identity_map())
-                    src.append("identity")
-            self.maps_[f], self.source_[f], self.log_area_[f] = maps, src, logs
+                    name, m = "identity", None
+                    for cand, keys in pools.items():
+                        m = fit_pool(cand, keys)
+                        if m is not None:
+                            name = cand
+                            break
+                maps.append(identity_map() if m is None else m)
+                src.append(name)
+            self.maps_[f], self.source_[f] = maps, src
+            self.log_area_[f], self.shapes_[f] = logs, shapes
         self.n_timesteps_ = n_t
         return self
+
+    @staticmethod
+    def _choose(entry, pools, pool, beta, enough, fit_pool):
+        """The (source, map) of lowest cross-validated Brier score (identity: map None)."""
+        q = np.asarray(entry[0], dtype=float)
+        y = np.asarray(entry[1], dtype=float)
+        groups = np.asarray(entry[3])
+        best, best_name, best_map = float(np.mean((q - y) ** 2)), "kept", None
+        for name, keys in pools.items():
+            if fit_pool(name, keys) is None:
+                continue
+            pq, py, pg = pool(keys)
+
+            def train_on(held, pq=pq, py=py, pg=pg):
+                keep = ~np.isin(pg, held)
+                return pq[keep], py[keep]
+
+            score = _cv_brier(q, y, groups, train_on, beta, enough)
+            if score < best:
+                best, best_name, best_map = score, name, fit_pool(name, keys)
+        return best_name, best_map
 
     @property
     def families(self) -> tuple:
@@ -329,13 +442,25 @@ class ROQMap:
         return tuple(self.maps_)
 
     def family_of(self, regions: RegionSet, t: int) -> np.ndarray:
-        """The family assigned to each region: nearest median ln area at timestep ``t``."""
+        """The family assigned to each region at timestep ``t``: the nearest by shape.
+
+        Distance to a family: the least ``|d ln area| + |d ln(perimeter² / area)|``
+        (:func:`~perception.calibration.families.shape_features`) to one of the shapes it was
+        fitted on at ``t`` (nearest region, not the family's median: the braking corridor is
+        as short as a step corridor); shapes known by area only (older files) are matched on
+        the area term alone.
+        """
         check_fitted(self, "maps_")
-        areas = shapely.area(np.array(regions.geometries, dtype=object))
-        la = np.log(np.maximum(areas, 1e-12))
+        feats = shape_features(regions)
         names = list(self.maps_)
-        ref = np.array([self.log_area_[f][t] for f in names])
-        return np.array(names, dtype=object)[np.argmin(np.abs(la[:, None] - ref[None]), axis=1)]
+        dist = np.empty((len(feats), len(names)))
+        for j, f in enumerate(names):
+            ref = self.shapes_[f][t]
+            d = np.abs(feats[:, None, 0] - ref[None, :, 0])
+            d = d + np.where(np.isnan(ref[None, :, 1]), 0.0,
+                             np.abs(feats[:, None, 1] - ref[None, :, 1]))
+            dist[:, j] = d.min(axis=1)
+        return np.array(names, dtype=object)[np.argmin(dist, axis=1)]
 
     def predict(self, q, t: int, family=None, regions: RegionSet | None = None) -> np.ndarray:
         """Mapped ROQ of composed ROQ values ``q`` at timestep ``t``.
@@ -374,6 +499,8 @@ class ROQMap:
         return {"kind": "roq-map", "n_timesteps": self.n_timesteps_,
                 "families": {f: {"maps": [m.to_dict() for m in self.maps_[f]],
                                  "log_area": list(self.log_area_[f]),
+                                 "shapes": [[[float(a), None if np.isnan(b) else float(b)]
+                                             for a, b in ref] for ref in self.shapes_[f]],
                                  "source": list(self.source_[f])} for f in self.maps_}}
 
     @classmethod
@@ -386,13 +513,14 @@ class ROQMap:
         fams = st.obj(st.field(state, "families", name), fname)
         if not fams:
             raise ValueError(f"{fname} must hold at least one family")
-        out.maps_, out.log_area_, out.source_ = {}, {}, {}
+        out.maps_, out.log_area_, out.shapes_, out.source_ = {}, {}, {}, {}
         for f, entry in fams.items():
             path = st.where(fname, f)
             mpath = st.where(path, "maps")
             out.maps_[f] = [BetaCalibrator.from_dict(m, f"{mpath}[{t}]") for t, m in
                             enumerate(st.seq(st.field(entry, "maps", path), mpath, n))]
             out.log_area_[f] = _reals(entry, "log_area", path, n).tolist()
+            out.shapes_[f] = _shapes(entry, path, out.log_area_[f])
             spath = st.where(path, "source")
             src = st.seq(st.field(entry, "source", path), spath, n)
             if any(s not in SOURCES for s in src):

@@ -16,7 +16,7 @@ except that
   :func:`calperun_plan.risk.candidate_risks`) plans on the mapped ROQ with no change. The
   terms before the map stay available as ``.composed_detected`` / ``.composed_undetected``;
   ``presence`` and ``overlap`` are the obj-cal objects' own;
-* both take an optional ``family=`` naming the map to use (default: by region area).
+* both take an optional ``family=`` naming the map to use (default: by region shape).
 
 Planners that constrain every detected object on its own (the convex speed profile, the MPC)
 read ``objects(t)`` and ``undetected(region, t)``, not the ROQ: under roq-cal they get the
@@ -238,7 +238,9 @@ class ROQCalibration:
                 self.undetected_.append(pooled)
                 self.undetected_source_.append("pooled")
         fit_on = {(f, t): (self.composed(samples, f, t), samples.get(f, t, "occupied"),
-                           samples.get(f, t, "log_area"), samples.get(f, t, "group"))
+                           np.column_stack([samples.get(f, t, "log_area"),
+                                            samples.get(f, t, "log_shape")]),
+                           samples.get(f, t, "group"))
                   for f, t in keys}
         self.map_ = ROQMap().fit(fit_on, samples.n_timesteps, self.min_class_samples)
         return self

@@ -8,7 +8,12 @@ fitted on and judged by:
   region_covariates`, masks of the raw detections);
 * the probability that some detected object occupies the region under uncal and under obj-cal
   detections (``1 - prod_k (1 - p_k o_k)``), and the obj-cal (paper) p_uo;
-* the drive (``frame.sequence``, numbered in order of appearance) of each sample;
+* the drive (``frame.sequence``, numbered in order of appearance) and the frame (its position
+  in the dataset) of each sample;
+* optionally (``pwcal=True``) the ROQ of the pw-cal Perception (detections on the pixel-wise
+  calibrated grid), field ``roq_pwcal``;
+* the shape of each region (ln area, ln(perimeter² / area): :func:`~perception.calibration.
+  families.shape_features`);
 * two labels: ``occupied`` — some ground-truth object disc meets the region; ``undetected`` —
   some ground-truth object touched by no detection mask (the rule of
   :func:`~perception.calibration.labels.label_timestep`) has its disc meeting the region.
@@ -20,9 +25,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import shapely
 
-from perception.calibration.families import check_families
+from perception.calibration.families import check_families, shape_features
 from perception.calibration.labels import discs_meet, touched_objects
 from perception.calibration.roq import region_covariates
 from perception.interface import perceive
@@ -30,7 +34,9 @@ from perception.validation import check_fitted, frame_indices, positive
 
 #: Arrays of a RegionSamples entry, one value (row) per region and frame.
 FIELDS = ("raw_uo", "covariates", "detected_uncal", "detected_objcal", "uo_objcal",
-          "occupied", "undetected", "log_area", "group")
+          "occupied", "undetected", "log_area", "log_shape", "group", "frame")
+#: The field ``pwcal=True`` adds.
+PWCAL_FIELD = "roq_pwcal"
 
 
 @dataclass
@@ -58,7 +64,7 @@ class RegionSamples:
 
 
 def collect_region_samples(calibrator, dataset, frames, families, *,
-                           label_radius: float | None = None,
+                           label_radius: float | None = None, pwcal: bool = False,
                            progress: bool = False) -> RegionSamples:
     """Gather region-level samples (module docstring) of frames of a logged dataset.
 
@@ -73,6 +79,8 @@ def collect_region_samples(calibrator, dataset, frames, families, *,
     label_radius : float, optional
         Disc radius of every ground-truth object in the labels (metres); default: the frame's
         own ``gt_radii``.
+    pwcal : bool, default=False
+        Also record the pw-cal ROQ of every region (one more detection pass per frame).
     progress : bool, default=False
 
     Returns
@@ -90,6 +98,7 @@ def collect_region_samples(calibrator, dataset, frames, families, *,
         raise ValueError("frames must hold at least one frame index")
     settings = calibrator.detect_settings()
     store: dict = {}
+    fields = FIELDS + ((PWCAL_FIELD,) if pwcal else ())
     sequences: dict[str, int] = {}
     n_t = None
     for i in tqdm(indices, desc="region samples", disable=not progress, leave=False):
@@ -102,6 +111,7 @@ def collect_region_samples(calibrator, dataset, frames, families, *,
         grid = frame.grid()
         raw = perceive(grid, frame.centres, dt=frame.dt, **settings)
         cal = calibrator.calibrate_perception(raw)
+        pw = calibrator.perceive(frame, "pw-cal") if pwcal else None
         for t in range(min(n_t, calibrator.n_timesteps_)):
             dets = raw.objects(t)
             centres = frame.gt_objects[t]
@@ -112,15 +122,18 @@ def collect_region_samples(calibrator, dataset, frames, families, *,
                 rs = fam.at(t)
                 q_raw, q_cal = raw.query(rs, t), cal.query(rs, t)
                 cov = region_covariates(grid, dets, rs)
+                shape = shape_features(rs)
                 row = {"raw_uo": q_raw.undetected, "covariates": cov,
                        "detected_uncal": q_raw.detected, "detected_objcal": q_cal.detected,
                        "uo_objcal": q_cal.undetected,
                        "occupied": discs_meet(rs, centres, radii),
                        "undetected": discs_meet(rs, centres[~touched], r_missed),
-                       "log_area": np.log(shapely.area(np.array(rs.geometries, dtype=object))),
-                       "group": np.full(len(rs), group)}
-                acc = store.setdefault((fam.name, t), {k: [] for k in FIELDS})
-                for k in FIELDS:
+                       "log_area": shape[:, 0], "log_shape": shape[:, 1],
+                       "group": np.full(len(rs), group), "frame": np.full(len(rs), int(i))}
+                if pw is not None:
+                    row[PWCAL_FIELD] = pw.query(rs, t).occupancy
+                acc = store.setdefault((fam.name, t), {k: [] for k in fields})
+                for k in fields:
                     acc[k].append(row[k])
     entries = {key: {k: (np.vstack(v) if k == "covariates" else np.concatenate(v))
                      for k, v in acc.items()} for key, acc in store.items()}

@@ -29,6 +29,7 @@ def one_family_map(beta, n_timesteps):
     m = ROQMap()
     m.maps_ = {"all": [beta] * n_timesteps}
     m.log_area_ = {"all": [0.0] * n_timesteps}
+    m.shapes_ = {"all": [np.array([[0.0, 3.0]])] * n_timesteps}
     m.source_ = {"all": ["own"] * n_timesteps}
     m.n_timesteps_ = n_timesteps
     return m

@@ -22,9 +22,15 @@ from perception.calibration import (
     corridor_family,
     default_families,
     region_covariates,
+    region_tiles,
     step_boxes,
 )
-from perception.calibration.families import check_families, footprint
+from perception.calibration.families import (
+    check_families,
+    footprint,
+    shape_features,
+    step_corridors,
+)
 from perception.calibration.labels import discs_meet, touched_objects
 from perception.calibration.roq import identity_map
 from perception.regions import RegionSet, cell_masks
@@ -56,10 +62,17 @@ def test_corridor_and_box_closed_forms():
     b = step_boxes(4)[12]
     assert b.bounds == pytest.approx((17.75, -1.0, 22.25, 1.0))
     fams = default_families(n_timesteps=6)
-    assert [f.name for f in fams] == ["corridors", "boxes", "tiles"]
-    boxes = fams[1]
+    assert [f.name for f in fams] == ["corridors", "boxes", "steps", "tiles"]
+    boxes, steps = fams[1], fams[2]
     assert boxes.at(0).geometries[12].bounds == pytest.approx(step_boxes(1)[12].bounds)
     assert boxes.at(5).geometries[12].bounds == pytest.approx(step_boxes(4)[12].bounds)
+    # Step k of the straight trajectory: the footprint swept from x = 5(k-1) to 5k.
+    assert steps.at(0).geometries[12].bounds == pytest.approx((-2.25, -1.0, 7.25, 1.0))
+    assert steps.at(4).geometries[12].bounds == pytest.approx((12.75, -1.0, 22.25, 1.0))
+    assert steps.at(4).geometries[12].area == pytest.approx(9.5 * 2.0, rel=1e-9)
+    # Braking stops 1/12 m into step 4 (from x = 8.25 at 1.5 s to 100/12 m): nearly a box.
+    assert steps.at(4).geometries[-1].area == pytest.approx((4.5 + 100 / 12 - 8.25) * 2.0,
+                                                            rel=1e-9)
 
 
 def test_family_errors_name_the_argument():
@@ -379,3 +392,57 @@ def test_paper_undetected_option(frames, fitted):
 def test_footprint_is_centred_on_the_pose():
     f = footprint((1.0, 2.0, np.pi / 2))
     assert f.bounds == pytest.approx((0.0, -0.25, 2.0, 4.25))
+
+
+def test_shape_features_closed_forms_and_family_assignment():
+    # A 4.5 x 2 m box: ln 9 and ln(13² / 9); a 10 x 20 m tile: ln 200 and ln(60² / 200).
+    feats = shape_features(RegionSet([box(0, 0, 4.5, 2), box(0, 0, 10, 20)]))
+    np.testing.assert_allclose(feats, [[np.log(9), np.log(169 / 9)], [np.log(200), np.log(18)]])
+    # A map fitted on the default families sends the planner's own regions to their family:
+    # swept corridors (braking's as short as a step corridor), step corridors (by area as
+    # near the boxes as the corridors), boxes.
+    from calperun_plan.select import paper_candidates
+
+    rng = np.random.default_rng(0)
+    fams = default_families(n_timesteps=5)
+    samples = {}
+    for f in fams:
+        for t in range(5):
+            rs = f.at(t)
+            q = rng.uniform(size=len(rs))
+            samples[(f.name, t)] = (q, rng.uniform(size=q.size) < q, shape_features(rs))
+    m = ROQMap().fit(samples, n_timesteps=5, min_class_samples=1)
+    cs = paper_candidates()
+    assert set(m.family_of(cs.union, 0)) == {"corridors"}
+    for k in (1, 2, 3, 4):
+        assert set(m.family_of(cs.steps[k - 1], k)) == {"steps"}
+    assert set(m.family_of(RegionSet(step_boxes(2)), 2)) == {"boxes"}
+    assert set(m.family_of(RegionSet(region_tiles()), 0)) == {"tiles"}
+    # A file written before shapes and step corridors: by area, the step corridors are boxes.
+    state = m.to_dict()
+    del state["families"]["steps"]
+    for entry in state["families"].values():
+        del entry["shapes"]
+    old = ROQMap.from_dict(state)
+    assert set(old.family_of(RegionSet(step_corridors(2)), 2)) == {"boxes"}
+    again = ROQMap.from_dict(json.loads(json.dumps(m.to_dict())))
+    np.testing.assert_array_equal(again.family_of(cs.steps[1], 2), m.family_of(cs.steps[1], 2))
+
+
+def test_roq_map_chooses_a_pooled_map_where_a_timestep_has_too_little():
+    # Timesteps 2-4 of family "f" share one mis-calibration (truth = q²); t = 4 alone has
+    # 20 drives of 8 regions, t = 2 and 3 of 400 each: the pooled map wins in
+    # cross-validation at t = 4, and is the fit that puts the truth within its error.
+    rng = np.random.default_rng(3)
+    samples = {}
+    for t, per in ((2, 400), (3, 400), (4, 8)):
+        q = rng.uniform(size=20 * per)
+        y = rng.uniform(size=q.size) < q ** 2
+        samples[("f", t)] = (q, y, np.zeros(q.size), np.repeat(np.arange(20), per))
+    m = ROQMap().fit(samples, n_timesteps=5, min_class_samples=5)
+    # (At t = 2 and 3 the pooled map may win too: the three timesteps share the truth.)
+    assert m.source_["f"][4] == "late-pooled"
+    grid = np.array([0.2, 0.5, 0.8])
+    np.testing.assert_allclose(m.predict(grid, 4, "f"), grid ** 2, atol=0.03)
+    # Timesteps 0-1 hold no sample: they take the family's map pooled over its timesteps.
+    assert m.source_["f"][:2] == ["family-pooled", "family-pooled"]
