@@ -527,6 +527,10 @@ def report_tables(metrics: dict) -> dict[str, tuple[list[str], list[list]]]:
             ["t", "regions", "method", f"ECE width ({metrics['n_bins']})",
              f"ECE size ({metrics['n_bins']})", "NLL", "Brier", "AUC", "mean p", "frequency",
              "positives", "n"], rows)
+    if "roq" in metrics:  # ROQ reliability over corridor families (its own module)
+        from perception.roq_reliability import roq_tables
+
+        tables.update(roq_tables(metrics["roq"]))
     return tables
 
 
@@ -578,7 +582,8 @@ class Evaluation:
 def evaluate(dataset, out_dir, *, calibrator: PerceptionCalibrator | None = None,
              validation_fraction: float = 0.2, seed: int = 0, region=None, n_bins: int = 10,
              pixel_bins: int = 15, tiles: bool = True, max_pixel_frames: int | None = 400,
-             progress: bool = True, client=None, chunk_size: int | None = None) -> Evaluation:
+             progress: bool = True, client=None, chunk_size: int | None = None,
+             roq_methods=None) -> Evaluation:
     """The paper's calibration comparison on a logged dataset; writes the report.
 
     Parameters
@@ -611,6 +616,10 @@ def evaluate(dataset, out_dir, *, calibrator: PerceptionCalibrator | None = None
         number written equals the serial run's. The calibrator is fitted in this process.
     chunk_size : int, optional
         Test frames per task with a client.
+    roq_methods : sequence of str, optional
+        Also measure the ROQ reliability over corridor families for these methods
+        (:mod:`perception.roq_reliability`; serial, "roq-cal" needs a calibrator with
+        ``roq=True``): key ``"roq"`` of the metrics, its tables and figures. None: not measured.
 
     Returns
     -------
@@ -651,6 +660,13 @@ def evaluate(dataset, out_dir, *, calibrator: PerceptionCalibrator | None = None
                         "validation_sequences": len({sequences[i] for i in val}),
                         "test_sequences": len({sequences[i] for i in test})}
     figures = make_figures(stats, calibrator, n_bins=n_bins, pixel_bins=pixel_bins)
+    if roq_methods is not None:  # ROQ reliability over corridor families (its own module)
+        from perception.roq_reliability import roq_evaluation
+
+        roq = roq_evaluation(dataset, test, calibrator, methods=roq_methods, n_bins=n_bins,
+                             progress=progress)
+        metrics["roq"] = roq.metrics
+        figures.update(roq.figures)
     for name, fig in figures.items():
         files[name] = out / f"{name}.png"
         save_figure(fig, files[name], dpi=110)

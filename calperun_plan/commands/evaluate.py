@@ -2,7 +2,10 @@
 
 Splits the dataset by sequence, fits every calibration map on the validation part, compares
 uncal / pw-cal / obj-cal on the test part and writes ``report.md``, ``metrics.json``,
-``calibration.json`` and PNG figures into ``--out``; the tables are also printed.
+``calibration.json`` and PNG figures into ``--out``; the tables are also printed. The ROQ
+itself is judged too, over corridor families (swept corridors at t = 0, footprint boxes and
+step corridors at every t), for each of ``--methods``; ``--methods ... roq-cal`` also fits the
+region-level ROQ maps on the validation part (:mod:`perception.roq_reliability`).
 """
 
 from __future__ import annotations
@@ -42,11 +45,13 @@ def run(args) -> int:
     else:
         family = [default_region()]
     progress = progress_enabled(args)
+    methods = tuple(args.methods)
     calibrator = PerceptionCalibrator(family, undetected_fit=args.undetected_fit,
-                                      progress=progress)
+                                      progress=progress, roq="roq-cal" in methods)
     with cluster_client(args) as client:
         result = evaluate(ds, out, calibrator=calibrator, validation_fraction=fraction,
-                          seed=seed, n_bins=n_bins, progress=progress, client=client)
+                          seed=seed, n_bins=n_bins, progress=progress, client=client,
+                          roq_methods=methods if args.roq else None)
     split = result.metrics["split"]
     print(f"Calibration comparison on {args.dataset}: {split['validation_frames']} validation "
           f"frames, {split['test_frames']} test frames (split by sequence, seed {seed})")
@@ -59,6 +64,8 @@ def run(args) -> int:
 
 
 def add_arguments(p) -> None:
+    from perception.calibration import METHODS, PAPER_METHODS
+
     data = p.add_mutually_exclusive_group(required=True)
     data.add_argument("--dataset", help="logged dataset (calperun simulate --out ...)")
     add_deprecated(data, "--data", "--dataset", "dataset")
@@ -73,5 +80,11 @@ def add_arguments(p) -> None:
     p.add_argument("--undetected-fit", choices=("free", "all"), default="free",
                    help="fit the undetected map on regions free of detection masks (the "
                         "paper) or on all of them (default free)")
+    p.add_argument("--methods", nargs="+", choices=METHODS, default=list(PAPER_METHODS),
+                   help="perception methods whose ROQ reliability is reported (default: the "
+                        "paper's three; roq-cal also fits the region-level ROQ maps)")
+    p.add_argument("--no-roq", dest="roq", action="store_false",
+                   help="skip the ROQ reliability over corridor families (it perceives every "
+                        "test frame once more, serially)")
     add_progress_options(p)
     add_cluster_options(p)
