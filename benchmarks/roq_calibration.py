@@ -14,9 +14,13 @@ Simulates two scene families with :func:`perception.scenes.simulate_dataset`:
 Every map (object-wise, region-aware undetected, final ROQ) is fitted on the validation frames
 of main only. The region families are those of
 :func:`perception.calibration.default_families`: the swept corridors of the method paper's 25
-trajectories and braking, the footprint boxes at pose t (asked at timestep t; pose 1 at t = 0)
-and 10×20 m tiles. Labels: a ground-truth object disc (its own radius) meets the region. ECE:
-10 equal-width bins (:func:`perception.metrics.ece`).
+trajectories and braking, the footprint boxes at pose t (asked at timestep t; pose 1 at t = 0),
+the step corridors (the area swept in step t, asked at t) and 10×20 m tiles. roq-cal's ROQ is
+what a planner's query gets: each region through the map its shape is assigned
+(:meth:`perception.calibration.ROQMap.family_of`). Labels: a ground-truth object disc (its own
+radius) meets the region. ECE: 10 equal-width bins (:func:`perception.metrics.ece`). The
+"frames for ~100" column: test frames it takes for about 100 positive regions at the rate
+seen (:func:`perception.roq_reliability.frames_needed`).
 
 Usage::
 
@@ -42,6 +46,8 @@ import tempfile  # noqa: E402
 import time  # noqa: E402
 import warnings  # noqa: E402
 
+import numpy as np  # noqa: E402
+
 from perception.calibration import (  # noqa: E402
     PerceptionCalibrator,
     collect_region_samples,
@@ -51,6 +57,7 @@ from perception.calibration import (  # noqa: E402
 from perception.calibration.roq_samples import compose  # noqa: E402
 from perception.io import open_dataset, split_by_sequence  # noqa: E402
 from perception.metrics import ece  # noqa: E402
+from perception.roq_reliability import frames_needed, mapped_roq  # noqa: E402
 from perception.scenes.settings import KNOWN_SCENES, SimulatorSettings  # noqa: E402
 from perception.scenes.simulator import simulate_dataset  # noqa: E402
 from perception.tables import format_table  # noqa: E402
@@ -78,17 +85,20 @@ def _ece(p, y):
     return ece(p, y.astype(float), 10) if p.size else float("nan")
 
 
-def measure(cal, samples, name):
+def measure(cal, samples, name, families):
     """ROQ and undetected rows of one test set."""
     roq_rows, uo_rows, out = [], [], {}
+    regions = {f.name: f for f in families}
     for fam, t in sorted(samples.keys()):
         g = samples.entries[(fam, t)]
         y, yu = g["occupied"], g["undetected"]
         uncal = compose(g["raw_uo"], g["detected_uncal"])
         objcal = compose(g["uo_objcal"], g["detected_objcal"])
-        roqcal = cal.roq_.predict(samples, fam, t)
+        roqcal = mapped_roq(cal, samples, fam, t, regions[fam].at(t))
         region_uo = cal.roq_.calibrated_undetected(samples, fam, t)
-        r = {"n": int(y.size), "occupied": float(y.mean()),
+        r = {"n": int(y.size), "occupied": float(y.mean()), "positives": int(y.sum()),
+             "positive_frames": int(np.unique(g["frame"][y]).size),
+             "frames_needed": frames_needed(int(y.sum()), samples.n_frames),
              "ece_uncal": _ece(uncal, y), "ece_objcal": _ece(objcal, y),
              "ece_roqcal": _ece(roqcal, y), "mean_objcal": float(objcal.mean()),
              "mean_roqcal": float(roqcal.mean()),
@@ -96,8 +106,9 @@ def measure(cal, samples, name):
              "uo_ece_uncal": _ece(g["raw_uo"], yu), "uo_ece_objcal": _ece(g["uo_objcal"], yu),
              "uo_ece_region": _ece(region_uo, yu), "uo_mean_region": float(region_uo.mean())}
         out[f"{fam}/t{t}"] = r
-        roq_rows.append([name, fam, t, r["n"], r["occupied"], r["ece_uncal"], r["ece_objcal"],
-                         r["ece_roqcal"], r["mean_objcal"], r["mean_roqcal"]])
+        roq_rows.append([name, fam, t, r["n"], r["positives"], r["positive_frames"],
+                         r["frames_needed"] or "-", r["occupied"], r["ece_uncal"],
+                         r["ece_objcal"], r["ece_roqcal"], r["mean_objcal"], r["mean_roqcal"]])
         uo_rows.append([name, fam, t, r["uo_positives"], r["n"], yu.mean(), r["uo_ece_uncal"],
                         r["uo_ece_objcal"], r["uo_ece_region"], r["uo_mean_region"]])
     return roq_rows, uo_rows, out
@@ -130,13 +141,14 @@ def main(argv=None) -> int:
         for name, ds, frames in (("main (held-out drives)", main_ds, test),
                                  ("second (unseen scenes)", second_ds, None)):
             samples = collect_region_samples(cal, ds, frames, families)
-            r, u, out = measure(cal, samples, name)
+            r, u, out = measure(cal, samples, name, families)
             roq_rows += r
             uo_rows += u
             results[name] = out
     print(f"done in {time.perf_counter() - start:.0f} s\n")
     print("ROQ calibration (label: a ground-truth object disc meets the region), ECE 10 bins")
-    print(format_table(["test set", "family", "t", "regions", "occupied share", "uncal ECE",
+    print(format_table(["test set", "family", "t", "regions", "positives", "positive frames",
+                        "frames for ~100", "occupied share", "uncal ECE",
                         "obj-cal ECE", "roq-cal ECE", "mean obj-cal", "mean roq-cal"],
                        roq_rows, markdown=True))
     print("\nUndetected objects (label: a disc of an object no mask touches meets the region)")

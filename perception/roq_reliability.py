@@ -141,19 +141,25 @@ def collect_roq_reliability(dataset, frames, calibrator, *, methods=("uncal", "p
             if "pw-cal" in methods:
                 out["pw-cal"] = g[PWCAL_FIELD]
             if "roq-cal" in methods:
-                # What a planner's query gets: each region through the map it is assigned.
-                roq = calibrator.roq_
-                composed = np.clip(roq.composed(samples, name, t), 0.0, 1.0)
-                assigned = roq.map_.family_of(families[name].at(t), t)
-                assigned = np.tile(assigned, composed.size // assigned.size)
-                mapped = np.empty(composed.size)
-                for f in set(assigned):
-                    rows = assigned == f
-                    mapped[rows] = roq.map_.predict(composed[rows], t, f)
-                out["roq-cal"] = mapped
+                out["roq-cal"] = mapped_roq(calibrator, samples, name, t, families[name].at(t))
             for m in methods:
                 preds[(name, m, t)] = np.asarray(out[m], dtype=float)
     return ROQReliability(preds, labels, where, methods, int(indices.size))
+
+
+def mapped_roq(calibrator, samples, family: str, t: int, regions) -> np.ndarray:
+    """The roq-cal ROQ of one (family, t) of ``samples`` as a planner's query gets it: every
+    region through the map :meth:`~perception.calibration.ROQMap.family_of` assigns it
+    (``regions``: the family's RegionSet at ``t``, the same in every frame)."""
+    roq = calibrator.roq_
+    composed = np.clip(roq.composed(samples, family, t), 0.0, 1.0)
+    assigned = roq.map_.family_of(regions, t)
+    assigned = np.tile(assigned, composed.size // assigned.size)
+    mapped = np.empty(composed.size)
+    for f in set(assigned):
+        rows = assigned == f
+        mapped[rows] = roq.map_.predict(composed[rows], t, f)
+    return mapped
 
 
 def frames_needed(positives: int, n_frames: int, target: int = TARGET_POSITIVES):
