@@ -1,6 +1,7 @@
 """Properties of the region-level maps of "roq-cal": the final ROQ map never reorders the
 regions of one family at one timestep, and the region-aware undetected map is monotone in the
-raw p_uo for any fixed region, whatever the data they were fitted on."""
+raw p_uo for any fixed region, whatever the data they were fitted on; the split of the mapped
+ROQ that planners read combines into it and grows with it."""
 
 import numpy as np
 from hypothesis import HealthCheck, given, settings
@@ -9,6 +10,7 @@ from hypothesis.extra.numpy import arrays
 from shapely.geometry import box
 
 from perception.calibration import RegionUndetectedCalibrator, ROQMap
+from perception.calibration.roq_perception import split_mapped
 from perception.regions import RegionSet
 
 FUZZ = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -53,3 +55,18 @@ def test_region_undetected_is_monotone_in_p(seed, p, t):
     order = np.argsort(p, kind="stable")
     assert np.all(np.diff(out[order]) >= 0)
     assert np.all((out >= 0) & (out <= 1))
+
+
+edge = st.one_of(unit, st.sampled_from([0.0, 1.0, 1e-300, 1 - 1e-16, 5e-324]))
+
+
+@FUZZ
+@given(u=edge, d=edge, m1=edge, m2=edge)
+def test_split_of_the_mapped_roq_combines_into_it_and_grows_with_it(u, d, m1, m2):
+    lo, hi = sorted((m1, m2))
+    (u1, d1), (u2, d2) = (split_mapped([u], [d], [m]) for m in (lo, hi))
+    for a, b, m in ((u1, d1, lo), (u2, d2, hi)):
+        assert 0 <= a[0] <= 1 and 0 <= b[0] <= 1
+        assert abs((1 - (1 - a[0]) * (1 - b[0])) - m) <= 1e-12
+    # A larger mapped ROQ never lowers either term (the planner's split is monotone too).
+    assert u2[0] >= u1[0] - 1e-15 and d2[0] >= d1[0] - 1e-15
