@@ -261,8 +261,12 @@ def _perceive_all(frame, methods, calibrator) -> dict:
         if method in ("uncal", "obj-cal", "roq-cal"):
             if raw is None:
                 raw = calibrator.perceive(frame, "uncal")
-            out[method] = (raw if method == "uncal" else calibrator.calibrate_perception(raw)
-                           if method == "obj-cal" else calibrator.calibrate_perception(raw, method))
+            if method == "uncal":
+                out[method] = raw
+            elif method == "obj-cal":
+                out[method] = calibrator.calibrate_perception(raw)
+            else:
+                out[method] = calibrator.calibrate_perception(raw, method)
         else:
             out[method] = calibrator.perceive(frame, method)
     return out
