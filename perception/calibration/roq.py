@@ -14,12 +14,13 @@ region's size all bias it. Two maps act on the region level (method ``"roq-cal"`
   on the covariate weights keeps separable data finite) on every region of every family.
 * :class:`ROQMap` — a beta map (a, b >= 0) per region family and timestep from the composed
   ROQ to the observed occupancy, applied last. Monotone in the ROQ, so it never reorders the
-  regions of one family at one timestep. Each (family, timestep) takes, among the identity
-  and the maps fitted on itself, on the family's timesteps t >= 2 pooled, on all the family's
-  timesteps and on everything, the one that scores best in cross-validation over whole
-  drives (so a map is used only where it beats leaving the ROQ as it is on drives it did not
-  see). A queried region is assigned the family whose fitted regions' median shape (ln area
-  and ln(perimeter² / area)) is nearest its own, unless the family is named: corridors,
+  regions of one family at one timestep. Each (family, timestep) keeps the composed ROQ
+  unless a map fitted on the family's own data (on itself, on the family's timesteps t >= 2
+  pooled, or on all its timesteps) beats leaving it as it is in cross-validation over whole
+  drives by more than one standard error (the map pooled over every family is only the
+  fallback where the family has too little to fit on: it describes other shapes). A queried
+  region is assigned the family of the fitted region nearest its shape (ln area and
+  ln(perimeter² / area)), unless the family is named: corridors,
   step corridors, boxes and tiles differ in area by factors of 2-20 and the step corridors,
   between boxes and corridors in area, are told apart by their elongation.
 """
@@ -270,22 +271,29 @@ def _folds(groups, n_folds: int = 5):
     return np.array([fold_of[g] for g in groups])
 
 
-def _cv_brier(q, y, groups, train_on, fit, enough, n_folds: int = 5) -> float:
-    """Cross-validated Brier score of a map on one (family, t), whole drives held out.
+def _cv_gain(q, y, groups, train_on, fit, enough, n_folds: int = 5):
+    """How much a map lowers the Brier score of one (family, t) against the identity, in
+    cross-validation with whole drives held out: (mean over folds, its standard error).
 
     ``train_on(held_out_groups) -> (q, y)`` gives the training data of a fold (the (family, t)
     itself, or a pool of several, without the held-out drives). A fold whose training data
-    cannot be fitted predicts the composed ROQ unchanged.
+    cannot be fitted predicts the composed ROQ unchanged (no gain).
     """
     fold = _folds(groups, n_folds)
-    pred = np.array(q, dtype=float)
+    gains = []
     for k in np.unique(fold):
-        held = np.unique(groups[fold == k])
+        rows = fold == k
+        held = np.unique(groups[rows])
         tq, ty = train_on(held)
+        base = float(np.mean((q[rows] - y[rows]) ** 2))
         if enough(ty):
-            rows = fold == k
-            pred[rows] = fit(tq, ty).predict(np.clip(q[rows], 0.0, 1.0))
-    return float(np.mean((pred - y) ** 2))
+            pred = fit(tq, ty).predict(np.clip(q[rows], 0.0, 1.0))
+            gains.append(base - float(np.mean((pred - y[rows]) ** 2)))
+        else:
+            gains.append(0.0)
+    gains = np.asarray(gains)
+    se = float(gains.std(ddof=1) / np.sqrt(gains.size)) if gains.size > 1 else 0.0
+    return float(gains.mean()), se
 
 
 def identity_map() -> BetaCalibrator:
@@ -328,15 +336,15 @@ class ROQMap:
         shape (ln areas (n,), or :func:`~perception.calibration.families.shape_features`
         (n, 2)) and, optionally, the drive (sequence) of each sample as integers.
 
-        With groups, each (family, t) takes, among the identity and the maps that can be
-        fitted (its own, the family's late-pooled for t >= 2, the family-pooled, the pooled),
-        the one of lowest Brier score in cross-validation over drives (5 folds of whole drives,
-        every candidate refitted without the held-out drives and judged on that (family, t)
-        only); a tie goes to the earlier candidate in that order, the identity first. Regions
+        With groups, each (family, t) takes the identity unless a map fitted on the family's
+        own data (its own, the late-pooled over t >= 2, the family-pooled over every t) lowers
+        the Brier score in cross-validation over drives (5 folds of whole drives, every
+        candidate refitted without the held-out drives and judged on that (family, t) only)
+        by more than one standard error over the folds; the largest such gain wins. Regions
         of one frame are strongly correlated, so the drives, not the regions, are the units.
-        Without groups:
-        its own map when it has ``min_class_samples`` of each class, else the family-pooled,
-        the pooled, the identity.
+        Where none of those maps can be fitted (too few samples of a class), and without
+        groups: its own map when it has ``min_class_samples`` of each class, else the
+        late-pooled, the family-pooled, the map pooled over every family, the identity.
 
         Returns
         -------
@@ -376,6 +384,12 @@ class ROQMap:
                 out["pooled"] = list(samples)
             return out
 
+        def candidates_of(f, t):
+            """Pools the cross-validation may choose for (f, t) with data of its own: the
+            family's own timesteps only (a map of every family's regions, tiles included,
+            describes other shapes than f's; it stays the fallback where f has too little)."""
+            return {k: v for k, v in pools_of(f, t).items() if k != "pooled"}
+
         fitted: dict = {}
 
         def fit_pool(name, keys):
@@ -398,8 +412,10 @@ class ROQMap:
                 pools = pools_of(f, t) if entry is not None else {
                     k: v for k, v in pools_of(f, t).items() if k != "own"}
                 has_groups = entry is not None and len(entry) > 3
-                if has_groups and _folds(np.asarray(entry[3])) is not None:
-                    name, m = self._choose(entry, pools, pool, beta, enough, fit_pool)
+                if has_groups and _folds(np.asarray(entry[3])) is not None and any(
+                        fit_pool(k, v) is not None for k, v in candidates_of(f, t).items()):
+                    name, m = self._choose(entry, candidates_of(f, t), pool, beta, enough,
+                                           fit_pool)
                 else:
                     name, m = "identity", None
                     for cand, keys in pools.items():
@@ -416,11 +432,16 @@ class ROQMap:
 
     @staticmethod
     def _choose(entry, pools, pool, beta, enough, fit_pool):
-        """The (source, map) of lowest cross-validated Brier score (identity: map None)."""
+        """The (source, map) a (family, t) with drives takes (identity: map None).
+
+        A map replaces the identity only when its cross-validated gain in Brier score exceeds
+        one standard error over the folds (the one-standard-error rule: with a handful of
+        drives, a smaller gain is noise); among those, the largest gain wins.
+        """
         q = np.asarray(entry[0], dtype=float)
         y = np.asarray(entry[1], dtype=float)
         groups = np.asarray(entry[3])
-        best, best_name, best_map = float(np.mean((q - y) ** 2)), "kept", None
+        best_gain, best_name, best_map = 0.0, "kept", None
         for name, keys in pools.items():
             if fit_pool(name, keys) is None:
                 continue
@@ -430,9 +451,9 @@ class ROQMap:
                 keep = ~np.isin(pg, held)
                 return pq[keep], py[keep]
 
-            score = _cv_brier(q, y, groups, train_on, beta, enough)
-            if score < best:
-                best, best_name, best_map = score, name, fit_pool(name, keys)
+            gain, se = _cv_gain(q, y, groups, train_on, beta, enough)
+            if gain > se and gain > best_gain:
+                best_gain, best_name, best_map = gain, name, fit_pool(name, keys)
         return best_name, best_map
 
     @property
