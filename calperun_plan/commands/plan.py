@@ -31,7 +31,7 @@ from calperun_plan.plots import plot_plan
 from calperun_plan.risk import BOUNDS, corridor_risks
 from calperun_plan.select import paper_candidates
 from perception.atomic import save_figure
-from perception.calibration.bundle import METHODS
+from perception.calibration import METHODS
 from perception.scenes.generators import walking_frame
 from perception.tables import format_table
 
