@@ -75,6 +75,7 @@ import numpy as np
 from scipy import special
 
 from calperun_plan.chance import check_budget
+from perception.tables import format_table
 from perception.validation import integer, real_number
 
 #: Name and version of :meth:`RiskGuarantee.to_dict` output.
@@ -373,8 +374,6 @@ class RiskGuarantee:
 
     def table(self) -> str:
         """Requested budget, certified internal budget and the evidence, as a text table."""
-        from perception.tables import format_table
-
         rows = []
         for i, b in enumerate(self.budgets):
             rows.append([f"{b:g}", f"{self.internal[i]:.4g}" if self.certified[i] else "none",

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import stats
 
+from perception.tables import format_table
 from perception.validation import probability, real_number
 
 #: Verdicts of a sweep row, see :func:`verdict`.
@@ -276,8 +277,6 @@ class SweepResult:
 
     def table(self) -> str:
         """The summary as a text table."""
-        from perception.tables import format_table
-
         pct = int(round(100 * self.confidence))
         rows = []
         for r in self.summary():

@@ -36,6 +36,7 @@ from shapely.geometry.polygon import orient
 
 from perception.gaussian import GaussianBatch
 from perception.prepared import PreparedRegion, oriented_edges
+from perception.regions import RegionSet, batch_mass
 from perception.validation import positive, real_number
 
 #: Largest heading standard deviation (radians, about 8.6°) integrated by Gauss-Hermite; wider
@@ -443,7 +444,6 @@ def box_dilated_nodes(region: PreparedRegion, length: float, width: float, headi
     Kept in a bounded LRU keyed on the region's identity, the box, the headings and the
     window, like :func:`box_dilated`.
     """
-    from perception.regions import RegionSet  # regions imports the occupancy layers
 
     headings = tuple(float(h) for h in np.atleast_1d(headings))
     key = ("nodes", region, length, width, headings, window)
@@ -519,7 +519,6 @@ class BoxGroup:
         mass call; the nodes are :func:`query_nodes` (the smallest weights, at most
         :data:`DROPPED_WEIGHT` in all, left out).
         """
-        from perception.regions import batch_mass  # regions imports the occupancy layers
 
         prepared = [regions] if isinstance(regions, PreparedRegion) else list(regions.prepared)
         bounds = np.stack([p.bounds for p in prepared])

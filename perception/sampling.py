@@ -19,6 +19,7 @@ import shapely
 
 from perception.boxes import BoxExtent, boxes_meet
 from perception.detection import PEDESTRIAN_RADIUS
+from perception.interface import Perception
 from perception.regions import RegionSet, as_region
 from perception.validation import integer, positive
 
@@ -97,7 +98,6 @@ def sample_detected(perception, n_worlds: int, rng: np.random.Generator) -> list
     -------
     list of SampledObjects, one per timestep of ``perception``.
     """
-    from perception.interface import Perception  # interface does not import this module
 
     if not isinstance(perception, Perception):
         raise TypeError(f"perception must be a Perception, got {type(perception).__name__}")

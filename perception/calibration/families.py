@@ -29,10 +29,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import shapely
-from shapely.geometry import Polygon
+from shapely.geometry import Polygon, box
 
 from perception.regions import RegionSet, as_region
-from perception.validation import index, integer
+from perception.validation import index, integer, positive
 
 #: Names of the default families, in the order :func:`default_families` returns them.
 FAMILY_NAMES = ("corridors", "boxes", "steps", "tiles")
@@ -40,6 +40,40 @@ FAMILY_NAMES = ("corridors", "boxes", "steps", "tiles")
 PAPER_TURN_RATES = tuple(np.round(np.arange(-12, 13) * 0.025, 10))
 #: Sub-steps per step when sweeping the footprint.
 SWEEP_SUBSTEPS = 8
+
+
+def default_region():
+    """The paper's safety-critical region: 20 m ahead of the ego, 10 m wide (x in [0, 20],
+    y in [-5, 5])."""
+    return box(0.0, -5.0, 20.0, 5.0)
+
+
+def region_tiles(extent=(-50.0, 50.0, -50.0, 50.0), length: float = 20.0,
+                 width: float = 10.0) -> list:
+    """Copies of the 10×20 m box tiling a grid: every lattice box lying wholly inside it.
+
+    The lattice is anchored on :func:`default_region` (x from 0 in steps of ``length``, y from
+    -5 in steps of ``width``), so the paper's box is one of the tiles.
+
+    Parameters
+    ----------
+    extent : (x_min, x_max, y_min, y_max), default=(-50, 50, -50, 50)
+        Metric bounds, e.g. :attr:`perception.BEVGrid.extent`.
+    length, width : float, default=20, 10
+        Tile size along x and y, metres.
+
+    Returns
+    -------
+    list of shapely Polygon
+    """
+    x_min, x_max, y_min, y_max = (float(v) for v in extent)
+    length, width = positive(length, "length"), positive(width, "width")
+    y_anchor = -width / 2
+    xs = np.arange(np.ceil(x_min / length), np.floor(x_max / length)) * length
+    ys = y_anchor + np.arange(np.ceil((y_min - y_anchor) / width),
+                              np.floor((y_max - y_anchor) / width)) * width
+    return [box(x, y, x + length, y + width) for x in xs for y in ys
+            if x + length <= x_max + 1e-9 and y + width <= y_max + 1e-9]
 
 
 def turn_poses(speed: float, turn_rate: float, steps: int = 4, dt: float = 0.5) -> np.ndarray:
@@ -180,7 +214,6 @@ def default_families(extent=(-50.0, 50.0, -50.0, 50.0), n_timesteps: int = 5) ->
     -------
     list of RegionFamily
     """
-    from perception.calibration.bundle import region_tiles
 
     n_timesteps = integer(n_timesteps, "n_timesteps", minimum=1)
     boxes = tuple(RegionSet(step_boxes(min(max(t, 1), 4))) for t in range(n_timesteps))

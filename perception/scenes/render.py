@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
+from scipy.special import ndtr
 
 from perception.grid import BEVGrid
-from perception.validation import finite_array
+from perception.validation import finite_array, positive
 
 
 def render_gaussian_blobs(means, covs, masses, shape=(200, 200), resolution: float = 0.5,
@@ -208,7 +209,6 @@ def box_patches(means_rc, headings, lengths, widths, blur, shape, t: int = 0, *,
     coverage : ndarray (n, P, P)
         The blurred box at the cell centres.
     """
-    from scipy.special import ndtr
 
     h, w = shape
     means_rc = np.asarray(means_rc, dtype=float).reshape(-1, 2)
@@ -279,7 +279,6 @@ def render_boxes(centres, headings, lengths, widths, peaks, blur, shape=(200, 20
         On non-finite values, mismatched lengths, non-positive sides or blur, or a peak
         outside [0, 1).
     """
-    from perception.validation import positive
 
     centres = finite_array(centres, "centres").reshape(-1, 2)
     headings = finite_array(headings, "headings").reshape(-1)

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import expit, logit, ndtr
 
+from perception.scenes.render import box_patches, gaussian_patches
 from perception.store.frame import Frame
 
 #: Kinds of vehicle, indexed by :attr:`VehicleWorld.kind`.
@@ -385,7 +386,6 @@ def _render(renderer, st, boxes, rng):
     Every box at every timestep goes through one :func:`box_patches` call (and one
     :func:`gaussian_patches` call for the heatmap), grouped there by patch size.
     """
-    from perception.scenes.render import box_patches, gaussian_patches
 
     vs = st.vehicles
     n_t = st.n_timesteps

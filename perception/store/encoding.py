@@ -38,6 +38,7 @@ bit.
 from __future__ import annotations
 
 import numpy as np
+from scipy.special import expit
 
 #: The encodings of the probability arrays and the format version each writes.
 ENCODINGS = {"logit16": 2, "float32": 1}
@@ -71,7 +72,6 @@ def decode(stored: np.ndarray, encoding: str) -> np.ndarray:
     """Probabilities (float32) from the stored values; NaN (the fill value) stays NaN."""
     if encoding == "float32":
         return np.asarray(stored, dtype=np.float32)
-    from scipy.special import expit
 
     # In float64: float32 would flush probabilities below about 1e-38 to zero. expit is one
     # pass and exact at the ends (0 at -inf, 1 at +inf, NaN stays NaN).

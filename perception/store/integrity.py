@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import zarr
 
 from perception.classes import CLASSES
 from perception.store.encoding import ENCODINGS
@@ -165,7 +166,6 @@ def _classes(path, attrs: dict, multi: bool) -> tuple[tuple[str, ...], tuple[str
 # ---- arrays ---------------------------------------------------------------------------------
 def open_array(path: Path, name: str):
     """Open one array of the store read-only, or raise naming it."""
-    import zarr
 
     if not (path / name / "zarr.json").is_file():
         raise StoreError(f"{where(path)} lacks the array {name!r}", path=path, array=name)

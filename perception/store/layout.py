@@ -54,6 +54,8 @@ grid geometry, ``dt``, the sequence names, user metadata and, written last, ``co
 
 from __future__ import annotations
 
+from zarr.codecs import BloscCodec, Crc32cCodec
+
 from perception.store.encoding import DISK_DTYPE
 
 #: Name written into every store, checked on reading.
@@ -90,7 +92,6 @@ ARRAY_CONFIG = {"write_empty_chunks": True}
 
 def compressors(encoding: str = "logit16"):
     """The codecs of every array: zstd (logit16) or lz4 (float32) with byte shuffle, then CRC."""
-    from zarr.codecs import BloscCodec, Crc32cCodec
 
     # Version 2: zstd level 5 is about 20 % smaller than lz4 on float16 logits (and 3x on the
     # occupancy rasters) and still decodes a 200x200x5 frame in about a millisecond. Version 1

@@ -7,7 +7,9 @@ import numbers
 from pathlib import Path
 
 import numpy as np
+import zarr
 
+from perception.classes import ObjectClass
 from perception.store import integrity as ig
 from perception.store.encoding import decode
 from perception.store.errors import StoreError
@@ -137,7 +139,6 @@ class Dataset:
         ValueError
             Naming ``name`` and the classes of the store, if it holds no such class.
         """
-        from perception.classes import ObjectClass
 
         if isinstance(name, ObjectClass):
             name = name.name
@@ -309,7 +310,6 @@ def open_dataset(path) -> Dataset:
         chunks, with chunks missing or failing their checksum. The message names the store
         and the array or field.
     """
-    import zarr
 
     path = store_location(path)
     if isinstance(path, Path):  # an object store has no interrupted renames to undo

@@ -7,7 +7,9 @@ from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
+import zarr
 
+from perception.progress import progress_bar
 from perception.store import replace
 from perception.store.encoding import (
     DEFAULT_ENCODING,
@@ -134,9 +136,6 @@ def write_dataset(path, frames: Iterable[Frame | MultiClassFrame], metadata: dic
         If the operating system refuses the write (read-only folder, disk full, ...); the
         message names ``path``.
     """
-    import zarr
-    from tqdm.auto import tqdm
-
     path = check_path(path)
     if frames is None or isinstance(frames, str | bytes | Frame | MultiClassFrame) \
             or not isinstance(frames, Iterable):
@@ -146,7 +145,7 @@ def write_dataset(path, frames: Iterable[Frame | MultiClassFrame], metadata: dic
     encoding = check_encoding(encoding)
     _check_parent(path)
     partial = Partial(path, bool(overwrite))
-    bar = tqdm(total=total, desc="writing frames", unit="frame", disable=not progress)
+    bar = progress_bar(total=total, desc="writing frames", unit="frame", enabled=progress)
     try:
         tmp = partial.begin()
         root = _os_errors(path, zarr.open_group, tmp, mode="w")
