@@ -3,7 +3,10 @@
 Each subcommand is a module of :mod:`calperun_plan.commands` (its name is the command's name)
 with ``HELP`` (one line for ``calperun --help``), ``DESCRIPTION``, ``add_arguments(parser)``
 and ``run(args) -> int``. Only the command being run gets its arguments added, so
-``calperun --help`` imports none of the heavy modules (solvers, plotting, the store).
+``calperun --help`` imports none of the heavy modules (solvers, plotting, the store). A
+command module may also define ``before_parsing(argv)``, called with the unparsed command line
+before its parser is built (validate / sweep import their ``--plugin`` planners there, so that
+they are among the ``--planner`` choices); its ``ValueError`` / ``TypeError`` is a usage error.
 
 Every failure ends in one line on standard error, ``calperun <command>: error: <message>``,
 and a non-zero exit status, never a traceback: 2 for bad arguments or input (argparse errors,
@@ -95,6 +98,13 @@ def main(argv: list[str] | None = None) -> int:
     """
     argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
     command = _command_in(argv)
+    hook = getattr(command_modules().get(command), "before_parsing", None)
+    if hook is not None:
+        try:
+            hook(argv)
+        except (TypeError, ValueError) as exc:
+            print(f"calperun {command}: error: {_one_line(exc)}", file=sys.stderr)
+            return 2
     parser = build_parser(only=() if command is None else (command,))
     args, extra = parser.parse_known_args(argv)
     if extra:  # reported by the command's parser, so the message names the command

@@ -53,10 +53,9 @@ that returns ``Plan(trajectory, cc.risk(poses), status, risk_budget, info)`` (br
 status "fallback" when the claim misses the budget) and call
 ``calperun_plan.plan.register_planner("mine", planner)``; then
 ``evaluate_logs(..., planner="mine")`` judges it against logged truth like the built-in
-planners, and so does ``calperun sweep/validate --planner mine`` run in the process that
-registered it (``calperun_plan.cli.main([...])``: the command line lists the planners
-registered when it parses its arguments). ``examples/your_own_planner.py`` is a complete
-lane change.
+planners, and so does ``calperun sweep/validate --plugin my_planner.py --planner mine`` (the
+command imports the file first, :mod:`calperun_plan.registry`). ``examples/your_own_planner.py``
+is a complete lane change.
 """
 
 from __future__ import annotations

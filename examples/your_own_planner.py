@@ -8,8 +8,10 @@ problem (risk allocated over objects and steps by the solver, DPP so the problem
 and re-solved for every frame), ``cc.update`` linearises at the last solution, and
 ``cc.risk`` re-checks the solution exactly and gives the claim (a ``Risk``, as the built-in
 planners return). Registered as ``"lane-change"``, it is then validated against the logged
-ground truth like the built-in planners (:func:`calperun_plan.validate.evaluate_logs`, or
-``calperun validate --planner lane-change`` in the process that registered it).
+ground truth like the built-in planners (:func:`calperun_plan.validate.evaluate_logs`), also
+from the command line, which imports this file first::
+
+    calperun validate --plugin examples/your_own_planner.py --planner lane-change --simulate 20
 
 Run::
 

@@ -167,6 +167,24 @@ def test_your_own_planner(tmp_path, capsys):
         assert row["mean_progress"] > 0
 
 
+def test_your_own_planner_validated_with_the_cli(tmp_path, capsys):
+    """The example's planner, loaded by ``--plugin``, validated by ``calperun validate``."""
+    from calperun_plan import cli
+
+    out = tmp_path / "validation"
+    argv = ["validate", "--planner", "lane-change", "--plugin",
+            str(EXAMPLES / "your_own_planner.py"), "--simulate", "4", "--methods", "uncal",
+            "--budgets", "0.05", "--out", str(out), "--no-progress"]
+    assert cli.main(argv) == 0
+    assert "lane-change planner" in capsys.readouterr().out
+    doc = json.loads((out / "validation.json").read_text())
+    assert doc["settings"]["planner"] == "lane-change" and doc["settings"]["n_frames"] == 4
+    row = next(r for r in doc["sweep"] if r["method"] == "uncal ROQ")
+    assert row["n"] == 4 and is_probability(row["rate"])
+    # Its ok plans meet the budget by their exact claim (ChanceConstraints.risk).
+    assert row["n_ok"] > 0 and row["ok_mean_claimed"] <= 0.05 + 1e-9
+
+
 # ------------------------------------------------------------------------------------------------
 @pytest.mark.parametrize(("name", "argv"), [
     ("quickstart", ["--budget", "1.5"]),

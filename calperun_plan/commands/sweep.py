@@ -36,5 +36,9 @@ def run(args) -> int:
     return 0
 
 
+#: ``--plugin`` modules are imported before the arguments are parsed, as for validate.
+before_parsing = validate.before_parsing
+
+
 def add_arguments(p) -> None:
     validate.add_arguments(p, out="sweep")

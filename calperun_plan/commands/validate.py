@@ -17,6 +17,11 @@ method (:mod:`calperun_plan.conformal`), whose plans become the ``<method> ROQ c
 The fitted guarantees are written to ``guarantee.json`` under ``--out`` and, when the
 calibration is fitted here, to ``calibration.guarantee.json`` beside ``calibration.json``
 (``calperun plan --calibration`` loads it).
+
+``--plugin FILE.py|MODULE[:FUNCTION]`` (repeatable) imports a module of yours before the
+arguments are parsed, so that the planners it registers (``register_planner``) join the
+``--planner`` choices (:mod:`calperun_plan.registry`); with ``--workers`` / ``--scheduler``
+every worker imports it too.
 """
 
 from __future__ import annotations
@@ -53,11 +58,34 @@ def calibrator_class():
     return PerceptionCalibrator
 
 
+PLUGIN = "--plugin"
+
+
+def before_parsing(argv) -> None:
+    """Import the ``--plugin`` modules named in ``argv`` (the command line, unparsed), so that
+    the planners they register are among the ``--planner`` choices the parser is built with.
+    Called by :func:`calperun_plan.cli.main`; errors name ``--plugin``."""
+    from calperun_plan.registry import load_plugins, plugins_in
+
+    load_plugins(plugins_in(argv, PLUGIN), PLUGIN)
+
+
 def check(args) -> None:
     """Every argument of ``validate`` / ``sweep``, before any work is done.
 
     Sets ``args.budgets`` to a tuple of checked floats.
     """
+    plugins = getattr(args, "plugin", None) or []
+    if plugins:
+        from calperun_plan.plan import planner_names
+        from calperun_plan.registry import load_plugins
+
+        # Loaded already when the command line went through calperun_plan.cli.main (this
+        # is idempotent); a parser built by hand gets them here.
+        load_plugins(plugins, PLUGIN)
+        if args.planner not in planner_names():
+            raise ValueError(f"--planner must be one of {planner_names()}, got "
+                             f"{args.planner!r}")
     if (args.dataset is None) == (args.simulate is None):
         raise ValueError("give exactly one of --dataset PATH and --simulate N_FRAMES")
     if args.simulate is not None:
@@ -175,6 +203,10 @@ def evaluate(args):
         print(n)
     progress = progress_enabled(args)
     with cluster_client(args) as client:
+        if client is not None and getattr(args, "plugin", None):
+            from calperun_plan.registry_cluster import install_plugins
+
+            install_plugins(client, args.plugin, PLUGIN)
         report = evaluate_logs(prep.dataset, prep.test, prep.calibrator,
                                methods=tuple(args.methods), budgets=args.budgets,
                                bound=args.bound, planner=args.planner,
@@ -270,7 +302,15 @@ def add_arguments(p, out: str = "validation") -> None:
     p.add_argument("--budgets", nargs="+", type=float, default=list(DEFAULT_BUDGETS),
                    help="risk budgets")
     p.add_argument("--bound", choices=BOUNDS, default="union", help="risk bound of the planner")
-    p.add_argument("--planner", choices=planner_names(), default="select", help="planner")
+    p.add_argument("--planner", choices=planner_names(), default="select",
+                   help="planner (default select); a planner of yours joins these choices "
+                        "through --plugin")
+    p.add_argument(PLUGIN, action="append", default=[], metavar="FILE.py|MODULE[:FUNCTION]",
+                   help="import this Python file or module first (repeatable), so that the "
+                        "planners it registers with calperun_plan.plan.register_planner(NAME, "
+                        "planner) can be named by --planner; with :FUNCTION that function is "
+                        "registered under its own name. Example: --plugin "
+                        "examples/your_own_planner.py --planner lane-change")
     p.add_argument("--confidence", type=float, default=0.99,
                    help="of the Clopper-Pearson intervals (default 0.99)")
     conf = p.add_argument_group("distribution-free budget")
