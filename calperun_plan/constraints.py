@@ -65,6 +65,7 @@ import shapely
 
 from calperun_plan.allocation import EventGroup, ObjectStepMode, allocation_risk
 from calperun_plan.chance import (
+    DIRECTION_TOLERANCE,
     TailBound,
     check_budget,
     direction_key,
@@ -74,9 +75,8 @@ from calperun_plan.chance import (
     z_direction,
 )
 from calperun_plan.plan import Risk
-from calperun_plan.swept import swept_prefixes, swept_steps
+from calperun_plan.swept import departure, step_hulls, swept_steps, swept_union
 from calperun_plan.trajectories import Footprint
-from calperun_plan.tube import step_undetected
 from perception.regions import RegionSet
 from perception.validation import finite_array
 
@@ -401,20 +401,26 @@ class ChanceConstraints:
             return 0.0
         return self._undetected_of(lin)[0]
 
-    def _undetected_of(self, poses):
-        """(total, per step) undetected risk of the corridor swept by ``poses``."""
-        n = len(poses) - 1
+    def _undetected_of(self, poses, hulls=None):
+        """(total, per step) undetected risk of the corridor swept by ``poses`` (``hulls``:
+        their :func:`~calperun_plan.swept.step_hulls`, if built). "static": the total is
+        ``p_uo`` of the whole corridor at timestep 0, split over the steps in proportion to
+        ``p_uo`` of each step's area (an attribution; the claim is the total)."""
         fp = self.footprint
         perc = self.perception
+        hulls = step_hulls(poses, fp) if hulls is None else hulls
         if self.undetected == "per_step":
-            per = step_undetected(perc, poses, fp)
+            last = perc.n_timesteps - 1
+            per = np.array([float(perc.undetected(region, min(k, last))) for k, region in
+                            enumerate(swept_steps(poses, fp, hulls), start=1)])
             return float(per.sum()), per
-        prefixes = swept_prefixes(poses, fp)
-        vals = np.maximum.accumulate(np.asarray(perc.undetected(RegionSet(prefixes), 0),
-                                                dtype=float))
-        shares = np.diff(vals)
-        shares[0] += vals[0]
-        return float(vals[-1]), shares[:n] if len(shares) == n else shares[-n:]
+        total = float(perc.undetected(swept_union(poses, fp, hulls), 0))
+        parts = np.asarray(perc.undetected(RegionSet([shapely.union_all(row) for row in hulls]),
+                                           0), dtype=float)
+        weight = float(parts.sum())
+        shares = (parts * (total / weight) if weight > 0
+                  else np.eye(1, len(hulls))[0] * total)
+        return total, shares
 
     # -- casadi ----------------------------------------------------------------------------
     def casadi(self, opti, x, y, headings, *, start=None, guess=None):
@@ -504,13 +510,22 @@ class ChanceConstraints:
         return risk
 
     # -- exact re-check --------------------------------------------------------------------
-    def risk(self, poses) -> Risk:
+    def risk(self, poses, *, directions=None, modes=None) -> Risk:
         """The exact claimed risk of a solution, as the built-in optimisers claim theirs.
 
         Parameters
         ----------
         poses : array_like of shape (N+1, 3)
             (x, y, heading) at t = 0, dt, ..., N dt.
+        directions : sequence of array_like (2,) or None, optional
+            One per object-step of :meth:`object_steps` (N), in its order: the halfspace
+            direction (from the ego towards the object) your program used for it, tried
+            besides the layer's own candidates, also all together. A planner that passes the
+            directions its constraints held is claimed at most what those constraints
+            bound (for the same area per step). None entries are skipped.
+        modes : sequence of str, optional
+            One per object-step: how your program treated it, for the allocation table only
+            (default "constrained"); the risk is the same whatever the mode.
 
         Returns
         -------
@@ -524,66 +539,137 @@ class ChanceConstraints:
             raise ValueError(f"poses must have shape (N+1, 3) with N >= 1, got {poses.shape}")
         n = len(poses) - 1
         objs = self.object_steps(n)
-        regions = swept_steps(poses, self.footprint)
-        verts = [shapely.get_coordinates(shapely.get_exterior_ring(r)) if r.geom_type ==
-                 "Polygon" else shapely.get_coordinates(r) for r in regions]
+        given = self._given(directions, len(objs), "directions")
+        if modes is None:
+            modes = ["constrained"] * len(objs)
+        elif len(modes) != len(objs) or not all(isinstance(m, str) for m in modes):
+            raise ValueError(f"modes must be {len(objs)} strings, one per object-step")
+        # Per step, the vertices of the hulls that make up its swept area (the sweep leaves
+        # them by at most ``gap``): how far the step reaches along any direction.
+        hulls = step_hulls(poses, self.footprint)
+        gap = departure(poses, self.footprint)
+        verts = [shapely.get_coordinates(row) for row in hulls]
         by_unit: dict = {}
         for i, o in enumerate(objs):
             by_unit.setdefault(o.unit, []).append(i)
         groups = []
         for members in by_unit.values():
-            groups.extend(self._unit_groups(objs, members, poses, verts))
-        und, und_steps = self._undetected_of(poses)
-        items = [ObjectStepMode(o.unit, o.step, "constrained", o.presence) for o in objs]
+            groups.extend(self._unit_groups(objs, members, poses, verts, gap, given))
+        und, und_steps = self._undetected_of(poses, hulls)
+        items = [ObjectStepMode(o.unit, o.step, m, o.presence) for o, m in zip(objs, modes)]
         risk = allocation_risk(items, groups, n, und, und_steps, None)
         if not isinstance(self.undetected, str):
-            corridor = shapely.union_all(regions)
+            corridor = swept_union(poses, self.footprint, hulls)
             risk.allocation["undetected_region_covers"] = bool(self.undetected.covers(corridor))
         return risk
 
-    def _unit_groups(self, objs, members, poses, verts):
-        """Event groups of one object: the cheaper of (a) one direction for all its steps and
-        (b) each step's best direction, nested events counted once in both."""
+    @staticmethod
+    def _given(directions, count, name):
+        if directions is None:
+            return [None] * count
+        if len(directions) != count:
+            raise ValueError(f"{name} must have one entry per object-step ({count}), got "
+                             f"{len(directions)}")
+        out = []
+        for d in directions:
+            if d is None:
+                out.append(None)
+                continue
+            d = finite_array(d, name, shape=(2,))
+            norm = float(np.hypot(*d))
+            if norm < 1e-12:
+                raise ValueError(f"{name} must be non-zero directions")
+            out.append(d / norm)
+        return out
+
+    def _unit_groups(self, objs, members, poses, verts, gap, given):
+        """Event groups of one object: the cheapest of (a) each step's best direction, (b) one
+        direction for all its steps, (c) the given directions, nested events counted once in
+        each."""
         o0 = objs[members[0]]
         th = poses[o0.step, 2]
-        cands = [np.array([np.cos(th + a), np.sin(th + a)]) for a in ANGLES]
+        cands = [np.stack([np.cos(th + ANGLES), np.sin(th + ANGLES)], axis=1)]
+        extra = []
         for i in members:
             o = objs[i]
             to = o.mean - poses[o.step, :2]
             if np.hypot(*to) > 1e-9:
-                cands.append(to / np.hypot(*to))
+                extra.append(to / np.hypot(*to))
             key = (len(poses) - 1, i)
             if key in self._directions:
-                cands.append(self._directions[key])
-        cands = np.array(cands)
-        # c[i, j]: standardised threshold of member i's event along candidate j.
-        c = np.empty((len(members), len(cands)))
-        for a, i in enumerate(members):
-            o = objs[i]
-            reach = np.max(verts[o.step - 1] @ cands.T, axis=0)
-            sig = np.hypot(*(o.chol.T @ cands.T))
-            c[a] = (cands @ o.mean - reach - o.radius) / sig
-        options = [[int(np.argmax(c[a])) for a in range(len(members))]]
-        options += [[j] * len(members) for j in range(len(cands))]
+                extra.append(self._directions[key])
+        own = [j for j, i in enumerate(members) if given[i] is not None]
+        extra += [given[members[j]] for j in own]
+        # Repeated directions (a group's members share theirs) are tried once.
+        index: dict = {}
+        where = [index.setdefault(tuple(np.round(d, 12)), len(index)) for d in extra]
+        unique = [None] * len(index)
+        for d, j in zip(extra, where):
+            if unique[j] is None:
+                unique[j] = d
+        if unique:
+            cands.append(np.asarray(unique, dtype=float))
+        cands = np.concatenate(cands)
+        own_column = len(ANGLES) + np.asarray(where[len(where) - len(own):], dtype=int)
+        # c[a, j]: standardised threshold of member a's event along candidate j; keys[a, j]
+        # its z-space direction (nested events share one).
+        mean = np.stack([objs[i].mean for i in members])
+        chol = np.stack([objs[i].chol for i in members])
+        radius = np.array([objs[i].radius for i in members])
+        presence = np.array([objs[i].presence for i in members])
+        reach = np.stack([np.max(verts[objs[i].step - 1] @ cands.T, axis=0) for i in members])
+        reach += gap
+        g = np.einsum("mji,cj->mci", chol, cands)
+        sig = np.hypot(g[..., 0], g[..., 1])
+        c = (mean @ cands.T - reach - radius[:, None]) / sig
+        keys = np.round(g / sig[..., None] / DIRECTION_TOLERANCE).astype(np.int64)
+        rows = np.arange(len(members))
+        m = len(members)
+        options = [np.argmax(c, axis=1)]
+        options += [np.full(m, j) for j in range(len(cands))]
+        if own:
+            choice = options[0].copy()
+            choice[own] = own_column
+            options.append(choice)
+        # One direction for all steps, where all its events are nested (the common case:
+        # covariances of one track proportional): one group each, all columns at once.
+        nested = (keys == keys[:1]).all(axis=(0, 2))
+        one_group = np.minimum(1.0, presence.max() * tail(c.min(axis=0)))
         best, best_total = None, np.inf
-        for choice in options:
-            gs = self._group(objs, members, cands, c, choice)
-            total = sum(g.risk for g in gs)
+        for o, choice in enumerate(options):
+            j = o - 1
+            if 0 <= j < len(cands) and nested[j]:
+                total = float(one_group[j])
+                part = None
+            else:
+                total, part = _grouped(keys[rows, choice], c[rows, choice], presence)
             if total < best_total - 1e-15:
-                best, best_total = gs, total
-        return best
-
-    @staticmethod
-    def _group(objs, members, cands, c, choice):
-        buckets: dict = {}
-        for a, (i, j) in enumerate(zip(members, choice)):
-            _, u = z_direction(objs[i].chol, cands[j])
-            buckets.setdefault(direction_key(u), []).append((a, i, j))
+                best, best_total = (choice, part), total
+        choice, part = best
+        if part is None:
+            part = _grouped(keys[rows, choice], c[rows, choice], presence)[1]
+        inverse, cmin, pmax = part
         out = []
-        for entries in buckets.values():
-            cs = [c[a, j] for a, _, j in entries]
-            at = entries[int(np.argmin(cs))][1]
-            pmax = max(objs[i].presence for _, i, _ in entries)
-            out.append(EventGroup("constrained", tuple(i for _, i, _ in entries),
-                                  min(1.0, pmax * float(tail(min(cs)))), at))
+        for gi in range(len(cmin)):
+            idx = np.flatnonzero(inverse == gi)
+            at = members[int(idx[np.argmin(c[idx, choice[idx]])])]
+            out.append(EventGroup("constrained", tuple(members[a] for a in idx),
+                                  min(1.0, float(pmax[gi] * tail(cmin[gi]))), at))
         return out
+
+
+def _grouped(keys, c, presence):
+    """Total risk of events (one per member) grouped by z-space direction ``keys`` (M, 2):
+    each group costs its largest presence times the tail of its smallest threshold."""
+    if len(keys) == 1 or (keys == keys[0]).all():
+        inverse = np.zeros(len(keys), dtype=np.int64)
+        cmin, pmax = np.array([c.min()]), np.array([presence.max()])
+    else:
+        _, inverse = np.unique(keys, axis=0, return_inverse=True)
+        inverse = inverse.ravel()
+        cmin = np.full(inverse.max() + 1, np.inf)
+        pmax = np.zeros(inverse.max() + 1)
+        np.minimum.at(cmin, inverse, c)
+        np.maximum.at(pmax, inverse, presence)
+    total = float(np.sum(np.minimum(1.0, pmax * tail(cmin))))
+    return total, (inverse, cmin, pmax)

@@ -33,10 +33,12 @@ last step's chance constraints also hold where the ego would stop braking at the
 
 **Soft constraints, verification, fallback.** The chance constraints carry non-negative slacks
 penalised in the cost; ``plan.info["violation"]`` is the largest slack used (metres). After the
-solve the claimed risk is re-evaluated exactly for the planned poses (true ``Q``, unsmoothed
-footprint support, the undetected-object risk of the plan's own corridor). The plan is "ok" if
-that claim meets the budget. Otherwise the solve is repeated (up to ``passes``): re-linearised
-at its solution when slack was used, under a budget lowered by the excess when the NLP's own
+solve the claim is the chance-constraint layer's exact re-check of the planned poses
+(:meth:`calperun_plan.constraints.ChanceConstraints.risk`, as for the speed profile and a
+user's own planner: the area swept in each step, the NLP's halfspace directions among the
+candidates, exact tails, the undetected-object risk of the plan's own corridor). The plan is
+"ok" if that claim meets the budget. Otherwise the solve is repeated (up to ``passes``):
+re-linearised at its solution when slack was used, under a budget lowered by the excess when the NLP's own
 estimate was low, from the cold start when a warm start failed. If no pass verifies (or ipopt
 fails), the plan is the convex speed profile along the reference under the same budget
 (:func:`~calperun_plan.speed.optimize_speed`, with its own verified claim;
@@ -70,10 +72,10 @@ import time
 
 import numpy as np
 
-from calperun_plan.allocation import EventGroup, ObjectStepMode, allocation_risk
 from calperun_plan.chance import TailBound, check_budget, inverse_tail, tail
-from calperun_plan.mpc_frame import MPCFrame, clear_cost, constrained_groups
-from calperun_plan.mpc_program import mpc_program, solver_option_error, support
+from calperun_plan.constraints import ChanceConstraints
+from calperun_plan.mpc_frame import MPCFrame, clear_cost
+from calperun_plan.mpc_program import mpc_program, solver_option_error
 from calperun_plan.mpc_settings import (  # noqa: F401  (public names of this module)
     MPCLimits,
     MPCSettings,
@@ -81,7 +83,7 @@ from calperun_plan.mpc_settings import (  # noqa: F401  (public names of this mo
     SolverOptions,
     Vehicle,
 )
-from calperun_plan.plan import Plan, register_planner
+from calperun_plan.plan import Plan, Risk, register_planner
 from calperun_plan.reference import (
     check_dt,
     check_horizon,
@@ -93,58 +95,29 @@ from calperun_plan.reference import (
 from calperun_plan.risk import check_bound
 from calperun_plan.speed import SpeedLimits, SpeedSettings, optimize_speed
 from calperun_plan.speed_program import capacity
-from calperun_plan.swept import swept_union
 from calperun_plan.trajectories import Trajectory
-from calperun_plan.tube import step_undetected
 from perception.validation import finite_array
 
 
 # ---------------------------------------------------------------------------------------------
-def _claimed(problem: MPCFrame, pairs, poses):
-    """Exact claimed risk of the poses (N+1, 3): groups, undetected, per step."""
-    fp = problem.settings.vehicle.footprint
-    n = problem.n
-    groups = []
-    clear_members: dict = {}
-    for i, p in enumerate(pairs):
-        if p.mode == "clear":
-            clear_members.setdefault(p.obj.unit, []).append(i)
-    for members in clear_members.values():
-        cost = clear_cost([pairs[i] for i in members])
-        at = min(members, key=lambda i: pairs[i].obj.step)
-        groups.append(EventGroup("clear", tuple(members), cost, at))
-    for members in constrained_groups(pairs):
-        cs = []
-        for i in members:
-            p = pairs[i]
-            o, d = p.obj, p.direction
-            k = o.step
-            c = min(float(d @ (poses[j, :2] - o.mean)) - float(support(d, poses[j, 2], fp, 0.0))
-                    - o.radius for j in (k - 1, k)) / p.sigma
-            cs.append(c)
-        pmax = max(pairs[i].obj.presence for i in members)
-        groups.append(EventGroup("constrained", tuple(members),
-                                 min(1.0, pmax * float(tail(min(cs)))),
-                                 members[int(np.argmin(cs))]))
-    detected = float(sum(g.risk for g in groups))
-    und_total, und_steps = 0.0, np.zeros(n)
-    if problem.tube is not None:
-        if problem.settings.undetected == "static":
-            # The union of the step corridors contains the area swept from pose 0 to N: one
-            # query. Its split over steps follows the tube's risk at each step's progress
-            # (first contact), scaled to the total.
-            und_total = float(problem.perception.undetected(swept_union(poses, fp), 0))
-            xi, _, _, _ = problem.path.project(poses[:, :2])
-            knots = np.maximum.accumulate(problem.tube.bound(np.maximum.accumulate(xi), 0))
-            shares = np.diff(knots)
-            shares[0] += knots[0]
-            total_knots = float(shares.sum())
-            und_steps = (shares * (und_total / total_knots) if total_knots > 0
-                         else np.eye(1, n)[0] * und_total)
+def _claimed(problem: MPCFrame, pairs, poses) -> Risk:
+    """Exact claimed risk of the poses (N+1, 3): the layer's re-check (``cc.risk``), given
+    the directions the NLP's halfspaces used (constrained) or the direction to the object
+    (clear events)."""
+    if problem.layer is None:
+        st = problem.settings
+        cc = ChanceConstraints(problem.perception, problem.budget,
+                               footprint=st.vehicle.footprint, undetected=st.undetected)
+        cc._steps[problem.n] = problem.objects  # the same object-steps, in the pairs' order
+        problem.layer = cc
+    directions = []
+    for p in pairs:
+        if p.mode == "constrained":
+            directions.append(p.direction)
         else:
-            und_steps = step_undetected(problem.perception, poses, fp)
-            und_total = float(und_steps.sum())
-    return groups, detected, und_total, und_steps
+            to = p.obj.mean - problem.state[:2]
+            directions.append(to if np.hypot(*to) > 1e-9 else None)
+    return problem.layer.risk(poses, directions=directions, modes=[p.mode for p in pairs])
 
 
 def plan_mpc(perception, state, reference, risk_budget, horizon: int | None = None,
@@ -229,10 +202,9 @@ def plan_mpc(perception, state, reference, risk_budget, horizon: int | None = No
         problem = MPCFrame(perception, state, reference, n, dt, budget, settings)
         poses = problem.fallback_poses()
         pairs = problem.pairs(poses)
-        groups, detected, und, per_step = _claimed(problem, pairs, poses)
-        plan = _make_plan(problem, pairs, poses, groups, detected, und, per_step, "fallback",
-                          None, {"planner": "mpc", "source": "braking", "fallback_reason": why,
-                                 "held_steps": problem.held})
+        plan = _make_plan(problem, poses, _claimed(problem, pairs, poses), "fallback", None,
+                          {"planner": "mpc", "source": "braking", "fallback_reason": why,
+                           "held_steps": problem.held})
     else:
         plan = _plan(perception, state, reference, n, dt, internal, settings, prev, t_start)
     if guarantee is not None:
@@ -262,13 +234,12 @@ def _plan(perception, state, reference, n, dt, budget, settings, prev, t_start) 
         if result is not None:
             X, U, allocated, violation, new_start, lam_all = result
             poses = X[:3].T.copy()
-            groups, detected, und, per_step = _claimed(problem, pairs, poses)
-            total = detected + und
+            risk = _claimed(problem, pairs, poses)
+            total = risk.total
             info.update(violation=violation, states=X, controls=U)
             verified = total <= budget * (1 + 1e-9)
             if verified and (plan is None or poses[-1, 0] >= plan.trajectory.progress - 1e-6):
-                plan = _make_plan(problem, pairs, poses, groups, detected, und, per_step, "ok",
-                                  allocated, info)
+                plan = _make_plan(problem, poses, risk, "ok", allocated, info)
                 plan.info["warm_start"] = {"n": n, "X": X, "U": U, "rest": new_start["rest"],
                                            "lam": lam_all}
             if not verified:
@@ -323,11 +294,10 @@ def _plan(perception, state, reference, n, dt, budget, settings, prev, t_start) 
     if plan is None:
         poses = problem.fallback_poses()
         pairs = problem.pairs(poses)  # directions from each object to the braking poses
-        groups, detected, und, per_step = _claimed(problem, pairs, poses)
+        risk = _claimed(problem, pairs, poses)
         mpc_reason = info.get("fallback_reason") or f"ipopt status {info.get('solver_status')}"
         info["fallback_reason"] = f"{mpc_reason}; {guide_reason}"
-        plan = _make_plan(problem, pairs, poses, groups, detected, und, per_step, "fallback",
-                          None, info)
+        plan = _make_plan(problem, poses, risk, "fallback", None, info)
     return plan
 
 
@@ -534,14 +504,12 @@ def _clear_constant(pairs) -> float:
     return float(sum(clear_cost(m) for m in members.values()))
 
 
-def _make_plan(problem: MPCFrame, pairs, poses, groups, detected, und, und_steps, status,
-               allocated, info) -> Plan:
+def _make_plan(problem: MPCFrame, poses, risk: Risk, status, allocated, info) -> Plan:
     traj = Trajectory(poses, problem.dt, name="mpc" if status == "ok" else "braking",
                       braking=status == "fallback")
-    items = [ObjectStepMode(p.obj.unit, p.obj.step, p.mode, p.obj.presence) for p in pairs]
-    risk = allocation_risk(items, groups, problem.n, und, und_steps, allocated)
+    risk.allocation["allocated"] = allocated
     info = dict(info)
-    info["risk_violation"] = max(0.0, detected + und - problem.budget)
+    info["risk_violation"] = max(0.0, risk.total - problem.budget)
     return Plan(traj, risk, status, problem.budget, info)
 
 

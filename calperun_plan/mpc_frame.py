@@ -57,6 +57,7 @@ class MPCFrame:
         self.budget, self.settings = budget, settings
         self.internal_budget = budget  # what the NLP plans under (lowered after a miss)
         self.guide: Plan | None = None  # the convex speed profile of a cold start
+        self.layer = None  # the ChanceConstraints that claims the plans (made on first use)
         lim, fp = settings.limits, settings.vehicle.footprint
         v0 = state[3]
         # Upper speed bound at each pose: the limit, or braking from above it.

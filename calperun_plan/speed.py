@@ -47,10 +47,16 @@ to ``s_N`` at timestep 0 (exact for a static field of undetected objects, such a
 undetected mass). The corridor risk is precomputed at stopping points every
 ``undetected_spacing`` metres; between them it is bounded by the value at the next point.
 
-After solving, the claimed risk is re-evaluated exactly for the chosen profile (true ``Q``, true
-``G``, the undetected risk of the plan's own corridor). If it exceeds the budget (or the solver
-fails, or the budget cannot be met), the plan is a braking profile along the path with
-``status="fallback"`` and the risk it carries.
+**The claim** is the chance-constraint layer's exact re-check of the planned poses,
+:meth:`calperun_plan.constraints.ChanceConstraints.risk` (what a user's own planner claims):
+per step the area the footprint sweeps in that step, the best of several halfspaces per object
+(the program's own event directions among them, so the claim is at most what the program's
+events bound), nested events counted once, exact tails, and the undetected risk of the plan's
+own corridor. The program's events contain the footprint over the whole drive up to ``s_k``
+(``G``), the claim only over step k, so on curved paths the claim is often well below the
+program's bound. If the claim exceeds the budget (or the solver fails, or the budget cannot be
+met), the plan is a braking profile along the path with ``status="fallback"`` and the risk it
+carries.
 
 Speed: the convex program is built once per (horizon, dt, number of event groups, tail bound)
 with cvxpy parameters, compiled once (DPP), and re-solved by handing clarabel the matrices the
@@ -72,16 +78,15 @@ from dataclasses import dataclass, field
 import cvxpy as cp
 import numpy as np
 
-from calperun_plan.allocation import EventGroup, ObjectStepMode, allocation_risk
 from calperun_plan.braking import braking_distances
 from calperun_plan.chance import (
     TailBound,
     anchored_majorants,
     check_budget,
     inverse_tail,
-    tail,
     unit_label,
 )
+from calperun_plan.constraints import ChanceConstraints
 from calperun_plan.plan import Plan, register_planner
 from calperun_plan.reference import (  # noqa: F401  (registry helpers re-exported)
     ReferencePath,
@@ -95,11 +100,10 @@ from calperun_plan.reference import (  # noqa: F401  (registry helpers re-export
     undetected_for_bound,
 )
 from calperun_plan.risk import check_bound
-from calperun_plan.speed_events import SpeedFrame, ahead_groups, constant_groups
+from calperun_plan.speed_events import SpeedFrame, ahead_groups, claim_direction, constant_groups
 from calperun_plan.speed_program import capacity, speed_program
 from calperun_plan.trajectories import Footprint, Trajectory
 from calperun_plan.tube import (
-    step_undetected,
     stop_corridors,  # noqa: F401  (public helper re-exported)
 )
 from perception.validation import positive
@@ -231,59 +235,12 @@ class SpeedSettings:
 
 
 # ---------------------------------------------------------------------------------------------
-class _Evaluator:
-    """Claimed risk of a given profile: exact tails of the chosen events, exact corridor p_uo."""
-
-    def __init__(self, frame: SpeedFrame, perception):
-        self.f = frame
-        self.perception = perception
-
-    def g_at(self, pair, s: float) -> float:
-        return float(np.interp(s, self.f.grid, pair.g_grid))
-
-    def detected(self, s) -> list[EventGroup]:
-        """The exact risk of every event group for the profile ``s`` (N,)."""
-        f = self.f
-        pairs = f.pairs
-        groups = []
-        for cost, members in constant_groups(pairs):
-            at = min(members, key=lambda i: pairs[i].step)
-            groups.append(EventGroup(pairs[members[0]].mode, tuple(members), cost, at))
-        for members in ahead_groups(pairs):
-            c = [(pairs[i].offset - self.g_at(pairs[i], s[pairs[i].step - 1])) / pairs[i].sigma
-                 for i in members]
-            pmax = max(pairs[i].presence for i in members)
-            groups.append(EventGroup("ahead", tuple(members), min(1.0, pmax * float(tail(min(c)))),
-                                     members[int(np.argmin(c))]))
-        return groups
-
-    def undetected(self, trajectory: Trajectory, s: np.ndarray):
-        """(total, per step) undetected risk of the plan (poses ``trajectory``, arc
-        positions ``s``)."""
-        f = self.f
-        n = f.n
-        if f.tube is None:
-            return 0.0, np.zeros(n)
-        fp = f.settings.footprint
-        if f.settings.undetected == "static":
-            # Two valid bounds on p_uo of the swept area: the corridor to s_N built from the
-            # stopping points' corridors, and the knots' bound; the smaller is claimed. Per
-            # step: first-contact shares from the knots' bound, scaled to the claim.
-            exact = float(self.perception.undetected(
-                f.tube.corridor_to(f.path, float(s[-1]), fp), 0))
-            knots = np.array([f.tube.bound(x, 0) for x in np.concatenate([[0.0], s])])
-            knots = np.maximum.accumulate(knots)
-            total = min(exact, float(knots[-1]))
-            shares = np.diff(knots)
-            shares[0] += knots[0]
-            return total, shares * (total / knots[-1] if knots[-1] > 0 else 0.0)
-        # Per step the smaller of two valid bounds: the step's swept area, the tube's knots.
-        last = self.perception.n_timesteps - 1
-        per = np.minimum(step_undetected(self.perception, trajectory.poses, fp),
-                         [float(f.tube.bound(float(s[k - 1]), min(k, last)))
-                          for k in range(1, n + 1)])
-        return float(per.sum()), per
-
+def _claim_layer(frame: SpeedFrame, perception, budget) -> ChanceConstraints:
+    """The chance-constraint layer that re-checks every profile's claim (one per call)."""
+    cc = ChanceConstraints(perception, budget, footprint=frame.settings.footprint,
+                           undetected=frame.settings.undetected)
+    cc._steps[frame.n] = frame.objects  # the same object-steps, in the pairs' order
+    return cc
 
 
 # ---------------------------------------------------------------------------------------------
@@ -388,14 +345,14 @@ def _braking_plan(perception, poses, n_steps, dt, v0, limits, settings, budget, 
     frame = SpeedFrame(perception, poses, n_steps, dt, v0, limits, settings, budget)
     info = {"planner": "speed", "held_steps": frame.held, "n_object_steps": len(frame.pairs),
             "fallback_reason": reason, "modes": _mode_counts(frame.pairs)}
-    return _make_plan(frame, _Evaluator(frame, perception), _braking_profile(frame), budget,
-                      "fallback", info, allocated=None)
+    return _make_plan(frame, _claim_layer(frame, perception, budget), _braking_profile(frame),
+                      budget, "fallback", info, allocated=None)
 
 
 def _optimize(perception, poses, n_steps, dt, v0, limits, settings, budget, t_start) -> Plan:
     """The profile under ``budget`` (the requested or the certified internal one)."""
     frame = SpeedFrame(perception, poses, n_steps, dt, v0, limits, settings, budget)
-    evaluator = _Evaluator(frame, perception)
+    evaluator = _claim_layer(frame, perception, budget)
     info = {"planner": "speed", "held_steps": frame.held, "n_object_steps": len(frame.pairs),
             "setup_time": time.perf_counter() - t_start}
 
@@ -619,17 +576,18 @@ def _braking_profile(frame: SpeedFrame) -> np.ndarray:
     return braking_distances(frame.v0, frame.limits.deceleration, frame.n, frame.dt)[1:]
 
 
-def _make_plan(frame, evaluator, s, budget, status, info, allocated) -> Plan:
-    n = frame.n
+def _make_plan(frame, layer: ChanceConstraints, s, budget, status, info, allocated) -> Plan:
+    """The plan of profile ``s``, claimed by the layer's exact re-check (``cc.risk``), given
+    the directions the program's events used (so the claim is at most what they bound)."""
     s_all = np.concatenate([[0.0], s])
     poses = frame.path.pose(s_all)
     traj = Trajectory(poses, frame.dt, name="speed profile" if status == "ok" else "braking",
                       braking=status == "fallback")
-    groups = evaluator.detected(s)
-    und_total, und_steps = evaluator.undetected(traj, s)
-    items = [ObjectStepMode(p.unit, p.step, p.mode, p.presence) for p in frame.pairs]
-    risk = allocation_risk(items, groups, n, und_total, und_steps, allocated)
-    total = sum(g.risk for g in groups) + und_total
+    risk = layer.risk(poses, directions=[claim_direction(p) for p in frame.pairs],
+                      modes=[p.mode for p in frame.pairs])
+    risk.allocation["allocated"] = allocated
+    total = risk.total
+    n = frame.n
     v = np.diff(s_all) / frame.dt
     a = np.diff(np.concatenate([[frame.v0], v])) / np.concatenate(
         [[frame.dt / 2], np.full(n - 1, frame.dt)])

@@ -45,6 +45,7 @@ class ObjectEvent:
     const_cost: float = np.inf
     obj: object = None  # the ObjectStep
     tangent: np.ndarray | None = None  # path tangent at the object's projection
+    normal: np.ndarray | None = None  # path normal there, towards the object
     direction: np.ndarray | None = None  # ahead mode: the halfspace's direction d
     # ahead mode: collision ⊆ {u'z >= c(s)}, c(s) = (offset - G(s)) / sigma
     sigma: float = 1.0
@@ -187,7 +188,8 @@ class SpeedFrame:
         key_t, key_mt, key_mn = (direction_keys(u) for u in (u_t, -u_t, -u_n))
         pairs = []
         for i, o in enumerate(objs):
-            pair = ObjectEvent(o.unit, o.step, float(presence[i]), obj=o, tangent=tangent[i])
+            pair = ObjectEvent(o.unit, o.step, float(presence[i]), obj=o, tangent=tangent[i],
+                               normal=normal[i])
             # Constant events; c is the standardised threshold of {u'z >= c}.
             mode = CONSTANT_MODES[best[i]]
             if presence[i] <= best_cost[i]:
@@ -346,6 +348,21 @@ def constant_groups(pairs):
         buckets.setdefault(key, []).append(i)
     return [(group_cost([pairs[i] for i in members], key[1]), members)
             for key, members in buckets.items()]
+
+
+def claim_direction(p: ObjectEvent):
+    """The halfspace direction (from the ego towards the object) an object-step's event used,
+    for the exact claim (:meth:`calperun_plan.constraints.ChanceConstraints.risk`); None for
+    an ignored one."""
+    if p.mode == "ahead":
+        return p.direction
+    if p.mode == "out_of_reach":
+        return p.tangent
+    if p.mode == "behind":
+        return -p.tangent
+    if p.mode == "lateral":
+        return p.normal
+    return None
 
 
 def ahead_groups(pairs):

@@ -101,16 +101,19 @@ def _grow(region, gap: float):
     return shapely.buffer(region, gap + 1e-9, join_style="mitre")
 
 
-def swept_steps(poses, footprint: Footprint) -> list:
-    """The area swept in each step k = 1..N."""
+def swept_steps(poses, footprint: Footprint, hulls=None) -> list:
+    """The area swept in each step k = 1..N (``hulls``: :func:`step_hulls` of the poses, if
+    already built)."""
     gap = departure(poses, footprint)
-    return [_grow(shapely.union_all(row), gap) for row in step_hulls(poses, footprint)]
+    hulls = step_hulls(poses, footprint) if hulls is None else hulls
+    return [_grow(shapely.union_all(row), gap) for row in hulls]
 
 
-def swept_union(poses, footprint: Footprint):
-    """The area swept from the first pose to the last."""
-    return _grow(shapely.union_all(np.concatenate(step_hulls(poses, footprint))),
-                 departure(poses, footprint))
+def swept_union(poses, footprint: Footprint, hulls=None):
+    """The area swept from the first pose to the last (``hulls`` as for
+    :func:`swept_steps`)."""
+    hulls = step_hulls(poses, footprint) if hulls is None else hulls
+    return _grow(shapely.union_all(np.concatenate(hulls)), departure(poses, footprint))
 
 
 def swept_prefixes(poses, footprint: Footprint) -> list:

@@ -5,6 +5,7 @@ import casadi as ca
 import cvxpy as cp
 import numpy as np
 import pytest
+import shapely
 from scipy import stats
 from shapely.geometry import box
 
@@ -156,6 +157,74 @@ def test_monte_carlo_certifies_the_claim_on_random_scenes():
     assert checked >= 4
 
 
+def reference_claim(cc, poses, directions=None):
+    """The detected part of ``cc.risk`` written as a plain loop: per object, the cheapest of
+    (a) each step's best direction, (b) one direction for all steps, (c) the given
+    directions; events of one object with the same z-space direction nested (counted once:
+    largest presence times the tail of the smallest threshold)."""
+    from calperun_plan.chance import direction_key, tail, z_direction
+    from calperun_plan.constraints import ANGLES
+    from calperun_plan.swept import departure, step_hulls
+
+    n = len(poses) - 1
+    objs = cc.object_steps(n)
+    verts = [shapely.get_coordinates(row) for row in step_hulls(poses, cc.footprint)]
+    gap = departure(poses, cc.footprint)
+    directions = [None] * len(objs) if directions is None else directions
+    total = 0.0
+    for unit in dict.fromkeys(o.unit for o in objs):
+        members = [i for i, o in enumerate(objs) if o.unit == unit]
+        th = poses[objs[members[0]].step, 2]
+        cands = [np.array([np.cos(th + a), np.sin(th + a)]) for a in ANGLES]
+        for i in members:
+            to = objs[i].mean - poses[objs[i].step, :2]
+            cands.append(to / np.hypot(*to))
+        cands += [np.asarray(directions[i]) / np.hypot(*directions[i]) for i in members
+                  if directions[i] is not None]
+
+        def event(i, d):
+            o = objs[i]
+            sigma, u = z_direction(o.chol, d)
+            c = (d @ o.mean - np.max(verts[o.step - 1] @ d) - gap - o.radius) / sigma
+            return direction_key(u), c, o.presence
+
+        def cost(events):
+            groups: dict = {}
+            for key, c, p in events:
+                pm, cm = groups.get(key, (0.0, np.inf))
+                groups[key] = (max(pm, p), min(cm, c))
+            return sum(min(1.0, pm * float(tail(cm))) for pm, cm in groups.values())
+
+        best_each = [max((event(i, d) for d in cands), key=lambda e: e[1]) for i in members]
+        options = [best_each] + [[event(i, d) for i in members] for d in cands]
+        if any(directions[i] is not None for i in members):
+            options.append([event(i, directions[i] / np.hypot(*directions[i]))
+                            if directions[i] is not None else e
+                            for i, e in zip(members, best_each)])
+        total += min(cost(o) for o in options)
+    return total
+
+
+def test_the_claim_is_the_plain_loop_and_given_directions_only_lower_it():
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        perc, _ = random_scene(rng)
+        cc = ChanceConstraints(perc, 0.05)
+        turn = rng.uniform(-0.15, 0.15)
+        poses = constant_turn_poses(rng.uniform(3.0, 9.0), turn, N, DT)
+        claim = cc.risk(poses)
+        assert claim.detected == pytest.approx(reference_claim(cc, poses), rel=1e-9, abs=1e-15)
+        # A direction per object-step (here: along the heading, as a path-following
+        # program's ahead constraints): tried too, so the claim can only go down.
+        objs = cc.object_steps(N)
+        given = [np.array([np.cos(poses[o.step, 2]), np.sin(poses[o.step, 2])]) for o in objs]
+        with_given = cc.risk(poses, directions=given, modes=["ahead"] * len(objs))
+        assert with_given.detected <= claim.detected + 1e-15
+        assert with_given.detected == pytest.approx(reference_claim(cc, poses, given),
+                                                    rel=1e-9, abs=1e-15)
+        assert set(with_given.allocation["modes"].ravel()) <= {"ahead", ""}
+
+
 def bicycle_problem(cc, v0=V0, lane_change=0.0, passes=2):
     """A user's kinematic bicycle in casadi, maximising progress (and reaching ``lane_change``
     laterally if asked), with the layer's constraints; re-linearised at its solution."""
@@ -273,6 +342,15 @@ def test_bad_input_names_the_argument():
         cc.risk(np.zeros((N + 1, 2)))
     with pytest.raises(ValueError, match="poses contains NaN"):
         cc.risk(np.full((N + 1, 3), np.nan))
+    poses = constant_turn_poses(V0, 0.0, N, DT)
+    with pytest.raises(ValueError, match="directions must have one entry"):
+        cc.risk(poses, directions=[None])
+    with pytest.raises(ValueError, match="directions must be non-zero"):
+        cc.risk(poses, directions=[np.zeros(2)] * N)
+    with pytest.raises(ValueError, match="directions contains NaN"):
+        cc.risk(poses, directions=[np.array([np.nan, 1.0])] * N)
+    with pytest.raises(ValueError, match="modes must be"):
+        cc.risk(poses, modes=["ahead"])
     with pytest.raises(ValueError, match="risk_budget"):
         ChanceConstraints(static_scene(), 1.5)
     with pytest.raises(TypeError, match="footprint"):
