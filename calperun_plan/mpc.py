@@ -34,17 +34,16 @@ last step's chance constraints also hold where the ego would stop braking at the
 **Soft constraints, verification, fallback.** The chance constraints carry non-negative slacks
 penalised in the cost; ``plan.info["violation"]`` is the largest slack used (metres). After the
 solve the claim is the chance-constraint layer's exact re-check of the planned poses
-(:meth:`calperun_plan.constraints.ChanceConstraints.risk`, as for the speed profile and a
-user's own planner: the area swept in each step, the NLP's halfspace directions among the
-candidates, exact tails, the undetected-object risk of the plan's own corridor). The plan is
-"ok" if that claim meets the budget. Otherwise the solve is repeated (up to ``passes``):
-re-linearised at its solution when slack was used, under a budget lowered by the excess when the NLP's own
-estimate was low, from the cold start when a warm start failed. If no pass verifies (or ipopt
-fails), the plan is the convex speed profile along the reference under the same budget
-(:func:`~calperun_plan.speed.optimize_speed`, with its own verified claim;
-``info["source"] = "speed profile"``, ``info["mpc_failure"]`` says why) when that meets the
-budget, else straight braking at the deceleration limit with ``status="fallback"`` and the
-risk it carries.
+(:meth:`calperun_plan.constraints.ChanceConstraints.risk`, as for the speed profile and a user's
+own planner: the area swept in each step, the NLP's halfspace directions among the candidates,
+exact tails, the undetected-object risk of the plan's own corridor). The plan is "ok" if that
+claim meets the budget. Otherwise the solve is repeated (up to ``passes``): re-linearised at its
+solution when slack was used, under a budget lowered by the excess when the NLP's own estimate
+was low, from the cold start when a warm start failed. If no pass verifies (or ipopt fails), the
+plan is the convex speed profile along the reference under the same budget
+(:func:`~calperun_plan.speed.optimize_speed`, with its own verified claim; ``info["source"] =
+"speed profile"``, ``info["mpc_failure"]`` says why) when that meets the budget, else straight
+braking at the deceleration limit with ``status="fallback"`` and the risk it carries.
 
 **Undetected objects.** ``"static"``: ``p_uo`` at timestep 0 of the corridor the plan sweeps;
 ``"per_step"``: the sum over steps of ``p_uo`` of step k's corridor at timestep k. Inside the
