@@ -5,9 +5,15 @@ on random scenes of one to three tracked pedestrians: per scene, (a) build the p
 solve it, (b) refill the problem built once (``cc.update``) and re-solve. Both give the same
 optimum (checked); reported are medians over all repeats, in one process, and their ratio.
 
+``--horizon 20 --objects 8`` makes the problem the size of the built-in optimisers' (N = 20,
+up to eight tracked pedestrians); then the build, the first (compiling) solve and the re-solve
+are what the layer's parameter layout costs (a slot-to-group matrix of (N x slots)^2 entries
+before, vectors of N x slots now).
+
 Run::
 
     python benchmarks/constraints_layer.py [--scenes 15] [--repeats 3]
+    python benchmarks/constraints_layer.py --horizon 20 --objects 8 --scenes 5 --repeats 2
 """
 
 from __future__ import annotations
@@ -29,12 +35,13 @@ from calperun_plan.constraints import ChanceConstraints  # noqa: E402
 from perception import Detection, Perception  # noqa: E402
 
 N, DT, V0 = 4, 0.5, 6.0
+OBJECTS = 3
 
 
 def scene(rng) -> Perception:
-    tracks = [(rng.uniform(8, 25), rng.uniform(-5, 5), rng.uniform(-1.5, 1.5),
+    tracks = [(rng.uniform(8, 25 + 3 * N), rng.uniform(-5, 5), rng.uniform(-1.5, 1.5),
                np.diag(rng.uniform(0.1, 2.0, size=2)), rng.uniform(0.3, 1.0))
-              for _ in range(int(rng.integers(1, 4)))]
+              for _ in range(int(rng.integers(1, OBJECTS + 1)))]
     per_t = [[Detection([x, y + vy * DT * t], cov * (1 + 0.1 * t), p, t=t, track_id=i)
               for i, (x, y, vy, cov, p) in enumerate(tracks)] for t in range(N + 1)]
     return Perception(per_t, dt=DT)
@@ -46,7 +53,8 @@ def build(perc):
     v = V0 + DT * cp.cumsum(a)
     cons = [a >= -6, a <= 2.5, v >= 0, s[0] == V0 * DT + 0.5 * DT**2 * a[0]]
     cons += [s[k] == s[k - 1] + DT * v[k - 1] + 0.5 * DT**2 * a[k] for k in range(1, N)]
-    cons += cc.cvxpy(s, 0 * s, np.zeros(N), start=(0.0, 0.0, 0.0), slots=4)
+    cons += cc.cvxpy(s, 0 * s, np.zeros(N), start=(0.0, 0.0, 0.0),
+                     slots=max(4, 1 << (OBJECTS - 1).bit_length()))
     return cc, cp.Problem(cp.Maximize(s[N - 1]), cons)
 
 
@@ -54,11 +62,23 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--scenes", type=int, default=15)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--horizon", type=int, default=4, help="steps N (default 4)")
+    parser.add_argument("--objects", type=int, default=3,
+                        help="largest number of tracked pedestrians per scene (default 3)")
     args = parser.parse_args(argv)
+    global N, OBJECTS
+    N, OBJECTS = args.horizon, args.objects
     rng = np.random.default_rng(0)
     scenes = [scene(rng) for _ in range(args.scenes)]
+    t = time.perf_counter()
     cc, problem = build(scenes[0])
+    t_build = time.perf_counter() - t
+    t = time.perf_counter()
     problem.solve(solver=cp.CLARABEL)  # compile once
+    t_first = time.perf_counter() - t
+    size = sum(p.size for p in problem.parameters())
+    print(f"N = {N}, up to {OBJECTS} objects: build {1e3 * t_build:.1f} ms, first solve "
+          f"(compiles) {1e3 * t_first:.1f} ms, {size} parameter entries")
     fresh, reuse = [], []
     for _ in range(args.repeats):
         for perc in scenes:

@@ -17,7 +17,10 @@ into a problem you built yourself:
   ``d'p + supp(d, theta) + r + sigma y <= d'm``; the tightening ``y`` of each group of nested
   events is a decision variable and its risk enters through the convex conservative bound
   :class:`~calperun_plan.chance.TailBound`, so the optimiser allocates risk over objects and
-  steps. Every datum is a :class:`cvxpy.Parameter`: the problem is DPP, and
+  steps. Every datum is a :class:`cvxpy.Parameter` (vectors only: each object keeps one slot
+  over its steps and a 0/1 link per slot ties a step's tightening to the step before, so a
+  group is a run of consecutive steps with the same z-space direction; nested events of one
+  object at non-consecutive steps are charged apart, which is valid): the problem is DPP, and
   :meth:`ChanceConstraints.update` refills it for a new perception (same slots).
   :attr:`ChanceConstraints.risk_expression` is the cvxpy upper bound the constraints keep
   below the budget (use it in a cost).
@@ -47,6 +50,11 @@ corridor of the linearisation poses (zero without any); the exact claim comes fr
 :meth:`risk` after solving, so check ``risk(poses).total <= budget`` and re-solve from the
 solution when it is not.
 
+**Objects no plan can avoid.** An object that overlaps the ego's footprint at the start
+leaves no halfspace that meets the budget, and the program is infeasible (the user brakes).
+With ``ignore="infeasible"`` such an object is dropped from the constraints and its whole
+presence probability charged instead, so the program stays feasible when the budget allows.
+
 **Your planner in the registry.** Wrap the problem in a function
 ``planner(perception, risk_budget, *, candidates=None, bound="union", **settings) -> Plan``
 that returns ``Plan(trajectory, cc.risk(poses), status, risk_budget, info)`` (braking with
@@ -62,6 +70,7 @@ from __future__ import annotations
 
 import numpy as np
 import shapely
+from scipy import sparse
 
 from calperun_plan.allocation import EventGroup, ObjectStepMode, allocation_risk
 from calperun_plan.chance import (
@@ -72,6 +81,7 @@ from calperun_plan.chance import (
     inverse_tail,
     object_steps,
     tail,
+    unit_label,
     z_direction,
 )
 from calperun_plan.plan import Risk
@@ -81,6 +91,7 @@ from perception.regions import RegionSet
 from perception.validation import finite_array
 
 UNDETECTED_MODES = ("static", "per_step")
+IGNORE_MODES = ("none", "infeasible")
 #: Rotations of the heading tried as halfspace directions (every 15 degrees, all round).
 ANGLES = np.deg2rad(np.arange(0, 360, 15))
 #: Smoothing of |.| in the casadi support function (an upper bound by at most this, metres).
@@ -112,6 +123,15 @@ class ChanceConstraints:
         How undetected objects are charged (see the module docstring).
     tail_bound : TailBound, optional
         Piecewise-linear bound of the Gaussian tail used by :meth:`cvxpy`.
+    ignore : {"none", "infeasible"}, default="none"
+        Objects the programs may drop. "infeasible": an object with an event that the start
+        pose alone already forces above the budget (under the ego's nose, so no tightening
+        can meet it and the program would be infeasible) is left out of the constraints and
+        its full presence probability is charged instead (in :attr:`risk_expression` and
+        against the budget), so the program stays feasible when the rest of the budget
+        allows. Needs ``start``. :attr:`ignored` names the objects dropped by the last
+        :meth:`cvxpy` / :meth:`update` / :meth:`casadi`; :meth:`risk` still claims them
+        exactly (at most their presence) and labels them "ignored".
 
     Raises
     ------
@@ -119,13 +139,17 @@ class ChanceConstraints:
         For a footprint that is not a Footprint, or a tail bound that is not a TailBound.
     ValueError
         For a budget outside (0, 1), a dt different from the perception's, or an unknown
-        undetected mode.
+        undetected or ignore mode.
     """
 
     def __init__(self, perception, risk_budget, *, footprint: Footprint | None = None,
                  dt: float | None = None, undetected="static",
-                 tail_bound: TailBound | None = None):
+                 tail_bound: TailBound | None = None, ignore: str = "none"):
         self.budget = check_budget(risk_budget)
+        if not isinstance(ignore, str) or ignore not in IGNORE_MODES:
+            raise ValueError(f"ignore must be one of {IGNORE_MODES}, got {ignore!r}")
+        self.ignore = ignore
+        self.ignored: tuple = ()
         footprint = Footprint() if footprint is None else footprint
         if not isinstance(footprint, Footprint):
             raise TypeError(f"footprint must be a Footprint, got {type(footprint).__name__}")
@@ -235,8 +259,10 @@ class ChanceConstraints:
         guess : array_like of shape (N, 3) or (N+1, 3), optional
             Linearisation poses (see the module docstring).
         slots : int, optional
-            Object-steps each step can hold (default: this perception's largest count per
-            step, rounded up to a power of two); :meth:`update` refuses more.
+            Objects the constraints can hold at once (default: as many as this perception
+            needs, rounded up to a power of two). Each object keeps one slot over its steps
+            (objects whose steps do not overlap share one); :meth:`update` refuses a
+            perception that needs more.
 
         Returns
         -------
@@ -266,8 +292,7 @@ class ChanceConstraints:
             raise ValueError(f"y must have the shape of x, ({n},), got {y.shape}")
         headings = finite_array(headings, "headings", shape=(n,))
         objs = self.object_steps(n)
-        counts = np.bincount([o.step for o in objs], minlength=n + 1)
-        need = int(counts.max()) if len(objs) else 0
+        need = _lanes(objs)[1]
         if slots is None:
             slots = max(1, 1 << max(need - 1, 0).bit_length())
         elif isinstance(slots, bool) or not isinstance(slots, int) or slots < 1:
@@ -277,32 +302,37 @@ class ChanceConstraints:
         lines = len(self.tail_bound.breakpoints) - 1
         P = {"dx": cp.Parameter(S), "dy": cp.Parameter(S), "sig": cp.Parameter(S, nonneg=True),
              "c1": cp.Parameter(S), "c0": cp.Parameter(S),
-             "member": cp.Parameter((S, S), nonneg=True), "pg": cp.Parameter(S, nonneg=True),
+             "link": cp.Parameter(S, nonneg=True), "pg": cp.Parameter(S, nonneg=True),
              "pgb": cp.Parameter(S, nonneg=True), "ylo": cp.Parameter(S, nonneg=True),
              "la": cp.Parameter(lines), "lb": cp.Parameter(lines),
              "left": cp.Parameter(), "u": cp.Parameter(nonneg=True)}
-        yg = cp.Variable(S, name="tightening")  # one per group of nested events
-        r = cp.Variable(S, name="group_risk")  # in units of the budget
-        ys = cp.Variable(S, name="slot_tightening")  # each slot's group's (DPP: a variable)
-        rows = np.kron(np.eye(n), np.ones((K, 1)))  # slot (k, i) -> pose k
-        prev = np.kron(np.eye(n, k=-1), np.ones((K, 1)))  # slot (k, i) -> pose k-1 (k >= 2)
+        # Slot (k, i): object lane i at step k. Nested events of one object at consecutive
+        # steps share one tightening: link[k, i] = 1 ties slot (k, i) to (k-1, i), so a
+        # group is a run of linked slots whose risk is carried by its first slot (pg); the
+        # layout is fixed, the grouping is data (DPP), and every parameter is a vector.
+        ys = cp.Variable(S, name="tightening")
+        r = cp.Variable(S, name="risk")  # in units of the budget
+        eye = sparse.eye(n, format="csr")
+        rows = sparse.kron(eye, np.ones((K, 1)), format="csr")  # slot (k, i) -> pose k
+        prev = sparse.kron(sparse.eye(n, k=-1), np.ones((K, 1)), format="csr")  # -> pose k-1
+        before = sparse.kron(sparse.eye(n, k=-1), sparse.eye(K), format="csr")  # -> (k-1, i)
         x_now, y_now = rows @ x, rows @ y
         cons = [
-            ys == P["member"] @ yg,
+            cp.multiply(P["link"], ys - before @ ys) == 0,
             cp.multiply(P["dx"], x_now) + cp.multiply(P["dy"], y_now)
             + cp.multiply(P["sig"], ys) + P["c1"] <= 0,
             # Pose k-1 of the same step (for step 1 the start pose is data, folded into c0).
             cp.multiply(P["dx"], prev @ x) + cp.multiply(P["dy"], prev @ y)
             + cp.multiply(P["sig"], ys) + P["c0"] <= 0,
-            yg >= P["ylo"], yg <= self.tail_bound.y_max,
+            ys >= P["ylo"], ys <= self.tail_bound.y_max,
             cp.reshape(r, (S, 1), order="C") @ np.ones((1, lines))
             >= np.ones((S, 1)) @ cp.reshape(P["la"], (1, lines), order="C")
-            + cp.reshape(yg, (S, 1), order="C") @ cp.reshape(P["lb"], (1, lines), order="C"),
+            + cp.reshape(ys, (S, 1), order="C") @ cp.reshape(P["lb"], (1, lines), order="C"),
             P["pg"] @ r <= P["left"],
         ]
-        self._cvx = {"n": n, "K": K, "P": P, "yg": yg, "r": r, "start": start}
+        self._cvx = {"n": n, "K": K, "P": P, "ys": ys, "r": r, "start": start}
         self.risk_expression = P["pgb"] @ r + P["u"]
-        self.tightenings = yg
+        self.tightenings = ys
         self._fill(headings, guess, start, self._values(x, y))
         return cons
 
@@ -346,25 +376,24 @@ class ChanceConstraints:
         objs = self.object_steps(n)
         lin = self._linearisation(n, headings, guess, start, values)
         dirs = self._directions_for(objs, n, headings, lin)
+        lane, lanes = _lanes(objs)
+        if lanes > K:
+            raise ValueError(f"the perception needs {lanes} slots (objects at once), more "
+                             f"than slots={K}; build the constraints again with a larger slots")
         v = {name: np.zeros(p.shape) for name, p in P.items()}
         v["c1"][:] = -1.0  # empty slots: -1 <= 0
         v["c0"][:] = -1.0
-        groups: dict = {}
-        used = np.zeros(n + 1, dtype=int)
         fp = self.footprint
         p0 = None if start is None else self._start(start, None)
+        slot = np.array([(o.step - 1) * K + lane[o.unit] for o in objs], dtype=int)
+        sig = np.zeros(len(objs))
+        keys = []
+        start_row = np.full(len(objs), -np.inf)  # step 1 at the start pose: c0 (data only)
         for i, o in enumerate(objs):
-            k = o.step
-            if used[k] >= K:
-                raise ValueError(f"step {k} has more object-steps than slots={K}; build the "
-                                 "constraints again with a larger slots")
-            j = (k - 1) * K + used[k]
-            used[k] += 1
-            d = dirs[i]
+            k, j, d = o.step, slot[i], dirs[i]
             sigma, u = z_direction(o.chol, d)
-            g = groups.setdefault((o.unit, direction_key(u)), len(groups))
-            v["member"][j, g] = 1.0
-            v["pg"][g] = max(v["pg"][g], o.presence)
+            sig[i] = sigma
+            keys.append(direction_key(u))
             v["dx"][j], v["dy"][j], v["sig"][j] = d[0], d[1], sigma
             v["c1"][j] = float(support(d, headings[k - 1], fp)) + o.radius - float(d @ o.mean)
             if k >= 2:
@@ -374,23 +403,51 @@ class ChanceConstraints:
                 # The start pose is data: its row reads 0 + sigma y + c0 <= 0.
                 v["c0"][j] = (float(d @ p0[:2]) + float(support(d, p0[2], fp)) + o.radius
                               - float(d @ o.mean))
+                start_row[i] = v["c0"][j]
             else:
                 v["c0"][j] = -1e6  # no start pose: step 1 binds at pose 1 only
             self._directions[(n, i)] = d
         b = self.budget
-        pg = v["pg"]
-        x0 = np.minimum(0.5, b / np.maximum(pg, 1e-300))
-        v["ylo"] = np.where(pg > 0, np.minimum(inverse_tail(x0), self.tail_bound.y_max), 0.0)
-        active = pg > 0
+        head, runs = _runs(objs, slot, keys, K)
+        presence = np.array([o.presence for o in objs])
+        run_p = np.zeros(len(runs))
+        np.maximum.at(run_p, head, presence)
+        ylo_run = np.where(run_p > 0, np.minimum(inverse_tail(np.minimum(
+            0.5, b / np.maximum(run_p, 1e-300))), self.tail_bound.y_max), 0.0)
+        ignored = self._ignored(objs, sig * ylo_run[head] + start_row > 1e-12)
+        keep = np.array([o.unit not in ignored for o in objs], dtype=bool)
+        for i in np.flatnonzero(~keep):  # dropped: its rows read -1 <= 0
+            j = slot[i]
+            v["dx"][j] = v["dy"][j] = v["sig"][j] = 0.0
+            v["c1"][j] = v["c0"][j] = -1.0
+        heads = [runs[r] for r in range(len(runs)) if keep[runs[r]]]
+        for i in np.flatnonzero(keep):
+            j = slot[i]
+            v["ylo"][j] = ylo_run[head[i]]
+            if runs[head[i]] != i:
+                v["link"][j] = 1.0
+        for r in range(len(runs)):
+            if keep[runs[r]]:
+                v["pg"][slot[runs[r]]] = run_p[r]
+        active = v["pg"] > 0
         la, lb = self.tail_bound.chords(float(v["ylo"][active].min()) if active.any() else 0.0)
         v["la"], v["lb"] = la / b, lb / b
-        v["pgb"] = pg * b
-        u = self._undetected_charge(lin)
-        v["u"] = u
-        c["charge"] = u
-        v["left"] = (b * (1 - 1e-6) - u) / b
+        v["pgb"] = v["pg"] * b
+        self.ignored = tuple(sorted(unit_label(u) for u in ignored))
+        charge = self._undetected_charge(lin)
+        dropped = float(sum(max(o.presence for o in objs if o.unit == u) for u in ignored))
+        v["u"] = charge + dropped
+        c["charge"], c["dropped"], c["heads"] = charge, dropped, heads
+        v["left"] = (b * (1 - 1e-6) - charge - dropped) / b
         for name, p in P.items():
             p.value = v[name]
+
+    def _ignored(self, objs, infeasible) -> set:
+        """Objects dropped from the program (``ignore``): with "infeasible", those with an
+        event that the start pose alone forces above the budget."""
+        if self.ignore == "none":
+            return set()
+        return {objs[i].unit for i in np.flatnonzero(infeasible)}
 
     def _undetected_charge(self, lin) -> float:
         """What the program charges for undetected objects (see the module docstring)."""
@@ -429,7 +486,8 @@ class ChanceConstraints:
         Adds, per object-step, ``d'(m - p_j) >= supp~(d, theta_j) + r + sigma y_g`` for the
         step's poses j = k-1, k (``supp~`` the footprint's support with |.| smoothed from
         above by :data:`SMOOTHING`), ``0 <= y_g <= y_max`` and ``sum_g p_g Q(y_g) + charge <=
-        budget`` to ``opti``.
+        budget`` to ``opti`` (``charge``: undetected objects, and the presence of objects
+        dropped by ``ignore``).
 
         Parameters
         ----------
@@ -478,9 +536,26 @@ class ChanceConstraints:
             return (fp.length / 2 * ca.sqrt(along**2 + SMOOTHING**2)
                     + fp.width / 2 * ca.sqrt(across**2 + SMOOTHING**2))
 
+        infeasible = np.zeros(len(objs), dtype=bool)
+        if p0 is not None:
+            pmax: dict = {}
+            for o in objs:
+                pmax[o.unit] = max(pmax.get(o.unit, 0.0), o.presence)
+            for i, o in enumerate(objs):
+                if o.step == 1 and o.presence > 0:
+                    d = dirs[i]
+                    need = min(float(inverse_tail(min(0.5, self.budget / pmax[o.unit]))),
+                               self.tail_bound.y_max)
+                    gap = float(d @ (o.mean - p0[:2]) - support(d, p0[2], fp) - o.radius)
+                    infeasible[i] = gap < z_direction(o.chol, d)[0] * need - 1e-12
+        ignored = self._ignored(objs, infeasible)
+        self.ignored = tuple(sorted(unit_label(u) for u in ignored))
+        dropped = float(sum(max(o.presence for o in objs if o.unit == u) for u in ignored))
         for i, o in enumerate(objs):
             d = dirs[i]
             self._directions[(n, i)] = d
+            if o.unit in ignored:
+                continue
             sigma, u = z_direction(o.chol, d)
             key = (o.unit, direction_key(u))
             if key not in groups:
@@ -502,7 +577,7 @@ class ChanceConstraints:
             elif p0 is not None:
                 opti.subject_to(float(d @ (m - p0[:2]) - support(d, p0[2], fp) - o.radius)
                                 - sigma * ys[g] >= 0)
-        charge = self._undetected_charge(lin)
+        charge = self._undetected_charge(lin) + dropped
         # Q(y) = (1 - erf(y / sqrt 2)) / 2: casadi has no erfc.
         risk = charge + sum((p * 0.5 * (1 - ca.erf(yv / np.sqrt(2.0)))
                              for p, yv in zip(group_p, ys)), ca.MX(0))
@@ -541,7 +616,9 @@ class ChanceConstraints:
         objs = self.object_steps(n)
         given = self._given(directions, len(objs), "directions")
         if modes is None:
-            modes = ["constrained"] * len(objs)
+            dropped = set(self.ignored)
+            modes = ["ignored" if unit_label(o.unit) in dropped else "constrained"
+                     for o in objs]
         elif len(modes) != len(objs) or not all(isinstance(m, str) for m in modes):
             raise ValueError(f"modes must be {len(objs)} strings, one per object-step")
         # Per step, the vertices of the hulls that make up its swept area (the sweep leaves
@@ -673,3 +750,40 @@ def _grouped(keys, c, presence):
         np.maximum.at(pmax, inverse, presence)
     total = float(np.sum(np.minimum(1.0, pmax * tail(cmin))))
     return total, (inverse, cmin, pmax)
+
+
+def _lanes(objs) -> tuple[dict, int]:
+    """A slot index (lane) per object, kept over its steps; objects whose steps do not
+    overlap share a lane (first come, lowest free lane). Returns (unit -> lane, lanes)."""
+    steps: dict = {}
+    for o in objs:
+        steps.setdefault(o.unit, set()).add(o.step)
+    taken: list[set] = []
+    lane = {}
+    for unit, st in steps.items():
+        free = next((i for i, t in enumerate(taken) if not t & st), None)
+        if free is None:
+            taken.append(set())
+            free = len(taken) - 1
+        taken[free] |= st
+        lane[unit] = free
+    return lane, len(taken)
+
+
+def _runs(objs, slot, keys, K):
+    """Groups of nested events the program can tie: runs of consecutive steps of one object
+    (same lane) with the same z-space direction. Returns (run of each object-step, first
+    object-step of each run)."""
+    at = {int(j): i for i, j in enumerate(slot)}
+    head = np.zeros(len(objs), dtype=int)
+    runs: list[int] = []
+    for i in sorted(range(len(objs)), key=lambda i: objs[i].step):
+        j = int(slot[i])
+        before = at.get(j - K) if objs[i].step >= 2 else None
+        if (before is not None and objs[before].unit == objs[i].unit
+                and keys[before] == keys[i]):
+            head[i] = head[before]
+        else:
+            head[i] = len(runs)
+            runs.append(i)
+    return head, runs

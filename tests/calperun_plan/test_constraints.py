@@ -323,6 +323,71 @@ def test_a_user_planner_joins_the_registry():
 
 
 # ---------------------------------------------------------------------------------------------
+def nose_scene(p_nose=0.01, mu=14.0, sd=1.0, p=0.8):
+    """An object under the ego's nose at the start (presence ``p_nose``) and the static
+    object N(mu, sd^2) ahead."""
+    per_t = [[Detection([1.5, 0.0], np.diag([0.04, 0.04]), p_nose, t=t, track_id=0),
+              Detection([mu, 0.0], np.diag([sd**2, 0.04]), p, t=t, track_id=1)]
+             for t in range(N + 1)]
+    return Perception(per_t, dt=DT, footprint_radius=RADIUS)
+
+
+@pytest.mark.parametrize("budget", [0.02, 0.1])
+def test_ignoring_an_infeasible_object_charges_its_presence_and_keeps_the_closed_form(budget):
+    mu, sd, p, p_nose = 14.0, 1.0, 0.8, 0.01
+    perc = nose_scene(p_nose, mu, sd, p)
+    # The object at 1.5 m overlaps the ego's footprint at the start: no halfspace holds.
+    strict = ChanceConstraints(perc, budget)
+    poses, problem = user_problem(strict, passes=1)
+    assert poses is None and problem.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE)
+    assert strict.ignored == ()
+    cc = ChanceConstraints(perc, budget, ignore="infeasible")
+    poses, problem = user_problem(cc, passes=1)
+    assert problem.status == cp.OPTIMAL and problem.is_dpp()
+    assert cc.ignored == ("track 0",)
+    # The rest of the budget goes to the object ahead: the closed form with budget - p_nose.
+    exact = mu - FOOT.length / 2 - RADIUS - sd * stats.norm.isf((budget - p_nose) / p)
+    loss = sd * cc.tail_bound.max_tightening_loss
+    assert exact - loss - 1e-6 <= poses[-1, 0] <= exact + 1e-6
+    # The program charged the dropped object's whole presence; the claim is exact (here the
+    # ego drives through it: nearly its presence) and labels it.
+    assert float(cc.risk_expression.value) >= p_nose + p * stats.norm.sf(
+        (exact - poses[-1, 0]) / sd + stats.norm.isf((budget - p_nose) / p)) - 1e-9
+    claim = cc.risk(poses)
+    assert claim.total <= budget * (1 + 1e-9)
+    assert claim.detected <= float(cc.risk_expression.value) + 1e-9
+    modes = claim.allocation["modes"][claim.allocation["units"].index("track 0")]
+    assert set(modes) == {"ignored"}
+    # A presence above the budget cannot be ignored: still infeasible.
+    heavy = ChanceConstraints(nose_scene(1.5 * budget), budget, ignore="infeasible")
+    assert user_problem(heavy, passes=1)[0] is None
+    # The casadi form drops it too and reaches the same point.
+    bike = ChanceConstraints(perc, budget, ignore="infeasible")
+    reached = bicycle_problem(bike)
+    assert bike.ignored == ("track 0",)
+    assert reached is not None and abs(reached[-1, 0] - exact) < 0.05
+
+
+def test_slots_are_lanes_linked_by_a_vector_parameter():
+    # Two tracked objects at every step and an untracked detection at step 2 only: three
+    # lanes (rounded to 4); every parameter is a vector or a scalar (no slot-by-slot matrix).
+    per_t = [[Detection([14.0, 0.0], np.eye(2), 0.5, t=t, track_id=0),
+              Detection([20.0, 3.0], np.eye(2) * (1 + t), 0.5, t=t, track_id=1)]
+             + ([Detection([9.0, -3.0], np.eye(2), 0.2, t=t)] if t == 2 else [])
+             for t in range(N + 1)]
+    perc = Perception(per_t, dt=DT, footprint_radius=RADIUS)
+    cc = ChanceConstraints(perc, 0.05)
+    poses, problem = user_problem(cc, passes=1)
+    assert problem.is_dpp() and poses is not None
+    assert all(par.ndim <= 1 for par in problem.parameters())
+    assert cc.tightenings.shape == (N * 4,)
+    # Each track is one run of nested events: its tightening is the same at every step.
+    y = cc.tightenings.value.reshape(N, 4)
+    lanes = [j for j in range(4) if np.ptp(y[:, j]) < 1e-7 and y[0, j] > 0]
+    assert len(lanes) >= 2
+    assert cc.risk(poses).total <= 0.05 * (1 + 1e-9)
+
+
 def test_bad_input_names_the_argument():
     cc = ChanceConstraints(static_scene(), 0.01)
     s = cp.Variable(N)
@@ -357,6 +422,8 @@ def test_bad_input_names_the_argument():
         ChanceConstraints(static_scene(), 0.1, footprint=(4.5, 2.0))
     with pytest.raises(ValueError, match="undetected"):
         ChanceConstraints(static_scene(), 0.1, undetected="sometimes")
+    with pytest.raises(ValueError, match="ignore must be one of"):
+        ChanceConstraints(static_scene(), 0.1, ignore="always")
     with pytest.raises(ValueError, match="dt must equal"):
         ChanceConstraints(static_scene(), 0.1, dt=0.1)
     with pytest.raises(ValueError, match="update needs"):
