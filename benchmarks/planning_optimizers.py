@@ -18,13 +18,17 @@ solver, each as median and p90 over the calls and as the median and p90 of its r
 same call's solver time (ratios are what compare across machines and loads). Programs are
 compiled before timing for every size the scenes can need (start-up work on a vehicle).
 ``--claims FILE`` writes every plan's status, claimed risk and progress, to compare two
-checkouts on the same scenes.
+checkouts on the same scenes; ``--monte-carlo WORLDS`` checks every speed plan's and every
+cold MPC plan's claim against the realized collision rate in that many worlds drawn from the
+perception's own generative model (with the scene's undetected field): realized <= claim +
+3 SE for each.
 
 Usage::
 
     python benchmarks/planning_optimizers.py           # 10 scenes x 12 closed-loop steps
     python benchmarks/planning_optimizers.py --quick   # a smoke run
     python benchmarks/planning_optimizers.py --claims claims.json
+    python benchmarks/planning_optimizers.py --monte-carlo 20000   # also checks the claims
 """
 
 from __future__ import annotations
@@ -109,7 +113,10 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="2 scenes, 4 steps")
     parser.add_argument("--claims", type=Path, default=None,
                         help="write every plan's status, claimed risk and progress (JSON)")
+    parser.add_argument("--monte-carlo", type=int, default=0, metavar="WORLDS",
+                        help="check the speed and cold MPC claims in this many sampled worlds")
     args = parser.parse_args(argv)
+    checks = []  # (planner, scene, perception, plan, undetected field) to check
     if args.quick:
         args.scenes, args.steps = 2, 4
     rng = np.random.default_rng(args.seed)
@@ -140,6 +147,7 @@ def main(argv=None) -> int:
         iters["speed"].append(plan.info["iterations"])
         claims.append({"planner": "speed", "scene": i, "step": 0, "status": plan.status,
                        "risk": plan.risk.total, "progress": plan.progress})
+        checks.append(("speed", i, perc, plan, und))
         state, prev = np.array([0.0, 0.0, 0.0, 10.0]), None
         for step in range(args.steps):
             perc = perception_at(peds, und, step, rng)
@@ -147,6 +155,8 @@ def main(argv=None) -> int:
             plan = plan_mpc(perc, state, ref, BUDGET, N, warm_start=prev)
             wall = time.perf_counter() - t0
             key = "mpc warm" if plan.info.get("warm_started") else "mpc cold"
+            if key == "mpc cold":
+                checks.append((key, i, perc, plan, und))
             calls[key].append((plan.info["solve_time"], wall))
             iters[key].append(plan.info["iterations"])
             claims.append({"planner": key, "scene": i, "step": step, "status": plan.status,
@@ -177,7 +187,28 @@ def main(argv=None) -> int:
         print(f"{key}: {st.count('ok')} ok / {len(st)} plans")
     if args.claims is not None:
         args.claims.write_text(json.dumps(claims, indent=1))
+    if args.monte_carlo:
+        monte_carlo(checks, args.monte_carlo, np.random.default_rng(args.seed + 1))
     return 0
+
+
+def monte_carlo(checks, n_worlds: int, rng) -> None:
+    """Realized collision rate of each plan in worlds sampled from its perception's model,
+    against its claim (the sampler of the optimisers' tests)."""
+    from tests.calperun_plan.test_speed import sampled_collisions
+
+    worst, failed = -np.inf, 0
+    for planner, scene_i, perc, plan, und in checks:
+        hits = sampled_collisions(perc, plan.trajectory, n_worlds, rng, und)
+        rate = float(hits.mean())
+        se = float(np.sqrt(max(rate * (1 - rate), 1e-6) / n_worlds))
+        z = (rate - plan.risk.total) / se
+        worst = max(worst, z)
+        failed += int(rate > plan.risk.total + 3 * se)
+        print(f"{planner} scene {scene_i}: {plan.status}, claim {plan.risk.total:.4f}, "
+              f"realized {rate:.4f} +- {se:.4f}")
+    print(f"Monte Carlo ({n_worlds} worlds each): {len(checks) - failed} of {len(checks)} "
+          f"claims >= realized - 3 SE; largest (realized - claim) / SE {worst:.2f}")
 
 
 if __name__ == "__main__":

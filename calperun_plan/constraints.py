@@ -472,8 +472,8 @@ class ChanceConstraints:
                             enumerate(swept_steps(poses, fp, hulls), start=1)])
             return float(per.sum()), per
         total = float(perc.undetected(swept_union(poses, fp, hulls), 0))
-        parts = np.asarray(perc.undetected(RegionSet([shapely.union_all(row) for row in hulls]),
-                                           0), dtype=float)
+        steps = [row[0] if len(row) == 1 else shapely.union_all(row) for row in hulls]
+        parts = np.asarray(perc.undetected(RegionSet(steps), 0), dtype=float)
         weight = float(parts.sum())
         shares = (parts * (total / weight) if weight > 0
                   else np.eye(1, len(hulls))[0] * total)
@@ -647,16 +647,15 @@ class ChanceConstraints:
         if len(directions) != count:
             raise ValueError(f"{name} must have one entry per object-step ({count}), got "
                              f"{len(directions)}")
-        out = []
-        for d in directions:
-            if d is None:
-                out.append(None)
-                continue
-            d = finite_array(d, name, shape=(2,))
-            norm = float(np.hypot(*d))
-            if norm < 1e-12:
+        there = [i for i, d in enumerate(directions) if d is not None]
+        out = [None] * count
+        if there:
+            d = finite_array([directions[i] for i in there], name, shape=(len(there), 2))
+            norm = np.hypot(d[:, 0], d[:, 1])
+            if np.any(norm < 1e-12):
                 raise ValueError(f"{name} must be non-zero directions")
-            out.append(d / norm)
+            for i, row in zip(there, d / norm[:, None]):
+                out[i] = row
         return out
 
     def _unit_groups(self, objs, members, poses, verts, gap, given):
@@ -678,16 +677,15 @@ class ChanceConstraints:
         own = [j for j, i in enumerate(members) if given[i] is not None]
         extra += [given[members[j]] for j in own]
         # Repeated directions (a group's members share theirs) are tried once.
-        index: dict = {}
-        where = [index.setdefault(tuple(np.round(d, 12)), len(index)) for d in extra]
-        unique = [None] * len(index)
-        for d, j in zip(extra, where):
-            if unique[j] is None:
-                unique[j] = d
-        if unique:
-            cands.append(np.asarray(unique, dtype=float))
+        where = np.zeros(0, dtype=int)
+        if extra:
+            extra = np.asarray(extra, dtype=float)
+            _, first, where = np.unique(np.round(extra, 12), axis=0, return_index=True,
+                                        return_inverse=True)
+            where = where.ravel()
+            cands.append(extra[first])
         cands = np.concatenate(cands)
-        own_column = len(ANGLES) + np.asarray(where[len(where) - len(own):], dtype=int)
+        own_column = len(ANGLES) + where[len(where) - len(own):]
         # c[a, j]: standardised threshold of member a's event along candidate j; keys[a, j]
         # its z-space direction (nested events share one).
         mean = np.stack([objs[i].mean for i in members])
@@ -701,30 +699,33 @@ class ChanceConstraints:
         c = (mean @ cands.T - reach - radius[:, None]) / sig
         keys = np.round(g / sig[..., None] / DIRECTION_TOLERANCE).astype(np.int64)
         rows = np.arange(len(members))
-        m = len(members)
+        # Options in order: (a) each member's best, (b) one candidate j for all (columns),
+        # (c) the given directions; the first strictly cheapest wins.
         options = [np.argmax(c, axis=1)]
-        options += [np.full(m, j) for j in range(len(cands))]
+        totals = [_grouped(keys[rows, options[0]], c[rows, options[0]], presence)[0]]
+        # One direction for all steps, where all its events are nested (the common case:
+        # covariances of one track proportional): one group each, all columns at once.
+        nested = (keys == keys[:1]).all(axis=(0, 2))
+        columns = np.minimum(1.0, presence.max() * tail(c.min(axis=0)))
+        for j in np.flatnonzero(~nested):
+            columns[j] = _grouped(keys[:, j], c[:, j], presence)[0]
+        totals.extend(columns.tolist())
         if own:
             choice = options[0].copy()
             choice[own] = own_column
             options.append(choice)
-        # One direction for all steps, where all its events are nested (the common case:
-        # covariances of one track proportional): one group each, all columns at once.
-        nested = (keys == keys[:1]).all(axis=(0, 2))
-        one_group = np.minimum(1.0, presence.max() * tail(c.min(axis=0)))
-        best, best_total = None, np.inf
-        for o, choice in enumerate(options):
-            j = o - 1
-            if 0 <= j < len(cands) and nested[j]:
-                total = float(one_group[j])
-                part = None
-            else:
-                total, part = _grouped(keys[rows, choice], c[rows, choice], presence)
+            totals.append(_grouped(keys[rows, choice], c[rows, choice], presence)[0])
+        best, best_total = 0, np.inf
+        for o, total in enumerate(totals):
             if total < best_total - 1e-15:
-                best, best_total = (choice, part), total
-        choice, part = best
-        if part is None:
-            part = _grouped(keys[rows, choice], c[rows, choice], presence)[1]
+                best, best_total = o, total
+        if best == 0:
+            choice = options[0]
+        elif best <= len(cands):
+            choice = np.full(len(members), best - 1)
+        else:
+            choice = options[-1]
+        part = _grouped(keys[rows, choice], c[rows, choice], presence)[1]
         inverse, cmin, pmax = part
         out = []
         for gi in range(len(cmin)):
