@@ -249,8 +249,10 @@ def test_bounded_cache_keeps_the_most_recently_used():
 @FUZZ
 @given(st.lists(st.tuples(st.floats(3.0, 30.0), st.floats(-6.0, 6.0), st.floats(0.2, 2.0),
                           st.floats(0.05, 1.0), st.floats(-1.5, 1.5)), min_size=1, max_size=4),
-       st.floats(-1.0, 1.0), st.sampled_from([1e-3, 0.01, 0.1]))
-def test_constraints_layer_risk_expression_bounds_the_exact_claim(objects, lane, budget):
+       st.floats(-1.0, 1.0), st.sampled_from([1e-3, 0.01, 0.1]),
+       st.sampled_from(["none", "infeasible"]))
+def test_constraints_layer_risk_expression_bounds_the_exact_claim(objects, lane, budget,
+                                                                  ignore):
     import cvxpy as cp
 
     from calperun_plan.constraints import ChanceConstraints
@@ -260,7 +262,7 @@ def test_constraints_layer_risk_expression_bounds_the_exact_claim(objects, lane,
                         track_id=i) for i, (x, y, sd, p, vy) in enumerate(objects)]
              for t in range(n + 1)]
     perc = Perception(per_t, dt=dt, footprint_radius=0.25)
-    cc = ChanceConstraints(perc, budget)
+    cc = ChanceConstraints(perc, budget, ignore=ignore)
     s, a = cp.Variable(n), cp.Variable(n)
     v = v0 + dt * cp.cumsum(a)
     cons = [a >= -6.0, a <= 2.5, v >= 0, s[0] == v0 * dt + 0.5 * dt**2 * a[0]]
@@ -270,9 +272,15 @@ def test_constraints_layer_risk_expression_bounds_the_exact_claim(objects, lane,
                                             np.full(n + 1, lane), np.zeros(n + 1)]))
     problem = cp.Problem(cp.Maximize(s[n - 1]), cons)
     assert problem.is_dpp()
+    # Objects dropped (ignore="infeasible") are charged their whole presence in the program.
+    dropped = sum(objects[int(label.split()[1])][3] for label in cc.ignored)
+    assert ignore == "infeasible" or dropped == 0
     problem.solve(solver=cp.CLARABEL)
     if problem.status != cp.OPTIMAL:
-        return  # e.g. an object under the nose: no plan meets the budget
+        # E.g. an object under the nose: no plan meets the budget, or its presence alone
+        # exceeds the budget when it is dropped.
+        return
+    assert float(cc.risk_expression.value) >= dropped - 1e-12
     poses = np.column_stack([np.r_[0.0, s.value], np.full(n + 1, lane), np.zeros(n + 1)])
     claim = cc.risk(poses)
     assert 0.0 <= claim.total <= 1.0
