@@ -630,8 +630,20 @@ class ChanceConstraints:
         for i, o in enumerate(objs):
             by_unit.setdefault(o.unit, []).append(i)
         groups = []
+        if objs:
+            # Every step's vertices in one array (padded with a repeat of the first: the
+            # largest projection is unchanged), and the object-steps' data as arrays.
+            most = max(len(v) for v in verts)
+            pad = np.stack([np.vstack([v, np.repeat(v[:1], most - len(v), axis=0)])
+                            for v in verts])
+            data = {"step": np.array([o.step for o in objs]),
+                    "mean": np.stack([o.mean for o in objs]),
+                    "chol": np.stack([o.chol for o in objs]),
+                    "radius": np.array([o.radius for o in objs]),
+                    "presence": np.array([o.presence for o in objs])}
+            data["to"] = data["mean"] - poses[data["step"], :2]
         for members in by_unit.values():
-            groups.extend(self._unit_groups(objs, members, poses, verts, gap, given))
+            groups.extend(self._unit_groups(objs, members, poses, pad, gap, given, data))
         und, und_steps = self._undetected_of(poses, hulls)
         items = [ObjectStepMode(o.unit, o.step, m, o.presence) for o, m in zip(objs, modes)]
         risk = allocation_risk(items, groups, n, und, und_steps, None)
@@ -658,22 +670,24 @@ class ChanceConstraints:
                 out[i] = row
         return out
 
-    def _unit_groups(self, objs, members, poses, verts, gap, given):
+    def _unit_groups(self, objs, members, poses, pad, gap, given, data):
         """Event groups of one object: the cheapest of (a) each step's best direction, (b) one
         direction for all its steps, (c) the given directions, nested events counted once in
         each."""
-        o0 = objs[members[0]]
-        th = poses[o0.step, 2]
+        idx = np.asarray(members)
+        th = poses[data["step"][idx[0]], 2]
         cands = [np.stack([np.cos(th + ANGLES), np.sin(th + ANGLES)], axis=1)]
+        to = data["to"][idx]
+        dist = np.hypot(to[:, 0], to[:, 1])
+        far = dist > 1e-9
         extra = []
-        for i in members:
-            o = objs[i]
-            to = o.mean - poses[o.step, :2]
-            if np.hypot(*to) > 1e-9:
-                extra.append(to / np.hypot(*to))
-            key = (len(poses) - 1, i)
-            if key in self._directions:
-                extra.append(self._directions[key])
+        n = len(poses) - 1
+        for a, i in enumerate(members):
+            if far[a]:
+                extra.append(to[a] / dist[a])
+            d = self._directions.get((n, i))
+            if d is not None:
+                extra.append(d)
         own = [j for j, i in enumerate(members) if given[i] is not None]
         extra += [given[members[j]] for j in own]
         # Repeated directions (a group's members share theirs) are tried once.
@@ -688,12 +702,9 @@ class ChanceConstraints:
         own_column = len(ANGLES) + where[len(where) - len(own):]
         # c[a, j]: standardised threshold of member a's event along candidate j; keys[a, j]
         # its z-space direction (nested events share one).
-        mean = np.stack([objs[i].mean for i in members])
-        chol = np.stack([objs[i].chol for i in members])
-        radius = np.array([objs[i].radius for i in members])
-        presence = np.array([objs[i].presence for i in members])
-        reach = np.stack([np.max(verts[objs[i].step - 1] @ cands.T, axis=0) for i in members])
-        reach += gap
+        mean, chol = data["mean"][idx], data["chol"][idx]
+        radius, presence = data["radius"][idx], data["presence"][idx]
+        reach = np.max(pad[data["step"][idx] - 1] @ cands.T, axis=1) + gap
         g = np.einsum("mji,cj->mci", chol, cands)
         sig = np.hypot(g[..., 0], g[..., 1])
         c = (mean @ cands.T - reach - radius[:, None]) / sig
