@@ -29,6 +29,7 @@ Usage::
     python benchmarks/planning_optimizers.py --quick   # a smoke run
     python benchmarks/planning_optimizers.py --claims claims.json
     python benchmarks/planning_optimizers.py --monte-carlo 20000   # also checks the claims
+    python benchmarks/planning_optimizers.py --claims after.json --compare before.json
 """
 
 from __future__ import annotations
@@ -113,6 +114,8 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="2 scenes, 4 steps")
     parser.add_argument("--claims", type=Path, default=None,
                         help="write every plan's status, claimed risk and progress (JSON)")
+    parser.add_argument("--compare", type=Path, default=None, metavar="CLAIMS",
+                        help="compare this run's claims with another run's --claims file")
     parser.add_argument("--monte-carlo", type=int, default=0, metavar="WORLDS",
                         help="check the speed and cold MPC claims in this many sampled worlds")
     args = parser.parse_args(argv)
@@ -189,7 +192,34 @@ def main(argv=None) -> int:
         args.claims.write_text(json.dumps(claims, indent=1))
     if args.monte_carlo:
         monte_carlo(checks, args.monte_carlo, np.random.default_rng(args.seed + 1))
+    if args.compare is not None:
+        compare(json.loads(args.compare.read_text()), claims)
     return 0
+
+
+def compare(before, after) -> None:
+    """Claims of two runs on the same scenes: status changes and, for plans "ok" in both,
+    the change of the claimed risk (after - before). The first step of each scene starts
+    from the same state in both runs; later MPC steps follow each run's own plans."""
+    if len(before) != len(after):
+        raise SystemExit("--compare: the runs have different numbers of plans")
+    for key in ("speed", "mpc"):
+        pairs = [(b, a) for b, a in zip(before, after) if a["planner"].startswith(key)]
+        changed = sum(b["status"] != a["status"] for b, a in pairs)
+        for label, rows in (("all", pairs), ("first step", [p for p in pairs
+                                                          if p[1]["step"] == 0])):
+            ok = [(b, a) for b, a in rows if b["status"] == a["status"] == "ok"]
+            if not ok:
+                continue
+            d = np.array([a["risk"] - b["risk"] for b, a in ok])
+            print(f"{key} ({label}): {len(ok)} plans ok in both; claim change median "
+                  f"{np.median(d):+.4g}, largest decrease {d.min():+.4g}, largest increase "
+                  f"{d.max():+.4g}; median claim {np.median([b['risk'] for b, _ in ok]):.4g} "
+                  f"-> {np.median([a['risk'] for _, a in ok]):.4g}")
+        n_ok = [sum(r["status"] == "ok" for r in rows) for rows in
+                ([b for b, _ in pairs], [a for _, a in pairs])]
+        print(f"{key}: ok plans {n_ok[0]} -> {n_ok[1]} of {len(pairs)}, {changed} statuses "
+              "changed")
 
 
 def monte_carlo(checks, n_worlds: int, rng) -> None:
