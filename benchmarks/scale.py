@@ -15,6 +15,9 @@ the calibrator is fitted once, serially, on a separate part of the frames):
 * ``evaluate_logs``: select planner, default budgets, the three methods and the cost maps;
 * ``collect_statistics``: the test statistics of ``perception.evaluation.evaluate`` (the
   three methods at t = 0 and the last timestep, box and tiles, the pixels of every frame);
+* ``1 worker, Dask's env``: the baseline of the 1-worker row, a worker with the environment
+  Dask's nanny gives it (``MALLOC_TRIM_THRESHOLD_=65536``, which freezes glibc's mmap
+  threshold: every frame-sized array is mapped and page-faulted in afresh);
 * ``task overhead``: ``map_frames`` of a task that only returns its frame index, one frame per
   task: the cost of scheduling, sending and gathering one task (per task, not per frame).
 
@@ -111,6 +114,34 @@ def _cpu(client) -> float:
     return own + sum(client.run(_cpu_seconds).values())
 
 
+#: The baseline cluster: one worker with Dask's own environment for it (its nanny sets
+#: MALLOC_TRIM_THRESHOLD_=65536), as ``dask_client`` started workers before it lifted that.
+BASELINE = "1 worker, Dask's env"
+
+
+def _dask_default_client():
+    """A one-worker local cluster as ``dask_client(workers=1)`` but with Dask's worker
+    environment, a client to it (a context manager)."""
+    import contextlib
+
+    import dask
+    from distributed import Client, LocalCluster
+
+    @contextlib.contextmanager
+    def started():
+        # Set explicitly: dask_client's own setting is in force while its clusters run.
+        with dask.config.set({"distributed.worker.profile.enabled": False,
+                              "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_":
+                                  65536}), \
+                LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                             host="127.0.0.1", dashboard_address=None,
+                             scheduler_kwargs={"dashboard_address": "127.0.0.1:0"}) as cluster, \
+                Client(cluster) as client:
+            yield client
+
+    return started()
+
+
 def _workloads(ds, cal, test):
     """name -> (run(client) -> comparable result)."""
 
@@ -152,9 +183,11 @@ def main(argv=None):
         times: dict[tuple[str, str], list[float]] = {}
         cpu: dict[tuple[str, str], list[float]] = {}
         startup = {}
+        trim = {}
         identical = {}
-        with dask_client(workers=1) as c1, dask_client(workers=2) as c2:
-            clients = {"serial": None, "1 worker": c1, "2 workers": c2}
+        with dask_client(workers=1) as c1, dask_client(workers=2) as c2, \
+                _dask_default_client() as c0:
+            clients = {"serial": None, BASELINE: c0, "1 worker": c1, "2 workers": c2}
             for mode, c in clients.items():
                 if c is None:
                     continue
@@ -165,6 +198,7 @@ def main(argv=None):
                 evaluate_logs(ds, warm, cal, progress=False, client=c)
                 collect_statistics(ds, warm, cal, progress=False, client=c)
                 startup[mode] = time.perf_counter() - t0
+                trim[mode] = set(c.run(os.environ.get, "MALLOC_TRIM_THRESHOLD_").values())
             reference = {}
             for r in range(repeats):
                 for name, run in workloads.items():
@@ -194,7 +228,7 @@ def main(argv=None):
     rows = []
     for name in ("evaluate_logs", "collect_statistics"):
         base = float(np.median(times[(name, "serial")]))
-        for mode in ("serial", "1 worker", "2 workers"):
+        for mode in ("serial", BASELINE, "1 worker", "2 workers"):
             med = float(np.median(times[(name, mode)]))
             rows.append({"workload": name, "mode": mode, "frames": n_test,
                          "median_s": med, "frames_per_s": n_test / med,
@@ -202,20 +236,22 @@ def main(argv=None):
                          "cpu_s_per_frame": float(np.median(cpu[(name, mode)])) / n_test,
                          "identical": True if mode == "serial" else identical[(name, mode)]})
     overhead = {mode: float(np.median(times[("task overhead", mode)])) / n_test
-                for mode in ("serial", "1 worker", "2 workers")}
+                for mode in ("serial", BASELINE, "1 worker", "2 workers")}
     print(f"{n_test} test frames, {repeats} round(s), {os.cpu_count()} CPUs; load average "
           f"before {load_before[0]:.2f} / after {load_after[0]:.2f} (1 min)")
     print("control: a busy loop in 2 processes ran "
           + " / ".join(f"{x:.2f}" for x in scaling)
           + "x as fast as in 1 (before / after the rounds): the most 2 workers could gain")
-    print(f"{'workload':<20} {'mode':<10} {'median s':>9} {'frames/s':>9} {'speed-up':>9} "
+    print(f"{'workload':<20} {'mode':<22} {'median s':>9} {'frames/s':>9} {'speed-up':>9} "
           f"{'CPU s/frame':>12} identical")
     for r in rows:
-        print(f"{r['workload']:<20} {r['mode']:<10} {r['median_s']:9.2f} "
+        print(f"{r['workload']:<20} {r['mode']:<22} {r['median_s']:9.2f} "
               f"{r['frames_per_s']:9.2f} {r['speedup']:9.2f} {r['cpu_s_per_frame']:12.3f} "
               f"{r['identical']}")
     print("task overhead (a task that returns its index, 1 frame per task): "
           + ", ".join(f"{m} {1e3 * v:.2f} ms/task" for m, v in overhead.items()))
+    print("MALLOC_TRIM_THRESHOLD_ in the workers: "
+          + ", ".join(f"{m} {sorted(v, key=str)}" for m, v in trim.items()))
     print("cluster start + warm-up (once per run): "
           + ", ".join(f"{m} {v:.1f} s" for m, v in startup.items()))
     print("peak memory of one worker process: "

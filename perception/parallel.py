@@ -243,9 +243,33 @@ def dask_client(workers: int | None = None, scheduler: str | None = None, *,
     # 127.0.0.1 rather than 8787, so that several clusters on one machine do not collide. The
     # workers' statistical profiler (it feeds the dashboard) samples every thread each 10 ms
     # and cost about a fifth of a worker's CPU time on evaluate_logs (benchmarks/scale.py).
-    with dask.config.set({"distributed.worker.profile.enabled": False}), \
+    # Dask's nanny sets MALLOC_TRIM_THRESHOLD_ in its workers, so that they hand freed memory
+    # back to the system at once. Setting it also freezes glibc's mmap threshold at 128 kB:
+    # every frame-sized array is then mapped, page-faulted in and unmapped, which made a
+    # worker's task about 1.4x slower than the same frames in this process (collect_statistics,
+    # benchmarks/scale.py). The workers started here keep glibc's default, like this process.
+    # A nanny also writes the variable into *this* process's environment (a cluster started
+    # earlier leaves it there, and child processes inherit it), so it is lifted for the block.
+    with dask.config.set({"distributed.worker.profile.enabled": False,
+                          f"distributed.nanny.pre-spawn-environ.{_TRIM}": None}), \
+            _without_env(_TRIM), \
             LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
                          dashboard_address=None,
                          scheduler_kwargs={"dashboard_address": "127.0.0.1:0"}) as cluster, \
             Client(cluster) as client:
         yield client
+
+
+_TRIM = "MALLOC_TRIM_THRESHOLD_"
+
+
+@contextlib.contextmanager
+def _without_env(name: str):
+    """Remove the environment variable ``name`` for the block, then restore its value."""
+    saved = os.environ.pop(name, None)
+    try:
+        yield
+    finally:
+        os.environ.pop(name, None)
+        if saved is not None:
+            os.environ[name] = saved

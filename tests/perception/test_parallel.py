@@ -79,6 +79,16 @@ def test_local_cluster_equals_serial_for_any_chunk_size(store, client, chunk_siz
     assert got == reference(store, [6, 2, 5])
 
 
+def _malloc_trim_threshold():
+    return os.environ.get("MALLOC_TRIM_THRESHOLD_")
+
+
+def test_local_workers_keep_glibcs_default_allocator_settings(client):
+    # Dask's nanny would set MALLOC_TRIM_THRESHOLD_=65536 in every worker, which freezes glibc's
+    # mmap threshold and page-faults every frame-sized array (1.4x the CPU of a frame).
+    assert set(client.run(_malloc_trim_threshold).values()) == {None}
+
+
 def test_task_error_names_the_frame_serially_and_on_a_cluster(store, client):
     for kwargs in ({}, {"client": client, "chunk_size": 2}):
         with pytest.raises(FrameTaskError, match="frame 5: ArithmeticError: bad frame") as info:
