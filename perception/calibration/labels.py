@@ -23,7 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import norm
+from scipy.special import ndtr
 
 from perception.detection import Detection
 from perception.grid import BEVGrid
@@ -83,16 +83,17 @@ def axis_sds(detection: Detection) -> tuple[float, float]:
     return float(np.sqrt(max(u @ cov @ u, 1e-24))), float(np.sqrt(max(v @ cov @ v, 1e-24)))
 
 
-def _cell_owner(grid: BEVGrid, occupied: np.ndarray, centres: np.ndarray) -> np.ndarray:
-    """Index of the nearest ground-truth centre of each occupied cell, as an (H, W) int map."""
-    owner = np.full(occupied.shape, -1, dtype=np.int64)
-    rows, cols = np.nonzero(occupied)
-    if rows.size == 0 or len(centres) == 0:
-        return owner
+def _owners(grid: BEVGrid, cells: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """Index of the nearest ground-truth centre of each of the flat ``cells`` (occupied ones);
+    -1 everywhere when there are no centres."""
+    if len(centres) == 0:
+        return np.full(cells.size, -1, dtype=np.int64)
+    if cells.size == 0:
+        return np.empty(0, dtype=np.int64)
+    rows, cols = np.divmod(cells, grid.shape[1])
     xy = grid.to_metric(np.stack([rows, cols], axis=1).astype(float))
     d2 = ((xy[:, None, :] - centres[None, :, :]) ** 2).sum(axis=-1)
-    owner[rows, cols] = np.argmin(d2, axis=1)
-    return owner
+    return np.argmin(d2, axis=1)
 
 
 def label_timestep(grid: BEVGrid, t: int, detections, gt_occupancy: np.ndarray,
@@ -130,7 +131,12 @@ def label_timestep(grid: BEVGrid, t: int, detections, gt_occupancy: np.ndarray,
     if occupied.shape != grid.shape:
         raise ValueError(f"gt_occupancy must have shape {grid.shape}, got {occupied.shape}")
     centres = np.asarray(gt_centres, dtype=float).reshape(-1, 2)
-    owner = _cell_owner(grid, occupied, centres)
+    # Everything below works on the occupied cells (flat indices) and the cells of the masks,
+    # never on H×W (or M×H×W) arrays per detection or region: the owners of occupied cells,
+    # the occupied cells inside each mask, the regions' cells gathered at the few cells that
+    # matter.
+    occ = np.flatnonzero(occupied)
+    owner = _owners(grid, occ, centres)
 
     k = len(detections)
     present = np.zeros(k, dtype=bool)
@@ -141,7 +147,7 @@ def label_timestep(grid: BEVGrid, t: int, detections, gt_occupancy: np.ndarray,
         if d.mask is None or d.mask.shape != grid.shape:
             raise ValueError(f"detections[{i}] needs a mask of shape {grid.shape}")
         union |= d.mask
-        hit = np.unique(owner[d.mask & occupied])
+        hit = np.unique(owner[d.mask.ravel()[occ]])
         hit = hit[hit >= 0]
         if hit.size == 0:
             continue
@@ -151,7 +157,7 @@ def label_timestep(grid: BEVGrid, t: int, detections, gt_occupancy: np.ndarray,
         u, v = axis_frame(d.mean)
         sd_r, sd_t = axis_sds(d)
         z[i] = ((g - d.mean) @ u / sd_r, (g - d.mean) @ v / sd_t)
-    q = norm.cdf(z)
+    q = ndtr(z)
 
     if regions is None or len(regions) == 0:
         m = 0 if regions is None else len(regions)
@@ -161,9 +167,10 @@ def label_timestep(grid: BEVGrid, t: int, detections, gt_occupancy: np.ndarray,
                               np.zeros(m, dtype=bool), np.ones(m, dtype=bool))
     if region_cells is None:
         region_cells = cell_masks(grid, regions)
-    missed_cells = occupied & np.isin(owner, np.flatnonzero(~touched))
-    undetected = np.any(region_cells & missed_cells[None], axis=(1, 2))
-    free = ~np.any(region_cells & union[None], axis=(1, 2))
+    flat_cells = region_cells.reshape(len(region_cells), -1)
+    missed = occ[~touched[owner]] if len(centres) else occ[:0]
+    undetected = flat_cells[:, missed].any(axis=1)
+    free = ~flat_cells[:, np.flatnonzero(union)].any(axis=1)
     raw = np.atleast_1d(undetected_probability(grid, detections, regions, t, expected_size,
                                                clip=False))
     return TimestepLabels(np.array([d.presence for d in detections], dtype=float), present,
@@ -183,13 +190,16 @@ def touched_objects(grid: BEVGrid, detections, gt_occupancy: np.ndarray,
     ndarray of bool (n,)
     """
     occupied = np.asarray(gt_occupancy, dtype=bool)
+    if occupied.shape != grid.shape:
+        raise ValueError(f"gt_occupancy must have shape {grid.shape}, got {occupied.shape}")
     centres = np.asarray(gt_centres, dtype=float).reshape(-1, 2)
-    owner = _cell_owner(grid, occupied, centres)
+    occ = np.flatnonzero(occupied)
+    owner = _owners(grid, occ, centres)
     touched = np.zeros(len(centres), dtype=bool)
     for i, d in enumerate(detections):
         if d.mask is None or d.mask.shape != grid.shape:
             raise ValueError(f"detections[{i}] needs a mask of shape {grid.shape}")
-        hit = owner[d.mask & occupied]
+        hit = owner[d.mask.ravel()[occ]]
         touched[hit[hit >= 0]] = True
     return touched
 
