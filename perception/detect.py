@@ -75,7 +75,11 @@ def find_centres(heatmap, threshold: float = 0.1, merge_plateaus: bool = True) -
     if h.dtype.kind not in "fiu":
         raise TypeError(f"heatmap must hold real numbers, got dtype {h.dtype}")
     h = finite_array(h, "heatmap", ndim=2, dtype=None)
-    threshold = real_number(threshold, "threshold")
+    return _find_centres(h, real_number(threshold, "threshold"), merge_plateaus)
+
+
+def _find_centres(h: np.ndarray, threshold: float, merge_plateaus: bool = True) -> np.ndarray:
+    """:func:`find_centres` of a checked (H, W) array of finite reals."""
     height, width = h.shape
     cand = np.flatnonzero(h >= threshold)
     if cand.size == 0:
@@ -518,9 +522,48 @@ def detect_objects(grid: BEVGrid, t: int = 0, centres=None, *, centre_threshold:
         One per centre, with mean/cov in ego metres, raw presence and 99% mask. An all-zero grid
         gives an empty list.
     """
+    options = _detect_options(grid, centre_threshold, samples_per_unit, expected_size,
+                              mask_mass, support, tol, max_iter, reg_covar, object_class,
+                              box_blur)
+    t = grid.check_t(t)
+    heat = None if centres is None else _centre_frames(centres, grid)[t]
+    return _detect_checked(grid, t, heat, options)
+
+
+def detect_timesteps(grid: BEVGrid, centres=None, timesteps=None,
+                     **settings) -> list[list[Detection]]:
+    """:func:`detect_objects` at several timesteps of one grid, checking everything once.
+
+    Parameters
+    ----------
+    grid : BEVGrid
+    centres : array_like or torch.Tensor of shape (T, H, W) (or (H, W) for one timestep),
+        optional
+        Centre heatmap of every timestep of ``grid``; it is validated once, not per timestep.
+    timesteps : sequence of int, optional
+        Timesteps to detect in (default: all, in order).
+    **settings
+        The keyword settings of :func:`detect_objects`.
+
+    Returns
+    -------
+    list of list of Detection
+        ``[detect_objects(grid, t, centres, **settings) for t in timesteps]``.
+    """
+    options = _detect_options(grid, **settings)
+    ts = range(grid.n_timesteps) if timesteps is None else [grid.check_t(t) for t in timesteps]
+    heat = None if centres is None else _centre_frames(centres, grid)
+    return [_detect_checked(grid, t, None if heat is None else heat[t], options) for t in ts]
+
+
+def _detect_options(grid, centre_threshold: float = 0.1, samples_per_unit: float = 100,
+                    expected_size: float = 5.0, mask_mass: float = 0.99,
+                    support: str = "connected", tol: float = 1e-3, max_iter: int = 100,
+                    reg_covar: float = 1e-6, object_class="pedestrian",
+                    box_blur: float = 0.0) -> dict:
+    """The checked settings of :func:`detect_objects` (each bad one named)."""
     if not isinstance(grid, BEVGrid):
         raise ValueError(f"grid must be a BEVGrid, got {type(grid).__name__}")
-    t = grid.check_t(t)
     centre_threshold = positive(centre_threshold, "centre_threshold")
     samples_per_unit = positive(samples_per_unit, "samples_per_unit")
     expected_size = positive(expected_size, "expected_size")
@@ -530,44 +573,56 @@ def detect_objects(grid: BEVGrid, t: int = 0, centres=None, *, centre_threshold:
     if support not in SUPPORTS:
         raise ValueError(f"support must be one of {SUPPORTS}, got {support!r}")
     tol, max_iter, reg_covar = _em_settings(tol, max_iter, reg_covar)
-    cls = as_object_class(object_class)
-    box_blur = positive(box_blur, "box_blur", allow_zero=True)
-    probs = grid.probs[t]
-    if centres is not None:
-        heat = _centre_frame(centres, grid, t)
-    elif cls.centre_smoothing > 0:
-        heat = ndimage.gaussian_filter(np.asarray(probs, dtype=np.float64),
-                                       cls.centre_smoothing / grid.resolution, mode="constant")
-    else:
-        heat = probs
+    return {"centre_threshold": centre_threshold, "samples_per_unit": samples_per_unit,
+            "expected_size": expected_size, "mask_mass": mask_mass, "support": support,
+            "tol": tol, "max_iter": max_iter, "reg_covar": reg_covar,
+            "cls": as_object_class(object_class),
+            "box_blur": positive(box_blur, "box_blur", allow_zero=True)}
 
-    peaks = find_centres(heat, centre_threshold)
+
+def _detect_checked(grid: BEVGrid, t: int, heat, options: dict) -> list[Detection]:
+    """:func:`detect_objects` on checked settings and a checked (H, W) heatmap (or None)."""
+    cls = options["cls"]
+    probs = grid.probs[t]
+    if heat is None:
+        if cls.centre_smoothing > 0:
+            heat = ndimage.gaussian_filter(np.asarray(probs, dtype=np.float64),
+                                           cls.centre_smoothing / grid.resolution,
+                                           mode="constant")
+        else:
+            heat = probs
+
+    # The heatmap is checked: the frame's centres once per frame, the grid's probabilities
+    # when the grid was made.
+    peaks = _find_centres(np.asarray(heat), options["centre_threshold"])
     if len(peaks) == 0:
         return []
-    cells, counts = stratified_samples(probs, samples_per_unit)
-    if counts.size and support == "connected":
+    cells, counts = stratified_samples(probs, options["samples_per_unit"])
+    if counts.size and options["support"] == "connected":
         keep = connected_to_centres(cells, grid.shape, peaks)
         cells, counts = cells[keep], counts[keep]
     if counts.size == 0:
         return []
-    fit = fit_weighted_gmm(cells, counts, peaks, reg_covar=reg_covar, tol=tol,
-                           max_iter=max_iter)
-    threshold = mahalanobis_threshold(mask_mass)
+    fit = fit_weighted_gmm(cells, counts, peaks, reg_covar=options["reg_covar"],
+                           tol=options["tol"], max_iter=options["max_iter"])
+    threshold = mahalanobis_threshold(options["mask_mass"])
     means_m = grid.to_metric(fit.means)
     covs_m = grid.cov_to_metric(fit.covariances)
+    expected_size = options["expected_size"]
     detections = []
     for k in range(len(peaks)):
         mask = gaussian_cell_mask(grid.shape, fit.means[k], fit.covariances[k], threshold)
         mass = float(probs[mask].sum(dtype=np.float64))
         extent = None
         if cls.footprint == "box":
-            extent = box_from_blob(covs_m[k], mass, grid.resolution, box_blur)
+            extent = box_from_blob(covs_m[k], mass, grid.resolution, options["box_blur"])
         detections.append(Detection._from_fit(means_m[k], covs_m[k], mass / expected_size, mask,
                                               t, extent, cls.name))
     return detections
 
 
-def _centre_frame(centres, grid: BEVGrid, t: int) -> np.ndarray:
+def _centre_frames(centres, grid: BEVGrid) -> np.ndarray:
+    """The centre heatmap of every timestep of ``grid``, checked: (T, H, W) finite reals."""
     if isinstance(centres, BEVGrid):
         centres = centres.probs
     heat = finite_array(as_numpy(centres, "centres"), "centres", ndim=(2, 3))
@@ -578,4 +633,4 @@ def _centre_frame(centres, grid: BEVGrid, t: int) -> np.ndarray:
             f"centres must match probs in shape ({grid.probs.shape}, or H×W for one frame), "
             f"got {heat.shape}"
         )
-    return heat[t]
+    return heat

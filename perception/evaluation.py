@@ -40,7 +40,7 @@ from perception.calibration.bundle import (
     region_tiles,
 )
 from perception.calibration.labels import label_timestep
-from perception.detect import detect_objects
+from perception.detect import detect_timesteps
 from perception.grid import BEVGrid
 from perception.metrics import (
     BinaryHistogram,
@@ -157,7 +157,7 @@ def _check_calibrator(calibrator) -> PerceptionCalibrator:
 
 def _detect(grid: BEVGrid, heat, settings) -> list:
     """The detections :func:`perception.perceive` makes at every timestep of ``grid``."""
-    return [detect_objects(grid, j, heat, **settings) for j in range(grid.n_timesteps)]
+    return detect_timesteps(grid, heat, **settings)
 
 
 @dataclass(frozen=True)

@@ -24,7 +24,7 @@ import numpy as np
 
 from perception.classes import PEDESTRIAN, ObjectClass
 from perception.classes import object_class as as_object_class
-from perception.detect import detect_objects
+from perception.detect import detect_timesteps
 from perception.detection import PEDESTRIAN_RADIUS, Detection, Extent
 from perception.grid import BEVGrid
 from perception.occupancy import (
@@ -510,12 +510,10 @@ def perceive(grid, centres=None, *, object_class: ObjectClass | str = PEDESTRIAN
         expected_size = cls.expected_size
     if not isinstance(grid, BEVGrid):
         grid = BEVGrid(grid)
-    per_t = [
-        detect_objects(grid, t, centres, centre_threshold=centre_threshold,
-                       samples_per_unit=samples_per_unit, expected_size=expected_size,
-                       mask_mass=mask_mass, support=support, object_class=cls, **em_settings)
-        for t in range(grid.n_timesteps)
-    ]
+    per_t = detect_timesteps(grid, centres, centre_threshold=centre_threshold,
+                             samples_per_unit=samples_per_unit, expected_size=expected_size,
+                             mask_mass=mask_mass, support=support, object_class=cls,
+                             **em_settings)
     undetected = GridUndetected(grid, per_t, expected_size)
     return Perception(per_t, undetected, dt=dt, footprint_radius=footprint_radius, grid=grid,
                       object_class=cls)

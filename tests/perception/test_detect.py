@@ -5,7 +5,7 @@ import pytest
 from sklearn.mixture import GaussianMixture
 
 from perception import BEVGrid, detect_objects, find_centres, fit_weighted_gmm
-from perception.detect import mahalanobis_threshold, stratified_samples
+from perception.detect import detect_timesteps, mahalanobis_threshold, stratified_samples
 from perception.scenes.render import render_gaussian_blobs
 
 
@@ -347,3 +347,44 @@ def test_find_centres_checks_its_heatmap():
     h = np.zeros((5, 5), dtype=np.float32)
     h[2, 2] = 0.5
     np.testing.assert_array_equal(find_centres(h), [[2.0, 2.0]])
+
+
+def _same_detections(a, b):
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x.mean, y.mean)
+        np.testing.assert_array_equal(x.cov, y.cov)
+        np.testing.assert_array_equal(x.mask, y.mask)
+        assert (x.presence, x.t, x.object_class) == (y.presence, y.t, y.object_class)
+
+
+@pytest.mark.parametrize("with_centres", [False, True])
+def test_detect_timesteps_equals_detect_objects_per_timestep(with_centres):
+    frames = [blob_grid([[10.0, 0.0], [-6.0, 8.0]], [[0.6, 0.5], [0.8, 0.7]], [5.0, 4.0],
+                        seed=s, specks=20)[0] for s in range(3)]
+    grid = BEVGrid(np.stack(frames))
+    heat = None
+    if with_centres:
+        heat = np.zeros_like(grid.probs)
+        for t in range(3):
+            heat[t][tuple(np.round(grid.to_cell([10.0, 0.0])).astype(int))] = 0.9
+    settings = {"centre_threshold": 0.05, "samples_per_unit": 50}
+    got = detect_timesteps(grid, heat, **settings)
+    assert len(got) == 3 and sum(map(len, got)) >= 3
+    for t in range(3):
+        _same_detections(got[t], detect_objects(grid, t, heat, **settings))
+    _same_detections(detect_timesteps(grid, heat, [2], **settings)[0], got[2])
+
+
+def test_detect_timesteps_checks_its_arguments_by_name():
+    grid = BEVGrid(np.zeros((2, 50, 50)))
+    with pytest.raises(ValueError, match="centres must match probs"):
+        detect_timesteps(grid, np.zeros((3, 50, 50)))
+    with pytest.raises(ValueError, match="centres"):
+        detect_timesteps(grid, np.full((2, 50, 50), np.nan))
+    with pytest.raises(ValueError, match="t must be in"):
+        detect_timesteps(grid, None, [2])
+    with pytest.raises(ValueError, match="mask_mass"):
+        detect_timesteps(grid, mask_mass=0.0)
+    with pytest.raises(TypeError, match="unexpected keyword"):
+        detect_timesteps(grid, sample_per_unit=3)
