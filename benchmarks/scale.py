@@ -94,6 +94,11 @@ def machine_scaling(n: int = 10_000_000) -> float:
     return 2 * one / two
 
 
+def _trim_threshold():
+    """MALLOC_TRIM_THRESHOLD_ in this (worker) process's environment, or None."""
+    return os.environ.get("MALLOC_TRIM_THRESHOLD_")
+
+
 def _cpu_seconds():
     """CPU time of this process (user + system), seconds."""
     t = os.times()
@@ -198,7 +203,7 @@ def main(argv=None):
                 evaluate_logs(ds, warm, cal, progress=False, client=c)
                 collect_statistics(ds, warm, cal, progress=False, client=c)
                 startup[mode] = time.perf_counter() - t0
-                trim[mode] = set(c.run(os.environ.get, "MALLOC_TRIM_THRESHOLD_").values())
+                trim[mode] = set(c.run(_trim_threshold).values())
             reference = {}
             for r in range(repeats):
                 for name, run in workloads.items():
