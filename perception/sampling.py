@@ -12,6 +12,8 @@ Detections without a track id are sampled independently per timestep.
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -106,19 +108,63 @@ class PoissonUndetected:
         Footprint radius of an undetected object, metres.
     """
 
+    #: Regions whose support areas one instance keeps (least recently used dropped first).
+    CACHE_SIZE = 4096
+
     def __init__(self, support, intensity: float, radius: float = PEDESTRIAN_RADIUS):
         self.support = as_region(support, "support")
         self.intensity = positive(intensity, "intensity", allow_zero=True)
         self.radius = positive(radius, "radius", allow_zero=True)
+        self._areas: OrderedDict = OrderedDict()
+        self._areas_of = (self.support, self.radius)
+        self._lock = threading.Lock()
+
+    def __getstate__(self):  # the cache and its lock stay behind
+        return {"support": self.support, "intensity": self.intensity, "radius": self.radius}
+
+    def __setstate__(self, state):
+        self.__init__(state["support"], state["intensity"], state["radius"])
 
     def many(self, regions: RegionSet, t: int = 0) -> np.ndarray:
         """p_uo for each region of a RegionSet."""
-        # A fine inscribed buffer: its area is within 1e-4 (relative) of the exact Minkowski
-        # sum, far below what sampling can resolve, and much cheaper than RegionSet.dilated.
-        grown = shapely.buffer(np.array(regions.geometries, dtype=object), self.radius,
-                               quad_segs=32)
-        areas = shapely.area(shapely.intersection(grown, self.support))
-        return -np.expm1(-self.intensity * np.asarray(areas, dtype=float))
+        return -np.expm1(-self.intensity * self.areas(regions))
+
+    def areas(self, regions: RegionSet) -> np.ndarray:
+        """Area of each region grown by ``radius`` within the support, square metres.
+
+        Buffering and intersecting are most of a query's cost, and planners ask about the same
+        corridor polygons again and again (rebuilt with the same coordinates), so the area is
+        kept per geometry (shapely geometries hash and compare by value) in a bounded LRU.
+        """
+        geoms = regions.geometries
+        out = np.empty(len(geoms))
+        with self._lock:
+            if self._areas_of[0] is not self.support or self._areas_of[1] != self.radius:
+                self._areas.clear()  # support or radius reassigned: start afresh
+                self._areas_of = (self.support, self.radius)
+            missing = []
+            for i, g in enumerate(geoms):
+                area = self._areas.get(g)
+                if area is None:
+                    missing.append(i)
+                else:
+                    self._areas.move_to_end(g)
+                    out[i] = area
+        if missing:
+            # A fine inscribed buffer: its area is within 1e-4 (relative) of the exact
+            # Minkowski sum, far below what sampling can resolve, and much cheaper than
+            # RegionSet.dilated.
+            grown = shapely.buffer(np.array([geoms[i] for i in missing], dtype=object),
+                                   self.radius, quad_segs=32)
+            found = np.asarray(shapely.area(shapely.intersection(grown, self.support)),
+                               dtype=float)
+            out[missing] = found
+            with self._lock:
+                for i, area in zip(missing, found.tolist()):
+                    self._areas[geoms[i]] = area
+                while len(self._areas) > self.CACHE_SIZE:
+                    self._areas.popitem(last=False)
+        return out
 
     def __call__(self, region, t: int = 0) -> float:
         return float(self.many(RegionSet(region), t)[0])

@@ -56,3 +56,40 @@ def test_bad_arguments():
             sample_detected(bad, 10, np.random.default_rng(0))
     with pytest.raises(ValueError, match="intensity"):
         PoissonUndetected(box(0, 0, 1, 1), intensity=-1)
+
+
+def test_poisson_areas_are_the_closed_form_and_cached_by_value():
+    import pickle
+
+    from perception.regions import RegionSet
+
+    r, lam = 0.5, 1e-3
+    und = PoissonUndetected(box(-50, -50, 50, 50), lam, radius=r)
+    # Rectangles inside the support: grown by r, the area is wh + 2r(w + h) + pi r^2 (the
+    # 32-segment inscribed buffer is within 1e-4 relative of it).
+    sizes = [(4.0, 2.0), (10.0, 3.0), (1.0, 1.0)]
+    regions = RegionSet([box(0, 0, w, h) for w, h in sizes])
+    exact = np.array([w * h + 2 * r * (w + h) + np.pi * r * r for w, h in sizes])
+    np.testing.assert_allclose(und.areas(regions), exact, rtol=1e-4)
+    np.testing.assert_allclose(und.many(regions), 1 - np.exp(-lam * und.areas(regions)),
+                               rtol=1e-12)
+    # Fresh polygons with the same coordinates hit the cache and give the same numbers; a
+    # region half outside the support is cut by it.
+    first = und.many(regions)
+    again = und.many(RegionSet([box(0, 0, w, h) for w, h in sizes]))
+    np.testing.assert_array_equal(first, again)
+    assert len(und._areas) == 3
+    edge = und.areas(RegionSet([box(48, 0, 52, 2)]))[0]
+    # x in [47.5, 50], y in [-0.5, 2.5], less the two rounded corners at x = 47.5.
+    np.testing.assert_allclose(edge, 2.5 * (2 + 2 * r) - 2 * (1 - np.pi / 4) * r * r,
+                               rtol=1e-4)
+    # Reassigning the radius starts afresh (no stale areas).
+    und.radius = 0.0
+    np.testing.assert_allclose(und.areas(regions), [w * h for w, h in sizes], rtol=1e-12)
+    # Bounded, and picklable without its cache.
+    und.CACHE_SIZE = 2
+    und.areas(RegionSet([box(0, 0, 2, 2), box(0, 0, 3, 3)]))
+    assert list(und._areas) == [box(0, 0, 2, 2), box(0, 0, 3, 3)]
+    copy = pickle.loads(pickle.dumps(und))
+    assert (copy.intensity, copy.radius, len(copy._areas)) == (lam, 0.0, 0)
+    np.testing.assert_array_equal(copy.areas(regions), und.areas(regions))
