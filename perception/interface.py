@@ -67,7 +67,10 @@ class GridUndetected:
                 f"({grid.n_timesteps}), got {len(self.detections_per_timestep)}")
         self.expected_size = positive(expected_size, "expected_size")
         self.transform = transform
-        self._prefix: dict[int, np.ndarray] = {}
+        self._prefix: dict[int, np.ndarray] = _shared_prefix(self)
+
+    def _masks(self) -> list[list[int]]:
+        return [[id(d.mask) for d in dets] for dets in self.detections_per_timestep]
 
     def _prefix_sums(self, t) -> np.ndarray:
         t = self.grid.check_t(t)
@@ -95,6 +98,25 @@ class GridUndetected:
     def __call__(self, region, t: int = 0) -> float:
         regions, _ = as_region_set(region)
         return float(self.many(regions, t)[0])
+
+
+# The latest GridUndetected, weakly: a calibrated copy of a perception (same grid, same
+# detection masks, other presences) has the same undetected mass, so it shares its prefix sums
+# instead of computing them again (the uncal and obj-cal perceptions of a frame).
+_LATEST: list = [None]
+
+
+def _shared_prefix(new: GridUndetected) -> dict:
+    """The prefix-sum cache of the latest GridUndetected when ``new`` has its mass, else {}."""
+    ref = _LATEST[0]
+    old = None if ref is None else ref()
+    _LATEST[0] = weakref.ref(new)
+    if (old is not None and old.grid is new.grid and old.expected_size == new.expected_size
+            and old._masks() == new._masks()):
+        # Same mask objects (ids compared while both are alive): the same cells are zeroed.
+        _LATEST[0] = ref
+        return old._prefix
+    return {}
 
 
 @dataclass(frozen=True)

@@ -179,12 +179,16 @@ def undetected_mass(grid: BEVGrid, detections: Sequence[Detection], t: int = 0) 
     """Probabilities of timestep ``t`` with every detection mask of that timestep zeroed."""
     t = grid.check_t(t)
     free = np.array(grid.probs[t], dtype=np.float64)
+    union = None
     for i, d in enumerate(check_detections(detections)):
         if d.t != t:
             continue
         if d.mask is None or d.mask.shape != grid.shape:
             raise ValueError(f"detections[{i}] needs a mask of shape {grid.shape}")
-        free[d.mask] = 0.0
+        # One boolean assignment for the union, not one per mask (each scans the grid).
+        union = d.mask.copy() if union is None else np.logical_or(union, d.mask, out=union)
+    if union is not None:
+        free[union] = 0.0
     return free
 
 

@@ -194,3 +194,35 @@ def test_loop_over_fresh_polygons_across_perceptions_equals_the_batched_path(fra
         np.testing.assert_allclose(loop, second.occupancy(RegionSet(polys), t), atol=1e-12)
     other = box(1, 1, 4, 9)
     assert second.occupancy(other) == pytest.approx(second.occupancy([other])[0], abs=1e-12)
+
+
+def test_a_calibrated_copy_shares_prefix_sums_only_with_the_same_masks():
+    from perception.interface import GridUndetected
+    from perception.regions import RegionSet, cell_masks
+
+    probs = render_gaussian_blobs(np.array([[10.0, 0.0], [-5.0, 8.0]]),
+                                  np.array([np.eye(2) * 0.3, np.eye(2) * 0.2]), [5.0, 3.0])
+    grid = BEVGrid(probs)
+    per = perceive(grid)
+    dets = [per.objects(0)]
+    assert len(dets[0]) == 2
+    regions = RegionSet([box(-5, -5, 5, 5), box(0, -20, 15, 0), box(-40, -40, 40, 40)])
+    a = GridUndetected(grid, dets, 5.0)
+    b = GridUndetected(grid, [list(dets[0])], 5.0)  # same mask objects, as obj-cal has
+    assert b._prefix is a._prefix
+    # The independent value: the masked probabilities summed over each region's cells.
+    free = np.array(probs, dtype=float)
+    for d in dets[0]:
+        free[d.mask] = 0.0
+    expected = (cell_masks(grid, regions) * free).sum(axis=(1, 2)) / 5.0
+    np.testing.assert_allclose(b.raw(regions), expected, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(a.raw(regions), b.raw(regions))
+    # Other masks (one detection fewer) or another S_exp: no sharing, their own numbers.
+    c = GridUndetected(grid, [dets[0][:1]], 5.0)
+    d = GridUndetected(grid, dets, 2.5)
+    assert c._prefix is not a._prefix and d._prefix is not a._prefix
+    free = np.array(probs, dtype=float)
+    free[dets[0][0].mask] = 0.0
+    np.testing.assert_allclose(c.raw(regions), (cell_masks(grid, regions) * free).sum(
+        axis=(1, 2)) / 5.0, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(d.raw(regions), 2 * a.raw(regions), rtol=1e-12)
