@@ -41,7 +41,7 @@ def as_region_set(region, name: str = "region") -> tuple[RegionSet, bool]:
     if len(region) == 0:
         raise ValueError(f"{name} must be a non-empty sequence of polygons")
     # Cache hits first (no argument names to format); anything else is validated, named.
-    found = [prepared.cached(r) if isinstance(r, BaseGeometry) else None for r in region]
+    found = prepared.cached_many(region)
     return RegionSet.from_prepared(
         [f if f is not None else prepare_region(r, f"{name}[{i}]")
          for i, (r, f) in enumerate(zip(region, found))]), False

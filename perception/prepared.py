@@ -113,18 +113,29 @@ class PreparedRegion:
         return found
 
 
-# Keyed on hash(geometry) -> [(geometry, prepared), ...]: the geometry's hash (a pass over its
-# coordinates) is computed once per lookup, and recency bookkeeping works on the int.
+# Keyed on a hash of the geometry's coordinates -> [(geometry, prepared), ...]; equality of the
+# geometries decides within a bucket. The coordinates of a whole list come out of shapely in one
+# call, which costs less than hashing each geometry (shapely's hash writes its WKB); recency
+# bookkeeping works on the int.
 _CACHE: OrderedDict[int, list[tuple[BaseGeometry, PreparedRegion]]] = OrderedDict()
 _CACHE_LOCK = threading.Lock()
 
 
-def cached(geometry: BaseGeometry) -> PreparedRegion | None:
-    """The cached preparation of ``geometry`` (equal by value), or None."""
-    try:
-        key = hash(geometry)
-    except TypeError:  # an unhashable geometry (never the case for shapely >= 2)
-        return None
+def _key(geometry: BaseGeometry) -> int:
+    return hash(shapely.get_coordinates(geometry).tobytes())
+
+
+def _keys(geometries) -> list[int]:
+    """``[_key(g) for g in geometries]`` with one coordinate extraction for all of them."""
+    xy, owner = shapely.get_coordinates(np.asarray(geometries, dtype=object),
+                                        return_index=True)
+    ends = np.cumsum(np.bincount(owner, minlength=len(geometries))) * xy.itemsize * 2
+    raw = xy.tobytes()
+    starts = np.concatenate([[0], ends[:-1]])
+    return [hash(raw[a:b]) for a, b in zip(starts.tolist(), ends.tolist())]
+
+
+def _lookup(key: int, geometry: BaseGeometry) -> PreparedRegion | None:
     with _CACHE_LOCK:
         bucket = _CACHE.get(key)
         if bucket is None:
@@ -136,10 +147,31 @@ def cached(geometry: BaseGeometry) -> PreparedRegion | None:
     return None
 
 
+def cached(geometry: BaseGeometry) -> PreparedRegion | None:
+    """The cached preparation of ``geometry`` (equal by value), or None."""
+    try:
+        key = _key(geometry)
+    except TypeError:  # not a geometry
+        return None
+    return _lookup(key, geometry)
+
+
+def cached_many(geometries) -> list[PreparedRegion | None]:
+    """:func:`cached` of each item of a sequence (None for items that are no geometry)."""
+    items = list(geometries)
+    shapes = [i for i, g in enumerate(items) if isinstance(g, BaseGeometry)]
+    out: list[PreparedRegion | None] = [None] * len(items)
+    if shapes:
+        keys = _keys([items[i] for i in shapes])
+        for i, key in zip(shapes, keys):
+            out[i] = _lookup(key, items[i])
+    return out
+
+
 def remember(geometry: BaseGeometry, prepared: PreparedRegion) -> PreparedRegion:
     """Store ``prepared`` as the preparation of ``geometry``, evicting the oldest if full."""
     try:
-        key = hash(geometry)
+        key = _key(geometry)
     except TypeError:
         return prepared
     with _CACHE_LOCK:

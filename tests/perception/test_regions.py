@@ -331,3 +331,27 @@ def test_preparation_cache_is_keyed_on_coordinates_and_bounded(monkeypatch):
     got = cell_sums(GRID, GRID.probs[0], RegionSet([box(0, 0, 1, 1), box(5, 0, 6, 1)]))
     inside = [shapely.contains_xy(box(x, 0, x + 1, 1), XX, YY) for x in (0, 5)]
     np.testing.assert_allclose(got, [GRID.probs[0][m].sum() for m in inside], rtol=1e-12)
+
+
+def test_a_list_of_fresh_polygons_finds_each_ones_preparation():
+    from perception import prepared
+    from perception.occupancy import as_region_set
+    from perception.regions import prepare_region
+
+    ring = MultiPolygon([box(0, 0, 1, 1), box(2, 0, 3, 1)])
+    holed = Polygon([(0, 0), (6, 0), (6, 6), (0, 6)], [[(2, 2), (4, 2), (4, 4), (2, 4)]])
+    # Same coordinates, other structure (invalid as a region, but a key all the same).
+    xy = shapely.get_coordinates(holed)
+    flat = MultiPolygon([Polygon(xy[:5]), Polygon(xy[5:])])
+    assert prepared._key(flat) == prepared._key(holed)
+    geoms = [box(0.5, 0.5, 3.5, 2.5), ring, holed, flat, shapely.Polygon()]
+    # The batched keys are the one-by-one keys (an empty geometry has no coordinates).
+    assert prepared._keys(geoms) == [prepared._key(g) for g in geoms]
+    known = [prepare_region(g) for g in geoms[:3]]
+    fresh = [shapely.from_wkb(shapely.to_wkb(g)) for g in geoms[:4]]
+    found = prepared.cached_many([*fresh, "not a geometry", np.zeros((3, 2))])
+    # The colliding key finds the holed polygon's bucket, but equality keeps them apart.
+    assert found[:3] == known and found[3:] == [None, None, None]
+    fresh = fresh[:3]
+    regions, single = as_region_set(fresh)
+    assert not single and regions.prepared == tuple(known)
