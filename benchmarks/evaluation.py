@@ -345,7 +345,7 @@ def main(argv=None):
     # -- perception.evaluation: blocks of frames, old and new interleaved.
     old_ms, new_ms, floor_ms = [], [], []
     worst = (0.0, "")
-    settings = cal._detect_settings()
+    settings = cal.detect_settings()
     settings.pop("footprint_radius")
     for start in range(0, len(frames) - block + 1, block):
         part = frames[start:start + block]

@@ -30,6 +30,7 @@ Usage::
     python benchmarks/perception.py            # full run (about two minutes)
     python benchmarks/perception.py --quick    # a smoke run
     python benchmarks/perception.py --vehicles # the two-class table only
+    python benchmarks/perception.py --user-calls  # the second table only
 """
 
 from __future__ import annotations
@@ -291,6 +292,8 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="few frames, for a smoke run")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--vehicles", action="store_true", help="only the two-class table")
+    ap.add_argument("--user-calls", action="store_true",
+                    help="only the table of the calls users make")
     args = ap.parse_args(argv)
     n_frames = 4 if args.quick else 30
     rng = np.random.default_rng(args.seed)
@@ -302,6 +305,11 @@ def main(argv=None):
         vehicle_rows(rng, max(n_frames // 3, 2), corridors, regions)
         return
     ref = Reference((200, 200), corridors)
+    if args.user_calls:
+        frames = [make_frame(rng, n_obj, layout) for layout in ("spread", "ahead")
+                  for n_obj in (1, 5, 10, 15) for _ in range(max(n_frames // 6, 1))]
+        user_paths(frames, corridors, regions, ref)
+        return
 
     def ours(probs):
         return perception.perceive(probs).query(regions).occupancy
