@@ -26,6 +26,7 @@ and chunk size. Without a client nothing of Dask is imported.
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -183,6 +184,10 @@ _CELLS: dict = {}
 
 
 def _region_cells(job: _TestJob) -> np.ndarray:
+    # The same job object asks once per frame: skip writing 51 regions' WKB for the key.
+    last = _CELLS.get("job")
+    if last is not None and last[0]() is job:
+        return last[1]
     key = (job.cells_key, tuple(g.wkb for g in job.regions.geometries))
     cells = _CELLS.get(key)
     if cells is None:
@@ -190,6 +195,7 @@ def _region_cells(job: _TestJob) -> np.ndarray:
         grid = BEVGrid(np.zeros((1, *shape), dtype=np.float32), resolution, origin)
         _CELLS.clear()
         cells = _CELLS[key] = cell_masks(grid, job.regions)
+    _CELLS["job"] = (weakref.ref(job), cells)
     return cells
 
 
