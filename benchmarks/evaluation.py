@@ -11,6 +11,10 @@ old and new interleaved block by block so that load from other processes hits bo
   one sample;
 * the pixel panels of the evaluation's figures: the reliability bins of both methods and both
   binnings, per evaluated timestep, from the same histogram;
+* the labelling step (``label_timestep``, against its previous dense implementation, copied
+  below) and the detection of the evaluated timesteps (one ``detect_objects`` call per
+  timestep against one ``detect_timesteps`` call per grid), which the baselines above share
+  with this implementation;
 * ``evaluate_logs``: select planner, default budgets, the three methods and the cost maps; one
   frame per call, each call one sample.
 
@@ -63,6 +67,7 @@ from perception.calibration import PerceptionCalibrator, region_tiles  # noqa: E
 from perception.calibration.bundle import AXES, METHODS, default_region  # noqa: E402
 from perception.calibration.labels import label_timestep  # noqa: E402
 from perception.calibration.pixel import PixelCounts  # noqa: E402
+from perception.detect import detect_timesteps  # noqa: E402
 from perception.evaluation import LOCATION_VARIANTS, collect_statistics, summarise  # noqa: E402
 from perception.grid import BEVGrid  # noqa: E402
 from perception.metrics import (  # noqa: E402
@@ -270,6 +275,100 @@ def baseline_evaluate_logs(frames, calibrator, budgets=(0.001, 0.01, 0.05, 0.1, 
 
 
 # ------------------------------------------------------------------------------------------------
+# Baseline of the labelling step: label_timestep as it was (owners on the whole grid, np.isin
+# over it, the M×H×W region masks intersected whole). Timed against the library's, which the
+# baselines above call too (so their ratios leave this step's gain out).
+def baseline_label_timestep(grid, t, detections, occupied, centres, regions, expected_size,
+                            region_cells):
+    from scipy.stats import norm as normal
+
+    from perception.calibration.labels import axis_frame, axis_sds
+    from perception.occupancy import undetected_probability
+
+    centres = np.asarray(centres, dtype=float).reshape(-1, 2)
+    owner = np.full(occupied.shape, -1, dtype=np.int64)
+    rows, cols = np.nonzero(occupied)
+    if rows.size and len(centres):
+        xy = grid.to_metric(np.stack([rows, cols], axis=1).astype(float))
+        owner[rows, cols] = np.argmin(((xy[:, None] - centres[None]) ** 2).sum(-1), axis=1)
+    k = len(detections)
+    present, z = np.zeros(k, dtype=bool), np.full((k, 2), np.nan)
+    touched = np.zeros(len(centres), dtype=bool)
+    union = np.zeros(grid.shape, dtype=bool)
+    for i, d in enumerate(detections):
+        union |= d.mask
+        hit = np.unique(owner[d.mask & occupied])
+        hit = hit[hit >= 0]
+        if hit.size == 0:
+            continue
+        present[i] = touched[hit] = True
+        g = centres[hit[np.argmin(((centres[hit] - d.mean) ** 2).sum(axis=1))]]
+        u, v = axis_frame(d.mean)
+        sd_r, sd_t = axis_sds(d)
+        z[i] = ((g - d.mean) @ u / sd_r, (g - d.mean) @ v / sd_t)
+    q = normal.cdf(z)
+    missed = occupied & np.isin(owner, np.flatnonzero(~touched))
+    undetected = np.any(region_cells & missed[None], axis=(1, 2))
+    free = ~np.any(region_cells & union[None], axis=(1, 2))
+    raw = undetected_probability(grid, detections, regions, t, expected_size, clip=False)
+    return present, q, z, undetected, free, raw
+
+
+def component_rows(frames, cal, clock, repeats=5):
+    """Labelling and detection of the evaluated timesteps: previous code against this, in
+    turns, one sample per round (the whole set of frames); identical outputs asserted."""
+    grid0 = frames[0].grid()
+    regions = RegionSet([default_region()] + region_tiles(grid0.extent))
+    cells = cell_masks(grid0, regions)
+    settings = cal.detect_settings()
+    settings.pop("footprint_radius")
+    cases = []
+    for f in frames:
+        grid = BEVGrid(f.probs[[0, -1]], f.resolution, f.origin)
+        heat = None if f.centres is None else f.centres[[0, -1]]
+        dets = detect_timesteps(grid, heat, **settings)
+        for j, t in enumerate((0, f.n_timesteps - 1)):
+            cases.append((grid, j, dets[j], f.gt_occupancy[t], f.gt_objects[t]))
+    times = {name: [] for name in ("label old", "label new", "detect old", "detect new")}
+    for _ in range(repeats):
+        t0 = clock()
+        old = [baseline_label_timestep(g, j, d, o, c, regions, cal.expected_size, cells)
+               for g, j, d, o, c in cases]
+        t1 = clock()
+        new = [label_timestep(g, j, d, o, c, regions, cal.expected_size, cells)
+               for g, j, d, o, c in cases]
+        t2 = clock()
+        times["label old"].append((t1 - t0) / len(cases) * 1e3)
+        times["label new"].append((t2 - t1) / len(cases) * 1e3)
+        for f in frames:
+            grid = BEVGrid(f.probs[[0, -1]], f.resolution, f.origin)
+            heat = None if f.centres is None else f.centres[[0, -1]]
+            t0 = clock()
+            per_t = [perception.detect_objects(grid, j, heat, **settings) for j in range(2)]
+            t1 = clock()
+            both = detect_timesteps(grid, heat, **settings)
+            t2 = clock()
+            times["detect old"].append((t1 - t0) * 1e3)
+            times["detect new"].append((t2 - t1) * 1e3)
+            assert [len(a) for a in per_t] == [len(b) for b in both]
+    for a, b in zip(old, new):
+        np.testing.assert_array_equal(a[0], b.present)
+        np.testing.assert_array_equal(a[1], np.stack([b.q_distance, b.q_direction], 1))
+        np.testing.assert_array_equal(a[3], b.undetected)
+        np.testing.assert_array_equal(a[4], b.region_free)
+        np.testing.assert_array_equal(a[5], b.undetected_raw)
+    print(stats_line("label_timestep (per call), previous", times["label old"]))
+    print(stats_line("label_timestep (per call), this", times["label new"]))
+    print(f"{'  speed-up (ratio of medians)':<44} "
+          f"{np.median(times['label old']) / np.median(times['label new']):>9.2f}")
+    print(stats_line("detection of t = 0, last (per grid), per t", times["detect old"]))
+    print(stats_line("detection of t = 0, last (per grid), batched", times["detect new"]))
+    print(f"{'  speed-up (ratio of medians)':<44} "
+          f"{np.median(times['detect old']) / np.median(times['detect new']):>9.2f}")
+    print("  labels identical to the previous code")
+
+
+# ------------------------------------------------------------------------------------------------
 def _numbers(tree, prefix=""):
     """Flatten nested dicts to {path: number}."""
     out = {}
@@ -382,6 +481,9 @@ def main(argv=None):
     print(f"{'  speed-up (ratio of medians)':<44} {np.median(old_ms) / np.median(new_ms):>9.2f}")
     print(f"  largest difference of any other number: {worst[0]:.2e} ({worst[1] or '-'})")
     print("  pixel Brier scores differ on purpose: per cell now, per distinct value before")
+
+    # -- the labelling and detection steps, previous code against this (in this process).
+    component_rows(frames, cal, clock)
 
     # -- the pixel panels of the figures: binning millions of cells (the drawing itself is a
     # fixed cost per figure, the same for both).
