@@ -26,6 +26,7 @@ and chunk size. Without a client nothing of Dask is imported.
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -40,7 +41,7 @@ from perception.calibration.bundle import (
     region_tiles,
 )
 from perception.calibration.labels import label_timestep
-from perception.detect import detect_objects
+from perception.detect import detect_timesteps
 from perception.grid import BEVGrid
 from perception.metrics import (
     BinaryHistogram,
@@ -157,7 +158,7 @@ def _check_calibrator(calibrator) -> PerceptionCalibrator:
 
 def _detect(grid: BEVGrid, heat, settings) -> list:
     """The detections :func:`perception.perceive` makes at every timestep of ``grid``."""
-    return [detect_objects(grid, j, heat, **settings) for j in range(grid.n_timesteps)]
+    return detect_timesteps(grid, heat, **settings)
 
 
 @dataclass(frozen=True)
@@ -183,6 +184,10 @@ _CELLS: dict = {}
 
 
 def _region_cells(job: _TestJob) -> np.ndarray:
+    # The same job object asks once per frame: skip writing 51 regions' WKB for the key.
+    last = _CELLS.get("job")
+    if last is not None and last[0]() is job:
+        return last[1]
     key = (job.cells_key, tuple(g.wkb for g in job.regions.geometries))
     cells = _CELLS.get(key)
     if cells is None:
@@ -190,6 +195,7 @@ def _region_cells(job: _TestJob) -> np.ndarray:
         grid = BEVGrid(np.zeros((1, *shape), dtype=np.float32), resolution, origin)
         _CELLS.clear()
         cells = _CELLS[key] = cell_masks(grid, job.regions)
+    _CELLS["job"] = (weakref.ref(job), cells)
     return cells
 
 
