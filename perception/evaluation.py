@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import weakref
 from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +44,7 @@ from perception.calibration.bundle import (
 from perception.calibration.labels import label_timestep
 from perception.detect import detect_timesteps
 from perception.grid import BEVGrid
+from perception.io import Dataset, Frame, split_by_sequence
 from perception.metrics import (
     BinaryHistogram,
     auc,
@@ -54,7 +56,10 @@ from perception.metrics import (
     miscalibration_area,
     nll,
 )
+from perception.parallel import map_frames
+from perception.progress import progress_bar
 from perception.regions import RegionSet, as_region, cell_masks
+from perception.roq_reliability import roq_evaluation, roq_tables
 from perception.tables import format_table
 from perception.validation import check_fitted, frame_indices, integer, real_number
 
@@ -113,7 +118,6 @@ def check_dataset(dataset, name: str = "dataset"):
     ValueError
         For an empty dataset.
     """
-    from perception.io import Dataset
 
     if isinstance(dataset, Dataset):
         if len(dataset) == 0:
@@ -131,7 +135,6 @@ def check_dataset(dataset, name: str = "dataset"):
 
 def check_store(dataset, client, name: str = "dataset"):
     """With a ``client``, ``dataset`` must be a store on disk that workers can open by path."""
-    from perception.io import Dataset
 
     if client is not None and not isinstance(dataset, Dataset):
         raise TypeError(f"{name} must be a Dataset (perception.io.open_dataset) to run on a "
@@ -141,7 +144,6 @@ def check_store(dataset, client, name: str = "dataset"):
 
 def check_frame(frame, name: str = "dataset"):
     """``frame`` if it is a :class:`perception.io.Frame`, else a TypeError naming ``name``."""
-    from perception.io import Frame
 
     if not isinstance(frame, Frame):
         raise TypeError(f"{name} must be a Dataset or a sequence of Frame, got an item of type "
@@ -306,8 +308,6 @@ def collect_statistics(dataset, frames, calibrator: PerceptionCalibrator, region
     perception.parallel.FrameTaskError
         With a client, when a frame fails (it names the frame and the error).
     """
-    from tqdm.auto import tqdm
-
     dataset = check_store(check_dataset(dataset), client)
     _check_calibrator(calibrator)
     check_fitted(calibrator, "pixel_")
@@ -336,13 +336,9 @@ def collect_statistics(dataset, frames, calibrator: PerceptionCalibrator, region
                    (first.shape, first.resolution, tuple(np.asarray(first.origin).tolist())))
     if client is None:
         per_frame = (_frame_statistics(job, dataset[int(i)], int(i), bool(pixel_positions[k]))
-                     for k, i in enumerate(tqdm(indices, desc="test frames",
-                                                disable=not progress, leave=False)))
+                     for k, i in enumerate(progress_bar(indices, desc="test frames",
+                                                        enabled=progress, leave=False)))
     else:
-        from functools import partial
-
-        from perception.parallel import map_frames
-
         store_indices = np.asarray(dataset.indices)[indices]
         job = replace(job, pixel_frames=frozenset(store_indices[pixel_positions].tolist()))
         per_frame = map_frames(partial(_test_frame_task, job), dataset, indices, client=client,
@@ -440,7 +436,9 @@ def summarise(stats: TestStatistics, calibrator: PerceptionCalibrator, *, n_bins
 def make_figures(stats: TestStatistics, calibrator: PerceptionCalibrator, *, n_bins: int = 10,
                  pixel_bins: int = 15) -> dict:
     """The comparison's figures, name -> matplotlib Figure (nothing saved)."""
+    # matplotlib only where figures are drawn (Dask workers run the statistics without it)
     from perception.plots import location_calibration_plot, reliability_diagrams
+
 
     figs = {}
     for t, counts in stats.pixels.items():
@@ -534,7 +532,6 @@ def report_tables(metrics: dict) -> dict[str, tuple[list[str], list[list]]]:
              f"ECE size ({metrics['n_bins']})", "NLL", "Brier", "AUC", "mean p", "frequency",
              "positives", "n"], rows)
     if "roq" in metrics:  # ROQ reliability over corridor families (its own module)
-        from perception.roq_reliability import roq_tables
 
         tables.update(roq_tables(metrics["roq"]))
     return tables
@@ -638,7 +635,6 @@ def evaluate(dataset, out_dir, *, calibrator: PerceptionCalibrator | None = None
     ``metrics.json`` holds results only (no timings, hosts or worker counts), so runs on
     different clusters can be compared file to file.
     """
-    from perception.io import split_by_sequence
 
     dataset = check_store(check_dataset(dataset), client)
     if calibrator is not None:
@@ -667,7 +663,6 @@ def evaluate(dataset, out_dir, *, calibrator: PerceptionCalibrator | None = None
                         "test_sequences": len({sequences[i] for i in test})}
     figures = make_figures(stats, calibrator, n_bins=n_bins, pixel_bins=pixel_bins)
     if roq_methods is not None:  # ROQ reliability over corridor families (its own module)
-        from perception.roq_reliability import roq_evaluation
 
         roq = roq_evaluation(dataset, test, calibrator, methods=roq_methods, n_bins=n_bins,
                              progress=progress)

@@ -33,6 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
+from perception.io import open_dataset
+from perception.progress import progress_bar
+from perception.store.location import store_location
 from perception.validation import frame_indices, integer
 
 __all__ = ["FrameTaskError", "chunk_frames", "dask_client", "map_frames"]
@@ -73,8 +76,6 @@ def _open(path: str, object_class: str | None = None):
         key = (path, st.st_ino, st.st_mtime_ns)
     ds = _OPENED.get(key)
     if ds is None:
-        from perception.io import open_dataset
-
         _OPENED.clear()
         ds = _OPENED[key] = open_dataset(path)
     # A view of one class of a multi-class store travels as its class (Dataset.object_class).
@@ -101,7 +102,6 @@ def _store_path(dataset) -> str:
             raise TypeError("dataset must be a Dataset (perception.io.open_dataset) or the path "
                             f"of a store, got {type(dataset).__name__}")
         path = dataset
-    from perception.store.location import store_location
 
     where = store_location(path, "dataset")  # a local Path, or a URL kept as it is
     return os.fspath(where.resolve()) if isinstance(where, Path) else str(where)
@@ -145,8 +145,6 @@ def map_frames(task: Callable, dataset, frames=None, *, client=None,
     FrameTaskError
         If ``task`` raised on a frame (serially or on a worker); names the frame.
     """
-    from tqdm.auto import tqdm
-
     if not callable(task):
         raise TypeError(f"task must be callable, got {type(task).__name__}")
     show = sys.stderr.isatty() if progress is None else bool(progress)
@@ -160,7 +158,7 @@ def map_frames(task: Callable, dataset, frames=None, *, client=None,
         whole = np.array_equal(dataset.indices, np.arange(len(dataset)))
         store = dataset if whole else _open(path, object_class)
         return [_serial_one(task, store, int(i))
-                for i in tqdm(store_frames, desc=desc, disable=not show)]
+                for i in progress_bar(store_frames, desc=desc, enabled=show)]
 
     frames = store_frames
     if chunk_size is None:
@@ -180,8 +178,6 @@ def _serial_one(task, dataset, i):
 
 def _gather_in_order(client, task, store, chunks, show, desc, n_frames) -> list:
     from distributed import as_completed
-    from tqdm.auto import tqdm
-
     # pure=False: identical chunks of two runs must not be served from the scheduler's memory of
     # an earlier run with a different task body.
     path, object_class = store
@@ -190,7 +186,7 @@ def _gather_in_order(client, task, store, chunks, show, desc, n_frames) -> list:
                for chunk in chunks]
     position = {f.key: k for k, f in enumerate(futures)}
     results: list = [None] * len(futures)
-    bar = tqdm(total=n_frames, desc=desc, disable=not show)
+    bar = progress_bar(total=n_frames, desc=desc, enabled=show)
     try:
         for future in as_completed(futures):
             k = position[future.key]

@@ -28,7 +28,7 @@ from scipy.optimize import minimize_scalar
 
 from perception.boxes import BoxExtent
 from perception.calibration import state as st
-from perception.calibration.labels import _cell_owner
+from perception.calibration.labels import owner_map
 from perception.detect import MAX_HEADING_SD
 from perception.grid import BEVGrid
 
@@ -86,7 +86,7 @@ def matched_objects(grid: BEVGrid, detections, gt_occupancy, gt_centres) -> np.n
     """
     occupied = np.asarray(gt_occupancy, dtype=bool)
     centres = np.asarray(gt_centres, dtype=float).reshape(-1, 2)
-    owner = _cell_owner(grid, occupied, centres)
+    owner = owner_map(grid, occupied, centres)
     out = np.full(len(detections), -1, dtype=np.int64)
     for i, d in enumerate(detections):
         if d.mask is None or d.mask.shape != grid.shape:

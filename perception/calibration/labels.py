@@ -23,6 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import shapely
 from scipy.special import ndtr
 
 from perception.detection import Detection
@@ -94,6 +95,18 @@ def _owners(grid: BEVGrid, cells: np.ndarray, centres: np.ndarray) -> np.ndarray
     xy = grid.to_metric(np.stack([rows, cols], axis=1).astype(float))
     d2 = ((xy[:, None, :] - centres[None, :, :]) ** 2).sum(axis=-1)
     return np.argmin(d2, axis=1)
+
+
+def owner_map(grid: BEVGrid, occupied: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """Index of the nearest ground-truth centre of each occupied cell, as an (H, W) int map
+    (-1 at free cells, and everywhere when there are no centres): the rule by which
+    :func:`label_timestep` gives occupied cells to objects, for code that needs it per cell
+    (the box-extent calibration's matching)."""
+    occupied = np.asarray(occupied, dtype=bool)
+    owner = np.full(occupied.shape, -1, dtype=np.int64)
+    cells = np.flatnonzero(occupied)
+    owner.flat[cells] = _owners(grid, cells, np.asarray(centres, dtype=float).reshape(-1, 2))
+    return owner
 
 
 def label_timestep(grid: BEVGrid, t: int, detections, gt_occupancy: np.ndarray,
@@ -219,7 +232,6 @@ def discs_meet(regions: RegionSet, centres, radii) -> np.ndarray:
     -------
     ndarray of bool (M,)
     """
-    import shapely
 
     centres = np.asarray(centres, dtype=float).reshape(-1, 2)
     out = np.zeros(len(regions), dtype=bool)
