@@ -92,7 +92,6 @@ ARRAY_CONFIG = {"write_empty_chunks": True}
 
 def compressors(encoding: str = "logit16"):
     """The codecs of every array: zstd (logit16) or lz4 (float32) with byte shuffle, then CRC."""
-
     # Version 2: zstd level 5 is about 20 % smaller than lz4 on float16 logits (and 3x on the
     # occupancy rasters) and still decodes a 200x200x5 frame in about a millisecond. Version 1
     # keeps its lz4 so that what it writes is what earlier releases wrote. The checksum turns
