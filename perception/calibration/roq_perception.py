@@ -84,9 +84,10 @@ def split_mapped(undetected, detected, mapped) -> tuple[np.ndarray, np.ndarray]:
     with np.errstate(divide="ignore", invalid="ignore"):
         hu, hd, hm = -np.log1p(-u), -np.log1p(-d), -np.log1p(-m)
         total = hu + hd
-        factor = hm / total
-        u_out = -np.expm1(-factor * hu)
-        d_out = -np.expm1(-factor * hd)
+        # Shares first (in [0, 1]), then the mapped hazard: hm / total overflows for tiny
+        # composed ROQs, and inf * 0 would be NaN.
+        u_out = -np.expm1(-hm * (hu / total))
+        d_out = -np.expm1(-hm * (hd / total))
     nothing = total == 0.0
     u_out[nothing], d_out[nothing] = m[nothing], 0.0
     # Infinite hazards: a term equal to 1 (it carries the mapped ROQ; two such terms share it

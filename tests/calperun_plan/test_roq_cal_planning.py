@@ -158,3 +158,9 @@ def test_roq_cal_without_maps_is_a_clear_error(frames, calibrator):
     np.testing.assert_array_equal(roq.occupancy(cs.union, 0),
                                   calibrator.perceive(frames[21], "roq-cal")
                                   .occupancy(cs.union, 0))
+
+
+def test_split_of_a_subnormal_composed_roq():
+    # A composed ROQ of 2.5e-308 mapped to 0.99: the whole hazard is the detected term's.
+    u, d = split_mapped([0.0], [2.495635780263675e-308], [0.9921875])
+    assert (u[0], d[0]) == (0.0, pytest.approx(0.9921875, abs=1e-15))

@@ -57,7 +57,7 @@ def test_region_undetected_is_monotone_in_p(seed, p, t):
     assert np.all((out >= 0) & (out <= 1))
 
 
-edge = st.one_of(unit, st.sampled_from([0.0, 1.0, 1e-300, 1 - 1e-16, 5e-324]))
+edge = st.one_of(unit, st.sampled_from([0.0, 1.0, 1e-300, 2.5e-308, 1 - 1e-16, 5e-324]))
 
 
 @FUZZ
