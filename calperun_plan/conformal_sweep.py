@@ -18,12 +18,28 @@ budget on calibration frames. This module does what a validation run needs aroun
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 
-from calperun_plan.conformal import RiskGuarantee, check_format, fit_on_frames
+import perception
+from calperun_plan.conformal import (
+    RiskGuarantee,
+    check_delta,
+    check_format,
+    check_guarantee,
+    fit_on_frames,
+)
+from calperun_plan.plan import get_planner
+from calperun_plan.risk import CorridorSet, candidate_risks
+from calperun_plan.select import paper_candidates, select_trajectory
+from calperun_plan.validate import frame_collision_labels
+from perception.atomic import write_json
 from perception.calibration import PAPER_METHODS
+from perception.io import split_by_sequence
+from perception.progress import progress_bar
+from perception.validation import real_number
 
 #: Name and version of the document :func:`save_guarantees` writes.
 GUARANTEES_FORMAT = "calperun-plan-risk-guarantees"
@@ -62,8 +78,6 @@ def split_calibration(sequences, frames, fraction: float = 0.5, seed: int = 0
     ValueError
         For a fraction outside (0, 1) or fewer than two calibration drives.
     """
-    from perception.io import split_by_sequence
-    from perception.validation import real_number
 
     fraction = real_number(fraction, "fraction")
     if not 0.0 < fraction < 1.0:
@@ -81,7 +95,6 @@ def method_perceive(method: str, calibrator=None):
     """``frame -> Perception`` of one method, as :func:`calperun_plan.validate.evaluate_logs`
     perceives (obj-cal calibrates the uncal detections; uncal without a calibrator uses
     :func:`perception.perceive` of the frame's grid)."""
-    import perception
 
     if method == "uncal" and calibrator is None:
         return lambda frame: perception.perceive(frame.grid(), frame.centres, dt=frame.dt)
@@ -126,7 +139,6 @@ def fit_guarantees(dataset, frames, calibrator=None, *, methods=("uncal", "obj-c
     -------
     dict of str to RiskGuarantee
     """
-    from calperun_plan.conformal import check_delta
 
     delta = check_delta(delta)
     positions = [int(i) for i in np.asarray(frames, dtype=np.int64)]
@@ -185,12 +197,6 @@ def add_conformal_rows(report, dataset, calibrator, guarantees: dict[str, RiskGu
         When a guarantee was fitted on one of the report's frames, or with another bound or
         candidate set.
     """
-    from tqdm.auto import tqdm
-
-    from calperun_plan.conformal import check_guarantee
-    from calperun_plan.plan import get_planner
-    from calperun_plan.risk import CorridorSet, candidate_risks
-    from calperun_plan.select import paper_candidates, select_trajectory
 
     cs = paper_candidates() if candidates is None else candidates
     if not isinstance(cs, CorridorSet):
@@ -208,8 +214,8 @@ def add_conformal_rows(report, dataset, calibrator, guarantees: dict[str, RiskGu
                               else float) for k in ("collided", "fallback", "claimed",
                                                      "progress")} for m in guarantees}
     perceive = {m: method_perceive(m, calibrator) for m in guarantees}
-    for f, i in enumerate(tqdm(frames, desc="conformal plans", disable=not progress,
-                               leave=False)):
+    for f, i in enumerate(progress_bar(frames, desc="conformal plans", enabled=progress,
+                                       leave=False)):
         frame = dataset[int(i)]
         for m, g in guarantees.items():
             perc = perceive[m](frame)
@@ -223,10 +229,7 @@ def add_conformal_rows(report, dataset, calibrator, guarantees: dict[str, RiskGu
                                    guarantee=g, **planner_settings)
                 j = position.get(id(plan.trajectory))
                 if j is None:  # a planner that builds its own trajectory
-                    from calperun_plan.validate import collision_labels
-
-                    hit = collision_labels([plan.trajectory], frame.gt_objects,
-                                           frame.gt_radii, cs.footprint).any()
+                    hit = frame_collision_labels([plan.trajectory], frame, cs.footprint).any()
                 else:
                     hit = labels[f, j]
                 a = arrays[m]
@@ -290,13 +293,11 @@ def guarantees_from_dict(data) -> dict[str, RiskGuarantee]:
 
 def save_guarantees(path, guarantees: dict[str, RiskGuarantee], **extra) -> Path:
     """Write :func:`guarantees_to_dict` atomically to ``path``."""
-    from perception.atomic import write_json
 
     return write_json(Path(path), guarantees_to_dict(guarantees, **extra))
 
 
 def load_guarantees(path) -> dict[str, RiskGuarantee]:
     """The guarantees saved by :func:`save_guarantees` at ``path``."""
-    import json
 
     return guarantees_from_dict(json.loads(Path(path).read_text(encoding="utf-8")))
