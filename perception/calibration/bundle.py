@@ -61,10 +61,11 @@ from perception.calibration import files
 from perception.calibration import state as st
 from perception.calibration.apply import CalibratedUndetected, calibrate_detections
 from perception.calibration.beta import BetaCalibrator
-from perception.calibration.extent import BoxExtentCalibrator, BoxSamples, box_samples
+from perception.calibration.extent import BoxExtentCalibrator, BoxSamples
 from perception.calibration.families import default_families
-from perception.calibration.labels import axis_frame, axis_sds, label_timestep
-from perception.calibration.pixel import PixelCalibrator, PixelCounts
+from perception.calibration.gather import gather_fit_statistics, own_frame
+from perception.calibration.labels import axis_frame, axis_sds
+from perception.calibration.pixel import PixelCalibrator
 from perception.calibration.quantile import QuantileCalibrator, remappable
 from perception.calibration.region_sets import (  # noqa: F401  (re-exported from here)
     REGION_NAMES,
@@ -79,7 +80,7 @@ from perception.classes import object_class as as_object_class
 from perception.detection import PEDESTRIAN_RADIUS, Detection
 from perception.grid import BEVGrid
 from perception.interface import Perception, perceive
-from perception.regions import RegionSet, cell_masks
+from perception.regions import RegionSet
 from perception.validation import NotFittedError, check_fitted, frame_indices, index, positive
 
 #: Name and version written into every saved calibration, checked when loading.
@@ -246,18 +247,28 @@ class PerceptionCalibrator:
             raise ValueError(f"roq_undetected must be one of {UNDETECTED_MODES}, "
                              f"got {self.roq_undetected!r}")
 
-    def fit(self, dataset, frames=None) -> PerceptionCalibrator:
+    def fit(self, dataset, frames=None, *, client=None,
+            chunk_size: int | None = None) -> PerceptionCalibrator:
         """Fit every map on validation frames.
 
         Parameters
         ----------
         dataset : Dataset or sequence of Frame
             Logged frames (:func:`perception.io.open_dataset`, or a list of
-            :class:`perception.io.Frame`).
+            :class:`perception.io.Frame`; with a ``client``, a Dataset).
         frames : array_like of int, optional
             Positions of the validation frames in ``dataset`` (e.g. from
             :func:`perception.io.split_by_sequence`). Default: every frame. Never pass test
             frames here.
+        client : distributed.Client, optional
+            Gather the frames' statistics as tasks on this cluster, each opening the store by
+            its path and returning a chunk's compact statistics (its cells as one histogram,
+            its detections' and regions' samples), merged in frame order and fitted once here
+            (:mod:`perception.calibration.gather`): every fitted number equals the serial
+            fit's, for any number of workers and chunk size. With ``roq=True`` the roq-cal
+            samples are gathered there too. None (default): serially in this process.
+        chunk_size : int, optional
+            Frames per task with a client (default: about four tasks per worker).
 
         Returns
         -------
@@ -270,9 +281,11 @@ class PerceptionCalibrator:
             another class than :attr:`object_class` or holds several classes (fit a
             :class:`~perception.calibration.MultiClassCalibrator`, or pass
             ``dataset.for_class(name)``).
+        TypeError
+            Naming ``dataset`` when a client is given with frames in memory (a list).
+        perception.parallel.FrameTaskError
+            With a client, when a frame fails (it names the frame's index in the store).
         """
-        from tqdm.auto import tqdm
-
         self._check_settings()
         self._resolve_regions(None)  # a bad setting fails before any frame is read
         indices = np.arange(len(dataset)) if frames is None else np.asarray(frames)
@@ -281,48 +294,10 @@ class PerceptionCalibrator:
         if indices.min() < 0 or indices.max() >= len(dataset):
             raise ValueError(f"frames holds indices outside [0, {len(dataset) - 1}]")
 
-        counts = PixelCounts()
-        n_t = None
-        region_cells = None
-        per_t: list[dict[str, list]] = []
-        gt_radii = []
-        boxes = self.object_class.footprint == "box"
-        box_parts: list[list] = []
-        for i in tqdm(indices, desc="calibration frames", disable=not self.progress,
-                      leave=False):
-            frame = self._own_frame(dataset[int(i)], f"dataset[{int(i)}]")
-            if n_t is None:
-                n_t = frame.n_timesteps
-                per_t = [{k: [] for k in ("p", "y", "qr", "qt", "u", "uy")} for _ in range(n_t)]
-                box_parts = [[] for _ in range(n_t)]
-            elif frame.n_timesteps != n_t:
-                raise ValueError(f"frame {int(i)} has {frame.n_timesteps} timesteps, "
-                                 f"the first had {n_t}")
-            counts.add(frame.probs, frame.gt_occupancy)
-            if frame.gt_radii is not None:
-                gt_radii.extend(np.concatenate([np.ravel(r) for r in frame.gt_radii]).tolist())
-            grid = frame.grid()
-            perc = perceive(grid, frame.centres, dt=frame.dt, **self.detect_settings())
-            if region_cells is None:
-                regions = self._resolve_regions(grid.extent)
-                region_cells = cell_masks(grid, regions)
-            for t in range(n_t):
-                if boxes and getattr(frame, "gt_boxes", None) is not None:
-                    box_parts[t].append(box_samples(grid, perc.objects(t),
-                                                    frame.gt_occupancy[t],
-                                                    frame.gt_objects[t], frame.gt_boxes[t]))
-                lab = label_timestep(grid, t, perc.objects(t), frame.gt_occupancy[t],
-                                     frame.gt_objects[t], regions, self.expected_size,
-                                     region_cells)
-                acc = per_t[t]
-                acc["p"].append(np.minimum(lab.presence_raw, 1.0))
-                acc["y"].append(lab.present)
-                acc["qr"].append(lab.q_distance[lab.present])
-                acc["qt"].append(lab.q_direction[lab.present])
-                use = lab.region_free if self.undetected_fit == "free" else slice(None)
-                acc["u"].append(np.minimum(lab.undetected_raw[use], 1.0))
-                acc["uy"].append(lab.undetected[use])
-
+        stats, job = gather_fit_statistics(self, dataset, indices, client=client,
+                                           chunk_size=chunk_size)
+        counts, gt_radii, regions = stats.counts, stats.gt_radii, job.regions
+        per_t, box_parts, boxes = stats.samples, stats.box_parts, job.boxes
         self.pixel_ = PixelCalibrator().fit_counts(counts)
         if self.footprint_radius is not None:
             self.footprint_radius_ = float(self.footprint_radius)
@@ -384,21 +359,13 @@ class PerceptionCalibrator:
         self.fit_summary_ = summary
         self.roq_ = None
         if self.roq:
-            self.fit_roq(dataset, indices)
+            self.fit_roq(dataset, indices, client=client, chunk_size=chunk_size)
         return self
 
     def _own_frame(self, frame, name: str):
         """``frame`` if it is a frame of this calibrator's class (ValueError naming ``name``
         for another class's frame, or for a frame of several classes)."""
-        if hasattr(frame, "for_class"):
-            raise ValueError(f"{name} holds several classes {list(frame.classes)}; pass its "
-                             f"layer frame.for_class({self.object_class.name!r}) or use a "
-                             "MultiClassCalibrator")
-        found = getattr(frame, "object_class", self.object_class.name)
-        if found != self.object_class.name:
-            raise ValueError(f"{name} is a frame of class {found!r}; this calibrator "
-                             f"calibrates {self.object_class.name!r}")
-        return frame
+        return own_frame(frame, self.object_class.name, name)
 
     def _fit_extent(self, box_parts, fallbacks) -> dict:
         """Fit :attr:`extent_` on the matched box samples of each timestep; a summary."""
@@ -413,7 +380,8 @@ class PerceptionCalibrator:
         return {"fitted": True, "matched": [len(s) for s in samples]}
 
     def fit_roq(self, dataset, frames=None, families=None, *,
-                label_radius: float | None = None) -> PerceptionCalibrator:
+                label_radius: float | None = None, client=None,
+                chunk_size: int | None = None) -> PerceptionCalibrator:
         """Fit the "roq-cal" maps (region-aware p_uo, final ROQ map) on validation frames.
 
         Needs the object-wise maps (:meth:`fit` first). Use the same validation frames.
@@ -429,6 +397,10 @@ class PerceptionCalibrator:
             corridors, step boxes, tiles) for the grid of the first frame.
         label_radius : float, optional
             Disc radius of ground-truth objects in the labels; default the frames' own.
+        client : distributed.Client, optional
+            Gather the region samples on this cluster (identical to the serial samples).
+        chunk_size : int, optional
+            Frames per task with a client.
 
         Returns
         -------
@@ -443,7 +415,8 @@ class PerceptionCalibrator:
             families = default_families(dataset[int(indices[0])].grid().extent,
                                         self.n_timesteps_)
         samples = collect_region_samples(self, dataset, indices, families,
-                                         label_radius=label_radius, progress=self.progress)
+                                         label_radius=label_radius, progress=self.progress,
+                                         client=client, chunk_size=chunk_size)
         self.roq_ = ROQCalibration(self.roq_undetected, self.min_class_samples).fit(samples)
         return self
 

@@ -151,7 +151,8 @@ class MultiClassCalibrator:
                             f"{type(dataset).__name__}")
         return _ClassView(dataset, name)
 
-    def fit(self, dataset, frames=None) -> MultiClassCalibrator:
+    def fit(self, dataset, frames=None, *, client=None,
+            chunk_size: int | None = None) -> MultiClassCalibrator:
         """Fit every class's calibrator on the same validation frames, each on its own layer.
 
         Parameters
@@ -160,6 +161,11 @@ class MultiClassCalibrator:
             Logged frames holding every class of this calibrator.
         frames : array_like of int, optional
             Validation frame positions (default every frame). Never pass test frames.
+        client : distributed.Client, optional
+            Gather each class's statistics on this cluster
+            (:meth:`PerceptionCalibrator.fit`); the fit equals the serial one exactly.
+        chunk_size : int, optional
+            Frames per task with a client.
 
         Returns
         -------
@@ -178,7 +184,7 @@ class MultiClassCalibrator:
         for view in views.values():
             view[int(indices[0])]  # a missing class fails here, not after the others' fits
         for name, cal in self._calibrators.items():
-            cal.fit(views[name], indices)
+            cal.fit(views[name], indices, client=client, chunk_size=chunk_size)
         return self
 
     def perceive(self, frame, method: str = "obj-cal") -> Perception:

@@ -81,6 +81,27 @@ class PixelCounts:
             self._weighted.append((values, n, pos))
         self._merged = None
 
+    def merge(self, other: PixelCounts) -> None:
+        """Add every cell counted by ``other`` (counts built elsewhere, e.g. on a worker).
+
+        The histogram is then exactly that of adding the same cells here, in any order: counts
+        and positives of 0/1 cells are integers, summed exactly in float64 (below 2**53 cells),
+        and the distinct values are the union of both.
+        """
+        if not isinstance(other, PixelCounts):
+            raise TypeError(f"other must be a PixelCounts, got {type(other).__name__}")
+        if not (other._has_binary or other._weighted):
+            return  # nothing was added to it
+        self._weighted.append(other._histogram())
+        self._merged = None
+
+    def compact(self) -> PixelCounts:
+        """Reduce the cells added so far to their histogram (distinct values, counts,
+        positives), e.g. before sending the counts to another process; returns ``self``."""
+        if self._has_binary or self._weighted:
+            self._histogram()
+        return self
+
     def _histogram(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if self._merged is not None:
             return self._merged

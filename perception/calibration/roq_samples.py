@@ -65,7 +65,8 @@ class RegionSamples:
 
 def collect_region_samples(calibrator, dataset, frames, families, *,
                            label_radius: float | None = None, pwcal: bool = False,
-                           progress: bool = False) -> RegionSamples:
+                           progress: bool = False, client=None,
+                           chunk_size: int | None = None) -> RegionSamples:
     """Gather region-level samples (module docstring) of frames of a logged dataset.
 
     Parameters
@@ -73,6 +74,7 @@ def collect_region_samples(calibrator, dataset, frames, families, *,
     calibrator : PerceptionCalibrator
         Fitted (its obj-cal maps and detection settings are used).
     dataset : Dataset or sequence of Frame
+        With a ``client``, a Dataset (its store is opened by path on the workers).
     frames : array_like of int, optional
         Frame positions; None for every frame.
     families : sequence of RegionFamily
@@ -82,10 +84,22 @@ def collect_region_samples(calibrator, dataset, frames, families, *,
     pwcal : bool, default=False
         Also record the pw-cal ROQ of every region (one more detection pass per frame).
     progress : bool, default=False
+    client : distributed.Client, optional
+        Gather the frames as tasks on this cluster (:func:`perception.parallel.map_frames`),
+        merged in frame order: the samples equal the serial run's exactly. None: serially.
+    chunk_size : int, optional
+        Frames per task with a client.
 
     Returns
     -------
     RegionSamples
+
+    Raises
+    ------
+    TypeError
+        Naming ``dataset`` when a client is given with frames in memory.
+    perception.parallel.FrameTaskError
+        With a client, when a frame fails (it names the frame's index in the store).
     """
     from tqdm.auto import tqdm
 
@@ -96,48 +110,89 @@ def collect_region_samples(calibrator, dataset, frames, families, *,
     indices = frame_indices(frames, len(dataset))
     if indices.size == 0:
         raise ValueError("frames must hold at least one frame index")
-    settings = calibrator.detect_settings()
+    job = _SampleJob(calibrator, calibrator.detect_settings(), families, label_radius, pwcal)
+    if client is None:
+        per_frame = (_frame_rows(job, dataset[int(i)])
+                     for i in tqdm(indices, desc="region samples", disable=not progress,
+                                   leave=False))
+    else:
+        from functools import partial
+
+        from perception.io import Dataset
+        from perception.parallel import map_frames
+
+        if not isinstance(dataset, Dataset):
+            raise TypeError("dataset must be a Dataset (perception.io.open_dataset) to run on "
+                            f"a Dask client, got {type(dataset).__name__}")
+        per_frame = map_frames(partial(_frame_task, job), dataset, indices, client=client,
+                               chunk_size=chunk_size, progress=progress, desc="region samples")
     store: dict = {}
     fields = FIELDS + ((PWCAL_FIELD,) if pwcal else ())
     sequences: dict[str, int] = {}
     n_t = None
-    for i in tqdm(indices, desc="region samples", disable=not progress, leave=False):
-        frame = dataset[int(i)]
-        n_t = frame.n_timesteps if n_t is None else n_t
-        if frame.n_timesteps != n_t:
-            raise ValueError(f"frame {int(i)} has {frame.n_timesteps} timesteps, the first "
-                             f"had {n_t}")
-        group = sequences.setdefault(frame.sequence, len(sequences))
-        grid = frame.grid()
-        raw = perceive(grid, frame.centres, dt=frame.dt, **settings)
-        cal = calibrator.calibrate_perception(raw)
-        pw = calibrator.perceive(frame, "pw-cal") if pwcal else None
-        for t in range(min(n_t, calibrator.n_timesteps_)):
-            dets = raw.objects(t)
-            centres = frame.gt_objects[t]
-            radii = frame.gt_radii[t] if label_radius is None else label_radius
-            touched = touched_objects(grid, dets, frame.gt_occupancy[t], centres)
-            r_missed = radii if np.ndim(radii) == 0 else np.asarray(radii)[~touched]
-            for fam in families:
-                rs = fam.at(t)
-                q_raw, q_cal = raw.query(rs, t), cal.query(rs, t)
-                cov = region_covariates(grid, dets, rs)
-                shape = shape_features(rs)
-                row = {"raw_uo": q_raw.undetected, "covariates": cov,
-                       "detected_uncal": q_raw.detected, "detected_objcal": q_cal.detected,
-                       "uo_objcal": q_cal.undetected,
-                       "occupied": discs_meet(rs, centres, radii),
-                       "undetected": discs_meet(rs, centres[~touched], r_missed),
-                       "log_area": shape[:, 0], "log_shape": shape[:, 1],
-                       "group": np.full(len(rs), group), "frame": np.full(len(rs), int(i))}
-                if pw is not None:
-                    row[PWCAL_FIELD] = pw.query(rs, t).occupancy
-                acc = store.setdefault((fam.name, t), {k: [] for k in fields})
-                for k in fields:
-                    acc[k].append(row[k])
+    for i, (n_frame, sequence, rows) in zip(indices, per_frame):
+        n_t = n_frame if n_t is None else n_t
+        if n_frame != n_t:
+            raise ValueError(f"frame {int(i)} has {n_frame} timesteps, the first had {n_t}")
+        # Drives are numbered in order of appearance, frames by their position in dataset.
+        group = sequences.setdefault(sequence, len(sequences))
+        for key, size, row in rows:
+            row["group"] = np.full(size, group)
+            row["frame"] = np.full(size, int(i))
+            acc = store.setdefault(key, {k: [] for k in fields})
+            for k in fields:
+                acc[k].append(row[k])
     entries = {key: {k: (np.vstack(v) if k == "covariates" else np.concatenate(v))
                      for k, v in acc.items()} for key, acc in store.items()}
     return RegionSamples(entries, len(indices), int(n_t))
+
+
+@dataclass(frozen=True)
+class _SampleJob:
+    """What every frame's samples are gathered with (picklable: sent with each task)."""
+
+    calibrator: object
+    settings: dict
+    families: list
+    label_radius: float | None
+    pwcal: bool
+
+
+def _frame_task(job: _SampleJob, dataset, i: int):
+    return _frame_rows(job, dataset[i])
+
+
+def _frame_rows(job: _SampleJob, frame):
+    """(timesteps, sequence, [((family, t), number of regions, row), ...]) of one frame; the
+    rows lack the group and frame fields, which depend on the frame's place among the others."""
+    calibrator = job.calibrator
+    n_t = frame.n_timesteps
+    grid = frame.grid()
+    raw = perceive(grid, frame.centres, dt=frame.dt, **job.settings)
+    cal = calibrator.calibrate_perception(raw)
+    pw = calibrator.perceive(frame, "pw-cal") if job.pwcal else None
+    rows = []
+    for t in range(min(n_t, calibrator.n_timesteps_)):
+        dets = raw.objects(t)
+        centres = frame.gt_objects[t]
+        radii = frame.gt_radii[t] if job.label_radius is None else job.label_radius
+        touched = touched_objects(grid, dets, frame.gt_occupancy[t], centres)
+        r_missed = radii if np.ndim(radii) == 0 else np.asarray(radii)[~touched]
+        for fam in job.families:
+            rs = fam.at(t)
+            q_raw, q_cal = raw.query(rs, t), cal.query(rs, t)
+            cov = region_covariates(grid, dets, rs)
+            shape = shape_features(rs)
+            row = {"raw_uo": q_raw.undetected, "covariates": cov,
+                   "detected_uncal": q_raw.detected, "detected_objcal": q_cal.detected,
+                   "uo_objcal": q_cal.undetected,
+                   "occupied": discs_meet(rs, centres, radii),
+                   "undetected": discs_meet(rs, centres[~touched], r_missed),
+                   "log_area": shape[:, 0], "log_shape": shape[:, 1]}
+            if pw is not None:
+                row[PWCAL_FIELD] = pw.query(rs, t).occupancy
+            rows.append(((fam.name, t), len(rs), row))
+    return n_t, frame.sequence, rows
 
 
 def compose(p_undetected, detected) -> np.ndarray:
