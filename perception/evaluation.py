@@ -612,10 +612,11 @@ def evaluate(dataset, out_dir, *, calibrator: PerceptionCalibrator | None = None
     progress : bool, default=True
         Progress bars.
     client : distributed.Client, optional
-        Evaluate the test frames on this cluster (see :func:`collect_statistics`); every
-        number written equals the serial run's. The calibrator is fitted in this process.
+        Fit the calibrator (:meth:`PerceptionCalibrator.fit`) and evaluate the test frames
+        (see :func:`collect_statistics`) on this cluster; every number written equals the
+        serial run's.
     chunk_size : int, optional
-        Test frames per task with a client.
+        Frames per task with a client.
     roq_methods : sequence of str, optional
         Also measure the ROQ reliability over corridor families for these methods
         (:mod:`perception.roq_reliability`; serial, "roq-cal" needs a calibrator with
@@ -649,7 +650,7 @@ def evaluate(dataset, out_dir, *, calibrator: PerceptionCalibrator | None = None
     if calibrator is None:
         calibrator = PerceptionCalibrator(region_tiles(dataset[int(val[0])].grid().extent),
                                           progress=progress)
-    calibrator.fit(dataset, val)
+    calibrator.fit(dataset, val, client=client, chunk_size=chunk_size)
     stats = collect_statistics(dataset, test, calibrator, region, tiles=tiles,
                                max_pixel_frames=max_pixel_frames, progress=progress,
                                client=client, chunk_size=chunk_size)

@@ -99,8 +99,9 @@ def _sequences(ds, frames) -> int:
     return len({ds.sequences[int(i)] for i in frames})
 
 
-def prepare(args) -> Prepared:
-    """Dataset, test frames, calibrator and guarantee frames the arguments ask for."""
+def prepare(args, client=None) -> Prepared:
+    """Dataset, test frames, calibrator and guarantee frames the arguments ask for (a
+    calibrator to fit is fitted on ``client`` when one is given)."""
     import numpy as np
 
     from calperun_plan.select import paper_candidates
@@ -149,7 +150,7 @@ def prepare(args) -> Prepared:
     elif needs_fit:
         calibrator = planning_calibrator(paper_candidates(), ds[0].grid().extent,
                                          progress=progress, roq="roq-cal" in methods)
-        calibrator.fit(ds, fit_part)
+        calibrator.fit(ds, fit_part, client=client)
         calibration_path = calibrator.save(Path(out) / "calibration.json")
         notes.append(f"fitted calibration on {len(fit_part)} frames "
                      f"({_sequences(ds, fit_part)} sequences), saved {calibration_path}")
@@ -169,11 +170,11 @@ def evaluate(args):
     ``--conformal``, fit the guarantees, add their rows and save them."""
     from calperun_plan.validate import evaluate_logs
 
-    prep = prepare(args)
-    for n in prep.notes:
-        print(n)
-    progress = progress_enabled(args)
-    with cluster_client(args) as client:
+    with cluster_client(args) as client:  # the calibrator's fit runs on it too
+        prep = prepare(args, client)
+        for n in prep.notes:
+            print(n)
+        progress = progress_enabled(args)
         report = evaluate_logs(prep.dataset, prep.test, prep.calibrator,
                                methods=tuple(args.methods), budgets=args.budgets,
                                bound=args.bound, planner=args.planner,

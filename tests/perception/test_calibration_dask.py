@@ -135,6 +135,23 @@ def test_several_classes_with_boxes_fit_exactly_the_serial_maps(mixed, client):
                                                                    sort_keys=True)
 
 
+def test_validate_command_fits_on_the_scheduler_what_it_fits_serially(store, client, tmp_path,
+                                                                      capsys):
+    from calperun_plan import cli
+
+    common = ["validate", "--dataset", str(store.path), "--methods", "obj-cal", "--budgets",
+              "0.1", "--no-progress"]
+    assert cli.main([*common, "--out", str(tmp_path / "serial")]) == 0
+    assert cli.main([*common, "--out", str(tmp_path / "cluster"), "--scheduler",
+                     client.scheduler.address]) == 0
+    capsys.readouterr()
+    for name in ("calibration.json", "validation.json"):
+        serial = (tmp_path / "serial" / name).read_bytes()
+        assert (tmp_path / "cluster" / name).read_bytes() == serial, name
+    fitted = PerceptionCalibrator.load(tmp_path / "cluster" / "calibration.json")
+    assert fitted.fit_summary_["n_frames"] > 0
+
+
 def test_a_failing_frame_is_named(store, client, tmp_path):
     path = tmp_path / "damaged.zarr"
     shutil.copytree(store.path, path)
