@@ -15,6 +15,10 @@ the calibrator is fitted once, serially, on a separate part of the frames):
 * ``evaluate_logs``: select planner, default budgets, the three methods and the cost maps;
 * ``collect_statistics``: the test statistics of ``perception.evaluation.evaluate`` (the
   three methods at t = 0 and the last timestep, box and tiles, the pixels of every frame);
+* ``calibrator fit``: ``PerceptionCalibrator.fit`` (tiles, no roq-cal) on the test frames, its
+  statistics gathered on the cluster and fitted once in this process; compared as the fitted
+  calibration's JSON. The bytes one task returns (its chunk's compact statistics) are reported
+  per frame;
 * ``task overhead``: ``map_frames`` of a task that only returns its frame index, one frame per
   task: the cost of scheduling, sending and gathering one task (per task, not per frame).
 
@@ -126,6 +130,31 @@ def _workloads(ds, cal, test):
     return {"evaluate_logs": logs, "collect_statistics": stats}
 
 
+def _fit_workload(ds, frames):
+    """The calibrator fit as a workload: run(client) -> the fitted calibration's JSON."""
+
+    def fit(client):
+        cal = PerceptionCalibrator(region_tiles(ds[0].grid().extent), progress=False)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # pooled fallbacks, if any, are the same each run
+            cal.fit(ds, frames, client=client)
+        return json.dumps(cal.to_dict(), sort_keys=True)
+
+    return fit
+
+
+def _fit_task_bytes(ds, frames) -> float:
+    """Pickled bytes per frame of what one fit task returns for ``frames`` (one chunk)."""
+    import pickle
+
+    from perception.calibration.gather import _fit_chunk, fit_job
+
+    cal = PerceptionCalibrator(region_tiles(ds[0].grid().extent), progress=False)
+    job, _ = fit_job(cal, ds[int(frames[0])])
+    stats = _fit_chunk(job, str(ds.path), None, np.asarray(frames))
+    return len(pickle.dumps(stats)) / len(frames)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="12 frames, 1 round")
@@ -149,6 +178,8 @@ def main(argv=None):
             warnings.simplefilter("ignore")  # pooled fallbacks on few validation frames
             cal.fit(ds, val)
         workloads = _workloads(ds, cal, test)
+        workloads["calibrator fit"] = _fit_workload(ds, test)
+        fit_bytes = _fit_task_bytes(ds, test[:12])
         times: dict[tuple[str, str], list[float]] = {}
         cpu: dict[tuple[str, str], list[float]] = {}
         startup = {}
@@ -192,7 +223,7 @@ def main(argv=None):
     load_after = os.getloadavg()
 
     rows = []
-    for name in ("evaluate_logs", "collect_statistics"):
+    for name in ("evaluate_logs", "collect_statistics", "calibrator fit"):
         base = float(np.median(times[(name, "serial")]))
         for mode in ("serial", "1 worker", "2 workers"):
             med = float(np.median(times[(name, mode)]))
@@ -216,6 +247,8 @@ def main(argv=None):
               f"{r['identical']}")
     print("task overhead (a task that returns its index, 1 frame per task): "
           + ", ".join(f"{m} {1e3 * v:.2f} ms/task" for m, v in overhead.items()))
+    print(f"calibrator fit: a task returns {fit_bytes / 1e3:.1f} kB per frame (a chunk of 12 "
+          "frames: its cells as one histogram, its samples)")
     print("cluster start + warm-up (once per run): "
           + ", ".join(f"{m} {v:.1f} s" for m, v in startup.items()))
     print("peak memory of one worker process: "
@@ -224,7 +257,7 @@ def main(argv=None):
     if args.json is not None:
         args.json.write_text(json.dumps(
             {"rows": rows, "task_overhead_s": overhead, "startup_s": startup,
-             "worker_peak_rss_mb": worker_rss,
+             "worker_peak_rss_mb": worker_rss, "fit_task_bytes_per_frame": fit_bytes,
              "load_average": {"before": load_before, "after": load_after},
              "machine_scaling_2_over_1": scaling,
              "cpus": os.cpu_count(), "repeats": repeats}, indent=1))
