@@ -141,9 +141,11 @@ def test_validate_command_fits_on_the_scheduler_what_it_fits_serially(store, cli
 
     common = ["validate", "--dataset", str(store.path), "--methods", "obj-cal", "--budgets",
               "0.1", "--no-progress"]
-    assert cli.main([*common, "--out", str(tmp_path / "serial")]) == 0
-    assert cli.main([*common, "--out", str(tmp_path / "cluster"), "--scheduler",
-                     client.scheduler.address]) == 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # pooled fallbacks on so little data
+        assert cli.main([*common, "--out", str(tmp_path / "serial")]) == 0
+        assert cli.main([*common, "--out", str(tmp_path / "cluster"), "--scheduler",
+                         client.scheduler.address]) == 0
     capsys.readouterr()
     for name in ("calibration.json", "validation.json"):
         serial = (tmp_path / "serial" / name).read_bytes()
