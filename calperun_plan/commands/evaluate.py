@@ -21,6 +21,15 @@ from calperun_plan.commands._common import (
     output_folder,
     progress_enabled,
 )
+from perception.calibration import (
+    METHODS,
+    PAPER_METHODS,
+    PerceptionCalibrator,
+    default_region,
+    region_tiles,
+)
+from perception.evaluation import evaluate, report_tables
+from perception.tables import format_table
 
 DESCRIPTION = ("Split a logged dataset by sequence, fit every calibration map on the "
                "validation part and compare uncal / pw-cal / obj-cal on the test part; writes "
@@ -28,10 +37,6 @@ DESCRIPTION = ("Split a logged dataset by sequence, fit every calibration map on
 
 
 def run(args) -> int:
-    from perception.calibration import PerceptionCalibrator, default_region, region_tiles
-    from perception.evaluation import evaluate, report_tables
-    from perception.tables import format_table
-
     fraction = open_unit(args.validation_fraction, "--validation-fraction")
     seed = count(args.seed, "--seed", minimum=0)
     n_bins = count(args.bins, "--bins", minimum=1)
@@ -63,8 +68,6 @@ def run(args) -> int:
 
 
 def add_arguments(p) -> None:
-    from perception.calibration import METHODS, PAPER_METHODS
-
     data = p.add_mutually_exclusive_group(required=True)
     data.add_argument("--dataset", help="logged dataset (calperun simulate --out ...)")
     add_deprecated(data, "--data", "--dataset", "dataset")

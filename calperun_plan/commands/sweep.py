@@ -12,6 +12,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from calperun_plan.commands import validate
+from calperun_plan.validate import REPORT_FORMAT, REPORT_VERSION, json_safe
+from perception.atomic import save_figure, write_json
 
 DESCRIPTION = ("Plan every test frame under each risk budget with each perception method and "
                "compare the realized collision rate with the budget; writes sweep.json and "
@@ -19,9 +21,6 @@ DESCRIPTION = ("Plan every test frame under each risk budget with each perceptio
 
 
 def run(args) -> int:
-    from calperun_plan.validate import REPORT_FORMAT, REPORT_VERSION, json_safe
-    from perception.atomic import save_figure, write_json
-
     report = validate.evaluate(args)
     sweep = report.sweep
     print(f"\nRisk sweep over {len(report.evaluation.frames)} test frames "
