@@ -36,7 +36,7 @@ from shapely.geometry.polygon import orient
 
 from perception.gaussian import GaussianBatch
 from perception.prepared import PreparedRegion, oriented_edges
-from perception.regions import RegionSet, batch_mass
+from perception.regions import batch_mass
 from perception.validation import positive, real_number
 
 #: Largest heading standard deviation (radians, about 8.6°) integrated by Gauss-Hermite; wider
@@ -454,14 +454,39 @@ def box_dilated_nodes(region: PreparedRegion, length: float, width: float, headi
     geometry = _clipped(region, length, width, window)
     found = None
     if geometry is not None:
-        grown = box_dilations(geometry, length, width, headings)
-        found = RegionSet.from_prepared([PreparedRegion(g) for g in grown])
+        found = GrownNodes(box_dilations(geometry, length, width, headings))
     with _CACHE_LOCK:
         found = _CACHE.setdefault(key, found)
         _CACHE.move_to_end(key)
         while len(_CACHE) > _CACHE_SIZE:
             _CACHE.popitem(last=False)
     return found
+
+
+class GrownNodes:
+    """The Minkowski sums of one region at every quadrature node, as the flat edge arrays
+    :func:`perception.regions.batch_mass` reads from a RegionSet (edges oriented the same
+    way: exteriors counter-clockwise, holes clockwise), built in a few vectorised shapely calls
+    instead of one :class:`PreparedRegion` per node (which was a third of a box query)."""
+
+    __slots__ = ("flat_edges", "edge_boxes", "flat_region", "_geometry_array")
+
+    def __init__(self, geometries):
+        geoms = shapely.orient_polygons(np.asarray(geometries, dtype=object))
+        rings, ring_of = shapely.get_rings(geoms, return_index=True)
+        xy, point_of = shapely.get_coordinates(rings, return_index=True)
+        inside = point_of[1:] == point_of[:-1]  # consecutive vertices of one ring: an edge
+        e = np.hstack([xy[:-1][inside], xy[1:][inside]])
+        self.flat_edges = e
+        self.edge_boxes = np.stack([np.minimum(e[:, 0], e[:, 2]), np.maximum(e[:, 0], e[:, 2]),
+                                    np.minimum(e[:, 1], e[:, 3]), np.maximum(e[:, 1], e[:, 3])],
+                                   axis=1)
+        self.flat_region = ring_of[point_of[:-1][inside]]
+        shapely.prepare(geoms)
+        self._geometry_array = geoms
+
+    def __len__(self) -> int:
+        return len(self._geometry_array)
 
 
 def _clipped(region: PreparedRegion, length: float, width: float, window):
