@@ -24,7 +24,7 @@ from perception.detection import Detection
 from perception.gaussian import GaussianBatch
 from perception.grid import BEVGrid
 from perception.prepared import PreparedRegion
-from perception.regions import RegionSet, _is_vertex_array, batch_mass, cell_sums, prepare_region
+from perception.regions import RegionSet, batch_mass, cell_sums, is_vertex_array, prepare_region
 from perception.validation import positive, probability
 
 
@@ -33,7 +33,7 @@ def as_region_set(region, name: str = "region") -> tuple[RegionSet, bool]:
     RegionSet) and whether the caller passed a single region (to return a scalar)."""
     if isinstance(region, RegionSet):
         return region, False
-    if isinstance(region, BaseGeometry | PreparedRegion) or _is_vertex_array(region):
+    if isinstance(region, BaseGeometry | PreparedRegion) or is_vertex_array(region):
         return RegionSet.from_prepared([prepare_region(region, name)]), True
     if not isinstance(region, Sequence | np.ndarray) or isinstance(region, str):
         raise TypeError(f"{name} must be a shapely Polygon or MultiPolygon, a vertex array, a "

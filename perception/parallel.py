@@ -68,7 +68,12 @@ def chunk_frames(frames: Sequence[int], chunk_size: int | None) -> list[np.ndarr
 _OPENED: dict[tuple, object] = {}
 
 
-def _open(path: str, object_class: str | None = None):
+def open_store(path: str, object_class: str | None = None):
+    """The store at ``path`` (a class view with ``object_class``), opened once per process.
+
+    Tasks call this on the worker: the dataset is reopened by path, and kept while the store
+    is unchanged (same inode and modification time), so the chunks of one run open it once.
+    """
     if "://" in path:  # a store opened by URL (object storage): read-only, kept as opened
         key = (path,)
     else:
@@ -85,7 +90,7 @@ def _open(path: str, object_class: str | None = None):
 def _run_chunk(task: Callable, path: str, chunk: np.ndarray,
                object_class: str | None = None) -> list:
     """Run ``task(dataset, i)`` for each frame ``i`` of ``chunk`` (the body of one Dask task)."""
-    dataset = _open(path, object_class)
+    dataset = open_store(path, object_class)
     out = []
     for i in chunk:
         try:
@@ -95,7 +100,14 @@ def _run_chunk(task: Callable, path: str, chunk: np.ndarray,
     return out
 
 
-def _store_path(dataset) -> str:
+def store_path(dataset) -> str:
+    """The path (or URL) a task reopens ``dataset`` by: absolute, as every worker must see it.
+
+    Raises
+    ------
+    TypeError
+        Naming ``dataset`` when it is neither a Dataset nor a path.
+    """
     path = getattr(dataset, "path", None)
     if path is None:
         if not isinstance(dataset, str | os.PathLike):
@@ -148,15 +160,15 @@ def map_frames(task: Callable, dataset, frames=None, *, client=None,
     if not callable(task):
         raise TypeError(f"task must be callable, got {type(task).__name__}")
     show = sys.stderr.isatty() if progress is None else bool(progress)
-    path = _store_path(dataset)
+    path = store_path(dataset)
     if not hasattr(dataset, "indices"):
-        dataset = _open(path)
+        dataset = open_store(path)
     object_class = getattr(dataset, "object_class", None)
     store_frames = dataset.indices[frame_indices(frames, len(dataset))]
     if client is None:
         # In-process: a view whose frames are the store's first ones indexes like the store.
         whole = np.array_equal(dataset.indices, np.arange(len(dataset)))
-        store = dataset if whole else _open(path, object_class)
+        store = dataset if whole else open_store(path, object_class)
         return [_serial_one(task, store, int(i))
                 for i in progress_bar(store_frames, desc=desc, enabled=show)]
 

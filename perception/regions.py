@@ -43,7 +43,7 @@ DILATION_QUAD_SEGS = 8
 MAX_COORDINATE = 1e9
 
 
-def _is_vertex_array(value) -> bool:
+def is_vertex_array(value) -> bool:
     """Whether ``value`` looks like one (N, 2) vertex array rather than a list of regions."""
     if isinstance(value, np.ndarray):
         return value.dtype != object
@@ -67,7 +67,7 @@ def as_region(region, name: str = "region") -> BaseGeometry:
     """
     if isinstance(region, BaseGeometry):
         geom = region
-    elif _is_vertex_array(region):
+    elif is_vertex_array(region):
         try:
             coords = np.asarray(region, dtype=float)
         except (TypeError, ValueError) as exc:
@@ -151,7 +151,7 @@ class RegionSet:
         if isinstance(regions, RegionSet):
             self._init(regions.prepared)
             return
-        if isinstance(regions, BaseGeometry | PreparedRegion) or _is_vertex_array(regions):
+        if isinstance(regions, BaseGeometry | PreparedRegion) or is_vertex_array(regions):
             regions = [regions]
         if not isinstance(regions, Sequence | np.ndarray) or isinstance(regions, str):
             raise TypeError("regions must be a shapely geometry, a vertex array or a sequence of "

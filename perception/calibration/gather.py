@@ -27,6 +27,8 @@ from perception.calibration.labels import label_timestep
 from perception.calibration.pixel import PixelCounts
 from perception.grid import BEVGrid
 from perception.interface import perceive
+from perception.parallel import FrameTaskError, chunk_frames, open_store, store_path
+from perception.progress import progress_bar
 from perception.regions import RegionSet, cell_masks
 
 #: Keys of the per-timestep samples: raw presence (clipped) and its label, the location CDF
@@ -175,7 +177,6 @@ def gather_fit_statistics(calibrator, dataset, indices, *, client=None,
     perception.parallel.FrameTaskError
         With a client, when a frame fails; it names the frame's index in the store.
     """
-    from tqdm.auto import tqdm
 
     if client is not None:
         from perception.io import Dataset
@@ -197,8 +198,8 @@ def gather_fit_statistics(calibrator, dataset, indices, *, client=None,
                                   calibrator.progress)
         return stats, job
     stats = FitStatistics.empty(job.n_timesteps)
-    for k, i in enumerate(tqdm(indices, desc="calibration frames",
-                               disable=not calibrator.progress, leave=False)):
+    for k, i in enumerate(progress_bar(indices, desc="calibration frames",
+                                       enabled=calibrator.progress, leave=False)):
         frame = first if k == 0 else dataset[int(i)]
         add_frame(job, stats, frame, int(i), region_cells)
     return stats, job
@@ -221,9 +222,7 @@ def _region_cells(job: FitJob) -> np.ndarray:
 
 def _fit_chunk(job: FitJob, path: str, object_class: str | None, chunk) -> FitStatistics:
     """One Dask task: the statistics of the frames ``chunk`` (indices in the store)."""
-    from perception.parallel import FrameTaskError, _open
-
-    dataset = _open(path, object_class)
+    dataset = open_store(path, object_class)
     cells = _region_cells(job)
     stats = FitStatistics.empty(job.n_timesteps)
     for i in chunk:
@@ -237,11 +236,8 @@ def _fit_chunk(job: FitJob, path: str, object_class: str | None, chunk) -> FitSt
 
 def _gather_on_client(client, job, dataset, indices, chunk_size, progress) -> FitStatistics:
     from distributed import as_completed
-    from tqdm.auto import tqdm
 
-    from perception.parallel import FrameTaskError, _store_path, chunk_frames
-
-    path = _store_path(dataset)
+    path = store_path(dataset)
     object_class = getattr(dataset, "object_class", None)
     frames = np.asarray(dataset.indices)[indices]
     if chunk_size is None:
@@ -253,8 +249,8 @@ def _gather_on_client(client, job, dataset, indices, chunk_size, progress) -> Fi
                              retries=0) for chunk in chunks]
     position = {f.key: k for k, f in enumerate(futures)}
     results: list = [None] * len(futures)
-    bar = tqdm(total=frames.size, desc="calibration frames", disable=not progress,
-               leave=False)
+    bar = progress_bar(total=frames.size, desc="calibration frames", enabled=progress,
+                       leave=False)
     try:
         for future in as_completed(futures):
             k = position[future.key]
