@@ -23,7 +23,7 @@ from calperun_plan.conformal import (
 )
 from calperun_plan.risk import CorridorSet, candidate_risks, check_bound, check_perception
 from calperun_plan.select import objective_costs, paper_candidates
-from calperun_plan.validate import collision_labels
+from calperun_plan.validate import frame_collision_labels
 from perception.progress import progress_bar
 from perception.validation import integer
 
@@ -91,9 +91,8 @@ def calibration_outcomes(frames, perceive: Callable | None = None, candidates=No
                                        leave=False)):
         frame = frames[int(i)]
         groups.append(getattr(frame, "sequence", None))
-        if frame.gt_radii is None:
-            raise ValueError(f"frame {int(i)} has no ground-truth radii (gt_radii)")
-        labels = collision_labels(cs, frame.gt_objects, frame.gt_radii).any(axis=1)
+        # Every layer's objects (boxes where logged), any class hit = collision.
+        labels = frame_collision_labels(cs, frame).any(axis=1)
         perc = check_perception(perceive(frame), "perceive(frame)")
         table = candidate_risks(perc, cs, bound)
         ok[f], hit[f], prog[f] = outcomes_from_labels(table.total, labels, costs,

@@ -80,22 +80,11 @@ def split_calibration(sequences, frames, fraction: float = 0.5, seed: int = 0
 def method_perceive(method: str, calibrator=None):
     """``frame -> Perception`` of one method, as :func:`calperun_plan.validate.evaluate_logs`
     perceives (obj-cal calibrates the uncal detections; uncal without a calibrator uses
-    :func:`perception.perceive` of the frame's grid)."""
-    import perception
+    :func:`perception.perceive` of the frame's grid; a MultiClassCalibrator merges its
+    classes): :func:`calperun_plan.logs.method_perceiver`."""
+    from calperun_plan.logs import method_perceiver
 
-    if method == "uncal" and calibrator is None:
-        return lambda frame: perception.perceive(frame.grid(), frame.centres, dt=frame.dt)
-    if calibrator is None:
-        raise ValueError(f"method {method!r} needs a fitted calibrator")
-    if method == "obj-cal":
-        return lambda frame: calibrator.calibrate_perception(calibrator.perceive(frame, "uncal"))
-    if method == "roq-cal":
-        if getattr(calibrator, "roq_", None) is None:
-            raise ValueError("method 'roq-cal' needs a calibrator with the ROQ maps (fit them "
-                             "with PerceptionCalibrator.fit_roq, or fit with roq=True)")
-        return lambda frame: calibrator.calibrate_perception(calibrator.perceive(frame, "uncal"),
-                                                             "roq-cal")
-    return lambda frame: calibrator.perceive(frame, method)
+    return method_perceiver(method, calibrator)
 
 
 def fit_guarantees(dataset, frames, calibrator=None, *, methods=("uncal", "obj-cal"),
@@ -223,10 +212,9 @@ def add_conformal_rows(report, dataset, calibrator, guarantees: dict[str, RiskGu
                                    guarantee=g, **planner_settings)
                 j = position.get(id(plan.trajectory))
                 if j is None:  # a planner that builds its own trajectory
-                    from calperun_plan.validate import collision_labels
+                    from calperun_plan.validate import frame_collision_labels
 
-                    hit = collision_labels([plan.trajectory], frame.gt_objects,
-                                           frame.gt_radii, cs.footprint).any()
+                    hit = frame_collision_labels([plan.trajectory], frame, cs.footprint).any()
                 else:
                     hit = labels[f, j]
                 a = arrays[m]

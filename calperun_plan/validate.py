@@ -282,10 +282,16 @@ def _check_methods(methods, calibrator) -> tuple[str, ...]:
         raise ValueError(f"methods must be a non-empty selection of {METHODS}, got {methods}")
     if calibrator is None and any(m != "uncal" for m in methods):
         raise ValueError("methods other than 'uncal' need a fitted calibrator")
-    if "roq-cal" in methods and getattr(calibrator, "roq_", None) is None:
+    if "roq-cal" in methods and not _has_roq(calibrator):
         raise ValueError("methods: 'roq-cal' needs a calibrator with the ROQ maps (fit them "
                          "with PerceptionCalibrator.fit_roq, or fit with roq=True)")
     return methods
+
+
+def _has_roq(calibrator) -> bool:
+    from calperun_plan.logs import has_roq
+
+    return has_roq(calibrator)
 
 
 def planning_calibrator(candidates: CorridorSet | None = None,
@@ -320,27 +326,12 @@ def planning_calibrator(candidates: CorridorSet | None = None,
 
 
 def _perceive_all(frame, methods, calibrator) -> dict:
-    """Each method's Perception of one frame; obj-cal and roq-cal calibrate the uncal detections
-    instead of detecting again (all three detect on the raw probabilities)."""
-    import perception
+    """Each method's Perception of one frame (:func:`calperun_plan.logs.perceive_methods`:
+    obj-cal and roq-cal calibrate the uncal detections; a MultiClassCalibrator merges its
+    classes)."""
+    from calperun_plan.logs import perceive_methods
 
-    if calibrator is None:
-        return {"uncal": perception.perceive(frame.grid(), frame.centres, dt=frame.dt)}
-    out = {}
-    raw = None
-    for method in methods:
-        if method in ("uncal", "obj-cal", "roq-cal"):
-            if raw is None:
-                raw = calibrator.perceive(frame, "uncal")
-            if method == "uncal":
-                out[method] = raw
-            elif method == "obj-cal":
-                out[method] = calibrator.calibrate_perception(raw)
-            else:
-                out[method] = calibrator.calibrate_perception(raw, method)
-        else:
-            out[method] = calibrator.perceive(frame, method)
-    return out
+    return perceive_methods(frame, methods, calibrator)
 
 
 @dataclass
@@ -477,8 +468,10 @@ def _check_calibrator(calibrator):
     """None, or an object with the calibrator protocol evaluate_logs uses (``perceive(frame,
     method)`` and ``calibrate_perception(raw)``, as a fitted
     :class:`~perception.calibration.PerceptionCalibrator` has)."""
-    if calibrator is None:
-        return None
+    from calperun_plan.logs import is_multi_calibrator
+
+    if calibrator is None or is_multi_calibrator(calibrator):
+        return calibrator
     if not all(callable(getattr(calibrator, a, None))
                for a in ("perceive", "calibrate_perception")):
         raise TypeError("calibrator must be a fitted PerceptionCalibrator (with perceive and "
@@ -519,11 +512,11 @@ def _frame_outcomes(job: _LogJob, frame, i: int) -> dict:
     ``predictions`` name -> (M,); ``plans`` name -> (collided, fallback, claimed, progress),
     each (B,), in the order the names were first recorded.
     """
+    from calperun_plan.logs import check_log_frame, cost_map_risk
     from calperun_plan.plan import get_planner
     from calperun_plan.select import objective_costs, select_index
-    from perception.evaluation import check_frame
 
-    check_frame(frame)
+    check_log_frame(frame)
     cs, budgets, bound = job.candidates, job.budgets, job.bound
     if frame.n_timesteps < cs.n_steps + 1:
         raise ValueError(f"frame {i} has {frame.n_timesteps} timesteps; the candidates "
@@ -559,7 +552,7 @@ def _frame_outcomes(job: _LogJob, frame, i: int) -> dict:
         for b_name, table in tables.items():
             predictions[f"{method} ROQ {b_name}"] = table.total
         if job.cost_maps and method in ("uncal", "pw-cal"):
-            risk = cost_map_risk(perc.grid, cs)
+            risk = cost_map_risk(perc, cs)  # every class's probabilities (logs)
             predictions[f"{method} cost map"] = risk
             record_rule(f"{method} cost map", risk)
         if table_rule:
@@ -638,8 +631,11 @@ def evaluate_logs(dataset, frames=None, calibrator=None, *, methods=DEFAULT_METH
     frames : array_like of int, optional
         Positions of the frames to evaluate (default all). Use frames the calibrator was not
         fitted on.
-    calibrator : PerceptionCalibrator, optional
-        Fitted; needed for "pw-cal" and "obj-cal".
+    calibrator : PerceptionCalibrator or MultiClassCalibrator, optional
+        Fitted; needed for "pw-cal" and "obj-cal". A
+        :class:`~perception.calibration.MultiClassCalibrator` (for a store of several classes)
+        perceives each class on its layer and plans on the merged Perception; labels count an
+        object of any class (:mod:`calperun_plan.logs`).
     methods : sequence of str, default=("uncal", "pw-cal", "obj-cal")
         From :data:`METHODS`; "roq-cal" needs a calibrator fitted with ``fit_roq`` (its
         plans and "roq-cal ROQ" predictions use the mapped ROQ, through ``query``).
@@ -729,8 +725,8 @@ def evaluate_logs(dataset, frames=None, calibrator=None, *, methods=DEFAULT_METH
                 "planner": planner, "n_frames": int(n_f), "n_candidates": len(cs),
                 "confidence": confidence, "footprint": [cs.footprint.length,
                                                         cs.footprint.width],
-                "label": "ego footprint at pose k meets a ground-truth disc at timestep k, "
-                         f"k = 1..{cs.n_steps}",
+                "label": "ego footprint at pose k meets a ground-truth object (disc, or box "
+                         f"where logged) at timestep k, k = 1..{cs.n_steps}",
                 "oracle": "per frame, the candidate with the most progress that meets no "
                           "logged pedestrian; braking when every candidate does"}
     return ValidationReport(evaluation, sweep, settings)
