@@ -2,15 +2,20 @@
 
 1. **Simulate** a logged dataset from the real pedestrian tracks packaged with the library
    (ETH/UCY sample; no network, no files outside the package), its drives cycling through the
-   simulator presets "default", "dense-crowd" and "crossing-traffic": on the default sidewalks
-   alone budgets hardly bind, in the crowd and the crossings fallback and collision rates move
-   with the budget.
-2. **Calibrate and evaluate perception**: split by sequence, fit every calibrator on the
-   validation drives only, and compare uncalibrated, pixel-wise and object-wise calibrated
-   uncertainty on the test drives (the method paper's calibration tables).
-3. **Plan and validate**: on the test drives, the Table-1 comparison (predicted collision
-   probability of the 25 candidate trajectories against the logged collisions) and a risk
-   budget sweep, whose plans are judged against the logged ground truth; and the
+   simulator presets "default", "dense-crowd", "crossing-traffic" and "mixed-traffic": on the
+   default sidewalks alone budgets hardly bind, in the crowd and the crossings fallback and
+   collision rates move with the budget, and mixed traffic adds cars (oncoming, parked,
+   crossing) as a second class. Every frame holds a pedestrian and a vehicle layer; the
+   pedestrian-only presets' vehicle layer is a road without cars (:data:`NO_CARS`).
+2. **Calibrate and evaluate perception**, per class: split by sequence, fit every calibrator
+   on the validation drives only (each class on its own layer and ground truth), and compare
+   uncalibrated, pixel-wise and object-wise calibrated uncertainty on the test drives (the
+   method paper's calibration tables, per class).
+3. **Plan and validate** against both classes: on the test drives, the Table-1 comparison
+   (predicted collision probability of the 25 candidate trajectories, from the merged
+   per-class Perception, against the logged collisions with pedestrians' discs and cars'
+   boxes) and a risk budget sweep, whose plans are judged against the logged ground truth;
+   and the
    distribution-free budget (:mod:`calperun_plan.conformal`), fitted on test drives split off
    by sequence, its rows ``"<method> ROQ conformal"`` judged on the remaining ones.
 4. **Report**: ``report.md`` with every table, the figures (PNG) and the fitted calibrations
@@ -28,6 +33,8 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from calperun_plan.chance import check_budget
 from calperun_plan.conformal import check_delta
 from calperun_plan.conformal_sweep import (
@@ -43,10 +50,10 @@ from calperun_plan.risk import check_bound
 from calperun_plan.select import paper_candidates
 from calperun_plan.sweep import ORACLE
 from calperun_plan.validate import DEFAULT_BUDGETS, evaluate_logs, planning_calibrator
-from perception.atomic import atomic_write_text
+from perception.atomic import atomic_write_text, write_json
 from perception.evaluation import evaluate, report_tables
 from perception.io import open_dataset, write_dataset
-from perception.scenes import SimulatorSettings
+from perception.scenes import SimulatorSettings, VehicleSettings
 from perception.scenes.eth_ucy import load_scenes, packaged_data_dir
 from perception.scenes.settings import PRESETS
 from perception.scenes.simulator import simulate_sequence
@@ -55,6 +62,13 @@ from perception.validation import integer
 
 #: Budgets of the risk sweep: the validation's defaults.
 BUDGETS = DEFAULT_BUDGETS
+
+#: The vehicle layer of a drive without cars, for pedestrian-only presets in a mix with
+#: vehicles: no lanes, no parked cars, and crossing streets 10^9 m apart (the first one falls
+#: within the few hundred metres a drive covers with probability below 10^-6), so the layer
+#: holds the model's false positives and nothing else.
+NO_CARS = VehicleSettings(same_direction_lanes=0, oncoming_lanes=0, parked_sides=0,
+                          crossing_spacing=(1e9, 1e9))
 
 
 def simulate_scene_mix(path, n_frames: int, presets=("default",), *, source: str = "eth-ucy",
@@ -67,7 +81,9 @@ def simulate_scene_mix(path, n_frames: int, presets=("default",), *, source: str
     sequence name prefixed with the preset (``"dense-crowd/eth-ucy-s0-0003"``). The default
     preset's sparse sidewalks rarely make a budget bind; "dense-crowd" and "crossing-traffic"
     put pedestrians in the candidates' way, so fallback and collision rates move with the
-    budget.
+    budget. When a preset has cars ("mixed-traffic"), every frame is a
+    :class:`~perception.io.MultiClassFrame`: the other presets' drives get the vehicle layer of
+    :data:`NO_CARS` (their pedestrian layer is unchanged).
 
     Parameters
     ----------
@@ -96,6 +112,12 @@ def simulate_scene_mix(path, n_frames: int, presets=("default",), *, source: str
         raise ValueError("presets must name at least one preset")
     changes = {} if sequence_length is None else {"sequence_length": sequence_length}
     settings = [SimulatorSettings.preset(name, **changes) for name in presets]
+    if any(st.vehicles is not None for st in settings):
+        # One store holds one set of classes: a pedestrian-only preset's drives get a vehicle
+        # layer of a road without cars (the model's false positives only); their pedestrian
+        # layer is the frame the preset gives alone.
+        settings = [st if st.vehicles is not None else st.replace(vehicles=NO_CARS)
+                    for st in settings]
     length = settings[0].sequence_length
     scenes = load_scenes(settings[0].dt, data_dir) if source == "eth-ucy" else None
 
@@ -139,7 +161,9 @@ class DemoSettings:
         A name from the planner registry (:func:`calperun_plan.plan.planner_names`):
         ``"select"`` (discrete set), ``"speed"``, ``"mpc"`` or one registered by the user.
     presets : tuple of str
-        Simulator presets the drives cycle through (:func:`simulate_scene_mix`).
+        Simulator presets the drives cycle through (:func:`simulate_scene_mix`). With one that
+        has cars ("mixed-traffic"), the store has both classes and calibration, Table-1 and
+        sweep are per class / against both classes; without, the pedestrian-only demo.
     conformal_delta : float or None
         δ of the distribution-free budget (None: no conformal rows). It is fitted on the
         select planner's decisions, so other planners get no conformal rows.
@@ -158,7 +182,7 @@ class DemoSettings:
     budgets: tuple = BUDGETS
     bound: str = "boole"
     planner: str = "select"
-    presets: tuple = ("default", "dense-crowd", "crossing-traffic")
+    presets: tuple = ("default", "dense-crowd", "crossing-traffic", "mixed-traffic")
     conformal_delta: float | None = 0.1
     conformal_fraction: float = 0.5
     conformal_methods: tuple = ("uncal", "obj-cal")
@@ -244,12 +268,10 @@ def run_demo(out_dir, settings: DemoSettings = DemoSettings(), *, progress: bool
     # fitted on the 10x20 m tiles of the grid (missed objects in one box ahead are too rare to
     # fit on) and on the candidates' corridors (the regions the planner asks about), over all
     # of them: the planner also asks about regions that touch detections.
-    calibrator = planning_calibrator(candidates, ds[0].grid().extent, progress=progress)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        calibration = evaluate(ds, out / "calibration", calibrator=calibrator,
-                               validation_fraction=settings.validation_fraction,
-                               seed=settings.seed, progress=progress, client=client)
+        calibration = calibrate_classes(ds, out / "calibration", candidates, settings,
+                                        progress=progress, client=client)
     timings["calibrate"] = time.perf_counter() - start
     split = calibration.metrics["split"]
     echo(f"      validation: {split['validation_frames']} frames in "
@@ -257,7 +279,10 @@ def run_demo(out_dir, settings: DemoSettings = DemoSettings(), *, progress: bool
          f"{split['test_sequences']} drives")
     for w in caught:
         echo(f"      note: {w.message}")
-    echo(format_table(*_calibration_summary(calibration.metrics), floatfmt=".4f"))
+    for name, ev in calibration.by_class.items():
+        if len(calibration.by_class) > 1:
+            echo(f"      {name}:")
+        echo(format_table(*_calibration_summary(ev.metrics), floatfmt=".4f"))
 
     # 3. Plan and validate -------------------------------------------------------------------
     echo(f"[3/4] Planning the test frames ({settings.planner} planner, {settings.bound} bound) "
@@ -320,6 +345,105 @@ def run_demo(out_dir, settings: DemoSettings = DemoSettings(), *, progress: bool
                                                timings, guarantees))
     echo(f"      {files['report']}")
     return DemoResult(out, calibration, planning, files, timings, guarantees)
+
+
+@dataclass
+class ClassCalibration:
+    """The calibration comparison of every class of a store, on one split by drive.
+
+    Attributes
+    ----------
+    by_class : dict of str to perception.evaluation.Evaluation
+        Each class's comparison (:func:`perception.evaluation.evaluate` on
+        ``dataset.for_class(name)``), written under ``calibration/<name>/`` when the store has
+        several classes, else into ``calibration/`` itself.
+    calibrator : PerceptionCalibrator or MultiClassCalibrator
+        What the planner uses: the one class's calibrator, or a
+        :class:`~perception.calibration.MultiClassCalibrator` of every class's.
+    validation_frames, test_frames : ndarray of int
+        The split (the same for every class: the classes share the drives).
+    metrics : dict
+        The one class's metrics; with several classes ``{"split": ..., "classes": {name:
+        metrics}}`` (also ``calibration/metrics.json``).
+    files : dict of str to Path
+        The one class's files; with several: the merged calibration (``calibration``), the
+        metrics (``metrics``), and each class's files as ``"<class>_<name>"``.
+    """
+
+    by_class: dict
+    calibrator: object
+    validation_frames: object
+    test_frames: object
+    metrics: dict
+    files: dict
+
+    @property
+    def classes(self) -> tuple[str, ...]:
+        return tuple(self.by_class)
+
+
+def calibrate_classes(ds, out_dir, candidates, settings: DemoSettings, *, progress=True,
+                      client=None) -> ClassCalibration:
+    """Fit and compare the calibration of every class of ``ds`` on the same split by drive.
+
+    Each class gets :func:`calperun_plan.validate.planning_calibrator` of its own class (its
+    undetected map on the grid's tiles and the candidates' corridors), fitted on the validation
+    drives of its own layer and judged on the test drives by
+    :func:`perception.evaluation.evaluate`.
+
+    Parameters
+    ----------
+    ds : perception.io.Dataset
+    out_dir : path-like
+    candidates : CorridorSet
+    settings : DemoSettings
+    progress : bool, default=True
+    client : distributed.Client, optional
+
+    Returns
+    -------
+    ClassCalibration
+
+    Raises
+    ------
+    RuntimeError
+        If the classes' splits differ (they share the drives, so they cannot unless the store
+        is inconsistent).
+    """
+    from perception.calibration import MultiClassCalibrator
+    from perception.io import Frame
+
+    out = Path(out_dir)
+    classes = tuple(ds.classes)
+    first = ds[0]
+    extent = (first if isinstance(first, Frame) else first.layers[0]).grid().extent
+    multi = len(classes) > 1
+    by_class = {}
+    for name in classes:
+        view = ds.for_class(name) if multi else ds
+        calibrator = planning_calibrator(candidates, extent, object_class=name,
+                                         progress=progress)
+        by_class[name] = evaluate(view, out / name if multi else out, calibrator=calibrator,
+                                  validation_fraction=settings.validation_fraction,
+                                  seed=settings.seed, progress=progress, client=client)
+    evs = list(by_class.values())
+    val, test = evs[0].validation_frames, evs[0].test_frames
+    for ev in evs[1:]:
+        if not (np.array_equal(ev.validation_frames, val)
+                and np.array_equal(ev.test_frames, test)):
+            raise RuntimeError("the classes' splits by drive differ; the store's layers "
+                               "disagree on their drives")
+    if not multi:
+        ev = evs[0]
+        return ClassCalibration(by_class, ev.calibrator, val, test, ev.metrics, ev.files)
+    calibrator = MultiClassCalibrator([ev.calibrator for ev in evs])
+    metrics = {"split": evs[0].metrics["split"],
+               "classes": {name: ev.metrics for name, ev in by_class.items()}}
+    files = {"calibration": calibrator.save(out / "calibration.json"),
+             "metrics": write_json(out / "metrics.json", metrics, indent=1, allow_nan=True)}
+    for name, ev in by_class.items():
+        files.update({f"{name}_{k}": v for k, v in ev.files.items()})
+    return ClassCalibration(by_class, calibrator, val, test, metrics, files)
 
 
 def check_settings(settings: DemoSettings) -> DemoSettings:
@@ -394,8 +518,9 @@ def _calibration_summary(metrics: dict):
     for m in ("uncal", "pw-cal", "obj-cal"):
         pres = [metrics["presence"][m][t].get("ece_width", math.nan) for t in (first, last)]
         loc = metrics["location"].get(m, {}).get(first)
-        gap = (max(loc["distance"]["max_gap"], loc["direction"]["max_gap"]) if loc
-               else math.nan)
+        # No matched detection at that timestep (e.g. no test vehicle): no gap to report.
+        gap = (max(loc["distance"].get("max_gap", math.nan),
+                   loc["direction"].get("max_gap", math.nan)) if loc else math.nan)
         und = metrics["undetected"].get("tiles", metrics["undetected"].get("box"))
         u = und[m][first]["free"].get("ece_width", math.nan) if und else math.nan
         px = (metrics["pixels"][first][m]["ece_width"] if m in metrics["pixels"][first]
@@ -455,6 +580,38 @@ def _guarantee_section(settings, guarantees, rel) -> list[str]:
     return lines
 
 
+def _calibration_section(calibration, rel) -> list[str]:
+    """The report's calibration tables: one class as before; several classes with the per-class
+    summary (presence ECE and location miscalibration area, uncal vs obj-cal) first, then each
+    class's tables under its name."""
+    from perception.calibration.classes import class_table
+
+    lines = []
+    multi = len(calibration.by_class) > 1
+    if multi:
+        header, rows = class_table({c: ev.metrics for c, ev in calibration.by_class.items()})
+        lines += ["### Per class: presence ECE and location miscalibration area (test drives)",
+                  "",
+                  "Each class calibrated on its own layer and its own validation ground truth "
+                  "(same drives for both classes); presence ECE with equal-width bins, location "
+                  "miscalibration area of the distance / direction quantiles (0 is perfect); "
+                  "TP / detections: uncal detections at that timestep that match a "
+                  "ground-truth object.",
+                  "", _markdown(list(header), rows), ""]
+    for name, ev in calibration.by_class.items():
+        for title, (headers, rows) in report_tables(ev.metrics).items():
+            lines += [f"### {name}: {title}" if multi else f"### {title}", "",
+                      _markdown(headers, rows), ""]
+    figs = [k for k in rel if k.startswith("calibration_") and rel[k].endswith(".png")]
+    reports = [k for k in rel if k.startswith("calibration_") and k.endswith("report")]
+    lines += ["Figures: " + ", ".join(f"[{k[len('calibration_'):]}]({rel[k]})" for k in figs),
+              "", f"Calibration: [{rel['calibration_calibration']}]"
+              f"({rel['calibration_calibration']}); full report"
+              + ("s: " if multi else ": ")
+              + ", ".join(f"[{rel[k]}]({rel[k]})" for k in reports) + ".", ""]
+    return lines
+
+
 def _report(settings, ds, calibration, planning, files, out, timings, guarantees=None) -> str:
 
     rel = {k: Path(v).relative_to(out).as_posix() for k, v in files.items()}
@@ -470,7 +627,11 @@ def _report(settings, ds, calibration, planning, files, out, timings, guarantees
         f"{len(ds)} simulated frames in {len(set(ds.sequences))} drives of "
         f"{settings.sequence_length} frames, over the ETH/UCY pedestrian tracks packaged with "
         f"the library, the drives cycling through the simulator presets "
-        f"{', '.join(settings.presets)}. Split by drive: {split['validation_frames']} "
+        f"{', '.join(settings.presets)}"
+        + (f"; classes {', '.join(ds.classes)} (vehicles only in the drives of presets "
+           "with cars; the others' vehicle layer is a road without cars: the model's false "
+           "positives)" if len(ds.classes) > 1 else "")
+        + f". Split by drive: {split['validation_frames']} "
         f"validation frames ({split['validation_sequences']} drives) to fit every "
         f"calibration, {split['test_frames']} test frames ({split['test_sequences']} drives) "
         "for every number below"
@@ -485,13 +646,7 @@ def _report(settings, ds, calibration, planning, files, out, timings, guarantees
         "presence and undetected probability, quantile remapping of location).",
         "",
     ]
-    for title, (headers, rows) in report_tables(calibration.metrics).items():
-        lines += [f"### {title}", "", _markdown(headers, rows), ""]
-    figs = [k for k in rel if k.startswith("calibration_") and rel[k].endswith(".png")]
-    lines += ["Figures: " + ", ".join(f"[{k[len('calibration_'):]}]({rel[k]})" for k in figs),
-              "", f"Calibration: [{rel['calibration_calibration']}]"
-              f"({rel['calibration_calibration']}); full report: "
-              f"[{rel['calibration_report']}]({rel['calibration_report']}).", ""]
+    lines += _calibration_section(calibration, rel)
 
     ev = planning.evaluation
     rows = [[r["predictor"], r["nll"], r["brier"], r["nll_mixed"], r["brier_mixed"],
@@ -500,8 +655,13 @@ def _report(settings, ds, calibration, planning, files, out, timings, guarantees
         "## 2. Trajectory collision probability (Table-1 analogue)",
         "",
         f"{len(ev.frames)} test frames × {ev.labels.shape[1]} candidate trajectories (the "
-        "paper's 25 plus braking); label: the ego footprint meets a logged pedestrian at the "
-        f"same timestep (rate {ev.labels.mean():.4f}). 'mixed' metrics use the "
+        "paper's 25 plus braking); label: the ego footprint meets a logged "
+        + ("object of any class (a vehicle as its oriented box, a pedestrian as a disc) "
+           if len(ds.classes) > 1 else "pedestrian ")
+        + f"at the same timestep (rate {ev.labels.mean():.4f})"
+        + ("; the predictors see every class (merged Perception, classes independent; the "
+           "cost maps add the classes' probabilities)" if len(ds.classes) > 1 else "")
+        + ". 'mixed' metrics use the "
         f"{int(ev.mixed.sum())} frames where some candidates collide and some do not.",
         "",
         _markdown(["predictor", "NLL", "Brier", "NLL (mixed)", "Brier (mixed)", "AUC (mixed)",

@@ -223,3 +223,35 @@ def method_perceiver(method: str, calibrator=None):
         raise ValueError("method 'roq-cal' needs a calibrator with the ROQ maps (fit them with "
                          "PerceptionCalibrator.fit_roq, or fit with roq=True)")
     return lambda frame: perceive_methods(frame, (method,), calibrator)[method]
+
+
+def frame_extent(frame) -> tuple[float, float, float, float]:
+    """Metric bounds of a logged frame's grid (its first layer's for a MultiClassFrame)."""
+    frame = check_log_frame(frame, "frame")
+    return (frame.layers[0] if is_multi_class(frame) else frame).grid().extent
+
+
+def log_calibrator(dataset, candidates=None, **settings):
+    """An unfitted calibrator for planning on ``dataset``'s frames.
+
+    :func:`calperun_plan.validate.planning_calibrator` for a single-class dataset; for frames of
+    several classes, a :class:`~perception.calibration.MultiClassCalibrator` of one such
+    calibrator per class (in the frames' class order), each of its own class.
+
+    Parameters
+    ----------
+    dataset : Dataset or sequence of Frame or MultiClassFrame
+        Its first frame decides the classes and the grid.
+    candidates : CorridorSet, optional
+    **settings
+        Passed to every :func:`~calperun_plan.validate.planning_calibrator`.
+    """
+    from calperun_plan.validate import planning_calibrator
+    from perception.calibration import MultiClassCalibrator
+
+    first = check_log_frame(dataset[0], "dataset")
+    extent = frame_extent(first)
+    if not is_multi_class(first):
+        return planning_calibrator(candidates, extent, **settings)
+    return MultiClassCalibrator([planning_calibrator(candidates, extent, object_class=c,
+                                                     **settings) for c in first.classes])

@@ -19,6 +19,7 @@ from pathlib import Path
 from calperun_plan.chance import check_budget
 from calperun_plan.conformal_sweep import guarantee_path, guarantees_from_dict
 from perception.calibration import PerceptionCalibrator
+from perception.calibration.bundle import MULTI_FORMAT_NAME
 from perception.io import open_dataset as open_store
 from perception.parallel import dask_client
 from perception.validation import integer, real_number
@@ -177,10 +178,16 @@ def open_dataset(path, option: str = "--dataset"):
 
 
 def load_calibration(path, option: str = "--calibration"):
-    """A saved :class:`perception.calibration.PerceptionCalibrator`; errors name the option."""
+    """A saved :class:`perception.calibration.PerceptionCalibrator` (or
+    :class:`~perception.calibration.MultiClassCalibrator` for a file of several classes);
+    errors name the option."""
 
     state = read_json(path, option)
     try:
+        if isinstance(state, dict) and state.get("format") == MULTI_FORMAT_NAME:
+            from perception.calibration import MultiClassCalibrator  # several classes
+
+            return MultiClassCalibrator.from_dict(state)
         return PerceptionCalibrator.from_dict(state)
     except (TypeError, ValueError, KeyError, AttributeError) as exc:
         # A JSON file that is not a saved calibration: say so in one line.

@@ -16,10 +16,11 @@ from calperun_plan.demo import QUICK, DemoSettings, check_settings, run_demo
 from calperun_plan.plan import planner_names
 from calperun_plan.risk import BOUNDS
 
-DESCRIPTION = ("Run the whole pipeline on data simulated from the packaged pedestrian tracks: "
-               "calibration tables, the Table-1 planning comparison, a risk budget sweep "
-               "validated against the logged ground truth; writes report.md, figures and the "
-               "fitted calibrations.")
+DESCRIPTION = ("Run the whole pipeline on mixed traffic simulated from the packaged pedestrian "
+               "tracks and the simulator's cars: calibration tables per class, the Table-1 "
+               "planning comparison and a risk budget sweep against both classes, validated "
+               "against the logged ground truth; writes report.md, figures and the fitted "
+               "calibrations.")
 
 #: Settings fields and the options that set them (to name the option in an error).
 OPTIONS = {"n_frames": "--frames", "seed": "--seed", "planner": "--planner", "bound": "--bound"}

@@ -103,8 +103,8 @@ def prepare(args) -> Prepared:
     """Dataset, test frames, calibrator and guarantee frames the arguments ask for."""
     import numpy as np
 
+    from calperun_plan.logs import log_calibrator
     from calperun_plan.select import paper_candidates
-    from calperun_plan.validate import planning_calibrator
     from perception.io import split_by_sequence
 
     check(args)
@@ -147,8 +147,9 @@ def prepare(args) -> Prepared:
         calibration_path = Path(args.calibration)
         notes.append(f"loaded calibration {args.calibration}")
     elif needs_fit:
-        calibrator = planning_calibrator(paper_candidates(), ds[0].grid().extent,
-                                         progress=progress, roq="roq-cal" in methods)
+        # one calibrator per class for a store of several (calperun_plan.logs)
+        calibrator = log_calibrator(ds, paper_candidates(), progress=progress,
+                                    roq="roq-cal" in methods)
         calibrator.fit(ds, fit_part)
         calibration_path = calibrator.save(Path(out) / "calibration.json")
         notes.append(f"fitted calibration on {len(fit_part)} frames "

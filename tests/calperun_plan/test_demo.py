@@ -80,7 +80,7 @@ def test_small_demo_run_reports_what_it_wrote(tmp_path):
     """The whole pipeline on 24 frames (about 15 s): every file it names exists and is valid,
     and every number of the report agrees with the dataset and arrays it wrote."""
     from calperun_plan.select import paper_candidates
-    from perception.calibration import PerceptionCalibrator
+    from perception.calibration import MultiClassCalibrator
     from perception.io import open_dataset
 
     settings = DemoSettings(n_frames=24, sequence_length=4, validation_fraction=0.5,
@@ -100,17 +100,28 @@ def test_small_demo_run_reports_what_it_wrote(tmp_path):
         elif path.suffix == ".json":
             json.loads(path.read_text())
 
-    # The dataset: 24 frames in 6 drives, split by drive.
+    # The dataset: 24 frames in 6 drives, split by drive; mixed traffic (drive 3) among the
+    # pedestrian-only presets, so every frame holds both classes.
     ds = open_dataset(out / "dataset")
     assert len(ds) == 24 and len(set(ds.sequences)) == 6
+    assert ds.classes == ("pedestrian", "vehicle")
+    cars = [sum(len(c) for c in ds[i].for_class("vehicle").gt_objects) for i in range(24)]
+    mixed = [i for i in range(24) if ds.sequences[i].startswith("mixed-traffic/")]
+    assert mixed == [12, 13, 14, 15] and all(cars[i] > 0 for i in mixed)
+    assert not any(cars[i] for i in range(24) if i not in mixed)  # a road without cars
     cal = result.calibration
     val, test = cal.validation_frames, cal.test_frames
     assert len(val) + len(test) == 24 and not set(val) & set(test)
     assert not {ds.sequences[i] for i in val} & {ds.sequences[i] for i in test}
     split = json.loads((out / "calibration" / "metrics.json").read_text())["split"]
     assert (split["validation_frames"], split["test_frames"]) == (len(val), len(test))
-    saved = PerceptionCalibrator.load(result.files["calibration_calibration"])
-    assert saved.fit_summary_["n_frames"] == len(val)
+    saved = MultiClassCalibrator.load(result.files["calibration_calibration"])
+    assert saved.classes == ds.classes
+    for c in saved.calibrators:  # every class fitted on the validation drives only
+        assert c.fit_summary_["n_frames"] == len(val)
+    for name in ds.classes:
+        per_class = json.loads((out / "calibration" / name / "metrics.json").read_text())
+        assert per_class["split"] == split
 
     # The guarantee: fitted on test drives of the calibration comparison split off by drive;
     # the planning sweep runs on the other test drives.
@@ -182,7 +193,15 @@ def test_small_demo_run_reports_what_it_wrote(tmp_path):
     assert f"rate {labels.mean():.4f}" in report
     for r in rows:
         assert f"| {r['method']} | {r['budget']:g} | {r['n_ok']} |" in report, r
-    for heading in ("## 1. Calibration", "## 2. Trajectory collision probability",
+    # The per-class table states each class's presence ECE, uncal and obj-cal.
+    metrics = json.loads((out / "calibration" / "metrics.json").read_text())["classes"]
+    for name in ds.classes:
+        for t in metrics[name]["timesteps"]:
+            pres = metrics[name]["presence"]
+            cells = [f"{pres[m][str(t)]['ece_width']:.4g}" for m in ("uncal", "obj-cal")]
+            assert f"| {name} | {t} | {cells[0]} | {cells[1]} |" in report, (name, t)
+    for heading in ("## 1. Calibration", "### Per class", "### vehicle: Object presence",
+                    "## 2. Trajectory collision probability",
                     "## 3. Risk-budget sweep", "## 4. Distribution-free budget"):
         assert heading in report
 
