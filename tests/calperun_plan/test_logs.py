@@ -174,3 +174,23 @@ def test_bad_frames_and_calibrators_are_refused(mixed):
         evaluate_logs(ds, [12], cal, methods=("roq-cal",), progress=False)
     with pytest.raises(ValueError, match="calibrator"):
         method_perceiver("obj-cal", None)
+
+
+def test_a_multi_class_store_gets_and_loads_one_calibrator_per_class(mixed, tmp_path):
+    from calperun_plan.commands._common import load_calibration
+    from calperun_plan.logs import log_calibrator
+    from perception.calibration import PerceptionCalibrator
+
+    ds, cal = mixed
+    fresh = log_calibrator(ds, CS, progress=False)
+    assert isinstance(fresh, MultiClassCalibrator) and fresh.classes == ds.classes
+    assert [c.object_class.name for c in fresh.calibrators] == list(ds.classes)
+    assert isinstance(log_calibrator(ds.for_class("vehicle"), CS), PerceptionCalibrator)
+    # what calperun validate saves, calperun validate --calibration reads back
+    loaded = load_calibration(cal.save(tmp_path / "calibration.json"))
+    assert isinstance(loaded, MultiClassCalibrator) and loaded.to_dict() == cal.to_dict()
+    one = load_calibration(cal.for_class("pedestrian").save(tmp_path / "one.json"))
+    assert isinstance(one, PerceptionCalibrator)
+    with pytest.raises(ValueError, match="--calibration"):
+        (tmp_path / "bad.json").write_text('{"format": "calperun-multiclass-calibration"}')
+        load_calibration(tmp_path / "bad.json")
