@@ -175,7 +175,10 @@ class DemoSettings:
         Perception methods that get a guarantee and conformal rows.
     """
 
-    n_frames: int = 700
+    # 400 rather than the pedestrian-only demo's 700: a mixed-traffic frame costs about 50
+    # times a pedestrian frame to plan (the cars' box ROQs over every corridor and step),
+    # so the frames were cut to keep the run in minutes.
+    n_frames: int = 400
     sequence_length: int = 5
     validation_fraction: float = 0.3
     seed: int = 0
@@ -188,8 +191,9 @@ class DemoSettings:
     conformal_methods: tuple = ("uncal", "obj-cal")
 
 
-#: A small run for a first look and for CI (about a minute on two cores).
-QUICK = DemoSettings(n_frames=120, sequence_length=4)
+#: A small run for a first look (a few minutes on two cores: its 5 mixed-traffic drives take
+#: most of it).
+QUICK = DemoSettings(n_frames=80, sequence_length=4)
 
 
 @dataclass

@@ -29,7 +29,7 @@ OPTIONS = {"n_frames": "--frames", "seed": "--seed", "planner": "--planner", "bo
 def add_arguments(p) -> None:
     default = DemoSettings()
     p.add_argument("--out", default="demo-output", help="output folder (default demo-output)")
-    p.add_argument("--quick", action="store_true", help="a small run (about a minute)")
+    p.add_argument("--quick", action="store_true", help="a small run (a few minutes)")
     p.add_argument("--frames", type=int, help=f"frames to simulate (default {default.n_frames}, "
                                               f"quick {QUICK.n_frames})")
     p.add_argument("--seed", type=int,
