@@ -175,7 +175,7 @@ class DemoSettings:
         Perception methods that get a guarantee and conformal rows.
     """
 
-    # 400 rather than the pedestrian-only demo's 700: a mixed-traffic frame costs about 50
+    # 400 rather than the pedestrian-only demo's 700: a mixed-traffic frame costs about 100
     # times a pedestrian frame to plan (the cars' box ROQs over every corridor and step),
     # so the frames were cut to keep the run in minutes.
     n_frames: int = 400
