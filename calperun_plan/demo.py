@@ -175,8 +175,9 @@ class DemoSettings:
         Perception methods that get a guarantee and conformal rows.
     """
 
-    # 400 rather than the pedestrian-only demo's 700: a mixed-traffic frame costs about 100
-    # times a pedestrian frame to plan (the cars' box ROQs over every corridor and step),
+    # 400 rather than the pedestrian-only demo's 700: a mixed-traffic frame costs 100-200
+    # times a pedestrian frame to plan (the cars' box ROQs over every corridor and step;
+    # benchmarks/mixed_logs.py),
     # so the frames were cut to keep the run in minutes.
     n_frames: int = 400
     sequence_length: int = 5
