@@ -683,7 +683,8 @@ def _report(settings, ds, calibration, planning, files, out, timings, guarantees
         "*held* when the interval's upper end is at most the budget, *violated* when its lower "
         "end is above it, *not refuted* otherwise (too few plans to tell), *no plans* when "
         "every frame fell back. The *oracle* takes, per frame, the candidate with most "
-        "progress that meets no logged pedestrian (braking when every candidate does).",
+        f"progress that meets no logged {'object' if len(ds.classes) > 1 else 'pedestrian'} "
+        "(braking when every candidate does).",
         "",
     ]
     rows = [[r["method"], f"{r['budget']:g}", r["n_ok"], r["ok_mean_claimed"], r["ok_rate"],
