@@ -4,7 +4,10 @@ Each subcommand is a module of :mod:`calperun_plan.commands` (its name is the co
 with ``DESCRIPTION``, ``add_arguments(parser)`` and ``run(args) -> int``; its one-line help is
 in :data:`calperun_plan.commands.SUMMARIES`. Only the module of the command being run is
 imported, so ``calperun --help`` imports none of the library's heavy modules (solvers,
-plotting, the store, the calibration stack).
+plotting, the store, the calibration stack). A command module may also define
+``before_parsing(argv)``, called with the unparsed command line before its parser is built
+(validate / sweep import their ``--plugin`` planners there, so that they are among the
+``--planner`` choices); its ``ValueError`` / ``TypeError`` is a usage error.
 
 Every failure ends in one line on standard error, ``calperun <command>: error: <message>``,
 and a non-zero exit status, never a traceback: 2 for bad arguments or input (argparse errors,
@@ -99,6 +102,14 @@ def main(argv: list[str] | None = None) -> int:
     """
     argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
     command = _command_in(argv)
+    module = command_module(command) if command in SUMMARIES else None
+    hook = getattr(module, "before_parsing", None)
+    if hook is not None:
+        try:
+            hook(argv)
+        except (TypeError, ValueError) as exc:
+            print(f"calperun {command}: error: {_one_line(exc)}", file=sys.stderr)
+            return 2
     parser = build_parser(only=() if command is None else (command,))
     args, extra = parser.parse_known_args(argv)
     if extra:  # reported by the command's parser, so the message names the command

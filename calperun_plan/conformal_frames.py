@@ -91,7 +91,7 @@ def calibration_outcomes(frames, perceive: Callable | None = None, candidates=No
                                        leave=False)):
         frame = frames[int(i)]
         groups.append(getattr(frame, "sequence", None))
-        # Every layer's objects (boxes where logged), any class hit = collision.
+        # Every object of the frame: boxes where it has them, discs otherwise, all classes.
         labels = frame_collision_labels(cs, frame).any(axis=1)
         perc = check_perception(perceive(frame), "perceive(frame)")
         table = candidate_risks(perc, cs, bound)

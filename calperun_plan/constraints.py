@@ -17,7 +17,10 @@ into a problem you built yourself:
   ``d'p + supp(d, theta) + r + sigma y <= d'm``; the tightening ``y`` of each group of nested
   events is a decision variable and its risk enters through the convex conservative bound
   :class:`~calperun_plan.chance.TailBound`, so the optimiser allocates risk over objects and
-  steps. Every datum is a :class:`cvxpy.Parameter`: the problem is DPP, and
+  steps. Every datum is a :class:`cvxpy.Parameter` (vectors only: each object keeps one slot
+  over its steps and a 0/1 link per slot ties a step's tightening to the step before, so a
+  group is a run of consecutive steps with the same z-space direction; nested events of one
+  object at non-consecutive steps are charged apart, which is valid): the problem is DPP, and
   :meth:`ChanceConstraints.update` refills it for a new perception (same slots).
   :attr:`ChanceConstraints.risk_expression` is the cvxpy upper bound the constraints keep
   below the budget (use it in a cost).
@@ -47,41 +50,49 @@ corridor of the linearisation poses (zero without any); the exact claim comes fr
 :meth:`risk` after solving, so check ``risk(poses).total <= budget`` and re-solve from the
 solution when it is not.
 
+**Objects no plan can avoid.** An object that overlaps the ego's footprint at the start
+leaves no halfspace that meets the budget, and the program is infeasible (the user brakes).
+With ``ignore="infeasible"`` such an object is dropped from the constraints and its whole
+presence probability charged instead, so the program stays feasible when the budget allows.
+
 **Your planner in the registry.** Wrap the problem in a function
 ``planner(perception, risk_budget, *, candidates=None, bound="union", **settings) -> Plan``
 that returns ``Plan(trajectory, cc.risk(poses), status, risk_budget, info)`` (braking with
 status "fallback" when the claim misses the budget) and call
 ``calperun_plan.plan.register_planner("mine", planner)``; then
 ``evaluate_logs(..., planner="mine")`` judges it against logged truth like the built-in
-planners, and so does ``calperun sweep/validate --planner mine`` run in the process that
-registered it (``calperun_plan.cli.main([...])``: the command line lists the planners
-registered when it parses its arguments). ``examples/your_own_planner.py`` is a complete
-lane change.
+planners, and so does ``calperun sweep/validate --plugin my_planner.py --planner mine`` (the
+command imports the file first, :mod:`calperun_plan.registry`). ``examples/your_own_planner.py``
+is a complete lane change.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import shapely
+from scipy import sparse
 
 from calperun_plan.allocation import EventGroup, ObjectStepMode, allocation_risk
 from calperun_plan.chance import (
+    DIRECTION_TOLERANCE,
     TailBound,
     check_budget,
     direction_key,
     inverse_tail,
     object_steps,
+    reaches,
     tail,
+    unit_label,
     z_direction,
 )
 from calperun_plan.plan import Risk
-from calperun_plan.swept import swept_prefixes, swept_steps
+from calperun_plan.swept import departure, step_hulls, swept_steps, swept_union
 from calperun_plan.trajectories import Footprint
-from calperun_plan.tube import step_undetected
 from perception.regions import RegionSet
 from perception.validation import finite_array
 
 UNDETECTED_MODES = ("static", "per_step")
+IGNORE_MODES = ("none", "infeasible")
 #: Rotations of the heading tried as halfspace directions (every 15 degrees, all round).
 ANGLES = np.deg2rad(np.arange(0, 360, 15))
 #: Smoothing of |.| in the casadi support function (an upper bound by at most this, metres).
@@ -113,6 +124,15 @@ class ChanceConstraints:
         How undetected objects are charged (see the module docstring).
     tail_bound : TailBound, optional
         Piecewise-linear bound of the Gaussian tail used by :meth:`cvxpy`.
+    ignore : {"none", "infeasible"}, default="none"
+        Objects the programs may drop. "infeasible": an object with an event that the start
+        pose alone already forces above the budget (under the ego's nose, so no tightening
+        can meet it and the program would be infeasible) is left out of the constraints and
+        its full presence probability is charged instead (in :attr:`risk_expression` and
+        against the budget), so the program stays feasible when the rest of the budget
+        allows. Needs ``start``. :attr:`ignored` names the objects dropped by the last
+        :meth:`cvxpy` / :meth:`update` / :meth:`casadi`; :meth:`risk` still claims them
+        exactly (at most their presence) and labels them "ignored".
 
     Raises
     ------
@@ -120,13 +140,17 @@ class ChanceConstraints:
         For a footprint that is not a Footprint, or a tail bound that is not a TailBound.
     ValueError
         For a budget outside (0, 1), a dt different from the perception's, or an unknown
-        undetected mode.
+        undetected or ignore mode.
     """
 
     def __init__(self, perception, risk_budget, *, footprint: Footprint | None = None,
                  dt: float | None = None, undetected="static",
-                 tail_bound: TailBound | None = None):
+                 tail_bound: TailBound | None = None, ignore: str = "none"):
         self.budget = check_budget(risk_budget)
+        if not isinstance(ignore, str) or ignore not in IGNORE_MODES:
+            raise ValueError(f"ignore must be one of {IGNORE_MODES}, got {ignore!r}")
+        self.ignore = ignore
+        self.ignored: tuple = ()
         footprint = Footprint() if footprint is None else footprint
         if not isinstance(footprint, Footprint):
             raise TypeError(f"footprint must be a Footprint, got {type(footprint).__name__}")
@@ -236,8 +260,10 @@ class ChanceConstraints:
         guess : array_like of shape (N, 3) or (N+1, 3), optional
             Linearisation poses (see the module docstring).
         slots : int, optional
-            Object-steps each step can hold (default: this perception's largest count per
-            step, rounded up to a power of two); :meth:`update` refuses more.
+            Objects the constraints can hold at once (default: as many as this perception
+            needs, rounded up to a power of two). Each object keeps one slot over its steps
+            (objects whose steps do not overlap share one); :meth:`update` refuses a
+            perception that needs more.
 
         Returns
         -------
@@ -267,8 +293,7 @@ class ChanceConstraints:
             raise ValueError(f"y must have the shape of x, ({n},), got {y.shape}")
         headings = finite_array(headings, "headings", shape=(n,))
         objs = self.object_steps(n)
-        counts = np.bincount([o.step for o in objs], minlength=n + 1)
-        need = int(counts.max()) if len(objs) else 0
+        need = _lanes(objs)[1]
         if slots is None:
             slots = max(1, 1 << max(need - 1, 0).bit_length())
         elif isinstance(slots, bool) or not isinstance(slots, int) or slots < 1:
@@ -278,32 +303,37 @@ class ChanceConstraints:
         lines = len(self.tail_bound.breakpoints) - 1
         P = {"dx": cp.Parameter(S), "dy": cp.Parameter(S), "sig": cp.Parameter(S, nonneg=True),
              "c1": cp.Parameter(S), "c0": cp.Parameter(S),
-             "member": cp.Parameter((S, S), nonneg=True), "pg": cp.Parameter(S, nonneg=True),
+             "link": cp.Parameter(S, nonneg=True), "pg": cp.Parameter(S, nonneg=True),
              "pgb": cp.Parameter(S, nonneg=True), "ylo": cp.Parameter(S, nonneg=True),
              "la": cp.Parameter(lines), "lb": cp.Parameter(lines),
              "left": cp.Parameter(), "u": cp.Parameter(nonneg=True)}
-        yg = cp.Variable(S, name="tightening")  # one per group of nested events
-        r = cp.Variable(S, name="group_risk")  # in units of the budget
-        ys = cp.Variable(S, name="slot_tightening")  # each slot's group's (DPP: a variable)
-        rows = np.kron(np.eye(n), np.ones((K, 1)))  # slot (k, i) -> pose k
-        prev = np.kron(np.eye(n, k=-1), np.ones((K, 1)))  # slot (k, i) -> pose k-1 (k >= 2)
+        # Slot (k, i): object lane i at step k. Nested events of one object at consecutive
+        # steps share one tightening: link[k, i] = 1 ties slot (k, i) to (k-1, i), so a
+        # group is a run of linked slots whose risk is carried by its first slot (pg); the
+        # layout is fixed, the grouping is data (DPP), and every parameter is a vector.
+        ys = cp.Variable(S, name="tightening")
+        r = cp.Variable(S, name="risk")  # in units of the budget
+        eye = sparse.eye(n, format="csr")
+        rows = sparse.kron(eye, np.ones((K, 1)), format="csr")  # slot (k, i) -> pose k
+        prev = sparse.kron(sparse.eye(n, k=-1), np.ones((K, 1)), format="csr")  # -> pose k-1
+        before = sparse.kron(sparse.eye(n, k=-1), sparse.eye(K), format="csr")  # -> (k-1, i)
         x_now, y_now = rows @ x, rows @ y
         cons = [
-            ys == P["member"] @ yg,
+            cp.multiply(P["link"], ys - before @ ys) == 0,
             cp.multiply(P["dx"], x_now) + cp.multiply(P["dy"], y_now)
             + cp.multiply(P["sig"], ys) + P["c1"] <= 0,
             # Pose k-1 of the same step (for step 1 the start pose is data, folded into c0).
             cp.multiply(P["dx"], prev @ x) + cp.multiply(P["dy"], prev @ y)
             + cp.multiply(P["sig"], ys) + P["c0"] <= 0,
-            yg >= P["ylo"], yg <= self.tail_bound.y_max,
+            ys >= P["ylo"], ys <= self.tail_bound.y_max,
             cp.reshape(r, (S, 1), order="C") @ np.ones((1, lines))
             >= np.ones((S, 1)) @ cp.reshape(P["la"], (1, lines), order="C")
-            + cp.reshape(yg, (S, 1), order="C") @ cp.reshape(P["lb"], (1, lines), order="C"),
+            + cp.reshape(ys, (S, 1), order="C") @ cp.reshape(P["lb"], (1, lines), order="C"),
             P["pg"] @ r <= P["left"],
         ]
-        self._cvx = {"n": n, "K": K, "P": P, "yg": yg, "r": r, "start": start}
+        self._cvx = {"n": n, "K": K, "P": P, "ys": ys, "r": r, "start": start}
         self.risk_expression = P["pgb"] @ r + P["u"]
-        self.tightenings = yg
+        self.tightenings = ys
         self._fill(headings, guess, start, self._values(x, y))
         return cons
 
@@ -347,25 +377,24 @@ class ChanceConstraints:
         objs = self.object_steps(n)
         lin = self._linearisation(n, headings, guess, start, values)
         dirs = self._directions_for(objs, n, headings, lin)
+        lane, lanes = _lanes(objs)
+        if lanes > K:
+            raise ValueError(f"the perception needs {lanes} slots (objects at once), more "
+                             f"than slots={K}; build the constraints again with a larger slots")
         v = {name: np.zeros(p.shape) for name, p in P.items()}
         v["c1"][:] = -1.0  # empty slots: -1 <= 0
         v["c0"][:] = -1.0
-        groups: dict = {}
-        used = np.zeros(n + 1, dtype=int)
         fp = self.footprint
         p0 = None if start is None else self._start(start, None)
+        slot = np.array([(o.step - 1) * K + lane[o.unit] for o in objs], dtype=int)
+        sig = np.zeros(len(objs))
+        keys = []
+        start_row = np.full(len(objs), -np.inf)  # step 1 at the start pose: c0 (data only)
         for i, o in enumerate(objs):
-            k = o.step
-            if used[k] >= K:
-                raise ValueError(f"step {k} has more object-steps than slots={K}; build the "
-                                 "constraints again with a larger slots")
-            j = (k - 1) * K + used[k]
-            used[k] += 1
-            d = dirs[i]
+            k, j, d = o.step, slot[i], dirs[i]
             sigma, u = z_direction(o.chol, d)
-            g = groups.setdefault((o.unit, direction_key(u)), len(groups))
-            v["member"][j, g] = 1.0
-            v["pg"][g] = max(v["pg"][g], o.presence)
+            sig[i] = sigma
+            keys.append(direction_key(u))
             v["dx"][j], v["dy"][j], v["sig"][j] = d[0], d[1], sigma
             r = o.reach(d)  # the object's footprint along d (its radius for a disc)
             v["c1"][j] = float(support(d, headings[k - 1], fp)) + r - float(d @ o.mean)
@@ -376,23 +405,51 @@ class ChanceConstraints:
                 # The start pose is data: its row reads 0 + sigma y + c0 <= 0.
                 v["c0"][j] = (float(d @ p0[:2]) + float(support(d, p0[2], fp)) + r
                               - float(d @ o.mean))
+                start_row[i] = v["c0"][j]
             else:
                 v["c0"][j] = -1e6  # no start pose: step 1 binds at pose 1 only
             self._directions[(n, i)] = d
         b = self.budget
-        pg = v["pg"]
-        x0 = np.minimum(0.5, b / np.maximum(pg, 1e-300))
-        v["ylo"] = np.where(pg > 0, np.minimum(inverse_tail(x0), self.tail_bound.y_max), 0.0)
-        active = pg > 0
+        head, runs = _runs(objs, slot, keys, K)
+        presence = np.array([o.presence for o in objs])
+        run_p = np.zeros(len(runs))
+        np.maximum.at(run_p, head, presence)
+        ylo_run = np.where(run_p > 0, np.minimum(inverse_tail(np.minimum(
+            0.5, b / np.maximum(run_p, 1e-300))), self.tail_bound.y_max), 0.0)
+        ignored = self._ignored(objs, sig * ylo_run[head] + start_row > 1e-12)
+        keep = np.array([o.unit not in ignored for o in objs], dtype=bool)
+        for i in np.flatnonzero(~keep):  # dropped: its rows read -1 <= 0
+            j = slot[i]
+            v["dx"][j] = v["dy"][j] = v["sig"][j] = 0.0
+            v["c1"][j] = v["c0"][j] = -1.0
+        heads = [runs[r] for r in range(len(runs)) if keep[runs[r]]]
+        for i in np.flatnonzero(keep):
+            j = slot[i]
+            v["ylo"][j] = ylo_run[head[i]]
+            if runs[head[i]] != i:
+                v["link"][j] = 1.0
+        for r in range(len(runs)):
+            if keep[runs[r]]:
+                v["pg"][slot[runs[r]]] = run_p[r]
+        active = v["pg"] > 0
         la, lb = self.tail_bound.chords(float(v["ylo"][active].min()) if active.any() else 0.0)
         v["la"], v["lb"] = la / b, lb / b
-        v["pgb"] = pg * b
-        u = self._undetected_charge(lin)
-        v["u"] = u
-        c["charge"] = u
-        v["left"] = (b * (1 - 1e-6) - u) / b
+        v["pgb"] = v["pg"] * b
+        self.ignored = tuple(sorted(unit_label(u) for u in ignored))
+        charge = self._undetected_charge(lin)
+        dropped = float(sum(max(o.presence for o in objs if o.unit == u) for u in ignored))
+        v["u"] = charge + dropped
+        c["charge"], c["dropped"], c["heads"] = charge, dropped, heads
+        v["left"] = (b * (1 - 1e-6) - charge - dropped) / b
         for name, p in P.items():
             p.value = v[name]
+
+    def _ignored(self, objs, infeasible) -> set:
+        """Objects dropped from the program (``ignore``): with "infeasible", those with an
+        event that the start pose alone forces above the budget."""
+        if self.ignore == "none":
+            return set()
+        return {objs[i].unit for i in np.flatnonzero(infeasible)}
 
     def _undetected_charge(self, lin) -> float:
         """What the program charges for undetected objects (see the module docstring)."""
@@ -403,20 +460,26 @@ class ChanceConstraints:
             return 0.0
         return self._undetected_of(lin)[0]
 
-    def _undetected_of(self, poses):
-        """(total, per step) undetected risk of the corridor swept by ``poses``."""
-        n = len(poses) - 1
+    def _undetected_of(self, poses, hulls=None):
+        """(total, per step) undetected risk of the corridor swept by ``poses`` (``hulls``:
+        their :func:`~calperun_plan.swept.step_hulls`, if built). "static": the total is
+        ``p_uo`` of the whole corridor at timestep 0, split over the steps in proportion to
+        ``p_uo`` of each step's area (an attribution; the claim is the total)."""
         fp = self.footprint
         perc = self.perception
+        hulls = step_hulls(poses, fp) if hulls is None else hulls
         if self.undetected == "per_step":
-            per = step_undetected(perc, poses, fp)
+            last = perc.n_timesteps - 1
+            per = np.array([float(perc.undetected(region, min(k, last))) for k, region in
+                            enumerate(swept_steps(poses, fp, hulls), start=1)])
             return float(per.sum()), per
-        prefixes = swept_prefixes(poses, fp)
-        vals = np.maximum.accumulate(np.asarray(perc.undetected(RegionSet(prefixes), 0),
-                                                dtype=float))
-        shares = np.diff(vals)
-        shares[0] += vals[0]
-        return float(vals[-1]), shares[:n] if len(shares) == n else shares[-n:]
+        total = float(perc.undetected(swept_union(poses, fp, hulls), 0))
+        steps = [row[0] if len(row) == 1 else shapely.union_all(row) for row in hulls]
+        parts = np.asarray(perc.undetected(RegionSet(steps), 0), dtype=float)
+        weight = float(parts.sum())
+        shares = (parts * (total / weight) if weight > 0
+                  else np.eye(1, len(hulls))[0] * total)
+        return total, shares
 
     # -- casadi ----------------------------------------------------------------------------
     def casadi(self, opti, x, y, headings, *, start=None, guess=None):
@@ -425,7 +488,8 @@ class ChanceConstraints:
         Adds, per object-step, ``d'(m - p_j) >= supp~(d, theta_j) + r + sigma y_g`` for the
         step's poses j = k-1, k (``supp~`` the footprint's support with |.| smoothed from
         above by :data:`SMOOTHING`), ``0 <= y_g <= y_max`` and ``sum_g p_g Q(y_g) + charge <=
-        budget`` to ``opti``.
+        budget`` to ``opti`` (``charge``: undetected objects, and the presence of objects
+        dropped by ``ignore``).
 
         Parameters
         ----------
@@ -442,78 +506,28 @@ class ChanceConstraints:
         casadi MX
             The risk bound the constraints keep below the budget.
         """
-        import casadi as ca
+        # casadi is imported only here, where a casadi problem is built
+        from calperun_plan.constraints_casadi import add_chance_constraints
 
-        if not isinstance(opti, ca.Opti):
-            raise TypeError(f"opti must be a casadi.Opti, got {type(opti).__name__}")
-        for name, e in (("x", x), ("y", y), ("headings", headings)):
-            if not isinstance(e, ca.MX):
-                raise TypeError(f"{name} must be a casadi MX, got {type(e).__name__}")
-        n = x.numel()
-        if y.numel() != n or headings.numel() != n or n < 1:
-            raise ValueError(f"x, y and headings must have the same number of elements, got "
-                             f"{x.numel()}, {y.numel()}, {headings.numel()}")
-        if guess is None:
-            vals = np.column_stack([np.ravel(opti.debug.value(e, opti.initial()))
-                                    for e in (x, y, headings)])
-            if not np.all(np.isfinite(vals)):
-                raise ValueError("headings: the initial values are not finite")
-            guess = vals
-        lin = self._linearisation(n, None, guess, start)
-        objs = self.object_steps(n)
-        dirs = self._choose(objs, lin)
-        fp = self.footprint
-        groups: dict = {}
-        group_p: list = []
-        ys = []
-        p0 = None if start is None else self._start(start, None)
-
-        def supp(d, th):
-            along = d[0] * ca.cos(th) + d[1] * ca.sin(th)
-            across = d[1] * ca.cos(th) - d[0] * ca.sin(th)
-            return (fp.length / 2 * ca.sqrt(along**2 + SMOOTHING**2)
-                    + fp.width / 2 * ca.sqrt(across**2 + SMOOTHING**2))
-
-        for i, o in enumerate(objs):
-            d = dirs[i]
-            self._directions[(n, i)] = d
-            sigma, u = z_direction(o.chol, d)
-            key = (o.unit, direction_key(u))
-            if key not in groups:
-                groups[key] = len(groups)
-                yv = opti.variable()
-                opti.subject_to(opti.bounded(0, yv, self.tail_bound.y_max))
-                opti.set_initial(yv, 2.0)
-                ys.append(yv)
-                group_p.append(o.presence)
-            g = groups[key]
-            group_p[g] = max(group_p[g], o.presence)
-            k = o.step
-            m = o.mean
-            r = o.reach(d)
-            opti.subject_to(d[0] * (m[0] - x[k - 1]) + d[1] * (m[1] - y[k - 1])
-                            - supp(d, headings[k - 1]) - r - sigma * ys[g] >= 0)
-            if k >= 2:
-                opti.subject_to(d[0] * (m[0] - x[k - 2]) + d[1] * (m[1] - y[k - 2])
-                                - supp(d, headings[k - 2]) - r - sigma * ys[g] >= 0)
-            elif p0 is not None:
-                opti.subject_to(float(d @ (m - p0[:2]) - support(d, p0[2], fp) - r)
-                                - sigma * ys[g] >= 0)
-        charge = self._undetected_charge(lin)
-        # Q(y) = (1 - erf(y / sqrt 2)) / 2: casadi has no erfc.
-        risk = charge + sum((p * 0.5 * (1 - ca.erf(yv / np.sqrt(2.0)))
-                             for p, yv in zip(group_p, ys)), ca.MX(0))
-        opti.subject_to(risk <= self.budget * (1 - 1e-6))
-        return risk
+        return add_chance_constraints(self, opti, x, y, headings, start=start, guess=guess)
 
     # -- exact re-check --------------------------------------------------------------------
-    def risk(self, poses) -> Risk:
+    def risk(self, poses, *, directions=None, modes=None) -> Risk:
         """The exact claimed risk of a solution, as the built-in optimisers claim theirs.
 
         Parameters
         ----------
         poses : array_like of shape (N+1, 3)
             (x, y, heading) at t = 0, dt, ..., N dt.
+        directions : sequence of array_like (2,) or None, optional
+            One per object-step of :meth:`object_steps` (N), in its order: the halfspace
+            direction (from the ego towards the object) your program used for it, tried
+            besides the layer's own candidates, also all together. A planner that passes the
+            directions its constraints held is claimed at most what those constraints
+            bound (for the same area per step). None entries are skipped.
+        modes : sequence of str, optional
+            One per object-step: how your program treated it, for the allocation table only
+            (default "constrained"); the risk is the same whatever the mode.
 
         Returns
         -------
@@ -527,66 +541,191 @@ class ChanceConstraints:
             raise ValueError(f"poses must have shape (N+1, 3) with N >= 1, got {poses.shape}")
         n = len(poses) - 1
         objs = self.object_steps(n)
-        regions = swept_steps(poses, self.footprint)
-        verts = [shapely.get_coordinates(shapely.get_exterior_ring(r)) if r.geom_type ==
-                 "Polygon" else shapely.get_coordinates(r) for r in regions]
+        given = self._given(directions, len(objs), "directions")
+        if modes is None:
+            dropped = set(self.ignored)
+            modes = ["ignored" if unit_label(o.unit) in dropped else "constrained"
+                     for o in objs]
+        elif len(modes) != len(objs) or not all(isinstance(m, str) for m in modes):
+            raise ValueError(f"modes must be {len(objs)} strings, one per object-step")
+        # Per step, the vertices of the hulls that make up its swept area (the sweep leaves
+        # them by at most ``gap``): how far the step reaches along any direction.
+        hulls = step_hulls(poses, self.footprint)
+        gap = departure(poses, self.footprint)
+        verts = [shapely.get_coordinates(row) for row in hulls]
         by_unit: dict = {}
         for i, o in enumerate(objs):
             by_unit.setdefault(o.unit, []).append(i)
         groups = []
+        if objs:
+            # Every step's vertices in one array (padded with a repeat of the first: the
+            # largest projection is unchanged), and the object-steps' data as arrays.
+            most = max(len(v) for v in verts)
+            pad = np.stack([np.vstack([v, np.repeat(v[:1], most - len(v), axis=0)])
+                            for v in verts])
+            data = {"step": np.array([o.step for o in objs]),
+                    "mean": np.stack([o.mean for o in objs]),
+                    "chol": np.stack([o.chol for o in objs]),
+                    "presence": np.array([o.presence for o in objs])}
+            data["to"] = data["mean"] - poses[data["step"], :2]
         for members in by_unit.values():
-            groups.extend(self._unit_groups(objs, members, poses, verts))
-        und, und_steps = self._undetected_of(poses)
-        items = [ObjectStepMode(o.unit, o.step, "constrained", o.presence) for o in objs]
+            groups.extend(self._unit_groups(objs, members, poses, pad, gap, given, data))
+        und, und_steps = self._undetected_of(poses, hulls)
+        items = [ObjectStepMode(o.unit, o.step, m, o.presence) for o, m in zip(objs, modes)]
         risk = allocation_risk(items, groups, n, und, und_steps, None)
         if not isinstance(self.undetected, str):
-            corridor = shapely.union_all(regions)
+            corridor = swept_union(poses, self.footprint, hulls)
             risk.allocation["undetected_region_covers"] = bool(self.undetected.covers(corridor))
         return risk
 
-    def _unit_groups(self, objs, members, poses, verts):
-        """Event groups of one object: the cheaper of (a) one direction for all its steps and
-        (b) each step's best direction, nested events counted once in both."""
-        o0 = objs[members[0]]
-        th = poses[o0.step, 2]
-        cands = [np.array([np.cos(th + a), np.sin(th + a)]) for a in ANGLES]
-        for i in members:
-            o = objs[i]
-            to = o.mean - poses[o.step, :2]
-            if np.hypot(*to) > 1e-9:
-                cands.append(to / np.hypot(*to))
-            key = (len(poses) - 1, i)
-            if key in self._directions:
-                cands.append(self._directions[key])
-        cands = np.array(cands)
-        # c[i, j]: standardised threshold of member i's event along candidate j.
-        c = np.empty((len(members), len(cands)))
-        for a, i in enumerate(members):
-            o = objs[i]
-            reach = np.max(verts[o.step - 1] @ cands.T, axis=0)
-            sig = np.hypot(*(o.chol.T @ cands.T))
-            c[a] = (cands @ o.mean - reach - o.reach(cands)) / sig
-        options = [[int(np.argmax(c[a])) for a in range(len(members))]]
-        options += [[j] * len(members) for j in range(len(cands))]
-        best, best_total = None, np.inf
-        for choice in options:
-            gs = self._group(objs, members, cands, c, choice)
-            total = sum(g.risk for g in gs)
-            if total < best_total - 1e-15:
-                best, best_total = gs, total
-        return best
-
     @staticmethod
-    def _group(objs, members, cands, c, choice):
-        buckets: dict = {}
-        for a, (i, j) in enumerate(zip(members, choice)):
-            _, u = z_direction(objs[i].chol, cands[j])
-            buckets.setdefault(direction_key(u), []).append((a, i, j))
-        out = []
-        for entries in buckets.values():
-            cs = [c[a, j] for a, _, j in entries]
-            at = entries[int(np.argmin(cs))][1]
-            pmax = max(objs[i].presence for _, i, _ in entries)
-            out.append(EventGroup("constrained", tuple(i for _, i, _ in entries),
-                                  min(1.0, pmax * float(tail(min(cs)))), at))
+    def _given(directions, count, name):
+        if directions is None:
+            return [None] * count
+        if len(directions) != count:
+            raise ValueError(f"{name} must have one entry per object-step ({count}), got "
+                             f"{len(directions)}")
+        there = [i for i, d in enumerate(directions) if d is not None]
+        out = [None] * count
+        if there:
+            d = finite_array([directions[i] for i in there], name, shape=(len(there), 2))
+            norm = np.hypot(d[:, 0], d[:, 1])
+            if np.any(norm < 1e-12):
+                raise ValueError(f"{name} must be non-zero directions")
+            for i, row in zip(there, d / norm[:, None]):
+                out[i] = row
         return out
+
+    def _unit_groups(self, objs, members, poses, pad, gap, given, data):
+        """Event groups of one object: the cheapest of (a) each step's best direction, (b) one
+        direction for all its steps, (c) the given directions, nested events counted once in
+        each."""
+        idx = np.asarray(members)
+        th = poses[data["step"][idx[0]], 2]
+        cands = [np.stack([np.cos(th + ANGLES), np.sin(th + ANGLES)], axis=1)]
+        to = data["to"][idx]
+        dist = np.hypot(to[:, 0], to[:, 1])
+        far = dist > 1e-9
+        extra = []
+        n = len(poses) - 1
+        for a, i in enumerate(members):
+            if far[a]:
+                extra.append(to[a] / dist[a])
+            d = self._directions.get((n, i))
+            if d is not None:
+                extra.append(d)
+        own = [j for j, i in enumerate(members) if given[i] is not None]
+        extra += [given[members[j]] for j in own]
+        # Repeated directions (a group's members share theirs) are tried once.
+        where = np.zeros(0, dtype=int)
+        if extra:
+            extra = np.asarray(extra, dtype=float)
+            _, first, where = np.unique(np.round(extra, 12), axis=0, return_index=True,
+                                        return_inverse=True)
+            where = where.ravel()
+            cands.append(extra[first])
+        cands = np.concatenate(cands)
+        own_column = len(ANGLES) + where[len(where) - len(own):]
+        # c[a, j]: standardised threshold of member a's event along candidate j; keys[a, j]
+        # its z-space direction (nested events share one).
+        mean, chol = data["mean"][idx], data["chol"][idx]
+        presence = data["presence"][idx]
+        # The object's own footprint along each candidate: its radius for a disc, the box
+        # support over its heading interval for a box.
+        radius = reaches([objs[i] for i in members],
+                         np.broadcast_to(cands, (len(members),) + cands.shape))
+        reach = np.max(pad[data["step"][idx] - 1] @ cands.T, axis=1) + gap
+        g = np.einsum("mji,cj->mci", chol, cands)
+        sig = np.hypot(g[..., 0], g[..., 1])
+        c = (mean @ cands.T - reach - radius) / sig
+        keys = np.round(g / sig[..., None] / DIRECTION_TOLERANCE).astype(np.int64)
+        rows = np.arange(len(members))
+        # Options in order: (a) each member's best, (b) one candidate j for all (columns),
+        # (c) the given directions; the first strictly cheapest wins.
+        options = [np.argmax(c, axis=1)]
+        totals = [_grouped(keys[rows, options[0]], c[rows, options[0]], presence)[0]]
+        # One direction for all steps, where all its events are nested (the common case:
+        # covariances of one track proportional): one group each, all columns at once.
+        nested = (keys == keys[:1]).all(axis=(0, 2))
+        columns = np.minimum(1.0, presence.max() * tail(c.min(axis=0)))
+        for j in np.flatnonzero(~nested):
+            columns[j] = _grouped(keys[:, j], c[:, j], presence)[0]
+        totals.extend(columns.tolist())
+        if own:
+            choice = options[0].copy()
+            choice[own] = own_column
+            options.append(choice)
+            totals.append(_grouped(keys[rows, choice], c[rows, choice], presence)[0])
+        best, best_total = 0, np.inf
+        for o, total in enumerate(totals):
+            if total < best_total - 1e-15:
+                best, best_total = o, total
+        if best == 0:
+            choice = options[0]
+        elif best <= len(cands):
+            choice = np.full(len(members), best - 1)
+        else:
+            choice = options[-1]
+        part = _grouped(keys[rows, choice], c[rows, choice], presence)[1]
+        inverse, cmin, pmax = part
+        out = []
+        for gi in range(len(cmin)):
+            idx = np.flatnonzero(inverse == gi)
+            at = members[int(idx[np.argmin(c[idx, choice[idx]])])]
+            out.append(EventGroup("constrained", tuple(members[a] for a in idx),
+                                  min(1.0, float(pmax[gi] * tail(cmin[gi]))), at))
+        return out
+
+
+def _grouped(keys, c, presence):
+    """Total risk of events (one per member) grouped by z-space direction ``keys`` (M, 2):
+    each group costs its largest presence times the tail of its smallest threshold."""
+    if len(keys) == 1 or (keys == keys[0]).all():
+        inverse = np.zeros(len(keys), dtype=np.int64)
+        cmin, pmax = np.array([c.min()]), np.array([presence.max()])
+    else:
+        _, inverse = np.unique(keys, axis=0, return_inverse=True)
+        inverse = inverse.ravel()
+        cmin = np.full(inverse.max() + 1, np.inf)
+        pmax = np.zeros(inverse.max() + 1)
+        np.minimum.at(cmin, inverse, c)
+        np.maximum.at(pmax, inverse, presence)
+    total = float(np.sum(np.minimum(1.0, pmax * tail(cmin))))
+    return total, (inverse, cmin, pmax)
+
+
+def _lanes(objs) -> tuple[dict, int]:
+    """A slot index (lane) per object, kept over its steps; objects whose steps do not
+    overlap share a lane (first come, lowest free lane). Returns (unit -> lane, lanes)."""
+    steps: dict = {}
+    for o in objs:
+        steps.setdefault(o.unit, set()).add(o.step)
+    taken: list[set] = []
+    lane = {}
+    for unit, st in steps.items():
+        free = next((i for i, t in enumerate(taken) if not t & st), None)
+        if free is None:
+            taken.append(set())
+            free = len(taken) - 1
+        taken[free] |= st
+        lane[unit] = free
+    return lane, len(taken)
+
+
+def _runs(objs, slot, keys, K):
+    """Groups of nested events the program can tie: runs of consecutive steps of one object
+    (same lane) with the same z-space direction. Returns (run of each object-step, first
+    object-step of each run)."""
+    at = {int(j): i for i, j in enumerate(slot)}
+    head = np.zeros(len(objs), dtype=int)
+    runs: list[int] = []
+    for i in sorted(range(len(objs)), key=lambda i: objs[i].step):
+        j = int(slot[i])
+        before = at.get(j - K) if objs[i].step >= 2 else None
+        if (before is not None and objs[before].unit == objs[i].unit
+                and keys[before] == keys[i]):
+            head[i] = head[before]
+        else:
+            head[i] = len(runs)
+            runs.append(i)
+    return head, runs

@@ -26,7 +26,9 @@ and chunk size. Without a client nothing of Dask is imported.
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -40,8 +42,9 @@ from perception.calibration.bundle import (
     region_tiles,
 )
 from perception.calibration.labels import label_timestep
-from perception.detect import detect_objects
+from perception.detect import detect_timesteps
 from perception.grid import BEVGrid
+from perception.io import Dataset, Frame, split_by_sequence
 from perception.metrics import (
     BinaryHistogram,
     auc,
@@ -53,7 +56,10 @@ from perception.metrics import (
     miscalibration_area,
     nll,
 )
+from perception.parallel import map_frames
+from perception.progress import progress_bar
 from perception.regions import RegionSet, as_region, cell_masks
+from perception.roq_reliability import roq_evaluation, roq_tables
 from perception.tables import format_table
 from perception.validation import check_fitted, frame_indices, integer, real_number
 
@@ -112,7 +118,6 @@ def check_dataset(dataset, name: str = "dataset"):
     ValueError
         For an empty dataset.
     """
-    from perception.io import Dataset
 
     if isinstance(dataset, Dataset):
         if len(dataset) == 0:
@@ -130,7 +135,6 @@ def check_dataset(dataset, name: str = "dataset"):
 
 def check_store(dataset, client, name: str = "dataset"):
     """With a ``client``, ``dataset`` must be a store on disk that workers can open by path."""
-    from perception.io import Dataset
 
     if client is not None and not isinstance(dataset, Dataset):
         raise TypeError(f"{name} must be a Dataset (perception.io.open_dataset) to run on a "
@@ -140,7 +144,6 @@ def check_store(dataset, client, name: str = "dataset"):
 
 def check_frame(frame, name: str = "dataset"):
     """``frame`` if it is a :class:`perception.io.Frame`, else a TypeError naming ``name``."""
-    from perception.io import Frame
 
     if not isinstance(frame, Frame):
         raise TypeError(f"{name} must be a Dataset or a sequence of Frame, got an item of type "
@@ -157,7 +160,7 @@ def _check_calibrator(calibrator) -> PerceptionCalibrator:
 
 def _detect(grid: BEVGrid, heat, settings) -> list:
     """The detections :func:`perception.perceive` makes at every timestep of ``grid``."""
-    return [detect_objects(grid, j, heat, **settings) for j in range(grid.n_timesteps)]
+    return detect_timesteps(grid, heat, **settings)
 
 
 @dataclass(frozen=True)
@@ -183,6 +186,10 @@ _CELLS: dict = {}
 
 
 def _region_cells(job: _TestJob) -> np.ndarray:
+    # The same job object asks once per frame: skip writing 51 regions' WKB for the key.
+    last = _CELLS.get("job")
+    if last is not None and last[0]() is job:
+        return last[1]
     key = (job.cells_key, tuple(g.wkb for g in job.regions.geometries))
     cells = _CELLS.get(key)
     if cells is None:
@@ -190,6 +197,7 @@ def _region_cells(job: _TestJob) -> np.ndarray:
         grid = BEVGrid(np.zeros((1, *shape), dtype=np.float32), resolution, origin)
         _CELLS.clear()
         cells = _CELLS[key] = cell_masks(grid, job.regions)
+    _CELLS["job"] = (weakref.ref(job), cells)
     return cells
 
 
@@ -300,8 +308,6 @@ def collect_statistics(dataset, frames, calibrator: PerceptionCalibrator, region
     perception.parallel.FrameTaskError
         With a client, when a frame fails (it names the frame and the error).
     """
-    from tqdm.auto import tqdm
-
     dataset = check_store(check_dataset(dataset), client)
     _check_calibrator(calibrator)
     check_fitted(calibrator, "pixel_")
@@ -330,13 +336,9 @@ def collect_statistics(dataset, frames, calibrator: PerceptionCalibrator, region
                    (first.shape, first.resolution, tuple(np.asarray(first.origin).tolist())))
     if client is None:
         per_frame = (_frame_statistics(job, dataset[int(i)], int(i), bool(pixel_positions[k]))
-                     for k, i in enumerate(tqdm(indices, desc="test frames",
-                                                disable=not progress, leave=False)))
+                     for k, i in enumerate(progress_bar(indices, desc="test frames",
+                                                        enabled=progress, leave=False)))
     else:
-        from functools import partial
-
-        from perception.parallel import map_frames
-
         store_indices = np.asarray(dataset.indices)[indices]
         job = replace(job, pixel_frames=frozenset(store_indices[pixel_positions].tolist()))
         per_frame = map_frames(partial(_test_frame_task, job), dataset, indices, client=client,
@@ -434,7 +436,9 @@ def summarise(stats: TestStatistics, calibrator: PerceptionCalibrator, *, n_bins
 def make_figures(stats: TestStatistics, calibrator: PerceptionCalibrator, *, n_bins: int = 10,
                  pixel_bins: int = 15) -> dict:
     """The comparison's figures, name -> matplotlib Figure (nothing saved)."""
+    # matplotlib only where figures are drawn (Dask workers run the statistics without it)
     from perception.plots import location_calibration_plot, reliability_diagrams
+
 
     figs = {}
     for t, counts in stats.pixels.items():
@@ -528,7 +532,6 @@ def report_tables(metrics: dict) -> dict[str, tuple[list[str], list[list]]]:
              f"ECE size ({metrics['n_bins']})", "NLL", "Brier", "AUC", "mean p", "frequency",
              "positives", "n"], rows)
     if "roq" in metrics:  # ROQ reliability over corridor families (its own module)
-        from perception.roq_reliability import roq_tables
 
         tables.update(roq_tables(metrics["roq"]))
     return tables
@@ -612,10 +615,11 @@ def evaluate(dataset, out_dir, *, calibrator: PerceptionCalibrator | None = None
     progress : bool, default=True
         Progress bars.
     client : distributed.Client, optional
-        Evaluate the test frames on this cluster (see :func:`collect_statistics`); every
-        number written equals the serial run's. The calibrator is fitted in this process.
+        Fit the calibrator (:meth:`PerceptionCalibrator.fit`) and evaluate the test frames
+        (see :func:`collect_statistics`) on this cluster; every number written equals the
+        serial run's.
     chunk_size : int, optional
-        Test frames per task with a client.
+        Frames per task with a client.
     roq_methods : sequence of str, optional
         Also measure the ROQ reliability over corridor families for these methods
         (:mod:`perception.roq_reliability`; serial, "roq-cal" needs a calibrator with
@@ -632,7 +636,6 @@ def evaluate(dataset, out_dir, *, calibrator: PerceptionCalibrator | None = None
     ``metrics.json`` holds results only (no timings, hosts or worker counts), so runs on
     different clusters can be compared file to file.
     """
-    from perception.io import split_by_sequence
 
     dataset = check_store(check_dataset(dataset), client)
     if calibrator is not None:
@@ -649,7 +652,7 @@ def evaluate(dataset, out_dir, *, calibrator: PerceptionCalibrator | None = None
     if calibrator is None:
         calibrator = PerceptionCalibrator(region_tiles(dataset[int(val[0])].grid().extent),
                                           progress=progress)
-    calibrator.fit(dataset, val)
+    calibrator.fit(dataset, val, client=client, chunk_size=chunk_size)
     stats = collect_statistics(dataset, test, calibrator, region, tiles=tiles,
                                max_pixel_frames=max_pixel_frames, progress=progress,
                                client=client, chunk_size=chunk_size)
@@ -661,7 +664,6 @@ def evaluate(dataset, out_dir, *, calibrator: PerceptionCalibrator | None = None
                         "test_sequences": len({sequences[i] for i in test})}
     figures = make_figures(stats, calibrator, n_bins=n_bins, pixel_bins=pixel_bins)
     if roq_methods is not None:  # ROQ reliability over corridor families (its own module)
-        from perception.roq_reliability import roq_evaluation
 
         roq = roq_evaluation(dataset, test, calibrator, methods=roq_methods, n_bins=n_bins,
                              progress=progress)

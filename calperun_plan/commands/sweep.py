@@ -12,6 +12,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from calperun_plan.commands import validate
+from calperun_plan.validate import REPORT_FORMAT, REPORT_VERSION, json_safe
+from perception.atomic import save_figure, write_json
 
 DESCRIPTION = ("Plan every test frame under each risk budget with each perception method and "
                "compare the realized collision rate with the budget; writes sweep.json and "
@@ -19,9 +21,6 @@ DESCRIPTION = ("Plan every test frame under each risk budget with each perceptio
 
 
 def run(args) -> int:
-    from calperun_plan.validate import REPORT_FORMAT, REPORT_VERSION, json_safe
-    from perception.atomic import save_figure, write_json
-
     report = validate.evaluate(args)
     sweep = report.sweep
     print(f"\nRisk sweep over {len(report.evaluation.frames)} test frames "
@@ -33,6 +32,10 @@ def run(args) -> int:
     print(f"json: {write_json(out / 'sweep.json', doc)}")
     print(f"figure: {save_figure(sweep.figure(), out / 'sweep.png')}")
     return 0
+
+
+#: ``--plugin`` modules are imported before the arguments are parsed, as for validate.
+before_parsing = validate.before_parsing
 
 
 def add_arguments(p) -> None:

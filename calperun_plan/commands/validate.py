@@ -17,6 +17,11 @@ method (:mod:`calperun_plan.conformal`), whose plans become the ``<method> ROQ c
 The fitted guarantees are written to ``guarantee.json`` under ``--out`` and, when the
 calibration is fitted here, to ``calibration.guarantee.json`` beside ``calibration.json``
 (``calperun plan --calibration`` loads it).
+
+``--plugin FILE.py|MODULE[:FUNCTION]`` (repeatable) imports a module of yours before the
+arguments are parsed, so that the planners it registers (``register_planner``) join the
+``--planner`` choices (:mod:`calperun_plan.registry`); with ``--workers`` / ``--scheduler``
+every worker imports it too.
 """
 
 from __future__ import annotations
@@ -52,11 +57,34 @@ def calibrator_class():
     return PerceptionCalibrator
 
 
+PLUGIN = "--plugin"
+
+
+def before_parsing(argv) -> None:
+    """Import the ``--plugin`` modules named in ``argv`` (the command line, unparsed), so that
+    the planners they register are among the ``--planner`` choices the parser is built with.
+    Called by :func:`calperun_plan.cli.main`; errors name ``--plugin``."""
+    from calperun_plan.registry import load_plugins, plugins_in
+
+    load_plugins(plugins_in(argv, PLUGIN), PLUGIN)
+
+
 def check(args) -> None:
     """Every argument of ``validate`` / ``sweep``, before any work is done.
 
     Sets ``args.budgets`` to a tuple of checked floats.
     """
+    plugins = getattr(args, "plugin", None) or []
+    if plugins:
+        from calperun_plan.plan import planner_names
+        from calperun_plan.registry import load_plugins
+
+        # Loaded already when the command line went through calperun_plan.cli.main (this
+        # is idempotent); a parser built by hand gets them here.
+        load_plugins(plugins, PLUGIN)
+        if args.planner not in planner_names():
+            raise ValueError(f"--planner must be one of {planner_names()}, got "
+                             f"{args.planner!r}")
     if (args.dataset is None) == (args.simulate is None):
         raise ValueError("give exactly one of --dataset PATH and --simulate N_FRAMES")
     if args.simulate is not None:
@@ -99,8 +127,9 @@ def _sequences(ds, frames) -> int:
     return len({ds.sequences[int(i)] for i in frames})
 
 
-def prepare(args) -> Prepared:
-    """Dataset, test frames, calibrator and guarantee frames the arguments ask for."""
+def prepare(args, client=None) -> Prepared:
+    """Dataset, test frames, calibrator and guarantee frames the arguments ask for (a
+    calibrator to fit is fitted on ``client`` when one is given)."""
     import numpy as np
 
     from calperun_plan.logs import log_calibrator
@@ -150,7 +179,7 @@ def prepare(args) -> Prepared:
         # one calibrator per class for a store of several (calperun_plan.logs)
         calibrator = log_calibrator(ds, paper_candidates(), progress=progress,
                                     roq="roq-cal" in methods)
-        calibrator.fit(ds, fit_part)
+        calibrator.fit(ds, fit_part, client=client)
         calibration_path = calibrator.save(Path(out) / "calibration.json")
         notes.append(f"fitted calibration on {len(fit_part)} frames "
                      f"({_sequences(ds, fit_part)} sequences), saved {calibration_path}")
@@ -170,11 +199,15 @@ def evaluate(args):
     ``--conformal``, fit the guarantees, add their rows and save them."""
     from calperun_plan.validate import evaluate_logs
 
-    prep = prepare(args)
-    for n in prep.notes:
-        print(n)
-    progress = progress_enabled(args)
-    with cluster_client(args) as client:
+    with cluster_client(args) as client:  # the calibrator's fit runs on it too
+        if client is not None and getattr(args, "plugin", None):
+            from calperun_plan.registry_cluster import install_plugins
+
+            install_plugins(client, args.plugin, PLUGIN)
+        prep = prepare(args, client)
+        for n in prep.notes:
+            print(n)
+        progress = progress_enabled(args)
         report = evaluate_logs(prep.dataset, prep.test, prep.calibrator,
                                methods=tuple(args.methods), budgets=args.budgets,
                                bound=args.bound, planner=args.planner,
@@ -271,7 +304,15 @@ def add_arguments(p, out: str = "validation") -> None:
     p.add_argument("--budgets", nargs="+", type=float, default=list(DEFAULT_BUDGETS),
                    help="risk budgets")
     p.add_argument("--bound", choices=BOUNDS, default="union", help="risk bound of the planner")
-    p.add_argument("--planner", choices=planner_names(), default="select", help="planner")
+    p.add_argument("--planner", choices=planner_names(), default="select",
+                   help="planner (default select); a planner of yours joins these choices "
+                        "through --plugin")
+    p.add_argument(PLUGIN, action="append", default=[], metavar="FILE.py|MODULE[:FUNCTION]",
+                   help="import this Python file or module first (repeatable), so that the "
+                        "planners it registers with calperun_plan.plan.register_planner(NAME, "
+                        "planner) can be named by --planner; with :FUNCTION that function is "
+                        "registered under its own name. Example: --plugin "
+                        "examples/your_own_planner.py --planner lane-change")
     p.add_argument("--confidence", type=float, default=0.99,
                    help="of the Clopper-Pearson intervals (default 0.99)")
     conf = p.add_argument_group("distribution-free budget")

@@ -5,6 +5,7 @@ import casadi as ca
 import cvxpy as cp
 import numpy as np
 import pytest
+import shapely
 from scipy import stats
 from shapely.geometry import box
 
@@ -156,6 +157,74 @@ def test_monte_carlo_certifies_the_claim_on_random_scenes():
     assert checked >= 4
 
 
+def reference_claim(cc, poses, directions=None):
+    """The detected part of ``cc.risk`` written as a plain loop: per object, the cheapest of
+    (a) each step's best direction, (b) one direction for all steps, (c) the given
+    directions; events of one object with the same z-space direction nested (counted once:
+    largest presence times the tail of the smallest threshold)."""
+    from calperun_plan.chance import direction_key, tail, z_direction
+    from calperun_plan.constraints import ANGLES
+    from calperun_plan.swept import departure, step_hulls
+
+    n = len(poses) - 1
+    objs = cc.object_steps(n)
+    verts = [shapely.get_coordinates(row) for row in step_hulls(poses, cc.footprint)]
+    gap = departure(poses, cc.footprint)
+    directions = [None] * len(objs) if directions is None else directions
+    total = 0.0
+    for unit in dict.fromkeys(o.unit for o in objs):
+        members = [i for i, o in enumerate(objs) if o.unit == unit]
+        th = poses[objs[members[0]].step, 2]
+        cands = [np.array([np.cos(th + a), np.sin(th + a)]) for a in ANGLES]
+        for i in members:
+            to = objs[i].mean - poses[objs[i].step, :2]
+            cands.append(to / np.hypot(*to))
+        cands += [np.asarray(directions[i]) / np.hypot(*directions[i]) for i in members
+                  if directions[i] is not None]
+
+        def event(i, d):
+            o = objs[i]
+            sigma, u = z_direction(o.chol, d)
+            c = (d @ o.mean - np.max(verts[o.step - 1] @ d) - gap - o.radius) / sigma
+            return direction_key(u), c, o.presence
+
+        def cost(events):
+            groups: dict = {}
+            for key, c, p in events:
+                pm, cm = groups.get(key, (0.0, np.inf))
+                groups[key] = (max(pm, p), min(cm, c))
+            return sum(min(1.0, pm * float(tail(cm))) for pm, cm in groups.values())
+
+        best_each = [max((event(i, d) for d in cands), key=lambda e: e[1]) for i in members]
+        options = [best_each] + [[event(i, d) for i in members] for d in cands]
+        if any(directions[i] is not None for i in members):
+            options.append([event(i, directions[i] / np.hypot(*directions[i]))
+                            if directions[i] is not None else e
+                            for i, e in zip(members, best_each)])
+        total += min(cost(o) for o in options)
+    return total
+
+
+def test_the_claim_is_the_plain_loop_and_given_directions_only_lower_it():
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        perc, _ = random_scene(rng)
+        cc = ChanceConstraints(perc, 0.05)
+        turn = rng.uniform(-0.15, 0.15)
+        poses = constant_turn_poses(rng.uniform(3.0, 9.0), turn, N, DT)
+        claim = cc.risk(poses)
+        assert claim.detected == pytest.approx(reference_claim(cc, poses), rel=1e-9, abs=1e-15)
+        # A direction per object-step (here: along the heading, as a path-following
+        # program's ahead constraints): tried too, so the claim can only go down.
+        objs = cc.object_steps(N)
+        given = [np.array([np.cos(poses[o.step, 2]), np.sin(poses[o.step, 2])]) for o in objs]
+        with_given = cc.risk(poses, directions=given, modes=["ahead"] * len(objs))
+        assert with_given.detected <= claim.detected + 1e-15
+        assert with_given.detected == pytest.approx(reference_claim(cc, poses, given),
+                                                    rel=1e-9, abs=1e-15)
+        assert set(with_given.allocation["modes"].ravel()) <= {"ahead", ""}
+
+
 def bicycle_problem(cc, v0=V0, lane_change=0.0, passes=2):
     """A user's kinematic bicycle in casadi, maximising progress (and reaching ``lane_change``
     laterally if asked), with the layer's constraints; re-linearised at its solution."""
@@ -254,6 +323,71 @@ def test_a_user_planner_joins_the_registry():
 
 
 # ---------------------------------------------------------------------------------------------
+def nose_scene(p_nose=0.01, mu=14.0, sd=1.0, p=0.8):
+    """An object under the ego's nose at the start (presence ``p_nose``) and the static
+    object N(mu, sd^2) ahead."""
+    per_t = [[Detection([1.5, 0.0], np.diag([0.04, 0.04]), p_nose, t=t, track_id=0),
+              Detection([mu, 0.0], np.diag([sd**2, 0.04]), p, t=t, track_id=1)]
+             for t in range(N + 1)]
+    return Perception(per_t, dt=DT, footprint_radius=RADIUS)
+
+
+@pytest.mark.parametrize("budget", [0.02, 0.1])
+def test_ignoring_an_infeasible_object_charges_its_presence_and_keeps_the_closed_form(budget):
+    mu, sd, p, p_nose = 14.0, 1.0, 0.8, 0.01
+    perc = nose_scene(p_nose, mu, sd, p)
+    # The object at 1.5 m overlaps the ego's footprint at the start: no halfspace holds.
+    strict = ChanceConstraints(perc, budget)
+    poses, problem = user_problem(strict, passes=1)
+    assert poses is None and problem.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE)
+    assert strict.ignored == ()
+    cc = ChanceConstraints(perc, budget, ignore="infeasible")
+    poses, problem = user_problem(cc, passes=1)
+    assert problem.status == cp.OPTIMAL and problem.is_dpp()
+    assert cc.ignored == ("track 0",)
+    # The rest of the budget goes to the object ahead: the closed form with budget - p_nose.
+    exact = mu - FOOT.length / 2 - RADIUS - sd * stats.norm.isf((budget - p_nose) / p)
+    loss = sd * cc.tail_bound.max_tightening_loss
+    assert exact - loss - 1e-6 <= poses[-1, 0] <= exact + 1e-6
+    # The program charged the dropped object's whole presence; the claim is exact (here the
+    # ego drives through it: nearly its presence) and labels it.
+    assert float(cc.risk_expression.value) >= p_nose + p * stats.norm.sf(
+        (exact - poses[-1, 0]) / sd + stats.norm.isf((budget - p_nose) / p)) - 1e-9
+    claim = cc.risk(poses)
+    assert claim.total <= budget * (1 + 1e-9)
+    assert claim.detected <= float(cc.risk_expression.value) + 1e-9
+    modes = claim.allocation["modes"][claim.allocation["units"].index("track 0")]
+    assert set(modes) == {"ignored"}
+    # A presence above the budget cannot be ignored: still infeasible.
+    heavy = ChanceConstraints(nose_scene(1.5 * budget), budget, ignore="infeasible")
+    assert user_problem(heavy, passes=1)[0] is None
+    # The casadi form drops it too and reaches the same point.
+    bike = ChanceConstraints(perc, budget, ignore="infeasible")
+    reached = bicycle_problem(bike)
+    assert bike.ignored == ("track 0",)
+    assert reached is not None and abs(reached[-1, 0] - exact) < 0.05
+
+
+def test_slots_are_lanes_linked_by_a_vector_parameter():
+    # Two tracked objects at every step and an untracked detection at step 2 only: three
+    # lanes (rounded to 4); every parameter is a vector or a scalar (no slot-by-slot matrix).
+    per_t = [[Detection([14.0, 0.0], np.eye(2), 0.5, t=t, track_id=0),
+              Detection([20.0, 3.0], np.eye(2) * (1 + t), 0.5, t=t, track_id=1)]
+             + ([Detection([9.0, -3.0], np.eye(2), 0.2, t=t)] if t == 2 else [])
+             for t in range(N + 1)]
+    perc = Perception(per_t, dt=DT, footprint_radius=RADIUS)
+    cc = ChanceConstraints(perc, 0.05)
+    poses, problem = user_problem(cc, passes=1)
+    assert problem.is_dpp() and poses is not None
+    assert all(par.ndim <= 1 for par in problem.parameters())
+    assert cc.tightenings.shape == (N * 4,)
+    # Each track is one run of nested events: its tightening is the same at every step.
+    y = cc.tightenings.value.reshape(N, 4)
+    lanes = [j for j in range(4) if np.ptp(y[:, j]) < 1e-7 and y[0, j] > 0]
+    assert len(lanes) >= 2
+    assert cc.risk(poses).total <= 0.05 * (1 + 1e-9)
+
+
 def test_bad_input_names_the_argument():
     cc = ChanceConstraints(static_scene(), 0.01)
     s = cp.Variable(N)
@@ -273,12 +407,23 @@ def test_bad_input_names_the_argument():
         cc.risk(np.zeros((N + 1, 2)))
     with pytest.raises(ValueError, match="poses contains NaN"):
         cc.risk(np.full((N + 1, 3), np.nan))
+    poses = constant_turn_poses(V0, 0.0, N, DT)
+    with pytest.raises(ValueError, match="directions must have one entry"):
+        cc.risk(poses, directions=[None])
+    with pytest.raises(ValueError, match="directions must be non-zero"):
+        cc.risk(poses, directions=[np.zeros(2)] * N)
+    with pytest.raises(ValueError, match="directions contains NaN"):
+        cc.risk(poses, directions=[np.array([np.nan, 1.0])] * N)
+    with pytest.raises(ValueError, match="modes must be"):
+        cc.risk(poses, modes=["ahead"])
     with pytest.raises(ValueError, match="risk_budget"):
         ChanceConstraints(static_scene(), 1.5)
     with pytest.raises(TypeError, match="footprint"):
         ChanceConstraints(static_scene(), 0.1, footprint=(4.5, 2.0))
     with pytest.raises(ValueError, match="undetected"):
         ChanceConstraints(static_scene(), 0.1, undetected="sometimes")
+    with pytest.raises(ValueError, match="ignore must be one of"):
+        ChanceConstraints(static_scene(), 0.1, ignore="always")
     with pytest.raises(ValueError, match="dt must equal"):
         ChanceConstraints(static_scene(), 0.1, dt=0.1)
     with pytest.raises(ValueError, match="update needs"):
