@@ -23,7 +23,6 @@ from pathlib import Path
 
 import numpy as np
 
-import perception
 from calperun_plan.conformal import (
     RiskGuarantee,
     check_delta,
@@ -31,6 +30,7 @@ from calperun_plan.conformal import (
     check_guarantee,
     fit_on_frames,
 )
+from calperun_plan.logs import method_perceiver
 from calperun_plan.plan import get_planner
 from calperun_plan.risk import CorridorSet, candidate_risks
 from calperun_plan.select import paper_candidates, select_trajectory
@@ -94,21 +94,9 @@ def split_calibration(sequences, frames, fraction: float = 0.5, seed: int = 0
 def method_perceive(method: str, calibrator=None):
     """``frame -> Perception`` of one method, as :func:`calperun_plan.validate.evaluate_logs`
     perceives (obj-cal calibrates the uncal detections; uncal without a calibrator uses
-    :func:`perception.perceive` of the frame's grid)."""
-
-    if method == "uncal" and calibrator is None:
-        return lambda frame: perception.perceive(frame.grid(), frame.centres, dt=frame.dt)
-    if calibrator is None:
-        raise ValueError(f"method {method!r} needs a fitted calibrator")
-    if method == "obj-cal":
-        return lambda frame: calibrator.calibrate_perception(calibrator.perceive(frame, "uncal"))
-    if method == "roq-cal":
-        if getattr(calibrator, "roq_", None) is None:
-            raise ValueError("method 'roq-cal' needs a calibrator with the ROQ maps (fit them "
-                             "with PerceptionCalibrator.fit_roq, or fit with roq=True)")
-        return lambda frame: calibrator.calibrate_perception(calibrator.perceive(frame, "uncal"),
-                                                             "roq-cal")
-    return lambda frame: calibrator.perceive(frame, method)
+    :func:`perception.perceive` of the frame's grid; a MultiClassCalibrator merges its
+    classes): :func:`calperun_plan.logs.method_perceiver`."""
+    return method_perceiver(method, calibrator)
 
 
 def fit_guarantees(dataset, frames, calibrator=None, *, methods=("uncal", "obj-cal"),

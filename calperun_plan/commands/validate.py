@@ -132,8 +132,8 @@ def prepare(args, client=None) -> Prepared:
     calibrator to fit is fitted on ``client`` when one is given)."""
     import numpy as np
 
+    from calperun_plan.logs import log_calibrator
     from calperun_plan.select import paper_candidates
-    from calperun_plan.validate import planning_calibrator
     from perception.io import split_by_sequence
 
     check(args)
@@ -176,8 +176,9 @@ def prepare(args, client=None) -> Prepared:
         calibration_path = Path(args.calibration)
         notes.append(f"loaded calibration {args.calibration}")
     elif needs_fit:
-        calibrator = planning_calibrator(paper_candidates(), ds[0].grid().extent,
-                                         progress=progress, roq="roq-cal" in methods)
+        # one calibrator per class for a store of several (calperun_plan.logs)
+        calibrator = log_calibrator(ds, paper_candidates(), progress=progress,
+                                    roq="roq-cal" in methods)
         calibrator.fit(ds, fit_part, client=client)
         calibration_path = calibrator.save(Path(out) / "calibration.json")
         notes.append(f"fitted calibration on {len(fit_part)} frames "
