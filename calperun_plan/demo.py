@@ -51,8 +51,10 @@ from calperun_plan.select import paper_candidates
 from calperun_plan.sweep import ORACLE
 from calperun_plan.validate import DEFAULT_BUDGETS, evaluate_logs, planning_calibrator
 from perception.atomic import atomic_write_text, write_json
+from perception.calibration import MultiClassCalibrator
+from perception.calibration.classes import class_table
 from perception.evaluation import evaluate, report_tables
-from perception.io import open_dataset, write_dataset
+from perception.io import Frame, open_dataset, write_dataset
 from perception.scenes import SimulatorSettings, VehicleSettings
 from perception.scenes.eth_ucy import load_scenes, packaged_data_dir
 from perception.scenes.settings import PRESETS
@@ -415,8 +417,6 @@ def calibrate_classes(ds, out_dir, candidates, settings: DemoSettings, *, progre
         If the classes' splits differ (they share the drives, so they cannot unless the store
         is inconsistent).
     """
-    from perception.calibration import MultiClassCalibrator
-    from perception.io import Frame
 
     out = Path(out_dir)
     classes = tuple(ds.classes)
@@ -496,7 +496,6 @@ def check_settings(settings: DemoSettings) -> DemoSettings:
     if unknown:
         raise ValueError(f"presets must be names from {sorted(PRESETS)}, got {unknown}")
     if settings.conformal_delta is not None:
-
         try:
             check_delta(settings.conformal_delta)
         except ValueError:
@@ -548,7 +547,6 @@ def _sweep_summary(summary: list[dict], confidence: float):
 
 
 def _markdown(headers, rows, floatfmt=".4g") -> str:
-
     return format_table(headers, rows, floatfmt, markdown=True)
 
 
@@ -589,7 +587,6 @@ def _calibration_section(calibration, rel) -> list[str]:
     """The report's calibration tables: one class as before; several classes with the per-class
     summary (presence ECE and location miscalibration area, uncal vs obj-cal) first, then each
     class's tables under its name."""
-    from perception.calibration.classes import class_table
 
     lines = []
     multi = len(calibration.by_class) > 1
@@ -618,7 +615,6 @@ def _calibration_section(calibration, rel) -> list[str]:
 
 
 def _report(settings, ds, calibration, planning, files, out, timings, guarantees=None) -> str:
-
     rel = {k: Path(v).relative_to(out).as_posix() for k, v in files.items()}
     split = calibration.metrics["split"]
     lines = [

@@ -21,6 +21,13 @@ from __future__ import annotations
 
 import numpy as np
 
+# logs and validate use each other: each imports the other as a module and reads its names
+# on call, so either may be imported first.
+import calperun_plan.validate as validate
+import perception
+from perception.calibration import MultiClassCalibrator
+from perception.io import Frame, MultiClassFrame
+
 #: The methods that detect on the raw probabilities (obj-cal and roq-cal calibrate the uncal
 #: detections instead of detecting again).
 _RAW_METHODS = ("uncal", "obj-cal", "roq-cal")
@@ -28,14 +35,12 @@ _RAW_METHODS = ("uncal", "obj-cal", "roq-cal")
 
 def is_multi_class(frame) -> bool:
     """Whether ``frame`` is a :class:`~perception.io.MultiClassFrame` (several layers)."""
-    from perception.io import MultiClassFrame
 
     return isinstance(frame, MultiClassFrame)
 
 
 def check_log_frame(frame, name: str = "dataset"):
     """``frame`` if it is a Frame or a MultiClassFrame, else a ``TypeError`` naming ``name``."""
-    from perception.io import Frame, MultiClassFrame
 
     if not isinstance(frame, Frame | MultiClassFrame):
         raise TypeError(f"{name} must be a Dataset or a sequence of Frame or MultiClassFrame, "
@@ -45,7 +50,6 @@ def check_log_frame(frame, name: str = "dataset"):
 
 def is_multi_calibrator(calibrator) -> bool:
     """Whether ``calibrator`` is a :class:`~perception.calibration.MultiClassCalibrator`."""
-    from perception.calibration import MultiClassCalibrator
 
     return isinstance(calibrator, MultiClassCalibrator)
 
@@ -77,9 +81,8 @@ def frame_labels(candidates, frame, footprint=None) -> np.ndarray:
     -------
     ndarray of bool, shape (M, N)
     """
-    from calperun_plan.validate import frame_collision_labels
 
-    return frame_collision_labels(candidates, check_log_frame(frame, "frame"), footprint)
+    return validate.frame_collision_labels(candidates, check_log_frame(frame, "frame"), footprint)
 
 
 def _single_class_frame(frame, calibrator):
@@ -99,7 +102,6 @@ def _single_class_frame(frame, calibrator):
 def _perceive_one(frame, methods, calibrator) -> dict:
     """Each method's Perception of a single-class Frame (the validation's rule before classes:
     obj-cal and roq-cal calibrate the uncal detections)."""
-    import perception
 
     if calibrator is None:
         return {"uncal": perception.perceive(frame.grid(), frame.centres, dt=frame.dt,
@@ -147,7 +149,6 @@ def perceive_methods(frame, methods, calibrator=None) -> dict:
         When a frame of several classes meets a single-class calibrator, or lacks a class of
         the MultiClassCalibrator (naming the class).
     """
-    import perception
 
     frame = check_log_frame(frame, "frame")
     methods = tuple(methods)
@@ -190,16 +191,14 @@ def cost_map_risk(perception, corridors, t: int = 0) -> np.ndarray:
     ValueError
         When a Perception (or a part) has no grid.
     """
-    from calperun_plan.validate import cost_map_risk as single
-    from calperun_plan.validate import cost_map_sums
 
     if perception.grid is not None:
-        return single(perception.grid, corridors, t)
+        return validate.cost_map_risk(perception.grid, corridors, t)
     parts = perception.parts
     if not parts or any(p.grid is None for p in parts):
         raise ValueError("perception must come from a grid (or merge Perceptions that do) for "
                          "a cost map")
-    total = sum(cost_map_sums(p.grid, corridors, t) for p in parts)
+    total = sum(validate.cost_map_sums(p.grid, corridors, t) for p in parts)
     return np.minimum(total, 1.0)
 
 
@@ -246,12 +245,10 @@ def log_calibrator(dataset, candidates=None, **settings):
     **settings
         Passed to every :func:`~calperun_plan.validate.planning_calibrator`.
     """
-    from calperun_plan.validate import planning_calibrator
-    from perception.calibration import MultiClassCalibrator
 
     first = check_log_frame(dataset[0], "dataset")
     extent = frame_extent(first)
     if not is_multi_class(first):
-        return planning_calibrator(candidates, extent, **settings)
-    return MultiClassCalibrator([planning_calibrator(candidates, extent, object_class=c,
+        return validate.planning_calibrator(candidates, extent, **settings)
+    return MultiClassCalibrator([validate.planning_calibrator(candidates, extent, object_class=c,
                                                      **settings) for c in first.classes])

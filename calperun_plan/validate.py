@@ -19,12 +19,18 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import shapely
 
+# See calperun_plan.logs: the two modules import each other as modules.
+import calperun_plan.logs as logs
+from calperun_plan.chance import check_budget
+from calperun_plan.plan import get_planner
 from calperun_plan.risk import BOUNDS, CorridorSet, candidate_risks, check_bound
+from calperun_plan.select import objective_costs, paper_candidates, select_index
 from calperun_plan.sweep import (  # noqa: F401  (public names of this module)
     ORACLE,
     VERDICTS,
@@ -34,9 +40,19 @@ from calperun_plan.sweep import (  # noqa: F401  (public names of this module)
     oracle_choice,
     verdict,
 )
+from calperun_plan.trajectories import Footprint
 from perception.atomic import atomic_write, save_figure, write_json
+from perception.boxes import boxes_meet
 from perception.calibration import METHODS as CALIBRATION_METHODS
-from perception.calibration import PAPER_METHODS
+from perception.calibration import PAPER_METHODS, PerceptionCalibrator, region_tiles
+from perception.evaluation import check_dataset, check_store
+from perception.metrics import auc, brier, nll
+from perception.parallel import map_frames
+from perception.progress import progress_bar
+from perception.regions import cell_sums
+from perception.sampling import sample_detected
+from perception.tables import format_table
+from perception.validation import frame_indices, real_number
 
 
 def disc_hits(region, centres: np.ndarray, radii) -> np.ndarray:
@@ -84,7 +100,6 @@ def simulate_collisions(perception, corridors: CorridorSet, n_worlds: int,
         (n_worlds, M) for "union"; (n_worlds, M, N) per step for "boole" (a world collides along
         candidate m when any step is hit).
     """
-    from perception.sampling import sample_detected
 
     bound = check_bound(bound)
     if not isinstance(corridors, CorridorSet):
@@ -171,7 +186,6 @@ def collision_labels(trajectories, gt_objects, gt_radii, footprint=None, *,
         If an argument has the wrong number of timesteps or rows, non-finite values, or
         radii, lengths or widths <= 0 (the message names it).
     """
-    from calperun_plan.trajectories import Footprint
 
     if isinstance(trajectories, CorridorSet):
         footprint = trajectories.footprint if footprint is None else footprint
@@ -226,7 +240,6 @@ def _boxes_meet(footprints, centres, rows) -> np.ndarray:
     """Whether each ego footprint polygon (M,) meets any of the oriented boxes (centres (n, 2),
     rows (n, 3) heading, length, width): exact (:func:`perception.boxes.boxes_meet` on every
     pair)."""
-    from perception.boxes import boxes_meet
 
     m, n = len(footprints), len(centres)
     i, j = np.repeat(np.arange(m), n), np.tile(np.arange(n), m)
@@ -265,7 +278,6 @@ def cost_map_sums(grid, corridors: CorridorSet, t: int = 0) -> np.ndarray:
 
     The sum is no probability (it can exceed 1); :func:`cost_map_risk` clips it.
     """
-    from perception.regions import cell_sums
 
     return cell_sums(grid, grid.probs[grid.check_t(t)], corridors.union)
 
@@ -289,9 +301,7 @@ def _check_methods(methods, calibrator) -> tuple[str, ...]:
 
 
 def _has_roq(calibrator) -> bool:
-    from calperun_plan.logs import has_roq
-
-    return has_roq(calibrator)
+    return logs.has_roq(calibrator)
 
 
 def planning_calibrator(candidates: CorridorSet | None = None,
@@ -316,8 +326,6 @@ def planning_calibrator(candidates: CorridorSet | None = None,
     **settings
         Other :class:`~perception.calibration.PerceptionCalibrator` settings.
     """
-    from calperun_plan.select import paper_candidates
-    from perception.calibration import PerceptionCalibrator, region_tiles
 
     cs = paper_candidates() if candidates is None else candidates
     regions = region_tiles(extent) + list(cs.union.geometries)
@@ -329,9 +337,8 @@ def _perceive_all(frame, methods, calibrator) -> dict:
     """Each method's Perception of one frame (:func:`calperun_plan.logs.perceive_methods`:
     obj-cal and roq-cal calibrate the uncal detections; a MultiClassCalibrator merges its
     classes)."""
-    from calperun_plan.logs import perceive_methods
 
-    return perceive_methods(frame, methods, calibrator)
+    return logs.perceive_methods(frame, methods, calibrator)
 
 
 @dataclass
@@ -366,7 +373,6 @@ class PlanningEvaluation:
         """NLL and Brier score over every (frame, candidate) pair and over the mixed frames
         only, and the AUC averaged over mixed frames (per-frame ranking of candidates), for each
         predictor."""
-        from perception.metrics import auc, brier, nll
 
         y, mixed = self.labels.astype(float), self.mixed
         rows = []
@@ -394,7 +400,6 @@ class PlanningEvaluation:
 
     def table(self) -> str:
         """The metrics as a text table."""
-        from perception.tables import format_table
 
         keys = ["nll", "brier", "nll_mixed", "brier_mixed", "auc_mixed", "mean_prediction"]
         rows = [[r["predictor"], *(float(r[k]) for k in keys)] for r in self.metrics()]
@@ -468,9 +473,8 @@ def _check_calibrator(calibrator):
     """None, or an object with the calibrator protocol evaluate_logs uses (``perceive(frame,
     method)`` and ``calibrate_perception(raw)``, as a fitted
     :class:`~perception.calibration.PerceptionCalibrator` has)."""
-    from calperun_plan.logs import is_multi_calibrator
 
-    if calibrator is None or is_multi_calibrator(calibrator):
+    if calibrator is None or logs.is_multi_calibrator(calibrator):
         return calibrator
     if not all(callable(getattr(calibrator, a, None))
                for a in ("perceive", "calibrate_perception")):
@@ -512,11 +516,8 @@ def _frame_outcomes(job: _LogJob, frame, i: int) -> dict:
     ``predictions`` name -> (M,); ``plans`` name -> (collided, fallback, claimed, progress),
     each (B,), in the order the names were first recorded.
     """
-    from calperun_plan.logs import check_log_frame, cost_map_risk
-    from calperun_plan.plan import get_planner
-    from calperun_plan.select import objective_costs, select_index
 
-    check_log_frame(frame)
+    logs.check_log_frame(frame)
     cs, budgets, bound = job.candidates, job.budgets, job.bound
     if frame.n_timesteps < cs.n_steps + 1:
         raise ValueError(f"frame {i} has {frame.n_timesteps} timesteps; the candidates "
@@ -552,7 +553,7 @@ def _frame_outcomes(job: _LogJob, frame, i: int) -> dict:
         for b_name, table in tables.items():
             predictions[f"{method} ROQ {b_name}"] = table.total
         if job.cost_maps and method in ("uncal", "pw-cal"):
-            risk = cost_map_risk(perc, cs)  # every class's probabilities (logs)
+            risk = logs.cost_map_risk(perc, cs)  # every class's probabilities (logs)
             predictions[f"{method} cost map"] = risk
             record_rule(f"{method} cost map", risk)
         if table_rule:
@@ -677,13 +678,6 @@ def evaluate_logs(dataset, frames=None, calibrator=None, *, methods=DEFAULT_METH
     perception.parallel.FrameTaskError
         With a client, when a frame fails (it names the frame and the error).
     """
-    from tqdm.auto import tqdm
-
-    from calperun_plan.chance import check_budget
-    from calperun_plan.plan import get_planner
-    from calperun_plan.select import paper_candidates
-    from perception.evaluation import check_dataset, check_store
-    from perception.validation import frame_indices, real_number
 
     dataset = check_store(check_dataset(dataset), client)
     calibrator = _check_calibrator(calibrator)
@@ -709,12 +703,9 @@ def evaluate_logs(dataset, frames=None, calibrator=None, *, methods=DEFAULT_METH
                   bool(cost_maps))
     if client is None:
         per_frame = (_frame_outcomes(job, dataset[int(i)], int(i))
-                     for i in tqdm(indices, desc="frames", disable=not progress, leave=False))
+                     for i in progress_bar(indices, desc="frames", enabled=progress,
+                                           leave=False))
     else:
-        from functools import partial
-
-        from perception.parallel import map_frames
-
         per_frame = map_frames(partial(_log_frame_task, job), dataset, indices, client=client,
                                chunk_size=chunk_size, progress=progress, desc="frames")
     labels, preds, sweep = _merge_outcomes(job, per_frame, n_f, confidence)

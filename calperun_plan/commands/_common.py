@@ -18,7 +18,7 @@ from pathlib import Path
 
 from calperun_plan.chance import check_budget
 from calperun_plan.conformal_sweep import guarantee_path, guarantees_from_dict
-from perception.calibration import PerceptionCalibrator
+from perception.calibration import MultiClassCalibrator, PerceptionCalibrator
 from perception.calibration.bundle import MULTI_FORMAT_NAME
 from perception.io import open_dataset as open_store
 from perception.parallel import dask_client
@@ -185,8 +185,6 @@ def load_calibration(path, option: str = "--calibration"):
     state = read_json(path, option)
     try:
         if isinstance(state, dict) and state.get("format") == MULTI_FORMAT_NAME:
-            from perception.calibration import MultiClassCalibrator  # several classes
-
             return MultiClassCalibrator.from_dict(state)
         return PerceptionCalibrator.from_dict(state)
     except (TypeError, ValueError, KeyError, AttributeError) as exc:

@@ -29,6 +29,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from calperun_plan.commands._common import (
     add_cluster_options,
     add_deprecated,
@@ -43,6 +45,25 @@ from calperun_plan.commands._common import (
     output_folder,
     progress_enabled,
 )
+from calperun_plan.conformal_sweep import (
+    add_conformal_rows,
+    fit_guarantees,
+    guarantee_path,
+    save_guarantees,
+    split_calibration,
+    uncertified_notes,
+)
+from calperun_plan.demo import simulate_scene_mix
+from calperun_plan.logs import log_calibrator
+from calperun_plan.plan import planner_names
+from calperun_plan.registry import load_plugins, plugins_in
+from calperun_plan.risk import BOUNDS
+from calperun_plan.select import paper_candidates
+from calperun_plan.validate import DEFAULT_BUDGETS, evaluate_logs
+from perception.calibration import METHODS, PAPER_METHODS, PerceptionCalibrator
+from perception.io import split_by_sequence
+from perception.scenes.settings import PRESETS
+from perception.scenes.simulator import SOURCES
 
 DESCRIPTION = ("Predicted collision probability of every candidate against the logged "
                "collisions (the Table-1 analogue), and a risk-budget sweep whose plans are "
@@ -52,7 +73,6 @@ DESCRIPTION = ("Predicted collision probability of every candidate against the l
 def calibrator_class():
     """:class:`perception.calibration.PerceptionCalibrator` (imported on use: the calibration
     stack is only needed when a method other than "uncal" is evaluated)."""
-    from perception.calibration import PerceptionCalibrator
 
     return PerceptionCalibrator
 
@@ -64,7 +84,6 @@ def before_parsing(argv) -> None:
     """Import the ``--plugin`` modules named in ``argv`` (the command line, unparsed), so that
     the planners they register are among the ``--planner`` choices the parser is built with.
     Called by :func:`calperun_plan.cli.main`; errors name ``--plugin``."""
-    from calperun_plan.registry import load_plugins, plugins_in
 
     load_plugins(plugins_in(argv, PLUGIN), PLUGIN)
 
@@ -76,9 +95,6 @@ def check(args) -> None:
     """
     plugins = getattr(args, "plugin", None) or []
     if plugins:
-        from calperun_plan.plan import planner_names
-        from calperun_plan.registry import load_plugins
-
         # Loaded already when the command line went through calperun_plan.cli.main (this
         # is idempotent); a parser built by hand gets them here.
         load_plugins(plugins, PLUGIN)
@@ -130,11 +146,7 @@ def _sequences(ds, frames) -> int:
 def prepare(args, client=None) -> Prepared:
     """Dataset, test frames, calibrator and guarantee frames the arguments ask for (a
     calibrator to fit is fitted on ``client`` when one is given)."""
-    import numpy as np
 
-    from calperun_plan.logs import log_calibrator
-    from calperun_plan.select import paper_candidates
-    from perception.io import split_by_sequence
 
     check(args)
     progress = progress_enabled(args)
@@ -145,8 +157,6 @@ def prepare(args, client=None) -> Prepared:
     out = output_folder(args.out, "--out")
     notes = []
     if ds is None:
-        from calperun_plan.demo import simulate_scene_mix
-
         path = out / "dataset"
         out.mkdir(parents=True, exist_ok=True)
         simulate_scene_mix(path, args.simulate, tuple(args.presets), source=args.source,
@@ -163,8 +173,6 @@ def prepare(args, client=None) -> Prepared:
         fit_part, test = np.zeros(0, dtype=np.int64), np.arange(len(ds))
     conformal_frames = None
     if conformal and needs_fit:
-        from calperun_plan.conformal_sweep import split_calibration
-
         with library_names({"frames": "--validation-fraction", "fraction":
                             "--conformal-fraction"}):
             fit_part, conformal_frames = split_calibration(ds.sequences, fit_part,
@@ -197,7 +205,6 @@ def prepare(args, client=None) -> Prepared:
 def evaluate(args):
     """Run :func:`calperun_plan.validate.evaluate_logs` as the arguments say; with
     ``--conformal``, fit the guarantees, add their rows and save them."""
-    from calperun_plan.validate import evaluate_logs
 
     with cluster_client(args) as client:  # the calibrator's fit runs on it too
         if client is not None and getattr(args, "plugin", None):
@@ -220,13 +227,6 @@ def evaluate(args):
 def conformal(args, prep: Prepared, report, progress: bool) -> dict:
     """Fit one guarantee per method on the guarantee frames, print what each certifies (and
     why a budget is not), add the conformal rows to ``report`` and save the guarantees."""
-    from calperun_plan.conformal_sweep import (
-        add_conformal_rows,
-        fit_guarantees,
-        guarantee_path,
-        save_guarantees,
-        uncertified_notes,
-    )
 
     methods = tuple(args.methods)
     guarantees = fit_guarantees(prep.dataset, prep.conformal_frames, prep.calibrator,
@@ -270,12 +270,6 @@ def run(args) -> int:
 
 def add_arguments(p, out: str = "validation") -> None:
     """The arguments ``validate`` and ``sweep`` share (``out``: the default folder)."""
-    from calperun_plan.plan import planner_names
-    from calperun_plan.risk import BOUNDS
-    from calperun_plan.validate import DEFAULT_BUDGETS
-    from perception.calibration import METHODS, PAPER_METHODS
-    from perception.scenes.settings import PRESETS
-    from perception.scenes.simulator import SOURCES
 
     src = p.add_argument_group("data")
     src.add_argument("--dataset", help="logged dataset to validate on")

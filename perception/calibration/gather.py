@@ -27,9 +27,11 @@ from perception.calibration.labels import label_timestep
 from perception.calibration.pixel import PixelCounts
 from perception.grid import BEVGrid
 from perception.interface import perceive
+from perception.io import Dataset
 from perception.parallel import FrameTaskError, chunk_frames, open_store, store_path
 from perception.progress import progress_bar
 from perception.regions import RegionSet, cell_masks
+from perception.validation import integer
 
 #: Keys of the per-timestep samples: raw presence (clipped) and its label, the location CDF
 #: values of true positives on both axes, raw p_uo of the fitted regions (clipped) and its label.
@@ -179,15 +181,11 @@ def gather_fit_statistics(calibrator, dataset, indices, *, client=None,
     """
 
     if client is not None:
-        from perception.io import Dataset
-
         if not isinstance(dataset, Dataset):
             raise TypeError("dataset must be a Dataset (perception.io.open_dataset) to fit on "
                             f"a Dask client, got {type(dataset).__name__}; without a client "
                             "the frames are read in this process")
     if chunk_size is not None:
-        from perception.validation import integer
-
         chunk_size = integer(chunk_size, "chunk_size", minimum=1)
     # The first validation frame fixes the timesteps and the regions (as the loop always did).
     first = own_frame(dataset[int(indices[0])], calibrator.object_class.name,

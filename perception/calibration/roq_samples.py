@@ -23,6 +23,7 @@ fitted on and judged by:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
@@ -30,6 +31,9 @@ from perception.calibration.families import check_families, shape_features
 from perception.calibration.labels import discs_meet, touched_objects
 from perception.calibration.roq import region_covariates
 from perception.interface import perceive
+from perception.io import Dataset
+from perception.parallel import map_frames
+from perception.progress import progress_bar
 from perception.validation import check_fitted, frame_indices, positive
 
 #: Arrays of a RegionSamples entry, one value (row) per region and frame.
@@ -101,8 +105,6 @@ def collect_region_samples(calibrator, dataset, frames, families, *,
     perception.parallel.FrameTaskError
         With a client, when a frame fails (it names the frame's index in the store).
     """
-    from tqdm.auto import tqdm
-
     check_fitted(calibrator, "pixel_")
     families = check_families(families)
     if label_radius is not None:
@@ -113,14 +115,9 @@ def collect_region_samples(calibrator, dataset, frames, families, *,
     job = _SampleJob(calibrator, calibrator.detect_settings(), families, label_radius, pwcal)
     if client is None:
         per_frame = (_frame_rows(job, dataset[int(i)])
-                     for i in tqdm(indices, desc="region samples", disable=not progress,
-                                   leave=False))
+                     for i in progress_bar(indices, desc="region samples", enabled=progress,
+                                           leave=False))
     else:
-        from functools import partial
-
-        from perception.io import Dataset
-        from perception.parallel import map_frames
-
         if not isinstance(dataset, Dataset):
             raise TypeError("dataset must be a Dataset (perception.io.open_dataset) to run on "
                             f"a Dask client, got {type(dataset).__name__}")
