@@ -28,6 +28,7 @@ from perception.calibration import (
     default_region,
     region_tiles,
 )
+from perception.classes import CLASSES
 from perception.evaluation import evaluate, report_tables
 from perception.tables import format_table
 
@@ -44,6 +45,20 @@ def run(args) -> int:
     if len(ds) == 0:
         raise ValueError(f"--dataset {args.dataset!r} holds no frames")
     out = output_folder(args.out, "--out")
+    classes = ds.classes if args.object_class is None else (args.object_class,)
+    if args.object_class is not None and args.object_class not in ds.classes:
+        raise ValueError(f"--object-class {args.object_class!r} is not a class of --dataset "
+                         f"{args.dataset!r}; it holds {list(ds.classes)}")
+    several = len(ds.classes) > 1
+    for name in classes:
+        # A store of several classes: each class on its own layer, into out/<class>/.
+        view = ds.for_class(name) if several else ds
+        target = output_folder(out / name, "--out") if several else out
+        _evaluate_one(args, view, target, name, fraction, seed, n_bins)
+    return 0
+
+
+def _evaluate_one(args, ds, out, object_class, fraction, seed, n_bins) -> None:
     if args.undetected_regions == "tiles":
         family = region_tiles(ds[0].grid().extent)
     else:
@@ -51,20 +66,21 @@ def run(args) -> int:
     progress = progress_enabled(args)
     methods = tuple(args.methods)
     calibrator = PerceptionCalibrator(family, undetected_fit=args.undetected_fit,
-                                      progress=progress, roq="roq-cal" in methods)
+                                      progress=progress, roq="roq-cal" in methods,
+                                      object_class=object_class)
     with cluster_client(args) as client:
         result = evaluate(ds, out, calibrator=calibrator, validation_fraction=fraction,
                           seed=seed, n_bins=n_bins, progress=progress, client=client,
                           roq_methods=methods if args.roq else None)
     split = result.metrics["split"]
-    print(f"Calibration comparison on {args.dataset}: {split['validation_frames']} validation "
-          f"frames, {split['test_frames']} test frames (split by sequence, seed {seed})")
+    print(f"Calibration comparison of {object_class} on {args.dataset}: "
+          f"{split['validation_frames']} validation frames, {split['test_frames']} test frames "
+          f"(split by sequence, seed {seed})")
     for title, (headers, rows) in report_tables(result.metrics).items():
         print(f"\n{title}")
         print(format_table(headers, rows))
     print(f"\nWrote {result.files['report']} with {len(result.files) - 3} figures, "
           f"{result.files['metrics']} and {result.files['calibration']}")
-    return 0
 
 
 def add_arguments(p) -> None:
@@ -76,6 +92,9 @@ def add_arguments(p) -> None:
                    help="share of frames (whole sequences) to calibrate on (default 0.2)")
     p.add_argument("--seed", type=int, default=0, help="seed of the split (default 0)")
     p.add_argument("--bins", type=int, default=10, help="ECE bins for objects (default 10)")
+    p.add_argument("--object-class", choices=sorted(CLASSES),
+                   help="the class to evaluate in a store of several classes (default: each "
+                        "of them, into --out/<class>/)")
     p.add_argument("--undetected-regions", choices=("tiles", "box"), default="tiles",
                    help="region family the undetected-object map is fitted on: copies of the "
                         "10x20 m box tiling the grid, or the one box ahead (default tiles)")

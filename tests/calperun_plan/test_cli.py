@@ -239,3 +239,27 @@ def test_sweep_on_a_local_cluster_writes_what_the_serial_run_writes(tmp_path, ca
     assert serial == cluster and serial["sweep"]
     assert cli.main([*common, "--out", str(tmp_path / "bad"), "--workers", "0"]) == 2
     assert "--workers" in capsys.readouterr().err
+
+
+def test_evaluate_on_a_store_of_two_classes_evaluates_each_class_on_its_layer(tmp_path):
+    # Each class is fitted and judged on its own layer: its calibration records the class and
+    # its metrics count the detections of that layer only (vehicles are far fewer).
+    from perception.calibration import PerceptionCalibrator
+    from perception.scenes import SimulatorSettings, VehicleSettings, simulate_dataset
+
+    settings = SimulatorSettings(sequence_length=4, vehicles=VehicleSettings())
+    store = simulate_dataset(tmp_path / "mixed.zarr", 24, seed=1, settings=settings)
+    out = tmp_path / "ev"
+    assert cli.main(["evaluate", "--dataset", str(store), "--out", str(out), "--no-roq",
+                     "--validation-fraction", "0.5", "--no-progress"]) == 0
+    detections = {}
+    for name in ("pedestrian", "vehicle"):
+        cal = PerceptionCalibrator.load(out / name / "calibration.json")
+        assert cal.object_class.name == name
+        metrics = json.loads((out / name / "metrics.json").read_text())
+        detections[name] = metrics["split"]["test_frames"], cal.fit_summary_["timesteps"][0][
+            "detections"]
+    assert detections["vehicle"][1] < detections["pedestrian"][1]
+    with pytest.raises(SystemExit):
+        cli.main(["evaluate", "--dataset", str(store), "--out", str(out), "--object-class",
+                  "bicycle"])
