@@ -412,21 +412,9 @@ def box_dilated(region: PreparedRegion, length: float, width: float, heading: fl
         if key in _CACHE:
             _CACHE.move_to_end(key)
             return _CACHE[key]
-    geometry = region.geometry
-    if window is not None:
-        grow = 0.5 * math.hypot(length, width) * 1.001
-        x0, y0, x1, y1 = window
-        rx0, ry0, rx1, ry1 = region.bounds
-        if not (rx0 >= x0 - grow and ry0 >= y0 - grow and rx1 <= x1 + grow
-                and ry1 <= y1 + grow):
-            geometry = shapely.clip_by_rect(geometry, x0 - grow, y0 - grow, x1 + grow,
-                                            y1 + grow)
+    geometry = _clipped(region, length, width, window)
     found = None
-    if not geometry.is_empty and geometry.area > 0:
-        # Clipping may leave slivers of lower dimension in a collection: keep the polygons.
-        if geometry.geom_type == "GeometryCollection":
-            geometry = shapely.union_all([g for g in geometry.geoms
-                                          if g.geom_type in ("Polygon", "MultiPolygon")])
+    if geometry is not None:
         found = PreparedRegion(box_dilation(geometry, length, width, heading))
     with _CACHE_LOCK:
         found = _CACHE.setdefault(key, found)

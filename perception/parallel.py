@@ -189,16 +189,28 @@ def _serial_one(task, dataset, i):
 
 
 def _gather_in_order(client, task, store, chunks, show, desc, n_frames) -> list:
-    from distributed import as_completed
     # pure=False: identical chunks of two runs must not be served from the scheduler's memory of
     # an earlier run with a different task body.
     path, object_class = store
     futures = [client.submit(_run_chunk, task, path, chunk, object_class, pure=False,
                              retries=0)
                for chunk in chunks]
+    results = chunk_results(futures, chunks, progress_bar(total=n_frames, desc=desc,
+                                                          enabled=show))
+    return [r for chunk in results for r in chunk]
+
+
+def chunk_results(futures, chunks, bar) -> list:
+    """The results of one future per chunk of frames, in chunk order, as they complete.
+
+    The first task that fails stops the run: its ``FrameTaskError`` (or the error, named by
+    the chunk's first frame) is raised and the futures not done are cancelled. ``bar`` (a
+    :func:`perception.progress.progress_bar`) advances by each chunk's frames and is closed.
+    """
+    from distributed import as_completed
+
     position = {f.key: k for k, f in enumerate(futures)}
     results: list = [None] * len(futures)
-    bar = progress_bar(total=n_frames, desc=desc, enabled=show)
     try:
         for future in as_completed(futures):
             k = position[future.key]
@@ -213,7 +225,7 @@ def _gather_in_order(client, task, store, chunks, show, desc, n_frames) -> list:
         for future in futures:
             if not future.done():
                 future.cancel()
-    return [r for chunk in results for r in chunk]
+    return results
 
 
 @contextlib.contextmanager

@@ -28,7 +28,13 @@ from perception.calibration.pixel import PixelCounts
 from perception.grid import BEVGrid
 from perception.interface import perceive
 from perception.io import Dataset
-from perception.parallel import FrameTaskError, chunk_frames, open_store, store_path
+from perception.parallel import (
+    FrameTaskError,
+    chunk_frames,
+    chunk_results,
+    open_store,
+    store_path,
+)
 from perception.progress import progress_bar
 from perception.regions import RegionSet, cell_masks
 from perception.validation import integer
@@ -233,8 +239,6 @@ def _fit_chunk(job: FitJob, path: str, object_class: str | None, chunk) -> FitSt
 
 
 def _gather_on_client(client, job, dataset, indices, chunk_size, progress) -> FitStatistics:
-    from distributed import as_completed
-
     path = store_path(dataset)
     object_class = getattr(dataset, "object_class", None)
     frames = np.asarray(dataset.indices)[indices]
@@ -245,24 +249,8 @@ def _gather_on_client(client, job, dataset, indices, chunk_size, progress) -> Fi
     # pure=False: a chunk of another run (other settings) must not be served from memory.
     futures = [client.submit(_fit_chunk, job, path, object_class, chunk, pure=False,
                              retries=0) for chunk in chunks]
-    position = {f.key: k for k, f in enumerate(futures)}
-    results: list = [None] * len(futures)
-    bar = progress_bar(total=frames.size, desc="calibration frames", enabled=progress,
-                       leave=False)
-    try:
-        for future in as_completed(futures):
-            k = position[future.key]
-            if future.status == "error":
-                exc = future.exception()
-                raise exc if isinstance(exc, FrameTaskError) else FrameTaskError(
-                    int(chunks[k][0]), f"{type(exc).__name__}: {exc}")
-            results[k] = future.result()
-            bar.update(len(chunks[k]))
-    finally:
-        bar.close()
-        for future in futures:
-            if not future.done():
-                future.cancel()
+    results = chunk_results(futures, chunks, progress_bar(
+        total=frames.size, desc="calibration frames", enabled=progress, leave=False))
     stats = FitStatistics.empty(job.n_timesteps)
     for part in results:  # in frame order, whatever order the tasks finished in
         stats.merge(part)
