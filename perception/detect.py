@@ -26,6 +26,7 @@ import numpy as np
 from scipy import ndimage
 
 from perception.boxes import BoxExtent
+from perception.classes import PEDESTRIAN
 from perception.classes import object_class as as_object_class
 from perception.detection import Detection
 from perception.grid import BEVGrid, as_numpy
@@ -473,7 +474,7 @@ def box_from_blob(cov, mass: float, resolution: float, blur_sd: float = 0.0) -> 
 
 
 def detect_objects(grid: BEVGrid, t: int = 0, centres=None, *, centre_threshold: float = 0.1,
-                   samples_per_unit: float = 100, expected_size: float = 5.0,
+                   samples_per_unit: float = 100, expected_size: float = PEDESTRIAN.expected_size,
                    mask_mass: float = 0.99, support: str = "connected", tol: float = 1e-3,
                    max_iter: int = 100, reg_covar: float = 1e-6,
                    object_class="pedestrian", box_blur: float = 0.0) -> list[Detection]:
@@ -557,7 +558,7 @@ def detect_timesteps(grid: BEVGrid, centres=None, timesteps=None,
 
 
 def _detect_options(grid, centre_threshold: float = 0.1, samples_per_unit: float = 100,
-                    expected_size: float = 5.0, mask_mass: float = 0.99,
+                    expected_size: float = PEDESTRIAN.expected_size, mask_mass: float = 0.99,
                     support: str = "connected", tol: float = 1e-3, max_iter: int = 100,
                     reg_covar: float = 1e-6, object_class="pedestrian",
                     box_blur: float = 0.0) -> dict:

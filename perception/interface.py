@@ -55,7 +55,8 @@ class GridUndetected:
         calibration map. Without it the raw value is clipped to [0, 1].
     """
 
-    def __init__(self, grid: BEVGrid, detections_per_timestep, expected_size: float = 5.0,
+    def __init__(self, grid: BEVGrid, detections_per_timestep,
+                 expected_size: float = PEDESTRIAN.expected_size,
                  transform: Callable[[np.ndarray], np.ndarray] | None = None):
         if not isinstance(grid, BEVGrid):
             raise TypeError(f"grid must be a BEVGrid, got {type(grid).__name__}")

@@ -20,6 +20,7 @@ from shapely.geometry.base import BaseGeometry
 
 from perception import prepared
 from perception.boxes import BoxExtent, BoxGroup
+from perception.classes import PEDESTRIAN
 from perception.detection import Detection
 from perception.gaussian import GaussianBatch
 from perception.grid import BEVGrid
@@ -193,7 +194,7 @@ def undetected_mass(grid: BEVGrid, detections: Sequence[Detection], t: int = 0) 
 
 
 def undetected_probability(grid: BEVGrid, detections: Sequence[Detection], region, t: int = 0,
-                           expected_size: float = 5.0, clip: bool = True):
+                           expected_size: float = PEDESTRIAN.expected_size, clip: bool = True):
     """Probability of undetected objects in ``region`` at timestep ``t``.
 
     ``p_uo(R) = sum of p_ij over cells of R outside every detection mask / S_exp`` (a cell is in

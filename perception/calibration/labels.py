@@ -26,6 +26,7 @@ import numpy as np
 import shapely
 from scipy.special import ndtr
 
+from perception.classes import PEDESTRIAN
 from perception.detection import Detection
 from perception.grid import BEVGrid
 from perception.occupancy import undetected_probability
@@ -111,7 +112,7 @@ def owner_map(grid: BEVGrid, occupied: np.ndarray, centres: np.ndarray) -> np.nd
 
 def label_timestep(grid: BEVGrid, t: int, detections, gt_occupancy: np.ndarray,
                    gt_centres: np.ndarray, regions: RegionSet | None = None,
-                   expected_size: float = 5.0,
+                   expected_size: float = PEDESTRIAN.expected_size,
                    region_cells: np.ndarray | None = None) -> TimestepLabels:
     """Labels of the detections and regions of one timestep (see module docstring).
 
