@@ -25,8 +25,6 @@ against the wrapped normal density.
 from __future__ import annotations
 
 import math
-import threading
-from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,6 +32,7 @@ import shapely
 from shapely.geometry import Polygon
 from shapely.geometry.polygon import orient
 
+from perception.cache import BoundedCache
 from perception.gaussian import GaussianBatch
 from perception.prepared import PreparedRegion, oriented_edges
 from perception.regions import batch_mass
@@ -390,9 +389,9 @@ def box_dilations(geometry, length: float, width: float, headings) -> np.ndarray
     return shapely.simplify(grown, 1e-10, preserve_topology=True)
 
 
-_CACHE: OrderedDict[tuple, PreparedRegion | None] = OrderedDict()
-_CACHE_LOCK = threading.Lock()
-_CACHE_SIZE = 4096
+#: Box sums by (region, box, heading or headings, window): a Perception queried again with
+#: the same regions reuses them (None: nothing of the region near the window).
+_CACHE = BoundedCache(4096)
 
 
 def box_dilated(region: PreparedRegion, length: float, width: float, heading: float,
@@ -407,48 +406,34 @@ def box_dilated(region: PreparedRegion, length: float, width: float, heading: fl
     left. The key is the region's identity, the box's exact numbers and the window, so a
     Perception queried again with the same regions reuses every quadrature node's sum.
     """
-    key = (region, length, width, heading, window)
-    with _CACHE_LOCK:
-        if key in _CACHE:
-            _CACHE.move_to_end(key)
-            return _CACHE[key]
-    geometry = _clipped(region, length, width, window)
-    found = None
-    if geometry is not None:
-        found = PreparedRegion(box_dilation(geometry, length, width, heading))
-    with _CACHE_LOCK:
-        found = _CACHE.setdefault(key, found)
-        _CACHE.move_to_end(key)
-        while len(_CACHE) > _CACHE_SIZE:
-            _CACHE.popitem(last=False)
-    return found
+
+    def build():
+        geometry = _clipped(region, length, width, window)
+        if geometry is None:
+            return None
+        return PreparedRegion(box_dilation(geometry, length, width, heading))
+
+    return _CACHE.get((region, length, width, heading, window), build)
 
 
 def box_dilated_nodes(region: PreparedRegion, length: float, width: float, headings,
                       window: tuple[float, float, float, float] | None = None):
-    """:func:`box_dilated` at every heading of a quadrature at once: a RegionSet of the
-    sums (one per heading), or None when nothing of the region is left near ``window``.
+    """:func:`box_dilated` at every heading of a quadrature at once: the sums (one per
+    heading) as :class:`GrownNodes`, or None when nothing of the region is left near
+    ``window``.
 
-    Kept in a bounded LRU keyed on the region's identity, the box, the headings and the
-    window, like :func:`box_dilated`.
+    Kept in the same bounded LRU as :func:`box_dilated`, keyed on the region's identity, the
+    box, the headings and the window.
     """
-
     headings = tuple(float(h) for h in np.atleast_1d(headings))
-    key = ("nodes", region, length, width, headings, window)
-    with _CACHE_LOCK:
-        if key in _CACHE:
-            _CACHE.move_to_end(key)
-            return _CACHE[key]
-    geometry = _clipped(region, length, width, window)
-    found = None
-    if geometry is not None:
-        found = GrownNodes(box_dilations(geometry, length, width, headings))
-    with _CACHE_LOCK:
-        found = _CACHE.setdefault(key, found)
-        _CACHE.move_to_end(key)
-        while len(_CACHE) > _CACHE_SIZE:
-            _CACHE.popitem(last=False)
-    return found
+
+    def build():
+        geometry = _clipped(region, length, width, window)
+        if geometry is None:
+            return None
+        return GrownNodes(box_dilations(geometry, length, width, headings))
+
+    return _CACHE.get(("nodes", region, length, width, headings, window), build)
 
 
 class GrownNodes:
