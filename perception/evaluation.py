@@ -58,7 +58,7 @@ from perception.metrics import (
 )
 from perception.parallel import map_frames
 from perception.progress import progress_bar
-from perception.regions import RegionSet, as_region, cell_masks
+from perception.regions import RegionSet, as_region, cell_masks_on
 from perception.roq_reliability import roq_evaluation, roq_tables
 from perception.tables import format_table
 from perception.validation import check_fitted, frame_indices, integer, real_number
@@ -190,13 +190,7 @@ def _region_cells(job: _TestJob) -> np.ndarray:
     last = _CELLS.get("job")
     if last is not None and last[0]() is job:
         return last[1]
-    key = (job.cells_key, tuple(g.wkb for g in job.regions.geometries))
-    cells = _CELLS.get(key)
-    if cells is None:
-        shape, resolution, origin = job.cells_key
-        grid = BEVGrid(np.zeros((1, *shape), dtype=np.float32), resolution, origin)
-        _CELLS.clear()
-        cells = _CELLS[key] = cell_masks(grid, job.regions)
+    cells = cell_masks_on(job.cells_key, job.regions)
     _CELLS["job"] = (weakref.ref(job), cells)
     return cells
 

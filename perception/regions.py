@@ -30,6 +30,7 @@ from shapely.geometry.base import BaseGeometry
 
 from perception import prepared
 from perception.gaussian import OWENS_T_RANGE, GaussianBatch, regularise_covariances
+from perception.grid import BEVGrid
 from perception.prepared import PreparedRegion, oriented_edges
 from perception.validation import finite_array
 
@@ -402,6 +403,28 @@ def cell_masks(grid, regions: RegionSet) -> np.ndarray:
     # Winding number of column j = signed crossings with J > j, a reversed cumulative sum.
     winding = np.cumsum(diff[..., :0:-1], axis=-1)[..., ::-1]
     return np.rint(winding) != 0
+
+
+#: The masks :func:`cell_masks_on` built last, by (grid geometry, the regions' WKB).
+_LAST_MASKS: dict = {}
+_LAST_MASKS_LOCK = threading.Lock()
+
+
+def cell_masks_on(grid_key: tuple, regions: RegionSet) -> np.ndarray:
+    """:func:`cell_masks` of ``regions`` on the grid ``grid_key = (shape, resolution, origin)``,
+    kept for the last grid and regions asked (by value): the tasks of one evaluation or fit in a
+    worker process build them once, not once per task."""
+    key = (grid_key, tuple(g.wkb for g in regions.geometries))
+    with _LAST_MASKS_LOCK:
+        cells = _LAST_MASKS.get(key)
+    if cells is None:
+        shape, resolution, origin = grid_key
+        cells = cell_masks(BEVGrid(np.zeros((1, *shape), dtype=np.float32), resolution, origin),
+                           regions)
+        with _LAST_MASKS_LOCK:
+            _LAST_MASKS.clear()
+            _LAST_MASKS[key] = cells
+    return cells
 
 
 def cell_mask(grid, region) -> np.ndarray:

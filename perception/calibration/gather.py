@@ -25,7 +25,6 @@ import numpy as np
 from perception.calibration.extent import box_samples
 from perception.calibration.labels import label_timestep
 from perception.calibration.pixel import PixelCounts
-from perception.grid import BEVGrid
 from perception.interface import perceive
 from perception.io import Dataset
 from perception.parallel import (
@@ -36,7 +35,7 @@ from perception.parallel import (
     store_path,
 )
 from perception.progress import progress_bar
-from perception.regions import RegionSet, cell_masks
+from perception.regions import RegionSet, cell_masks, cell_masks_on
 from perception.validation import integer
 
 #: Keys of the per-timestep samples: raw presence (clipped) and its label, the location CDF
@@ -210,24 +209,10 @@ def gather_fit_statistics(calibrator, dataset, indices, *, client=None,
 
 
 # The region masks of the job last used in this worker process (a fit uses one job).
-_CELLS: dict = {}
-
-
-def _region_cells(job: FitJob) -> np.ndarray:
-    key = (job.cells_key, tuple(g.wkb for g in job.regions.geometries))
-    cells = _CELLS.get(key)
-    if cells is None:
-        shape, resolution, origin = job.cells_key
-        grid = BEVGrid(np.zeros((1, *shape), dtype=np.float32), resolution, origin)
-        _CELLS.clear()
-        cells = _CELLS[key] = cell_masks(grid, job.regions)
-    return cells
-
-
 def _fit_chunk(job: FitJob, path: str, object_class: str | None, chunk) -> FitStatistics:
     """One Dask task: the statistics of the frames ``chunk`` (indices in the store)."""
     dataset = open_store(path, object_class)
-    cells = _region_cells(job)
+    cells = cell_masks_on(job.cells_key, job.regions)
     stats = FitStatistics.empty(job.n_timesteps)
     for i in chunk:
         try:
