@@ -481,6 +481,68 @@ class ChanceConstraints:
                   else np.eye(1, len(hulls))[0] * total)
         return total, shares
 
+    # -- cvxpy, along a path ---------------------------------------------------------------
+    def cvxpy_path(self, s, path, *, reach, braking=None, braking_reach=None, extent=None,
+                   options=None, groups: int | None = None):
+        """Chance constraints on affine cvxpy arc positions along a fixed path (DPP).
+
+        The ego's footprint is centred on ``path`` at arc length ``s_k`` with the path's
+        heading there (the speed-profile problem); the events, majorants and undetected
+        tube are those of :mod:`calperun_plan.constraints_path`.
+
+        Parameters
+        ----------
+        s : cvxpy Expression of shape (N,)
+            Affine in the variables: arc positions at t = k dt, k = 1..N (from 0 at t = 0).
+        path : ReferencePath or array_like of shape (M, 3)
+            The reference path (poses are sampled as :class:`~calperun_plan.reference.
+            ReferencePath` does, extended straight at both ends).
+        reach : float or array_like of shape (N,)
+            Largest arc position at each step (nondecreasing); the constraints include
+            ``0 <= s_1 <= ... <= s_N`` and ``s <= reach``, and the events rely on them.
+        braking : cvxpy Expression (scalar), optional
+            Affine stopping distance beyond ``s_N`` (e.g. a variable ``b`` with
+            ``2 a_brake b >= v_N**2``): the last step's ahead constraints also hold at
+            ``s_N + b`` (terminal braking; not part of the claim).
+        braking_reach : float, optional
+            Largest value ``braking`` can take (required with it).
+        extent : float, optional
+            Arc length of the path geometry prepared (default ``reach[-1] + braking_reach +
+            1``).
+        options : PathOptions, optional
+        groups : int, optional
+            Event groups the constraints can hold (default: this perception's, rounded up to
+            a power of two, at least 4); :meth:`PathConstraints.update` refuses more.
+
+        Returns
+        -------
+        list of cvxpy Constraint
+            Also kept: :attr:`risk_expression` (the bound the constraints keep below the
+            budget) and :attr:`path_constraints`, the
+            :class:`~calperun_plan.constraints_path.PathConstraints` whose ``solve(problem)``
+            re-anchors the majorants (majorisation-minimisation), ``update(perception)``
+            refills the parameters and ``risk(s)`` claims a solution exactly.
+
+        Raises
+        ------
+        TypeError
+            For ``s`` or ``braking`` that are not cvxpy expressions, options that are not
+            PathOptions, a path that is neither a ReferencePath nor poses.
+        ValueError
+            For non-affine or badly shaped expressions, a path that is not finite (M, 3) or
+            too short, a reach that is not finite, nonnegative and nondecreasing, or fewer
+            ``groups`` than the perception needs.
+        """
+        # The along-path form lives in its own module (it needs the path geometry).
+        from calperun_plan.constraints_path import along_path
+
+        pc = along_path(self, s, path, reach=reach, braking=braking,
+                        braking_reach=braking_reach, extent=extent, options=options,
+                        groups=groups)
+        self.path_constraints = pc
+        self.risk_expression = pc.program.risk_expression
+        return pc.program.constraints
+
     # -- casadi ----------------------------------------------------------------------------
     def casadi(self, opti, x, y, headings, *, start=None, guess=None):
         """Chance constraints on symbolic casadi positions and headings.

@@ -1,17 +1,17 @@
-"""The events of the speed profile: each detected object-step and how it is charged.
+"""The events of the along-path chance constraints: each detected object-step and its charge.
 
-For :func:`calperun_plan.speed.optimize_speed`: the reachable arc range per step, the path
-geometry (the footprint's corners along the path), and for every object-step either a
-constant event (``out_of_reach``, ``lateral``, ``behind``, ``ignored``), admitted cheapest
-first within ``clear_fraction`` of the budget, or an ``ahead`` halfspace whose threshold is a
-function ``G(s)`` of the arc position (see the module docstring of :mod:`calperun_plan.speed`).
-The undetected-object tube (:mod:`calperun_plan.tube`) is built here too.
+For :mod:`calperun_plan.constraints_path` (and so :func:`calperun_plan.speed.optimize_speed`):
+the path geometry (the footprint's corners along the path, on a fine grid), and for every
+object-step either a constant event (``out_of_reach``, ``lateral``, ``behind``, ``ignored``),
+admitted cheapest first within ``clear_fraction`` of the budget, or an ``ahead`` halfspace
+whose threshold is a function ``G(s)`` of the arc position (see the module docstring of
+:mod:`calperun_plan.constraints_path`). The undetected-object tube (:mod:`calperun_plan.tube`)
+is built here too.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -23,11 +23,7 @@ from calperun_plan.chance import (
     tail,
     z_directions,
 )
-from calperun_plan.reference import reference_path, speed_bounds
 from calperun_plan.tube import undetected_tube
-
-if TYPE_CHECKING:
-    from calperun_plan.speed import SpeedLimits, SpeedSettings
 
 #: Constant events, in the order they are preferred at equal cost.
 CONSTANT_MODES = ("out_of_reach", "lateral", "behind", "ignored")
@@ -55,34 +51,47 @@ class ObjectEvent:
     g_grid: np.ndarray | None = None  # G on the profile grid (running max, margin included)
 
 
-class SpeedFrame:
-    """Everything about one planning problem that does not depend on the speed profile."""
+class PathEvents:
+    """Every detected object-step along a path and how it is charged, for one perception.
 
-    def __init__(self, perception, path_poses, n_steps, dt, v0, limits: SpeedLimits,
-                 settings: SpeedSettings, budget):
-        self.n, self.dt, self.v0 = n_steps, dt, v0
-        self.limits, self.settings, self.budget = limits, settings, budget
-        fp = settings.footprint
-        h = settings.path_spacing
-        # Reachable arc range per step (speed limit only, then with the curvature limit).
-        smin, smax = self._reach(np.full(n_steps, limits.speed))
-        braking = limits.speed**2 / (2 * limits.deceleration)
-        self.path = reference_path(path_poses, smax[-1] + braking + 2 * fp.length + 2 * h, h,
-                                  back=fp.length + 10.0)
-        start = np.concatenate([[0.0], smin[:-1]])
-        kappa = self.path.max_curvature(start, smax)
-        with np.errstate(divide="ignore"):
-            vlat = np.sqrt(limits.lateral_acceleration / kappa)
-        # An ego above the limit brakes at full deceleration until it is under it: the plans
-        # that start from its state (step k's mean speed is half a step behind its end).
-        times = (np.arange(1, n_steps + 1) - 0.5) * dt
-        self.vlim = speed_bounds(v0, np.minimum(limits.speed, vlat), limits.deceleration, times)
-        self.smin, self.smax = self._reach(self.vlim)
+    What does not depend on the arc positions: the path geometry on a fine grid (the
+    footprint's corners along it), each object-step's event (constant, or an ``ahead``
+    halfspace with its threshold ``G`` on the grid), the objects that may be ignored, and the
+    undetected-object tube. Built by :class:`calperun_plan.constraints_path.PathConstraints`.
+
+    Parameters
+    ----------
+    perception : Perception
+    path : ReferencePath
+    n : int
+        Number of steps.
+    smax : ndarray (N,)
+        Largest arc position the ego can reach at each step (the program keeps ``s <= smax``).
+    budget : float
+    footprint : Footprint
+    tail : TailBound
+    options : PathOptions
+    braking_reach : float or None
+        Largest stopping distance beyond ``s_N`` (terminal braking), None without it.
+    extent : float
+        Arc length the grid covers (at least ``smax[-1] + braking_reach``).
+    undetected : {"static", "per_step"} or shapely geometry
+    objects : tuple (object-steps, held steps), optional
+        :func:`calperun_plan.chance.object_steps` of the perception, if already known.
+    """
+
+    def __init__(self, perception, path, n, smax, budget, *, footprint, tail, options,
+                 braking_reach, extent, undetected, objects=None):
+        self.n, self.budget, self.path = n, budget, path
+        self.footprint, self.tail, self.options = footprint, tail, options
+        self.braking_reach = braking_reach
+        fp = footprint
+        h = options.spacing
+        self.smax = np.asarray(smax, dtype=float)
         self.reach = float(self.smax[-1])
-        # Profile grid [0, reach + braking distance] and the footprint's corners along it.
-        top = self.reach + float(self.vlim.max()) ** 2 / (2 * limits.deceleration) + 1.0
-        m = max(int(np.ceil(top / h)), 1)
-        self.grid = np.linspace(0.0, top, m + 1)
+        # Profile grid [0, extent] and the footprint's corners along it.
+        m = max(int(np.ceil(extent / h)), 1)
+        self.grid = np.linspace(0.0, extent, m + 1)
         self.grid_poses = self.path.pose(self.grid)
         th = self.grid_poses[:, 2]
         self._heading_vectors = np.stack([np.cos(th), np.sin(th)], axis=1)
@@ -93,35 +102,25 @@ class SpeedFrame:
         # distance rho from the pose.
         self.margin = step**2 / 8 * kmax * (1 + kmax * fp.circumradius) + 1e-9
         self.kmax = kmax
-        self.objects, self.held = object_steps(perception, n_steps)
+        self.objects, self.held = object_steps(perception, n) if objects is None else objects
         self.ignorable: set = set()
         self.pairs = self._pairs()
-        if settings.undetected == "static":
+        if not isinstance(undetected, str):
+            self.und_timesteps = []  # a fixed region: charged as a constant
+        elif undetected == "static":
             self.und_timesteps = [0]
         else:
-            self.und_timesteps = [min(k, perception.n_timesteps - 1) for k in range(1, n_steps + 1)]
-        self.tube = undetected_tube(perception, self.path, 0.0, self.reach, fp, self.und_timesteps,
-                                    settings.undetected_spacing, settings.undetected_points)
-
-    # -- kinematics ------------------------------------------------------------------------
-    def _reach(self, vlim):
-        dt, lim = self.dt, self.limits
-        vmin, vmax = self.v0, self.v0
-        smin, smax = np.zeros(self.n), np.zeros(self.n)
-        a, b = 0.0, 0.0
-        for k in range(self.n):
-            h = dt / 2 if k == 0 else dt  # mean speeds: the first is half a step away
-            vmax = min(vlim[k], vmax + lim.acceleration * h)
-            vmin = max(0.0, vmin - lim.deceleration * h)
-            a, b = a + vmin * dt, b + max(vmax, vmin) * dt
-            smin[k], smax[k] = a, b
-        return smin, smax
+            self.und_timesteps = [min(k, perception.n_timesteps - 1) for k in range(1, n + 1)]
+        self.tube = (None if not self.und_timesteps else
+                     undetected_tube(perception, self.path, 0.0, self.reach, fp,
+                                     self.und_timesteps, options.undetected_spacing,
+                                     options.undetected_points))
 
     def _extent(self, dirs):
         """For unit directions (K, 2): the footprint centre's coordinate along each at every
         grid pose and how far the footprint reaches beyond it, ``L/2 |d'h| + W/2 |d'h_perp|``
         (its farthest corner), both (M, K)."""
-        fp = self.settings.footprint
+        fp = self.footprint
         centre = self.grid_poses[:, :2] @ dirs.T
         h = self._heading_vectors
         reach = (fp.length / 2 * np.abs(h @ dirs.T)
@@ -137,7 +136,7 @@ class SpeedFrame:
         _, q, tangent, normal = self.path.project(means)
         eta_all = np.einsum("ij,ij->i", normal, means - q)
         normal = normal * np.where(eta_all < 0, -1.0, 1.0)[:, None]  # towards the object
-        slab = self.settings.slab_sigmas
+        slab = self.options.slab_sigmas
         # Footprint corners along each object's tangent and normal, for every grid pose:
         # (K, M, 4), relative to the object's projection q.
         m = len(self.grid)
@@ -159,10 +158,9 @@ class SpeedFrame:
         eta = np.abs(eta_all)
         steps = np.array([o.step for o in objs])
         reach = self.smax[steps - 1].copy()
-        if self.settings.terminal_braking:
+        if self.braking_reach is not None:
             # The last step's constraints extend to the stop after the horizon.
-            last = steps == self.n
-            reach[last] += self.vlim[-1] ** 2 / (2 * self.limits.deceleration)
+            reach[steps == self.n] += self.braking_reach
         reach_idx = np.minimum(np.searchsorted(self.grid, reach - 1e-12), m - 1)
         rows = np.arange(len(objs))
         reachable = np.arange(m)[None, :] <= reach_idx[:, None]  # (K, M)
@@ -218,7 +216,7 @@ class SpeedFrame:
         self._ahead_directions(pairs)
         # Objects that may be ignored instead (tried by optimize_speed): constrained ones of
         # low presence, cheapest first, together within ignore_fraction of the budget.
-        cap = self.settings.ignore_fraction * self.budget
+        cap = self.options.ignore_fraction * self.budget
         pmax: dict = {}
         for p in pairs:
             if p.mode == "ahead":
@@ -245,7 +243,7 @@ class SpeedFrame:
             if p.mode == "ahead":
                 units.setdefault(p.unit, []).append(i)
         angles = np.deg2rad([0, 15, -15, 30, -30, 45, -45, 60, -60, 75, -75])
-        tb = self.settings.tail
+        tb = self.tail
         if not units:
             return
         c, s_ = np.cos(angles), np.sin(angles)
@@ -299,7 +297,7 @@ class SpeedFrame:
         together cost at most ``clear_fraction`` of the budget; the rest become ahead
         constraints. Nested events of a group cost what its most expensive member costs, so a
         member adds only the increase of its group's cost."""
-        cap = self.settings.clear_fraction * self.budget
+        cap = self.options.clear_fraction * self.budget
         order = sorted((i for i, p in enumerate(pairs) if p.mode != "ahead"),
                        key=lambda i: pairs[i].const_cost)
         for p in pairs:

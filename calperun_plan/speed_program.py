@@ -1,14 +1,14 @@
 """The convex program of the speed profile, compiled once per size and re-solved with new data.
 
-:class:`SpeedProgram` is a cvxpy problem whose data are all :class:`cvxpy.Parameter` s (DPP):
-cvxpy compiles it once. A re-solve then only needs the new numbers, so the compiled problem
-data are kept and clarabel is handed the matrices the parameters map to (cvxpy's
-``ParamConeProg.apply_parameters``), without cvxpy's per-solve canonicalisation.
+:class:`SpeedProgram` is the speed profile's kinematics and cost with the layer's along-path
+chance constraints (:class:`calperun_plan.constraints_path.PathProgram`), a cvxpy problem
+whose data are all :class:`cvxpy.Parameter` s (DPP): cvxpy compiles it once. A re-solve then
+only needs the new numbers, so the compiled problem data are kept and clarabel is handed the
+matrices the parameters map to (cvxpy's ``ParamConeProg.apply_parameters``), without cvxpy's
+per-solve canonicalisation.
 """
 
 from __future__ import annotations
-
-from dataclasses import dataclass
 
 import cvxpy as cp
 import numpy as np
@@ -16,25 +16,25 @@ from scipy import sparse
 
 from calperun_plan.cache import BoundedCache
 from calperun_plan.chance import TailBound
+from calperun_plan.constraints_path import (  # noqa: F401  (capacity re-exported)
+    PathProgram,
+    ProgramSolution,
+    capacity,
+)
 
 
 class SpeedProgram:
     """The parametrised convex program (compiled once per size, re-solved with new data).
 
-    Constraint rows have a fixed sparse layout: row ``k * G + g`` holds group g's ahead
-    constraint at step k (if it has one there; otherwise the row's coefficients are zero), so
-    it touches only ``s_k``, ``y_g`` and the braking distance ``b``. The parameters are
-    coefficient vectors on that layout (DPP: compiled once, re-solved by updating them), which
-    keeps the solver's matrices as sparse as the problem.
+    The kinematics and the cost of the speed profile (:mod:`calperun_plan.speed`) with the
+    along-path chance constraints of the layer (:class:`~calperun_plan.constraints_path.
+    PathProgram` on the same arc positions, terminal braking at the braking distance ``b``).
+    Every datum is a parameter (DPP: compiled once, re-solved by updating them).
     """
 
     def __init__(self, n, dt, n_groups, n_und, tail_bound: TailBound):
         self.shape = (n, n_groups, n_und)
-        n_rows = n * n_groups
         self.s = cp.Variable(n)
-        self.y = cp.Variable(n_groups)
-        self.r = cp.Variable(n_groups)
-        self.u = cp.Variable(n_und)
         self.b = cp.Variable(nonneg=True)  # braking distance from the last step's speed
         P = {}
         P["v0"] = cp.Parameter()
@@ -42,54 +42,25 @@ class SpeedProgram:
         P["acc"] = cp.Parameter(nonneg=True)
         P["dec"] = cp.Parameter(nonneg=True)
         P["jerk"] = cp.Parameter(nonneg=True)
-        for side in ("lo", "hi"):
-            P[f"a_{side}"] = cp.Parameter(n_rows)  # majorant slope on s_k
-            P[f"B_{side}"] = cp.Parameter(n_rows, nonneg=True)  # ... on b (last step)
-            P[f"c_{side}"] = cp.Parameter(n_rows)
-            P[f"m_{side}"] = cp.Parameter(n_und)  # undetected majorant slope
-            P[f"cu_{side}"] = cp.Parameter(n_und)
-        P["sig"] = cp.Parameter(n_rows, nonneg=True)
-        P["pg"] = cp.Parameter(n_groups, nonneg=True)
-        P["budget"] = cp.Parameter()
         P["w_all"] = cp.Parameter(nonneg=True)
         P["w_acc"] = cp.Parameter(nonneg=True)
         P["w_jerk"] = cp.Parameter(nonneg=True)
-        n_lines = len(tail_bound.breakpoints) - 1
-        P["la"] = cp.Parameter(n_lines)
-        P["lb"] = cp.Parameter(n_lines)
-        P["ylo"] = cp.Parameter(n_groups, nonneg=True)
-        self.params = P
-        s, y, r, u, b = self.s, self.y, self.r, self.u, self.b
+        s, b = self.s, self.b
+        self.chance = PathProgram(s, n_groups, n_und, tail_bound, braking=b)
+        self.y, self.u = self.chance.y, self.chance.u
         diff = np.eye(n) - np.eye(n, k=-1)
         v = (diff @ s) / dt
         # Accelerations as variables so that the comfort terms stay DPP (weight x convex).
         acc = cp.Variable(n)
         self.acc = acc
-        # Fixed selections: s_k and y_g for every row (k, g).
-        s_rows = sparse.kron(sparse.eye(n), np.ones((n_groups, 1))).tocsr() @ s
-        y_rows = sparse.kron(np.ones((n, 1)), sparse.eye(n_groups)).tocsr() @ y
-        # Undetected charge: of s_N (static) or of each s_k (per step).
-        s_und = s[n - 1:] if n_und == 1 else s
-        # Risks are in units of the budget (r, u and the lines scaled by 1 / budget), so the
-        # solver's absolute tolerances are relative to the budget however small it is.
         cons = [
             # v_k is step k's mean speed; from the current (instantaneous) speed v0 the
             # first step's mean is reached in half a step.
             acc[0] == (v[0] - P["v0"]) / (dt / 2),
             v >= 0, v <= P["vlim"],
             acc <= P["acc"], acc >= -P["dec"],
-            y >= P["ylo"], y <= tail_bound.y_max,
-            cp.reshape(r, (n_groups, 1), order="C") @ np.ones((1, n_lines))
-            >= np.ones((n_groups, 1)) @ cp.reshape(P["la"], (1, n_lines), order="C")
-            + cp.reshape(y, (n_groups, 1), order="C") @ cp.reshape(P["lb"], (1, n_lines),
-                                                                   order="C"),
             2 * P["dec"] * b >= cp.square(v[n - 1]),
-            P["pg"] @ r + cp.sum(u) <= P["budget"],
-        ]
-        for side in ("lo", "hi"):
-            cons.append(cp.multiply(P[f"a_{side}"], s_rows) + P[f"B_{side}"] * b
-                        + cp.multiply(P["sig"], y_rows) + P[f"c_{side}"] <= 0)
-            cons.append(u >= cp.multiply(P[f"m_{side}"], s_und) + P[f"cu_{side}"])
+        ] + self.chance.constraints
         comfort = P["w_acc"] * cp.sum_squares(acc) * dt
         if n > 1:
             cons.append(acc[1:] == (v[1:] - v[:-1]) / dt)
@@ -98,8 +69,10 @@ class SpeedProgram:
             comfort = comfort + P["w_jerk"] * cp.sum_squares(jerk) * dt
         objective = cp.Minimize(-s[n - 1] - P["w_all"] * cp.sum(s) / n + comfort)
         self.problem = cp.Problem(objective, cons)
+        P.update(self.chance.params)
+        self.params = P
         # Every parameter needs a value before the first solve; those the caller never sets
-        # (none today) would stay zero.
+        # (the risk expression's, not in this problem) stay zero.
         self._values = {name: np.zeros(par.shape) for name, par in P.items()}
         self._compiled = None
 
@@ -232,21 +205,6 @@ _STATUS = {"Solved": cp.OPTIMAL, "AlmostSolved": cp.OPTIMAL_INACCURATE,
            "MaxIterations": cp.USER_LIMIT, "MaxTime": cp.USER_LIMIT}
 
 
-@dataclass(frozen=True)
-class ProgramSolution:
-    """One solve: cvxpy's status name, the arc positions ``s``, tightenings ``y`` and
-    undetected charges ``u`` (None unless solved), the objective, clarabel's iterations and
-    solve time (s)."""
-
-    status: str
-    s: np.ndarray | None
-    y: np.ndarray | None
-    u: np.ndarray | None
-    objective: float
-    iterations: int
-    solve_time: float
-
-
 _PROGRAMS = BoundedCache(32)
 
 
@@ -254,11 +212,6 @@ def speed_program(n, dt, n_groups, n_und, tail_bound) -> SpeedProgram:
     """The program of this size, built (and compiled on its first solve) once."""
     key = (n, round(dt, 12), n_groups, n_und, tail_bound)
     return _PROGRAMS.get(key, lambda: SpeedProgram(n, dt, n_groups, n_und, tail_bound))
-
-
-def capacity(n: int, minimum: int) -> int:
-    """Round a size up to a power of two (so programs are reused across frames)."""
-    return max(minimum, 1 << max(int(n) - 1, 0).bit_length())
 
 
 def compile_sizes(n: int, dt: float, groups=(4, 8, 16, 32), n_und=(1,),

@@ -158,19 +158,21 @@ def test_singular_covariances_give_the_closed_form(cov):
 def test_fast_solve_matches_cvxpys_own_solve():
     # The program hands clarabel the compiled problem data directly; cvxpy's own
     # Problem.solve of the same parametrised problem is the reference.
-    from calperun_plan.speed import SpeedFrame, _fill_majorants, _static_values
-    from calperun_plan.speed_events import ahead_groups
+    from calperun_plan.speed import _profile
     from calperun_plan.speed_program import SpeedProgram, capacity
 
     perc, _ = street()
-    frame = SpeedFrame(perc, straight().poses, 20, 0.5, 10.0, SpeedLimits(), SpeedSettings(),
-                       0.05)
-    groups = ahead_groups(frame.pairs)
-    shape = (capacity(len(groups), 4), len(frame.und_timesteps))
-    values = _static_values(frame, shape, groups, frame.pairs, 0.05, 0.045)
-    anchors = np.full(len(frame.pairs), 20.0)
-    _fill_majorants(frame, values, shape, groups, frame.pairs, anchors, frame.smax.copy(), 0.05)
-    prog = SpeedProgram(20, 0.5, shape[0], shape[1], SpeedSettings().tail)
+    frame = _profile(perc, straight().poses, 20, 0.5, 10.0, SpeedLimits(), SpeedSettings(),
+                     0.05)
+    layer = frame.layer
+    groups, n_und = layer.needed
+    prog = SpeedProgram(20, 0.5, capacity(groups, 4), n_und, SpeedSettings().tail)
+    layer.bind(prog.chance)
+    values = layer.static_values()
+    values.update(layer.majorant_values(np.zeros(len(layer.events.pairs)) + 20.0,
+                                        frame.layer.reach.copy())[0])
+    values.update(v0=10.0, vlim=frame.vlim, acc=2.5, dec=6.0, jerk=15.0, w_all=0.1,
+                  w_acc=0.01, w_jerk=0.001)
     fast = prog.solve(values, 1e-8, 200)
     reference = prog.solve_reference(values, 1e-8, 200)
     assert fast.status == reference.status == cp.OPTIMAL
