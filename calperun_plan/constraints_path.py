@@ -169,9 +169,14 @@ class PathProgram:
     tail_bound : TailBound
     braking : cvxpy Expression (scalar), optional
         Affine stopping distance beyond ``s_N`` (terminal braking).
+    bounds : bool, default=True
+        Include ``0 <= s_1 <= ... <= s_N <= reach`` (the forward drive within reach that the
+        events assume). A problem whose own constraints imply them (the speed profile's
+        kinematics do) may leave them out.
     """
 
-    def __init__(self, s, n_groups: int, n_und: int, tail_bound: TailBound, braking=None):
+    def __init__(self, s, n_groups: int, n_und: int, tail_bound: TailBound, braking=None,
+                 bounds: bool = True):
         import cvxpy as cp
 
         n = s.shape[0]
@@ -217,11 +222,11 @@ class PathProgram:
             + cp.reshape(y, (n_groups, 1), order="C") @ cp.reshape(P["lb"], (1, n_lines),
                                                                    order="C"),
             P["pg"] @ r + cp.sum(u) <= P["budget"],
-            # The events hold for a forward drive within reach.
-            s[0] >= 0, s <= P["smax"],
         ]
-        if n > 1:
-            cons.append(s[1:] >= s[:-1])
+        if bounds:  # the events hold for a forward drive within reach
+            cons += [s[0] >= 0, s <= P["smax"]]
+            if n > 1:
+                cons.append(s[1:] >= s[:-1])
         for side in ("lo", "hi"):
             row = cp.multiply(P[f"a_{side}"], s_rows) + cp.multiply(P["sig"], y_rows)
             if braking is not None:

@@ -46,21 +46,26 @@ class SpeedProgram:
         P["w_acc"] = cp.Parameter(nonneg=True)
         P["w_jerk"] = cp.Parameter(nonneg=True)
         s, b = self.s, self.b
-        self.chance = PathProgram(s, n_groups, n_und, tail_bound, braking=b)
+        # The layer's forward-drive and reach bounds are left out: v >= 0 and the
+        # acceleration limits imply them (the reach is computed from the same limits).
+        self.chance = PathProgram(s, n_groups, n_und, tail_bound, braking=b, bounds=False)
         self.y, self.u = self.chance.y, self.chance.u
         diff = np.eye(n) - np.eye(n, k=-1)
         v = (diff @ s) / dt
         # Accelerations as variables so that the comfort terms stay DPP (weight x convex).
         acc = cp.Variable(n)
         self.acc = acc
+        chance = self.chance.constraints
         cons = [
             # v_k is step k's mean speed; from the current (instantaneous) speed v0 the
             # first step's mean is reached in half a step.
             acc[0] == (v[0] - P["v0"]) / (dt / 2),
             v >= 0, v <= P["vlim"],
             acc <= P["acc"], acc >= -P["dec"],
+            *chance[:3],  # tightening bounds, tail-bound lines
             2 * P["dec"] * b >= cp.square(v[n - 1]),
-        ] + self.chance.constraints
+            *chance[3:],  # budget, event rows, undetected charges
+        ]
         comfort = P["w_acc"] * cp.sum_squares(acc) * dt
         if n > 1:
             cons.append(acc[1:] == (v[1:] - v[:-1]) / dt)
