@@ -24,6 +24,9 @@ into a problem you built yourself:
   :meth:`ChanceConstraints.update` refills it for a new perception (same slots).
   :attr:`ChanceConstraints.risk_expression` is the cvxpy upper bound the constraints keep
   below the budget (use it in a cost).
+* :meth:`ChanceConstraints.cvxpy_path` for arc positions ``s`` (N,) along a fixed reference
+  path, the heading the path's (a speed profile; :mod:`calperun_plan.constraints_path`, the
+  form :func:`calperun_plan.speed.optimize_speed` is built on).
 * :meth:`ChanceConstraints.casadi` adds the same constraints to a :class:`casadi.Opti` with
   symbolic positions and headings, the footprint's support smoothed from above (as
   :mod:`calperun_plan.mpc` does) and the exact tail ``p Q(y)`` in the risk sum.
@@ -486,52 +489,29 @@ class ChanceConstraints:
                    options=None, groups: int | None = None):
         """Chance constraints on affine cvxpy arc positions along a fixed path (DPP).
 
-        The ego's footprint is centred on ``path`` at arc length ``s_k`` with the path's
-        heading there (the speed-profile problem); the events, majorants and undetected
-        tube are those of :mod:`calperun_plan.constraints_path`.
+        The footprint is centred on ``path`` at arc length ``s_k`` with the path's heading
+        (a speed profile); events, majorants and the undetected tube are those of
+        :mod:`calperun_plan.constraints_path`, which documents every argument
+        (:func:`~calperun_plan.constraints_path.along_path`).
 
         Parameters
         ----------
         s : cvxpy Expression of shape (N,)
-            Affine in the variables: arc positions at t = k dt, k = 1..N (from 0 at t = 0).
+            Affine arc positions at t = k dt, k = 1..N (0 at t = 0).
         path : ReferencePath or array_like of shape (M, 3)
-            The reference path (poses are sampled as :class:`~calperun_plan.reference.
-            ReferencePath` does, extended straight at both ends).
         reach : float or array_like of shape (N,)
-            Largest arc position at each step (nondecreasing); the constraints include
-            ``0 <= s_1 <= ... <= s_N`` and ``s <= reach``, and the events rely on them.
-        braking : cvxpy Expression (scalar), optional
-            Affine stopping distance beyond ``s_N`` (e.g. a variable ``b`` with
-            ``2 a_brake b >= v_N**2``): the last step's ahead constraints also hold at
-            ``s_N + b`` (terminal braking; not part of the claim).
-        braking_reach : float, optional
-            Largest value ``braking`` can take (required with it).
-        extent : float, optional
-            Arc length of the path geometry prepared (default ``reach[-1] + braking_reach +
-            1``).
-        options : PathOptions, optional
-        groups : int, optional
-            Event groups the constraints can hold (default: this perception's, rounded up to
-            a power of two, at least 4); :meth:`PathConstraints.update` refuses more.
+            Largest arc position per step; the constraints keep ``0 <= s_1 <= .. <= reach``.
+        braking, braking_reach, extent, options, groups
+            Terminal braking (an affine stopping distance beyond ``s_N`` and its largest
+            value), the path grid's length, :class:`~calperun_plan.constraints_path.
+            PathOptions`, the event-group capacity.
 
         Returns
         -------
         list of cvxpy Constraint
-            Also kept: :attr:`risk_expression` (the bound the constraints keep below the
-            budget) and :attr:`path_constraints`, the
-            :class:`~calperun_plan.constraints_path.PathConstraints` whose ``solve(problem)``
-            re-anchors the majorants (majorisation-minimisation), ``update(perception)``
-            refills the parameters and ``risk(s)`` claims a solution exactly.
-
-        Raises
-        ------
-        TypeError
-            For ``s`` or ``braking`` that are not cvxpy expressions, options that are not
-            PathOptions, a path that is neither a ReferencePath nor poses.
-        ValueError
-            For non-affine or badly shaped expressions, a path that is not finite (M, 3) or
-            too short, a reach that is not finite, nonnegative and nondecreasing, or fewer
-            ``groups`` than the perception needs.
+            Also kept: :attr:`risk_expression` and :attr:`path_constraints` (its
+            ``solve(problem)`` re-anchors the majorants, ``update(perception)`` refills the
+            parameters, ``risk(s)`` claims a solution exactly).
         """
         # The along-path form lives in its own module (it needs the path geometry).
         from calperun_plan.constraints_path import along_path

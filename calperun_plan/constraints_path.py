@@ -309,11 +309,7 @@ class PathConstraints:
     @property
     def needed(self) -> tuple[int, int]:
         """(event groups, undetected charges) the program must hold."""
-        return len(self.groups), self.n_undetected_slots
-
-    @property
-    def n_undetected_slots(self) -> int:
-        return self.n_und
+        return len(self.groups), self.n_und
 
     def bind(self, program: PathProgram) -> None:
         """Write into ``program`` (checks that it holds these events)."""
@@ -610,7 +606,50 @@ class PathConstraints:
 # ---------------------------------------------------------------------------------------------
 def along_path(cc, s, path, *, reach, braking=None, braking_reach=None, extent=None,
                options: PathOptions | None = None, groups: int | None = None):
-    """:meth:`calperun_plan.constraints.ChanceConstraints.cvxpy_path` (see there)."""
+    """Along-path chance constraints of ``cc`` on arc positions ``s`` (what
+    :meth:`calperun_plan.constraints.ChanceConstraints.cvxpy_path` calls).
+
+    Parameters
+    ----------
+    cc : ChanceConstraints
+    s : cvxpy Expression of shape (N,)
+        Affine in the variables: arc positions at t = k dt, k = 1..N (from 0 at t = 0).
+    path : ReferencePath or array_like of shape (M, 3)
+        The reference path (poses are sampled as :class:`~calperun_plan.reference.
+        ReferencePath` does, extended straight at both ends); a ReferencePath must reach
+        ``extent``.
+    reach : float or array_like of shape (N,)
+        Largest arc position at each step (nonnegative, nondecreasing); the constraints
+        include ``0 <= s_1 <= ... <= s_N`` and ``s <= reach``, and the events rely on them.
+    braking : cvxpy Expression (scalar), optional
+        Affine stopping distance beyond ``s_N`` (e.g. a variable ``b`` with
+        ``2 a_brake b >= v_N**2``): the last step's ahead constraints also hold at
+        ``s_N + b`` (terminal braking; not part of the claim).
+    braking_reach : float, optional
+        Largest value ``braking`` can take (required with it).
+    extent : float, optional
+        Arc length of the path geometry prepared (default ``reach[-1] + braking_reach + 1``).
+    options : PathOptions, optional
+    groups : int, optional
+        Event groups the constraints can hold (default: this perception's, rounded up to a
+        power of two, at least 4); :meth:`PathConstraints.update` refuses more.
+
+    Returns
+    -------
+    PathConstraints
+        Bound to a new :class:`PathProgram` (``program.constraints``,
+        ``program.risk_expression``), its parameters written at the initial anchors.
+
+    Raises
+    ------
+    TypeError
+        For ``s`` or ``braking`` that are not cvxpy expressions, options that are not
+        PathOptions, a path that is neither a ReferencePath nor poses.
+    ValueError
+        For non-affine or badly shaped expressions, a path that is not finite (M, 3) or too
+        short, a reach that is not finite, nonnegative and nondecreasing, or fewer ``groups``
+        than the perception needs.
+    """
     import cvxpy as cp
 
     if not isinstance(s, cp.Expression):
