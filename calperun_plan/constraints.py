@@ -676,6 +676,21 @@ class ChanceConstraints:
                                   min(1.0, float(pmax[gi] * tail(cmin[gi]))), at))
         return out
 
+    def casadi_program(self, n: int, *, slots: int | None = None, soft: bool = False,
+                       smoothing: float = SMOOTHING):
+        """The parametric casadi form of these constraints, for an NLP compiled once: a
+        :class:`~calperun_plan.constraints_casadi.CasadiChanceProgram` of ``n`` steps and
+        ``slots`` objects at once (default: this perception's need, rounded up to a power of
+        two), the footprint and tail bound's ``y_max`` of this layer. Its ``values(cc,
+        guess)`` fills it from any layer with this footprint (a new perception each call)."""
+        from calperun_plan.constraints_casadi import CasadiChanceProgram
+
+        n = int(n) if isinstance(n, int | np.integer) and not isinstance(n, bool) else n
+        if slots is None and isinstance(n, int) and n >= 1:
+            slots = max(1, 1 << max(_lanes(self.object_steps(n))[1] - 1, 0).bit_length())
+        return CasadiChanceProgram(n, slots, self.footprint, y_max=self.tail_bound.y_max,
+                                   smoothing=smoothing, soft=soft)
+
 
 def _grouped(keys, c, presence):
     """Total risk of events (one per member) grouped by z-space direction ``keys`` (M, 2):

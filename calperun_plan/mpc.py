@@ -71,8 +71,8 @@ import time
 
 import numpy as np
 
-from calperun_plan.chance import TailBound, check_budget, inverse_tail, tail
-from calperun_plan.constraints import ChanceConstraints
+from calperun_plan.chance import TailBound, check_budget, tail
+from calperun_plan.constraints_casadi import lanes_needed
 from calperun_plan.mpc_frame import MPCFrame, clear_cost
 from calperun_plan.mpc_program import mpc_program, solver_option_error
 from calperun_plan.mpc_settings import (  # noqa: F401  (public names of this module)
@@ -103,12 +103,6 @@ def _claimed(problem: MPCFrame, pairs, poses) -> Risk:
     """Exact claimed risk of the poses (N+1, 3): the layer's re-check (``cc.risk``), given
     the directions the NLP's halfspaces used (constrained) or the direction to the object
     (clear events)."""
-    if problem.layer is None:
-        st = problem.settings
-        cc = ChanceConstraints(problem.perception, problem.budget,
-                               footprint=st.vehicle.footprint, undetected=st.undetected)
-        cc._steps[problem.n] = problem.objects  # the same object-steps, in the pairs' order
-        problem.layer = cc
     directions = []
     for p in pairs:
         if p.mode == "constrained":
@@ -360,96 +354,43 @@ def _initial_guess(problem: MPCFrame, prev):
     return poses, {"X": X, "U": U, "rest": None, "u_prev": np.zeros(2)}, None
 
 
-def _layout(pairs, n):
-    """Slots for the constrained object-steps: each object keeps one slot over its steps
-    (objects whose steps do not overlap share slots). Returns (slot of each pair, number of
-    slots, runs): a run is a chain of consecutive steps of one object with one direction key,
-    i.e. one nested group of the NLP."""
-    units: dict = {}
-    for i, p in enumerate(pairs):
-        if p.mode == "constrained":
-            units.setdefault(p.obj.unit, []).append(i)
-    occupied: list[set] = []
-    slot_of = {}
-    for members in units.values():
-        steps = {pairs[i].obj.step for i in members}
-        free = [j for j, taken in enumerate(occupied) if not taken & steps]
-        if free:
-            j = free[0]
-        else:
-            occupied.append(set())
-            j = len(occupied) - 1
-        occupied[j] |= steps
-        for i in members:
-            slot_of[i] = j
-    runs = []
-    for members in units.values():
-        members = sorted(members, key=lambda i: pairs[i].obj.step)
-        run = [members[0]]
-        for a, b in zip(members[:-1], members[1:]):
-            if pairs[b].obj.step == pairs[a].obj.step + 1 and pairs[b].key == pairs[a].key:
-                run.append(b)
-            else:
-                runs.append(run)
-                run = [b]
-        runs.append(run)
-    return slot_of, len(occupied), runs
-
-
 def _solve_once(problem: MPCFrame, pairs, start, lam, info):
     """Fill, solve and unpack; None on solver failure."""
     st = problem.settings
     n, dt = problem.n, problem.dt
-    slot_of, n_slots, runs = _layout(pairs, n)
-    slots = capacity(n_slots, 2)
-    prog = mpc_program(n, dt, slots, st)
-    budget = problem.budget
+    held = [p.obj for p in pairs if p.mode == "constrained"]
+    prog = mpc_program(n, dt, capacity(lanes_needed(held), 2), st)
     guess_X = start["X"]
     proj_xi, proj_q, proj_t, _ = problem.path.project(guess_X[:2, 1:].T)
     theta_ref = problem.path.pose(proj_xi)[:, 2]
     # Unwrap the reference heading near the guess's heading.
     theta_ref = theta_ref + 2 * np.pi * np.round((guess_X[2, 1:] - theta_ref) / (2 * np.pi))
     ref = np.vstack([proj_q.T, proj_t.T, theta_ref, problem.v_ref, proj_xi])
-    pair_par = np.zeros((7, prog.n_pairs))
-    pair_par[4] = -10.0  # empty slots: 0 - supp(0) + 10 >= 0
-    col = {}
-    for i, j in slot_of.items():
-        p = pairs[i]
-        c = (p.obj.step - 1) * slots + j
-        col[i] = c
-        # The object's reach along the (fixed) direction: its radius, or a box's support.
-        pair_par[:6, c] = [*p.direction, *p.obj.mean, p.obj.reach(p.direction), p.sigma]
-    lbg, ubg = prog.lbg.copy(), prog.ubg.copy()
-    # No group can afford less tightening than Q^{-1}(budget / p): its risk alone would
-    # exceed the budget; every slot of a run gets its run's bound.
-    y_lower = np.zeros(prog.n_pairs)
-    for run in runs:
-        weight = max(pairs[i].obj.presence for i in run)
-        pair_par[6, col[run[0]]] = weight
-        bound = min(float(inverse_tail(min(0.5, budget / max(weight, 1e-300)))), st.y_max)
-        for i in run:
-            y_lower[col[i]] = bound
-        for a in run[1:]:  # chain: y at this step equals y at the step before
-            row = prog.chain_start + col[a] - slots
-            lbg[row] = ubg[row] = 0.0
+    # The layer fills the chance constraints: the constrained object-steps with the
+    # directions chosen here (from the ego towards the object), the clear ones charged as a
+    # constant, under the internal budget.
     const = _clear_constant(pairs)
-    val, left, right, a = problem.undetected_majorant(float(proj_xi[-1]))
-    budget_left = problem.internal_budget * (1 - 1e-6) - const
-    if budget_left <= 0:
+    chance = prog.chance.values(
+        problem.layer, directions=[-p.direction if p.mode == "constrained" else None
+                                   for p in pairs], charge=const,
+        budget=problem.internal_budget)
+    if chance.budget_left <= 0:
         info["solver_status"] = "not solved: constant events exceed the budget"
         return None
-    scal = np.array([budget_left / budget, 1.0 / budget, val, left, right, a, proj_xi[-1]])
-    params = np.concatenate([problem.state, start["u_prev"], ref.T.ravel(),
-                             pair_par.T.ravel(), scal])
+    scal = np.array(problem.undetected_majorant(float(proj_xi[-1])))
+    params = np.concatenate([problem.state, start["u_prev"], ref.T.ravel(), chance.p, scal])
+    lbg, ubg = prog.lbg.copy(), prog.ubg.copy()
+    lbg[prog.chance_start:prog.chance_end] = chance.lbg
+    ubg[prog.chance_start:prog.chance_end] = chance.ubg
     lim = st.limits
     big = np.inf
     lbx = np.concatenate([
         np.tile([-big, -big, -big, 0.0], n + 1), np.tile([-lim.deceleration, -lim.steering], n),
-        y_lower, np.zeros(prog.n_pairs), [0.0]])
+        chance.lbx, [0.0]])
     ubx = np.concatenate([
         np.column_stack([np.full((n + 1, 3), big), problem.vmax]).ravel(),
-        np.tile([lim.acceleration, lim.steering], n),
-        np.full(prog.n_pairs, st.y_max), np.full(prog.n_pairs, big), [big]])
+        np.tile([lim.acceleration, lim.steering], n), chance.ubx, [big]])
+    y_lower = chance.lbx[:prog.n_pairs]
     rest = start.get("rest")
     if rest is not None and len(rest) == 2 * prog.n_pairs + 1:
         y0, e0, uu0 = rest[:prog.n_pairs], rest[prog.n_pairs:-1], rest[-1:]
@@ -488,7 +429,8 @@ def _solve_once(problem: MPCFrame, pairs, start, lam, info):
     X, U, Y, E, UU = prog.split(z)
     # ipopt meets bounds to its tolerance (1e-8); a speed of -1e-9 is a stopped ego.
     X[3] = np.where((X[3] < 0) & (X[3] > -1e-6), 0.0, X[3])
-    allocated = const + float(pair_par[6] @ tail(np.clip(Y, 0, st.y_max))) + budget * float(UU[0])
+    allocated = (const + float(chance.weights @ tail(np.clip(Y, 0, st.y_max)))
+                 + problem.budget * float(UU[0]))
     violation = float(E.max()) if E.size else 0.0
     new_start = {"X": X, "U": U, "rest": np.concatenate([Y, E, UU]),
                  "u_prev": start["u_prev"]}

@@ -9,8 +9,9 @@ import numpy as np
 
 from calperun_plan.braking import straight_braking_poses
 from calperun_plan.cache import BoundedCache
-from calperun_plan.chance import direction_keys, object_steps, reaches, tail, z_directions
-from calperun_plan.mpc_program import support
+from calperun_plan.chance import object_steps, reaches, tail, z_directions
+from calperun_plan.constraints import ChanceConstraints
+from calperun_plan.constraints_casadi import smooth_support
 from calperun_plan.mpc_settings import MPCSettings
 from calperun_plan.plan import Plan
 from calperun_plan.reference import reference_path, speed_bounds
@@ -28,9 +29,7 @@ class MPCEvent:
 
     obj: object  # ObjectStep
     mode: str = "constrained"  # or "clear"
-    direction: np.ndarray | None = None
-    sigma: float = 1.0
-    key: tuple = ()
+    direction: np.ndarray | None = None  # from the object towards the ego
     clear_c: float = np.inf
 
 
@@ -57,7 +56,6 @@ class MPCFrame:
         self.budget, self.settings = budget, settings
         self.internal_budget = budget  # what the NLP plans under (lowered after a miss)
         self.guide: Plan | None = None  # the convex speed profile of a cold start
-        self.layer = None  # the ChanceConstraints that claims the plans (made on first use)
         lim, fp = settings.limits, settings.vehicle.footprint
         v0 = state[3]
         # Upper speed bound at each pose: the limit, or braking from above it.
@@ -81,6 +79,11 @@ class MPCFrame:
         idx = np.minimum((times / reference.dt).astype(int), len(speeds) - 1)
         self.v_ref = speeds[idx]
         self.objects, self.held = object_steps(perception, n)
+        # The chance-constraint layer fills the NLP's constraints and claims the plans, over
+        # the same object-steps (in the pairs' order).
+        self.layer = ChanceConstraints(perception, budget, footprint=fp,
+                                       undetected=settings.undetected)
+        self.layer._steps[n] = self.objects
         self.static = static_units(self.objects)
         self.tube = self._tube(perception)
 
@@ -174,11 +177,8 @@ class MPCFrame:
             for i in items:
                 worst = np.minimum(worst, margins(pool, poses[i], objs[i], fp, eps))
             best[items] = pool[int(np.argmax(worst))]
-        sigma, u = z_directions(chol, best)
-        keys = direction_keys(u)
         for i, pair in enumerate(out):
-            pair.direction, pair.sigma = best[i], float(sigma[i])
-            pair.key = (pair.obj.unit, keys[i])
+            pair.direction = best[i]
         self._admit_clear(out)
         return out
 
@@ -216,7 +216,7 @@ def margins(cands, poses, o, footprint, eps) -> np.ndarray:
     sig = np.sqrt(np.maximum(np.einsum("ci,ij,cj->c", cands, o.cov, cands), 0.0) + 1e-12)
     out = np.full(len(cands), np.inf)
     for pose in poses:
-        supp = support(cands.T, pose[2], footprint, eps)
+        supp = smooth_support(cands.T, pose[2], footprint, eps)
         out = np.minimum(out, cands @ (pose[:2] - o.mean) - supp - o.reach(cands))
     return out / sig
 
@@ -256,13 +256,3 @@ def clear_cost(members) -> float:
     for group in by_event.values():
         total += max(p.obj.presence for p in group) * float(tail(min(p.clear_c for p in group)))
     return min(total, 1.0)
-
-
-def constrained_groups(pairs):
-    buckets: dict = {}
-    for i, p in enumerate(pairs):
-        if p.mode == "constrained":
-            buckets.setdefault(p.key, []).append(i)
-    return list(buckets.values())
-
-

@@ -11,53 +11,39 @@ import casadi as ca
 import numpy as np
 
 from calperun_plan.cache import BoundedCache
+from calperun_plan.constraints_casadi import CasadiChanceProgram
 from calperun_plan.mpc_settings import MPCSettings
-from calperun_plan.trajectories import Footprint
-
-
-def support(n, theta, footprint: Footprint, eps):
-    """How far the footprint at heading ``theta`` reaches along ``-n`` from its centre (casadi
-    or numpy; ``eps > 0`` smooths ``|.|`` from above, ``eps = 0`` is exact)."""
-    lib = ca if isinstance(theta, ca.SX | ca.MX) else np
-    c, s = lib.cos(theta), lib.sin(theta)
-    along = n[0] * c + n[1] * s
-    across = -n[0] * s + n[1] * c
-    return (footprint.length / 2 * lib.sqrt(along**2 + eps**2)
-            + footprint.width / 2 * lib.sqrt(across**2 + eps**2))
 
 
 class MPCProgram:
-    """The NLP for one problem size, compiled once.
-
-    Object-steps sit in ``slots`` per step; an object keeps its slot over its steps, so the
-    tightenings of a nested group are chained by equalities ``y[k+1, j] = y[k, j]`` whose
-    bounds are opened (to +-inf) where the chain breaks. The budget charges ``w_i Q(y_i)`` with
-    ``w_i`` the group's largest presence at its first slot and 0 elsewhere. Everything that
-    changes between frames is a parameter or a bound, so the sparsity never changes.
+    """The NLP for one problem size, compiled once: the bicycle, its limits and cost here, the
+    chance constraints from the layer's parametric form (:attr:`chance`, a
+    :class:`~calperun_plan.constraints_casadi.CasadiChanceProgram` with slacks, its last
+    step also held where the ego would stop braking). Everything that changes between frames
+    is a parameter or a bound, so the sparsity never changes.
     """
 
     def __init__(self, n, dt, slots, settings: MPCSettings):
         self.n, self.dt, self.slots = n, dt, slots
         veh, lim, w = settings.vehicle, settings.limits, settings.weights
-        fp = veh.footprint
         lr = veh.wheelbase / 2
-        n_pairs = n * slots
+        cc = CasadiChanceProgram(n, slots, veh.footprint, y_max=settings.y_max,
+                                 smoothing=settings.support_smoothing, soft=True)
+        self.chance = cc
+        n_pairs = cc.size
         self.n_pairs = n_pairs
 
         X = ca.SX.sym("X", 4, n + 1)
         U = ca.SX.sym("U", 2, n)
-        Y = ca.SX.sym("Y", n_pairs)
-        E = ca.SX.sym("E", n_pairs)
         UU = ca.SX.sym("UU", 1)
         self.sizes = [4 * (n + 1), 2 * n, n_pairs, n_pairs, 1]
-        z = ca.vertcat(ca.vec(X), ca.vec(U), Y, E, UU)
+        z = ca.vertcat(ca.vec(X), ca.vec(U), cc.variables, UU)
 
         x0 = ca.SX.sym("x0", 4)
         u_prev = ca.SX.sym("u_prev", 2)
         ref = ca.SX.sym("ref", 7, n)  # q (2), t (2), theta_ref, v_ref, s(q) per step 1..N
-        pair = ca.SX.sym("pair", 7, n_pairs)  # n (2), m (2), r, sigma, risk weight
-        scal = ca.SX.sym("scal", 7)  # budget_left/b, 1/b, maj value, left, right, anchor, s0_N
-        p = ca.vertcat(x0, u_prev, ca.vec(ref), ca.vec(pair), scal)
+        scal = ca.SX.sym("scal", 4)  # majorant value, left, right slopes, anchor
+        p = ca.vertcat(x0, u_prev, ca.vec(ref), cc.parameters, scal)
 
         def f(x, u):
             beta = ca.atan(lr / veh.wheelbase * ca.tan(u[1]))
@@ -84,23 +70,15 @@ class MPCProgram:
             for _ in range(2):  # two RK4 sub-steps per step
                 xk = rk4(xk, U[:, k], dt / 2)
             add(X[:, k + 1] - xk, 0.0, 0.0)
-        eps = settings.support_smoothing
         # Where the ego would stop braking at the limit from its final state.
         stop_dist = X[3, n] ** 2 / (2 * lim.deceleration)
         p_stop = X[0:2, n] + stop_dist * ca.vertcat(ca.cos(X[2, n]), ca.sin(X[2, n]))
-        for i in range(n_pairs):
-            k = i // slots + 1  # step k spans poses k-1 and k
-            nv, m, r, sig = pair[0:2, i], pair[2:4, i], pair[4, i], pair[5, i]
-            points = [(X[0:2, k - 1], X[2, k - 1]), (X[0:2, k], X[2, k])]
-            if k == n and settings.terminal_braking:
-                points.append((p_stop, X[2, n]))  # safety beyond the horizon (not claimed)
-            for pj, th in points:
-                add(ca.dot(nv, pj - m) - support(nv, th, fp, eps) - r - sig * Y[i] + E[i],
-                    0.0, ca.inf)
-        self.chain_start = len(lbg)
-        for i in range(n_pairs - slots):  # y of slot j at step k+1 minus at step k
-            add(Y[i + slots] - Y[i], -ca.inf, ca.inf)
-        self.chain_end = len(lbg)
+        terminal = (p_stop[0], p_stop[1], X[2, n]) if settings.terminal_braking else None
+        self.chance_start = len(lbg)
+        g.append(cc.constraints(X[0, :].T, X[1, :].T, X[2, :].T, terminal=terminal))
+        lbg.extend([0.0] * g[-1].shape[0])  # the layer's bounds, per frame
+        ubg.extend([0.0] * g[-1].shape[0])
+        self.chance_end = len(lbg)
         cost = 0
         for k in range(1, n + 1):
             q, t = ref[0:2, k - 1], ref[2:4, k - 1]
@@ -120,17 +98,15 @@ class MPCProgram:
             cost += dt * (w.acceleration * U[0, k] ** 2 + w.steering * U[1, k] ** 2)
             cost += dt * (w.acceleration_rate * ((U[0, k] - prev[0]) / dt) ** 2
                           + w.steering_rate * ((U[1, k] - prev[1]) / dt) ** 2)
-        # Budget, in units of the budget (scal[1] = 1 / budget).
-        risk = ca.dot(pair[6, :].T, 0.5 * (1 - ca.erf(Y / np.sqrt(2))))
-        add(risk * scal[1] + UU - scal[0], -ca.inf, 0.0)
-        # Progress along the reference at the last step and the undetected majorant.
+        # Budget, in units of the budget; UU the undetected majorant at the final progress.
+        add(cc.budget_row(UU), -ca.inf, 0.0)
         qN, tN = ref[0:2, n - 1], ref[2:4, n - 1]
         progress = ref[6, n - 1] + ca.dot(tN, X[0:2, n] - qN)
-        add(UU - (scal[2] + scal[3] * (progress - scal[5])) * scal[1], 0.0, ca.inf)
-        add(UU - (scal[2] + scal[4] * (progress - scal[5])) * scal[1], 0.0, ca.inf)
+        add(UU - (scal[0] + scal[1] * (progress - scal[3])) * cc.inverse_budget, 0.0, ca.inf)
+        add(UU - (scal[0] + scal[2] * (progress - scal[3])) * cc.inverse_budget, 0.0, ca.inf)
         cost += -w.progress * progress
-        cost += w.slack * (ca.sum1(E) + ca.sumsqr(E))
-        cost += 1e-4 * ca.sumsqr(settings.y_max - Y)  # a free tightening goes to y_max
+        cost += w.slack * (ca.sum1(cc.slacks) + ca.sumsqr(cc.slacks))
+        cost += 1e-4 * ca.sumsqr(settings.y_max - cc.tightenings)  # free ones go to y_max
 
         self.lbg, self.ubg = np.array(lbg, dtype=float), np.array(ubg, dtype=float)
         opts = {"ipopt.max_iter": settings.solver.max_iter, "ipopt.tol": settings.solver.tol,
