@@ -684,9 +684,10 @@ class ChanceConstraints:
         two), the footprint and tail bound's ``y_max`` of this layer. Its ``values(cc,
         guess)`` fills it from any layer with this footprint (a new perception each call)."""
         from calperun_plan.constraints_casadi import CasadiChanceProgram
+        from perception.validation import integer
 
-        n = int(n) if isinstance(n, int | np.integer) and not isinstance(n, bool) else n
-        if slots is None and isinstance(n, int) and n >= 1:
+        n = integer(n, "n", minimum=1)
+        if slots is None:
             slots = max(1, 1 << max(_lanes(self.object_steps(n))[1] - 1, 0).bit_length())
         return CasadiChanceProgram(n, slots, self.footprint, y_max=self.tail_bound.y_max,
                                    smoothing=smoothing, soft=soft)
