@@ -14,7 +14,6 @@ import casadi as ca
 import numpy as np
 
 from calperun_plan.chance import (
-    direction_key,
     direction_keys,
     inverse_tail,
     reaches,
@@ -51,66 +50,31 @@ def add_chance_constraints(cc, opti, x, y, headings, *, start=None, guess=None):
             raise ValueError("headings: the initial values are not finite")
         guess = vals
     lin = cc._linearisation(n, None, guess, start)
-    objs = cc.object_steps(n)
-    dirs = cc._choose(objs, lin)
-    fp = cc.footprint
-    groups: dict = {}
-    group_p: list = []
-    ys = []
-    p0 = None if start is None else cc._start(start, None)
-
-    def supp(d, th):
-        along = d[0] * ca.cos(th) + d[1] * ca.sin(th)
-        across = d[1] * ca.cos(th) - d[0] * ca.sin(th)
-        return (fp.length / 2 * ca.sqrt(along**2 + SMOOTHING**2)
-                + fp.width / 2 * ca.sqrt(across**2 + SMOOTHING**2))
-
-    infeasible = np.zeros(len(objs), dtype=bool)
-    if p0 is not None:
-        pmax: dict = {}
-        for o in objs:
-            pmax[o.unit] = max(pmax.get(o.unit, 0.0), o.presence)
-        for i, o in enumerate(objs):
-            if o.step == 1 and o.presence > 0:
-                d = dirs[i]
-                need = min(float(inverse_tail(min(0.5, cc.budget / pmax[o.unit]))),
-                           cc.tail_bound.y_max)
-                gap = float(d @ (o.mean - p0[:2]) - support(d, p0[2], fp) - o.reach(d))
-                infeasible[i] = gap < z_direction(o.chol, d)[0] * need - 1e-12
-    ignored = cc._ignored(objs, infeasible)
-    cc.ignored = tuple(sorted(unit_label(u) for u in ignored))
-    dropped = float(sum(max(o.presence for o in objs if o.unit == u) for u in ignored))
-    for i, o in enumerate(objs):
-        d = dirs[i]
-        cc._directions[(n, i)] = d
-        if o.unit in ignored:
-            continue
-        sigma, u = z_direction(o.chol, d)
-        key = (o.unit, direction_key(u))
-        if key not in groups:
-            groups[key] = len(groups)
-            yv = opti.variable()
-            opti.subject_to(opti.bounded(0, yv, cc.tail_bound.y_max))
-            opti.set_initial(yv, 2.0)
-            ys.append(yv)
-            group_p.append(o.presence)
-        g = groups[key]
-        group_p[g] = max(group_p[g], o.presence)
-        k = o.step
-        m = o.mean
-        r = o.reach(d)
-        opti.subject_to(d[0] * (m[0] - x[k - 1]) + d[1] * (m[1] - y[k - 1])
-                        - supp(d, headings[k - 1]) - r - sigma * ys[g] >= 0)
-        if k >= 2:
-            opti.subject_to(d[0] * (m[0] - x[k - 2]) + d[1] * (m[1] - y[k - 2])
-                            - supp(d, headings[k - 2]) - r - sigma * ys[g] >= 0)
-        elif p0 is not None:
-            opti.subject_to(float(d @ (m - p0[:2]) - support(d, p0[2], fp) - r)
-                            - sigma * ys[g] >= 0)
-    charge = cc._undetected_charge(lin) + dropped
-    # Q(y) = (1 - erf(y / sqrt 2)) / 2: casadi has no erfc.
-    risk = charge + sum((p * 0.5 * (1 - ca.erf(yv / np.sqrt(2.0)))
-                         for p, yv in zip(group_p, ys)), ca.MX(0))
+    # The parametric form, filled at once: its rows as a casadi Function of the poses.
+    prog = CasadiChanceProgram(n, max(1, lanes_needed(cc.object_steps(n))), cc.footprint,
+                               y_max=cc.tail_bound.y_max)
+    sym = ca.SX.sym("pose", 3, n + 1)
+    rows = ca.Function("chance", [sym, prog.variables, prog.parameters],
+                       [prog.constraints(sym[0, :].T, sym[1, :].T, sym[2, :].T), prog.risk])
+    v = prog.values(cc, lin)
+    ys = opti.variable(prog.size)
+    opti.subject_to(opti.bounded(v.lbx, ys, v.ubx))
+    opti.set_initial(ys, np.clip(2.0, v.lbx, v.ubx))
+    if start is None:
+        first = [ca.vec(e)[0] for e in (x, y, headings)]  # a stand-in: its rows are left out
+    else:
+        first = [float(c) for c in cc._start(start, None)]
+    poses = ca.horzcat(*[ca.vertcat(f, ca.vec(e)) for f, e in zip(first, (x, y, headings))]).T
+    g, detected = rows(poses, ys, v.p)
+    lower = v.lbg > -np.inf
+    if start is None:  # no start pose: step 1 binds at pose 1 only
+        lower[0:2 * prog.slots:2] = False
+    tied = np.flatnonzero(lower & (v.ubg == v.lbg))
+    halfspace = np.flatnonzero(lower & (v.ubg > v.lbg))
+    opti.subject_to(g[halfspace.tolist()] >= 0)
+    if tied.size:
+        opti.subject_to(g[tied.tolist()] == 0)
+    risk = v.charge + detected
     opti.subject_to(risk <= cc.budget * (1 - 1e-6))
     return risk
 
