@@ -36,15 +36,16 @@ class MPCEvent:
 def static_units(objs) -> set:
     """Objects whose every detection is identical over their steps: a standing tracked
     object, or a detection held beyond the perception's horizon."""
+    if not objs:
+        return set()
     first: dict = {}
-    moving: set = set()
-    for o in objs:
-        if o.unit not in first:
-            first[o.unit] = o
-        elif not (np.allclose(o.mean, first[o.unit].mean, atol=1e-9)
-                  and np.allclose(o.cov, first[o.unit].cov, atol=1e-12)):
-            moving.add(o.unit)
-    return set(first) - moving
+    f = np.array([first.setdefault(o.unit, i) for i, o in enumerate(objs)])
+    # np.allclose(x, x_first, atol) per object-step, all at once (its rtol of 1e-5 kept).
+    same = np.ones(len(objs), dtype=bool)
+    for values, atol in ((np.stack([o.mean for o in objs]), 1e-9),
+                         (np.stack([o.cov for o in objs]).reshape(len(objs), -1), 1e-12)):
+        same &= np.all(np.abs(values - values[f]) <= atol + 1e-5 * np.abs(values[f]), axis=1)
+    return set(first) - {objs[i].unit for i in np.flatnonzero(~same)}
 
 
 class MPCFrame:
@@ -184,25 +185,30 @@ class MPCFrame:
 
     def _admit_clear(self, pairs):
         cap = self.settings.clear_fraction * self.budget
-        order = sorted(range(len(pairs)), key=lambda i: pairs[i].obj.presence
-                       * float(tail(pairs[i].clear_c)))
+        if not pairs:
+            return
+        c = np.array([p.clear_c for p in pairs])
+        presence = np.array([p.obj.presence for p in pairs])
+        q = tail(c)
+        order = np.argsort(presence * q, kind="stable")
+        keys = event_keys(pairs)
         # Identical events (a static object's steps) count once: per event, the largest
         # presence times the tail of the smallest threshold (as clear_cost computes).
         events: dict = {}
         spent = 0.0
         for i in order:
-            p = pairs[i]
-            if not np.isfinite(p.clear_c):
+            if not np.isfinite(c[i]):
                 continue
-            key = event_key(p)
-            pmax, cmin = events.get(key, (0.0, np.inf))
-            old = pmax * float(tail(cmin)) if pmax > 0 else 0.0
-            pmax, cmin = max(pmax, p.obj.presence), min(cmin, p.clear_c)
-            new = pmax * float(tail(cmin))
+            pmax, cmin, qmin = events.get(keys[i], (0.0, np.inf, 0.0))
+            old = pmax * qmin if pmax > 0 else 0.0
+            if c[i] < cmin:
+                cmin, qmin = c[i], q[i]
+            pmax = max(pmax, presence[i])
+            new = pmax * qmin
             if spent + new - old <= cap:
                 spent += new - old
-                events[key] = (pmax, cmin)
-                p.mode = "clear"
+                events[keys[i]] = (pmax, cmin, qmin)
+                pairs[i].mode = "clear"
 
     def fallback_poses(self):
         """Straight braking from the state at the deceleration limit."""
@@ -242,6 +248,13 @@ def _margins_many(cands, poses, means, cov, radii, footprint, eps) -> np.ndarray
 def event_key(p) -> tuple:
     """Clear events of one object that are the same event: same detection values."""
     return (p.obj.unit, tuple(np.round(p.obj.mean, 9)), tuple(np.round(p.obj.cov.ravel(), 12)))
+
+
+def event_keys(pairs) -> list:
+    """:func:`event_key` of each event, at once."""
+    means = np.round(np.stack([p.obj.mean for p in pairs]), 9)
+    covs = np.round(np.stack([p.obj.cov for p in pairs]).reshape(len(pairs), -1), 12)
+    return [(p.obj.unit, tuple(m), tuple(v)) for p, m, v in zip(pairs, means, covs)]
 
 
 def clear_cost(members) -> float:
