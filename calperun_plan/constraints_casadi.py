@@ -1,6 +1,11 @@
 """The chance constraints of :class:`calperun_plan.constraints.ChanceConstraints` on a
-casadi problem (:meth:`ChanceConstraints.casadi`): symbolic positions and headings, the
-footprint's support smoothed from above, the exact Gaussian tail (casadi's erf).
+casadi problem: symbolic positions and headings, the footprint's support smoothed from above,
+the exact Gaussian tail (casadi's erf).
+
+:class:`CasadiChanceProgram` (:meth:`ChanceConstraints.casadi_program`) is the parametric
+form for an NLP compiled once: SX rows whose data are parameters and bounds, filled per
+perception by :meth:`CasadiChanceProgram.values`; :func:`calperun_plan.mpc.plan_mpc` is built
+on it. :meth:`ChanceConstraints.casadi` fills the same form at once into a ``casadi.Opti``.
 
 This module imports casadi; :mod:`calperun_plan.constraints` imports it only when a casadi
 problem is built.
@@ -288,6 +293,10 @@ class CasadiChanceProgram:
         budget : float, optional
             The budget the program plans under (default ``cc.budget``; lower it to leave a
             margin).
+
+        With ``cc.ignore == "infeasible"`` and the layer's own directions, objects with a
+        step-1 event that the start pose ``guess[0]`` alone forces above the budget are left
+        out and their presence charged (:attr:`ChanceConstraints.ignored` names them).
 
         Returns
         -------

@@ -25,6 +25,11 @@ gets one direction for the whole horizon, so it is a single event). Objects that
 any footprint the ego can reach in a step (checked with a halfspace around the reachable disc)
 are charged that small risk as a constant instead, within ``clear_fraction`` of the budget.
 
+These rows, their nested-group chains and risk weights are the chance-constraint layer's
+parametric casadi form (:class:`~calperun_plan.constraints_casadi.CasadiChanceProgram`, the
+one a user's own casadi NLP uses), filled each pass by its ``values`` from the directions
+chosen here; the bicycle, cost, limits, warm start and fallback are this module's.
+
 **Cost.** The MPC maximises progress along the reference path (final and mean), keeps close
 to the path (lateral offset, heading) and penalises inputs and their rates; the speed limit
 caps the speed (tracking the reference's speed is available as a weight, off by default). The
