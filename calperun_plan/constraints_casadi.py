@@ -314,6 +314,8 @@ class CasadiChanceProgram:
 
         if not isinstance(cc, ChanceConstraints):
             raise TypeError(f"cc must be a ChanceConstraints, got {type(cc).__name__}")
+        if self.g is None:
+            raise ValueError("values needs the rows built by constraints() first")
         if cc.footprint != self.footprint:
             raise ValueError(f"cc.footprint {cc.footprint} is not the form's {self.footprint}")
         n, K, S = self.n, self.slots, self.size

@@ -244,6 +244,8 @@ def test_bad_input_names_the_argument():
     with pytest.raises(ValueError, match="y_max"):
         CasadiChanceProgram(N, 2, FOOT, y_max=-1.0)
     prog = cc.casadi_program(N)
+    with pytest.raises(ValueError, match="constraints"):
+        prog.values(cc, np.zeros((N + 1, 3)))
     X = ca.SX.sym("X", 3, N + 1)
     with pytest.raises(TypeError, match="x must be a casadi SX"):
         prog.constraints(ca.MX.sym("x", N + 1), X[1, :].T, X[2, :].T)
