@@ -9,8 +9,9 @@ import numpy as np
 
 from calperun_plan.braking import straight_braking_poses
 from calperun_plan.cache import BoundedCache
-from calperun_plan.chance import direction_keys, object_steps, reaches, tail, z_directions
-from calperun_plan.mpc_program import support
+from calperun_plan.chance import object_steps, reaches, tail, z_directions
+from calperun_plan.constraints import ChanceConstraints
+from calperun_plan.constraints_casadi import smooth_support
 from calperun_plan.mpc_settings import MPCSettings
 from calperun_plan.plan import Plan
 from calperun_plan.reference import reference_path, speed_bounds
@@ -28,24 +29,23 @@ class MPCEvent:
 
     obj: object  # ObjectStep
     mode: str = "constrained"  # or "clear"
-    direction: np.ndarray | None = None
-    sigma: float = 1.0
-    key: tuple = ()
+    direction: np.ndarray | None = None  # from the object towards the ego
     clear_c: float = np.inf
 
 
 def static_units(objs) -> set:
     """Objects whose every detection is identical over their steps: a standing tracked
     object, or a detection held beyond the perception's horizon."""
+    if not objs:
+        return set()
     first: dict = {}
-    moving: set = set()
-    for o in objs:
-        if o.unit not in first:
-            first[o.unit] = o
-        elif not (np.allclose(o.mean, first[o.unit].mean, atol=1e-9)
-                  and np.allclose(o.cov, first[o.unit].cov, atol=1e-12)):
-            moving.add(o.unit)
-    return set(first) - moving
+    f = np.array([first.setdefault(o.unit, i) for i, o in enumerate(objs)])
+    # np.allclose(x, x_first, atol) per object-step, all at once (its rtol of 1e-5 kept).
+    same = np.ones(len(objs), dtype=bool)
+    for values, atol in ((np.stack([o.mean for o in objs]), 1e-9),
+                         (np.stack([o.cov for o in objs]).reshape(len(objs), -1), 1e-12)):
+        same &= np.all(np.abs(values - values[f]) <= atol + 1e-5 * np.abs(values[f]), axis=1)
+    return set(first) - {objs[i].unit for i in np.flatnonzero(~same)}
 
 
 class MPCFrame:
@@ -57,7 +57,6 @@ class MPCFrame:
         self.budget, self.settings = budget, settings
         self.internal_budget = budget  # what the NLP plans under (lowered after a miss)
         self.guide: Plan | None = None  # the convex speed profile of a cold start
-        self.layer = None  # the ChanceConstraints that claims the plans (made on first use)
         lim, fp = settings.limits, settings.vehicle.footprint
         v0 = state[3]
         # Upper speed bound at each pose: the limit, or braking from above it.
@@ -81,6 +80,11 @@ class MPCFrame:
         idx = np.minimum((times / reference.dt).astype(int), len(speeds) - 1)
         self.v_ref = speeds[idx]
         self.objects, self.held = object_steps(perception, n)
+        # The chance-constraint layer fills the NLP's constraints and claims the plans, over
+        # the same object-steps (in the pairs' order).
+        self.layer = ChanceConstraints(perception, budget, footprint=fp,
+                                       undetected=settings.undetected)
+        self.layer._steps[n] = self.objects
         self.static = static_units(self.objects)
         self.tube = self._tube(perception)
 
@@ -174,35 +178,37 @@ class MPCFrame:
             for i in items:
                 worst = np.minimum(worst, margins(pool, poses[i], objs[i], fp, eps))
             best[items] = pool[int(np.argmax(worst))]
-        sigma, u = z_directions(chol, best)
-        keys = direction_keys(u)
         for i, pair in enumerate(out):
-            pair.direction, pair.sigma = best[i], float(sigma[i])
-            pair.key = (pair.obj.unit, keys[i])
+            pair.direction = best[i]
         self._admit_clear(out)
         return out
 
     def _admit_clear(self, pairs):
         cap = self.settings.clear_fraction * self.budget
-        order = sorted(range(len(pairs)), key=lambda i: pairs[i].obj.presence
-                       * float(tail(pairs[i].clear_c)))
+        if not pairs:
+            return
+        c = np.array([p.clear_c for p in pairs])
+        presence = np.array([p.obj.presence for p in pairs])
+        q = tail(c)
+        order = np.argsort(presence * q, kind="stable")
+        keys = event_keys(pairs)
         # Identical events (a static object's steps) count once: per event, the largest
         # presence times the tail of the smallest threshold (as clear_cost computes).
         events: dict = {}
         spent = 0.0
         for i in order:
-            p = pairs[i]
-            if not np.isfinite(p.clear_c):
+            if not np.isfinite(c[i]):
                 continue
-            key = event_key(p)
-            pmax, cmin = events.get(key, (0.0, np.inf))
-            old = pmax * float(tail(cmin)) if pmax > 0 else 0.0
-            pmax, cmin = max(pmax, p.obj.presence), min(cmin, p.clear_c)
-            new = pmax * float(tail(cmin))
+            pmax, cmin, qmin = events.get(keys[i], (0.0, np.inf, 0.0))
+            old = pmax * qmin if pmax > 0 else 0.0
+            if c[i] < cmin:
+                cmin, qmin = c[i], q[i]
+            pmax = max(pmax, presence[i])
+            new = pmax * qmin
             if spent + new - old <= cap:
                 spent += new - old
-                events[key] = (pmax, cmin)
-                p.mode = "clear"
+                events[keys[i]] = (pmax, cmin, qmin)
+                pairs[i].mode = "clear"
 
     def fallback_poses(self):
         """Straight braking from the state at the deceleration limit."""
@@ -216,7 +222,7 @@ def margins(cands, poses, o, footprint, eps) -> np.ndarray:
     sig = np.sqrt(np.maximum(np.einsum("ci,ij,cj->c", cands, o.cov, cands), 0.0) + 1e-12)
     out = np.full(len(cands), np.inf)
     for pose in poses:
-        supp = support(cands.T, pose[2], footprint, eps)
+        supp = smooth_support(cands.T, pose[2], footprint, eps)
         out = np.minimum(out, cands @ (pose[:2] - o.mean) - supp - o.reach(cands))
     return out / sig
 
@@ -244,6 +250,13 @@ def event_key(p) -> tuple:
     return (p.obj.unit, tuple(np.round(p.obj.mean, 9)), tuple(np.round(p.obj.cov.ravel(), 12)))
 
 
+def event_keys(pairs) -> list:
+    """:func:`event_key` of each event, at once."""
+    means = np.round(np.stack([p.obj.mean for p in pairs]), 9)
+    covs = np.round(np.stack([p.obj.cov for p in pairs]).reshape(len(pairs), -1), 12)
+    return [(p.obj.unit, tuple(m), tuple(v)) for p, m, v in zip(pairs, means, covs)]
+
+
 def clear_cost(members) -> float:
     """Nested clear events of one object: the direction differs per step unless the object
     is static, so they are added (Boole) except for identical ones."""
@@ -256,13 +269,3 @@ def clear_cost(members) -> float:
     for group in by_event.values():
         total += max(p.obj.presence for p in group) * float(tail(min(p.clear_c for p in group)))
     return min(total, 1.0)
-
-
-def constrained_groups(pairs):
-    buckets: dict = {}
-    for i, p in enumerate(pairs):
-        if p.mode == "constrained":
-            buckets.setdefault(p.key, []).append(i)
-    return list(buckets.values())
-
-
