@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import pickle
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -38,7 +39,8 @@ from perception.progress import progress_bar
 from perception.store.location import store_location
 from perception.validation import frame_indices, integer
 
-__all__ = ["FrameTaskError", "chunk_frames", "dask_client", "map_frames"]
+__all__ = ["FrameTaskError", "chunk_frames", "chunk_results", "dask_client", "map_frames",
+           "pack_chunk", "submit_chunks", "unpack_chunk"]
 
 
 class FrameTaskError(RuntimeError):
@@ -87,6 +89,26 @@ def open_store(path: str, object_class: str | None = None):
     return ds if object_class is None else ds.for_class(object_class)
 
 
+def pack_chunk(result) -> bytes:
+    """A chunk task's ``result`` as one pickled buffer, the form it travels back to the client.
+
+    Per-frame statistics are thousands of small arrays per chunk (about 60 per frame of the
+    evaluation). Returned as they are, Dask serialises every array as a message frame of its
+    own and the client reads them one by one: that cost the workers about 4 ms and the client
+    about 2 ms per frame (its event loop, which also runs a local scheduler, competes with the
+    workers for the cores). One buffer costs a tenth of that (``benchmarks/scale.py``,
+    "result transfer"). Pickling is exact, so the unpacked result equals the task's.
+    """
+    return pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL)
+
+
+def unpack_chunk(packed: bytes):
+    """The result :func:`pack_chunk` packed."""
+    if not isinstance(packed, bytes):
+        raise TypeError(f"packed must be the bytes of pack_chunk, got {type(packed).__name__}")
+    return pickle.loads(packed)
+
+
 def _run_chunk(task: Callable, path: str, chunk: np.ndarray,
                object_class: str | None = None) -> list:
     """Run ``task(dataset, i)`` for each frame ``i`` of ``chunk`` (the body of one Dask task)."""
@@ -98,6 +120,71 @@ def _run_chunk(task: Callable, path: str, chunk: np.ndarray,
         except Exception as exc:  # re-raised with the frame that failed
             raise FrameTaskError(int(i), f"{type(exc).__name__}: {exc}") from exc
     return out
+
+
+def _frames_body(shared: tuple, chunk: np.ndarray) -> list:
+    task, path, object_class = shared
+    return _run_chunk(task, path, chunk, object_class)
+
+
+class _Shared:
+    """What every chunk of a run is processed with, unpickled once in each worker process.
+
+    It travels (scheduler to worker, worker to worker) as the buffer it was built from, so
+    Dask never pickles the unpickled object again.
+    """
+
+    __slots__ = ("blob", "value")
+
+    def __init__(self, blob: bytes):
+        self.blob = blob
+        self.value = pickle.loads(blob)
+
+    def __reduce__(self):
+        return type(self), (self.blob,)
+
+
+def _chunk_task(body: Callable, shared: _Shared, chunk: np.ndarray) -> bytes:
+    return pack_chunk(body(shared.value, chunk))
+
+
+def submit_chunks(client, body: Callable, shared, chunks: Sequence[np.ndarray]) -> list:
+    """Submit one Dask task per chunk, ``body(shared, chunk)``, with ``shared`` sent once.
+
+    ``shared`` is what every chunk is processed with (the per-frame task with its job, the
+    store's path). It is pickled here into one buffer and submitted as a task of its own, on
+    which every chunk's task depends: a worker fetches and unpickles it once, and every chunk it
+    runs receives the same object, so what a job caches by identity (region masks, prepared
+    regions' dilations and row crossings) stays warm from chunk to chunk as in the serial loop.
+    Sent inside each task instead, it went into the graph once per task, and the scheduler
+    (which unpickles the graphs it receives) unpickled and pickled it again for every task. If
+    the worker that holds it dies, the scheduler recomputes it from the buffer like any lost
+    result.
+
+    Parameters
+    ----------
+    client : distributed.Client
+    body : callable
+        ``body(shared, chunk) -> result`` (a module-level function), run on a worker.
+    shared : object
+        Picklable (``cloudpickle``: functions of a module registered by value travel too).
+    chunks : sequence of ndarray of int
+        Frame indices in the store, one task each.
+
+    Returns
+    -------
+    list of distributed.Future
+        One per chunk, in chunk order; each resolves to ``body``'s result packed by
+        :func:`pack_chunk`. Collect them with :func:`chunk_results`.
+    """
+    import cloudpickle  # a dependency of distributed; only the client path needs it
+
+    blob = cloudpickle.dumps(shared, protocol=pickle.HIGHEST_PROTOCOL)
+    # pure=False: identical chunks of two runs must not be served from the scheduler's memory of
+    # an earlier run with a different task body.
+    held = client.submit(_Shared, blob, pure=False)
+    return [client.submit(_chunk_task, body, held, chunk, pure=False, retries=0)
+            for chunk in chunks]
 
 
 def store_path(dataset) -> str:
@@ -189,12 +276,8 @@ def _serial_one(task, dataset, i):
 
 
 def _gather_in_order(client, task, store, chunks, show, desc, n_frames) -> list:
-    # pure=False: identical chunks of two runs must not be served from the scheduler's memory of
-    # an earlier run with a different task body.
     path, object_class = store
-    futures = [client.submit(_run_chunk, task, path, chunk, object_class, pure=False,
-                             retries=0)
-               for chunk in chunks]
+    futures = submit_chunks(client, _frames_body, (task, path, object_class), chunks)
     results = chunk_results(futures, chunks, progress_bar(total=n_frames, desc=desc,
                                                           enabled=show))
     return [r for chunk in results for r in chunk]
@@ -203,8 +286,10 @@ def _gather_in_order(client, task, store, chunks, show, desc, n_frames) -> list:
 def chunk_results(futures, chunks, bar) -> list:
     """The results of one future per chunk of frames, in chunk order, as they complete.
 
-    The first task that fails stops the run: its ``FrameTaskError`` (or the error, named by
-    the chunk's first frame) is raised and the futures not done are cancelled. ``bar`` (a
+    Each future's result is a chunk's result packed by :func:`pack_chunk` (as
+    :func:`submit_chunks` submits them); it is unpacked here as it arrives. The first task that
+    fails stops the run: its ``FrameTaskError`` (or the error, named by the chunk's first frame)
+    is raised and the futures not done are cancelled. ``bar`` (a
     :func:`perception.progress.progress_bar`) advances by each chunk's frames and is closed.
     """
     from distributed import as_completed
@@ -218,7 +303,7 @@ def chunk_results(futures, chunks, bar) -> list:
                 exc = future.exception()
                 raise exc if isinstance(exc, FrameTaskError) else FrameTaskError(
                     int(chunks[k][0]), f"{type(exc).__name__}: {exc}")
-            results[k] = future.result()
+            results[k] = unpack_chunk(future.result())
             bar.update(len(chunks[k]))
     finally:
         bar.close()

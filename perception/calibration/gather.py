@@ -33,6 +33,7 @@ from perception.parallel import (
     chunk_results,
     open_store,
     store_path,
+    submit_chunks,
 )
 from perception.progress import progress_bar
 from perception.regions import RegionSet, cell_masks, cell_masks_on
@@ -208,9 +209,8 @@ def gather_fit_statistics(calibrator, dataset, indices, *, client=None,
     return stats, job
 
 
-# The region masks of the job last used in this worker process (a fit uses one job).
 def _fit_chunk(job: FitJob, path: str, object_class: str | None, chunk) -> FitStatistics:
-    """One Dask task: the statistics of the frames ``chunk`` (indices in the store)."""
+    """The statistics of the frames ``chunk`` (indices in the store): one Dask task's work."""
     dataset = open_store(path, object_class)
     cells = cell_masks_on(job.cells_key, job.regions)
     stats = FitStatistics.empty(job.n_timesteps)
@@ -223,6 +223,11 @@ def _fit_chunk(job: FitJob, path: str, object_class: str | None, chunk) -> FitSt
     return stats
 
 
+def _fit_body(shared: tuple, chunk) -> FitStatistics:
+    job, path, object_class = shared
+    return _fit_chunk(job, path, object_class, chunk)
+
+
 def _gather_on_client(client, job, dataset, indices, chunk_size, progress) -> FitStatistics:
     path = store_path(dataset)
     object_class = getattr(dataset, "object_class", None)
@@ -231,9 +236,8 @@ def _gather_on_client(client, job, dataset, indices, chunk_size, progress) -> Fi
         n_workers = max(len(client.scheduler_info().get("workers", {})), 1)
         chunk_size = max(1, -(-frames.size // (4 * n_workers)))
     chunks = chunk_frames(frames, chunk_size)
-    # pure=False: a chunk of another run (other settings) must not be served from memory.
-    futures = [client.submit(_fit_chunk, job, path, object_class, chunk, pure=False,
-                             retries=0) for chunk in chunks]
+    # The job travels once per worker, not once per task (see submit_chunks).
+    futures = submit_chunks(client, _fit_body, (job, path, object_class), chunks)
     results = chunk_results(futures, chunks, progress_bar(
         total=frames.size, desc="calibration frames", enabled=progress, leave=False))
     stats = FitStatistics.empty(job.n_timesteps)

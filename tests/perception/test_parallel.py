@@ -13,7 +13,17 @@ import numpy as np
 import pytest
 
 from perception.io import open_dataset
-from perception.parallel import FrameTaskError, chunk_frames, dask_client, map_frames
+from perception.parallel import (
+    FrameTaskError,
+    chunk_frames,
+    chunk_results,
+    dask_client,
+    map_frames,
+    pack_chunk,
+    submit_chunks,
+    unpack_chunk,
+)
+from perception.progress import progress_bar
 from perception.scenes import SimulatorSettings, simulate_dataset
 from tests.cluster import external_scheduler
 
@@ -77,6 +87,42 @@ def test_local_cluster_equals_serial_for_any_chunk_size(store, client, chunk_siz
     assert got == reference(store, range(N_FRAMES))
     got = map_frames(frame_summary, store[2:9], [4, 0, 3], client=client, chunk_size=chunk_size)
     assert got == reference(store, [6, 2, 5])
+
+
+def remember_chunk(shared, chunk):
+    """Appends to the shared list: it grows from chunk to chunk only if a worker keeps one
+    unpickled copy of it (test only: real tasks never mutate what they share)."""
+    shared.append(int(chunk[0]))
+    return os.getpid(), list(shared), np.asarray(chunk) * 2
+
+
+def test_pack_chunk_round_trip_is_exact():
+    result = [{"p": (np.array([0.1, np.nan, -0.0, 1e-300]), np.array([True, False]))},
+              (np.float16([6.1e-5, 65504.0]), np.arange(3, dtype=np.int64)), "frame", None]
+    packed = pack_chunk(result)
+    assert isinstance(packed, bytes)
+    back = unpack_chunk(packed)
+    for a, b in ((result[0]["p"][0], back[0]["p"][0]), (result[0]["p"][1], back[0]["p"][1]),
+                 (result[1][0], back[1][0]), (result[1][1], back[1][1])):
+        assert a.dtype == b.dtype and a.tobytes() == b.tobytes()  # bit for bit, NaN and -0.0
+    assert back[2:] == ["frame", None]
+    with pytest.raises(TypeError, match="packed must be the bytes"):
+        unpack_chunk(result)
+
+
+def test_submit_chunks_sends_the_shared_part_once_per_worker(client):
+    chunks = chunk_frames(np.arange(12), 2)
+    futures = submit_chunks(client, remember_chunk, [], chunks)
+    assert all(isinstance(f.result(), bytes) for f in futures)  # one buffer per chunk
+    got = chunk_results(futures, chunks, progress_bar(total=12, enabled=False))
+    for (_, _, doubled), chunk in zip(got, chunks):
+        assert doubled.tolist() == (2 * chunk).tolist()
+    # Each worker appended every chunk it ran to one list: the lists seen last on each worker
+    # hold all six chunks between them (unpickled per task, each would hold one).
+    last = {}
+    for pid, seen, _ in got:
+        last[pid] = max(last.get(pid, []), seen, key=len)
+    assert sorted(i for seen in last.values() for i in seen) == [int(c[0]) for c in chunks]
 
 
 def _malloc_trim_threshold():
