@@ -1,5 +1,6 @@
-"""Frames per second of ``evaluate_logs`` and of the evaluation's test statistics, serially
-and on local Dask clusters of 1 and 2 worker processes, and the cost of one Dask task.
+"""Frames per second of ``calperun validate`` (``evaluate_logs``) and ``calperun evaluate`` (its
+calibrator fit and its test statistics), serially and on local Dask clusters of 1 and 2 worker
+processes; the cost of one Dask task; where a worker's CPU goes.
 
 One process runs everything, interleaved round by round (serial, 1 worker, 2 workers, for each
 workload) so that load from other processes hits every mode alike; each mode's time per round
@@ -12,25 +13,35 @@ reported apart: they are paid once per run, not per frame).
 Workloads (frames simulated with the default settings: ETH/UCY tracks, 200×200 cells, t = 0..4;
 the calibrator is fitted once, serially, on a separate part of the frames):
 
-* ``evaluate_logs``: select planner, default budgets, the three methods and the cost maps;
-* ``collect_statistics``: the test statistics of ``perception.evaluation.evaluate`` (the
-  three methods at t = 0 and the last timestep, box and tiles, the pixels of every frame);
+* ``validate``: ``evaluate_logs``, select planner, default budgets, the three methods and the
+  cost maps;
+* ``evaluate: statistics``: ``collect_statistics`` and ``summarise``, the test statistics of
+  ``perception.evaluation.evaluate`` (the three methods at t = 0 and the last timestep, box and
+  tiles, the pixels of every frame); ``summarise`` runs in this process in every mode;
+* ``evaluate: fit``: ``PerceptionCalibrator.fit`` (tiles, no roq-cal) on the test frames, its
+  statistics gathered on the cluster and fitted once in this process; compared as the fitted
+  calibration's JSON;
 * ``1 worker, Dask's env``: the baseline of the 1-worker row, a worker with the environment
   Dask's nanny gives it (``MALLOC_TRIM_THRESHOLD_=65536``, which freezes glibc's mmap
   threshold: every frame-sized array is mapped and page-faulted in afresh);
-* ``calibrator fit``: ``PerceptionCalibrator.fit`` (tiles, no roq-cal) on the test frames, its
-  statistics gathered on the cluster and fitted once in this process; compared as the fitted
-  calibration's JSON. The bytes one task returns (its chunk's compact statistics) are reported
-  per frame;
 * ``task overhead``: ``map_frames`` of a task that only returns its frame index, one frame per
   task: the cost of scheduling, sending and gathering one task (per task, not per frame).
 
-A control measures what the machine can give two processes at the time (a busy loop in 2
-processes against 1): on a shared machine the speed-up of 2 workers is bounded by it.
+CPU milliseconds per frame are given for this process (the client, the local scheduler, the
+merge and the summary) and for the workers apart; on a loaded machine they tell more work from
+waiting for a core. Two more measurements say where a worker's CPU goes:
 
-CPU seconds per frame (this process, which also runs the local scheduler, plus its workers)
-tell more work apart from waiting for a core on a loaded machine; the peak memory of a worker
-process is reported for sizing clusters.
+* ``task CPU per frame``: the thread CPU of the statistics' per-frame task over the same
+  frames, run in this process and inside one task on a worker (what a frame costs there,
+  without Dask's per-task work around it);
+* ``result transfer``: the CPU of sending one chunk's per-frame statistics from a worker to
+  the client, serialised by Dask as they are (one message frame per array) against packed in
+  one buffer (``perception.parallel.pack_chunk``, what the tasks return).
+
+A control measures what the machine can give two processes at the time (a busy loop in 2
+processes against 1): on a shared machine the speed-up of 2 workers is bounded by it. The
+numbers of a run on a machine shared with other work are noisy; compare speed-ups only with
+the control and the load average printed beside them.
 
 Usage::
 
@@ -61,11 +72,19 @@ import warnings  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+import perception.evaluation as evaluation  # noqa: E402
 from calperun_plan.validate import evaluate_logs  # noqa: E402
 from perception.calibration import PerceptionCalibrator, region_tiles  # noqa: E402
 from perception.evaluation import collect_statistics, summarise  # noqa: E402
 from perception.io import open_dataset  # noqa: E402
-from perception.parallel import dask_client, map_frames  # noqa: E402
+from perception.parallel import (  # noqa: E402
+    dask_client,
+    map_frames,
+    open_store,
+    pack_chunk,
+    store_path,
+    unpack_chunk,
+)
 from perception.scenes import simulate_dataset  # noqa: E402
 
 
@@ -115,13 +134,16 @@ def _peak_rss_mb():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # kB on Linux
 
 
-def _cpu(client) -> float:
-    """CPU seconds of this process plus, with a client, of its workers."""
+def _cpu(client) -> tuple[float, float]:
+    """CPU seconds of this process and, with a client, of its workers (else 0)."""
     own = _cpu_seconds()
     if client is None:
-        return own
-    return own + sum(client.run(_cpu_seconds).values())
+        return own, 0.0
+    return own, sum(client.run(_cpu_seconds).values())
 
+
+VALIDATE, STATISTICS, FIT = "validate", "evaluate: statistics", "evaluate: fit"
+MODES = ("serial", "1 worker, Dask's env", "1 worker", "2 workers")
 
 #: The baseline cluster: one worker with Dask's own environment for it (its nanny sets
 #: MALLOC_TRIM_THRESHOLD_=65536), as ``dask_client`` started workers before it lifted that.
@@ -163,7 +185,7 @@ def _workloads(ds, cal, test):
                                client=client)
         return json.dumps(summarise(s, cal), sort_keys=True, default=str)
 
-    return {"evaluate_logs": logs, "collect_statistics": stats}
+    return {VALIDATE: logs, STATISTICS: stats}
 
 
 def _fit_workload(ds, frames):
@@ -191,6 +213,64 @@ def _fit_task_bytes(ds, frames) -> float:
     return len(pickle.dumps(stats)) / len(frames)
 
 
+def _statistics_task(ds, cal, frames):
+    """The per-frame task ``collect_statistics`` sends to a cluster (its job built as there)."""
+    found = {}
+
+    def capture(task, *args, **kwargs):
+        found["task"] = task
+        raise LookupError  # stop before any frame is evaluated
+
+    real, evaluation.map_frames = evaluation.map_frames, capture
+    try:
+        collect_statistics(ds, frames, cal, max_pixel_frames=None, progress=False,
+                           client=object())
+    except LookupError:
+        pass
+    finally:
+        evaluation.map_frames = real
+    return found["task"]
+
+
+def _task_cpu(task, path, frames):
+    """Thread CPU seconds of ``task`` per frame over ``frames`` (after one warm-up frame)."""
+    ds = open_store(path)
+    task(ds, int(frames[0]))
+    t0 = time.thread_time()
+    for i in frames:
+        task(ds, int(i))
+    return (time.thread_time() - t0) / len(frames)
+
+
+def _transfer_cpu(results, repeats: int = 5) -> dict:
+    """CPU seconds of Dask's message serialisation of ``results`` (one chunk) as they are and
+    packed in one buffer: (dumps on the worker, loads on the client, message frames). The
+    message is built as a worker answers the client's request for a result."""
+    from distributed.protocol import dumps, loads, to_serialize
+
+    def timed(value):
+        t0 = time.process_time()
+        for _ in range(repeats):
+            frames = dumps({"status": "OK", "data": {"key": to_serialize(value)}})
+        t1 = time.process_time()
+        for _ in range(repeats):
+            loads(frames)
+        t2 = time.process_time()
+        return (t1 - t0) / repeats, (t2 - t1) / repeats, len(frames)
+
+    t0 = time.process_time()
+    packed = pack_chunk(results)
+    pack = time.process_time() - t0
+    t0 = time.process_time()
+    unpack_chunk(packed)
+    unpack = time.process_time() - t0
+    dumps_raw, loads_raw, n_raw = timed(results)
+    dumps_packed, loads_packed, n_packed = timed(packed)
+    return {"as they are": (dumps_raw, loads_raw, n_raw),
+            "packed": (pack + dumps_packed, unpack + loads_packed, n_packed),
+            "bytes": len(packed)}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="12 frames, 1 round")
@@ -214,10 +294,15 @@ def main(argv=None):
             warnings.simplefilter("ignore")  # pooled fallbacks on few validation frames
             cal.fit(ds, val)
         workloads = _workloads(ds, cal, test)
-        workloads["calibrator fit"] = _fit_workload(ds, test)
+        workloads[FIT] = _fit_workload(ds, test)
         fit_bytes = _fit_task_bytes(ds, test[:12])
+        stats_task = _statistics_task(ds, cal, test)
+        chunk = test[:6]
+        transfer = _transfer_cpu([stats_task(ds, int(i)) for i in chunk])
+        transfer_frames = len(chunk)
+        task_cpu = {}
         times: dict[tuple[str, str], list[float]] = {}
-        cpu: dict[tuple[str, str], list[float]] = {}
+        cpu: dict[tuple[str, str], list[tuple[float, float]]] = {}
         startup = {}
         trim = {}
         identical = {}
@@ -242,7 +327,9 @@ def main(argv=None):
                         cpu0, t0 = _cpu(c), time.perf_counter()
                         out = run(c)
                         times.setdefault((name, mode), []).append(time.perf_counter() - t0)
-                        cpu.setdefault((name, mode), []).append(_cpu(c) - cpu0)
+                        cpu1 = _cpu(c)
+                        cpu.setdefault((name, mode), []).append((cpu1[0] - cpu0[0],
+                                                                 cpu1[1] - cpu0[1]))
                         if c is None:
                             reference.setdefault(name, out)
                         else:
@@ -255,6 +342,11 @@ def main(argv=None):
                     times.setdefault(("task overhead", mode), []).append(
                         time.perf_counter() - t0)
                     assert got == list(test)
+                # A frame's task CPU in this process and inside one task on a worker.
+                path_s = store_path(ds)
+                task_cpu.setdefault("serial", []).append(_task_cpu(stats_task, path_s, test))
+                task_cpu.setdefault("1 worker", []).append(c1.submit(
+                    _task_cpu, stats_task, path_s, test, pure=False).result())
                 print(f"round {r + 1}/{repeats} done", file=sys.stderr)
             worker_rss = {mode: max(c.run(_peak_rss_mb).values())
                           for mode, c in clients.items() if c is not None}
@@ -262,30 +354,53 @@ def main(argv=None):
     load_after = os.getloadavg()
 
     rows = []
-    for name in ("evaluate_logs", "collect_statistics", "calibrator fit"):
+    for name in (VALIDATE, STATISTICS, FIT):
         base = float(np.median(times[(name, "serial")]))
-        for mode in ("serial", BASELINE, "1 worker", "2 workers"):
+        for mode in MODES:
             med = float(np.median(times[(name, mode)]))
+            own, workers = np.median(np.array(cpu[(name, mode)]), axis=0) / n_test
             rows.append({"workload": name, "mode": mode, "frames": n_test,
                          "median_s": med, "frames_per_s": n_test / med,
                          "speedup": base / med,
-                         "cpu_s_per_frame": float(np.median(cpu[(name, mode)])) / n_test,
+                         "cpu_s_per_frame_this_process": float(own),
+                         "cpu_s_per_frame_workers": float(workers),
+                         "cpu_s_per_frame": float(own + workers),
                          "identical": True if mode == "serial" else identical[(name, mode)]})
     overhead = {mode: float(np.median(times[("task overhead", mode)])) / n_test
-                for mode in ("serial", BASELINE, "1 worker", "2 workers")}
+                for mode in MODES}
+    task_cpu = {m: float(np.median(v)) for m, v in task_cpu.items()}
     print(f"{n_test} test frames, {repeats} round(s), {os.cpu_count()} CPUs; load average "
-          f"before {load_before[0]:.2f} / after {load_after[0]:.2f} (1 min)")
+          f"before {load_before[0]:.2f} / after {load_after[0]:.2f} (1 min; above 0 other "
+          "processes shared the cores)")
     print("control: a busy loop in 2 processes ran "
           + " / ".join(f"{x:.2f}" for x in scaling)
           + "x as fast as in 1 (before / after the rounds): the most 2 workers could gain")
-    print(f"{'workload':<20} {'mode':<22} {'median s':>9} {'frames/s':>9} {'speed-up':>9} "
-          f"{'CPU s/frame':>12} identical")
+    print()
+    print("speed-up: median wall time of the serial run / of this mode, the same rounds. CPU ms "
+          "per frame: this process (client, local scheduler, merge, summary) | the workers | "
+          "both")
+    print(f"{'workload':<21} {'mode':<21} {'median s':>8} {'frames/s':>8} {'speed-up':>8} "
+          f"{'CPU here':>8} {'workers':>8} {'total':>8}  identical")
     for r in rows:
-        print(f"{r['workload']:<20} {r['mode']:<22} {r['median_s']:9.2f} "
-              f"{r['frames_per_s']:9.2f} {r['speedup']:9.2f} {r['cpu_s_per_frame']:12.3f} "
+        print(f"{r['workload']:<21} {r['mode']:<21} {r['median_s']:8.2f} "
+              f"{r['frames_per_s']:8.2f} {r['speedup']:8.2f} "
+              f"{1e3 * r['cpu_s_per_frame_this_process']:8.1f} "
+              f"{1e3 * r['cpu_s_per_frame_workers']:8.1f} {1e3 * r['cpu_s_per_frame']:8.1f}  "
               f"{r['identical']}")
-    print("task overhead (a task that returns its index, 1 frame per task): "
-          + ", ".join(f"{m} {1e3 * v:.2f} ms/task" for m, v in overhead.items()))
+    print()
+    print("task CPU per frame (the statistics' per-frame task, thread CPU over the same "
+          f"frames): this process {1e3 * task_cpu['serial']:.1f} ms, inside a task on a worker "
+          f"{1e3 * task_cpu['1 worker']:.1f} ms (ratio "
+          f"{task_cpu['1 worker'] / task_cpu['serial']:.2f})")
+    raw, packed = transfer["as they are"], transfer["packed"]
+    print(f"result transfer of one chunk of {transfer_frames} frames' statistics "
+          f"({transfer['bytes'] / 1e3:.0f} kB), CPU ms per frame, worker (dumps) / client "
+          f"(loads): as they are {1e3 * raw[0] / transfer_frames:.2f} / "
+          f"{1e3 * raw[1] / transfer_frames:.2f} in {raw[2]} message frames; packed in one "
+          f"buffer {1e3 * packed[0] / transfer_frames:.2f} / "
+          f"{1e3 * packed[1] / transfer_frames:.2f} in {packed[2]}")
+    print("task overhead (a task that returns its index, 1 frame per task), wall ms per task: "
+          + ", ".join(f"{m} {1e3 * v:.2f}" for m, v in overhead.items()))
     print("MALLOC_TRIM_THRESHOLD_ in the workers: "
           + ", ".join(f"{m} {sorted(v, key=str)}" for m, v in trim.items()))
     print(f"calibrator fit: a task returns {fit_bytes / 1e3:.1f} kB per frame (a chunk of 12 "
@@ -299,6 +414,8 @@ def main(argv=None):
         args.json.write_text(json.dumps(
             {"rows": rows, "task_overhead_s": overhead, "startup_s": startup,
              "worker_peak_rss_mb": worker_rss, "fit_task_bytes_per_frame": fit_bytes,
+             "task_cpu_s_per_frame": task_cpu,
+             "result_transfer_cpu_s": {"frames": transfer_frames, **transfer},
              "load_average": {"before": load_before, "after": load_after},
              "machine_scaling_2_over_1": scaling,
              "cpus": os.cpu_count(), "repeats": repeats}, indent=1))
