@@ -368,8 +368,11 @@ def dask_client(workers: int | None = None, scheduler: str | None = None, *,
     # benchmarks/scale.py). The workers started here keep glibc's default, like this process.
     # A nanny also writes the variable into *this* process's environment (a cluster started
     # earlier leaves it there, and child processes inherit it), so it is lifted for the block.
+    # One thread per worker also for BLAS and OpenMP: Dask's default, set here so that a
+    # user's Dask configuration cannot put N workers x cores threads on the cores.
+    threads = {f"distributed.nanny.pre-spawn-environ.{v}": 1 for v in _THREAD_VARIABLES}
     with dask.config.set({"distributed.worker.profile.enabled": False,
-                          f"distributed.nanny.pre-spawn-environ.{_TRIM}": None}), \
+                          f"distributed.nanny.pre-spawn-environ.{_TRIM}": None, **threads}), \
             _without_env(_TRIM), \
             LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
                          dashboard_address=None,
@@ -379,6 +382,7 @@ def dask_client(workers: int | None = None, scheduler: str | None = None, *,
 
 
 _TRIM = "MALLOC_TRIM_THRESHOLD_"
+_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 @contextlib.contextmanager

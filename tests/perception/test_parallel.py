@@ -135,6 +135,20 @@ def test_local_workers_keep_glibcs_default_allocator_settings(client):
     assert set(client.run(_malloc_trim_threshold).values()) == {None}
 
 
+def _thread_pools():
+    import scipy.ndimage  # noqa: F401  (the libraries the tasks load: numpy's BLAS, scipy's)
+    from threadpoolctl import threadpool_info
+
+    return sorted({(pool["internal_api"], pool["num_threads"]) for pool in threadpool_info()})
+
+
+def test_local_workers_run_blas_and_openmp_with_one_thread(client):
+    pytest.importorskip("threadpoolctl")
+    pools = client.run(_thread_pools)
+    assert len(pools) == 2 and all(found for found in pools.values())
+    assert {n for found in pools.values() for _, n in found} == {1}
+
+
 def test_task_error_names_the_frame_serially_and_on_a_cluster(store, client):
     for kwargs in ({}, {"client": client, "chunk_size": 2}):
         with pytest.raises(FrameTaskError, match="frame 5: ArithmeticError: bad frame") as info:
