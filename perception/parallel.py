@@ -9,6 +9,11 @@ arrays through the scheduler), and returns the results in the order of ``frames`
 tasks finished in. So a run on any number of workers, with any chunk size, returns the same list as
 the serial run, provided ``task`` is a deterministic function of the frame.
 
+What travels (:func:`submit_chunks`): the task with its job (a calibrator, a region family) goes
+to each worker once, as a task of its own that the chunks depend on, and each chunk's results come
+back as one pickled buffer (:func:`pack_chunk`), not as one message frame per array. So a frame
+costs a worker the CPU it costs this process (``benchmarks/scale.py``).
+
 Faults: a worker that dies mid-run has its tasks re-run on another worker by the scheduler (the
 result is the same, since tasks are pure); a task that raises stops the run with
 :class:`FrameTaskError` naming the frame and the original error, and cancels the tasks not yet run.
