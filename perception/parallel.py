@@ -97,12 +97,12 @@ def open_store(path: str, object_class: str | None = None):
 def pack_chunk(result) -> bytes:
     """A chunk task's ``result`` as one pickled buffer, the form it travels back to the client.
 
-    Per-frame statistics are thousands of small arrays per chunk (about 60 per frame of the
-    evaluation). Returned as they are, Dask serialises every array as a message frame of its
-    own and the client reads them one by one: that cost the workers about 4 ms and the client
-    about 2 ms per frame (its event loop, which also runs a local scheduler, competes with the
-    workers for the cores). One buffer costs a tenth of that (``benchmarks/scale.py``,
-    "result transfer"). Pickling is exact, so the unpacked result equals the task's.
+    Per-frame statistics are many small arrays (about 60 per frame of the evaluation).
+    Returned as they are, Dask serialises a chunk's result into hundreds of message frames
+    (404 for 6 frames) that the client's event loop reads one by one: about 3 ms of worker CPU
+    per frame to serialise, against 0.3 ms packed (``benchmarks/scale.py``, "result
+    transfer"), and the client's loop (which also runs a local scheduler, on the workers'
+    cores) about twice as busy. Pickling is exact, so the unpacked result equals the task's.
     """
     return pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL)
 
