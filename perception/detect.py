@@ -212,22 +212,80 @@ def _weighted_kmeans_labels(X, w, centres, max_iter=300, chunks=(slice(None),)):
     """
     k = len(centres)
     centres = centres.copy()
-    wx = w[:, None] * X
+    x0, x1 = w * X[:, 0], w * X[:, 1]
+    width = max(len(range(*rows.indices(len(X)))) for rows in chunks)
+    buffer = np.empty((width, k))  # reused: fresh N × K temporaries cost page faults
     labels = None
     for _ in range(max_iter):
-        # argmin_k |x - c_k|² = argmin_k (|c_k|² - 2 x.c_k)
+        # argmin_k |x - c_k|² = argmin_k (|c_k|² - 2 x.c_k), each block as sq - 2.0 * (X @ c.T)
         sq = (centres * centres).sum(axis=1)
-        new = np.concatenate([(sq - 2.0 * (X[rows] @ centres.T)).argmin(axis=1)
-                              for rows in chunks])
+        parts = []
+        for rows in chunks:
+            xr = X[rows]
+            dist = buffer[: len(xr)]
+            np.matmul(xr, centres.T, out=dist)
+            np.multiply(dist, 2.0, out=dist)
+            np.subtract(sq, dist, out=dist)
+            parts.append(dist.argmin(axis=1))
+        new = parts[0] if len(parts) == 1 else np.concatenate(parts)
         if labels is not None and np.array_equal(new, labels):
             break
         labels = new
         mass = np.bincount(labels, weights=w, minlength=k)
         filled = mass > 0
-        sums = np.stack([np.bincount(labels, weights=wx[:, 0], minlength=k),
-                         np.bincount(labels, weights=wx[:, 1], minlength=k)], axis=1)
+        sums = np.stack([np.bincount(labels, weights=x0, minlength=k),
+                         np.bincount(labels, weights=x1, minlength=k)], axis=1)
         centres[filled] = sums[filled] / mass[filled, None]
     return labels
+
+
+#: Log-responsibilities (relative to a sample's best component) below this count as zero.
+#: ``exp`` of them is below 1e-304, negligible next to the best component's 1, and numpy's
+#: vectorised ``exp`` falls back to a scalar loop, 10-100 times slower, for any result near
+#: or below the smallest normal float (2.2e-308): in a grid most (sample, component) pairs
+#: are that far apart.
+_LOG_RESP_FLOOR = -700.0
+
+
+class _EStep:
+    """The E-step and the sums of the following M-step, with buffers kept across iterations.
+
+    The quadratic features are held as rows ``FT`` (6, N) and the log-density coefficients as
+    rows (K, 6), so the (K, N) block of log-probabilities is reduced over its first axis
+    (whole rows at a time, fast for the few components of a grid). The responsibilities are
+    never normalised in place: the normalisation goes into the sample weights (an N-vector),
+    which costs N operations instead of K × N.
+    """
+
+    def __init__(self, FT: np.ndarray, w: np.ndarray, n_components: int, chunks):
+        self.FT, self.w, self.chunks = FT, w, chunks
+        width = max(len(range(*rows.indices(FT.shape[1]))) for rows in chunks)
+        # Reused buffers: fresh K × N temporaries every iteration cost page faults.
+        self.log_prob = np.empty((n_components, width))
+        self.keep = np.empty((n_components, width), dtype=bool)
+        self.scaled = np.empty((6, width))
+
+    def __call__(self, coeffs: np.ndarray):
+        """Feature sums (K, 6) weighted by responsibilities and weights, and the weighted
+        log-likelihood, for coefficients (K, 6)."""
+        sums = np.zeros((len(coeffs), 6))
+        log_likelihood = 0.0
+        for rows in self.chunks:
+            ft, wr = self.FT[:, rows], self.w[rows]
+            n = ft.shape[1]
+            lp, keep, scaled = self.log_prob[:, :n], self.keep[:, :n], self.scaled[:, :n]
+            np.matmul(coeffs, ft, out=lp)
+            top = lp.max(axis=0)
+            np.subtract(lp, top, out=lp)
+            np.greater_equal(lp, _LOG_RESP_FLOOR, out=keep)
+            np.maximum(lp, _LOG_RESP_FLOOR, out=lp)
+            np.exp(lp, out=lp)
+            np.multiply(lp, keep, out=lp)  # unnormalised responsibilities
+            norm = lp.sum(axis=0)
+            np.multiply(ft, wr / norm, out=scaled)
+            sums += lp @ scaled.T
+            log_likelihood += np.dot(wr, np.log(norm) + top)
+        return sums, log_likelihood
 
 
 def fit_weighted_gmm(X, sample_weight, means_init, *, reg_covar: float = 1e-6,
@@ -288,41 +346,30 @@ def fit_weighted_gmm(X, sample_weight, means_init, *, reg_covar: float = 1e-6,
     total = w.sum()
     shift = (w @ X) / total
     Xc = X - shift
-    F = _features(Xc)
-    Fw = F * w[:, None]
+    FT = _features(Xc).T.copy()  # (6, N): rows of features, see _e_step
     chunks = _row_chunks(len(X), n_components)
     if resp_init is None:
         labels = _weighted_kmeans_labels(Xc, w, means_init - shift, chunks=chunks)
-        sums = np.zeros((n_components, 6))
-        for rows in chunks:
-            resp = np.zeros((len(labels[rows]), n_components))
-            resp[np.arange(len(resp)), labels[rows]] = 1.0
-            sums += resp.T @ Fw[rows]
+        # Hard responsibilities: per-component sums of the weighted features.
+        FwT = FT * w
+        sums = np.stack([np.bincount(labels, weights=f, minlength=n_components) for f in FwT],
+                        axis=1)
     else:
         resp = finite_array(resp_init, "resp_init", shape=(len(X), n_components))
-        sums = resp.T @ Fw
+        sums = resp.T @ (FT * w).T
     nk, _, covs = _moments_from_sums(sums, reg_covar)
     _check_covariances(covs)
     weights = nk / total
     means = means_init - shift
 
+    e_step = _EStep(FT, w, n_components, chunks)
     lower_bound = -np.inf
     converged = False
     n_iter = 0
     for n_iter in range(1, max_iter + 1):  # noqa: B007 - n_iter is reported after the loop
         prev = lower_bound
-        coeffs = _log_density_coefficients(weights, means, covs)
-        sums = np.zeros((n_components, 6))
-        log_likelihood = 0.0
-        for rows in chunks:
-            log_prob = F[rows] @ coeffs
-            top = log_prob.max(axis=1, keepdims=True)
-            resp = np.exp(log_prob - top)
-            norm = resp.sum(axis=1, keepdims=True)
-            resp /= norm
-            log_norm = np.log(norm[:, 0]) + top[:, 0]
-            sums += resp.T @ Fw[rows]
-            log_likelihood += np.dot(w[rows], log_norm)
+        coeffs = _log_density_coefficients(weights, means, covs).T
+        sums, log_likelihood = e_step(coeffs)
         nk, means, covs = _moments_from_sums(sums, reg_covar)
         _check_covariances(covs)
         weights = nk / nk.sum()
