@@ -20,6 +20,7 @@ Pipeline per timestep:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -81,16 +82,20 @@ def find_centres(heatmap, threshold: float = 0.1, merge_plateaus: bool = True) -
 
 def _find_centres(h: np.ndarray, threshold: float, merge_plateaus: bool = True) -> np.ndarray:
     """:func:`find_centres` of a checked (H, W) array of finite reals."""
-    height, width = h.shape
+    width = h.shape[1]
     cand = np.flatnonzero(h >= threshold)
     if cand.size == 0:
         return np.empty((0, 2))
     rows, cols = np.divmod(cand, width)
-    # Clamping neighbours at the border repeats the cell itself, which acts like -inf padding.
-    r_nb = [np.clip(rows + d, 0, height - 1) for d in (-1, 0, 1)]
-    c_nb = [np.clip(cols + d, 0, width - 1) for d in (-1, 0, 1)]
-    neighbourhood = np.max([h[r, c] for r in r_nb for c in c_nb], axis=0)
-    keep = h[rows, cols] >= neighbourhood
+    # Neighbours beyond the border repeat the border cell (edge padding: the same as clamping
+    # their indices), which never exceeds the cell's own neighbourhood maximum.
+    padded = np.pad(h, 1, mode="edge")
+    centre = (rows + 1) * (width + 2) + cols + 1
+    flat = padded.ravel()
+    value = flat[centre]
+    keep = np.ones(cand.size, dtype=bool)
+    for d in (-width - 3, -width - 2, -width - 1, -1, 1, width + 1, width + 2, width + 3):
+        keep &= value >= flat[centre + d]
     peaks = np.stack([rows[keep], cols[keep]], axis=1).astype(float)
     if not merge_plateaus or len(peaks) < 2:
         return peaks
@@ -213,19 +218,22 @@ def _weighted_kmeans_labels(X, w, centres, max_iter=300, chunks=(slice(None),)):
     k = len(centres)
     centres = centres.copy()
     x0, x1 = w * X[:, 0], w * X[:, 1]
+    # |c_k|² - 2 x.c_k as one product [x0, x1, 1] @ [-2 c_k0, -2 c_k1, |c_k|²]: scaling by -2
+    # is exact, so each entry is rounded exactly as |c_k|² - 2.0 * (x @ c_k) would be.
+    xa = np.concatenate([X, np.ones((len(X), 1))], axis=1)
     width = max(len(range(*rows.indices(len(X)))) for rows in chunks)
     buffer = np.empty((width, k))  # reused: fresh N × K temporaries cost page faults
+    ca = np.empty((3, k))
     labels = None
     for _ in range(max_iter):
-        # argmin_k |x - c_k|² = argmin_k (|c_k|² - 2 x.c_k), each block as sq - 2.0 * (X @ c.T)
-        sq = (centres * centres).sum(axis=1)
+        # argmin_k |x - c_k|² = argmin_k (|c_k|² - 2 x.c_k)
+        np.multiply(centres.T, -2.0, out=ca[:2])
+        ca[2] = (centres * centres).sum(axis=1)
         parts = []
         for rows in chunks:
-            xr = X[rows]
+            xr = xa[rows]
             dist = buffer[: len(xr)]
-            np.matmul(xr, centres.T, out=dist)
-            np.multiply(dist, 2.0, out=dist)
-            np.subtract(sq, dist, out=dist)
+            np.matmul(xr, ca, out=dist)
             parts.append(dist.argmin(axis=1))
         new = parts[0] if len(parts) == 1 else np.concatenate(parts)
         if labels is not None and np.array_equal(new, labels):
@@ -434,36 +442,50 @@ def connected_to_centres(cells: np.ndarray, shape, centres: np.ndarray) -> np.nd
     r0, c0 = rows.min(), cols.min()
     sampled = np.zeros((rows.max() - r0 + 1, cols.max() - c0 + 1), dtype=bool)
     sampled[rows - r0, cols - c0] = True
-    labels, _ = ndimage.label(sampled, structure=np.ones((3, 3), dtype=bool))
-    seeds = []
-    for dr in (-1, 0, 1):
-        for dc in (-1, 0, 1):
-            sr = np.rint(centres[:, 0]).astype(np.int64) + dr - r0
-            sc = np.rint(centres[:, 1]).astype(np.int64) + dc - c0
-            ok = (sr >= 0) & (sr < sampled.shape[0]) & (sc >= 0) & (sc < sampled.shape[1])
-            seeds.append(labels[sr[ok], sc[ok]])
-    keep = np.unique(np.concatenate(seeds))
-    return np.isin(labels[rows - r0, cols - c0], keep[keep > 0])
+    labels, n_labels = ndimage.label(sampled, structure=np.ones((3, 3), dtype=bool))
+    # The cells within one cell of each centre, clipped to the sampled box.
+    offsets = np.array([-1, 0, 1])
+    sr = (np.rint(centres[:, 0]).astype(np.int64) - r0)[:, None, None] + offsets[None, :, None]
+    sc = (np.rint(centres[:, 1]).astype(np.int64) - c0)[:, None, None] + offsets[None, None, :]
+    sr, sc = np.broadcast_arrays(sr, sc)
+    ok = (sr >= 0) & (sr < sampled.shape[0]) & (sc >= 0) & (sc < sampled.shape[1])
+    seeded = np.zeros(n_labels + 1, dtype=bool)
+    seeded[labels[sr[ok], sc[ok]]] = True
+    seeded[0] = False  # background
+    return seeded[labels[rows - r0, cols - c0]]
 
 
 def gaussian_cell_mask(shape, mean, cov, threshold: float) -> np.ndarray:
     """Bool mask of the cells whose centres satisfy Mahalanobis² <= ``threshold`` (cell units)."""
-    height, width = shape
     mask = np.zeros(shape, dtype=bool)
-    half_r = np.sqrt(threshold * cov[0, 0])
-    half_c = np.sqrt(threshold * cov[1, 1])
-    r0 = max(int(np.ceil(mean[0] - half_r)), 0)
-    r1 = min(int(np.floor(mean[0] + half_r)), height - 1)
-    c0 = max(int(np.ceil(mean[1] - half_c)), 0)
-    c1 = min(int(np.floor(mean[1] + half_c)), width - 1)
-    if r0 > r1 or c0 > c1:
-        return mask
-    d0 = np.arange(r0, r1 + 1)[:, None] - mean[0]
-    d1 = np.arange(c0, c1 + 1)[None, :] - mean[1]
-    a, b, c = cov[0, 0], cov[0, 1], cov[1, 1]
-    maha = (c * d0 * d0 - 2.0 * b * d0 * d1 + a * d1 * d1) / (a * c - b * b)
-    mask[r0 : r1 + 1, c0 : c1 + 1] = maha <= threshold
+    box = _gaussian_cell_box(shape, mean, cov, threshold)
+    if box is not None:
+        r0, r1, c0, c1, inside = box
+        mask[r0:r1, c0:c1] = inside
     return mask
+
+
+def _gaussian_cell_box(shape, mean, cov, threshold: float):
+    """:func:`gaussian_cell_mask` on the bounding box of the ellipse only.
+
+    Returns ``(r0, r1, c0, c1, inside)``, the box ``[r0:r1, c0:c1]`` and the mask on it, or
+    None when the ellipse holds no cell centre of the grid.
+    """
+    height, width = shape
+    m0, m1 = float(mean[0]), float(mean[1])
+    a, b, c = float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])
+    half_r = math.sqrt(threshold * a)
+    half_c = math.sqrt(threshold * c)
+    r0 = max(math.ceil(m0 - half_r), 0)
+    r1 = min(math.floor(m0 + half_r), height - 1)
+    c0 = max(math.ceil(m1 - half_c), 0)
+    c1 = min(math.floor(m1 + half_c), width - 1)
+    if r0 > r1 or c0 > c1:
+        return None
+    d0 = np.arange(r0, r1 + 1)[:, None] - m0
+    d1 = np.arange(c0, c1 + 1)[None, :] - m1
+    maha = (c * d0 * d0 - 2.0 * b * d0 * d1 + a * d1 * d1) / (a * c - b * b)
+    return r0, r1 + 1, c0, c1 + 1, maha <= threshold
 
 
 #: Largest heading standard deviation reported for a box (radians). A round blob says nothing
@@ -659,8 +681,14 @@ def _detect_checked(grid: BEVGrid, t: int, heat, options: dict) -> list[Detectio
     expected_size = options["expected_size"]
     detections = []
     for k in range(len(peaks)):
-        mask = gaussian_cell_mask(grid.shape, fit.means[k], fit.covariances[k], threshold)
-        mass = float(probs[mask].sum(dtype=np.float64))
+        mask = np.zeros(grid.shape, dtype=bool)
+        mass = 0.0
+        box = _gaussian_cell_box(grid.shape, fit.means[k], fit.covariances[k], threshold)
+        if box is not None:
+            r0, r1, c0, c1, inside = box
+            mask[r0:r1, c0:c1] = inside
+            # The cells of probs[mask] in the same (row-major) order: the same sum.
+            mass = float(probs[r0:r1, c0:c1][inside].sum(dtype=np.float64))
         extent = None
         if cls.footprint == "box":
             extent = box_from_blob(covs_m[k], mass, grid.resolution, options["box_blur"])
