@@ -15,6 +15,10 @@ old and new interleaved block by block so that load from other processes hits bo
   below) and the detection of the evaluated timesteps (one ``detect_objects`` call per
   timestep against one ``detect_timesteps`` call per grid), which the baselines above share
   with this implementation;
+* detection per frame (both grids of a frame, raw and pixel-calibrated, at t = 0 and the
+  last timestep, as the evaluation detects): the previous detection code (its EM before the
+  restructuring, kept in ``baseline_detect.py`` next to this file) against the library's,
+  with the largest differences of the detections (means, covariances, presences, boxes, masks);
 * ``evaluate_logs``: select planner, default budgets, the three methods and the cost maps; one
   frame per call, each call one sample.
 
@@ -81,6 +85,18 @@ from perception.metrics import (  # noqa: E402
     reliability_bins,
 )
 from perception.regions import RegionSet, as_region, cell_masks  # noqa: E402
+
+
+def _load_baseline_detect():
+    """The previous detection code, ``baseline_detect.py`` next to this file (loaded by path:
+    this folder is not on sys.path, see above)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("baseline_detect", _HERE / "baseline_detect.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses and pickling look modules up by name
+    spec.loader.exec_module(module)
+    return module
 
 
 # ------------------------------------------------------------------------------------------------
@@ -368,6 +384,70 @@ def component_rows(frames, cal, clock, repeats=5):
     print("  labels identical to the previous code")
 
 
+def _relative(a, b) -> float:
+    """Largest |a - b| relative to the largest |a| (0 when both are zero)."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    scale = float(np.max(np.abs(a))) if a.size else 0.0
+    diff = float(np.max(np.abs(a - b))) if a.size else 0.0
+    return diff / scale if scale > 0 else diff
+
+
+def detection_difference(old, new) -> dict:
+    """Largest relative differences between two lists (per timestep) of detection lists."""
+    worst = {"mean": 0.0, "cov": 0.0, "presence": 0.0, "box": 0.0, "mask cells": 0}
+    for per_old, per_new in zip(old, new, strict=True):
+        if len(per_old) != len(per_new):
+            raise AssertionError(f"{len(per_old)} detections before, {len(per_new)} now")
+        for a, b in zip(per_old, per_new):
+            worst["mean"] = max(worst["mean"], _relative(a.mean, b.mean))
+            worst["cov"] = max(worst["cov"], _relative(a.cov, b.cov))
+            worst["presence"] = max(worst["presence"], _relative(a.presence, b.presence))
+            if a.extent is not None:
+                fields = ("length", "width", "heading", "heading_sd")
+                worst["box"] = max(worst["box"], _relative([getattr(a.extent, f) for f in fields],
+                                                           [getattr(b.extent, f) for f in fields]))
+            worst["mask cells"] = max(worst["mask cells"], int(np.count_nonzero(a.mask != b.mask)))
+    return worst
+
+
+def detection_rows(frames, cal, clock, repeats=3):
+    """Detection per frame, the previous code against the library's, in turns (one sample per
+    frame and round, the order alternating); the largest differences of the detections."""
+    baseline = _load_baseline_detect()
+    settings = cal.detect_settings()
+    settings.pop("footprint_radius")
+    cases = []
+    for f in frames:
+        heat = None if f.centres is None else f.centres[[0, -1]]
+        cases.append([(BEVGrid(probs[[0, -1]], f.resolution, f.origin), heat)
+                      for probs in (f.probs, cal.calibrate_probs(f.probs))])
+    times = {"old": [], "new": []}
+    worst = {}
+    for r in range(repeats):
+        for i, grids in enumerate(cases):
+            order = (("old", baseline.detect_timesteps), ("new", detect_timesteps))
+            if (r + i) % 2:
+                order = order[::-1]
+            out = {}
+            for name, detect in order:
+                t0 = clock()
+                out[name] = [detect(g, h, **settings) for g, h in grids]
+                times[name].append((clock() - t0) * 1e3)
+            if r == 0:
+                for a, b in zip(out["old"], out["new"]):
+                    for key, value in detection_difference(a, b).items():
+                        worst[key] = max(worst.get(key, 0), value)
+    print(stats_line("detection per frame, previous", times["old"]))
+    print(stats_line("detection per frame, this", times["new"]))
+    print(f"{'  speed-up (ratio of medians)':<44} "
+          f"{np.median(times['old']) / np.median(times['new']):>9.2f}")
+    print(f"{'  speed-up (ratio of p90s)':<44} "
+          f"{np.percentile(times['old'], 90) / np.percentile(times['new'], 90):>9.2f}")
+    print("  largest relative difference of a detection's mean {mean:.1e}, covariance {cov:.1e}, "
+          "presence {presence:.1e}, box {box:.1e}; mask cells that differ: {mask cells}"
+          .format(**worst))
+
+
 # ------------------------------------------------------------------------------------------------
 def _numbers(tree, prefix=""):
     """Flatten nested dicts to {path: number}."""
@@ -484,6 +564,7 @@ def main(argv=None):
 
     # -- the labelling and detection steps, previous code against this (in this process).
     component_rows(frames, cal, clock)
+    detection_rows(frames, cal, clock)
 
     # -- the pixel panels of the figures: binning millions of cells (the drawing itself is a
     # fixed cost per figure, the same for both).
