@@ -171,29 +171,43 @@ def _features(X: np.ndarray) -> np.ndarray:
     return np.stack([x0 * x0, x0 * x1, x1 * x1, x0, x1, np.ones_like(x0)], axis=1)
 
 
-def _moments_from_sums(sums: np.ndarray, reg_covar: float):
-    """Weights (unnormalised), means and covariances from feature sums (K, 6).
+def _moment_terms(sums: np.ndarray, reg_covar: float):
+    """Weights (unnormalised), means and covariance entries from feature sums (K, 6).
 
-    Matches scikit-learn's ``_estimate_gaussian_parameters`` (``nk + 10 * eps``).
+    Matches scikit-learn's ``_estimate_gaussian_parameters`` (``nk + 10 * eps``). Returns
+    ``(nk, m0, m1, a, b, c)``, each of shape (K,), the covariances being ``[[a, b], [b, c]]``:
+    the EM loop works on these columns and builds the (K, 2, 2) matrices once, at the end.
     """
     nk = sums[:, 5] + 10 * _EPS
     m0, m1 = sums[:, 3] / nk, sums[:, 4] / nk
-    covs = np.empty((len(nk), 2, 2))
-    covs[:, 0, 0] = sums[:, 0] / nk - m0 * m0 + reg_covar
-    covs[:, 0, 1] = covs[:, 1, 0] = sums[:, 1] / nk - m0 * m1
-    covs[:, 1, 1] = sums[:, 2] / nk - m1 * m1 + reg_covar
-    return nk, np.stack([m0, m1], axis=1), covs
+    a = sums[:, 0] / nk - m0 * m0 + reg_covar
+    b = sums[:, 1] / nk - m0 * m1
+    c = sums[:, 2] / nk - m1 * m1 + reg_covar
+    return nk, m0, m1, a, b, c
+
+
+def _covariance_matrices(a, b, c) -> np.ndarray:
+    """The (K, 2, 2) matrices ``[[a, b], [b, c]]``."""
+    covs = np.empty((len(a), 2, 2))
+    covs[:, 0, 0], covs[:, 1, 1] = a, c
+    covs[:, 0, 1] = covs[:, 1, 0] = b
+    return covs
+
+
+def _coefficients(weights, m0, m1, a, b, c) -> np.ndarray:
+    """Coefficients C (K, 6) with ``C @ F.T = log(weight_k) + log N(x | mean_k, cov_k)``, for
+    the covariances ``[[a, b], [b, c]]``."""
+    det = a * c - b * b
+    p00, p01, p11 = c / det, -b / det, a / det  # precision matrix
+    q0, q1 = p00 * m0 + p01 * m1, p01 * m0 + p11 * m1
+    const = np.log(weights) - _LOG_2PI - 0.5 * np.log(det) - 0.5 * (m0 * q0 + m1 * q1)
+    return np.stack([-0.5 * p00, -p01, -0.5 * p11, q0, q1, const], axis=1)
 
 
 def _log_density_coefficients(weights, means, covs) -> np.ndarray:
     """Coefficients C (6, K) with ``F @ C = log(weight_k) + log N(x | mean_k, cov_k)``."""
-    a, b, c = covs[:, 0, 0], covs[:, 0, 1], covs[:, 1, 1]
-    det = a * c - b * b
-    p00, p01, p11 = c / det, -b / det, a / det  # precision matrix
-    m0, m1 = means[:, 0], means[:, 1]
-    q0, q1 = p00 * m0 + p01 * m1, p01 * m0 + p11 * m1
-    const = np.log(weights) - _LOG_2PI - 0.5 * np.log(det) - 0.5 * (m0 * q0 + m1 * q1)
-    return np.stack([-0.5 * p00, -p01, -0.5 * p11, q0, q1, const])
+    return _coefficients(weights, means[:, 0], means[:, 1], covs[:, 0, 0], covs[:, 0, 1],
+                         covs[:, 1, 1]).T
 
 
 #: Most entries of one (samples × components) block in the EM and k-means steps. A grid with
@@ -216,19 +230,20 @@ def _weighted_kmeans_labels(X, w, centres, max_iter=300, chunks=(slice(None),)):
     An empty cluster keeps its centre.
     """
     k = len(centres)
-    centres = centres.copy()
     x0, x1 = w * X[:, 0], w * X[:, 1]
     # |c_k|² - 2 x.c_k as one product [x0, x1, 1] @ [-2 c_k0, -2 c_k1, |c_k|²]: scaling by -2
     # is exact, so each entry is rounded exactly as |c_k|² - 2.0 * (x @ c_k) would be.
     xa = np.concatenate([X, np.ones((len(X), 1))], axis=1)
     width = max(len(range(*rows.indices(len(X)))) for rows in chunks)
     buffer = np.empty((width, k))  # reused: fresh N × K temporaries cost page faults
+    c0, c1 = centres[:, 0].copy(), centres[:, 1].copy()
     ca = np.empty((3, k))
     labels = None
     for _ in range(max_iter):
         # argmin_k |x - c_k|² = argmin_k (|c_k|² - 2 x.c_k)
-        np.multiply(centres.T, -2.0, out=ca[:2])
-        ca[2] = (centres * centres).sum(axis=1)
+        np.multiply(c0, -2.0, out=ca[0])
+        np.multiply(c1, -2.0, out=ca[1])
+        np.add(c0 * c0, c1 * c1, out=ca[2])
         parts = []
         for rows in chunks:
             xr = xa[rows]
@@ -240,10 +255,9 @@ def _weighted_kmeans_labels(X, w, centres, max_iter=300, chunks=(slice(None),)):
             break
         labels = new
         mass = np.bincount(labels, weights=w, minlength=k)
-        filled = mass > 0
-        sums = np.stack([np.bincount(labels, weights=x0, minlength=k),
-                         np.bincount(labels, weights=x1, minlength=k)], axis=1)
-        centres[filled] = sums[filled] / mass[filled, None]
+        filled = mass > 0  # an empty cluster keeps its centre
+        np.divide(np.bincount(labels, weights=x0, minlength=k), mass, out=c0, where=filled)
+        np.divide(np.bincount(labels, weights=x1, minlength=k), mass, out=c1, where=filled)
     return labels
 
 
@@ -354,7 +368,7 @@ def fit_weighted_gmm(X, sample_weight, means_init, *, reg_covar: float = 1e-6,
     total = w.sum()
     shift = (w @ X) / total
     Xc = X - shift
-    FT = _features(Xc).T.copy()  # (6, N): rows of features, see _e_step
+    FT = _features(Xc).T.copy()  # (6, N): rows of features, see _EStep
     chunks = _row_chunks(len(X), n_components)
     if resp_init is None:
         labels = _weighted_kmeans_labels(Xc, w, means_init - shift, chunks=chunks)
@@ -365,10 +379,11 @@ def fit_weighted_gmm(X, sample_weight, means_init, *, reg_covar: float = 1e-6,
     else:
         resp = finite_array(resp_init, "resp_init", shape=(len(X), n_components))
         sums = resp.T @ (FT * w).T
-    nk, _, covs = _moments_from_sums(sums, reg_covar)
-    _check_covariances(covs)
+    nk, _, _, a, b, c = _moment_terms(sums, reg_covar)
+    _check_terms(a, b, c)
     weights = nk / total
     means = means_init - shift
+    m0, m1 = means[:, 0], means[:, 1]
 
     e_step = _EStep(FT, w, n_components, chunks)
     lower_bound = -np.inf
@@ -376,24 +391,24 @@ def fit_weighted_gmm(X, sample_weight, means_init, *, reg_covar: float = 1e-6,
     n_iter = 0
     for n_iter in range(1, max_iter + 1):  # noqa: B007 - n_iter is reported after the loop
         prev = lower_bound
-        coeffs = _log_density_coefficients(weights, means, covs).T
-        sums, log_likelihood = e_step(coeffs)
-        nk, means, covs = _moments_from_sums(sums, reg_covar)
-        _check_covariances(covs)
+        sums, log_likelihood = e_step(_coefficients(weights, m0, m1, a, b, c))
+        nk, m0, m1, a, b, c = _moment_terms(sums, reg_covar)
+        _check_terms(a, b, c)
         weights = nk / nk.sum()
         lower_bound = float(log_likelihood / total)
         if abs(lower_bound - prev) < tol:
             converged = True
             break
-    return GMMFit(weights, means + shift, covs, n_iter, converged, lower_bound)
+    means = np.stack([m0, m1], axis=1) + shift
+    return GMMFit(weights, means, _covariance_matrices(a, b, c), n_iter, converged, lower_bound)
 
 
-def _check_covariances(covs: np.ndarray) -> None:
-    """Refuse a component whose covariance is not positive definite (scikit-learn's
-    "ill-defined empirical covariance"): with ``reg_covar = 0`` a component on a single cell
-    or a line of cells has none, and its density would be NaN."""
-    det = covs[:, 0, 0] * covs[:, 1, 1] - covs[:, 0, 1] ** 2
-    if not (np.all(covs[:, 0, 0] > 0) and np.all(det > 0)):
+def _check_terms(a, b, c) -> None:
+    """Refuse a component whose covariance ``[[a, b], [b, c]]`` is not positive definite
+    (scikit-learn's "ill-defined empirical covariance"): with ``reg_covar = 0`` a component on
+    a single cell or a line of cells has none, and its density would be NaN."""
+    det = a * c - b**2
+    if not (np.all(a > 0) and np.all(det > 0)):
         raise ValueError("the mixture fit failed: some component has an ill-defined (singular) "
                          "covariance; increase reg_covar")
 
