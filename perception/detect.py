@@ -89,7 +89,10 @@ def _find_centres(h: np.ndarray, threshold: float, merge_plateaus: bool = True) 
     rows, cols = np.divmod(cand, width)
     # Neighbours beyond the border repeat the border cell (edge padding: the same as clamping
     # their indices), which never exceeds the cell's own neighbourhood maximum.
-    padded = np.pad(h, 1, mode="edge")
+    padded = np.empty((h.shape[0] + 2, width + 2), dtype=h.dtype)  # np.pad(h, 1, "edge")
+    padded[1:-1, 1:-1] = h
+    padded[0, 1:-1], padded[-1, 1:-1] = h[0], h[-1]
+    padded[:, 0], padded[:, -1] = padded[:, 1], padded[:, -2]
     centre = (rows + 1) * (width + 2) + cols + 1
     flat = padded.ravel()
     value = flat[centre]
@@ -102,6 +105,10 @@ def _find_centres(h: np.ndarray, threshold: float, merge_plateaus: bool = True) 
     return _merge_adjacent(peaks)
 
 
+#: Up to this many peaks, :func:`_merge_adjacent` tests the pairs (an array of n² bools).
+_FEW_PEAKS = 256
+
+
 def _merge_adjacent(peaks: np.ndarray) -> np.ndarray:
     """Replace each 8-connected group of peak cells by its centroid.
 
@@ -110,6 +117,13 @@ def _merge_adjacent(peaks: np.ndarray) -> np.ndarray:
     costs memory linear in the grid, even when every cell is a peak (a saturated or flat grid).
     """
     rows, cols = peaks[:, 0].astype(np.int64), peaks[:, 1].astype(np.int64)
+    if len(peaks) <= _FEW_PEAKS:
+        # Few peaks: test the pairs directly (labelling their bounding box, often the whole
+        # grid, costs more); with no two peaks adjacent every group is a single peak.
+        near = ((np.abs(rows[:, None] - rows[None]) <= 1)
+                & (np.abs(cols[:, None] - cols[None]) <= 1))
+        if np.count_nonzero(near) == len(peaks):  # only the diagonal
+            return peaks
     r0, c0 = rows.min(), cols.min()
     on = np.zeros((rows.max() - r0 + 1, cols.max() - c0 + 1), dtype=bool)
     on[rows - r0, cols - c0] = True
@@ -360,6 +374,15 @@ def fit_weighted_gmm(X, sample_weight, means_init, *, reg_covar: float = 1e-6,
                          f"and {n_components} initial means")
     if np.any(w < 0) or not w.max() > 0:
         raise ValueError("sample_weight must be non-negative with a positive sum")
+    resp = None
+    if resp_init is not None:
+        resp = finite_array(resp_init, "resp_init", shape=(len(X), n_components))
+    return _fit_checked(X, w, means_init, reg_covar, tol, max_iter, resp)
+
+
+def _fit_checked(X, w, means_init, reg_covar, tol, max_iter, resp_init=None) -> GMMFit:
+    """:func:`fit_weighted_gmm` on checked arguments (the detector's own samples)."""
+    n_components = len(means_init)
     if w.max() > 2.0**500:
         # EM depends on relative weights only; an exact power-of-two rescale keeps the
         # weighted moments finite (samples_per_unit near the float maximum).
@@ -377,8 +400,7 @@ def fit_weighted_gmm(X, sample_weight, means_init, *, reg_covar: float = 1e-6,
         sums = np.stack([np.bincount(labels, weights=f, minlength=n_components) for f in FwT],
                         axis=1)
     else:
-        resp = finite_array(resp_init, "resp_init", shape=(len(X), n_components))
-        sums = resp.T @ (FT * w).T
+        sums = resp_init.T @ (FT * w).T
     nk, _, _, a, b, c = _moment_terms(sums, reg_covar)
     _check_terms(a, b, c)
     weights = nk / total
@@ -688,8 +710,9 @@ def _detect_checked(grid: BEVGrid, t: int, heat, options: dict) -> list[Detectio
         cells, counts = cells[keep], counts[keep]
     if counts.size == 0:
         return []
-    fit = fit_weighted_gmm(cells, counts, peaks, reg_covar=options["reg_covar"],
-                           tol=options["tol"], max_iter=options["max_iter"])
+    # Finite cells, counts >= 1, finite peaks and checked settings: no need to check again.
+    fit = _fit_checked(cells, counts, peaks, options["reg_covar"], options["tol"],
+                       options["max_iter"])
     threshold = mahalanobis_threshold(options["mask_mass"])
     means_m = grid.to_metric(fit.means)
     covs_m = grid.cov_to_metric(fit.covariances)
