@@ -19,6 +19,8 @@ old and new interleaved block by block so that load from other processes hits bo
   last timestep, as the evaluation detects): the previous detection code (its EM before the
   restructuring, kept in ``baseline_detect.py`` next to this file) against the library's,
   with the largest differences of the detections (means, covariances, presences, boxes, masks);
+* the evaluation (as in the first item) with the previous detection code patched in for the
+  library's, against the library's, and the largest difference of any number they report;
 * ``evaluate_logs``: select planner, default budgets, the three methods and the cost maps; one
   frame per call, each call one sample.
 
@@ -448,6 +450,41 @@ def detection_rows(frames, cal, clock, repeats=3):
           .format(**worst))
 
 
+def evaluation_detection_rows(frames, cal, clock, block):
+    """``collect_statistics`` + ``summarise`` with the previous detection code (patched in
+    for the library's) against this, in turns per block of frames (the order alternating); the
+    largest difference of any number the two metric trees hold (pixel statistics included:
+    they do not depend on detection)."""
+    import perception.evaluation as evaluation
+
+    baseline = _load_baseline_detect()
+    library_detect = evaluation._detect
+    times = {"previous": [], "this": []}
+    worst = (0.0, "")
+    for b, start in enumerate(range(0, len(frames) - block + 1, block)):
+        part = frames[start:start + block]
+        idx = np.arange(len(part))
+        order = ["previous", "this"] if b % 2 == 0 else ["this", "previous"]
+        out = {}
+        for name in order:
+            evaluation._detect = (library_detect if name == "this" else
+                                  lambda grid, heat, settings: baseline.detect_timesteps(
+                                      grid, heat, **settings))
+            try:
+                t0 = clock()
+                out[name] = summarise(collect_statistics(part, idx, cal, max_pixel_frames=None,
+                                                         progress=False), cal)
+                times[name].append((clock() - t0) / len(part) * 1e3)
+            finally:
+                evaluation._detect = library_detect
+        worst = max(worst, largest_difference(out["this"], out["previous"]))
+    print(stats_line("evaluate statistics, previous detection", times["previous"]))
+    print(stats_line("evaluate statistics, this detection", times["this"]))
+    print(f"{'  speed-up (ratio of medians)':<44} "
+          f"{np.median(times['previous']) / np.median(times['this']):>9.2f}")
+    print(f"  largest difference of any number: {worst[0]:.2e} ({worst[1] or '-'})")
+
+
 # ------------------------------------------------------------------------------------------------
 def _numbers(tree, prefix=""):
     """Flatten nested dicts to {path: number}."""
@@ -561,6 +598,7 @@ def main(argv=None):
     print(f"{'  speed-up (ratio of medians)':<44} {np.median(old_ms) / np.median(new_ms):>9.2f}")
     print(f"  largest difference of any other number: {worst[0]:.2e} ({worst[1] or '-'})")
     print("  pixel Brier scores differ on purpose: per cell now, per distinct value before")
+    evaluation_detection_rows(frames, cal, clock, block)
 
     # -- the labelling and detection steps, previous code against this (in this process).
     component_rows(frames, cal, clock)

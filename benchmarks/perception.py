@@ -31,6 +31,7 @@ Usage::
     python benchmarks/perception.py --quick    # a smoke run
     python benchmarks/perception.py --vehicles # the two-class table only
     python benchmarks/perception.py --user-calls  # the second table only
+    python benchmarks/perception.py --detection   # detection, previous code against this
 """
 
 from __future__ import annotations
@@ -275,6 +276,48 @@ def vehicle_rows(rng, n_frames, corridors, regions):
           f"max |ROQ one-by-one - batched|: {worst:.2e}")
 
 
+def detection_rows(frames, repeat=3):
+    """Detection per frame (``detect_objects``, default settings), the previous code (its EM
+    before the restructuring, ``baseline_detect.py`` next to this file) against the library's,
+    in turns on each frame; medians and p90 over frames of the best of ``repeat`` runs, and
+    the largest relative differences of the detections."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("baseline_detect", _HERE / "baseline_detect.py")
+    baseline = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = baseline
+    spec.loader.exec_module(baseline)
+    times = {"previous": [], "this": []}
+    worst = {"mean": 0.0, "cov": 0.0, "presence": 0.0}
+    for probs in frames:
+        grid = perception.BEVGrid(probs)
+        best = {}
+        for _ in range(repeat):
+            for name, detect in (("previous", baseline.detect_timesteps),
+                                 ("this", perception.detect.detect_timesteps)):
+                t0 = time.perf_counter()
+                (out,) = detect(grid)
+                best[name] = min(best.get(name, np.inf), time.perf_counter() - t0)
+                best[name + " out"] = out
+        for name in times:
+            times[name].append(best[name] * 1e3)
+        a, b = best["previous out"], best["this out"]
+        assert len(a) == len(b)
+        for d, e in zip(a, b):
+            for key in worst:
+                x, y = np.asarray(getattr(d, key)), np.asarray(getattr(e, key))
+                scale = max(float(np.max(np.abs(x))), 1e-300)
+                worst[key] = max(worst[key], float(np.max(np.abs(x - y))) / scale)
+    print(f"\n{'detection per frame [ms]':<32} {'median':>8} {'p90':>8}")
+    for name, ms in times.items():
+        print(f"{name:<32} {np.median(ms):>8.3f} {np.percentile(ms, 90):>8.3f}")
+    old, new = np.asarray(times["previous"]), np.asarray(times["this"])
+    print(f"{'speed-up (ratio)':<32} {np.median(old) / np.median(new):>8.2f} "
+          f"{np.percentile(old, 90) / np.percentile(new, 90):>8.2f}")
+    print("largest relative difference of a detection's mean {mean:.1e}, covariance {cov:.1e}, "
+          "presence {presence:.1e}".format(**worst))
+
+
 def median_time(fn, frames, repeat=3):
     best = []
     for f in frames:
@@ -294,6 +337,8 @@ def main(argv=None):
     ap.add_argument("--vehicles", action="store_true", help="only the two-class table")
     ap.add_argument("--user-calls", action="store_true",
                     help="only the table of the calls users make")
+    ap.add_argument("--detection", action="store_true",
+                    help="only the detection table (previous code against this)")
     args = ap.parse_args(argv)
     n_frames = 4 if args.quick else 30
     rng = np.random.default_rng(args.seed)
@@ -303,6 +348,10 @@ def main(argv=None):
     regions.dilated(0.25)
     if args.vehicles:
         vehicle_rows(rng, max(n_frames // 3, 2), corridors, regions)
+        return
+    if args.detection:
+        detection_rows([make_frame(rng, n_obj, layout) for layout in ("spread", "ahead")
+                        for n_obj in (1, 5, 10, 15) for _ in range(max(n_frames // 3, 1))])
         return
     ref = Reference((200, 200), corridors)
     if args.user_calls:
@@ -356,6 +405,7 @@ def main(argv=None):
               for n_obj in (1, 5, 10, 15) for _ in range(max(n_frames // 6, 1))]
     user_paths(frames, corridors, regions, ref)
     vehicle_rows(rng, max(n_frames // 3, 2), corridors, regions)
+    detection_rows(frames)
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy import ndimage
 
+import perception.detect as detect
 from perception.detect import connected_to_centres, find_centres, gaussian_cell_mask
 
 FUZZ = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -32,6 +33,21 @@ def test_peaks_are_the_cells_equal_to_their_nearest_border_maximum_filter(h, thr
                            & (h >= ndimage.maximum_filter(h, size=3, mode="nearest")))
     np.testing.assert_array_equal(find_centres(h, threshold, merge_plateaus=False),
                                   expected.astype(float))
+
+
+@FUZZ
+@given(tied_grids(), st.sampled_from([0.5, 1.0, 2.0]))
+def test_plateau_merging_by_pairs_equals_merging_by_labels(h, threshold):
+    # Few peaks are merged by testing their pairs, many by labelling their bounding box: the
+    # same groups, in the same order.
+    by_pairs = find_centres(h, threshold)
+    saved = detect._FEW_PEAKS
+    detect._FEW_PEAKS = 0
+    try:
+        by_labels = find_centres(h, threshold)
+    finally:
+        detect._FEW_PEAKS = saved
+    np.testing.assert_array_equal(by_pairs, by_labels)
 
 
 @FUZZ
