@@ -525,6 +525,39 @@ def _gaussian_cell_box(shape, mean, cov, threshold: float):
     return r0, r1 + 1, c0, c1 + 1, maha <= threshold
 
 
+#: Most entries of the stacked ellipse boxes of :func:`_gaussian_cell_boxes` (beyond: one
+#: ellipse at a time).
+_BOX_BLOCK = 1 << 20
+
+
+def _gaussian_cell_boxes(shape, means, covs, threshold: float) -> list:
+    """:func:`_gaussian_cell_box` of K ellipses, computed together on their boxes padded to
+    the largest (the same arithmetic, element by element, so the same masks)."""
+    height, width = shape
+    m0, m1 = means[:, 0], means[:, 1]
+    a, b, c = covs[:, 0, 0], covs[:, 0, 1], covs[:, 1, 1]
+    half_r, half_c = np.sqrt(threshold * a), np.sqrt(threshold * c)
+    if not (np.all(np.isfinite(half_r)) and np.all(np.isfinite(half_c))
+            and np.all(np.isfinite(means))):
+        # Let the scalar version raise for what it cannot handle.
+        return [_gaussian_cell_box(shape, mu, cov, threshold) for mu, cov in zip(means, covs)]
+    r0 = np.maximum(np.ceil(m0 - half_r), 0).astype(np.int64)
+    r1 = np.minimum(np.floor(m0 + half_r), height - 1).astype(np.int64)
+    c0 = np.maximum(np.ceil(m1 - half_c), 0).astype(np.int64)
+    c1 = np.minimum(np.floor(m1 + half_c), width - 1).astype(np.int64)
+    rows, cols = r1 - r0 + 1, c1 - c0 + 1
+    n_rows, n_cols = max(int(rows.max()), 1), max(int(cols.max()), 1)
+    if len(means) * n_rows * n_cols > _BOX_BLOCK:
+        return [_gaussian_cell_box(shape, mu, cov, threshold) for mu, cov in zip(means, covs)]
+    d0 = (r0[:, None] + np.arange(n_rows))[:, :, None] - m0[:, None, None]
+    d1 = (c0[:, None] + np.arange(n_cols))[:, None, :] - m1[:, None, None]
+    a, b, c = a[:, None, None], b[:, None, None], c[:, None, None]
+    inside = (c * d0 * d0 - 2.0 * b * d0 * d1 + a * d1 * d1) / (a * c - b * b) <= threshold
+    return [None if h <= 0 or w <= 0 else (i0, i0 + h, j0, j0 + w, inside[k, :h, :w])
+            for k, (i0, j0, h, w) in enumerate(zip(r0.tolist(), c0.tolist(), rows.tolist(),
+                                                   cols.tolist()))]
+
+
 #: Largest heading standard deviation reported for a box (radians). A round blob says nothing
 #: about the heading; at 2 rad the wrapped normal over the period π is uniform within 1e-4.
 MAX_HEADING_SD = 2.0
@@ -718,10 +751,10 @@ def _detect_checked(grid: BEVGrid, t: int, heat, options: dict) -> list[Detectio
     covs_m = grid.cov_to_metric(fit.covariances)
     expected_size = options["expected_size"]
     detections = []
-    for k in range(len(peaks)):
+    boxes = _gaussian_cell_boxes(grid.shape, fit.means, fit.covariances, threshold)
+    for k, box in enumerate(boxes):
         mask = np.zeros(grid.shape, dtype=bool)
         mass = 0.0
-        box = _gaussian_cell_box(grid.shape, fit.means[k], fit.covariances[k], threshold)
         if box is not None:
             r0, r1, c0, c1, inside = box
             mask[r0:r1, c0:c1] = inside

@@ -84,3 +84,24 @@ def test_mask_is_every_cell_within_the_mahalanobis_radius(m0, m1, v0, v1, rho, t
     # Cells on the contour to rounding may go either way; none elsewhere.
     certain = np.abs(maha - threshold) > 1e-9 * threshold
     np.testing.assert_array_equal(got[certain], (maha <= threshold)[certain])
+
+
+@FUZZ
+@given(st.integers(0, 2**32 - 1), st.integers(1, 8))
+def test_stacked_ellipse_boxes_equal_one_at_a_time(seed, k):
+    # The detector computes its K masks on stacked boxes; they must be the scalar function's,
+    # cell for cell, including ellipses partly or wholly off the grid.
+    rng = np.random.default_rng(seed)
+    shape = (int(rng.integers(5, 30)), int(rng.integers(5, 30)))
+    means = rng.uniform(-8, 38, (k, 2))
+    sds = rng.uniform(0.2, 6, (k, 2))
+    rho = rng.uniform(-0.9, 0.9, k)
+    covs = np.stack([[[s0 * s0, r * s0 * s1], [r * s0 * s1, s1 * s1]]
+                     for (s0, s1), r in zip(sds, rho)])
+    stacked = detect._gaussian_cell_boxes(shape, means, covs, 9.21)
+    for box, mean, cov in zip(stacked, means, covs, strict=True):
+        ref = detect._gaussian_cell_box(shape, mean, cov, 9.21)
+        assert (box is None) == (ref is None)
+        if ref is not None:
+            assert box[:4] == ref[:4]
+            np.testing.assert_array_equal(box[4], ref[4])
