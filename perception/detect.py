@@ -11,6 +11,8 @@ Pipeline per timestep:
    scikit-learn's ``GaussianMixture(covariance_type="full")`` step for step (k-means
    initialisation, ``reg_covar``, ``tol`` on the change of the mean log-likelihood), so it
    gives the same fit as ``GaussianMixture`` on the duplicated samples, at a fraction of the cost.
+   One numerical difference: a responsibility below e^-700 of a sample's best component counts
+   as zero (:data:`_LOG_RESP_FLOOR`; it changes no fit by more than rounding).
 3. **Mask and presence**: the cells whose centres lie inside a component's ``mask_mass``
    iso-contour (Mahalanobis² <= chi²₂ quantile) form its mask; the presence score is the sum of
    the probabilities in the mask divided by the expected object size in cells.
@@ -20,6 +22,7 @@ Pipeline per timestep:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -81,20 +84,31 @@ def find_centres(heatmap, threshold: float = 0.1, merge_plateaus: bool = True) -
 
 def _find_centres(h: np.ndarray, threshold: float, merge_plateaus: bool = True) -> np.ndarray:
     """:func:`find_centres` of a checked (H, W) array of finite reals."""
-    height, width = h.shape
+    width = h.shape[1]
     cand = np.flatnonzero(h >= threshold)
     if cand.size == 0:
         return np.empty((0, 2))
     rows, cols = np.divmod(cand, width)
-    # Clamping neighbours at the border repeats the cell itself, which acts like -inf padding.
-    r_nb = [np.clip(rows + d, 0, height - 1) for d in (-1, 0, 1)]
-    c_nb = [np.clip(cols + d, 0, width - 1) for d in (-1, 0, 1)]
-    neighbourhood = np.max([h[r, c] for r in r_nb for c in c_nb], axis=0)
-    keep = h[rows, cols] >= neighbourhood
+    # Neighbours beyond the border repeat the border cell (edge padding: the same as clamping
+    # their indices), which never exceeds the cell's own neighbourhood maximum.
+    padded = np.empty((h.shape[0] + 2, width + 2), dtype=h.dtype)  # np.pad(h, 1, "edge")
+    padded[1:-1, 1:-1] = h
+    padded[0, 1:-1], padded[-1, 1:-1] = h[0], h[-1]
+    padded[:, 0], padded[:, -1] = padded[:, 1], padded[:, -2]
+    centre = (rows + 1) * (width + 2) + cols + 1
+    flat = padded.ravel()
+    value = flat[centre]
+    keep = np.ones(cand.size, dtype=bool)
+    for d in (-width - 3, -width - 2, -width - 1, -1, 1, width + 1, width + 2, width + 3):
+        keep &= value >= flat[centre + d]
     peaks = np.stack([rows[keep], cols[keep]], axis=1).astype(float)
     if not merge_plateaus or len(peaks) < 2:
         return peaks
     return _merge_adjacent(peaks)
+
+
+#: Up to this many peaks, :func:`_merge_adjacent` tests the pairs (an array of n² bools).
+_FEW_PEAKS = 256
 
 
 def _merge_adjacent(peaks: np.ndarray) -> np.ndarray:
@@ -105,6 +119,13 @@ def _merge_adjacent(peaks: np.ndarray) -> np.ndarray:
     costs memory linear in the grid, even when every cell is a peak (a saturated or flat grid).
     """
     rows, cols = peaks[:, 0].astype(np.int64), peaks[:, 1].astype(np.int64)
+    if len(peaks) <= _FEW_PEAKS:
+        # Few peaks: test the pairs directly (labelling their bounding box, often the whole
+        # grid, costs more); with no two peaks adjacent every group is a single peak.
+        near = ((np.abs(rows[:, None] - rows[None]) <= 1)
+                & (np.abs(cols[:, None] - cols[None]) <= 1))
+        if np.count_nonzero(near) == len(peaks):  # only the diagonal
+            return peaks
     r0, c0 = rows.min(), cols.min()
     on = np.zeros((rows.max() - r0 + 1, cols.max() - c0 + 1), dtype=bool)
     on[rows - r0, cols - c0] = True
@@ -166,29 +187,43 @@ def _features(X: np.ndarray) -> np.ndarray:
     return np.stack([x0 * x0, x0 * x1, x1 * x1, x0, x1, np.ones_like(x0)], axis=1)
 
 
-def _moments_from_sums(sums: np.ndarray, reg_covar: float):
-    """Weights (unnormalised), means and covariances from feature sums (K, 6).
+def _moment_terms(sums: np.ndarray, reg_covar: float):
+    """Weights (unnormalised), means and covariance entries from feature sums (K, 6).
 
-    Matches scikit-learn's ``_estimate_gaussian_parameters`` (``nk + 10 * eps``).
+    Matches scikit-learn's ``_estimate_gaussian_parameters`` (``nk + 10 * eps``). Returns
+    ``(nk, m0, m1, a, b, c)``, each of shape (K,), the covariances being ``[[a, b], [b, c]]``:
+    the EM loop works on these columns and builds the (K, 2, 2) matrices once, at the end.
     """
     nk = sums[:, 5] + 10 * _EPS
     m0, m1 = sums[:, 3] / nk, sums[:, 4] / nk
-    covs = np.empty((len(nk), 2, 2))
-    covs[:, 0, 0] = sums[:, 0] / nk - m0 * m0 + reg_covar
-    covs[:, 0, 1] = covs[:, 1, 0] = sums[:, 1] / nk - m0 * m1
-    covs[:, 1, 1] = sums[:, 2] / nk - m1 * m1 + reg_covar
-    return nk, np.stack([m0, m1], axis=1), covs
+    a = sums[:, 0] / nk - m0 * m0 + reg_covar
+    b = sums[:, 1] / nk - m0 * m1
+    c = sums[:, 2] / nk - m1 * m1 + reg_covar
+    return nk, m0, m1, a, b, c
+
+
+def _covariance_matrices(a, b, c) -> np.ndarray:
+    """The (K, 2, 2) matrices ``[[a, b], [b, c]]``."""
+    covs = np.empty((len(a), 2, 2))
+    covs[:, 0, 0], covs[:, 1, 1] = a, c
+    covs[:, 0, 1] = covs[:, 1, 0] = b
+    return covs
+
+
+def _coefficients(weights, m0, m1, a, b, c) -> np.ndarray:
+    """Coefficients C (K, 6) with ``C @ F.T = log(weight_k) + log N(x | mean_k, cov_k)``, for
+    the covariances ``[[a, b], [b, c]]``."""
+    det = a * c - b * b
+    p00, p01, p11 = c / det, -b / det, a / det  # precision matrix
+    q0, q1 = p00 * m0 + p01 * m1, p01 * m0 + p11 * m1
+    const = np.log(weights) - _LOG_2PI - 0.5 * np.log(det) - 0.5 * (m0 * q0 + m1 * q1)
+    return np.stack([-0.5 * p00, -p01, -0.5 * p11, q0, q1, const], axis=1)
 
 
 def _log_density_coefficients(weights, means, covs) -> np.ndarray:
     """Coefficients C (6, K) with ``F @ C = log(weight_k) + log N(x | mean_k, cov_k)``."""
-    a, b, c = covs[:, 0, 0], covs[:, 0, 1], covs[:, 1, 1]
-    det = a * c - b * b
-    p00, p01, p11 = c / det, -b / det, a / det  # precision matrix
-    m0, m1 = means[:, 0], means[:, 1]
-    q0, q1 = p00 * m0 + p01 * m1, p01 * m0 + p11 * m1
-    const = np.log(weights) - _LOG_2PI - 0.5 * np.log(det) - 0.5 * (m0 * q0 + m1 * q1)
-    return np.stack([-0.5 * p00, -p01, -0.5 * p11, q0, q1, const])
+    return _coefficients(weights, means[:, 0], means[:, 1], covs[:, 0, 0], covs[:, 0, 1],
+                         covs[:, 1, 1]).T
 
 
 #: Most entries of one (samples × components) block in the EM and k-means steps. A grid with
@@ -211,23 +246,84 @@ def _weighted_kmeans_labels(X, w, centres, max_iter=300, chunks=(slice(None),)):
     An empty cluster keeps its centre.
     """
     k = len(centres)
-    centres = centres.copy()
-    wx = w[:, None] * X
+    x0, x1 = w * X[:, 0], w * X[:, 1]
+    # |c_k|² - 2 x.c_k as one product [x0, x1, 1] @ [-2 c_k0, -2 c_k1, |c_k|²]: scaling by -2
+    # is exact, so each entry is rounded exactly as |c_k|² - 2.0 * (x @ c_k) would be.
+    xa = np.concatenate([X, np.ones((len(X), 1))], axis=1)
+    width = max(len(range(*rows.indices(len(X)))) for rows in chunks)
+    buffer = np.empty((width, k))  # reused: fresh N × K temporaries cost page faults
+    c0, c1 = centres[:, 0].copy(), centres[:, 1].copy()
+    ca = np.empty((3, k))
     labels = None
     for _ in range(max_iter):
         # argmin_k |x - c_k|² = argmin_k (|c_k|² - 2 x.c_k)
-        sq = (centres * centres).sum(axis=1)
-        new = np.concatenate([(sq - 2.0 * (X[rows] @ centres.T)).argmin(axis=1)
-                              for rows in chunks])
+        np.multiply(c0, -2.0, out=ca[0])
+        np.multiply(c1, -2.0, out=ca[1])
+        np.add(c0 * c0, c1 * c1, out=ca[2])
+        parts = []
+        for rows in chunks:
+            xr = xa[rows]
+            dist = buffer[: len(xr)]
+            np.matmul(xr, ca, out=dist)
+            parts.append(dist.argmin(axis=1))
+        new = parts[0] if len(parts) == 1 else np.concatenate(parts)
         if labels is not None and np.array_equal(new, labels):
             break
         labels = new
         mass = np.bincount(labels, weights=w, minlength=k)
-        filled = mass > 0
-        sums = np.stack([np.bincount(labels, weights=wx[:, 0], minlength=k),
-                         np.bincount(labels, weights=wx[:, 1], minlength=k)], axis=1)
-        centres[filled] = sums[filled] / mass[filled, None]
+        filled = mass > 0  # an empty cluster keeps its centre
+        np.divide(np.bincount(labels, weights=x0, minlength=k), mass, out=c0, where=filled)
+        np.divide(np.bincount(labels, weights=x1, minlength=k), mass, out=c1, where=filled)
     return labels
+
+
+#: Log-responsibilities (relative to a sample's best component) below this count as zero.
+#: ``exp`` of them is below 1e-304, negligible next to the best component's 1, and numpy's
+#: vectorised ``exp`` falls back to a scalar loop, 10-100 times slower, for any result near
+#: or below the smallest normal float (2.2e-308): in a grid most (sample, component) pairs
+#: are that far apart.
+_LOG_RESP_FLOOR = -700.0
+
+
+class _EStep:
+    """The E-step and the sums of the following M-step, with buffers kept across iterations.
+
+    The quadratic features are held as rows ``FT`` (6, N) and the log-density coefficients as
+    rows (K, 6), so the (K, N) block of log-probabilities is reduced over its first axis
+    (whole rows at a time, fast for the few components of a grid). The responsibilities are
+    never normalised in place: the normalisation goes into the sample weights (an N-vector),
+    which costs N operations instead of K × N.
+    """
+
+    def __init__(self, FT: np.ndarray, w: np.ndarray, n_components: int, chunks):
+        self.FT, self.w, self.chunks = FT, w, chunks
+        width = max(len(range(*rows.indices(FT.shape[1]))) for rows in chunks)
+        # Reused buffers: fresh K × N temporaries every iteration cost page faults.
+        self.log_prob = np.empty((n_components, width))
+        self.keep = np.empty((n_components, width), dtype=bool)
+        self.scaled = np.empty((6, width))
+
+    def __call__(self, coeffs: np.ndarray):
+        """Feature sums (K, 6) weighted by responsibilities and weights, and the weighted
+        log-likelihood, for coefficients (K, 6)."""
+        sums = np.zeros((len(coeffs), 6))
+        log_likelihood = 0.0
+        for rows in self.chunks:
+            ft, wr = self.FT[:, rows], self.w[rows]
+            n = ft.shape[1]
+            lp, keep, scaled = self.log_prob[:, :n], self.keep[:, :n], self.scaled[:, :n]
+            np.matmul(coeffs, ft, out=lp)
+            top = lp.max(axis=0)
+            np.subtract(lp, top, out=lp)
+            np.greater_equal(lp, _LOG_RESP_FLOOR, out=keep)
+            np.maximum(lp, _LOG_RESP_FLOOR, out=lp)
+            np.exp(lp, out=lp)
+            np.multiply(lp, keep, out=lp)  # unnormalised responsibilities
+            norm = lp.sum(axis=0)
+            np.multiply(ft, wr / norm, out=scaled)
+            sums += lp @ scaled.T
+            log_likelihood += np.dot(wr, np.log(norm) + top)
+        return sums, log_likelihood
 
 
 def fit_weighted_gmm(X, sample_weight, means_init, *, reg_covar: float = 1e-6,
@@ -280,6 +376,15 @@ def fit_weighted_gmm(X, sample_weight, means_init, *, reg_covar: float = 1e-6,
                          f"and {n_components} initial means")
     if np.any(w < 0) or not w.max() > 0:
         raise ValueError("sample_weight must be non-negative with a positive sum")
+    resp = None
+    if resp_init is not None:
+        resp = finite_array(resp_init, "resp_init", shape=(len(X), n_components))
+    return _fit_checked(X, w, means_init, reg_covar, tol, max_iter, resp)
+
+
+def _fit_checked(X, w, means_init, reg_covar, tol, max_iter, resp_init=None) -> GMMFit:
+    """:func:`fit_weighted_gmm` on checked arguments (the detector's own samples)."""
+    n_components = len(means_init)
     if w.max() > 2.0**500:
         # EM depends on relative weights only; an exact power-of-two rescale keeps the
         # weighted moments finite (samples_per_unit near the float maximum).
@@ -288,57 +393,46 @@ def fit_weighted_gmm(X, sample_weight, means_init, *, reg_covar: float = 1e-6,
     total = w.sum()
     shift = (w @ X) / total
     Xc = X - shift
-    F = _features(Xc)
-    Fw = F * w[:, None]
+    FT = _features(Xc).T.copy()  # (6, N): rows of features, see _EStep
     chunks = _row_chunks(len(X), n_components)
     if resp_init is None:
         labels = _weighted_kmeans_labels(Xc, w, means_init - shift, chunks=chunks)
-        sums = np.zeros((n_components, 6))
-        for rows in chunks:
-            resp = np.zeros((len(labels[rows]), n_components))
-            resp[np.arange(len(resp)), labels[rows]] = 1.0
-            sums += resp.T @ Fw[rows]
+        # Hard responsibilities: per-component sums of the weighted features.
+        FwT = FT * w
+        sums = np.stack([np.bincount(labels, weights=f, minlength=n_components) for f in FwT],
+                        axis=1)
     else:
-        resp = finite_array(resp_init, "resp_init", shape=(len(X), n_components))
-        sums = resp.T @ Fw
-    nk, _, covs = _moments_from_sums(sums, reg_covar)
-    _check_covariances(covs)
+        sums = resp_init.T @ (FT * w).T
+    nk, _, _, a, b, c = _moment_terms(sums, reg_covar)
+    _check_terms(a, b, c)
     weights = nk / total
     means = means_init - shift
+    m0, m1 = means[:, 0], means[:, 1]
 
+    e_step = _EStep(FT, w, n_components, chunks)
     lower_bound = -np.inf
     converged = False
     n_iter = 0
     for n_iter in range(1, max_iter + 1):  # noqa: B007 - n_iter is reported after the loop
         prev = lower_bound
-        coeffs = _log_density_coefficients(weights, means, covs)
-        sums = np.zeros((n_components, 6))
-        log_likelihood = 0.0
-        for rows in chunks:
-            log_prob = F[rows] @ coeffs
-            top = log_prob.max(axis=1, keepdims=True)
-            resp = np.exp(log_prob - top)
-            norm = resp.sum(axis=1, keepdims=True)
-            resp /= norm
-            log_norm = np.log(norm[:, 0]) + top[:, 0]
-            sums += resp.T @ Fw[rows]
-            log_likelihood += np.dot(w[rows], log_norm)
-        nk, means, covs = _moments_from_sums(sums, reg_covar)
-        _check_covariances(covs)
+        sums, log_likelihood = e_step(_coefficients(weights, m0, m1, a, b, c))
+        nk, m0, m1, a, b, c = _moment_terms(sums, reg_covar)
+        _check_terms(a, b, c)
         weights = nk / nk.sum()
         lower_bound = float(log_likelihood / total)
         if abs(lower_bound - prev) < tol:
             converged = True
             break
-    return GMMFit(weights, means + shift, covs, n_iter, converged, lower_bound)
+    means = np.stack([m0, m1], axis=1) + shift
+    return GMMFit(weights, means, _covariance_matrices(a, b, c), n_iter, converged, lower_bound)
 
 
-def _check_covariances(covs: np.ndarray) -> None:
-    """Refuse a component whose covariance is not positive definite (scikit-learn's
-    "ill-defined empirical covariance"): with ``reg_covar = 0`` a component on a single cell
-    or a line of cells has none, and its density would be NaN."""
-    det = covs[:, 0, 0] * covs[:, 1, 1] - covs[:, 0, 1] ** 2
-    if not (np.all(covs[:, 0, 0] > 0) and np.all(det > 0)):
+def _check_terms(a, b, c) -> None:
+    """Refuse a component whose covariance ``[[a, b], [b, c]]`` is not positive definite
+    (scikit-learn's "ill-defined empirical covariance"): with ``reg_covar = 0`` a component on
+    a single cell or a line of cells has none, and its density would be NaN."""
+    det = a * c - b**2
+    if not (np.all(a > 0) and np.all(det > 0)):
         raise ValueError("the mixture fit failed: some component has an ill-defined (singular) "
                          "covariance; increase reg_covar")
 
@@ -387,36 +481,83 @@ def connected_to_centres(cells: np.ndarray, shape, centres: np.ndarray) -> np.nd
     r0, c0 = rows.min(), cols.min()
     sampled = np.zeros((rows.max() - r0 + 1, cols.max() - c0 + 1), dtype=bool)
     sampled[rows - r0, cols - c0] = True
-    labels, _ = ndimage.label(sampled, structure=np.ones((3, 3), dtype=bool))
-    seeds = []
-    for dr in (-1, 0, 1):
-        for dc in (-1, 0, 1):
-            sr = np.rint(centres[:, 0]).astype(np.int64) + dr - r0
-            sc = np.rint(centres[:, 1]).astype(np.int64) + dc - c0
-            ok = (sr >= 0) & (sr < sampled.shape[0]) & (sc >= 0) & (sc < sampled.shape[1])
-            seeds.append(labels[sr[ok], sc[ok]])
-    keep = np.unique(np.concatenate(seeds))
-    return np.isin(labels[rows - r0, cols - c0], keep[keep > 0])
+    labels, n_labels = ndimage.label(sampled, structure=np.ones((3, 3), dtype=bool))
+    # The cells within one cell of each centre, clipped to the sampled box.
+    offsets = np.array([-1, 0, 1])
+    sr = (np.rint(centres[:, 0]).astype(np.int64) - r0)[:, None, None] + offsets[None, :, None]
+    sc = (np.rint(centres[:, 1]).astype(np.int64) - c0)[:, None, None] + offsets[None, None, :]
+    sr, sc = np.broadcast_arrays(sr, sc)
+    ok = (sr >= 0) & (sr < sampled.shape[0]) & (sc >= 0) & (sc < sampled.shape[1])
+    seeded = np.zeros(n_labels + 1, dtype=bool)
+    seeded[labels[sr[ok], sc[ok]]] = True
+    seeded[0] = False  # background
+    return seeded[labels[rows - r0, cols - c0]]
 
 
 def gaussian_cell_mask(shape, mean, cov, threshold: float) -> np.ndarray:
     """Bool mask of the cells whose centres satisfy Mahalanobis² <= ``threshold`` (cell units)."""
-    height, width = shape
     mask = np.zeros(shape, dtype=bool)
-    half_r = np.sqrt(threshold * cov[0, 0])
-    half_c = np.sqrt(threshold * cov[1, 1])
-    r0 = max(int(np.ceil(mean[0] - half_r)), 0)
-    r1 = min(int(np.floor(mean[0] + half_r)), height - 1)
-    c0 = max(int(np.ceil(mean[1] - half_c)), 0)
-    c1 = min(int(np.floor(mean[1] + half_c)), width - 1)
-    if r0 > r1 or c0 > c1:
-        return mask
-    d0 = np.arange(r0, r1 + 1)[:, None] - mean[0]
-    d1 = np.arange(c0, c1 + 1)[None, :] - mean[1]
-    a, b, c = cov[0, 0], cov[0, 1], cov[1, 1]
-    maha = (c * d0 * d0 - 2.0 * b * d0 * d1 + a * d1 * d1) / (a * c - b * b)
-    mask[r0 : r1 + 1, c0 : c1 + 1] = maha <= threshold
+    box = _gaussian_cell_box(shape, mean, cov, threshold)
+    if box is not None:
+        r0, r1, c0, c1, inside = box
+        mask[r0:r1, c0:c1] = inside
     return mask
+
+
+def _gaussian_cell_box(shape, mean, cov, threshold: float):
+    """:func:`gaussian_cell_mask` on the bounding box of the ellipse only.
+
+    Returns ``(r0, r1, c0, c1, inside)``, the box ``[r0:r1, c0:c1]`` and the mask on it, or
+    None when the ellipse holds no cell centre of the grid.
+    """
+    height, width = shape
+    m0, m1 = float(mean[0]), float(mean[1])
+    a, b, c = float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])
+    half_r = math.sqrt(threshold * a)
+    half_c = math.sqrt(threshold * c)
+    r0 = max(math.ceil(m0 - half_r), 0)
+    r1 = min(math.floor(m0 + half_r), height - 1)
+    c0 = max(math.ceil(m1 - half_c), 0)
+    c1 = min(math.floor(m1 + half_c), width - 1)
+    if r0 > r1 or c0 > c1:
+        return None
+    d0 = np.arange(r0, r1 + 1)[:, None] - m0
+    d1 = np.arange(c0, c1 + 1)[None, :] - m1
+    maha = (c * d0 * d0 - 2.0 * b * d0 * d1 + a * d1 * d1) / (a * c - b * b)
+    return r0, r1 + 1, c0, c1 + 1, maha <= threshold
+
+
+#: Most entries of the stacked ellipse boxes of :func:`_gaussian_cell_boxes` (beyond: one
+#: ellipse at a time).
+_BOX_BLOCK = 1 << 20
+
+
+def _gaussian_cell_boxes(shape, means, covs, threshold: float) -> list:
+    """:func:`_gaussian_cell_box` of K ellipses, computed together on their boxes padded to
+    the largest (the same arithmetic, element by element, so the same masks)."""
+    height, width = shape
+    m0, m1 = means[:, 0], means[:, 1]
+    a, b, c = covs[:, 0, 0], covs[:, 0, 1], covs[:, 1, 1]
+    half_r, half_c = np.sqrt(threshold * a), np.sqrt(threshold * c)
+    if not (np.all(np.isfinite(half_r)) and np.all(np.isfinite(half_c))
+            and np.all(np.isfinite(means))):
+        # Let the scalar version raise for what it cannot handle.
+        return [_gaussian_cell_box(shape, mu, cov, threshold) for mu, cov in zip(means, covs)]
+    r0 = np.maximum(np.ceil(m0 - half_r), 0).astype(np.int64)
+    r1 = np.minimum(np.floor(m0 + half_r), height - 1).astype(np.int64)
+    c0 = np.maximum(np.ceil(m1 - half_c), 0).astype(np.int64)
+    c1 = np.minimum(np.floor(m1 + half_c), width - 1).astype(np.int64)
+    rows, cols = r1 - r0 + 1, c1 - c0 + 1
+    n_rows, n_cols = max(int(rows.max()), 1), max(int(cols.max()), 1)
+    if len(means) * n_rows * n_cols > _BOX_BLOCK:
+        return [_gaussian_cell_box(shape, mu, cov, threshold) for mu, cov in zip(means, covs)]
+    d0 = (r0[:, None] + np.arange(n_rows))[:, :, None] - m0[:, None, None]
+    d1 = (c0[:, None] + np.arange(n_cols))[:, None, :] - m1[:, None, None]
+    a, b, c = a[:, None, None], b[:, None, None], c[:, None, None]
+    inside = (c * d0 * d0 - 2.0 * b * d0 * d1 + a * d1 * d1) / (a * c - b * b) <= threshold
+    return [None if h <= 0 or w <= 0 else (i0, i0 + h, j0, j0 + w, inside[k, :h, :w])
+            for k, (i0, j0, h, w) in enumerate(zip(r0.tolist(), c0.tolist(), rows.tolist(),
+                                                   cols.tolist()))]
 
 
 #: Largest heading standard deviation reported for a box (radians). A round blob says nothing
@@ -604,16 +745,23 @@ def _detect_checked(grid: BEVGrid, t: int, heat, options: dict) -> list[Detectio
         cells, counts = cells[keep], counts[keep]
     if counts.size == 0:
         return []
-    fit = fit_weighted_gmm(cells, counts, peaks, reg_covar=options["reg_covar"],
-                           tol=options["tol"], max_iter=options["max_iter"])
+    # Finite cells, counts >= 1, finite peaks and checked settings: no need to check again.
+    fit = _fit_checked(cells, counts, peaks, options["reg_covar"], options["tol"],
+                       options["max_iter"])
     threshold = mahalanobis_threshold(options["mask_mass"])
     means_m = grid.to_metric(fit.means)
     covs_m = grid.cov_to_metric(fit.covariances)
     expected_size = options["expected_size"]
     detections = []
-    for k in range(len(peaks)):
-        mask = gaussian_cell_mask(grid.shape, fit.means[k], fit.covariances[k], threshold)
-        mass = float(probs[mask].sum(dtype=np.float64))
+    boxes = _gaussian_cell_boxes(grid.shape, fit.means, fit.covariances, threshold)
+    for k, box in enumerate(boxes):
+        mask = np.zeros(grid.shape, dtype=bool)
+        mass = 0.0
+        if box is not None:
+            r0, r1, c0, c1, inside = box
+            mask[r0:r1, c0:c1] = inside
+            # The cells of probs[mask] in the same (row-major) order: the same sum.
+            mass = float(probs[r0:r1, c0:c1][inside].sum(dtype=np.float64))
         extent = None
         if cls.footprint == "box":
             extent = box_from_blob(covs_m[k], mass, grid.resolution, options["box_blur"])
