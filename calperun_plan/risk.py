@@ -43,9 +43,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import shapely
 
 from calperun_plan.plan import Risk
 from calperun_plan.trajectories import Footprint, Trajectory
+from perception.interface import query_many
 from perception.regions import RegionSet
 from perception.validation import index, integer, positive
 
@@ -125,6 +127,7 @@ class CorridorSet:
         self._union = None
         self._steps = None
         self._prefixes: dict[int, object] = {}
+        self._footprints = None
 
     def __len__(self) -> int:
         return len(self.trajectories)
@@ -154,6 +157,15 @@ class CorridorSet:
             per_traj = [t.step_corridors(self.footprint) for t in self.trajectories]
             self._steps = [RegionSet([c[k] for c in per_traj]) for k in range(self.n_steps)]
         return self._steps
+
+    @property
+    def footprints(self) -> np.ndarray:
+        """Object array (M, N) of shapely polygons: the ego footprint of candidate m at pose
+        k = 1..N (what collision labels test against the logged objects), built once."""
+        if self._footprints is None:
+            poses = np.stack([t.poses for t in self.trajectories])  # (M, N+1, 3)
+            self._footprints = shapely.polygons(self.footprint.corners(poses[:, 1:]))
+        return self._footprints
 
     def prefixes(self, i: int) -> RegionSet | None:
         """RegionSet of candidate ``i``'s nested prefix corridors for k = 1..N-1 (the one for
@@ -240,22 +252,82 @@ def candidate_risks(perception, corridors: CorridorSet, bound: str = "union") ->
     if not isinstance(corridors, CorridorSet):
         raise TypeError(f"corridors must be a CorridorSet, got {type(corridors).__name__}")
     check_timing(perception, corridors.n_steps, corridors.dt, bound)
-    if bound == "union":
-        q = perception.query(corridors.union, 0)
-        detected = _check_probabilities("detected risk", q.detected)
-        undetected = _check_probabilities("undetected risk", q.undetected)
-        total = 1.0 - (1.0 - undetected) * (1.0 - detected)
-        return RiskTable(total, detected, undetected, bound)
-    det = np.empty((len(corridors), corridors.n_steps))
-    und = np.empty_like(det)
-    for k, regions in enumerate(corridors.steps, start=1):
-        q = perception.query(regions, k)
-        det[:, k - 1] = _check_probabilities("detected risk", q.detected)
-        und[:, k - 1] = _check_probabilities("undetected risk", q.undetected)
-    per_step = 1.0 - (1.0 - und) * (1.0 - det)
-    # Boole: a sum of probabilities bounds the union; above 1 it says nothing more than 1.
-    return RiskTable(np.minimum(per_step.sum(axis=1), 1.0), np.minimum(det.sum(axis=1), 1.0),
-                     np.minimum(und.sum(axis=1), 1.0), bound, per_step)
+    return _tables([perception], corridors, (bound,))[0][bound]
+
+
+def risk_tables(perceptions, corridors: CorridorSet, bounds=BOUNDS) -> list[dict]:
+    """:func:`candidate_risks` of several perceptions under several bounds, in one pass.
+
+    Every ROQ behind the tables (the union corridors at t = 0, each step's corridors at its
+    timestep, for every perception) goes to :func:`perception.interface.query_many` at once,
+    so the Gaussian masses of all of them are integrated in one batched kernel call. The
+    tables hold the same numbers as :func:`candidate_risks` of each (perception, bound).
+
+    Parameters
+    ----------
+    perceptions : sequence of Perception
+        E.g. one frame's perception under each method.
+    corridors : CorridorSet
+    bounds : sequence of {"union", "boole"}, default=("union", "boole")
+
+    Returns
+    -------
+    list of dict of str to RiskTable
+        One dict per perception, bound name -> its RiskTable.
+
+    Raises
+    ------
+    TypeError, ValueError
+        As :func:`candidate_risks`, for any of the perceptions or bounds.
+    """
+    if isinstance(bounds, str):
+        bounds = (bounds,)
+    bounds = tuple(check_bound(b) for b in bounds)
+    perceptions = list(perceptions)
+    for p in perceptions:
+        check_perception(p)
+    if not isinstance(corridors, CorridorSet):
+        raise TypeError(f"corridors must be a CorridorSet, got {type(corridors).__name__}")
+    for p in perceptions:
+        for b in bounds:
+            check_timing(p, corridors.n_steps, corridors.dt, b)
+    return _tables(perceptions, corridors, bounds)
+
+
+def _tables(perceptions, corridors: CorridorSet, bounds) -> list[dict]:
+    """The risk tables of checked arguments (see :func:`risk_tables`)."""
+    requests = []
+    for p in perceptions:
+        for b in bounds:
+            if b == "union":
+                requests.append((p, corridors.union, 0))
+            else:
+                requests.extend((p, regions, k) for k, regions in enumerate(corridors.steps, 1))
+    answers = iter(query_many(requests))
+    out = []
+    for _ in perceptions:
+        tables = {}
+        for b in bounds:
+            if b == "union":
+                q = next(answers)
+                detected = _check_probabilities("detected risk", q.detected)
+                undetected = _check_probabilities("undetected risk", q.undetected)
+                total = 1.0 - (1.0 - undetected) * (1.0 - detected)
+                tables[b] = RiskTable(total, detected, undetected, b)
+                continue
+            det = np.empty((len(corridors), corridors.n_steps))
+            und = np.empty_like(det)
+            for k in range(corridors.n_steps):
+                q = next(answers)
+                det[:, k] = _check_probabilities("detected risk", q.detected)
+                und[:, k] = _check_probabilities("undetected risk", q.undetected)
+            per_step = 1.0 - (1.0 - und) * (1.0 - det)
+            # Boole: a sum of probabilities bounds the union; above 1 it says nothing more.
+            tables[b] = RiskTable(np.minimum(per_step.sum(axis=1), 1.0),
+                                  np.minimum(det.sum(axis=1), 1.0),
+                                  np.minimum(und.sum(axis=1), 1.0), b, per_step)
+        out.append(tables)
+    return out
 
 
 def check_table(table, corridors: CorridorSet, bound: str) -> RiskTable:

@@ -111,6 +111,46 @@ def select_index(risks, costs, risk_budget, fallback: int) -> tuple[int, str]:
     return int(feasible[order[0]]), "ok"
 
 
+def select_indices(risks, costs, budgets, fallback: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`select_index` for several budgets at once: the same choices, one sort.
+
+    The rule orders candidates by (cost, risk, index), a total order; for each budget the
+    choice is the first candidate in that order whose risk meets the budget, which is what
+    :func:`select_index` picks among the feasible ones.
+
+    Parameters
+    ----------
+    risks : array_like (M,)
+        Claimed risk of each candidate, in [0, 1].
+    costs : array_like (M,)
+        Objective cost of each candidate (lower is better).
+    budgets : array_like (B,)
+        Each in (0, 1).
+    fallback : int
+        Index of the braking trajectory.
+
+    Returns
+    -------
+    indices : ndarray of int (B,)
+    fell_back : ndarray of bool (B,)
+        True where no candidate met the budget (status "fallback").
+    """
+    budgets = np.array([budget_value(b, "budgets") for b in np.ravel(budgets)], dtype=float)
+    risks = np.asarray(risks, dtype=float)
+    costs = np.asarray(costs, dtype=float)
+    if risks.ndim != 1 or risks.size == 0 or costs.shape != risks.shape:
+        raise ValueError(f"risks and costs must be non-empty 1-D arrays of one shape, got "
+                         f"{risks.shape} and {costs.shape}")
+    if not np.all(np.isfinite(risks) & (risks >= 0) & (risks <= 1)):
+        raise ValueError(f"risks must be probabilities in [0, 1], got {risks}")
+    fallback = index(fallback, "fallback", risks.size)
+    order = np.lexsort((np.arange(risks.size), risks, costs))
+    meets = risks[order][None, :] <= budgets[:, None]  # (B, M) in the rule's order
+    fell_back = ~meets.any(axis=1)
+    chosen = order[np.argmax(meets, axis=1)]
+    return np.where(fell_back, fallback, chosen), fell_back
+
+
 def select_trajectory(perception, candidates, risk_budget, objective="progress", *,
                       footprint: Footprint | None = None, bound: str = "union",
                       table: RiskTable | None = None, guarantee=None) -> Plan:

@@ -29,8 +29,8 @@ import shapely
 import calperun_plan.logs as logs
 from calperun_plan.chance import check_budget
 from calperun_plan.plan import get_planner
-from calperun_plan.risk import BOUNDS, CorridorSet, candidate_risks, check_bound
-from calperun_plan.select import objective_costs, paper_candidates, select_index
+from calperun_plan.risk import BOUNDS, CorridorSet, check_bound, risk_tables
+from calperun_plan.select import objective_costs, paper_candidates, select_indices
 from calperun_plan.sweep import (  # noqa: F401  (public names of this module)
     ORACLE,
     VERDICTS,
@@ -187,11 +187,12 @@ def collision_labels(trajectories, gt_objects, gt_radii, footprint=None, *,
         radii, lengths or widths <= 0 (the message names it).
     """
 
-    if isinstance(trajectories, CorridorSet):
-        footprint = trajectories.footprint if footprint is None else footprint
-        trajectories = trajectories.trajectories
-    footprint = Footprint() if footprint is None else footprint
-    cs = CorridorSet(trajectories, footprint)  # validates the candidates
+    if isinstance(trajectories, CorridorSet) and footprint in (None, trajectories.footprint):
+        cs = trajectories  # its footprint polygons are built once and kept
+    else:
+        if isinstance(trajectories, CorridorSet):
+            trajectories = trajectories.trajectories
+        cs = CorridorSet(trajectories, Footprint() if footprint is None else footprint)
     n = cs.n_steps
     if len(gt_objects) < n + 1 or len(gt_radii) != len(gt_objects):
         raise ValueError(f"gt_objects and gt_radii must hold one entry per timestep 0..{n} "
@@ -199,27 +200,41 @@ def collision_labels(trajectories, gt_objects, gt_radii, footprint=None, *,
     if gt_boxes is not None and len(gt_boxes) != len(gt_objects):
         raise ValueError(f"gt_boxes must hold one entry per timestep like gt_objects "
                          f"({len(gt_objects)}), got {len(gt_boxes)}")
-    poses = np.stack([t.poses for t in cs.trajectories])  # (M, N+1, 3)
-    boxes = shapely.polygons(footprint.corners(poses[:, 1:]))  # (M, N)
-    out = np.zeros(boxes.shape, dtype=bool)
+    boxes = cs.footprints  # (M, N) polygons of the ego footprint at poses 1..N
+    m = boxes.shape[0]
+    # Every step's objects checked, then every (footprint, object of its step) pair tested
+    # in one vectorised call: the same pairwise tests as step by step.
+    centres, radii, rows, step = [], [], [], []
     for k in range(1, n + 1):
-        centres = np.asarray(gt_objects[k], dtype=float).reshape(-1, 2)
-        if len(centres) and not np.all(np.isfinite(centres)):
+        c = np.asarray(gt_objects[k], dtype=float).reshape(-1, 2)
+        if len(c) and not np.all(np.isfinite(c)):
             raise ValueError(f"gt_objects[{k}] must be finite")
         if gt_boxes is not None:
-            rows = _box_rows(gt_boxes[k], len(centres), k)
-            if len(centres):
-                out[:, k - 1] = _boxes_meet(boxes[:, k - 1], centres, rows)
-            continue
-        radii = np.asarray(gt_radii[k], dtype=float).reshape(-1)
-        if len(radii) != len(centres):
-            raise ValueError(f"gt_radii[{k}] must have one radius per object of gt_objects[{k}]")
-        if len(centres) == 0:
-            continue
-        if not np.all(radii > 0):
-            raise ValueError(f"gt_objects[{k}] / gt_radii[{k}] must be finite, radii > 0")
-        d = shapely.distance(boxes[:, k - 1, None], shapely.points(centres)[None, :])
-        out[:, k - 1] = np.any(d <= radii[None, :], axis=1)
+            rows.append(_box_rows(gt_boxes[k], len(c), k))
+        else:
+            r = np.asarray(gt_radii[k], dtype=float).reshape(-1)
+            if len(r) != len(c):
+                raise ValueError(f"gt_radii[{k}] must have one radius per object of "
+                                 f"gt_objects[{k}]")
+            if len(c) and not np.all(r > 0):
+                raise ValueError(f"gt_objects[{k}] / gt_radii[{k}] must be finite, radii > 0")
+            radii.append(r)
+        centres.append(c)
+        step.append(np.full(len(c), k - 1))
+    centres, step = np.concatenate(centres), np.concatenate(step)
+    out = np.zeros(boxes.shape, dtype=bool)
+    if len(centres) == 0:
+        return out
+    # Pairs (candidate i, object j) with the footprint of candidate i at object j's step.
+    i, j = np.repeat(np.arange(m), len(centres)), np.tile(np.arange(len(centres)), m)
+    footprints = boxes[i, step[j]]
+    if gt_boxes is not None:
+        r = np.concatenate(rows)
+        hit = boxes_meet(footprints, centres[j], r[j, 1], r[j, 2], r[j, 0])
+    else:
+        d = shapely.distance(footprints, shapely.points(centres)[j])
+        hit = d <= np.concatenate(radii)[j]
+    np.logical_or.at(out, (i[hit], step[j[hit]]), True)
     return out
 
 
@@ -234,17 +249,6 @@ def _box_rows(rows, n_objects: int, k: int) -> np.ndarray:
     if not np.all(np.isfinite(rows)) or np.any(rows[:, 1:] <= 0):
         raise ValueError(f"gt_boxes[{k}] must be finite with lengths and widths > 0")
     return rows
-
-
-def _boxes_meet(footprints, centres, rows) -> np.ndarray:
-    """Whether each ego footprint polygon (M,) meets any of the oriented boxes (centres (n, 2),
-    rows (n, 3) heading, length, width): exact (:func:`perception.boxes.boxes_meet` on every
-    pair)."""
-
-    m, n = len(footprints), len(centres)
-    i, j = np.repeat(np.arange(m), n), np.tile(np.arange(n), m)
-    hit = boxes_meet(footprints[i], centres[j], rows[j, 1], rows[j, 2], rows[j, 0])
-    return hit.reshape(m, n).any(axis=1)
 
 
 def frame_collision_labels(trajectories, frame, footprint=None) -> np.ndarray:
@@ -541,15 +545,15 @@ def _frame_outcomes(job: _LogJob, frame, i: int) -> dict:
 
     def record_rule(name, risk):
         collided, fallback, claimed, prog = new_plans(name)
-        for b, budget in enumerate(budgets):
-            j, status = select_index(risk, progress_costs, budget, cs.braking_index)
-            collided[b], fallback[b] = labels[j], status == "fallback"
-            claimed[b], prog[b] = risk[j], progress_m[j]
+        # select_index for every budget at once (the same choices).
+        j, fallback[:] = select_indices(risk, progress_costs, budgets, cs.braking_index)
+        collided[:], claimed[:], prog[:] = labels[j], risk[j], progress_m[j]
 
     perceptions = _perceive_all(frame, job.methods, job.calibrator)
-    for method in job.methods:
+    # Both bounds' tables of every method from one batched pass over the corridors.
+    all_tables = risk_tables([perceptions[m] for m in job.methods], cs, BOUNDS)
+    for method, tables in zip(job.methods, all_tables):
         perc = perceptions[method]
-        tables = {b_name: candidate_risks(perc, cs, b_name) for b_name in BOUNDS}
         for b_name, table in tables.items():
             predictions[f"{method} ROQ {b_name}"] = table.total
         if job.cost_maps and method in ("uncal", "pw-cal"):

@@ -33,6 +33,7 @@ from perception.occupancy import (
     combine_occupancy,
     footprint_groups,
     grouped_overlap,
+    grouped_overlaps,
     undetected_mass,
 )
 from perception.prepared import PreparedRegion
@@ -430,6 +431,45 @@ class Perception:
     def __repr__(self) -> str:
         counts = [len(d) for d in self._detections]
         return f"Perception(T={self.n_timesteps}, objects per timestep={counts}, dt={self.dt})"
+
+
+def query_many(requests) -> list[OccupancyQuery]:
+    """The :meth:`Perception.query` of each (perception, region, t), batched.
+
+    The Gaussian masses of every request (every timestep and every Perception among them)
+    are integrated in one kernel pass (:func:`perception.occupancy.grouped_overlaps`), which
+    for a frame's dozen small queries costs much less than as many calls; each result holds
+    the same numbers :meth:`Perception.query` gives. A perception whose class answers
+    ``query`` in its own way (such as a region-calibrated one) is asked through it.
+
+    Parameters
+    ----------
+    requests : sequence of (Perception, region, int)
+        ``region`` as :meth:`Perception.query` takes it (a RegionSet, a geometry or a sequence
+        of them).
+
+    Returns
+    -------
+    list of OccupancyQuery
+        In the order of ``requests``.
+    """
+    out: list = [None] * len(requests)
+    pending = []
+    for i, (per, region, t) in enumerate(requests):
+        if not isinstance(per, Perception) or type(per).query is not Perception.query:
+            out[i] = per.query(region, t)
+            continue
+        regions, _ = as_region_set(region)
+        t = per.check_t(t)
+        presence, groups = per._groups(t)
+        pending.append((i, per, regions, t, presence, groups))
+    overlaps = iter(grouped_overlaps([(groups, len(presence), regions)
+                                      for _, _, regions, _, presence, groups in pending
+                                      if groups]))
+    for i, per, regions, t, presence, groups in pending:
+        overlap = next(overlaps) if groups else np.zeros((0, len(regions)))
+        out[i] = OccupancyQuery(per._undetected_many(regions, t), presence, overlap)
+    return out
 
 
 class _MergedUndetected:

@@ -25,7 +25,14 @@ from perception.detection import Detection
 from perception.gaussian import GaussianBatch
 from perception.grid import BEVGrid
 from perception.prepared import PreparedRegion
-from perception.regions import RegionSet, batch_mass, cell_sums, is_vertex_array, prepare_region
+from perception.regions import (
+    RegionSet,
+    batch_mass,
+    batch_masses,
+    cell_sums,
+    is_vertex_array,
+    prepare_region,
+)
 from perception.validation import positive, probability
 
 
@@ -94,40 +101,78 @@ def footprint_groups(detections: Sequence[Detection], footprint_radius: float):
     return out
 
 
-def _mass(batch, regions, radius: float | None) -> np.ndarray:
-    """Masses (K, M) over the regions dilated by ``radius`` (a BoxGroup's overlaps for None).
+def _far_from_all(batch, regions, radius: float) -> bool:
+    """Whether ``regions`` is a single region that no Gaussian's 6.5-sigma box comes near.
 
-    A single region that no Gaussian's 6.5-sigma box comes near is not dilated at all: its
-    masses are exactly the zeros the kernel would return (no near edge, mean outside), and new
-    geometry far from every object skips the costly dilation.
+    Its masses are then exactly the zeros the kernel would return (no near edge, mean
+    outside), and new geometry far from every object skips the costly dilation.
     """
-    if radius is None:
-        return batch.overlap(regions)
     single = regions if isinstance(regions, PreparedRegion) else (
         regions.prepared[0] if len(regions) == 1 else None)
-    if single is not None:
-        # The dilation lies within the bounds grown by radius / cos(pi/32) < 1.005 radius.
-        x0, y0, x1, y1 = single.bounds
-        grow = 1.01 * radius
-        near = ((batch.lox <= x1 + grow) & (batch.hix >= x0 - grow)
-                & (batch.loy <= y1 + grow) & (batch.hiy >= y0 - grow))
-        if not near.any():
-            return np.zeros((len(batch), 1))
+    if single is None:
+        return False
+    # The dilation lies within the bounds grown by radius / cos(pi/32) < 1.005 radius.
+    x0, y0, x1, y1 = single.bounds
+    grow = 1.01 * radius
+    near = ((batch.lox <= x1 + grow) & (batch.hix >= x0 - grow)
+            & (batch.loy <= y1 + grow) & (batch.hiy >= y0 - grow))
+    return not near.any()
+
+
+def _mass(batch, regions, radius: float | None) -> np.ndarray:
+    """Masses (K, M) over the regions dilated by ``radius`` (a BoxGroup's overlaps for None)."""
+    if radius is None:
+        return batch.overlap(regions)
+    if _far_from_all(batch, regions, radius):
+        return np.zeros((len(batch), 1))
     return batch_mass(batch, regions.dilated(radius))
+
+
+def _is_plain(groups, n_detections: int) -> bool:
+    """One disc group holding every detection with weight 1 (the usual case)."""
+    return (len(groups) == 1 and np.array_equal(groups[0][1], np.arange(n_detections))
+            and np.all(groups[0][2] == 1.0))
 
 
 def grouped_overlap(groups, n_detections: int, regions) -> np.ndarray:
     """p_overlap (K, M) from :func:`footprint_groups` over a RegionSet or a PreparedRegion."""
-    n_reg = 1 if isinstance(regions, PreparedRegion) else len(regions)
-    if len(groups) == 1 and np.array_equal(groups[0][1], np.arange(n_detections)) \
-            and np.all(groups[0][2] == 1.0):
+    if _is_plain(groups, n_detections):
         radius, _, _, batch = groups[0]
-        return _mass(batch, regions, radius)  # the usual case: one disc each
-    out = np.zeros((n_detections, n_reg))
-    for radius, idx, weight, batch in groups:
-        mass = _mass(batch, regions, radius)
-        np.add.at(out, idx, weight[:, None] * mass)
-    return np.clip(out, 0.0, 1.0)
+        return _mass(batch, regions, radius)
+    return grouped_overlaps([(groups, n_detections, regions)])[0]
+
+
+def grouped_overlaps(requests) -> list[np.ndarray]:
+    """:func:`grouped_overlap` of each (groups, n_detections, regions), the Gaussian masses of
+    all of them in one batched kernel call (:func:`perception.regions.batch_masses`): the same
+    numbers, one pass of array operations for a frame's many small queries."""
+    masses: list[list] = []
+    units, where = [], []
+    for r, (groups, _, regions) in enumerate(requests):
+        row = []
+        for g, (radius, _, _, batch) in enumerate(groups):
+            if radius is None:
+                row.append(batch.overlap(regions))
+            elif _far_from_all(batch, regions, radius):
+                row.append(np.zeros((len(batch), 1)))
+            else:
+                row.append(None)
+                units.append((batch, regions.dilated(radius)))
+                where.append((r, g))
+        masses.append(row)
+    for (r, g), mass in zip(where, batch_masses(units)):
+        masses[r][g] = mass
+    out = []
+    for (groups, n_det, regions), row in zip(requests, masses):
+        if _is_plain(groups, n_det):
+            out.append(row[0])
+            continue
+        n_reg = 1 if isinstance(regions, PreparedRegion) else len(regions)
+        total = np.zeros((n_det, n_reg))
+        for (_, idx, weight, _), mass in zip(groups, row):
+            np.add.at(total, idx, weight[:, None] * mass)
+        out.append(np.clip(total, 0.0, 1.0))
+    return out
 
 
 def overlap_matrix(detections: Sequence[Detection], regions: RegionSet,

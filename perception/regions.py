@@ -484,35 +484,75 @@ def batch_mass(batch: GaussianBatch, regions) -> np.ndarray:
 
     ``regions`` may also be a single :class:`~perception.prepared.PreparedRegion` (M = 1).
     """
-    if isinstance(regions, PreparedRegion):
-        n_reg, edges, boxes, edge_region = 1, regions.edges, regions.edge_boxes, None
-        winding = shapely.contains_xy(regions.geometry, batch.mux, batch.muy)[:, None]
-    else:
-        n_reg, edges, boxes = len(regions), regions.flat_edges, regions.edge_boxes
-        edge_region = regions.flat_region if n_reg > 1 else None
-        winding = shapely.contains_xy(regions._geometry_array[:, None], batch.mux, batch.muy).T
-    n_obj = len(batch.mux)
-    if n_obj == 0:
-        return np.zeros((0, n_reg))
-    # Edges whose bounding box meets each object's 6.5-sigma ellipse box.
-    near = ((boxes[:, 0] <= batch.hix[:, None]) & (boxes[:, 1] >= batch.lox[:, None])
-            & (boxes[:, 2] <= batch.hiy[:, None]) & (boxes[:, 3] >= batch.loy[:, None]))
-    k, j = np.nonzero(near)
-    if k.size == 0:
-        return winding.astype(float)
-    e = edges[j]
-    mux, muy, i00, i11, r10 = batch.params[k].T
+    return batch_masses([(batch, regions)])[0]
+
+
+def batch_masses(pairs) -> list[np.ndarray]:
+    """:func:`batch_mass` of each (GaussianBatch, regions) pair, with one Owen's T pass.
+
+    The near edges of every pair are found pair by pair, then the whitening and Owen's T terms
+    of all of them are evaluated in one set of array operations (the per-call overhead of a
+    dozen small queries, such as a frame's risk tables over several timesteps and perception
+    methods, is paid once). Every term is computed element by element and summed per
+    (object, region) in the same order as one pair alone, so the masses are the same numbers
+    :func:`batch_mass` gives for each pair.
+
+    Parameters
+    ----------
+    pairs : sequence of (GaussianBatch, RegionSet or PreparedRegion)
+
+    Returns
+    -------
+    list of ndarray
+        The (K, M) masses of each pair, in order.
+    """
+    out: list = [None] * len(pairs)
+    pending = []  # (pair, winding, k, edge region per near pair or None, n_reg)
+    edge_parts, param_parts = [], []
+    for p, (batch, regions) in enumerate(pairs):
+        if isinstance(regions, PreparedRegion):
+            n_reg, edges, boxes, edge_region = 1, regions.edges, regions.edge_boxes, None
+            winding = shapely.contains_xy(regions.geometry, batch.mux, batch.muy)[:, None]
+        else:
+            n_reg, edges, boxes = len(regions), regions.flat_edges, regions.edge_boxes
+            edge_region = regions.flat_region if n_reg > 1 else None
+            winding = shapely.contains_xy(regions._geometry_array[:, None], batch.mux,
+                                          batch.muy).T
+        if len(batch.mux) == 0:
+            out[p] = np.zeros((0, n_reg))
+            continue
+        # Edges whose bounding box meets each object's 6.5-sigma ellipse box.
+        near = ((boxes[:, 0] <= batch.hix[:, None]) & (boxes[:, 1] >= batch.lox[:, None])
+                & (boxes[:, 2] <= batch.hiy[:, None]) & (boxes[:, 3] >= batch.loy[:, None]))
+        k, j = np.nonzero(near)
+        if k.size == 0:
+            out[p] = winding.astype(float)
+            continue
+        pending.append((p, winding, k, None if edge_region is None else edge_region[j], n_reg))
+        edge_parts.append(edges[j])
+        param_parts.append(batch.params[k])
+    if not pending:
+        return out
+    e = edge_parts[0] if len(edge_parts) == 1 else np.concatenate(edge_parts)
+    params = param_parts[0] if len(param_parts) == 1 else np.concatenate(param_parts)
+    mux, muy, i00, i11, r10 = params.T
     a0 = (e[:, 0] - mux) * i00
     a1 = (e[:, 1] - muy) * i11 - a0 * r10
     b0 = (e[:, 2] - mux) * i00
     b1 = (e[:, 3] - muy) * i11 - b0 * r10
     t_terms = _owens_t_edge_terms(a0, a1, b0, b1)
-    if edge_region is None:
-        t_sum = np.bincount(k, weights=t_terms, minlength=n_obj)[:, None]
-    else:
-        t_sum = np.bincount(k * n_reg + edge_region[j], weights=t_terms,
-                            minlength=n_obj * n_reg).reshape(n_obj, n_reg)
-    return np.clip(winding - t_sum, 0.0, 1.0)
+    start = 0
+    for p, winding, k, region_of, n_reg in pending:
+        terms = t_terms[start:start + k.size]
+        start += k.size
+        n_obj = winding.shape[0]
+        if region_of is None:
+            t_sum = np.bincount(k, weights=terms, minlength=n_obj)[:, None]
+        else:
+            t_sum = np.bincount(k * n_reg + region_of, weights=terms,
+                                minlength=n_obj * n_reg).reshape(n_obj, n_reg)
+        out[p] = np.clip(winding - t_sum, 0.0, 1.0)
+    return out
 
 
 def _owens_t_edge_terms(a0, a1, b0, b1) -> np.ndarray:
