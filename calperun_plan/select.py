@@ -135,7 +135,9 @@ def select_indices(risks, costs, budgets, fallback: int) -> tuple[np.ndarray, np
     fell_back : ndarray of bool (B,)
         True where no candidate met the budget (status "fallback").
     """
-    budgets = np.array([budget_value(b, "budgets") for b in np.ravel(budgets)], dtype=float)
+    budgets = np.array([real_number(b, "budgets") for b in np.ravel(budgets)], dtype=float)
+    if not np.all((budgets > 0) & (budgets < 1)):
+        raise ValueError(f"budgets must lie in (0, 1), got {budgets}")
     risks = np.asarray(risks, dtype=float)
     costs = np.asarray(costs, dtype=float)
     if risks.ndim != 1 or risks.size == 0 or costs.shape != risks.shape:

@@ -1,0 +1,108 @@
+"""Batched queries (perception.interface.query_many, regions.batch_masses) against the
+one-at-a-time path they replace, and the batched Gaussian mass against Monte Carlo."""
+
+import numpy as np
+import pytest
+from shapely import contains_xy
+from shapely.geometry import Polygon, box
+
+from perception import BEVGrid, Detection, Extent, Perception, RegionSet, perceive
+from perception.boxes import BoxExtent
+from perception.gaussian import GaussianBatch
+from perception.interface import query_many
+from perception.regions import batch_mass, batch_masses
+from perception.scenes.render import render_gaussian_blobs
+
+CORRIDORS = [box(0.0, -1.0, 20.0, 1.0), box(2.0, 0.0, 12.0, 6.0),
+             Polygon([(4, -3), (12, -3), (12, 3), (10, 3), (10, -1), (6, -1), (6, 3), (4, 3)])]
+
+
+def _gaussians(rng, k):
+    means = rng.uniform([-2, -5], [22, 5], (k, 2))
+    a = rng.uniform(0.2, 1.5, (k, 2, 2))
+    covs = a @ a.transpose(0, 2, 1) + 0.05 * np.eye(2)
+    return means, covs
+
+
+def test_batch_masses_equal_each_pair_alone_bit_for_bit():
+    rng = np.random.default_rng(3)
+    regions = RegionSet(CORRIDORS)
+    pairs = []
+    for k in (0, 1, 4, 9):
+        means, covs = _gaussians(rng, k)
+        batch = GaussianBatch(means, covs)
+        pairs += [(batch, regions), (batch, regions.prepared[2]),
+                  (batch, RegionSet([CORRIDORS[1]]))]
+    far = GaussianBatch(np.array([[200.0, 200.0]]), np.eye(2)[None] * 0.1)
+    pairs.append((far, regions))  # no near edge at all
+    together = batch_masses(pairs)
+    for (batch, regs), mass in zip(pairs, together):
+        np.testing.assert_array_equal(mass, batch_mass(batch, regs))
+    assert together[-1].shape == (1, 3) and not together[-1].any()
+
+
+def test_batch_masses_match_monte_carlo():
+    rng = np.random.default_rng(4)
+    means, covs = _gaussians(rng, 3)
+    regions = RegionSet(CORRIDORS)
+    mass = batch_masses([(GaussianBatch(means, covs), regions),
+                         (GaussianBatch(means[:1], covs[:1]), regions.prepared[0])])
+    n = 200_000
+    for k in range(3):
+        x = rng.multivariate_normal(means[k], covs[k], n)
+        for m, poly in enumerate(CORRIDORS):
+            mc = contains_xy(poly, x[:, 0], x[:, 1]).mean()
+            # 5 binomial standard errors (at most 0.0011 for n = 2e5).
+            assert abs(mass[0][k, m] - mc) <= 5 * np.sqrt(0.25 / n) + 1e-9
+    assert mass[1][0, 0] == mass[0][0, 0]
+
+
+def _mixed_perception():
+    """Detections of every footprint kind: plain discs, radius mixtures and boxes."""
+    c = [[0.3, 0.05], [0.05, 0.2]]
+    per_t = [
+        [Detection([5.0, 0.5], c, 0.9, t=0), Detection([9.0, -1.0], c, 0.6, t=0,
+                                                        extent=Extent((0.2, 0.6), (0.5, 0.5))),
+         Detection([14.0, 2.0], c, 0.7, t=0, extent=BoxExtent(4.5, 1.9, 0.3, 0.1))],
+        [Detection([6.0, 0.0], c, 0.8, t=1)],
+        [],
+    ]
+    return Perception(per_t, lambda region, t: 0.01 * (t + 1), dt=0.5)
+
+
+def _grid_perception(seed):
+    rng = np.random.default_rng(seed)
+    means = np.column_stack([rng.uniform(2, 25, 6), rng.uniform(-6, 6, 6)])
+    covs = np.array([np.diag(rng.uniform(0.2, 0.6, 2)) for _ in range(6)])
+    probs = np.stack([render_gaussian_blobs(means + 0.4 * t, covs, np.full(6, 2.0))
+                      for t in range(3)]) + 1e-4
+    return perceive(BEVGrid(np.clip(probs, 0, 1)))
+
+
+def test_query_many_equals_each_query():
+    regions = RegionSet(CORRIDORS)
+    pers = [_mixed_perception(), _grid_perception(0), _grid_perception(1)]
+    requests = [(p, r, t) for p in pers for t in range(3)
+                for r in (regions, CORRIDORS[0], list(CORRIDORS[1:]))]
+    got = query_many(requests)
+    for (p, r, t), q in zip(requests, got):
+        ref = p.query(r, t)
+        for name in ("undetected", "presence", "overlap", "occupancy"):
+            np.testing.assert_array_equal(getattr(q, name), getattr(ref, name), err_msg=name)
+
+
+def test_query_many_asks_other_perceptions_through_their_query():
+    class Stub:
+        dt, n_timesteps = 0.5, 1
+
+        def query(self, region, t):
+            return ("asked", t)
+
+    out = query_many([(Stub(), CORRIDORS[0], 0), (_mixed_perception(), CORRIDORS[0], 0)])
+    assert out[0] == ("asked", 0)
+    assert out[1].occupancy.shape == (1,)
+
+
+def test_query_many_names_a_bad_timestep():
+    with pytest.raises(ValueError, match=r"^t must be in \[0, 2\]"):
+        query_many([(_mixed_perception(), CORRIDORS[0], 5)])
