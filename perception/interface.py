@@ -37,7 +37,7 @@ from perception.occupancy import (
     undetected_mass,
 )
 from perception.prepared import PreparedRegion
-from perception.regions import RegionSet, cell_sums, prefix_sums, prepared_cell_sum
+from perception.regions import RegionSet, cell_sums, prepared_cell_sum
 from perception.validation import index, positive
 
 
@@ -69,25 +69,40 @@ class GridUndetected:
                 f"({grid.n_timesteps}), got {len(self.detections_per_timestep)}")
         self.expected_size = positive(expected_size, "expected_size")
         self.transform = transform
-        self._prefix: dict[int, np.ndarray] = _shared_prefix(self)
+        self._prefix: dict[int, _RowPrefix] = _shared_prefix(self)
 
     def _masks(self) -> list[list[int]]:
         return [[id(d.mask) for d in dets] for dets in self.detections_per_timestep]
 
-    def _prefix_sums(self, t) -> np.ndarray:
+    def share_prefix(self, other: GridUndetected) -> bool:
+        """Use the prefix sums of ``other`` when it has the same undetected mass: the same grid
+        object and the same detection mask objects per timestep (a calibrated copy of a
+        perception, which changes presences and p_uo maps but not the masks). Returns whether
+        it does."""
+        if (isinstance(other, GridUndetected) and other.grid is self.grid
+                and other._masks() == self._masks()):
+            self._prefix = other._prefix
+            return True
+        return False
+
+    def _prefix_sums(self, t, span: tuple[int, int]) -> np.ndarray:
+        """Row-wise prefix sums of timestep ``t``'s undetected mass, filled for rows
+        ``span = (first, end)`` at least (other rows may still be zeros)."""
         t = self.grid.check_t(t)
         found = self._prefix.get(t)
         if found is None:
-            free = undetected_mass(self.grid, self.detections_per_timestep[t], t)
-            found = self._prefix[t] = prefix_sums(free)
-        return found
+            found = self._prefix.setdefault(
+                t, _RowPrefix(self.grid, self.detections_per_timestep[t], t))
+        return found.rows(*span)
 
     def raw(self, regions: RegionSet, t: int = 0) -> np.ndarray:
         """Unclipped p_uo of each region at timestep ``t``."""
-        prefix = self._prefix_sums(t)
         if len(regions) == 1:  # one prepared region: its cached crossings, no concatenation
-            return np.array([prepared_cell_sum(self.grid, prefix, regions.prepared[0])
+            region = regions.prepared[0]
+            prefix = self._prefix_sums(t, region.crossings(self.grid)[4])
+            return np.array([prepared_cell_sum(self.grid, prefix, region)
                              / self.expected_size])
+        prefix = self._prefix_sums(t, regions.row_span(self.grid))
         return cell_sums(self.grid, None, regions, prefix=prefix) / self.expected_size
 
     def many(self, regions: RegionSet, t: int = 0) -> np.ndarray:
@@ -100,6 +115,39 @@ class GridUndetected:
     def __call__(self, region, t: int = 0) -> float:
         regions, _ = as_region_set(region)
         return float(self.many(regions, t)[0])
+
+
+class _RowPrefix:
+    """Row-wise prefix sums of one timestep's undetected mass (:func:`undetected_mass`),
+    computed row band by row band as queries need them.
+
+    A cell sum reads the prefix sums of the rows its region's edges cross only (corridors
+    ahead of the ego cross half of the grid), and each row's sums depend on that row alone, so
+    filling the rows asked for gives the same numbers as the whole array at a fraction of the
+    work.
+    """
+
+    __slots__ = ("grid", "detections", "t", "values", "done", "_lock")
+
+    def __init__(self, grid: BEVGrid, detections, t: int):
+        self.grid, self.detections, self.t = grid, detections, t
+        h, w = grid.shape
+        self.values = np.zeros((h, w + 1))
+        self.done = np.zeros(h, dtype=bool)
+        self._lock = threading.Lock()
+
+    def rows(self, first: int, end: int) -> np.ndarray:
+        """The (H, W + 1) prefix array with rows ``first..end-1`` filled."""
+        if first >= end or self.done[first:end].all():
+            return self.values
+        with self._lock:
+            todo = first + np.flatnonzero(~self.done[first:end])
+            if todo.size:
+                a, b = int(todo[0]), int(todo[-1]) + 1
+                free = undetected_mass(self.grid, self.detections, self.t, rows=(a, b))
+                np.cumsum(free, axis=1, out=self.values[a:b, 1:])
+                self.done[a:b] = True
+        return self.values
 
 
 # The latest GridUndetected, weakly: a calibrated copy of a perception (same grid, same

@@ -221,10 +221,15 @@ def overlap_probability(detection: Detection, region, footprint_radius: float = 
     return float(overlap_matrix([detection], regions, footprint_radius)[0, 0])
 
 
-def undetected_mass(grid: BEVGrid, detections: Sequence[Detection], t: int = 0) -> np.ndarray:
-    """Probabilities of timestep ``t`` with every detection mask of that timestep zeroed."""
+def undetected_mass(grid: BEVGrid, detections: Sequence[Detection], t: int = 0,
+                    rows: tuple[int, int] | None = None) -> np.ndarray:
+    """Probabilities of timestep ``t`` with every detection mask of that timestep zeroed.
+
+    ``rows = (first, end)`` gives those rows only (shape (end - first, W)).
+    """
     t = grid.check_t(t)
-    free = np.array(grid.probs[t], dtype=np.float64)
+    band = slice(None) if rows is None else slice(*rows)
+    free = np.array(grid.probs[t, band], dtype=np.float64)
     union = None
     for i, d in enumerate(check_detections(detections)):
         if d.t != t:
@@ -232,7 +237,8 @@ def undetected_mass(grid: BEVGrid, detections: Sequence[Detection], t: int = 0) 
         if d.mask is None or d.mask.shape != grid.shape:
             raise ValueError(f"detections[{i}] needs a mask of shape {grid.shape}")
         # One boolean assignment for the union, not one per mask (each scans the grid).
-        union = d.mask.copy() if union is None else np.logical_or(union, d.mask, out=union)
+        part = d.mask[band]
+        union = part.copy() if union is None else np.logical_or(union, part, out=union)
     if union is not None:
         free[union] = 0.0
     return free

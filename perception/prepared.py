@@ -58,6 +58,8 @@ class PreparedRegion:
     __slots__ = ("geometry", "edges", "edge_boxes", "bounds", "_dilated", "_crossings",
                  "_lock")
 
+
+
     def __init__(self, geometry: BaseGeometry):
         shapely.prepare(geometry)
         self.geometry = geometry
@@ -92,8 +94,9 @@ class PreparedRegion:
                 grown = self._dilated.setdefault(radius, grown)
         return grown
 
-    def crossings(self, grid) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(row, column count, sign, flat index) of the region's crossings with row lines.
+    def crossings(self, grid) -> tuple:
+        """(row, column count, sign, flat index, row span) of the region's crossings with row
+        lines; the span is (first, end) of the rows crossed, (0, 0) for none.
 
         ``cell sum = sum(sign * prefix[row, column count])`` for row-wise prefix sums; see
         :func:`perception.regions.row_crossings`.
@@ -106,8 +109,10 @@ class PreparedRegion:
             row, y, sign = row_crossings(grid, self.edges)
             j = np.floor(grid.origin[1] - y / grid.resolution) + 1
             cols = np.clip(j, 0, grid.shape[1]).astype(np.int64)
-            # Flat indices into the (H, W + 1) prefix array: one take instead of 2-D indexing.
-            found = (row, cols, sign, row * (grid.shape[1] + 1) + cols)
+            # Flat indices into the (H, W + 1) prefix array: one take instead of 2-D indexing;
+            # and the rows read, so that prefix sums are needed there only.
+            span = (int(row.min()), int(row.max()) + 1) if row.size else (0, 0)
+            found = (row, cols, sign, row * (grid.shape[1] + 1) + cols, span)
             with self._lock:
                 found = self._crossings.setdefault(key, found)
         return found

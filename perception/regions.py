@@ -253,6 +253,16 @@ class RegionSet:
             self._dilated[radius] = found
         return found
 
+    def row_span(self, grid) -> tuple[int, int]:
+        """(first, end) of the grid rows the regions' edges cross (0, 0 for none): the rows a
+        cell sum reads, so prefix sums are needed there only."""
+        key = ("span", grid.shape, grid.resolution, grid.origin)
+        found = self._crossings.get(key)
+        if found is None:
+            row = self.grid_crossings(grid)[1]
+            found = self._crossings[key] = _span(row)
+        return found
+
     def grid_crossings(self, grid):
         """(region, row, column count, sign) of every edge crossing ``grid``'s row lines."""
         key = (grid.shape, grid.resolution, grid.origin)
@@ -351,6 +361,10 @@ def row_crossings(grid, edges: np.ndarray):
     return row, y, sign
 
 
+def _span(row: np.ndarray) -> tuple[int, int]:
+    return (int(row.min()), int(row.max()) + 1) if row.size else (0, 0)
+
+
 def cell_sums(grid, values: np.ndarray | None, regions: RegionSet,
               prefix: np.ndarray | None = None) -> np.ndarray:
     """Sum of ``values`` (H, W) over the cells whose centres lie inside each region.
@@ -372,7 +386,10 @@ def cell_sums(grid, values: np.ndarray | None, regions: RegionSet,
     ndarray of shape (M,)
     """
     if prefix is None:
-        prefix = prefix_sums(values)
+        # Only the rows the regions cross are read: their prefix sums, the same numbers.
+        lo, hi = regions.row_span(grid)
+        prefix = np.zeros((grid.shape[0], grid.shape[1] + 1))
+        np.cumsum(np.asarray(values[lo:hi], dtype=np.float64), axis=1, out=prefix[lo:hi, 1:])
     m, row, cols, sign = regions.grid_crossings(grid)
     contributions = sign * prefix[row, cols]
     out = np.bincount(m, weights=contributions, minlength=len(regions))
@@ -382,7 +399,7 @@ def cell_sums(grid, values: np.ndarray | None, regions: RegionSet,
 
 def prepared_cell_sum(grid, prefix: np.ndarray, region: PreparedRegion) -> float:
     """:func:`cell_sums` of one prepared region against row-wise prefix sums."""
-    sign, flat = region.crossings(grid)[2:]
+    sign, flat = region.crossings(grid)[2:4]
     return max(float(sign @ prefix.ravel().take(flat)), 0.0)
 
 

@@ -583,6 +583,9 @@ class PerceptionCalibrator:
         calibrated = [calibrate_detections(dets, t, self.presence_[t], self.location_[t], extent)
                       for t, dets in enumerate(per_t)]
         undetected = CalibratedUndetected(raw.grid, per_t, self.expected_size, self.undetected_)
+        # The same grid and masks: the raw perception's prefix sums of the undetected mass
+        # serve both (whichever Perception was made in between).
+        undetected.share_prefix(raw._undetected)
         objcal = Perception(calibrated, undetected, dt=raw.dt,
                             footprint_radius=self.footprint_radius_, grid=raw.grid,
                             object_class=raw.object_class)

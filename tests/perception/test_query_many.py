@@ -106,3 +106,46 @@ def test_query_many_asks_other_perceptions_through_their_query():
 def test_query_many_names_a_bad_timestep():
     with pytest.raises(ValueError, match=r"^t must be in \[0, 2\]"):
         query_many([(_mixed_perception(), CORRIDORS[0], 5)])
+
+
+def test_row_band_prefix_sums_give_the_whole_grid_numbers():
+    from perception.interface import GridUndetected
+    from perception.regions import cell_masks, cell_sums, prefix_sums
+
+    per = _grid_perception(2)
+    grid, dets = per.grid, [per.objects(t) for t in range(per.n_timesteps)]
+    near, ahead, every = (RegionSet([box(-3, -3, 3, 3)]), RegionSet(CORRIDORS),
+                          RegionSet([box(-60, -60, 60, 60), box(30, -2, 45, 2)]))
+    banded = GridUndetected(grid, dets, 5.0)
+    banded._prefix = {}
+    banded.raw(near, 0)
+    assert 0 < banded._prefix[0].done.sum() < 20  # a few rows, not the grid's 200
+    for regions in (near, ahead, every, near):  # bands filled one after another
+        for t in range(per.n_timesteps):
+            fresh = GridUndetected(grid, dets, 5.0)
+            fresh._prefix = {}  # its own prefix sums, not shared with ``banded``
+            np.testing.assert_array_equal(banded.raw(regions, t), fresh.raw(regions, t))
+            free = np.array(grid.probs[t], dtype=float)
+            for d in dets[t]:
+                free[d.mask] = 0.0
+            expected = (cell_masks(grid, regions) * free).sum(axis=(1, 2)) / 5.0
+            np.testing.assert_allclose(banded.raw(regions, t), expected, rtol=1e-12,
+                                       atol=1e-12)
+            # cell_sums of bare values (its own row band) against whole-grid prefix sums.
+            np.testing.assert_array_equal(
+                cell_sums(grid, free, regions),
+                cell_sums(grid, None, regions, prefix=prefix_sums(free)))
+
+
+def test_a_calibrated_perception_shares_the_raw_prefix_sums():
+    from perception.interface import GridUndetected
+
+    per = _grid_perception(3)
+    dets = [per.objects(t) for t in range(per.n_timesteps)]
+    raw = GridUndetected(per.grid, dets, 5.0)
+    _grid_perception(4)  # another perception made in between
+    copy = GridUndetected(per.grid, [list(d) for d in dets], 5.0)
+    assert copy._prefix is not raw._prefix
+    assert copy.share_prefix(raw) and copy._prefix is raw._prefix
+    other = GridUndetected(per.grid, [d[:1] for d in dets], 5.0)
+    assert not other.share_prefix(raw) and other._prefix is not raw._prefix
