@@ -55,14 +55,9 @@ import warnings  # noqa: E402
 import numpy as np  # noqa: E402
 
 import perception  # noqa: E402
-from calperun_plan.risk import BOUNDS, candidate_risks  # noqa: E402
+from calperun_plan.risk import BOUNDS  # noqa: E402
 from calperun_plan.select import paper_candidates  # noqa: E402
-from calperun_plan.validate import (  # noqa: E402
-    collision_labels,
-    cost_map_risk,
-    evaluate_logs,
-    planning_calibrator,
-)
+from calperun_plan.validate import evaluate_logs, planning_calibrator  # noqa: E402
 from perception.calibration import PerceptionCalibrator, region_tiles  # noqa: E402
 from perception.calibration.bundle import AXES, METHODS, default_region  # noqa: E402
 from perception.calibration.labels import label_timestep  # noqa: E402
@@ -80,6 +75,7 @@ from perception.metrics import (  # noqa: E402
     nll,
     reliability_bins,
 )
+from perception.occupancy import footprint_groups  # noqa: E402
 from perception.regions import RegionSet, as_region, cell_masks  # noqa: E402
 
 
@@ -218,8 +214,10 @@ def baseline_summarise(stats, calibrator, *, n_bins=10, pixel_bins=15):
 
 
 # ------------------------------------------------------------------------------------------------
-# Baseline: evaluate_logs as it was (a Plan built by select_trajectory for every budget, with
-# the per-step split of its risk), returning the arrays it recorded.
+# Baseline: evaluate_logs as it was before the batched risk tables (each method's six tables as
+# 15 separate ROQ calls, prefix sums of the undetected mass over the whole grid for each
+# perception and timestep, select_index per budget, labels step by step), returning the arrays
+# it recorded. The perceptions are made by the same library calls as this implementation's.
 def _baseline_perceive_all(frame, methods, calibrator):
     out, raw = {}, None
     for method in methods:
@@ -232,45 +230,100 @@ def _baseline_perceive_all(frame, methods, calibrator):
     return out
 
 
+def _baseline_labels(cs, gt_objects, gt_radii):
+    """collision_labels as it was: one footprint array per call, one distance call per step."""
+    import shapely
+
+    poses = np.stack([t.poses for t in cs.trajectories])
+    boxes = shapely.polygons(cs.footprint.corners(poses[:, 1:]))
+    out = np.zeros(boxes.shape, dtype=bool)
+    for k in range(1, cs.n_steps + 1):
+        centres = np.asarray(gt_objects[k], dtype=float).reshape(-1, 2)
+        radii = np.asarray(gt_radii[k], dtype=float).reshape(-1)
+        if len(centres) == 0:
+            continue
+        d = shapely.distance(boxes[:, k - 1, None], shapely.points(centres)[None, :])
+        out[:, k - 1] = np.any(d <= radii[None, :], axis=1)
+    return out
+
+
+class _BaselineQueries:
+    """Perception.query as it was, one call per (regions, t): whole-grid prefix sums of the
+    undetected mass, once per perception and timestep, and the overlap kernel per call."""
+
+    def __init__(self, perc):
+        self.perc, self.prefix = perc, {}
+
+    def query(self, regions, t):
+        from perception.calibration.apply import CalibratedUndetected
+        from perception.occupancy import grouped_overlap, undetected_mass
+        from perception.regions import cell_sums, prefix_sums
+
+        per, und = self.perc, self.perc._undetected
+        if t not in self.prefix:
+            free = undetected_mass(und.grid, und.detections_per_timestep[t], t)
+            self.prefix[t] = prefix_sums(free)
+        raw = cell_sums(und.grid, None, regions, prefix=self.prefix[t]) / und.expected_size
+        if isinstance(und, CalibratedUndetected):
+            p_uo = und.calibrators[t].predict(np.minimum(raw, 1.0))
+        else:
+            p_uo = np.minimum(raw, 1.0)
+        dets = per.objects(t)
+        presence = np.array([d.presence_probability for d in dets], dtype=float)
+        groups = footprint_groups(dets, per.footprint_radius) if dets else []
+        overlap = (grouped_overlap(groups, len(presence), regions) if groups
+                   else np.zeros((0, len(regions))))
+        detected = 1.0 - np.prod(1.0 - presence[:, None] * overlap, axis=0)
+        return p_uo, detected
+
+
+def _baseline_tables(perc, cs):
+    queries = _BaselineQueries(perc)
+    und, det = queries.query(cs.union, 0)
+    tables = {"union": 1.0 - (1.0 - und) * (1.0 - det)}
+    per_step = np.stack([1.0 - (1.0 - u) * (1.0 - d) for u, d in
+                         (queries.query(r, k) for k, r in enumerate(cs.steps, 1))], axis=1)
+    tables["boole"] = np.minimum(per_step.sum(axis=1), 1.0)
+    return tables
+
+
 def baseline_evaluate_logs(frames, calibrator, budgets=(0.001, 0.01, 0.05, 0.1, 0.2),
                            methods=METHODS, bound="union"):
-    from calperun_plan.select import objective_costs, select_index, select_trajectory
+    from calperun_plan.select import objective_costs, select_index
+    from perception.regions import cell_sums, prefix_sums
 
     cs = paper_candidates()
     progress_costs = objective_costs(cs.trajectories, "progress")
-    position = {id(t): i for i, t in enumerate(cs.trajectories)}
+    progress_m = np.array([t.progress for t in cs.trajectories])
     n_f, n_b = len(frames), len(budgets)
     labels = np.zeros((n_f, len(cs)), dtype=bool)
     preds, sweep = {}, {}
 
-    def record(name, f, b, *values):
+    def record_rule(name, f, risk):
         arrays = sweep.setdefault(name, [np.zeros((n_b, n_f)) for _ in range(4)])
-        for a, v in zip(arrays, values):
-            a[b, f] = v
+        for b, budget in enumerate(budgets):
+            j, status = select_index(risk, progress_costs, budget, cs.braking_index)
+            for a, v in zip(arrays, (labels[f, j], status == "fallback", risk[j],
+                                     progress_m[j])):
+                a[b, f] = v
 
     def predict(name, f, p):
         preds.setdefault(name, np.zeros((n_f, len(cs))))[f] = p
 
     for f, frame in enumerate(frames):
-        labels[f] = collision_labels(cs, frame.gt_objects, frame.gt_radii).any(axis=1)
+        labels[f] = _baseline_labels(cs, frame.gt_objects, frame.gt_radii).any(axis=1)
         perceptions = _baseline_perceive_all(frame, methods, calibrator)
         for method in methods:
             perc = perceptions[method]
-            tables = {b_name: candidate_risks(perc, cs, b_name) for b_name in BOUNDS}
-            for b_name, table in tables.items():
-                predict(f"{method} ROQ {b_name}", f, table.total)
+            tables = _baseline_tables(perc, cs)
+            for b_name in BOUNDS:
+                predict(f"{method} ROQ {b_name}", f, tables[b_name])
             if method in ("uncal", "pw-cal"):
-                risk = cost_map_risk(perc.grid, cs)
+                sums = cell_sums(perc.grid, None, cs.union, prefix=prefix_sums(perc.grid.probs[0]))
+                risk = np.minimum(sums, 1.0)
                 predict(f"{method} cost map", f, risk)
-                for b, budget in enumerate(budgets):
-                    j, status = select_index(risk, progress_costs, budget, cs.braking_index)
-                    record(f"{method} cost map", f, b, labels[f, j], status == "fallback",
-                           risk[j], cs.trajectories[j].progress)
-            for b, budget in enumerate(budgets):
-                plan = select_trajectory(perc, cs, budget, bound=bound, table=tables[bound])
-                hit = labels[f, position[id(plan.trajectory)]]
-                record(f"{method} ROQ", f, b, bool(hit), plan.status == "fallback",
-                       plan.risk.total, plan.progress)
+                record_rule(f"{method} cost map", f, risk)
+            record_rule(f"{method} ROQ", f, tables[bound])
     return preds, labels, sweep
 
 
@@ -366,6 +419,46 @@ def component_rows(frames, cal, clock, repeats=5):
     print(f"{'  speed-up (ratio of medians)':<44} "
           f"{np.median(times['detect old']) / np.median(times['detect new']):>9.2f}")
     print("  labels identical to the previous code")
+
+
+# ------------------------------------------------------------------------------------------------
+def evaluate_logs_rows(frames, plan_cal, clock, repeats=1):
+    """``evaluate_logs`` one frame per call against :func:`baseline_evaluate_logs`, in turns
+    frame by frame, and what neither can avoid: perceiving the frame with the three methods
+    (detection of the raw and the pixel-calibrated grid, the pixel map, obj-cal). Every number
+    both return is compared."""
+    old_ms, new_ms, floor_ms = [], [], []
+    worst = 0.0
+    for _ in range(repeats):
+        for frame in frames:
+            t0 = clock()
+            preds, labels, sweep = baseline_evaluate_logs([frame], plan_cal)
+            t1 = clock()
+            rep = evaluate_logs([frame], None, plan_cal, progress=False)
+            t2 = clock()
+            _baseline_perceive_all(frame, METHODS, plan_cal)
+            t3 = clock()
+            old_ms.append((t1 - t0) * 1e3)
+            new_ms.append((t2 - t1) * 1e3)
+            floor_ms.append((t3 - t2) * 1e3)
+            assert np.array_equal(labels, rep.evaluation.labels)
+            for name, p in preds.items():
+                worst = max(worst, float(np.abs(p - rep.evaluation.predictions[name]).max()))
+            for name, arrays in sweep.items():
+                for kind, a in zip(("collided", "fallback", "claimed", "progress"), arrays):
+                    b = getattr(rep.sweep, kind)[name].astype(float)
+                    worst = max(worst, float(np.abs(a - b).max()))
+    old, new, floor = (np.asarray(v) for v in (old_ms, new_ms, floor_ms))
+    print(stats_line("evaluate_logs, previous implementation", old))
+    print(stats_line("evaluate_logs, this implementation", new))
+    print(stats_line("  of which perceiving 3 methods (not this module)", floor))
+    print(stats_line("  previous minus perceiving", old - floor))
+    print(stats_line("  this minus perceiving", new - floor))
+    print(f"{'  speed-up (ratio of medians)':<44} {np.median(old) / np.median(new):>9.2f}")
+    print(f"{'  speed-up outside perceiving':<44} "
+          f"{np.median(old - floor) / np.median(new - floor):>9.2f}")
+    print(f"  largest difference of any number: {worst:.2e}")
+    return old, new, floor
 
 
 # ------------------------------------------------------------------------------------------------
@@ -518,35 +611,7 @@ def main(argv=None):
     print(f"  largest difference of a bin mean, frequency or ECE: {worst:.2e}")
 
     # -- evaluate_logs: one frame per call.
-    old_ms, new_ms, floor_ms = [], [], []
-    worst = 0.0
-    cs = paper_candidates()
-    for frame in frames:
-        t0 = clock()
-        preds, labels, sweep = baseline_evaluate_logs([frame], plan_cal)
-        t1 = clock()
-        rep = evaluate_logs([frame], None, plan_cal, progress=False)
-        t2 = clock()
-        percs = _baseline_perceive_all(frame, METHODS, plan_cal)
-        for perc in percs.values():
-            for b_name in BOUNDS:
-                candidate_risks(perc, cs, b_name)
-        t3 = clock()
-        old_ms.append((t1 - t0) * 1e3)
-        new_ms.append((t2 - t1) * 1e3)
-        floor_ms.append((t3 - t2) * 1e3)
-        assert np.array_equal(labels, rep.evaluation.labels)
-        for name, p in preds.items():
-            worst = max(worst, float(np.abs(p - rep.evaluation.predictions[name]).max()))
-        for name, arrays in sweep.items():
-            for kind, a in zip(("collided", "fallback", "claimed", "progress"), arrays):
-                b = getattr(rep.sweep, kind)[name].astype(float)
-                worst = max(worst, float(np.abs(a - b).max()))
-    print(stats_line("evaluate_logs, previous implementation", old_ms))
-    print(stats_line("evaluate_logs, this implementation", new_ms))
-    print(stats_line("  of which perception + risk tables (not this module)", floor_ms))
-    print(f"{'  speed-up (ratio of medians)':<44} {np.median(old_ms) / np.median(new_ms):>9.2f}")
-    print(f"  largest difference of any number: {worst:.2e}")
+    evaluate_logs_rows(frames, plan_cal, clock)
     return 0
 
 

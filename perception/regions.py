@@ -194,7 +194,8 @@ class RegionSet:
         self._arrays: tuple | None = None
 
     def _concatenated(self) -> tuple:
-        """(flat_edges, edge_boxes, bounds, flat_region, geometry array), built on first use."""
+        """(flat_edges, edge_boxes, bounds, flat_region, geometry array, first edge and edge
+        count of each region), built on first use."""
         if self._arrays is None:
             regions = self.prepared
             if len(regions) == 1:
@@ -204,9 +205,11 @@ class RegionSet:
                 edges = np.concatenate([p.edges for p in regions])
                 boxes = np.concatenate([p.edge_boxes for p in regions])
                 bounds = np.stack([p.bounds for p in regions])
-            flat_region = np.repeat(np.arange(len(regions)), [len(p.edges) for p in regions])
+            counts = np.array([len(p.edges) for p in regions], dtype=np.int64)
+            flat_region = np.repeat(np.arange(len(regions)), counts)
             self._arrays = (edges, boxes, bounds, flat_region,
-                            np.array(self.geometries, dtype=object))
+                            np.array(self.geometries, dtype=object),
+                            np.cumsum(counts) - counts, counts)
         return self._arrays
 
     @property
@@ -538,10 +541,7 @@ def batch_masses(pairs) -> list[np.ndarray]:
         if len(batch.mux) == 0:
             out[p] = np.zeros((0, n_reg))
             continue
-        # Edges whose bounding box meets each object's 6.5-sigma ellipse box.
-        near = ((boxes[:, 0] <= batch.hix[:, None]) & (boxes[:, 1] >= batch.lox[:, None])
-                & (boxes[:, 2] <= batch.hiy[:, None]) & (boxes[:, 3] >= batch.loy[:, None]))
-        k, j = np.nonzero(near)
+        k, j = _near_edges(batch, regions, n_reg, boxes)
         if k.size == 0:
             out[p] = winding.astype(float)
             continue
@@ -570,6 +570,34 @@ def batch_masses(pairs) -> list[np.ndarray]:
                                 minlength=n_obj * n_reg).reshape(n_obj, n_reg)
         out[p] = np.clip(winding - t_sum, 0.0, 1.0)
     return out
+
+
+def _near_edges(batch: GaussianBatch, regions, n_reg: int, boxes: np.ndarray):
+    """(object, edge) index pairs whose edge box meets the object's 6.5-sigma box, in
+    row-major order (objects, then edges), as ``np.nonzero`` of the dense test gives them.
+
+    With a RegionSet of several regions, the edges of the regions whose bounds meet an
+    object's box are the only candidates (an edge lies within its region's bounds): corridors around the ego
+    leave about one (object, edge) pair in eight to test.
+    """
+    if n_reg > 1 and isinstance(regions, RegionSet):
+        b = regions.bounds
+        region_near = ((b[:, 0] <= batch.hix[:, None]) & (b[:, 2] >= batch.lox[:, None])
+                       & (b[:, 1] <= batch.hiy[:, None]) & (b[:, 3] >= batch.loy[:, None]))
+        kk, mm = np.nonzero(region_near)
+        first, count = regions._concatenated()[5:7]
+        c = count[mm]
+        # Each near (object, region) pair expands to that region's edges, in edge order.
+        k = np.repeat(kk, c)
+        j = np.repeat(first[mm] - (np.cumsum(c) - c), c) + np.arange(int(c.sum()))
+        bx = boxes[j]
+        keep = ((bx[:, 0] <= batch.hix[k]) & (bx[:, 1] >= batch.lox[k])
+                & (bx[:, 2] <= batch.hiy[k]) & (bx[:, 3] >= batch.loy[k]))
+        return k[keep], j[keep]
+    # Edges whose bounding box meets each object's 6.5-sigma ellipse box.
+    near = ((boxes[:, 0] <= batch.hix[:, None]) & (boxes[:, 1] >= batch.lox[:, None])
+            & (boxes[:, 2] <= batch.hiy[:, None]) & (boxes[:, 3] >= batch.loy[:, None]))
+    return np.nonzero(near)
 
 
 def _owens_t_edge_terms(a0, a1, b0, b1) -> np.ndarray:
