@@ -21,6 +21,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from shapely.geometry.base import BaseGeometry
 
 from perception.classes import PEDESTRIAN, ObjectClass
 from perception.classes import object_class as as_object_class
@@ -37,6 +38,7 @@ from perception.occupancy import (
     undetected_mass,
 )
 from perception.prepared import PreparedRegion
+from perception.prepared import cached as cached_region
 from perception.regions import RegionSet, cell_sums, prepared_cell_sum
 from perception.validation import index, positive
 
@@ -95,13 +97,15 @@ class GridUndetected:
                 t, _RowPrefix(self.grid, self.detections_per_timestep[t], t))
         return found.rows(*span)
 
+    def single_raw(self, region: PreparedRegion, t: int = 0) -> float:
+        """Unclipped p_uo of one prepared region at timestep ``t``."""
+        prefix = self._prefix_sums(t, region.crossings(self.grid)[4])
+        return prepared_cell_sum(self.grid, prefix, region) / self.expected_size
+
     def raw(self, regions: RegionSet, t: int = 0) -> np.ndarray:
         """Unclipped p_uo of each region at timestep ``t``."""
         if len(regions) == 1:  # one prepared region: its cached crossings, no concatenation
-            region = regions.prepared[0]
-            prefix = self._prefix_sums(t, region.crossings(self.grid)[4])
-            return np.array([prepared_cell_sum(self.grid, prefix, region)
-                             / self.expected_size])
+            return np.array([self.single_raw(regions.prepared[0], t)])
         prefix = self._prefix_sums(t, regions.row_span(self.grid))
         return cell_sums(self.grid, None, regions, prefix=prefix) / self.expected_size
 
@@ -407,15 +411,28 @@ class Perception:
         -------
         float, or ndarray of shape (M,) for several regions.
         """
-        regions, single = as_region_set(region)
-        if not single:
-            return self.query(regions, t).occupancy
+        prep = _single_region(region)
+        if prep is None:
+            regions, single = as_region_set(region)
+            if not single:
+                return self.query(regions, t).occupancy
+            prep = regions.prepared[0]
         t = self.check_t(t)
         presence, groups = self._groups(t)
-        overlap = self._single_overlap(regions.prepared[0], t, groups, len(presence))
-        p_uo = float(self._undetected_many(regions, t)[0])
+        overlap = self._single_overlap(prep, t, groups, len(presence))
+        p_uo = self._single_undetected(prep, t)
         p_free_detected = float(np.prod(1.0 - presence * overlap)) if len(overlap) else 1.0
         return 1.0 - (1.0 - p_uo) * p_free_detected
+
+    def _single_undetected(self, region: PreparedRegion, t: int) -> float:
+        """p_uo of one prepared region: :meth:`_undetected_many` without building a RegionSet
+        for a plain grid's undetected mass (the same arithmetic, so the same number)."""
+        und = self._undetected
+        if type(und) is GridUndetected and und.transform is None:
+            p = und.single_raw(region, t)
+            if p >= 0.0:  # np.minimum(raw, 1.0) of GridUndetected.many, on a float
+                return min(p, 1.0)
+        return float(self._undetected_many(RegionSet.from_prepared([region]), t)[0])
 
     def _single_overlap(self, region: PreparedRegion, t: int, groups, n_det: int) -> np.ndarray:
         """p_overlap (K,) of one prepared region, batching the planner's loop pattern.
@@ -479,6 +496,16 @@ class Perception:
     def __repr__(self) -> str:
         counts = [len(d) for d in self._detections]
         return f"Perception(T={self.n_timesteps}, objects per timestep={counts}, dt={self.dt})"
+
+
+def _single_region(region) -> PreparedRegion | None:
+    """The cached preparation of a single shapely polygon seen before, else None (a new
+    polygon, a vertex array, a sequence or a RegionSet take the general path)."""
+    if isinstance(region, PreparedRegion):
+        return region
+    if isinstance(region, BaseGeometry):
+        return cached_region(region)
+    return None
 
 
 def query_many(requests) -> list[OccupancyQuery]:

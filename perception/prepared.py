@@ -142,13 +142,17 @@ def _keys(geometries) -> list[int]:
 
 def _lookup(key: int, geometry: BaseGeometry) -> PreparedRegion | None:
     with _CACHE_LOCK:
-        bucket = _CACHE.get(key)
-        if bucket is None:
-            return None
-        for geom, prepared in bucket:
-            if geom == geometry:
-                _CACHE.move_to_end(key)
-                return prepared
+        return _lookup_locked(key, geometry)
+
+
+def _lookup_locked(key: int, geometry: BaseGeometry) -> PreparedRegion | None:
+    bucket = _CACHE.get(key)
+    if bucket is None:
+        return None
+    for geom, prepared in bucket:
+        if geom == geometry:
+            _CACHE.move_to_end(key)
+            return prepared
     return None
 
 
@@ -168,8 +172,9 @@ def cached_many(geometries) -> list[PreparedRegion | None]:
     out: list[PreparedRegion | None] = [None] * len(items)
     if shapes:
         keys = _keys([items[i] for i in shapes])
-        for i, key in zip(shapes, keys):
-            out[i] = _lookup(key, items[i])
+        with _CACHE_LOCK:  # once for the list
+            for i, key in zip(shapes, keys):
+                out[i] = _lookup_locked(key, items[i])
     return out
 
 

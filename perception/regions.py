@@ -577,8 +577,8 @@ def _near_edges(batch: GaussianBatch, regions, n_reg: int, boxes: np.ndarray):
     row-major order (objects, then edges), as ``np.nonzero`` of the dense test gives them.
 
     With a RegionSet of several regions, the edges of the regions whose bounds meet an
-    object's box are the only candidates (an edge lies within its region's bounds): corridors around the ego
-    leave about one (object, edge) pair in eight to test.
+    object's box are the only candidates (an edge lies within its region's bounds): corridors
+    around the ego leave about one (object, edge) pair in eight to test.
     """
     if n_reg > 1 and isinstance(regions, RegionSet):
         b = regions.bounds
