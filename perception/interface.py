@@ -90,17 +90,18 @@ class GridUndetected:
     def _prefix_sums(self, t, span: tuple[int, int]) -> np.ndarray:
         """Row-wise prefix sums of timestep ``t``'s undetected mass, filled for rows
         ``span = (first, end)`` at least (other rows may still be zeros)."""
-        t = self.grid.check_t(t)
         found = self._prefix.get(t)
         if found is None:
+            t = self.grid.check_t(t)
             found = self._prefix.setdefault(
                 t, _RowPrefix(self.grid, self.detections_per_timestep[t], t))
-        return found.rows(*span)
+        return found.rows(span)
 
     def single_raw(self, region: PreparedRegion, t: int = 0) -> float:
         """Unclipped p_uo of one prepared region at timestep ``t``."""
-        prefix = self._prefix_sums(t, region.crossings(self.grid)[4])
-        return prepared_cell_sum(self.grid, prefix, region) / self.expected_size
+        crossings = region.crossings(self.grid)
+        prefix = self._prefix_sums(t, crossings[4])
+        return prepared_cell_sum(self.grid, prefix, region, crossings) / self.expected_size
 
     def raw(self, regions: RegionSet, t: int = 0) -> np.ndarray:
         """Unclipped p_uo of each region at timestep ``t``."""
@@ -131,19 +132,21 @@ class _RowPrefix:
     work.
     """
 
-    __slots__ = ("grid", "detections", "t", "values", "done", "_lock")
+    __slots__ = ("grid", "detections", "t", "values", "done", "spans", "_lock")
 
     def __init__(self, grid: BEVGrid, detections, t: int):
         self.grid, self.detections, self.t = grid, detections, t
         h, w = grid.shape
         self.values = np.zeros((h, w + 1))
         self.done = np.zeros(h, dtype=bool)
+        self.spans: set = set()  # spans known to be filled: one set lookup per later query
         self._lock = threading.Lock()
 
-    def rows(self, first: int, end: int) -> np.ndarray:
-        """The (H, W + 1) prefix array with rows ``first..end-1`` filled."""
-        if first >= end or self.done[first:end].all():
+    def rows(self, span: tuple[int, int]) -> np.ndarray:
+        """The (H, W + 1) prefix array with rows ``span[0]..span[1]-1`` filled."""
+        if span in self.spans:
             return self.values
+        first, end = span
         with self._lock:
             todo = first + np.flatnonzero(~self.done[first:end])
             if todo.size:
@@ -151,6 +154,7 @@ class _RowPrefix:
                 free = undetected_mass(self.grid, self.detections, self.t, rows=(a, b))
                 np.cumsum(free, axis=1, out=self.values[a:b, 1:])
                 self.done[a:b] = True
+            self.spans.add(span)
         return self.values
 
 
@@ -421,7 +425,9 @@ class Perception:
         presence, groups = self._groups(t)
         overlap = self._single_overlap(prep, t, groups, len(presence))
         p_uo = self._single_undetected(prep, t)
-        p_free_detected = float(np.prod(1.0 - presence * overlap)) if len(overlap) else 1.0
+        # np.prod's reduction without its Python wrapper (about 1 us of a 10 us query).
+        p_free_detected = float(np.multiply.reduce(1.0 - presence * overlap)) \
+            if len(overlap) else 1.0
         return 1.0 - (1.0 - p_uo) * p_free_detected
 
     def _single_undetected(self, region: PreparedRegion, t: int) -> float:

@@ -400,9 +400,11 @@ def cell_sums(grid, values: np.ndarray | None, regions: RegionSet,
     return np.maximum(out, 0.0)
 
 
-def prepared_cell_sum(grid, prefix: np.ndarray, region: PreparedRegion) -> float:
-    """:func:`cell_sums` of one prepared region against row-wise prefix sums."""
-    sign, flat = region.crossings(grid)[2:4]
+def prepared_cell_sum(grid, prefix: np.ndarray, region: PreparedRegion,
+                      crossings: tuple | None = None) -> float:
+    """:func:`cell_sums` of one prepared region against row-wise prefix sums (``crossings``:
+    ``region.crossings(grid)`` when the caller has them)."""
+    sign, flat = (region.crossings(grid) if crossings is None else crossings)[2:4]
     return max(float(sign @ prefix.ravel().take(flat)), 0.0)
 
 

@@ -149,3 +149,28 @@ def test_a_calibrated_perception_shares_the_raw_prefix_sums():
     assert copy.share_prefix(raw) and copy._prefix is raw._prefix
     other = GridUndetected(per.grid, [d[:1] for d in dets], 5.0)
     assert not other.share_prefix(raw) and other._prefix is not raw._prefix
+
+
+def test_single_polygon_queries_agree_with_the_batched_query():
+    """The lean one-polygon path (fresh polygons equal to prepared ones) against query() of
+    the same polygons, for a plain grid p_uo, a transformed one and a callable one."""
+    from perception.interface import GridUndetected
+
+    base = _grid_perception(5)
+    dets = [base.objects(t) for t in range(base.n_timesteps)]
+    halve = GridUndetected(base.grid, dets, 5.0, transform=lambda raw: 0.5 * np.minimum(raw, 1))
+    pers = [base, Perception(dets, halve, grid=base.grid), _mixed_perception()]
+    polys = [*CORRIDORS, box(-30, -30, -20, -25)]  # the last far from every object
+    for per in pers:
+        for t in range(per.n_timesteps):
+            batched = per.query(polys, t)
+            fresh = [Polygon(p.exterior.coords) for p in polys]
+            single = np.array([per.occupancy(p, t) for p in fresh])
+            np.testing.assert_allclose(single, batched.occupancy, rtol=0, atol=1e-12)
+            p_uo = np.array([per.undetected(p, t) for p in fresh])
+            np.testing.assert_allclose(p_uo, batched.undetected, rtol=0, atol=1e-12)
+    # The transform is applied on the single path too: half the plain p_uo, here > 0.
+    plain = np.array([base.undetected(p, 0) for p in polys])
+    np.testing.assert_allclose([pers[1].undetected(p, 0) for p in polys], 0.5 * plain,
+                               rtol=1e-12, atol=1e-15)
+    assert plain[:3].max() > 0
