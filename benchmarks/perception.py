@@ -18,7 +18,8 @@ concentrated in the 0-30 m fan the corridors sweep ("ahead", the worst case for 
 A second table times the calls users make: ``Perception.occupancy`` on 25 fresh polygon
 objects one by one (equal coordinates every frame, as a planner builds them: the preparation
 cache hits; and with the cache cleared, truly new geometry), and on a list of them, each as a
-ratio against the reference and the batched prepared path in the same process.
+ratio against the reference and the batched prepared path in the same process (the rows on the
+same frames timed in turns, frame by frame).
 
 A third table times two classes: 5 vehicles (rendered 4.5 x 1.9 m boxes, blurred) on a vehicle
 grid and 5 pedestrians on a pedestrian grid, in the corridors' fan: ``perceive`` of each with
@@ -143,6 +144,24 @@ def time_stats(fn, frames, repeat=3):
     return float(np.median(best)), float(np.percentile(best, 90))
 
 
+def interleaved_stats(rows):
+    """:func:`time_stats` of several rows, item i of every row timed before item i + 1 of any
+    (each still the best of its ``repeat`` runs), so that load from other processes falls on
+    all rows alike: rows are ``(name, fn, items, repeat)``."""
+    best = {name: [] for name, *_ in rows}
+    for i in range(max(len(items) for _, _, items, _ in rows)):
+        for name, fn, items, repeat in rows:
+            if i >= len(items):
+                continue
+            times = []
+            for _ in range(repeat):
+                t0 = time.perf_counter()
+                fn(items[i])
+                times.append(time.perf_counter() - t0)
+            best[name].append(min(times))
+    return {name: (float(np.median(b)), float(np.percentile(b, 90))) for name, b in best.items()}
+
+
 def fresh_copies(polygons):
     """New shapely objects with the same coordinates (what a planner builds every frame)."""
     return [shapely.from_wkb(shapely.to_wkb(p)) for p in polygons]
@@ -182,7 +201,14 @@ def user_paths(frames, corridors, regions, ref):
          lambda p: p.query(regions).occupancy, perceptions, 3),
     ]
     loop(frames[0])  # warm the preparation cache, as a planner's first frame does
-    results = {name: time_stats(fn, data, rep) for name, fn, data, rep in rows}
+    # The rows on the same items interleaved (the reference takes ~30 ms, so once per frame);
+    # the no-cache row clears the cache, so it runs on its own.
+    timed = interleaved_stats([r for r in rows if r[2] is frames])
+    timed.update(interleaved_stats([r for r in rows if r[2] is perceptions]))
+    timed.update({name: time_stats(fn, data, rep) for name, fn, data, rep in rows
+                  if name not in timed})
+    loop(frames[0])
+    results = {name: timed[name] for name, *_ in rows}
     t_ref = results["reference extraction (paper's code)"][0]
     t_batch = results["perceive + query(prepared RegionSet) (batched)"][0]
     t_set = results["query(prepared RegionSet).occupancy"][0]

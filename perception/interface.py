@@ -35,6 +35,7 @@ from perception.occupancy import (
     footprint_groups,
     grouped_overlap,
     grouped_overlaps,
+    mask_union,
     undetected_mass,
 )
 from perception.prepared import PreparedRegion
@@ -132,7 +133,7 @@ class _RowPrefix:
     work.
     """
 
-    __slots__ = ("grid", "detections", "t", "values", "done", "spans", "_lock")
+    __slots__ = ("grid", "detections", "t", "values", "done", "spans", "union", "_lock")
 
     def __init__(self, grid: BEVGrid, detections, t: int):
         self.grid, self.detections, self.t = grid, detections, t
@@ -140,6 +141,7 @@ class _RowPrefix:
         self.values = np.zeros((h, w + 1))
         self.done = np.zeros(h, dtype=bool)
         self.spans: set = set()  # spans known to be filled: one set lookup per later query
+        self.union = False  # the detections' mask union, built at the first fill
         self._lock = threading.Lock()
 
     def rows(self, span: tuple[int, int]) -> np.ndarray:
@@ -151,7 +153,10 @@ class _RowPrefix:
             todo = first + np.flatnonzero(~self.done[first:end])
             if todo.size:
                 a, b = int(todo[0]), int(todo[-1]) + 1
-                free = undetected_mass(self.grid, self.detections, self.t, rows=(a, b))
+                if self.union is False:
+                    self.union = mask_union(self.grid, self.detections, self.t)
+                free = undetected_mass(self.grid, self.detections, self.t, rows=(a, b),
+                                       union=self.union)
                 np.cumsum(free, axis=1, out=self.values[a:b, 1:])
                 self.done[a:b] = True
             self.spans.add(span)
@@ -460,6 +465,10 @@ class Perception:
                 for i, r in enumerate(order):
                     memo.setdefault(r, overlap[:, i])
                 found = memo[region]
+                if isinstance(self._undetected, GridUndetected):
+                    # The cohort's p_uo rows in one fill, not one per newly reached band.
+                    und = self._undetected
+                    und._prefix_sums(t, regions.row_span(und.grid))
             else:
                 found = memo[region] = grouped_overlap(groups, n_det, region)[:, 0]
         _RECENT.record(self, region)

@@ -221,15 +221,15 @@ def overlap_probability(detection: Detection, region, footprint_radius: float = 
     return float(overlap_matrix([detection], regions, footprint_radius)[0, 0])
 
 
-def undetected_mass(grid: BEVGrid, detections: Sequence[Detection], t: int = 0,
-                    rows: tuple[int, int] | None = None) -> np.ndarray:
-    """Probabilities of timestep ``t`` with every detection mask of that timestep zeroed.
+def mask_union(grid: BEVGrid, detections: Sequence[Detection], t: int = 0) -> np.ndarray | None:
+    """Bool (H, W): the cells inside some detection mask of timestep ``t`` (None for none).
 
-    ``rows = (first, end)`` gives those rows only (shape (end - first, W)).
+    Raises
+    ------
+    ValueError
+        Naming the detection whose mask is missing or not of the grid's shape.
     """
     t = grid.check_t(t)
-    band = slice(None) if rows is None else slice(*rows)
-    free = np.array(grid.probs[t, band], dtype=np.float64)
     union = None
     for i, d in enumerate(check_detections(detections)):
         if d.t != t:
@@ -237,10 +237,24 @@ def undetected_mass(grid: BEVGrid, detections: Sequence[Detection], t: int = 0,
         if d.mask is None or d.mask.shape != grid.shape:
             raise ValueError(f"detections[{i}] needs a mask of shape {grid.shape}")
         # One boolean assignment for the union, not one per mask (each scans the grid).
-        part = d.mask[band]
-        union = part.copy() if union is None else np.logical_or(union, part, out=union)
+        union = d.mask.copy() if union is None else np.logical_or(union, d.mask, out=union)
+    return union
+
+
+def undetected_mass(grid: BEVGrid, detections: Sequence[Detection], t: int = 0,
+                    rows: tuple[int, int] | None = None, union=False) -> np.ndarray:
+    """Probabilities of timestep ``t`` with every detection mask of that timestep zeroed.
+
+    ``rows = (first, end)`` gives those rows only (shape (end - first, W)); ``union``, the
+    :func:`mask_union` of these detections when the caller has it.
+    """
+    t = grid.check_t(t)
+    if union is False:
+        union = mask_union(grid, detections, t)
+    band = slice(None) if rows is None else slice(*rows)
+    free = np.array(grid.probs[t, band], dtype=np.float64)
     if union is not None:
-        free[union] = 0.0
+        free[union[band]] = 0.0
     return free
 
 
