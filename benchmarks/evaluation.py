@@ -16,12 +16,14 @@ old and new interleaved block by block so that load from other processes hits bo
   timestep against one ``detect_timesteps`` call per grid), which the baselines above share
   with this implementation;
 * ``evaluate_logs``: select planner, default budgets, the three methods and the cost maps; one
-  frame per call, each call one sample.
+  frame per call, each call one sample, against the implementation before the batched risk
+  tables (also: both minus perceiving the frame, the part the change is about).
 
 Medians and 90th percentiles over the samples, the ratio of the medians, and the largest
 difference between the numbers both return. The "perception" rows time what neither
 implementation can avoid and this module does not own: detecting the objects (and, for
-``evaluate_logs``, perceiving with the three methods and the risk tables of the ROQ).
+``evaluate_logs``, perceiving with the three methods: detection of the raw and the
+pixel-calibrated grid, the pixel map, obj-cal).
 
 Frames: the simulator's default (ETH/UCY tracks, 200×200 cells, t = 0..4); ``--sparse`` spaces
 the sidewalk scenes 4× further apart, for fewer pedestrians per frame.
