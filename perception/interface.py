@@ -21,6 +21,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from shapely.geometry.base import BaseGeometry
 
 from perception.classes import PEDESTRIAN, ObjectClass
 from perception.classes import object_class as as_object_class
@@ -33,10 +34,13 @@ from perception.occupancy import (
     combine_occupancy,
     footprint_groups,
     grouped_overlap,
+    grouped_overlaps,
+    mask_union,
     undetected_mass,
 )
 from perception.prepared import PreparedRegion
-from perception.regions import RegionSet, cell_sums, prefix_sums, prepared_cell_sum
+from perception.prepared import cached as cached_region
+from perception.regions import RegionSet, cell_sums, prepared_cell_sum
 from perception.validation import index, positive
 
 
@@ -68,25 +72,43 @@ class GridUndetected:
                 f"({grid.n_timesteps}), got {len(self.detections_per_timestep)}")
         self.expected_size = positive(expected_size, "expected_size")
         self.transform = transform
-        self._prefix: dict[int, np.ndarray] = _shared_prefix(self)
+        self._prefix: dict[int, _RowPrefix] = _shared_prefix(self)
 
     def _masks(self) -> list[list[int]]:
         return [[id(d.mask) for d in dets] for dets in self.detections_per_timestep]
 
-    def _prefix_sums(self, t) -> np.ndarray:
-        t = self.grid.check_t(t)
+    def share_prefix(self, other: GridUndetected) -> bool:
+        """Use the prefix sums of ``other`` when it has the same undetected mass: the same grid
+        object and the same detection mask objects per timestep (a calibrated copy of a
+        perception, which changes presences and p_uo maps but not the masks). Returns whether
+        it does."""
+        if (isinstance(other, GridUndetected) and other.grid is self.grid
+                and other._masks() == self._masks()):
+            self._prefix = other._prefix
+            return True
+        return False
+
+    def _prefix_sums(self, t, span: tuple[int, int]) -> np.ndarray:
+        """Row-wise prefix sums of timestep ``t``'s undetected mass, filled for rows
+        ``span = (first, end)`` at least (other rows may still be zeros)."""
         found = self._prefix.get(t)
         if found is None:
-            free = undetected_mass(self.grid, self.detections_per_timestep[t], t)
-            found = self._prefix[t] = prefix_sums(free)
-        return found
+            t = self.grid.check_t(t)
+            found = self._prefix.setdefault(
+                t, _RowPrefix(self.grid, self.detections_per_timestep[t], t))
+        return found.rows(span)
+
+    def single_raw(self, region: PreparedRegion, t: int = 0) -> float:
+        """Unclipped p_uo of one prepared region at timestep ``t``."""
+        crossings = region.crossings(self.grid)
+        prefix = self._prefix_sums(t, crossings[4])
+        return prepared_cell_sum(self.grid, prefix, region, crossings) / self.expected_size
 
     def raw(self, regions: RegionSet, t: int = 0) -> np.ndarray:
         """Unclipped p_uo of each region at timestep ``t``."""
-        prefix = self._prefix_sums(t)
         if len(regions) == 1:  # one prepared region: its cached crossings, no concatenation
-            return np.array([prepared_cell_sum(self.grid, prefix, regions.prepared[0])
-                             / self.expected_size])
+            return np.array([self.single_raw(regions.prepared[0], t)])
+        prefix = self._prefix_sums(t, regions.row_span(self.grid))
         return cell_sums(self.grid, None, regions, prefix=prefix) / self.expected_size
 
     def many(self, regions: RegionSet, t: int = 0) -> np.ndarray:
@@ -99,6 +121,46 @@ class GridUndetected:
     def __call__(self, region, t: int = 0) -> float:
         regions, _ = as_region_set(region)
         return float(self.many(regions, t)[0])
+
+
+class _RowPrefix:
+    """Row-wise prefix sums of one timestep's undetected mass (:func:`undetected_mass`),
+    computed row band by row band as queries need them.
+
+    A cell sum reads the prefix sums of the rows its region's edges cross only (corridors
+    ahead of the ego cross half of the grid), and each row's sums depend on that row alone, so
+    filling the rows asked for gives the same numbers as the whole array at a fraction of the
+    work.
+    """
+
+    __slots__ = ("grid", "detections", "t", "values", "done", "spans", "union", "_lock")
+
+    def __init__(self, grid: BEVGrid, detections, t: int):
+        self.grid, self.detections, self.t = grid, detections, t
+        h, w = grid.shape
+        self.values = np.zeros((h, w + 1))
+        self.done = np.zeros(h, dtype=bool)
+        self.spans: set = set()  # spans known to be filled: one set lookup per later query
+        self.union = False  # the detections' mask union, built at the first fill
+        self._lock = threading.Lock()
+
+    def rows(self, span: tuple[int, int]) -> np.ndarray:
+        """The (H, W + 1) prefix array with rows ``span[0]..span[1]-1`` filled."""
+        if span in self.spans:
+            return self.values
+        first, end = span
+        with self._lock:
+            todo = first + np.flatnonzero(~self.done[first:end])
+            if todo.size:
+                a, b = int(todo[0]), int(todo[-1]) + 1
+                if self.union is False:
+                    self.union = mask_union(self.grid, self.detections, self.t)
+                free = undetected_mass(self.grid, self.detections, self.t, rows=(a, b),
+                                       union=self.union)
+                np.cumsum(free, axis=1, out=self.values[a:b, 1:])
+                self.done[a:b] = True
+            self.spans.add(span)
+        return self.values
 
 
 # The latest GridUndetected, weakly: a calibrated copy of a perception (same grid, same
@@ -358,15 +420,30 @@ class Perception:
         -------
         float, or ndarray of shape (M,) for several regions.
         """
-        regions, single = as_region_set(region)
-        if not single:
-            return self.query(regions, t).occupancy
+        prep = _single_region(region)
+        if prep is None:
+            regions, single = as_region_set(region)
+            if not single:
+                return self.query(regions, t).occupancy
+            prep = regions.prepared[0]
         t = self.check_t(t)
         presence, groups = self._groups(t)
-        overlap = self._single_overlap(regions.prepared[0], t, groups, len(presence))
-        p_uo = float(self._undetected_many(regions, t)[0])
-        p_free_detected = float(np.prod(1.0 - presence * overlap)) if len(overlap) else 1.0
+        overlap = self._single_overlap(prep, t, groups, len(presence))
+        p_uo = self._single_undetected(prep, t)
+        # np.prod's reduction without its Python wrapper (about 1 us of a 10 us query).
+        p_free_detected = float(np.multiply.reduce(1.0 - presence * overlap)) \
+            if len(overlap) else 1.0
         return 1.0 - (1.0 - p_uo) * p_free_detected
+
+    def _single_undetected(self, region: PreparedRegion, t: int) -> float:
+        """p_uo of one prepared region: :meth:`_undetected_many` without building a RegionSet
+        for a plain grid's undetected mass (the same arithmetic, so the same number)."""
+        und = self._undetected
+        if type(und) is GridUndetected and und.transform is None:
+            p = und.single_raw(region, t)
+            if p >= 0.0:  # np.minimum(raw, 1.0) of GridUndetected.many, on a float
+                return min(p, 1.0)
+        return float(self._undetected_many(RegionSet.from_prepared([region]), t)[0])
 
     def _single_overlap(self, region: PreparedRegion, t: int, groups, n_det: int) -> np.ndarray:
         """p_overlap (K,) of one prepared region, batching the planner's loop pattern.
@@ -388,6 +465,10 @@ class Perception:
                 for i, r in enumerate(order):
                     memo.setdefault(r, overlap[:, i])
                 found = memo[region]
+                if isinstance(self._undetected, GridUndetected):
+                    # The cohort's p_uo rows in one fill, not one per newly reached band.
+                    und = self._undetected
+                    und._prefix_sums(t, regions.row_span(und.grid))
             else:
                 found = memo[region] = grouped_overlap(groups, n_det, region)[:, 0]
         _RECENT.record(self, region)
@@ -430,6 +511,55 @@ class Perception:
     def __repr__(self) -> str:
         counts = [len(d) for d in self._detections]
         return f"Perception(T={self.n_timesteps}, objects per timestep={counts}, dt={self.dt})"
+
+
+def _single_region(region) -> PreparedRegion | None:
+    """The cached preparation of a single shapely polygon seen before, else None (a new
+    polygon, a vertex array, a sequence or a RegionSet take the general path)."""
+    if isinstance(region, PreparedRegion):
+        return region
+    if isinstance(region, BaseGeometry):
+        return cached_region(region)
+    return None
+
+
+def query_many(requests) -> list[OccupancyQuery]:
+    """The :meth:`Perception.query` of each (perception, region, t), batched.
+
+    The Gaussian masses of every request (every timestep and every Perception among them)
+    are integrated in one kernel pass (:func:`perception.occupancy.grouped_overlaps`), which
+    for a frame's dozen small queries costs much less than as many calls; each result holds
+    the same numbers :meth:`Perception.query` gives. A perception whose class answers
+    ``query`` in its own way (such as a region-calibrated one) is asked through it.
+
+    Parameters
+    ----------
+    requests : sequence of (Perception, region, int)
+        ``region`` as :meth:`Perception.query` takes it (a RegionSet, a geometry or a sequence
+        of them).
+
+    Returns
+    -------
+    list of OccupancyQuery
+        In the order of ``requests``.
+    """
+    out: list = [None] * len(requests)
+    pending = []
+    for i, (per, region, t) in enumerate(requests):
+        if not isinstance(per, Perception) or type(per).query is not Perception.query:
+            out[i] = per.query(region, t)
+            continue
+        regions, _ = as_region_set(region)
+        t = per.check_t(t)
+        presence, groups = per._groups(t)
+        pending.append((i, per, regions, t, presence, groups))
+    overlaps = iter(grouped_overlaps([(groups, len(presence), regions)
+                                      for _, _, regions, _, presence, groups in pending
+                                      if groups]))
+    for i, per, regions, t, presence, groups in pending:
+        overlap = next(overlaps) if groups else np.zeros((0, len(regions)))
+        out[i] = OccupancyQuery(per._undetected_many(regions, t), presence, overlap)
+    return out
 
 
 class _MergedUndetected:

@@ -194,7 +194,8 @@ class RegionSet:
         self._arrays: tuple | None = None
 
     def _concatenated(self) -> tuple:
-        """(flat_edges, edge_boxes, bounds, flat_region, geometry array), built on first use."""
+        """(flat_edges, edge_boxes, bounds, flat_region, geometry array, first edge and edge
+        count of each region), built on first use."""
         if self._arrays is None:
             regions = self.prepared
             if len(regions) == 1:
@@ -204,9 +205,11 @@ class RegionSet:
                 edges = np.concatenate([p.edges for p in regions])
                 boxes = np.concatenate([p.edge_boxes for p in regions])
                 bounds = np.stack([p.bounds for p in regions])
-            flat_region = np.repeat(np.arange(len(regions)), [len(p.edges) for p in regions])
+            counts = np.array([len(p.edges) for p in regions], dtype=np.int64)
+            flat_region = np.repeat(np.arange(len(regions)), counts)
             self._arrays = (edges, boxes, bounds, flat_region,
-                            np.array(self.geometries, dtype=object))
+                            np.array(self.geometries, dtype=object),
+                            np.cumsum(counts) - counts, counts)
         return self._arrays
 
     @property
@@ -251,6 +254,16 @@ class RegionSet:
         if found is None:
             found = RegionSet.from_prepared([p.dilated(radius) for p in self.prepared])
             self._dilated[radius] = found
+        return found
+
+    def row_span(self, grid) -> tuple[int, int]:
+        """(first, end) of the grid rows the regions' edges cross (0, 0 for none): the rows a
+        cell sum reads, so prefix sums are needed there only."""
+        key = ("span", grid.shape, grid.resolution, grid.origin)
+        found = self._crossings.get(key)
+        if found is None:
+            row = self.grid_crossings(grid)[1]
+            found = self._crossings[key] = _span(row)
         return found
 
     def grid_crossings(self, grid):
@@ -351,6 +364,10 @@ def row_crossings(grid, edges: np.ndarray):
     return row, y, sign
 
 
+def _span(row: np.ndarray) -> tuple[int, int]:
+    return (int(row.min()), int(row.max()) + 1) if row.size else (0, 0)
+
+
 def cell_sums(grid, values: np.ndarray | None, regions: RegionSet,
               prefix: np.ndarray | None = None) -> np.ndarray:
     """Sum of ``values`` (H, W) over the cells whose centres lie inside each region.
@@ -372,7 +389,10 @@ def cell_sums(grid, values: np.ndarray | None, regions: RegionSet,
     ndarray of shape (M,)
     """
     if prefix is None:
-        prefix = prefix_sums(values)
+        # Only the rows the regions cross are read: their prefix sums, the same numbers.
+        lo, hi = regions.row_span(grid)
+        prefix = np.zeros((grid.shape[0], grid.shape[1] + 1))
+        np.cumsum(np.asarray(values[lo:hi], dtype=np.float64), axis=1, out=prefix[lo:hi, 1:])
     m, row, cols, sign = regions.grid_crossings(grid)
     contributions = sign * prefix[row, cols]
     out = np.bincount(m, weights=contributions, minlength=len(regions))
@@ -380,9 +400,11 @@ def cell_sums(grid, values: np.ndarray | None, regions: RegionSet,
     return np.maximum(out, 0.0)
 
 
-def prepared_cell_sum(grid, prefix: np.ndarray, region: PreparedRegion) -> float:
-    """:func:`cell_sums` of one prepared region against row-wise prefix sums."""
-    sign, flat = region.crossings(grid)[2:]
+def prepared_cell_sum(grid, prefix: np.ndarray, region: PreparedRegion,
+                      crossings: tuple | None = None) -> float:
+    """:func:`cell_sums` of one prepared region against row-wise prefix sums (``crossings``:
+    ``region.crossings(grid)`` when the caller has them)."""
+    sign, flat = (region.crossings(grid) if crossings is None else crossings)[2:4]
     return max(float(sign @ prefix.ravel().take(flat)), 0.0)
 
 
@@ -484,35 +506,100 @@ def batch_mass(batch: GaussianBatch, regions) -> np.ndarray:
 
     ``regions`` may also be a single :class:`~perception.prepared.PreparedRegion` (M = 1).
     """
-    if isinstance(regions, PreparedRegion):
-        n_reg, edges, boxes, edge_region = 1, regions.edges, regions.edge_boxes, None
-        winding = shapely.contains_xy(regions.geometry, batch.mux, batch.muy)[:, None]
-    else:
-        n_reg, edges, boxes = len(regions), regions.flat_edges, regions.edge_boxes
-        edge_region = regions.flat_region if n_reg > 1 else None
-        winding = shapely.contains_xy(regions._geometry_array[:, None], batch.mux, batch.muy).T
-    n_obj = len(batch.mux)
-    if n_obj == 0:
-        return np.zeros((0, n_reg))
-    # Edges whose bounding box meets each object's 6.5-sigma ellipse box.
-    near = ((boxes[:, 0] <= batch.hix[:, None]) & (boxes[:, 1] >= batch.lox[:, None])
-            & (boxes[:, 2] <= batch.hiy[:, None]) & (boxes[:, 3] >= batch.loy[:, None]))
-    k, j = np.nonzero(near)
-    if k.size == 0:
-        return winding.astype(float)
-    e = edges[j]
-    mux, muy, i00, i11, r10 = batch.params[k].T
+    return batch_masses([(batch, regions)])[0]
+
+
+def batch_masses(pairs) -> list[np.ndarray]:
+    """:func:`batch_mass` of each (GaussianBatch, regions) pair, with one Owen's T pass.
+
+    The near edges of every pair are found pair by pair, then the whitening and Owen's T terms
+    of all of them are evaluated in one set of array operations (the per-call overhead of a
+    dozen small queries, such as a frame's risk tables over several timesteps and perception
+    methods, is paid once). Every term is computed element by element and summed per
+    (object, region) in the same order as one pair alone, so the masses are the same numbers
+    :func:`batch_mass` gives for each pair.
+
+    Parameters
+    ----------
+    pairs : sequence of (GaussianBatch, RegionSet or PreparedRegion)
+
+    Returns
+    -------
+    list of ndarray
+        The (K, M) masses of each pair, in order.
+    """
+    out: list = [None] * len(pairs)
+    pending = []  # (pair, winding, k, edge region per near pair or None, n_reg)
+    edge_parts, param_parts = [], []
+    for p, (batch, regions) in enumerate(pairs):
+        if isinstance(regions, PreparedRegion):
+            n_reg, edges, boxes, edge_region = 1, regions.edges, regions.edge_boxes, None
+            winding = shapely.contains_xy(regions.geometry, batch.mux, batch.muy)[:, None]
+        else:
+            n_reg, edges, boxes = len(regions), regions.flat_edges, regions.edge_boxes
+            edge_region = regions.flat_region if n_reg > 1 else None
+            winding = shapely.contains_xy(regions._geometry_array[:, None], batch.mux,
+                                          batch.muy).T
+        if len(batch.mux) == 0:
+            out[p] = np.zeros((0, n_reg))
+            continue
+        k, j = _near_edges(batch, regions, n_reg, boxes)
+        if k.size == 0:
+            out[p] = winding.astype(float)
+            continue
+        pending.append((p, winding, k, None if edge_region is None else edge_region[j], n_reg))
+        edge_parts.append(edges[j])
+        param_parts.append(batch.params[k])
+    if not pending:
+        return out
+    e = edge_parts[0] if len(edge_parts) == 1 else np.concatenate(edge_parts)
+    params = param_parts[0] if len(param_parts) == 1 else np.concatenate(param_parts)
+    mux, muy, i00, i11, r10 = params.T
     a0 = (e[:, 0] - mux) * i00
     a1 = (e[:, 1] - muy) * i11 - a0 * r10
     b0 = (e[:, 2] - mux) * i00
     b1 = (e[:, 3] - muy) * i11 - b0 * r10
     t_terms = _owens_t_edge_terms(a0, a1, b0, b1)
-    if edge_region is None:
-        t_sum = np.bincount(k, weights=t_terms, minlength=n_obj)[:, None]
-    else:
-        t_sum = np.bincount(k * n_reg + edge_region[j], weights=t_terms,
-                            minlength=n_obj * n_reg).reshape(n_obj, n_reg)
-    return np.clip(winding - t_sum, 0.0, 1.0)
+    start = 0
+    for p, winding, k, region_of, n_reg in pending:
+        terms = t_terms[start:start + k.size]
+        start += k.size
+        n_obj = winding.shape[0]
+        if region_of is None:
+            t_sum = np.bincount(k, weights=terms, minlength=n_obj)[:, None]
+        else:
+            t_sum = np.bincount(k * n_reg + region_of, weights=terms,
+                                minlength=n_obj * n_reg).reshape(n_obj, n_reg)
+        out[p] = np.clip(winding - t_sum, 0.0, 1.0)
+    return out
+
+
+def _near_edges(batch: GaussianBatch, regions, n_reg: int, boxes: np.ndarray):
+    """(object, edge) index pairs whose edge box meets the object's 6.5-sigma box, in
+    row-major order (objects, then edges), as ``np.nonzero`` of the dense test gives them.
+
+    With a RegionSet of several regions, the edges of the regions whose bounds meet an
+    object's box are the only candidates (an edge lies within its region's bounds): corridors
+    around the ego leave about one (object, edge) pair in eight to test.
+    """
+    if n_reg > 1 and isinstance(regions, RegionSet):
+        b = regions.bounds
+        region_near = ((b[:, 0] <= batch.hix[:, None]) & (b[:, 2] >= batch.lox[:, None])
+                       & (b[:, 1] <= batch.hiy[:, None]) & (b[:, 3] >= batch.loy[:, None]))
+        kk, mm = np.nonzero(region_near)
+        first, count = regions._concatenated()[5:7]
+        c = count[mm]
+        # Each near (object, region) pair expands to that region's edges, in edge order.
+        k = np.repeat(kk, c)
+        j = np.repeat(first[mm] - (np.cumsum(c) - c), c) + np.arange(int(c.sum()))
+        bx = boxes[j]
+        keep = ((bx[:, 0] <= batch.hix[k]) & (bx[:, 1] >= batch.lox[k])
+                & (bx[:, 2] <= batch.hiy[k]) & (bx[:, 3] >= batch.loy[k]))
+        return k[keep], j[keep]
+    # Edges whose bounding box meets each object's 6.5-sigma ellipse box.
+    near = ((boxes[:, 0] <= batch.hix[:, None]) & (boxes[:, 1] >= batch.lox[:, None])
+            & (boxes[:, 2] <= batch.hiy[:, None]) & (boxes[:, 3] >= batch.loy[:, None]))
+    return np.nonzero(near)
 
 
 def _owens_t_edge_terms(a0, a1, b0, b1) -> np.ndarray:
