@@ -107,11 +107,18 @@ from perception.validation import finite_array
 def _claimed(problem: MPCFrame, pairs, poses) -> Risk:
     """Exact claimed risk of the poses (N+1, 3): the layer's re-check (``cc.risk``), given
     the directions the NLP's halfspaces used (constrained) or the direction to the object
-    (clear events)."""
+    (clear events).
+
+    The layer's directions point from the ego towards the object (its halfspace is
+    ``d'(m - p) >= supp + r + sigma y``), as :func:`_solve_once` passes them to
+    ``values``; an :class:`~calperun_plan.mpc_frame.MPCEvent`'s points the other way, so it
+    is negated here too: the program's own halfspaces are then candidates of the re-check,
+    and the claim is at most what they bound for the same poses.
+    """
     directions = []
     for p in pairs:
         if p.mode == "constrained":
-            directions.append(p.direction)
+            directions.append(-p.direction)
         else:
             to = p.obj.mean - problem.state[:2]
             directions.append(to if np.hypot(*to) > 1e-9 else None)

@@ -388,3 +388,90 @@ def test_guarantee_plans_under_the_internal_budget_and_brakes_when_uncertified()
     assert "do not certify" in brake.info["guarantee"]
     with pytest.raises(ValueError, match="planner"):
         plan_mpc(perc, state, reference(), 0.01, guarantee=made_guarantee(planner="speed"))
+
+
+def oblique_object(mean=(40.0, 1.0), angle=1.0, sds=(1.5, 0.2), presence=0.8):
+    """A standing pedestrian just off the lane whose location covariance is elongated at
+    ``angle`` to the road: its tightest halfspace is oblique, off the layer's own grid of
+    directions (every 15° from the heading) and off the directions to the ego's poses."""
+    c, s = np.cos(angle), np.sin(angle)
+    rot = np.array([[c, -s], [s, c]])
+    cov = rot @ np.diag(np.square(sds)) @ rot.T
+    per_t = [[Detection(list(mean), cov, presence, t=t, track_id=0)] for t in range(21)]
+    return Perception(per_t, dt=0.5, footprint_radius=RADIUS), np.asarray(mean), cov, presence
+
+
+def own_halfspace_bound(pairs, poses, mean, cov, presence, start):
+    """The risk the program's own halfspaces bound for ``poses``, computed here from the
+    closed form: per event, the standardised gap ``min_j (d'(m - p_j) - supp(d, theta_j) -
+    r) / sqrt(d' cov d)`` over the step's two poses with the exact rectangle support and d
+    from the ego towards the object (the NLP's direction for a constrained step, the
+    direction from the start for a clear one); events along one direction of one object
+    with one covariance are nested (the smallest gap counts), different directions add."""
+    gaps: dict = {}
+    for p in pairs:
+        k = p.obj.step
+        d = -p.direction if p.mode == "constrained" else mean - start[:2]
+        d = d / np.hypot(*d)
+        sig = np.sqrt(d @ cov @ d)
+        gap = np.inf
+        for j in (k - 1, k):
+            th = poses[j, 2]
+            supp = (FOOT.length / 2 * abs(d @ [np.cos(th), np.sin(th)])
+                    + FOOT.width / 2 * abs(d @ [-np.sin(th), np.cos(th)]))
+            gap = min(gap, (d @ (mean - poses[j, :2]) - supp - RADIUS) / sig)
+        key = tuple(np.round(d, 9))
+        gaps[key] = min(gaps.get(key, np.inf), gap)
+    return sum(presence * stats.norm.sf(g) for g in gaps.values())
+
+
+def test_claim_holds_the_programs_own_oblique_halfspace():
+    # The NLP's halfspace directions are passed to the exact re-check from the ego towards
+    # the object (the layer's convention), so they are candidates there: the plan's claim is
+    # at most what the program's constraints held (its allocated risk), and within budget at
+    # the first pass. With the directions reversed they were never usable, and the re-check
+    # of the first solution found 0.0114 > 0.01 with the layer's own candidates only.
+    perc, mean, cov, p = oblique_object()
+    plan = plan_mpc(perc, START, reference(), 0.01)
+    assert plan.status == "ok" and plan.info["source"] == "mpc"
+    check_plan(plan)
+    allocated = plan.risk.allocation["allocated"]
+    assert plan.risk.total <= allocated * (1 + 1e-6), (plan.risk.total, allocated)
+    assert plan.info["passes"] == 1
+    # The claim bounds the realized collision rate in worlds sampled from the perception's
+    # own model (3 standard errors).
+    n = 20_000
+    hits = sampled_collisions(perc, plan.trajectory, n, np.random.default_rng(11))
+    rate = hits.mean()
+    assert rate <= plan.risk.total + 3 * np.sqrt(max(rate * (1 - rate), 1e-6) / n)
+
+
+def test_claimed_equals_the_own_halfspace_bound_for_the_same_poses():
+    # For the same poses and halfspace directions, the claim equals the closed-form bound of
+    # the program's own halfspaces (here the tightest candidate; up to the small margin the
+    # layer adds for the footprint's rotation within a step), and is well below the claim
+    # with the directions reversed, which is the layer's own candidates' claim.
+    from calperun_plan.mpc_frame import MPCFrame
+
+    perc, mean, cov, p = oblique_object()
+    poses = plan_mpc(perc, START, reference(), 0.01).trajectory.poses
+    problem = MPCFrame(perc, START, reference(), 20, 0.5, 0.01, MPCSettings())
+    pairs = problem.pairs(poses)
+    assert {q.mode for q in pairs} == {"clear", "constrained"}
+    claim = mpc_module._claimed(problem, pairs, poses).total
+    own = own_halfspace_bound(pairs, poses, mean, cov, p, START)
+    assert claim == pytest.approx(own, rel=5e-3)
+    assert claim >= own * (1 - 1e-9)  # the layer's swept area contains the two footprints'
+    reversed_dirs = [q.direction if q.mode == "constrained" else q.obj.mean - START[:2]
+                     for q in pairs]
+    reversed_claim = problem.layer.risk(poses, directions=reversed_dirs).total
+    layer_only = problem.layer.risk(poses).total
+    assert reversed_claim == pytest.approx(layer_only, rel=1e-12)
+    assert claim <= 0.8 * reversed_claim, (claim, reversed_claim)
+    # Monte Carlo on the same poses: the claim is a bound of the realized rate.
+    n = 20_000
+    traj = Trajectory(poses, 0.5)
+    hits = sampled_collisions(perc, traj, n, np.random.default_rng(12))
+    rate = hits.mean()
+    assert rate <= claim + 3 * np.sqrt(max(rate * (1 - rate), 1e-6) / n)
+
