@@ -114,15 +114,28 @@ def _claimed(problem: MPCFrame, pairs, poses) -> Risk:
     ``values``; an :class:`~calperun_plan.mpc_frame.MPCEvent`'s points the other way, so it
     is negated here too: the program's own halfspaces are then candidates of the re-check,
     and the claim is at most what they bound for the same poses.
+
+    The layer's re-check with given directions is not always below its re-check without
+    them: its per-step option picks each step's best direction among all candidates, the
+    given ones included, and steps that shared one nested event can then split into events
+    that add. Both are valid bounds for these poses, so the smaller is claimed: at most the
+    program's own bound and at most the re-check without the NLP's directions.
     """
-    directions = []
+    directions, clear_only = [], []
     for p in pairs:
         if p.mode == "constrained":
             directions.append(-p.direction)
+            clear_only.append(None)
         else:
             to = p.obj.mean - problem.state[:2]
             directions.append(to if np.hypot(*to) > 1e-9 else None)
-    return problem.layer.risk(poses, directions=directions, modes=[p.mode for p in pairs])
+            clear_only.append(directions[-1])
+    modes = [p.mode for p in pairs]
+    own = problem.layer.risk(poses, directions=directions, modes=modes)
+    if not any(p.mode == "constrained" for p in pairs):
+        return own
+    alone = problem.layer.risk(poses, directions=clear_only, modes=modes)
+    return own if own.total <= alone.total else alone
 
 
 def plan_mpc(perception, state, reference, risk_budget, horizon: int | None = None,

@@ -475,3 +475,37 @@ def test_claimed_equals_the_own_halfspace_bound_for_the_same_poses():
     rate = hits.mean()
     assert rate <= claim + 3 * np.sqrt(max(rate * (1 - rate), 1e-6) / n)
 
+
+def test_claim_is_never_above_the_layers_own_candidates_claim():
+    # A pedestrian crossing towards the lane: passing the NLP's per-step directions to the
+    # re-check lets its per-step option split steps that shared one nested event, and that
+    # re-check (0.0078) is above the one without them (0.0063, the layer's own candidates and
+    # the clear events' directions) for the same poses. Both bound the risk of these poses;
+    # the claim is the smaller, so it is at most either and at most the program's own
+    # halfspaces' bound.
+    from calperun_plan.mpc_frame import MPCFrame
+
+    mean0, cov, p = np.array([30.0, -4.0]), np.diag([1.0, 0.09]), 0.9
+    per_t = [[Detection(mean0 + np.array([-0.5, 0.3]) * t, cov, p, t=t, track_id=0)]
+             for t in range(21)]
+    perc = Perception(per_t, dt=0.5, footprint_radius=RADIUS)
+    poses = plan_mpc(perc, START, reference(), 0.05).trajectory.poses
+    problem = MPCFrame(perc, START, reference(), 20, 0.5, 0.05, MPCSettings())
+    pairs = problem.pairs(poses)
+    claim = mpc_module._claimed(problem, pairs, poses)
+    given = [-q.direction if q.mode == "constrained" else q.obj.mean - START[:2]
+             for q in pairs]
+    with_given = problem.layer.risk(poses, directions=given).total
+    clear_only = [None if q.mode == "constrained" else g for q, g in zip(pairs, given)]
+    alone = problem.layer.risk(poses, directions=clear_only).total
+    assert with_given > 1.1 * alone  # the case this guards against
+    assert claim.total == pytest.approx(alone, rel=1e-12)
+    assert claim.total <= with_given
+    # The program's own halfspaces' closed-form bound (each object-step its own event, added)
+    # is at least the claim.
+    own = sum(own_halfspace_bound([q], poses, q.obj.mean, cov, p, START) for q in pairs)
+    assert claim.total <= own * (1 + 1e-9)
+    n = 20_000
+    hits = sampled_collisions(perc, Trajectory(poses, 0.5), n, np.random.default_rng(13))
+    rate = hits.mean()
+    assert rate <= claim.total + 3 * np.sqrt(max(rate * (1 - rate), 1e-6) / n)
