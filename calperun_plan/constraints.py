@@ -641,7 +641,8 @@ class ChanceConstraints:
     def _unit_groups(self, objs, members, poses, pad, gap, given, data):
         """Event groups of one object: the cheapest of (a) each step's best direction, (b) one
         direction for all its steps, (c) the given directions, nested events counted once in
-        each."""
+        each. Option (a) is tried over the layer's own candidates and, with given directions,
+        over all: given directions can only lower the result."""
         idx = np.asarray(members)
         th = poses[data["step"][idx[0]], 2]
         cands = [np.stack([np.cos(th + ANGLES), np.sin(th + ANGLES)], axis=1)]
@@ -668,6 +669,11 @@ class ChanceConstraints:
             cands.append(extra[first])
         cands = np.concatenate(cands)
         own_column = len(ANGLES) + where[len(where) - len(own):]
+        # Columns the layer tries without any given direction: with given directions the
+        # result can then only be smaller (every option of the call without them is tried).
+        base = np.zeros(len(cands), dtype=bool)
+        base[:len(ANGLES)] = True
+        base[len(ANGLES) + where[:len(where) - len(own)]] = True
         # c[a, j]: standardised threshold of member a's event along candidate j; keys[a, j]
         # its z-space direction (nested events share one).
         mean, chol = data["mean"][idx], data["chol"][idx]
@@ -684,7 +690,7 @@ class ChanceConstraints:
         rows = np.arange(len(members))
         # Options in order: (a) each member's best, (b) one candidate j for all (columns),
         # (c) the given directions; the first strictly cheapest wins.
-        options = [np.argmax(c, axis=1)]
+        options = [np.argmax(np.where(base, c, -np.inf), axis=1)]
         totals = [_grouped(keys[rows, options[0]], c[rows, options[0]], presence)[0]]
         # One direction for all steps, where all its events are nested (the common case:
         # covariances of one track proportional): one group each, all columns at once.
@@ -694,10 +700,12 @@ class ChanceConstraints:
             columns[j] = _grouped(keys[:, j], c[:, j], presence)[0]
         totals.extend(columns.tolist())
         if own:
-            choice = options[0].copy()
+            # (c) the given directions, and (a) over every candidate, the given ones too.
+            every = np.argmax(c, axis=1)
+            choice = every.copy()
             choice[own] = own_column
-            options.append(choice)
-            totals.append(_grouped(keys[rows, choice], c[rows, choice], presence)[0])
+            options += [choice, every]
+            totals += [_grouped(keys[rows, o], c[rows, o], presence)[0] for o in options[1:]]
         best, best_total = 0, np.inf
         for o, total in enumerate(totals):
             if total < best_total - 1e-15:
@@ -707,7 +715,7 @@ class ChanceConstraints:
         elif best <= len(cands):
             choice = np.full(len(members), best - 1)
         else:
-            choice = options[-1]
+            choice = options[best - len(cands)]
         part = _grouped(keys[rows, choice], c[rows, choice], presence)[1]
         inverse, cmin, pmax = part
         out = []

@@ -115,27 +115,17 @@ def _claimed(problem: MPCFrame, pairs, poses) -> Risk:
     is negated here too: the program's own halfspaces are then candidates of the re-check,
     and the claim is at most what they bound for the same poses.
 
-    The layer's re-check with given directions is not always below its re-check without
-    them: its per-step option picks each step's best direction among all candidates, the
-    given ones included, and steps that shared one nested event can then split into events
-    that add. Both are valid bounds for these poses, so the smaller is claimed: at most the
-    program's own bound and at most the re-check without the NLP's directions.
+    The layer tries its own candidates with and without the given ones, so passing the
+    program's directions can only lower the claim for the same poses.
     """
-    directions, clear_only = [], []
+    directions = []
     for p in pairs:
         if p.mode == "constrained":
             directions.append(-p.direction)
-            clear_only.append(None)
         else:
             to = p.obj.mean - problem.state[:2]
             directions.append(to if np.hypot(*to) > 1e-9 else None)
-            clear_only.append(directions[-1])
-    modes = [p.mode for p in pairs]
-    own = problem.layer.risk(poses, directions=directions, modes=modes)
-    if not any(p.mode == "constrained" for p in pairs):
-        return own
-    alone = problem.layer.risk(poses, directions=clear_only, modes=modes)
-    return own if own.total <= alone.total else alone
+    return problem.layer.risk(poses, directions=directions, modes=[p.mode for p in pairs])
 
 
 def plan_mpc(perception, state, reference, risk_budget, horizon: int | None = None,

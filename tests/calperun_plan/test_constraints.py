@@ -159,9 +159,10 @@ def test_monte_carlo_certifies_the_claim_on_random_scenes():
 
 def reference_claim(cc, poses, directions=None):
     """The detected part of ``cc.risk`` written as a plain loop: per object, the cheapest of
-    (a) each step's best direction, (b) one direction for all steps, (c) the given
-    directions; events of one object with the same z-space direction nested (counted once:
-    largest presence times the tail of the smallest threshold)."""
+    (a) each step's best direction (among the layer's own candidates, and among all), (b) one
+    direction for all steps, (c) the given directions; events of one object with the same
+    z-space direction nested (counted once: largest presence times the tail of the smallest
+    threshold)."""
     from calperun_plan.chance import direction_key, tail, z_direction
     from calperun_plan.constraints import ANGLES
     from calperun_plan.swept import departure, step_hulls
@@ -179,6 +180,7 @@ def reference_claim(cc, poses, directions=None):
         for i in members:
             to = objs[i].mean - poses[objs[i].step, :2]
             cands.append(to / np.hypot(*to))
+        own_cands = list(cands)
         cands += [np.asarray(directions[i]) / np.hypot(*directions[i]) for i in members
                   if directions[i] is not None]
 
@@ -196,7 +198,8 @@ def reference_claim(cc, poses, directions=None):
             return sum(min(1.0, pm * float(tail(cm))) for pm, cm in groups.values())
 
         best_each = [max((event(i, d) for d in cands), key=lambda e: e[1]) for i in members]
-        options = [best_each] + [[event(i, d) for i in members] for d in cands]
+        best_own = [max((event(i, d) for d in own_cands), key=lambda e: e[1]) for i in members]
+        options = [best_each, best_own] + [[event(i, d) for i in members] for d in cands]
         if any(directions[i] is not None for i in members):
             options.append([event(i, directions[i] / np.hypot(*directions[i]))
                             if directions[i] is not None else e
@@ -440,3 +443,38 @@ def test_bad_input_names_the_argument():
         cc.casadi(None, xs, xs, xs)
     with pytest.raises(ValueError, match="same number of elements"):
         cc.casadi(opti, xs, opti.variable(N + 1), xs)
+
+
+def test_given_directions_never_raise_the_claim_for_the_same_poses():
+    from calperun_plan.swept import departure, step_hulls
+
+    # Per-step directions given for a crossing pedestrian (e.g. a program's own halfspaces):
+    # taking each step's best among all candidates can split steps that shared one nested
+    # event, so the layer also tries its own candidates alone; the claim with any given
+    # directions is at most the claim without them.
+    rng = np.random.default_rng(11)
+    for _ in range(40):
+        mean0 = np.array([rng.uniform(8.0, 30.0), rng.uniform(-5.0, 5.0)])
+        vel = rng.uniform(-1.5, 1.5, size=2)
+        cov = np.diag(rng.uniform(0.05, 1.0, size=2))
+        per_t = [[Detection(mean0 + vel * DT * t, cov, 0.9, t=t, track_id=0)]
+                 for t in range(N + 1)]
+        cc = ChanceConstraints(Perception(per_t, dt=DT), 0.05)
+        poses = constant_turn_poses(rng.uniform(3.0, 9.0), rng.uniform(-0.1, 0.1), N, DT)
+        # Each step's own best direction on a fine grid of angles: better than any of the
+        # layer's candidates step by step, different from step to step.
+        objs = cc.object_steps(N)
+        fine = np.linspace(0.0, 2 * np.pi, 720, endpoint=False)
+        fine = np.column_stack([np.cos(fine), np.sin(fine)])
+        verts = [shapely.get_coordinates(row) for row in step_hulls(poses, cc.footprint)]
+        gap = departure(poses, cc.footprint)
+        given = []
+        for o in objs:
+            sig = np.linalg.norm(fine @ o.chol, axis=1)
+            c = (fine @ o.mean - np.max(verts[o.step - 1] @ fine.T, axis=0) - gap
+                 - o.radius) / sig
+            given.append(fine[np.argmax(c)])
+        plain = cc.risk(poses).detected
+        assert cc.risk(poses, directions=given).detected <= plain * (1 + 1e-12) + 1e-300
+        assert cc.risk(poses, directions=given).detected == pytest.approx(
+            reference_claim(cc, poses, given), rel=1e-9, abs=1e-15)

@@ -477,12 +477,12 @@ def test_claimed_equals_the_own_halfspace_bound_for_the_same_poses():
 
 
 def test_claim_is_never_above_the_layers_own_candidates_claim():
-    # A pedestrian crossing towards the lane: passing the NLP's per-step directions to the
-    # re-check lets its per-step option split steps that shared one nested event, and that
-    # re-check (0.0078) is above the one without them (0.0063, the layer's own candidates and
-    # the clear events' directions) for the same poses. Both bound the risk of these poses;
-    # the claim is the smaller, so it is at most either and at most the program's own
-    # halfspaces' bound.
+    # A pedestrian crossing towards the lane: taking each step's best direction among all
+    # candidates, the NLP's per-step directions included, splits steps that shared one nested
+    # event (0.0078 against 0.0063 without the NLP's directions, for the same poses). The
+    # layer tries that option over its own candidates too, so the claim with the program's
+    # directions is at most the one without them, and at most the program's own halfspaces'
+    # bound.
     from calperun_plan.mpc_frame import MPCFrame
 
     mean0, cov, p = np.array([30.0, -4.0]), np.diag([1.0, 0.09]), 0.9
@@ -498,9 +498,8 @@ def test_claim_is_never_above_the_layers_own_candidates_claim():
     with_given = problem.layer.risk(poses, directions=given).total
     clear_only = [None if q.mode == "constrained" else g for q, g in zip(pairs, given)]
     alone = problem.layer.risk(poses, directions=clear_only).total
-    assert with_given > 1.1 * alone  # the case this guards against
-    assert claim.total == pytest.approx(alone, rel=1e-12)
-    assert claim.total <= with_given
+    assert claim.total == pytest.approx(with_given, rel=1e-12)
+    assert claim.total <= alone * (1 + 1e-12)
     # The program's own halfspaces' closed-form bound (each object-step its own event, added)
     # is at least the claim.
     own = sum(own_halfspace_bound([q], poses, q.obj.mean, cov, p, START) for q in pairs)
