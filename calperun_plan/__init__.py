@@ -8,14 +8,19 @@ The planner side of the pipeline, one module per step::
     select.py         choose among a discrete trajectory set under a risk budget
     conformal.py      a distribution-free risk budget (Learn-then-Test) for every planner
     chance.py         chance constraints: Gaussian tightening, tail bounds, nested events
+    constraints.py    the chance constraints for users' own problems (cvxpy, casadi, the exact
+                      re-check cc.risk; constraints_path.py: along a fixed path;
+                      constraints_casadi.py: a casadi form compiled once), which the
+                      optimisers are built on
     allocation.py     the claimed Risk and its allocation over objects and steps
     reference.py      the reference path of the optimisers; horizon and timing checks
     tube.py, swept.py the undetected-object tube; areas swept by planned poses
     braking.py        braking kinematics (every planner's fallback)
-    speed.py          convex speed profile along a path (cvxpy + clarabel; speed_events.py,
-                      speed_program.py: its events and its program, compiled once)
+    speed.py          convex speed profile along a path (cvxpy + clarabel) on the layer's
+                      along-path constraints (speed_events.py: the path's events;
+                      speed_program.py: kinematics + the layer's program, compiled once)
     mpc.py            nonlinear MPC (casadi + ipopt; mpc_frame.py, mpc_program.py,
-                      mpc_settings.py)
+                      mpc_settings.py) on the layer's compiled casadi form
     validate.py       plans and risks against logged ground truth (the Table-1 analogue)
     sweep.py          risk-budget sweeps: verdicts, the oracle, Clopper-Pearson intervals
     plots.py          planner figures
