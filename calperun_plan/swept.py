@@ -91,14 +91,49 @@ def departure(poses, footprint: Footprint) -> float:
 def _grow(region, gap: float):
     """A simpler polygon containing ``region`` grown by ``gap`` (the hulls' departure from the
     sweep): simplified to a quarter of the margin and grown back, checked, else plain grown."""
+    return _grow_many([region], gap)[0]
+
+
+def _grow_many(regions, gap: float) -> list:
+    """:func:`_grow` of each region, every step one vectorised shapely call over all of them.
+
+    The same construction element by element (the same GEOS operations on the same inputs),
+    so the results are identical; only the Python loop around them is gone, and the
+    containment checks run on prepared geometries.
+    """
     tol = SWEEP_MARGIN / 4
-    target = region if gap <= 0 else shapely.buffer(region, gap, join_style="mitre")
-    simple = shapely.simplify(region, tol, preserve_topology=True)
+    regions = np.asarray(list(regions), dtype=object)
+    targets = regions if gap <= 0 else shapely.buffer(regions, gap, join_style="mitre")
+    simple = shapely.simplify(regions, tol, preserve_topology=True)
+    out = np.empty(len(regions), dtype=object)
+    todo = np.arange(len(regions))
     for grow in (gap + 1e-9, gap + tol):
-        grown = shapely.buffer(simple, grow, join_style="mitre")
-        if shapely.covers(grown, target):
-            return grown
-    return shapely.buffer(region, gap + 1e-9, join_style="mitre")
+        if todo.size == 0:
+            break
+        grown = shapely.buffer(simple[todo], grow, join_style="mitre")
+        ok = _covers(grown, targets[todo])
+        out[todo[ok]] = grown[ok]
+        todo = todo[~ok]
+    if todo.size:
+        out[todo] = shapely.buffer(regions[todo], gap + 1e-9, join_style="mitre")
+    return list(out)
+
+
+def _covers(outer, inner) -> np.ndarray:
+    """``shapely.covers(outer, inner)`` element-wise, skipping the check where it must fail.
+
+    A region covers another only if its area is at least the other's. Computed areas are off
+    by rounding only (far below ``1e-9`` of the squared extent), so a larger deficit decides
+    ``False`` without the check; the rest are checked on prepared geometries.
+    """
+    bounds = shapely.bounds(inner)
+    extent = (bounds[:, 2] - bounds[:, 0]) + (bounds[:, 3] - bounds[:, 1])
+    possible = shapely.area(outer) >= shapely.area(inner) - 1e-9 * (extent**2 + 1.0)
+    out = np.zeros(len(outer), dtype=bool)
+    if possible.any():
+        shapely.prepare(outer[possible])
+        out[possible] = shapely.covers(outer[possible], inner[possible])
+    return out
 
 
 def swept_steps(poses, footprint: Footprint, hulls=None) -> list:
@@ -106,7 +141,7 @@ def swept_steps(poses, footprint: Footprint, hulls=None) -> list:
     already built)."""
     gap = departure(poses, footprint)
     hulls = step_hulls(poses, footprint) if hulls is None else hulls
-    return [_grow(shapely.union_all(row), gap) for row in hulls]
+    return _grow_many([shapely.union_all(row) for row in hulls], gap)
 
 
 def swept_union(poses, footprint: Footprint, hulls=None):
@@ -128,4 +163,4 @@ def swept_prefixes(poses, footprint: Footprint) -> list:
     # Each contains its own sweep; nesting after the simplification is not needed (a later
     # area contains the sweep to every earlier pose).
     gap = departure(poses, footprint)
-    return [out[0]] + [_grow(r, gap) for r in out[1:]]
+    return [out[0]] + _grow_many(out[1:], gap)
