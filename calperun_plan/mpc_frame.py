@@ -3,6 +3,7 @@ the reachable set and the undetected-object tube (:func:`calperun_plan.mpc.plan_
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -194,12 +195,14 @@ class MPCFrame:
         keys = event_keys(pairs)
         # Identical events (a static object's steps) count once: per event, the largest
         # presence times the tail of the smallest threshold (as clear_cost computes).
+        # (Python floats in the loop: the same double arithmetic without numpy's scalars.)
+        c, presence, q = c.tolist(), presence.tolist(), q.tolist()
         events: dict = {}
         spent = 0.0
-        for i in order:
-            if not np.isfinite(c[i]):
+        for i in order.tolist():
+            if not math.isfinite(c[i]):
                 continue
-            pmax, cmin, qmin = events.get(keys[i], (0.0, np.inf, 0.0))
+            pmax, cmin, qmin = events.get(keys[i], (0.0, math.inf, 0.0))
             old = pmax * qmin if pmax > 0 else 0.0
             if c[i] < cmin:
                 cmin, qmin = c[i], q[i]
@@ -245,16 +248,24 @@ def _margins_many(cands, poses, means, cov, radii, footprint, eps) -> np.ndarray
     return out / sig
 
 
+def _value_keys(means, covs) -> list:
+    """Detection values as bytes, equal exactly when the rounded values are (``+ 0.0`` makes
+    ``-0.0`` and ``0.0`` one key)."""
+    means = np.round(np.asarray(means, dtype=float), 9) + 0.0
+    covs = np.round(np.asarray(covs, dtype=float), 12) + 0.0
+    return [m.tobytes() + v.tobytes() for m, v in zip(means, covs)]
+
+
 def event_key(p) -> tuple:
     """Clear events of one object that are the same event: same detection values."""
-    return (p.obj.unit, tuple(np.round(p.obj.mean, 9)), tuple(np.round(p.obj.cov.ravel(), 12)))
+    return (p.obj.unit, _value_keys(p.obj.mean[None], p.obj.cov.reshape(1, -1))[0])
 
 
 def event_keys(pairs) -> list:
     """:func:`event_key` of each event, at once."""
-    means = np.round(np.stack([p.obj.mean for p in pairs]), 9)
-    covs = np.round(np.stack([p.obj.cov for p in pairs]).reshape(len(pairs), -1), 12)
-    return [(p.obj.unit, tuple(m), tuple(v)) for p, m, v in zip(pairs, means, covs)]
+    values = _value_keys(np.stack([p.obj.mean for p in pairs]),
+                         np.stack([p.obj.cov for p in pairs]).reshape(len(pairs), -1))
+    return [(p.obj.unit, v) for p, v in zip(pairs, values)]
 
 
 def clear_cost(members) -> float:
