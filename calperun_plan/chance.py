@@ -342,6 +342,17 @@ def location_factor(cov) -> np.ndarray:
     raise ValueError(f"cov must be positive semi-definite, got {cov.tolist()}")
 
 
+def location_factors(covs) -> np.ndarray:
+    """:func:`location_factor` of many covariances (K, 2, 2) at once: one batched
+    factorisation (the same LAPACK call per matrix, so the same factors), falling back to
+    :func:`location_factor` one by one when any of them needs more jitter."""
+    covs = np.asarray(covs, dtype=float).reshape(-1, 2, 2)
+    try:
+        return np.linalg.cholesky(covs + COV_JITTER * np.eye(2))
+    except np.linalg.LinAlgError:
+        return np.stack([location_factor(c) for c in covs]) if len(covs) else covs.copy()
+
+
 def object_steps(perception, n_steps: int) -> tuple[list[ObjectStep], list[int]]:
     """The detected objects at every planning step k = 1..N.
 
@@ -350,9 +361,13 @@ def object_steps(perception, n_steps: int) -> tuple[list[ObjectStep], list[int]]
     second return value lists the steps where that happened.
     """
     last = perception.n_timesteps - 1
-    out = []
-    for k in range(1, n_steps + 1):
-        t = min(k, last)
+    # The objects of each timestep used, read once (held steps share the last timestep's),
+    # and all their Cholesky factors in one batched call.
+    timesteps = sorted({min(k, last) for k in range(1, n_steps + 1)})
+    rows: dict = {}
+    covs = []
+    for t in timesteps:
+        rows[t] = []
         for i, d in enumerate(perception.objects(t)):
             unit = ("track", d.track_id) if d.track_id is not None else ("detection", t, i)
             radius = perception.footprint_radius if d.extent is None else max(d.extent.radii)
@@ -360,9 +375,15 @@ def object_steps(perception, n_steps: int) -> tuple[list[ObjectStep], list[int]]
             if isinstance(d.extent, BoxExtent):
                 e = d.extent
                 box = (e.length, e.width, e.heading, HEADING_SIGMAS * e.heading_sd)
-            chol = location_factor(d.cov)
-            out.append(ObjectStep(unit, k, t, d.mean, d.cov, chol, d.presence_probability,
-                                  float(radius), box))
+            rows[t].append((unit, d.mean, d.cov, len(covs), d.presence_probability,
+                            float(radius), box))
+            covs.append(d.cov)
+    chol = location_factors(covs) if covs else np.zeros((0, 2, 2))
+    out = []
+    for k in range(1, n_steps + 1):
+        t = min(k, last)
+        for unit, mean, cov, j, presence, radius, box in rows[t]:
+            out.append(ObjectStep(unit, k, t, mean, cov, chol[j], presence, radius, box))
     held = [k for k in range(1, n_steps + 1) if k > last]
     return out, held
 

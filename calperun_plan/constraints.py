@@ -663,9 +663,7 @@ class ChanceConstraints:
         where = np.zeros(0, dtype=int)
         if extra:
             extra = np.asarray(extra, dtype=float)
-            _, first, where = np.unique(np.round(extra, 12), axis=0, return_index=True,
-                                        return_inverse=True)
-            where = where.ravel()
+            first, where = _unique_rows(np.round(extra, 12))
             cands.append(extra[first])
         cands = np.concatenate(cands)
         own_column = len(ANGLES) + where[len(where) - len(own):]
@@ -750,14 +748,27 @@ def _grouped(keys, c, presence):
         inverse = np.zeros(len(keys), dtype=np.int64)
         cmin, pmax = np.array([c.min()]), np.array([presence.max()])
     else:
-        _, inverse = np.unique(keys, axis=0, return_inverse=True)
-        inverse = inverse.ravel()
+        inverse = _unique_rows(keys)[1]
         cmin = np.full(inverse.max() + 1, np.inf)
         pmax = np.zeros(inverse.max() + 1)
         np.minimum.at(cmin, inverse, c)
         np.maximum.at(pmax, inverse, presence)
     total = float(np.sum(np.minimum(1.0, pmax * tail(cmin))))
     return total, (inverse, cmin, pmax)
+
+
+def _unique_rows(a):
+    """``np.unique(a, axis=0, return_index=True, return_inverse=True)[1:]`` of a two-column
+    array (the same order: rows sorted lexicographically, stably; equal values such as -0.0
+    and 0.0 count as one), without the structured-array detour that costs most of a small
+    call: (index of each distinct row's first occurrence, inverse)."""
+    order = np.lexsort((a[:, 1], a[:, 0]))
+    s = a[order]
+    new = np.ones(len(a), dtype=bool)
+    new[1:] = (s[1:, 0] != s[:-1, 0]) | (s[1:, 1] != s[:-1, 1])
+    inverse = np.empty(len(a), dtype=np.int64)
+    inverse[order] = np.cumsum(new) - 1
+    return order[new], inverse
 
 
 def _lanes(objs) -> tuple[dict, int]:

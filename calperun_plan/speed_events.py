@@ -270,8 +270,11 @@ class PathEvents:
         smax = self.smax[[o.step - 1 for o in objs]]
         # Grid index of the last point each candidate lets the ego reach (the reach is
         # nondecreasing along the grid, so it is a count), capped by the step's reach.
-        own = reach[:, unit_of, :]  # (M, P, C)
-        idx = (own <= limit[None, :, :]).sum(axis=0) - 1  # (P, C)
+        idx = np.empty(limit.shape, dtype=np.int64)  # (P, C)
+        for u in range(len(units)):
+            at = np.flatnonzero(unit_of == u)
+            for j in range(n_c):  # a count of a nondecreasing column: a binary search
+                idx[at, j] = np.searchsorted(reach[:, u, j], limit[at, j], side="right") - 1
         cap = np.minimum(np.where(idx >= 0, self.grid[np.maximum(idx, 0)], -1.0),
                          smax[:, None])
         best = np.zeros(len(objs), dtype=int)
@@ -284,7 +287,7 @@ class PathEvents:
         sig_d, u = z_directions(chol, d)
         keys = direction_keys(-u)
         # collision ⊆ {d'(x - m) <= G(s)}, G = farthest grown footprint along d.
-        g_grid = (own[:, rows, best].T - np.einsum("pd,pd->p", d, mean)[:, None]
+        g_grid = (reach[:, unit_of, best].T - np.einsum("pd,pd->p", d, mean)[:, None]
                   + (radius[rows, best] + self.margin)[:, None])
         for n_, i in enumerate(members):
             p = pairs[i]
@@ -302,19 +305,24 @@ class PathEvents:
                        key=lambda i: pairs[i].const_cost)
         for p in pairs:
             p.candidate, p.mode = p.mode, "ahead"
+        # Every term's tail in one call; a group keeps each term's smallest threshold with
+        # its tail (the tail of the smaller of two thresholds is the tail of that one).
+        flat = [c for i in order for _, c in pairs[i].terms]
+        q_all = iter(tail(np.array(flat, dtype=float)).tolist())
         spent = 0.0
-        groups: dict = {}  # key -> (p_max, smallest threshold per term) of admitted members
+        groups: dict = {}  # key -> (p_max, [(threshold, tail)] per term) of admitted members
         for i in order:
             p = pairs[i]
             key = (p.unit, p.candidate, tuple(k for k, _ in p.terms))
+            terms = [(c, next(q_all)) for _, c in p.terms]
             if key in groups:
                 pmax, cmin = groups[key]
-                old = _union_cost(pmax, cmin, p.candidate)
+                old = _union_cost_of_tails(pmax, [q for _, q in cmin], p.candidate)
                 pmax = max(pmax, p.presence)
-                cmin = [min(a, c) for a, (_, c) in zip(cmin, p.terms)]
+                cmin = [b if b[0] < a[0] else a for a, b in zip(cmin, terms)]
             else:
-                old, pmax, cmin = 0.0, p.presence, [c for _, c in p.terms]
-            new = _union_cost(pmax, cmin, p.candidate)
+                old, pmax, cmin = 0.0, p.presence, terms
+            new = _union_cost_of_tails(pmax, [q for _, q in cmin], p.candidate)
             if spent + new - old <= cap:
                 spent += new - old
                 groups[key] = (pmax, cmin)
@@ -336,6 +344,13 @@ def _union_cost(pmax: float, thresholds, mode: str) -> float:
     if mode == "ignored":
         return pmax
     return min(pmax * sum(float(tail(c)) for c in thresholds), 1.0)
+
+
+def _union_cost_of_tails(pmax: float, tails, mode: str) -> float:
+    """:func:`_union_cost` from the thresholds' tails (floats, in term order)."""
+    if mode == "ignored":
+        return pmax
+    return min(pmax * sum(tails), 1.0)
 
 
 def constant_groups(pairs):

@@ -478,3 +478,40 @@ def test_given_directions_never_raise_the_claim_for_the_same_poses():
         assert cc.risk(poses, directions=given).detected <= plain * (1 + 1e-12) + 1e-300
         assert cc.risk(poses, directions=given).detected == pytest.approx(
             reference_claim(cc, poses, given), rel=1e-9, abs=1e-15)
+
+
+def test_batched_location_factors_equal_one_by_one():
+    """The batched Cholesky factors are the per-object ones, bit for bit, and a covariance
+    that needs more jitter (singular at a large scale) falls back to the per-object rule."""
+    from calperun_plan.chance import location_factor, location_factors
+
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(40, 2, 2))
+    covs = a @ np.swapaxes(a, 1, 2) + 1e-3 * np.eye(2)
+    np.testing.assert_array_equal(location_factors(covs),
+                                  np.stack([location_factor(c) for c in covs]))
+    # Perfectly correlated axes of hundreds of metres: plain jitter fails for this one.
+    bad = np.array([[1e6, 1e6], [1e6, 1e6]]) * (1 + 1e-16)
+    mixed = np.concatenate([covs[:3], bad[None]])
+    got = location_factors(mixed)
+    np.testing.assert_array_equal(got[:3], np.stack([location_factor(c) for c in covs[:3]]))
+    np.testing.assert_allclose(got[3] @ got[3].T, bad, rtol=1e-5)
+    np.testing.assert_array_equal(got[3], location_factor(bad))
+
+
+def test_unique_rows_matches_numpy():
+    """The claim's grouping of rows (z-space keys, candidate directions) is numpy's
+    ``unique(axis=0)``: same first occurrences, same inverse, signed zeros as one."""
+    from calperun_plan.constraints import _unique_rows
+
+    rng = np.random.default_rng(5)
+    for trial in range(400):
+        m = int(rng.integers(1, 25))
+        if trial % 2:
+            a = rng.integers(-3, 3, (m, 2)).astype(np.int64)
+        else:
+            a = rng.choice([-0.0, 0.0, 0.5, -0.5, np.sqrt(0.5)], (m, 2))
+        _, first, inverse = np.unique(a, axis=0, return_index=True, return_inverse=True)
+        got_first, got_inverse = _unique_rows(a)
+        np.testing.assert_array_equal(got_first, first)
+        np.testing.assert_array_equal(got_inverse, inverse.ravel())
