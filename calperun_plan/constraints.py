@@ -610,8 +610,8 @@ class ChanceConstraints:
                     "chol": np.stack([o.chol for o in objs]),
                     "presence": np.array([o.presence for o in objs])}
             data["to"] = data["mean"] - poses[data["step"], :2]
-        for members in by_unit.values():
-            groups.extend(self._unit_groups(objs, members, poses, pad, gap, given, data))
+        if objs:
+            groups = self._groups(objs, list(by_unit.values()), poses, pad, gap, given, data)
         und, und_steps = self._undetected_of(poses, hulls)
         items = [ObjectStepMode(o.unit, o.step, m, o.presence) for o, m in zip(objs, modes)]
         risk = allocation_risk(items, groups, n, und, und_steps, None)
@@ -638,15 +638,14 @@ class ChanceConstraints:
                 out[i] = row
         return out
 
-    def _unit_groups(self, objs, members, poses, pad, gap, given, data):
-        """Event groups of one object: the cheapest of (a) each step's best direction, (b) one
-        direction for all its steps, (c) the given directions, nested events counted once in
-        each. Option (a) is tried over the layer's own candidates and, with given directions,
-        over all: given directions can only lower the result."""
-        idx = np.asarray(members)
-        th = poses[data["step"][idx[0]], 2]
+    def _candidates(self, members, poses, given, data):
+        """One object's candidate directions (C, 2): the rotations of the heading at its
+        first step, then (once each) the directions towards it from every step's pose, the
+        layer's own earlier choices and the given ones. Also which columns the given
+        directions are (per member that has one) and which the layer tries without them."""
+        th = poses[data["step"][members[0]], 2]
         cands = [np.stack([np.cos(th + ANGLES), np.sin(th + ANGLES)], axis=1)]
-        to = data["to"][idx]
+        to = data["to"][np.asarray(members)]
         dist = np.hypot(to[:, 0], to[:, 1])
         far = dist > 1e-9
         extra = []
@@ -672,19 +671,44 @@ class ChanceConstraints:
         base = np.zeros(len(cands), dtype=bool)
         base[:len(ANGLES)] = True
         base[len(ANGLES) + where[:len(where) - len(own)]] = True
-        # c[a, j]: standardised threshold of member a's event along candidate j; keys[a, j]
-        # its z-space direction (nested events share one).
-        mean, chol = data["mean"][idx], data["chol"][idx]
-        presence = data["presence"][idx]
-        # The object's own footprint along each candidate: its radius for a disc, the box
-        # support over its heading interval for a box.
-        radius = reaches([objs[i] for i in members],
-                         np.broadcast_to(cands, (len(members),) + cands.shape))
-        reach = np.max(pad[data["step"][idx] - 1] @ cands.T, axis=1) + gap
-        g = np.einsum("mji,cj->mci", chol, cands)
+        return cands, own, own_column, base
+
+    def _groups(self, objs, units, poses, pad, gap, given, data):
+        """Event groups of every object (:meth:`_unit_groups`), the thresholds and z-space
+        keys of all object-steps along all their object's candidates computed at once (the
+        candidate sets padded to one length with repeats of their first, never read)."""
+        per_unit = [self._candidates(members, poses, given, data) for members in units]
+        width = max(len(p[0]) for p in per_unit)
+        table = np.stack([np.vstack([p[0], np.repeat(p[0][:1], width - len(p[0]), axis=0)])
+                          for p in per_unit])  # (U, C, 2)
+        order = np.concatenate([np.asarray(m) for m in units])
+        cand = table[np.repeat(np.arange(len(units)), [len(m) for m in units])]  # (K, C, 2)
+        # c[a, j]: standardised threshold of object-step a's event along candidate j;
+        # keys[a, j] its z-space direction (nested events share one).
+        radius = reaches([objs[i] for i in order], cand)
+        reach = np.max(pad[data["step"][order] - 1] @ np.swapaxes(cand, 1, 2), axis=1) + gap
+        g = np.einsum("mji,mcj->mci", data["chol"][order], cand)
         sig = np.hypot(g[..., 0], g[..., 1])
-        c = (mean @ cands.T - reach - radius) / sig
+        along = (data["mean"][order][:, None, :] @ np.swapaxes(cand, 1, 2))[:, 0, :]
+        c = (along - reach - radius) / sig
         keys = np.round(g / sig[..., None] / DIRECTION_TOLERANCE).astype(np.int64)
+        out, at = [], 0
+        for members, (cands, own, own_column, base) in zip(units, per_unit):
+            rows = slice(at, at + len(members))
+            at += len(members)
+            out.extend(self._unit_groups(members, c[rows, :len(cands)],
+                                         keys[rows, :len(cands)],
+                                         data["presence"][np.asarray(members)], own,
+                                         own_column, base))
+        return out
+
+    def _unit_groups(self, members, c, keys, presence, own, own_column, base):
+        """Event groups of one object: the cheapest of (a) each step's best direction, (b) one
+        direction for all its steps, (c) the given directions, nested events counted once in
+        each. Option (a) is tried over the layer's own candidates and, with given directions,
+        over all: given directions can only lower the result. ``c``, ``keys``: thresholds and
+        z-space keys of its members along its candidates (M, C), (M, C, 2)."""
+        n_cands = c.shape[1]
         rows = np.arange(len(members))
         # Options in order: (a) each member's best, (b) one candidate j for all (columns),
         # (c) the given directions; the first strictly cheapest wins.
@@ -710,10 +734,10 @@ class ChanceConstraints:
                 best, best_total = o, total
         if best == 0:
             choice = options[0]
-        elif best <= len(cands):
+        elif best <= n_cands:
             choice = np.full(len(members), best - 1)
         else:
-            choice = options[best - len(cands)]
+            choice = options[best - n_cands]
         part = _grouped(keys[rows, choice], c[rows, choice], presence)[1]
         inverse, cmin, pmax = part
         out = []
