@@ -687,7 +687,10 @@ class ChanceConstraints:
         # keys[a, j] its z-space direction (nested events share one).
         radius = reaches([objs[i] for i in order], cand)
         reach = np.max(pad[data["step"][order] - 1] @ np.swapaxes(cand, 1, 2), axis=1) + gap
-        g = np.einsum("mji,mcj->mci", data["chol"][order], cand)
+        # g = L' d per object-step and candidate, written out (einsum is slow at this size).
+        chol = data["chol"][order][:, None]  # (K, 1, 2, 2)
+        g = np.stack([chol[..., 0, 0] * cand[..., 0] + chol[..., 1, 0] * cand[..., 1],
+                      chol[..., 0, 1] * cand[..., 0] + chol[..., 1, 1] * cand[..., 1]], axis=-1)
         sig = np.hypot(g[..., 0], g[..., 1])
         along = (data["mean"][order][:, None, :] @ np.swapaxes(cand, 1, 2))[:, 0, :]
         c = (along - reach - radius) / sig
