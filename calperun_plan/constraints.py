@@ -648,14 +648,18 @@ class ChanceConstraints:
         to = data["to"][np.asarray(members)]
         dist = np.hypot(to[:, 0], to[:, 1])
         far = dist > 1e-9
-        extra = []
         n = len(poses) - 1
-        for a, i in enumerate(members):
-            if far[a]:
-                extra.append(to[a] / dist[a])
-            d = self._directions.get((n, i))
-            if d is not None:
-                extra.append(d)
+        chosen = ([self._directions.get((n, i)) for i in members] if self._directions
+                  else [None] * len(members))
+        if all(d is None for d in chosen):  # (the usual case: one array operation)
+            extra = list(to[far] / dist[far][:, None])
+        else:
+            extra = []
+            for a, d in enumerate(chosen):
+                if far[a]:
+                    extra.append(to[a] / dist[a])
+                if d is not None:
+                    extra.append(d)
         own = [j for j, i in enumerate(members) if given[i] is not None]
         extra += [given[members[j]] for j in own]
         # Repeated directions (a group's members share theirs) are tried once.
@@ -716,7 +720,8 @@ class ChanceConstraints:
         # Options in order: (a) each member's best, (b) one candidate j for all (columns),
         # (c) the given directions; the first strictly cheapest wins.
         options = [np.argmax(np.where(base, c, -np.inf), axis=1)]
-        totals = [_grouped(keys[rows, options[0]], c[rows, options[0]], presence)[0]]
+        parts = [_grouped(keys[rows, options[0]], c[rows, options[0]], presence)]
+        totals = [parts[0][0]]
         # One direction for all steps, where all its events are nested (the common case:
         # covariances of one track proportional): one group each, all columns at once.
         nested = (keys == keys[:1]).all(axis=(0, 2))
@@ -730,19 +735,20 @@ class ChanceConstraints:
             choice = every.copy()
             choice[own] = own_column
             options += [choice, every]
-            totals += [_grouped(keys[rows, o], c[rows, o], presence)[0] for o in options[1:]]
+            parts += [_grouped(keys[rows, o], c[rows, o], presence) for o in options[1:]]
+            totals += [p[0] for p in parts[1:]]
         best, best_total = 0, np.inf
         for o, total in enumerate(totals):
             if total < best_total - 1e-15:
                 best, best_total = o, total
         if best == 0:
-            choice = options[0]
+            choice, part = options[0], parts[0]
         elif best <= n_cands:
             choice = np.full(len(members), best - 1)
+            part = _grouped(keys[rows, choice], c[rows, choice], presence)
         else:
-            choice = options[best - n_cands]
-        part = _grouped(keys[rows, choice], c[rows, choice], presence)[1]
-        inverse, cmin, pmax = part
+            choice, part = options[best - n_cands], parts[best - n_cands]
+        inverse, cmin, pmax = part[1]
         out = []
         for gi in range(len(cmin)):
             idx = np.flatnonzero(inverse == gi)
