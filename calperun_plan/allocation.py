@@ -4,7 +4,8 @@ Both optimisers bound the collision probability by a sum over groups of nested e
 :mod:`calperun_plan.chance`) plus the undetected-object charge, re-evaluated exactly for the
 planned poses. :func:`allocation_risk` turns those groups into the :class:`~calperun_plan.plan.Risk`
 every planner returns: the total, its split per step (each group's risk at its binding step,
-plus the undetected share of the step) and the allocation table.
+plus the undetected share of the step) and the allocation table. :func:`unit_groups` picks
+one object's cheapest grouping of nested events for the exact claim.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from calperun_plan.chance import unit_label
+from calperun_plan.chance import tail, unit_label
 from calperun_plan.plan import Risk
 
 
@@ -82,3 +83,100 @@ def allocation_risk(items: Sequence[ObjectStepMode], groups: Sequence[EventGroup
                 allocation={"units": [unit_label(u) for u in units], "delta": delta,
                             "modes": modes, "undetected": undetected, "allocated": allocated,
                             "groups": group_info})
+
+
+def unit_groups(members, c, keys, presence, own, own_column, base):
+    """Event groups of one object: the cheapest of (a) each step's best direction, (b) one
+    direction for all its steps, (c) the given directions, nested events counted once in
+    each. Option (a) is tried over the layer's own candidates and, with given directions,
+    over all: given directions can only lower the result (the exact claim's choice,
+    :meth:`calperun_plan.constraints.ChanceConstraints.risk`).
+
+    Parameters
+    ----------
+    members : list of int
+        The object's object-steps (indices into the claim's object-steps), M of them.
+    c, keys : ndarray (M, C), (M, C, 2)
+        Standardised thresholds and z-space direction keys of the members' events along the
+        object's C candidate directions.
+    presence : ndarray (M,)
+    own, own_column : list of int, ndarray
+        Members with a given direction, and that direction's candidate column.
+    base : ndarray of bool (C,)
+        The candidates tried without given directions.
+
+    Returns
+    -------
+    list of EventGroup
+    """
+    n_cands = c.shape[1]
+    rows = np.arange(len(members))
+    # Options in order: (a) each member's best, (b) one candidate j for all (columns),
+    # (c) the given directions; the first strictly cheapest wins.
+    options = [np.argmax(np.where(base, c, -np.inf), axis=1)]
+    parts = [grouped_risk(keys[rows, options[0]], c[rows, options[0]], presence)]
+    totals = [parts[0][0]]
+    # One direction for all steps, where all its events are nested (the common case:
+    # covariances of one track proportional): one group each, all columns at once.
+    nested = (keys == keys[:1]).all(axis=(0, 2))
+    columns = np.minimum(1.0, presence.max() * tail(c.min(axis=0)))
+    for j in np.flatnonzero(~nested):
+        columns[j] = grouped_risk(keys[:, j], c[:, j], presence)[0]
+    totals.extend(columns.tolist())
+    if own:
+        # (c) the given directions, and (a) over every candidate, the given ones too.
+        every = np.argmax(c, axis=1)
+        choice = every.copy()
+        choice[own] = own_column
+        options += [choice, every]
+        parts += [grouped_risk(keys[rows, o], c[rows, o], presence) for o in options[1:]]
+        totals += [p[0] for p in parts[1:]]
+    best, best_total = 0, np.inf
+    for o, total in enumerate(totals):
+        if total < best_total - 1e-15:
+            best, best_total = o, total
+    if best == 0:
+        choice, part = options[0], parts[0]
+    elif best <= n_cands:
+        choice = np.full(len(members), best - 1)
+        part = grouped_risk(keys[rows, choice], c[rows, choice], presence)
+    else:
+        choice, part = options[best - n_cands], parts[best - n_cands]
+    inverse, cmin, pmax = part[1]
+    out = []
+    for gi in range(len(cmin)):
+        idx = np.flatnonzero(inverse == gi)
+        at = members[int(idx[np.argmin(c[idx, choice[idx]])])]
+        out.append(EventGroup("constrained", tuple(members[a] for a in idx),
+                              min(1.0, float(pmax[gi] * tail(cmin[gi]))), at))
+    return out
+
+
+def grouped_risk(keys, c, presence):
+    """Total risk of events (one per member) grouped by z-space direction ``keys`` (M, 2):
+    each group costs its largest presence times the tail of its smallest threshold."""
+    if len(keys) == 1 or (keys == keys[0]).all():
+        inverse = np.zeros(len(keys), dtype=np.int64)
+        cmin, pmax = np.array([c.min()]), np.array([presence.max()])
+    else:
+        inverse = unique_rows(keys)[1]
+        cmin = np.full(inverse.max() + 1, np.inf)
+        pmax = np.zeros(inverse.max() + 1)
+        np.minimum.at(cmin, inverse, c)
+        np.maximum.at(pmax, inverse, presence)
+    total = float(np.sum(np.minimum(1.0, pmax * tail(cmin))))
+    return total, (inverse, cmin, pmax)
+
+
+def unique_rows(a):
+    """``np.unique(a, axis=0, return_index=True, return_inverse=True)[1:]`` of a two-column
+    array (the same order: rows sorted lexicographically, stably; equal values such as -0.0
+    and 0.0 count as one), without the structured-array detour that costs most of a small
+    call: (index of each distinct row's first occurrence, inverse)."""
+    order = np.lexsort((a[:, 1], a[:, 0]))
+    s = a[order]
+    new = np.ones(len(a), dtype=bool)
+    new[1:] = (s[1:, 0] != s[:-1, 0]) | (s[1:, 1] != s[:-1, 1])
+    inverse = np.empty(len(a), dtype=np.int64)
+    inverse[order] = np.cumsum(new) - 1
+    return order[new], inverse

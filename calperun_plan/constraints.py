@@ -75,7 +75,7 @@ import numpy as np
 import shapely
 from scipy import sparse
 
-from calperun_plan.allocation import EventGroup, ObjectStepMode, allocation_risk
+from calperun_plan.allocation import ObjectStepMode, allocation_risk, unique_rows, unit_groups
 from calperun_plan.chance import (
     DIRECTION_TOLERANCE,
     TailBound,
@@ -84,7 +84,6 @@ from calperun_plan.chance import (
     inverse_tail,
     object_steps,
     reaches,
-    tail,
     unit_label,
     z_direction,
 )
@@ -666,7 +665,7 @@ class ChanceConstraints:
         where = np.zeros(0, dtype=int)
         if extra:
             extra = np.asarray(extra, dtype=float)
-            first, where = _unique_rows(np.round(extra, 12))
+            first, where = unique_rows(np.round(extra, 12))
             cands.append(extra[first])
         cands = np.concatenate(cands)
         own_column = len(ANGLES) + where[len(where) - len(own):]
@@ -678,9 +677,10 @@ class ChanceConstraints:
         return cands, own, own_column, base
 
     def _groups(self, objs, units, poses, pad, gap, given, data):
-        """Event groups of every object (:meth:`_unit_groups`), the thresholds and z-space
-        keys of all object-steps along all their object's candidates computed at once (the
-        candidate sets padded to one length with repeats of their first, never read)."""
+        """Event groups of every object (:func:`~calperun_plan.allocation.unit_groups`), the
+        thresholds and z-space keys of all object-steps along all their object's candidates
+        computed at once (the candidate sets padded to one length with repeats of their
+        first, never read)."""
         per_unit = [self._candidates(members, poses, given, data) for members in units]
         width = max(len(p[0]) for p in per_unit)
         table = np.stack([np.vstack([p[0], np.repeat(p[0][:1], width - len(p[0]), axis=0)])
@@ -703,58 +703,10 @@ class ChanceConstraints:
         for members, (cands, own, own_column, base) in zip(units, per_unit):
             rows = slice(at, at + len(members))
             at += len(members)
-            out.extend(self._unit_groups(members, c[rows, :len(cands)],
+            out.extend(unit_groups(members, c[rows, :len(cands)],
                                          keys[rows, :len(cands)],
                                          data["presence"][np.asarray(members)], own,
                                          own_column, base))
-        return out
-
-    def _unit_groups(self, members, c, keys, presence, own, own_column, base):
-        """Event groups of one object: the cheapest of (a) each step's best direction, (b) one
-        direction for all its steps, (c) the given directions, nested events counted once in
-        each. Option (a) is tried over the layer's own candidates and, with given directions,
-        over all: given directions can only lower the result. ``c``, ``keys``: thresholds and
-        z-space keys of its members along its candidates (M, C), (M, C, 2)."""
-        n_cands = c.shape[1]
-        rows = np.arange(len(members))
-        # Options in order: (a) each member's best, (b) one candidate j for all (columns),
-        # (c) the given directions; the first strictly cheapest wins.
-        options = [np.argmax(np.where(base, c, -np.inf), axis=1)]
-        parts = [_grouped(keys[rows, options[0]], c[rows, options[0]], presence)]
-        totals = [parts[0][0]]
-        # One direction for all steps, where all its events are nested (the common case:
-        # covariances of one track proportional): one group each, all columns at once.
-        nested = (keys == keys[:1]).all(axis=(0, 2))
-        columns = np.minimum(1.0, presence.max() * tail(c.min(axis=0)))
-        for j in np.flatnonzero(~nested):
-            columns[j] = _grouped(keys[:, j], c[:, j], presence)[0]
-        totals.extend(columns.tolist())
-        if own:
-            # (c) the given directions, and (a) over every candidate, the given ones too.
-            every = np.argmax(c, axis=1)
-            choice = every.copy()
-            choice[own] = own_column
-            options += [choice, every]
-            parts += [_grouped(keys[rows, o], c[rows, o], presence) for o in options[1:]]
-            totals += [p[0] for p in parts[1:]]
-        best, best_total = 0, np.inf
-        for o, total in enumerate(totals):
-            if total < best_total - 1e-15:
-                best, best_total = o, total
-        if best == 0:
-            choice, part = options[0], parts[0]
-        elif best <= n_cands:
-            choice = np.full(len(members), best - 1)
-            part = _grouped(keys[rows, choice], c[rows, choice], presence)
-        else:
-            choice, part = options[best - n_cands], parts[best - n_cands]
-        inverse, cmin, pmax = part[1]
-        out = []
-        for gi in range(len(cmin)):
-            idx = np.flatnonzero(inverse == gi)
-            at = members[int(idx[np.argmin(c[idx, choice[idx]])])]
-            out.append(EventGroup("constrained", tuple(members[a] for a in idx),
-                                  min(1.0, float(pmax[gi] * tail(cmin[gi]))), at))
         return out
 
     def casadi_program(self, n: int, *, slots: int | None = None, soft: bool = False,
@@ -772,36 +724,6 @@ class ChanceConstraints:
             slots = max(1, 1 << max(_lanes(self.object_steps(n))[1] - 1, 0).bit_length())
         return CasadiChanceProgram(n, slots, self.footprint, y_max=self.tail_bound.y_max,
                                    smoothing=smoothing, soft=soft)
-
-
-def _grouped(keys, c, presence):
-    """Total risk of events (one per member) grouped by z-space direction ``keys`` (M, 2):
-    each group costs its largest presence times the tail of its smallest threshold."""
-    if len(keys) == 1 or (keys == keys[0]).all():
-        inverse = np.zeros(len(keys), dtype=np.int64)
-        cmin, pmax = np.array([c.min()]), np.array([presence.max()])
-    else:
-        inverse = _unique_rows(keys)[1]
-        cmin = np.full(inverse.max() + 1, np.inf)
-        pmax = np.zeros(inverse.max() + 1)
-        np.minimum.at(cmin, inverse, c)
-        np.maximum.at(pmax, inverse, presence)
-    total = float(np.sum(np.minimum(1.0, pmax * tail(cmin))))
-    return total, (inverse, cmin, pmax)
-
-
-def _unique_rows(a):
-    """``np.unique(a, axis=0, return_index=True, return_inverse=True)[1:]`` of a two-column
-    array (the same order: rows sorted lexicographically, stably; equal values such as -0.0
-    and 0.0 count as one), without the structured-array detour that costs most of a small
-    call: (index of each distinct row's first occurrence, inverse)."""
-    order = np.lexsort((a[:, 1], a[:, 0]))
-    s = a[order]
-    new = np.ones(len(a), dtype=bool)
-    new[1:] = (s[1:, 0] != s[:-1, 0]) | (s[1:, 1] != s[:-1, 1])
-    inverse = np.empty(len(a), dtype=np.int64)
-    inverse[order] = np.cumsum(new) - 1
-    return order[new], inverse
 
 
 def _lanes(objs) -> tuple[dict, int]:

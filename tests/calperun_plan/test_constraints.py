@@ -502,7 +502,7 @@ def test_batched_location_factors_equal_one_by_one():
 def test_unique_rows_matches_numpy():
     """The claim's grouping of rows (z-space keys, candidate directions) is numpy's
     ``unique(axis=0)``: same first occurrences, same inverse, signed zeros as one."""
-    from calperun_plan.constraints import _unique_rows
+    from calperun_plan.allocation import unique_rows
 
     rng = np.random.default_rng(5)
     for trial in range(400):
@@ -512,6 +512,6 @@ def test_unique_rows_matches_numpy():
         else:
             a = rng.choice([-0.0, 0.0, 0.5, -0.5, np.sqrt(0.5)], (m, 2))
         _, first, inverse = np.unique(a, axis=0, return_index=True, return_inverse=True)
-        got_first, got_inverse = _unique_rows(a)
+        got_first, got_inverse = unique_rows(a)
         np.testing.assert_array_equal(got_first, first)
         np.testing.assert_array_equal(got_inverse, inverse.ravel())
