@@ -75,7 +75,7 @@ import numpy as np
 import shapely
 from scipy import sparse
 
-from calperun_plan.allocation import EventGroup, ObjectStepMode, allocation_risk
+from calperun_plan.allocation import ObjectStepMode, allocation_risk, unique_rows, unit_groups
 from calperun_plan.chance import (
     DIRECTION_TOLERANCE,
     TailBound,
@@ -84,7 +84,6 @@ from calperun_plan.chance import (
     inverse_tail,
     object_steps,
     reaches,
-    tail,
     unit_label,
     z_direction,
 )
@@ -610,8 +609,8 @@ class ChanceConstraints:
                     "chol": np.stack([o.chol for o in objs]),
                     "presence": np.array([o.presence for o in objs])}
             data["to"] = data["mean"] - poses[data["step"], :2]
-        for members in by_unit.values():
-            groups.extend(self._unit_groups(objs, members, poses, pad, gap, given, data))
+        if objs:
+            groups = self._groups(objs, list(by_unit.values()), poses, pad, gap, given, data)
         und, und_steps = self._undetected_of(poses, hulls)
         items = [ObjectStepMode(o.unit, o.step, m, o.presence) for o, m in zip(objs, modes)]
         risk = allocation_risk(items, groups, n, und, und_steps, None)
@@ -638,34 +637,35 @@ class ChanceConstraints:
                 out[i] = row
         return out
 
-    def _unit_groups(self, objs, members, poses, pad, gap, given, data):
-        """Event groups of one object: the cheapest of (a) each step's best direction, (b) one
-        direction for all its steps, (c) the given directions, nested events counted once in
-        each. Option (a) is tried over the layer's own candidates and, with given directions,
-        over all: given directions can only lower the result."""
-        idx = np.asarray(members)
-        th = poses[data["step"][idx[0]], 2]
+    def _candidates(self, members, poses, given, data):
+        """One object's candidate directions (C, 2): the rotations of the heading at its
+        first step, then (once each) the directions towards it from every step's pose, the
+        layer's own earlier choices and the given ones. Also which columns the given
+        directions are (per member that has one) and which the layer tries without them."""
+        th = poses[data["step"][members[0]], 2]
         cands = [np.stack([np.cos(th + ANGLES), np.sin(th + ANGLES)], axis=1)]
-        to = data["to"][idx]
+        to = data["to"][np.asarray(members)]
         dist = np.hypot(to[:, 0], to[:, 1])
         far = dist > 1e-9
-        extra = []
         n = len(poses) - 1
-        for a, i in enumerate(members):
-            if far[a]:
-                extra.append(to[a] / dist[a])
-            d = self._directions.get((n, i))
-            if d is not None:
-                extra.append(d)
+        chosen = ([self._directions.get((n, i)) for i in members] if self._directions
+                  else [None] * len(members))
+        if all(d is None for d in chosen):  # (the usual case: one array operation)
+            extra = list(to[far] / dist[far][:, None])
+        else:
+            extra = []
+            for a, d in enumerate(chosen):
+                if far[a]:
+                    extra.append(to[a] / dist[a])
+                if d is not None:
+                    extra.append(d)
         own = [j for j, i in enumerate(members) if given[i] is not None]
         extra += [given[members[j]] for j in own]
         # Repeated directions (a group's members share theirs) are tried once.
         where = np.zeros(0, dtype=int)
         if extra:
             extra = np.asarray(extra, dtype=float)
-            _, first, where = np.unique(np.round(extra, 12), axis=0, return_index=True,
-                                        return_inverse=True)
-            where = where.ravel()
+            first, where = unique_rows(np.round(extra, 12))
             cands.append(extra[first])
         cands = np.concatenate(cands)
         own_column = len(ANGLES) + where[len(where) - len(own):]
@@ -674,56 +674,39 @@ class ChanceConstraints:
         base = np.zeros(len(cands), dtype=bool)
         base[:len(ANGLES)] = True
         base[len(ANGLES) + where[:len(where) - len(own)]] = True
-        # c[a, j]: standardised threshold of member a's event along candidate j; keys[a, j]
-        # its z-space direction (nested events share one).
-        mean, chol = data["mean"][idx], data["chol"][idx]
-        presence = data["presence"][idx]
-        # The object's own footprint along each candidate: its radius for a disc, the box
-        # support over its heading interval for a box.
-        radius = reaches([objs[i] for i in members],
-                         np.broadcast_to(cands, (len(members),) + cands.shape))
-        reach = np.max(pad[data["step"][idx] - 1] @ cands.T, axis=1) + gap
-        g = np.einsum("mji,cj->mci", chol, cands)
+        return cands, own, own_column, base
+
+    def _groups(self, objs, units, poses, pad, gap, given, data):
+        """Event groups of every object (:func:`~calperun_plan.allocation.unit_groups`), the
+        thresholds and z-space keys of all object-steps along all their object's candidates
+        computed at once (the candidate sets padded to one length with repeats of their
+        first, never read)."""
+        per_unit = [self._candidates(members, poses, given, data) for members in units]
+        width = max(len(p[0]) for p in per_unit)
+        table = np.stack([np.vstack([p[0], np.repeat(p[0][:1], width - len(p[0]), axis=0)])
+                          for p in per_unit])  # (U, C, 2)
+        order = np.concatenate([np.asarray(m) for m in units])
+        cand = table[np.repeat(np.arange(len(units)), [len(m) for m in units])]  # (K, C, 2)
+        # c[a, j]: standardised threshold of object-step a's event along candidate j;
+        # keys[a, j] its z-space direction (nested events share one).
+        radius = reaches([objs[i] for i in order], cand)
+        reach = np.max(pad[data["step"][order] - 1] @ np.swapaxes(cand, 1, 2), axis=1) + gap
+        # g = L' d per object-step and candidate, written out (einsum is slow at this size).
+        chol = data["chol"][order][:, None]  # (K, 1, 2, 2)
+        g = np.stack([chol[..., 0, 0] * cand[..., 0] + chol[..., 1, 0] * cand[..., 1],
+                      chol[..., 0, 1] * cand[..., 0] + chol[..., 1, 1] * cand[..., 1]], axis=-1)
         sig = np.hypot(g[..., 0], g[..., 1])
-        c = (mean @ cands.T - reach - radius) / sig
+        along = (data["mean"][order][:, None, :] @ np.swapaxes(cand, 1, 2))[:, 0, :]
+        c = (along - reach - radius) / sig
         keys = np.round(g / sig[..., None] / DIRECTION_TOLERANCE).astype(np.int64)
-        rows = np.arange(len(members))
-        # Options in order: (a) each member's best, (b) one candidate j for all (columns),
-        # (c) the given directions; the first strictly cheapest wins.
-        options = [np.argmax(np.where(base, c, -np.inf), axis=1)]
-        totals = [_grouped(keys[rows, options[0]], c[rows, options[0]], presence)[0]]
-        # One direction for all steps, where all its events are nested (the common case:
-        # covariances of one track proportional): one group each, all columns at once.
-        nested = (keys == keys[:1]).all(axis=(0, 2))
-        columns = np.minimum(1.0, presence.max() * tail(c.min(axis=0)))
-        for j in np.flatnonzero(~nested):
-            columns[j] = _grouped(keys[:, j], c[:, j], presence)[0]
-        totals.extend(columns.tolist())
-        if own:
-            # (c) the given directions, and (a) over every candidate, the given ones too.
-            every = np.argmax(c, axis=1)
-            choice = every.copy()
-            choice[own] = own_column
-            options += [choice, every]
-            totals += [_grouped(keys[rows, o], c[rows, o], presence)[0] for o in options[1:]]
-        best, best_total = 0, np.inf
-        for o, total in enumerate(totals):
-            if total < best_total - 1e-15:
-                best, best_total = o, total
-        if best == 0:
-            choice = options[0]
-        elif best <= len(cands):
-            choice = np.full(len(members), best - 1)
-        else:
-            choice = options[best - len(cands)]
-        part = _grouped(keys[rows, choice], c[rows, choice], presence)[1]
-        inverse, cmin, pmax = part
-        out = []
-        for gi in range(len(cmin)):
-            idx = np.flatnonzero(inverse == gi)
-            at = members[int(idx[np.argmin(c[idx, choice[idx]])])]
-            out.append(EventGroup("constrained", tuple(members[a] for a in idx),
-                                  min(1.0, float(pmax[gi] * tail(cmin[gi]))), at))
+        out, at = [], 0
+        for members, (cands, own, own_column, base) in zip(units, per_unit):
+            rows = slice(at, at + len(members))
+            at += len(members)
+            out.extend(unit_groups(members, c[rows, :len(cands)],
+                                         keys[rows, :len(cands)],
+                                         data["presence"][np.asarray(members)], own,
+                                         own_column, base))
         return out
 
     def casadi_program(self, n: int, *, slots: int | None = None, soft: bool = False,
@@ -741,23 +724,6 @@ class ChanceConstraints:
             slots = max(1, 1 << max(_lanes(self.object_steps(n))[1] - 1, 0).bit_length())
         return CasadiChanceProgram(n, slots, self.footprint, y_max=self.tail_bound.y_max,
                                    smoothing=smoothing, soft=soft)
-
-
-def _grouped(keys, c, presence):
-    """Total risk of events (one per member) grouped by z-space direction ``keys`` (M, 2):
-    each group costs its largest presence times the tail of its smallest threshold."""
-    if len(keys) == 1 or (keys == keys[0]).all():
-        inverse = np.zeros(len(keys), dtype=np.int64)
-        cmin, pmax = np.array([c.min()]), np.array([presence.max()])
-    else:
-        _, inverse = np.unique(keys, axis=0, return_inverse=True)
-        inverse = inverse.ravel()
-        cmin = np.full(inverse.max() + 1, np.inf)
-        pmax = np.zeros(inverse.max() + 1)
-        np.minimum.at(cmin, inverse, c)
-        np.maximum.at(pmax, inverse, presence)
-    total = float(np.sum(np.minimum(1.0, pmax * tail(cmin))))
-    return total, (inverse, cmin, pmax)
 
 
 def _lanes(objs) -> tuple[dict, int]:
