@@ -74,6 +74,19 @@ def budget_value(risk_budget, name: str = "risk_budget") -> float:
     return check_budget(real_number(risk_budget, name))
 
 
+def _checked_candidates(risks, costs, fallback) -> tuple[np.ndarray, np.ndarray, int]:
+    """The decision rule's inputs checked: risks in [0, 1] and costs (M,), a fallback index."""
+    risks = np.asarray(risks, dtype=float)
+    costs = np.asarray(costs, dtype=float)
+    if risks.ndim != 1 or risks.size == 0 or costs.shape != risks.shape:
+        raise ValueError(f"risks and costs must be non-empty 1-D arrays of one shape, got "
+                         f"{risks.shape} and {costs.shape}")
+    if not np.all(np.isfinite(risks) & (risks >= 0) & (risks <= 1)):
+        raise ValueError(f"risks must be probabilities in [0, 1], got {risks}")
+    fallback = index(fallback, "fallback", risks.size)
+    return risks, costs, fallback
+
+
 def select_index(risks, costs, risk_budget, fallback: int) -> tuple[int, str]:
     """The decision rule on arrays: index of the chosen candidate and the plan status.
 
@@ -95,14 +108,7 @@ def select_index(risks, costs, risk_budget, fallback: int) -> tuple[int, str]:
     status : {"ok", "fallback"}
     """
     b = budget_value(risk_budget)
-    risks = np.asarray(risks, dtype=float)
-    costs = np.asarray(costs, dtype=float)
-    if risks.ndim != 1 or risks.size == 0 or costs.shape != risks.shape:
-        raise ValueError(f"risks and costs must be non-empty 1-D arrays of one shape, got "
-                         f"{risks.shape} and {costs.shape}")
-    if not np.all(np.isfinite(risks) & (risks >= 0) & (risks <= 1)):
-        raise ValueError(f"risks must be probabilities in [0, 1], got {risks}")
-    fallback = index(fallback, "fallback", risks.size)
+    risks, costs, fallback = _checked_candidates(risks, costs, fallback)
     feasible = np.flatnonzero(risks <= b)
     if feasible.size == 0:
         return int(fallback), "fallback"
@@ -138,14 +144,7 @@ def select_indices(risks, costs, budgets, fallback: int) -> tuple[np.ndarray, np
     budgets = np.array([real_number(b, "budgets") for b in np.ravel(budgets)], dtype=float)
     if not np.all((budgets > 0) & (budgets < 1)):
         raise ValueError(f"budgets must lie in (0, 1), got {budgets}")
-    risks = np.asarray(risks, dtype=float)
-    costs = np.asarray(costs, dtype=float)
-    if risks.ndim != 1 or risks.size == 0 or costs.shape != risks.shape:
-        raise ValueError(f"risks and costs must be non-empty 1-D arrays of one shape, got "
-                         f"{risks.shape} and {costs.shape}")
-    if not np.all(np.isfinite(risks) & (risks >= 0) & (risks <= 1)):
-        raise ValueError(f"risks must be probabilities in [0, 1], got {risks}")
-    fallback = index(fallback, "fallback", risks.size)
+    risks, costs, fallback = _checked_candidates(risks, costs, fallback)
     order = np.lexsort((np.arange(risks.size), risks, costs))
     meets = risks[order][None, :] <= budgets[:, None]  # (B, M) in the rule's order
     fell_back = ~meets.any(axis=1)
