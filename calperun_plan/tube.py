@@ -23,7 +23,7 @@ from calperun_plan.chance import Majorant, anchored_majorant
 from calperun_plan.swept import swept_prefixes, swept_steps
 from calperun_plan.trajectories import Footprint
 from perception.prepared import PreparedRegion
-from perception.regions import MAX_COORDINATE, RegionSet, as_region
+from perception.regions import RegionSet, as_regions
 
 _CORRIDORS = BoundedCache(32)
 
@@ -52,20 +52,13 @@ def corridor_set(regions) -> RegionSet:
     """A :class:`perception.RegionSet` of corridors built here, checked all at once.
 
     The checks of :func:`perception.regions.as_region` (polygonal, non-empty, finite
-    coordinates within range, valid, positive area) in one vectorised pass instead of region
-    by region; a corridor that fails them is handed to ``as_region`` for its error. The
+    coordinates within range, valid, positive area) in one vectorised pass
+    (:func:`perception.regions.as_regions`), naming a failing corridor. The
     corridors are not put in the shared prepared-region cache: the MPC's are new every frame
     and would only push out entries that repeat (the speed planner's are kept with their
     RegionSet by :func:`stop_corridors`).
     """
-    geoms = np.asarray(regions, dtype=object)
-    coords, owner = shapely.get_coordinates(geoms, return_index=True)
-    bad = ~np.all(np.isfinite(coords) & (np.abs(coords) <= MAX_COORDINATE), axis=1)
-    ok = (np.isin(shapely.get_type_id(geoms), (3, 6))  # Polygon, MultiPolygon
-          & ~shapely.is_empty(geoms) & shapely.is_valid(geoms) & (shapely.area(geoms) > 0))
-    ok[owner[bad]] = False
-    for i in np.flatnonzero(~ok):
-        as_region(geoms[i], f"corridor {i}")  # raises, naming what is wrong
+    geoms = as_regions(regions, "corridor")
     return RegionSet.from_prepared([PreparedRegion(g) for g in geoms])
 
 

@@ -99,6 +99,27 @@ def as_region(region, name: str = "region") -> BaseGeometry:
     return geom
 
 
+def as_regions(regions, name: str = "region") -> np.ndarray:
+    """:func:`as_region`'s checks of many shapely geometries in one vectorised pass.
+
+    Returns the geometries as an object array; a geometry that fails is handed to
+    :func:`as_region` (as ``"{name} {i}"``) for its error, so the messages are the same.
+    """
+    geoms = np.asarray(regions, dtype=object)
+    if geoms.ndim != 1 or not all(isinstance(g, BaseGeometry) for g in geoms):
+        for i, g in enumerate(np.ravel(geoms)):
+            as_region(g, f"{name} {i}")
+        raise TypeError(f"{name}s must be a 1-D sequence of shapely geometries")
+    coords, owner = shapely.get_coordinates(geoms, return_index=True)
+    bad = ~np.all(np.isfinite(coords) & (np.abs(coords) <= MAX_COORDINATE), axis=1)
+    ok = (np.isin(shapely.get_type_id(geoms), (3, 6))  # Polygon, MultiPolygon
+          & ~shapely.is_empty(geoms) & shapely.is_valid(geoms) & (shapely.area(geoms) > 0))
+    ok[owner[bad]] = False
+    for i in np.flatnonzero(~ok):
+        as_region(geoms[i], f"{name} {i}")  # raises, naming what is wrong
+    return geoms
+
+
 def prepare_region(region, name: str = "region") -> PreparedRegion:
     """A validated region's cached :class:`~perception.prepared.PreparedRegion`.
 

@@ -355,3 +355,27 @@ def test_a_list_of_fresh_polygons_finds_each_ones_preparation():
     fresh = fresh[:3]
     regions, single = as_region_set(fresh)
     assert not single and regions.prepared == tuple(known)
+
+
+def test_as_regions_checks_as_as_region_does():
+    # The vectorised checks accept what as_region accepts and, for each kind of bad region,
+    # raise as_region's own error naming the region's position.
+    from shapely.geometry import LineString
+    from shapely.geometry import Polygon as P
+
+    from perception.regions import MAX_COORDINATE, as_region, as_regions
+
+    good = [box(0, 0, 1, 1), box(2, 0, 3, 2).union(box(5, 5, 6, 6))]
+    out = as_regions(good, "corridor")
+    assert list(out) == [as_region(g) for g in good]
+    bad = [P([(0, 0), (1, 1), (1, 0), (0, 1)]),  # self-intersecting
+           P(), LineString([(0, 0), (1, 1)]), box(0, 0, 2 * MAX_COORDINATE, 1),
+           P([(0, 0), (1, 0), (2, 0)]), P([(0, 0), (np.nan, 0), (1, 1)])]
+    for b in bad:
+        with pytest.raises(ValueError) as expected:
+            as_region(b, "corridor 1")
+        with pytest.raises(ValueError) as got:
+            as_regions([good[0], b], "corridor")
+        assert str(got.value) == str(expected.value)
+    with pytest.raises(TypeError, match="corridor 1"):
+        as_regions([good[0], "not a polygon"], "corridor")
