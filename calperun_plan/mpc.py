@@ -78,6 +78,7 @@ import numpy as np
 
 from calperun_plan.chance import TailBound, check_budget, tail
 from calperun_plan.constraints_casadi import lanes_needed
+from calperun_plan.constraints_path import capacity
 from calperun_plan.mpc_frame import MPCFrame, clear_cost
 from calperun_plan.mpc_program import mpc_program, solver_option_error
 from calperun_plan.mpc_settings import (  # noqa: F401  (public names of this module)
@@ -98,7 +99,6 @@ from calperun_plan.reference import (
 )
 from calperun_plan.risk import check_bound
 from calperun_plan.speed import SpeedLimits, SpeedSettings, optimize_speed
-from calperun_plan.speed_program import capacity
 from calperun_plan.trajectories import Trajectory
 from perception.validation import finite_array
 

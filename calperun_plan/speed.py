@@ -43,7 +43,7 @@ import numpy as np
 from calperun_plan.braking import braking_distances
 from calperun_plan.chance import TailBound, check_budget
 from calperun_plan.constraints import ChanceConstraints
-from calperun_plan.constraints_path import PathConstraints, PathOptions
+from calperun_plan.constraints_path import PathConstraints, PathOptions, capacity
 from calperun_plan.plan import Plan, register_planner
 from calperun_plan.reference import (  # noqa: F401  (registry helpers re-exported)
     ReferencePath,
@@ -59,7 +59,7 @@ from calperun_plan.reference import (  # noqa: F401  (registry helpers re-export
     undetected_for_bound,
 )
 from calperun_plan.risk import check_bound
-from calperun_plan.speed_program import capacity, speed_program
+from calperun_plan.speed_program import speed_program
 from calperun_plan.trajectories import Footprint, Trajectory
 from calperun_plan.tube import (
     stop_corridors,  # noqa: F401  (public helper re-exported)

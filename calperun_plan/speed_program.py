@@ -16,7 +16,7 @@ from scipy import sparse
 
 from calperun_plan.cache import BoundedCache
 from calperun_plan.chance import TailBound
-from calperun_plan.constraints_path import (  # noqa: F401  (capacity re-exported)
+from calperun_plan.constraints_path import (
     PathProgram,
     ProgramSolution,
     capacity,
