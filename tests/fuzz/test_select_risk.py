@@ -9,7 +9,7 @@ error of the right type that names the argument.
 import numpy as np
 import pytest
 import shapely
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from calperun_plan.risk import (
@@ -29,6 +29,7 @@ from calperun_plan.trajectories import (
 )
 from calperun_plan.validate import simulate_collisions
 from perception import Detection, Perception
+from perception.gaussian import COV_FLOOR
 
 FUZZ = settings(max_examples=25, deadline=None,
                 suppress_health_check=[HealthCheck.too_slow])
@@ -69,15 +70,22 @@ def point_worlds(draw, n_timesteps=1):
     return per_t
 
 
+#: A zero covariance is floored to COV_FLOOR m² (perception.gaussian): a "point" is a Gaussian
+#: of sd 1e-6 m, so within a few sd of the hit distance its mass is anywhere in [0, 1] (0.5 on
+#: the dilated edge itself). The closed form decides only points farther than this from it.
+POINT_SD_MARGIN = 8 * np.sqrt(COV_FLOOR)
+
+
 def point_bounds(region, detections):
     """The closed-form risk of point pedestrians against one region: lower (hit when the disc
-    meets the region) and upper (hit within the circumscribing polygon's reach)."""
+    meets the region) and upper (hit within the circumscribing polygon's reach), a point
+    within ``POINT_SD_MARGIN`` of the hit distance counted as a miss below and a hit above."""
     lo = hi = 1.0
     for d in detections:
         dist = shapely.distance(region, shapely.Point(d.mean))
         p = d.presence_probability
-        lo *= 1.0 - p * (dist <= RADIUS)
-        hi *= 1.0 - p * (dist <= GROWN)
+        lo *= 1.0 - p * (dist <= RADIUS - POINT_SD_MARGIN)
+        hi *= 1.0 - p * (dist <= GROWN + POINT_SD_MARGIN)
     return 1.0 - lo, 1.0 - hi
 
 
@@ -85,6 +93,12 @@ def point_bounds(region, detections):
 # Risk against closed forms and Monte Carlo
 @FUZZ
 @given(trajectory_sets(), point_worlds(), footprints)
+# A point on the dilated edge of the corridor (mass 0.5 of its floored Gaussian), once found.
+@example([Trajectory(np.array([[0.0, 0.0, 0.0], [0.25, 0.0, 0.0]]), 0.25, name="0"),
+          Trajectory(np.array([[0.0, 0.0, 0.0], [0.1875, 0.0, 0.0]]), 0.25, name="braking",
+                     braking=True)],
+         [[Detection([0.0, 0.5], np.zeros((2, 2)), 1.0, t=0, track_id=0)]],
+         Footprint(1.0, 0.5))
 def test_union_risk_of_point_pedestrians_is_the_closed_form(trajs, per_t, footprint):
     perc = Perception.from_detections(per_t, dt=trajs[0].dt, footprint_radius=RADIUS)
     cs = CorridorSet(trajs, footprint)
