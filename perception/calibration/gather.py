@@ -42,6 +42,9 @@ from perception.validation import integer
 #: Keys of the per-timestep samples: raw presence (clipped) and its label, the location CDF
 #: values of true positives on both axes, raw p_uo of the fitted regions (clipped) and its label.
 SAMPLE_KEYS = ("p", "y", "qr", "qt", "u", "uy")
+#: Frames whose cells a serial fit reduces to one histogram at a time (see
+#: :func:`gather_fit_statistics`).
+SERIAL_CHUNK = 8
 
 
 @dataclass(frozen=True)
@@ -202,10 +205,18 @@ def gather_fit_statistics(calibrator, dataset, indices, *, client=None,
                                   calibrator.progress)
         return stats, job
     stats = FitStatistics.empty(job.n_timesteps)
+    part = FitStatistics.empty(job.n_timesteps)
     for k, i in enumerate(progress_bar(indices, desc="calibration frames",
                                        enabled=calibrator.progress, leave=False)):
         frame = first if k == 0 else dataset[int(i)]
-        add_frame(job, stats, frame, int(i), region_cells)
+        add_frame(job, part, frame, int(i), region_cells)
+        if part.n_frames == SERIAL_CHUNK or k == len(indices) - 1:
+            # As a Dask chunk does: the chunk's cells reduced to one histogram (exact integer
+            # counts, so the fit is the same), which keeps every array of the final merge
+            # a chunk's size instead of one key per cell of all frames.
+            part.counts.compact()
+            stats.merge(part)
+            part = FitStatistics.empty(job.n_timesteps)
     return stats, job
 
 
