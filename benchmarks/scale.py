@@ -134,12 +134,22 @@ def _peak_rss_mb():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # kB on Linux
 
 
-def _cpu(client) -> tuple[float, float]:
-    """CPU seconds of this process and, with a client, of its workers (else 0)."""
-    own = _cpu_seconds()
+def _minor_faults():
+    """Minor page faults of this process so far (memory the kernel had to map: fresh pages
+    are what makes a process that allocates and frees large arrays pay more CPU)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+
+
+def _cpu(client) -> tuple[float, float, float, float]:
+    """CPU seconds and minor page faults of this process and, with a client, of its workers
+    (else 0): (cpu here, cpu workers, faults here, faults workers)."""
+    own, faults = _cpu_seconds(), _minor_faults()
     if client is None:
-        return own, 0.0
-    return own, sum(client.run(_cpu_seconds).values())
+        return own, 0.0, faults, 0.0
+    return (own, sum(client.run(_cpu_seconds).values()), faults,
+            sum(client.run(_minor_faults).values()))
 
 
 VALIDATE, STATISTICS, FIT = "validate", "evaluate: statistics", "evaluate: fit"
@@ -328,8 +338,8 @@ def main(argv=None):
                         out = run(c)
                         times.setdefault((name, mode), []).append(time.perf_counter() - t0)
                         cpu1 = _cpu(c)
-                        cpu.setdefault((name, mode), []).append((cpu1[0] - cpu0[0],
-                                                                 cpu1[1] - cpu0[1]))
+                        cpu.setdefault((name, mode), []).append(
+                            tuple(b - a for a, b in zip(cpu0, cpu1)))
                         if c is None:
                             reference.setdefault(name, out)
                         else:
@@ -358,13 +368,16 @@ def main(argv=None):
         base = float(np.median(times[(name, "serial")]))
         for mode in MODES:
             med = float(np.median(times[(name, mode)]))
-            own, workers = np.median(np.array(cpu[(name, mode)]), axis=0) / n_test
+            own, workers, faults_own, faults_workers = np.median(
+                np.array(cpu[(name, mode)]), axis=0) / n_test
             rows.append({"workload": name, "mode": mode, "frames": n_test,
                          "median_s": med, "frames_per_s": n_test / med,
                          "speedup": base / med,
                          "cpu_s_per_frame_this_process": float(own),
                          "cpu_s_per_frame_workers": float(workers),
                          "cpu_s_per_frame": float(own + workers),
+                         "minor_faults_per_frame_this_process": float(faults_own),
+                         "minor_faults_per_frame_workers": float(faults_workers),
                          "identical": True if mode == "serial" else identical[(name, mode)]})
     overhead = {mode: float(np.median(times[("task overhead", mode)])) / n_test
                 for mode in MODES}
@@ -378,15 +391,17 @@ def main(argv=None):
     print()
     print("speed-up: median wall time of the serial run / of this mode, the same rounds. CPU ms "
           "per frame: this process (client, local scheduler, merge, summary) | the workers | "
-          "both")
+          "both; minor page faults per frame: here | the workers")
     print(f"{'workload':<21} {'mode':<21} {'median s':>8} {'frames/s':>8} {'speed-up':>8} "
-          f"{'CPU here':>8} {'workers':>8} {'total':>8}  identical")
+          f"{'CPU here':>8} {'workers':>8} {'total':>8} {'faults':>7} {'workers':>7}  "
+          "identical")
     for r in rows:
         print(f"{r['workload']:<21} {r['mode']:<21} {r['median_s']:8.2f} "
               f"{r['frames_per_s']:8.2f} {r['speedup']:8.2f} "
               f"{1e3 * r['cpu_s_per_frame_this_process']:8.1f} "
-              f"{1e3 * r['cpu_s_per_frame_workers']:8.1f} {1e3 * r['cpu_s_per_frame']:8.1f}  "
-              f"{r['identical']}")
+              f"{1e3 * r['cpu_s_per_frame_workers']:8.1f} {1e3 * r['cpu_s_per_frame']:8.1f} "
+              f"{r['minor_faults_per_frame_this_process']:7.0f} "
+              f"{r['minor_faults_per_frame_workers']:7.0f}  {r['identical']}")
     print()
     print("task CPU per frame (the statistics' per-frame task, thread CPU over the same "
           f"frames): this process {1e3 * task_cpu['serial']:.1f} ms, inside a task on a worker "
