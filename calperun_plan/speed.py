@@ -376,8 +376,9 @@ def _optimize(perception, poses, n_steps, dt, v0, limits, settings, budget, t_st
         return prog.solve({**kinematics, **values}, settings.solver_tolerance,
                           settings.solver_max_iter)
 
-    result = layer.solve(solve, retry_at=_braking_profile(frame),
-                         max_iterations=settings.max_iterations, info=info)
+    with prog.reusing():  # this call's re-solves update one clarabel solver
+        result = layer.solve(solve, retry_at=_braking_profile(frame),
+                             max_iterations=settings.max_iterations, info=info)
     info["modes"] = layer.mode_counts()
     if result is None:
         return _make_plan(frame, _braking_profile(frame), budget, "fallback", info, None)

@@ -6,9 +6,21 @@ whose data are all :class:`cvxpy.Parameter` s (DPP): cvxpy compiles it once. A r
 only needs the new numbers, so the compiled problem data are kept and clarabel is handed the
 matrices the parameters map to (cvxpy's ``ParamConeProg.apply_parameters``), without cvxpy's
 per-solve canonicalisation.
+
+Within :meth:`SpeedProgram.reusing` (one planning call: its majorisation-minimisation
+re-solves), the clarabel solver built for the first solve is kept and re-solved through
+clarabel's data update (same sparsity pattern, the new values), which skips clarabel's setup
+(equilibration, KKT allocation and symbolic factorisation). The update keeps the first
+solve's equilibration, so a re-solve's iterates differ from a fresh solver's by rounding
+only: both solve the same problem to the same tolerances. A first solve in a call is always
+fresh, so a call's result does not depend on earlier calls.
 """
 
 from __future__ import annotations
+
+import threading
+import time
+from contextlib import contextmanager
 
 import cvxpy as cp
 import numpy as np
@@ -80,36 +92,84 @@ class SpeedProgram:
         # (the risk expression's, not in this problem) stay zero.
         self._values = {name: np.zeros(par.shape) for name, par in P.items()}
         self._compiled = None
+        self._settings: dict = {}  # (tol, max_iter) -> clarabel settings
+        self._local = threading.local()  # this thread's reuse session, if any
+
+    @contextmanager
+    def reusing(self):
+        """Within this block, this thread's solves of the program after the first re-solve
+        the first one's clarabel solver with the new data (see the module docstring); where
+        clarabel does not allow a data update (its presolve removed rows), or the tolerances
+        change, a fresh solver is built as outside the block."""
+        before = getattr(self._local, "session", None)
+        self._local.session = _Session()
+        try:
+            yield
+        finally:
+            self._local.session = before
 
     def solve(self, values: dict, tol: float, max_iter: int) -> ProgramSolution:
         """Solve with the parameter ``values`` (name -> value; names not given keep theirs).
 
         The first solve compiles the problem (cvxpy, DPP); every solve maps the parameters
-        to clarabel's matrices with the compiled map and calls clarabel directly.
+        to clarabel's matrices with the compiled map and calls clarabel directly (within
+        :meth:`reusing`, a re-solve updates the data of the call's solver). The solution's
+        ``solve_time`` is clarabel's own (its setup and solve timers) for a fresh solver; for
+        a re-solve, whose clarabel timers still hold the first setup, it is the time of the
+        solve alone (clarabel's solve call, timed around it).
         """
-        import clarabel
-
-        for name, v in values.items():
-            self._values[name] = np.asarray(v, dtype=float)
+        # The dict is replaced, never mutated: a solve reads its own snapshot.
+        vals = {**self._values, **{name: np.asarray(v, dtype=float)
+                                   for name, v in values.items()}}
+        self._values = vals
         if self._compiled is None:
             self._compile()
         maps, cones, cols = self._compiled
-        P, q, offset, A, b = maps.apply(self._values)
-        settings = clarabel.DefaultSettings()
-        settings.verbose = False
-        settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = tol
-        settings.max_iter = max_iter
-        solver = clarabel.DefaultSolver(P, q, A, b, cones, settings)
+        vec = maps.vector(vals)
+        q, offset, b = maps.vectors(vec)
+        session = getattr(self._local, "session", None)
+        solver = None
+        if session is not None and session.solver is not None \
+                and session.key == (tol, max_iter) and bool(np.all(np.abs(b) < _INFINITY)):
+            try:
+                session.solver.update(P=maps.P_data(vec), q=q, A=maps.A_data(vec), b=b)
+                solver = session.solver
+            except Exception:  # clarabel refused the update: solve afresh (same problem)
+                session.solver = None
+        reused = solver is not None
+        if solver is None:
+            import clarabel
+
+            solver = clarabel.DefaultSolver(maps.P_matrix(vec), q, maps.A_matrix(vec), b,
+                                            cones, self._clarabel_settings(tol, max_iter))
+            if session is not None:
+                allowed = solver.is_data_update_allowed()
+                session.solver, session.key = (solver if allowed else None), (tol, max_iter)
+        t0 = time.perf_counter()
         sol = solver.solve()
+        wall = time.perf_counter() - t0
+        solve_time = min(wall, float(sol.solve_time)) if reused else float(sol.solve_time)
         status = _STATUS.get(str(sol.status), cp.SOLVER_ERROR)
         x = np.asarray(sol.x, dtype=float)
         if status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or not np.all(np.isfinite(x)):
             return ProgramSolution(status, None, None, None, np.nan, int(sol.iterations),
-                                   float(sol.solve_time))
+                                   solve_time)
         part = {name: x[c:c + size] for name, (c, size) in cols.items()}
         return ProgramSolution(status, part["s"], part["y"], part["u"],
-                               float(sol.obj_val + offset), int(sol.iterations),
-                               float(sol.solve_time))
+                               float(sol.obj_val + offset), int(sol.iterations), solve_time)
+
+    def _clarabel_settings(self, tol: float, max_iter: int):
+        """Clarabel's settings for these tolerances (built once; clarabel copies them)."""
+        found = self._settings.get((tol, max_iter))
+        if found is None:
+            import clarabel
+
+            found = clarabel.DefaultSettings()
+            found.verbose = False
+            found.tol_gap_abs = found.tol_gap_rel = found.tol_feas = tol
+            found.max_iter = max_iter
+            self._settings[(tol, max_iter)] = found
+        return found
 
     def compile(self) -> None:
         """Compile now (cvxpy canonicalisation, once per program), e.g. at start-up, so that
@@ -170,30 +230,54 @@ class _ParameterMaps:
         if upper:
             keep = keep[indices[:end] <= col_of]
         counts = np.bincount(col_of[keep], minlength=cols)
-        return {"mat": sparse.csr_matrix(reduced.reduced_mat), "keep": keep,
-                "indices": indices[keep].astype(np.int64),
-                "indptr": np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
-                "shape": (rows, cols), "offset_rows": indices[end:indptr[cols + 1]]
-                if with_offset else None, "end": end}
+        mat = sparse.csr_matrix(reduced.reduced_mat)
+        # The rows of the kept entries, and of the offset column's (b), as their own maps.
+        out = {"var_mat": mat[keep], "indices": indices[keep].astype(np.int64),
+               "indptr": np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+               "shape": (rows, cols)}
+        if with_offset:
+            out["offset_rows"] = indices[end:indptr[cols + 1]]
+            out["offset_mat"] = mat[end:indptr[cols + 1]]
+        return out
 
-    def apply(self, values: dict):
+    def vector(self, values: dict) -> np.ndarray:
+        """The parameter vector of ``values`` (cvxpy's layout, the constant last)."""
         vec = np.zeros(self.size)
         vec[self.constant] = 1.0
         for name, col, size in self.slots:
             vec[col:col + size] = np.ravel(values[name], order="F")
+        return vec
+
+    def vectors(self, vec):
+        """q, the objective's offset and b for parameter vector ``vec``."""
         qd = self.q @ vec
-        A = self._matrix(self.A, vec, negate=True)
         b = np.zeros(self.A["shape"][0])
-        data = self.A["mat"] @ vec
-        b[self.A["offset_rows"]] = data[self.A["end"]:]
-        P = self._matrix(self.P, vec)
-        return P, qd[:self.n], float(qd[self.n]), A, b
+        b[self.A["offset_rows"]] = (self.A["offset_mat"] @ vec)
+        return qd[:self.n], float(qd[self.n]), b
+
+    def A_data(self, vec) -> np.ndarray:
+        """Clarabel's A (``-A`` of cvxpy) as the data of its fixed CSC pattern."""
+        return -(self.A["var_mat"] @ vec)
+
+    def P_data(self, vec) -> np.ndarray:
+        """The upper triangle of P as the data of its fixed CSC pattern."""
+        return self.P["var_mat"] @ vec
+
+    def A_matrix(self, vec):
+        return self._csc(self.A, self.A_data(vec))
+
+    def P_matrix(self, vec):
+        return self._csc(self.P, self.P_data(vec))
+
+    def apply(self, values: dict):
+        """P, q, the objective's offset, A and b for parameter ``values``."""
+        vec = self.vector(values)
+        q, offset, b = self.vectors(vec)
+        return self.P_matrix(vec), q, offset, self.A_matrix(vec), b
 
     @staticmethod
-    def _matrix(m, vec, negate: bool = False):
-        data = (m["mat"] @ vec)[m["keep"]]
-        return sparse.csc_matrix((-data if negate else data, m["indices"], m["indptr"]),
-                                 shape=m["shape"])
+    def _csc(m, data):
+        return sparse.csc_matrix((data, m["indices"], m["indptr"]), shape=m["shape"])
 
 
 def lo_constant_id():
@@ -208,6 +292,19 @@ _STATUS = {"Solved": cp.OPTIMAL, "AlmostSolved": cp.OPTIMAL_INACCURATE,
            "AlmostPrimalInfeasible": cp.INFEASIBLE_INACCURATE,
            "AlmostDualInfeasible": cp.UNBOUNDED_INACCURATE,
            "MaxIterations": cp.USER_LIMIT, "MaxTime": cp.USER_LIMIT}
+
+
+#: Clarabel's bound above which a constraint counts as absent (its presolve removes it; a data
+#: update cannot), so a solve with such a bound starts a fresh solver.
+_INFINITY = 1e20
+
+
+class _Session:
+    """One thread's reuse block of :meth:`SpeedProgram.reusing`: the solver to update."""
+
+    def __init__(self):
+        self.solver = None
+        self.key = None
 
 
 _PROGRAMS = BoundedCache(32)
