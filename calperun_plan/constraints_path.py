@@ -305,6 +305,7 @@ class PathConstraints:
         self.const_groups = constant_groups(ev.pairs)
         self.const_spend = float(sum(c for c, _ in self.const_groups)) + self.region_charge
         self.groups = ahead_groups(ev.pairs)
+        self._rows_cache = None
 
     @property
     def needed(self) -> tuple[int, int]:
@@ -382,12 +383,31 @@ class PathConstraints:
             anchors[i] = s[self.events.pairs[i].step - 1]
         return anchors, s.copy()
 
+    def _ahead_rows(self, G: int):
+        """The ahead object-steps in group order, their program rows, whether each is at the
+        last step, their offsets and their ``G`` on the grid (P, M): what every solve of the
+        same groups shares, built once per grouping."""
+        groups = self.groups
+        key = (id(groups), G)
+        if self._rows_cache is not None and self._rows_cache[0] == key:
+            return self._rows_cache[1]
+        pairs = self.events.pairs
+        idx = [i for members in groups for i in members]
+        row = np.array([(pairs[i].step - 1) * G + g for g, members in enumerate(groups)
+                        for i in members], dtype=np.int64)
+        last = np.array([pairs[i].step == self.n for i in idx], dtype=bool)
+        offset = np.array([pairs[i].offset for i in idx], dtype=float)
+        g_rows = np.stack([pairs[i].g_grid for i in idx]) if idx else None
+        found = (idx, row, last, offset, g_rows)
+        # Keyed on the groups list itself (kept alive here, so its id is not reused).
+        self._rows_cache = (key, found, groups)
+        return found
+
     def majorant_values(self, anchors, u_anchor) -> tuple[dict, bool]:
         """The majorant rows for these anchors, and whether every majorant is exact (then
         one solve is the optimum)."""
         ev, n = self.events, self.n
         _, G, U = self.program.shape
-        pairs, groups = ev.pairs, self.groups
         scale = self.cc.budget
         rows = n * G
         a_lo, a_hi = np.zeros(rows), np.zeros(rows)
@@ -395,14 +415,9 @@ class PathConstraints:
         B_lo, B_hi = np.zeros(rows), np.zeros(rows)
         exact = True
         # Every ahead pair's G is known on the same grid: all majorants in one batch.
-        idx = [i for members in groups for i in members]
+        idx, row, last, offset, g_rows = self._ahead_rows(G)
         if idx:
-            row = np.array([(pairs[i].step - 1) * G + g for g, members in enumerate(groups)
-                            for i in members])
-            last = np.array([pairs[i].step == n for i in idx])
-            offset = np.array([pairs[i].offset for i in idx])
-            anchor, value, left, right, ok = anchored_majorants(
-                ev.grid, np.stack([pairs[i].g_grid for i in idx]), anchors[idx])
+            anchor, value, left, right, ok = anchored_majorants(ev.grid, g_rows, anchors[idx])
             a_lo[row], a_hi[row] = left, right
             if self.braking_reach is not None:
                 # The last step's ahead constraints hold where the ego would stop braking

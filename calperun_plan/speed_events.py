@@ -186,24 +186,28 @@ class PathEvents:
         best = np.argmin(costs, axis=1)
         best_cost = costs[rows, best]
         key_t, key_mt, key_mn = (direction_keys(u) for u in (u_t, -u_t, -u_n))
+        # The loop reads Python floats and ints (numpy scalars cost more to index and compare).
+        p_l, cost_l, best_l = presence.tolist(), best_cost.tolist(), best.tolist()
+        oor_l, beh_l, lat_l = c_oor.tolist(), c_beh.tolist(), c_lat.tolist()
+        window_l = has_window.tolist()
         pairs = []
         for i, o in enumerate(objs):
-            pair = ObjectEvent(o.unit, o.step, float(presence[i]), obj=o, tangent=tangent[i],
+            pair = ObjectEvent(o.unit, o.step, p_l[i], obj=o, tangent=tangent[i],
                                normal=normal[i])
             # Constant events; c is the standardised threshold of {u'z >= c}.
-            mode = CONSTANT_MODES[best[i]]
-            if presence[i] <= best_cost[i]:
-                pair.mode, pair.terms, pair.const_cost = "ignored", [], float(presence[i])
+            mode = CONSTANT_MODES[best_l[i]]
+            if p_l[i] <= cost_l[i]:
+                pair.mode, pair.terms, pair.const_cost = "ignored", [], p_l[i]
             else:
                 if mode == "out_of_reach":
-                    terms = [(("ahead",) + key_mt[i], float(c_oor[i]))]
+                    terms = [(("ahead",) + key_mt[i], oor_l[i])]
                 elif mode == "behind":
-                    terms = [(("behind",) + key_t[i], float(c_beh[i]))]
+                    terms = [(("behind",) + key_t[i], beh_l[i])]
                 else:
                     terms = [(("slab-",) + key_mt[i], slab), (("slab+",) + key_t[i], slab)]
-                    if has_window[i]:
-                        terms.append((("lateral",) + key_mn[i], float(c_lat[i])))
-                pair.mode, pair.terms, pair.const_cost = mode, terms, float(best_cost[i])
+                    if window_l[i]:
+                        terms.append((("lateral",) + key_mn[i], lat_l[i]))
+                pair.mode, pair.terms, pair.const_cost = mode, terms, cost_l[i]
             pairs.append(pair)
         self._assign_constant_modes(pairs)
         # An object's out-of-reach events are the ahead events at the step's reach: for an
