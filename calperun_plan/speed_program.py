@@ -245,7 +245,8 @@ class _ParameterMaps:
         vec = np.zeros(self.size)
         vec[self.constant] = 1.0
         for name, col, size in self.slots:
-            vec[col:col + size] = np.ravel(values[name], order="F")
+            v = values[name]  # float arrays (SpeedProgram.solve converts them)
+            vec[col:col + size] = v if v.ndim <= 1 else v.ravel(order="F")
         return vec
 
     def vectors(self, vec):
@@ -271,7 +272,7 @@ class _ParameterMaps:
 
     def apply(self, values: dict):
         """P, q, the objective's offset, A and b for parameter ``values``."""
-        vec = self.vector(values)
+        vec = self.vector({k: np.asarray(v, dtype=float) for k, v in values.items()})
         q, offset, b = self.vectors(vec)
         return self.P_matrix(vec), q, offset, self.A_matrix(vec), b
 
