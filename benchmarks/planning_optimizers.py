@@ -12,11 +12,13 @@ low-presence detections, and a Poisson field of undetected pedestrians over the 
   from the previous plan (primal and dual). The first (cold) step of every run, and any step
   after a fallback or a speed-profile plan, is reported as ``mpc cold``.
 
-For each line: the solver's own time (clarabel's solve time summed over a call's solves;
-ipopt's wall time summed over a call's passes), the whole call, and the time outside the
-solver, each as median and p90 over the calls and as the median and p90 of its ratio to the
-same call's solver time (ratios are what compare across machines and loads). Programs are
-compiled before timing for every size the scenes can need (start-up work on a vehicle).
+For each line: the solver's own time (clarabel's solve time summed over a call's solves:
+its setup and solve timers for a fresh solver, the solve alone for a re-solve that updated
+the call's solver; ipopt's wall time summed over a call's passes), the whole call, and the
+time outside the solver, each as median and p90 over the calls and as the median and p90 of
+its ratio to the same call's solver time (ratios are what compare across machines and
+loads). Programs are compiled before timing for every size the scenes can need (start-up
+work on a vehicle).
 ``--claims FILE`` writes every plan's status, claimed risk and progress, to compare two
 checkouts on the same scenes; ``--monte-carlo WORLDS`` checks every speed plan's and every
 cold MPC plan's claim against the realized collision rate in that many worlds drawn from the
@@ -30,6 +32,7 @@ Usage::
     python benchmarks/planning_optimizers.py --claims claims.json
     python benchmarks/planning_optimizers.py --monte-carlo 20000   # also checks the claims
     python benchmarks/planning_optimizers.py --claims after.json --compare before.json
+    python benchmarks/planning_optimizers.py --scenes 40 --steps 0   # 40 speed calls only
 """
 
 from __future__ import annotations
@@ -194,6 +197,7 @@ def main(argv=None) -> int:
         monte_carlo(checks, args.monte_carlo, np.random.default_rng(args.seed + 1))
     if args.compare is not None:
         compare(json.loads(args.compare.read_text()), claims)
+        compare_speed_progress(json.loads(args.compare.read_text()), claims)
     return 0
 
 
@@ -220,6 +224,17 @@ def compare(before, after) -> None:
                 ([b for b, _ in pairs], [a for _, a in pairs])]
         print(f"{key}: ok plans {n_ok[0]} -> {n_ok[1]} of {len(pairs)}, {changed} statuses "
               "changed")
+
+
+def compare_speed_progress(before, after) -> None:
+    """The speed plans' progress in two runs on the same scenes (every speed plan starts
+    from the same state in both): the largest change, for plans "ok" in both."""
+    pairs = [(b, a) for b, a in zip(before, after) if a["planner"] == "speed"
+             and b["status"] == a["status"] == "ok"]
+    if pairs:
+        d = np.array([a["progress"] - b["progress"] for b, a in pairs])
+        print(f"speed: progress change over {len(pairs)} plans ok in both: largest "
+              f"|change| {np.abs(d).max():.3g} m (median {np.median(d):+.3g} m)")
 
 
 def monte_carlo(checks, n_worlds: int, rng) -> None:
