@@ -194,6 +194,10 @@ class CasadiChanceProgram:
         ``vec(data)``, ``inverse_budget``, ``budget_left``: put it into the NLP's ``p``.
     risk : casadi SX
         ``sum_i w_i Q(y_i)``, the detected objects' risk bound.
+    n_halfspace : int
+        Halfspace rows of :attr:`g` (after :meth:`constraints`); the chain rows follow.
+    row_slot : ndarray of int
+        The slot of each halfspace row (after :meth:`constraints`).
     """
 
     def __init__(self, n, slots, footprint, *, y_max, smoothing=SMOOTHING, soft=False):
@@ -246,7 +250,7 @@ class CasadiChanceProgram:
                 isinstance(e, ca.SX) and e.numel() == 1 for e in terminal)):
             raise ValueError("terminal must be three scalar casadi SX (x, y, heading)")
         D, Y, E = self.data, self.tightenings, self.slacks
-        rows = []
+        rows, row_slot = [], []
         for i in range(self.size):
             k = i // self.slots + 1  # step k spans poses k-1 and k
             nv, m, r, sig = D[0:2, i], D[2:4, i], D[4, i], D[5, i]
@@ -255,11 +259,13 @@ class CasadiChanceProgram:
             if k == self.n and terminal is not None:
                 points.append((ca.vertcat(terminal[0], terminal[1]), terminal[2]))
             slack = E[i] if self.soft else 0
+            row_slot.extend([i] * len(points))
             for pj, th in points:
                 rows.append(ca.dot(nv, m - pj) - smooth_support(nv, th, self.footprint,
                                                                 self.smoothing)
                             - r - sig * Y[i] + slack)
         self.n_halfspace = len(rows)
+        self.row_slot = np.array(row_slot, dtype=int)
         for i in range(self.size - self.slots):  # y of lane j at step k+1 minus at step k
             rows.append(Y[i + self.slots] - Y[i])
         self.g = ca.vertcat(*rows)

@@ -80,7 +80,7 @@ from calperun_plan.chance import TailBound, check_budget, tail
 from calperun_plan.constraints_casadi import lanes_needed
 from calperun_plan.constraints_path import capacity
 from calperun_plan.mpc_frame import MPCFrame, clear_cost
-from calperun_plan.mpc_program import mpc_program, solver_option_error
+from calperun_plan.mpc_program import bicycle_function, mpc_program, solver_option_error
 from calperun_plan.mpc_settings import (  # noqa: F401  (public names of this module)
     MPCLimits,
     MPCSettings,
@@ -321,6 +321,11 @@ def _initial_guess(problem: MPCFrame, prev):
         Xp, Up = prev["X"], prev["U"]
         X = np.concatenate([Xp[:, 1:], Xp[:, -1:]], axis=1)
         U = np.concatenate([Up[:, 1:], Up[:, -1:]], axis=1)
+        # The new last state: the old last one driven on by the repeated last control, so
+        # that the shifted start meets the dynamics in every step (repeating the last state
+        # would leave a gap of a step's travel).
+        step = bicycle_function(problem.dt, problem.settings.vehicle.wheelbase)
+        X[:, n] = np.asarray(step(X[:, n - 1], U[:, n - 1])).ravel()
         dth = problem.state[2] - X[2, 0]
         c, s = np.cos(dth), np.sin(dth)
         rel = X[:2] - X[:2, :1]
@@ -417,9 +422,14 @@ def _solve_once(problem: MPCFrame, pairs, start, lam, info):
                  [[lim.acceleration], [lim.steering]])
     z0 = np.concatenate([X0.T.ravel(), U0.T.ravel(), np.clip(y0, y_lower, st.y_max),
                          np.maximum(e0, 0.0), np.maximum(uu0, 0.0)])
-    args = dict(x0=z0, p=params, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
     solver = prog.cold
-    if lam is not None and len(lam["g"]) == len(lbg) and len(lam["x"]) == len(z0):
+    warm = lam is not None and len(lam["g"]) == len(lbg) and len(lam["x"]) == len(z0)
+    if warm:
+        # The rows were re-linearised since that solution (new directions, data): start the
+        # tightenings and slacks where the new rows hold at its poses.
+        z0 = prog.start_tightenings(z0, params, lbx, ubx, lbg, ubg)
+    args = dict(x0=z0, p=params, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+    if warm:
         args.update(lam_g0=lam["g"], lam_x0=lam["x"])
         solver = prog.warm
     t0 = time.perf_counter()

@@ -11,7 +11,7 @@ import casadi as ca
 import numpy as np
 
 from calperun_plan.cache import BoundedCache
-from calperun_plan.constraints_casadi import CasadiChanceProgram
+from calperun_plan.constraints_casadi import DATA_ROWS, CasadiChanceProgram
 from calperun_plan.mpc_settings import MPCSettings
 
 
@@ -26,7 +26,6 @@ class MPCProgram:
     def __init__(self, n, dt, slots, settings: MPCSettings):
         self.n, self.dt, self.slots = n, dt, slots
         veh, lim, w = settings.vehicle, settings.limits, settings.weights
-        lr = veh.wheelbase / 2
         cc = CasadiChanceProgram(n, slots, veh.footprint, y_max=settings.y_max,
                                  smoothing=settings.support_smoothing, soft=True)
         self.chance = cc
@@ -45,18 +44,6 @@ class MPCProgram:
         scal = ca.SX.sym("scal", 4)  # majorant value, left, right slopes, anchor
         p = ca.vertcat(x0, u_prev, ca.vec(ref), cc.parameters, scal)
 
-        def f(x, u):
-            beta = ca.atan(lr / veh.wheelbase * ca.tan(u[1]))
-            return ca.vertcat(x[3] * ca.cos(x[2] + beta), x[3] * ca.sin(x[2] + beta),
-                              x[3] / lr * ca.sin(beta), u[0])
-
-        def rk4(x, u, h):
-            k1 = f(x, u)
-            k2 = f(x + h / 2 * k1, u)
-            k3 = f(x + h / 2 * k2, u)
-            k4 = f(x + h * k3, u)
-            return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-
         g, lbg, ubg = [], [], []
 
         def add(expr, lo, hi):
@@ -66,16 +53,16 @@ class MPCProgram:
 
         add(X[:, 0] - x0, 0.0, 0.0)
         for k in range(n):
-            xk = X[:, k]
-            for _ in range(2):  # two RK4 sub-steps per step
-                xk = rk4(xk, U[:, k], dt / 2)
-            add(X[:, k + 1] - xk, 0.0, 0.0)
+            add(X[:, k + 1] - bicycle_step(X[:, k], U[:, k], dt, veh.wheelbase), 0.0, 0.0)
         # Where the ego would stop braking at the limit from its final state.
         stop_dist = X[3, n] ** 2 / (2 * lim.deceleration)
         p_stop = X[0:2, n] + stop_dist * ca.vertcat(ca.cos(X[2, n]), ca.sin(X[2, n]))
         terminal = (p_stop[0], p_stop[1], X[2, n]) if settings.terminal_braking else None
         self.chance_start = len(lbg)
         g.append(cc.constraints(X[0, :].T, X[1, :].T, X[2, :].T, terminal=terminal))
+        # The halfspace rows as a function of (z, p), to start the tightenings and slacks
+        # of a warm start where the rows hold (:meth:`start_tightenings`).
+        self._halfspace = ca.Function("mpc_halfspace", [z, p], [g[-1][:cc.n_halfspace]])
         lbg.extend([0.0] * g[-1].shape[0])  # the layer's bounds, per frame
         ubg.extend([0.0] * g[-1].shape[0])
         self.chance_end = len(lbg)
@@ -109,6 +96,8 @@ class MPCProgram:
         cost += 1e-4 * ca.sumsqr(settings.y_max - cc.tightenings)  # free ones go to y_max
 
         self.lbg, self.ubg = np.array(lbg, dtype=float), np.array(ubg, dtype=float)
+        # Where each slot's sigma sits in p (the layer's data, DATA_ROWS per slot).
+        self._sigma = 6 + 7 * n + DATA_ROWS * np.arange(n_pairs) + 5
         opts = {"ipopt.max_iter": settings.solver.max_iter, "ipopt.tol": settings.solver.tol,
                 "ipopt.acceptable_tol": settings.solver.acceptable_tol,
                 "ipopt.acceptable_iter": settings.solver.acceptable_iter,
@@ -119,14 +108,45 @@ class MPCProgram:
         self.opts = opts
         self.nlp = {"x": z, "p": p, "f": cost, "g": ca.vertcat(*g)}
         warm = dict(opts)
-        warm.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-4,
-                     "ipopt.warm_start_bound_push": 1e-6,
-                     "ipopt.warm_start_mult_bound_push": 1e-6})
+        warm.update(WARM_OPTIONS)
         try:
             self.cold = ca.nlpsol("mpc", "ipopt", self.nlp, opts)
             self.warm = ca.nlpsol("mpc_warm", "ipopt", self.nlp, warm)
         except RuntimeError as exc:  # casadi reports a refused option this way
             raise solver_option_error(settings, str(exc)) from exc
+
+    def start_tightenings(self, z0, params, lbx, ubx, lbg, ubg):
+        """Tightenings and slacks for the start ``z0`` (its own ones ignored) under which the
+        halfspace rows hold at its poses: per slot the largest tightening its margin there
+        allows, within its bounds (the smallest over a nested group, whose tightenings are
+        tied), and the slack that covers what the lower bound leaves. The shifted solution
+        of the previous frame met the previous frame's rows; this meets the current ones, so
+        ipopt starts from a point that violates only what the dynamics and budget rows do.
+
+        Returns the start with its tightenings and slacks replaced.
+        """
+        S, off = self.n_pairs, self.sizes[0] + self.sizes[1]
+        z = np.array(z0, dtype=float)
+        z[off:off + 2 * S] = 0.0
+        rows = np.asarray(self._halfspace(z, params)).ravel()
+        base = np.full(S, np.inf)
+        np.minimum.at(base, self.chance.row_slot, rows)
+        sig = params[self._sigma]
+        lo, hi = lbx[off:off + S], ubx[off:off + S]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            y = np.clip(np.where(sig > 0, base / np.where(sig > 0, sig, 1.0), hi), lo, hi)
+        # Tied tightenings (chain rows with both bounds 0): one value per group, its smallest.
+        chain = slice(self.chance_start + self.chance.n_halfspace, self.chance_end)
+        tied = np.flatnonzero((lbg[chain] == 0.0) & (ubg[chain] == 0.0))
+        group = np.arange(S)
+        for i in tied.tolist():  # increasing: a slot's group is known before the next step's
+            group[i + self.slots] = group[i]
+        low = np.full(S, np.inf)
+        np.minimum.at(low, group, y)
+        y = low[group]
+        z[off:off + S] = y
+        z[off + S:off + 2 * S] = np.maximum(sig * y - base, 0.0)
+        return z
 
     def split(self, z):
         z = np.asarray(z).ravel()
@@ -137,6 +157,50 @@ class MPCProgram:
         X = out[0].reshape(self.n + 1, 4).T
         U = out[1].reshape(self.n, 2).T
         return X, U, out[2], out[3], out[4]
+
+
+#: ipopt options of a warm start (the previous frame's solution shifted, or the previous
+#: pass's): it is near the solution, so the barrier starts small (mu_init 1e-5: at ipopt's
+#: default 0.1, or at 1e-4, its first iterations only solve a barrier problem that is far from
+#: the NLP's, whose hundreds of bound and inequality terms shift the cost by about
+#: rows x mu), and without ipopt's gradient-based scaling: the slack penalty's gradient (1e4)
+#: made it scale the cost by about 0.01, so its tolerances on the cost's stationarity were
+#: two orders looser than asked and the solve stopped that much short of the optimum. The
+#: bounds and the constraint-violation tolerances are those of the cold solve.
+WARM_OPTIONS = {"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-5,
+                "ipopt.nlp_scaling_method": "none", "ipopt.warm_start_bound_push": 1e-6,
+                "ipopt.warm_start_mult_bound_push": 1e-6}
+
+
+def bicycle_step(x, u, dt, wheelbase):
+    """The kinematic bicycle (reference point midway between the axles) over one step:
+    two RK4 sub-steps (casadi SX or MX, or numbers through :func:`bicycle_function`)."""
+    lr = wheelbase / 2
+
+    def f(x, u):
+        beta = ca.atan(lr / wheelbase * ca.tan(u[1]))
+        return ca.vertcat(x[3] * ca.cos(x[2] + beta), x[3] * ca.sin(x[2] + beta),
+                          x[3] / lr * ca.sin(beta), u[0])
+
+    h = dt / 2
+    for _ in range(2):
+        k1 = f(x, u)
+        k2 = f(x + h / 2 * k1, u)
+        k3 = f(x + h / 2 * k2, u)
+        k4 = f(x + h * k3, u)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+
+
+_STEPS = BoundedCache(16)
+
+
+def bicycle_function(dt, wheelbase) -> ca.Function:
+    """:func:`bicycle_step` as a casadi Function ``(x (4), u (2)) -> x next``, built once."""
+    def build():
+        x, u = ca.SX.sym("x", 4), ca.SX.sym("u", 2)
+        return ca.Function("bicycle_step", [x, u], [bicycle_step(x, u, dt, wheelbase)])
+    return _STEPS.get((round(dt, 12), wheelbase), build)
 
 
 _PROGRAMS = BoundedCache(16)
