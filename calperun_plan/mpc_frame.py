@@ -274,8 +274,8 @@ def clear_cost(members) -> float:
     if not members:
         return 0.0
     by_event: dict = {}
-    for p in members:
-        by_event.setdefault(event_key(p), []).append(p)
+    for p, key in zip(members, event_keys(members)):  # the keys of all members at once
+        by_event.setdefault(key, []).append(p)
     total = 0.0
     for group in by_event.values():
         total += max(p.obj.presence for p in group) * float(tail(min(p.clear_c for p in group)))
