@@ -150,6 +150,7 @@ def test_rows_match_a_numpy_evaluation_and_groups_chain_consecutive_steps():
             want = (d @ (o.mean - pose[:2]) - smooth_support(d, pose[2], FOOT, EPS) - RADIUS
                     - sigma * y[j])
             assert rows[2 * j + a] == pytest.approx(want, abs=1e-9)
+            assert prog.row_slot[2 * j + a] == j  # the slot each halfspace row belongs to
     # Nested groups: consecutive steps of one object with the same z-space direction are
     # chained (rows bounded to 0, else open); a group's presence is weighted once, at its
     # first step; every tightening is at least Q^-1(budget / p).
@@ -172,6 +173,8 @@ def test_rows_match_a_numpy_evaluation_and_groups_chain_consecutive_steps():
             assert v.weights[j] == o.presence
             expected_risk += o.presence * stats.norm.sf(y[j])
     assert tied_any and split_any  # both cases occur in this scene
+    assert prog.n_halfspace == len(prog.row_slot) == 2 * prog.size
+    np.testing.assert_array_equal(prog.row_slot, np.repeat(np.arange(prog.size), 2))
     assert risk[0] == pytest.approx(expected_risk, rel=1e-12)
 
 
@@ -272,3 +275,14 @@ def test_bad_input_names_the_argument():
     narrow.constraints(X[0, :].T, X[1, :].T, X[2, :].T)
     with pytest.raises(ValueError, match="slots"):
         narrow.values(cc, guess)
+
+
+def test_row_slot_with_a_terminal_pose_gives_the_last_step_three_rows():
+    # The terminal pose adds a row to each slot of step N, after its two: counted from the
+    # row order of constraints() (per slot its poses in turn).
+    prog = CasadiChanceProgram(N, 2, FOOT, y_max=7.0)
+    X = ca.SX.sym("X", 3, N + 1)
+    g = prog.constraints(X[0, :].T, X[1, :].T, X[2, :].T, terminal=(X[0, N], X[1, N], X[2, N]))
+    per_slot = [2] * (prog.size - prog.slots) + [3] * prog.slots
+    np.testing.assert_array_equal(prog.row_slot, np.repeat(np.arange(prog.size), per_slot))
+    assert prog.n_halfspace == sum(per_slot) == g.shape[0] - (prog.size - prog.slots)
