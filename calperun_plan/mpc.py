@@ -60,8 +60,13 @@ the exact value of the plan's own corridor (the union of its step corridors), an
 above the budget sends the NLP round again under a lowered budget.
 
 **Warm start.** The returned plan's ``info["warm_start"]`` holds the solution; passing the plan
-as ``warm_start`` to the next call shifts it by one step and starts ipopt from it (primal and
-dual), and skips the cold start's second linearisation pass. The casadi functions and ipopt
+as ``warm_start`` to the next call shifts it by one step (the new last state is the old one
+driven on by the last control, so the start meets the dynamics) and starts ipopt from it
+(primal and dual, with a small barrier parameter and without gradient scaling:
+:data:`~calperun_plan.mpc_program.WARM_OPTIONS`), and skips the cold start's second
+linearisation pass. The chance rows are re-linearised every frame, so the tightenings and
+slacks of a warm (or re-linearised) start are set where the new rows hold at its poses
+(:meth:`~calperun_plan.mpc_program.MPCProgram.start_tightenings`). The casadi functions and ipopt
 solvers are built once per problem size and settings and kept across calls
 (:mod:`calperun_plan.mpc_program`; :func:`~calperun_plan.mpc_program.compile_sizes` builds
 them at start-up).
