@@ -20,6 +20,7 @@ import numpy as np
 from sklearn.isotonic import isotonic_regression
 
 from perception.calibration import state as st
+from perception.calibration.knots import KnotTable
 from perception.grid import as_numpy
 from perception.metrics import BinaryHistogram
 from perception.validation import check_fitted, finite_array, probability_array
@@ -260,8 +261,28 @@ class PixelCalibrator:
         """
         check_fitted(self, "x_thresholds_")
         p = probability_array(as_numpy(p, "p"), "p")
-        out = np.interp(p.astype(np.float64, copy=False), self.x_thresholds_, self.y_thresholds_)
-        return np.clip(out, self.floor_, self.ceiling_)
+        table = self._knot_table() if p.dtype == np.float32 else None
+        if table is not None and table.finite:
+            out = table(p)  # np.interp's numbers, without a search per cell
+        else:
+            out = np.interp(p.astype(np.float64, copy=False), self.x_thresholds_,
+                            self.y_thresholds_)
+        return np.clip(out, self.floor_, self.ceiling_, out=out)
+
+    def _knot_table(self) -> KnotTable:
+        """The lookup table of the current knots (built once, rebuilt if they are replaced)."""
+        x, y = self.x_thresholds_, self.y_thresholds_
+        cached = getattr(self, "_table", None)
+        if cached is None or cached[0] is not x or cached[1] is not y:
+            cached = self._table = (x, y, KnotTable(np.asarray(x, dtype=np.float64),
+                                                    np.asarray(y, dtype=np.float64)))
+        return cached[2]
+
+    def __getstate__(self) -> dict:
+        # The table is a cache (about 1.6 MB): rebuilt where it is used, not sent along.
+        state = dict(self.__dict__)
+        state.pop("_table", None)
+        return state
 
     def to_dict(self) -> dict:
         """Learned state as plain JSON types (floats survive JSON exactly via repr)."""
