@@ -31,6 +31,7 @@ from scipy import ndimage
 from perception.boxes import BoxExtent
 from perception.classes import PEDESTRIAN
 from perception.classes import object_class as as_object_class
+from perception.compiled import compiled_kernel as _compiled_kernel
 from perception.detection import Detection
 from perception.grid import BEVGrid, as_numpy
 from perception.validation import finite_array, integer, positive, probability, real_number
@@ -393,6 +394,15 @@ def _fit_checked(X, w, means_init, reg_covar, tol, max_iter, resp_init=None) -> 
     total = w.sum()
     shift = (w @ X) / total
     Xc = X - shift
+    kernel = _compiled_kernel() if resp_init is None else None
+    if kernel is not None:
+        weights, m0, m1, a, b, c, n_iter, converged, lower_bound, ok = kernel.fit(
+            Xc, w, means_init - shift, reg_covar, tol, max_iter)
+        if not ok:
+            _check_terms(a, b, c)  # raises
+        means = np.stack([m0, m1], axis=1) + shift
+        return GMMFit(weights, means, _covariance_matrices(a, b, c), int(n_iter),
+                      bool(converged), float(lower_bound))
     FT = _features(Xc).T.copy()  # (6, N): rows of features, see _EStep
     chunks = _row_chunks(len(X), n_components)
     if resp_init is None:
