@@ -49,7 +49,7 @@ class KnotTable:
         hi = ((keys << _SHIFT) | ((1 << _SHIFT) - 1)).view(np.float32).astype(np.float64)
         j_lo = np.searchsorted(xp, lo, side="right")  # j + 1 of the bucket's lowest value
         j_hi = np.searchsorted(xp, hi, side="right")
-        self._j = j_lo.astype(np.int32)
+        self._j = j_lo.astype(np.intp)  # intp: take converts any other index type per call
         # One knot inside the bucket: values at or above it take the next interval.
         self._split = np.full(_N_KEYS, np.inf)
         one = j_hi - j_lo == 1
@@ -66,13 +66,18 @@ class KnotTable:
         keys = x.view(np.uint32) >> _SHIFT
         if keys.size and int(keys.max()) >= _N_KEYS:  # -0.0: the sign bit
             return np.interp(x.astype(np.float64), self.xp, self.fp)
-        # take: faster than fancy indexing for a flat gather.
-        j = self._j.take(keys)
-        j += x >= self._split.take(keys)
+        # Few, reused buffers (fresh large arrays cost page faults), one type per operation
+        # (mixed float32/float64 operands are cast through a slow buffered loop), and take
+        # with intp indices and mode="clip" (the indices are valid: no check, no buffering).
+        out = x.astype(np.float64)
+        j = keys.astype(np.intp)
+        tmp = self._split.take(j, mode="clip")
+        self._j.take(j, mode="clip", out=j)
+        j += out >= tmp
         if self._any_several and j.min() < 0:
             several = j < 0
-            j[several] = np.searchsorted(self.xp, x[several].astype(np.float64), side="right")
-        out = x - self._x0.take(j)  # float64: x promoted exactly
-        out *= self._slope.take(j)
-        out += self._y0.take(j)
+            j[several] = np.searchsorted(self.xp, out[several], side="right")
+        out -= self._x0.take(j, mode="clip", out=tmp)
+        out *= self._slope.take(j, mode="clip", out=tmp)
+        out += self._y0.take(j, mode="clip", out=tmp)
         return out
