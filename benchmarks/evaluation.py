@@ -23,7 +23,12 @@ old and new interleaved block by block so that load from other processes hits bo
   library's, against the library's, and the largest difference of any number they report;
 * ``evaluate_logs``: select planner, default budgets, the three methods and the cost maps; one
   frame per call, each call one sample, against the implementation before the batched risk
-  tables (also: both minus perceiving the frame, the part the change is about).
+  tables (also: both minus perceiving the frame, the part the change is about);
+* the pixel map of a frame's grid: the previous ``np.interp`` + clip against
+  ``PixelCalibrator.predict`` (its knot table), outputs compared bit for bit;
+* with numba installed, detection per frame and ``evaluate_logs`` per frame with the mixture
+  fit in numpy against the compiled kernel (``perception.detect_numba``), and the largest
+  differences (``evaluation_rows.py``).
 
 Medians and 90th percentiles over the samples, the ratio of the medians, and the largest
 difference between the numbers both return. The "perception" rows time what neither
@@ -39,6 +44,8 @@ Usage::
     python benchmarks/evaluation.py            # full run (a few minutes)
     python benchmarks/evaluation.py --quick    # a smoke run
     python benchmarks/evaluation.py --cpu-time # CPU instead of wall-clock time (shared machines)
+    python benchmarks/evaluation.py --logs-only  # only evaluate_logs, the pixel map, the
+                                                 # compiled fit (numba, when installed)
 """
 
 from __future__ import annotations
@@ -87,16 +94,26 @@ from perception.occupancy import footprint_groups  # noqa: E402
 from perception.regions import RegionSet, as_region, cell_masks  # noqa: E402
 
 
-def _load_baseline_detect():
-    """The previous detection code, ``baseline_detect.py`` next to this file (loaded by path:
-    this folder is not on sys.path, see above)."""
+def _load_sibling(name):
+    """The module ``name``.py next to this file (loaded by path: this folder is not on
+    sys.path, see above)."""
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("baseline_detect", _HERE / "baseline_detect.py")
+    spec = importlib.util.spec_from_file_location(name, _HERE / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # dataclasses and pickling look modules up by name
     spec.loader.exec_module(module)
     return module
+
+
+def _load_baseline_detect():
+    """The previous detection code, ``baseline_detect.py`` next to this file."""
+    return _load_sibling("baseline_detect")
+
+
+# The shared row helpers and the pixel-map and compiled-fit rows live in evaluation_rows.py.
+_rows = _load_sibling("evaluation_rows")
+stats_line, detection_difference = _rows.stats_line, _rows.detection_difference
 
 
 # ------------------------------------------------------------------------------------------------
@@ -441,32 +458,6 @@ def component_rows(frames, cal, clock, repeats=5):
     print("  labels identical to the previous code")
 
 
-def _relative(a, b) -> float:
-    """Largest |a - b| relative to the largest |a| (0 when both are zero)."""
-    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    scale = float(np.max(np.abs(a))) if a.size else 0.0
-    diff = float(np.max(np.abs(a - b))) if a.size else 0.0
-    return diff / scale if scale > 0 else diff
-
-
-def detection_difference(old, new) -> dict:
-    """Largest relative differences between two lists (per timestep) of detection lists."""
-    worst = {"mean": 0.0, "cov": 0.0, "presence": 0.0, "box": 0.0, "mask cells": 0}
-    for per_old, per_new in zip(old, new, strict=True):
-        if len(per_old) != len(per_new):
-            raise AssertionError(f"{len(per_old)} detections before, {len(per_new)} now")
-        for a, b in zip(per_old, per_new):
-            worst["mean"] = max(worst["mean"], _relative(a.mean, b.mean))
-            worst["cov"] = max(worst["cov"], _relative(a.cov, b.cov))
-            worst["presence"] = max(worst["presence"], _relative(a.presence, b.presence))
-            if a.extent is not None:
-                fields = ("length", "width", "heading", "heading_sd")
-                worst["box"] = max(worst["box"], _relative([getattr(a.extent, f) for f in fields],
-                                                           [getattr(b.extent, f) for f in fields]))
-            worst["mask cells"] = max(worst["mask cells"], int(np.count_nonzero(a.mask != b.mask)))
-    return worst
-
-
 def detection_rows(frames, cal, clock, repeats=3):
     """Detection per frame, the previous code against the library's, in turns (one sample per
     frame and round, the order alternating); the largest differences of the detections."""
@@ -607,11 +598,6 @@ def largest_difference(new: dict, old: dict) -> tuple[float, str]:
     return worst, where
 
 
-def stats_line(name, samples_ms):
-    s = np.asarray(samples_ms)
-    return f"{name:<44} {np.median(s):>9.2f} {np.percentile(s, 90):>9.2f} {s.size:>6}"
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="few frames, for a smoke run")
@@ -626,6 +612,8 @@ def main(argv=None):
     ap.add_argument("--cpu-time", action="store_true",
                     help="time with the process's CPU clock instead of the wall clock (steadier "
                          "on a machine shared with other work)")
+    ap.add_argument("--logs-only", action="store_true",
+                    help="only the evaluate_logs, pixel map and compiled-fit rows")
     args = ap.parse_args(argv)
     clock = time.process_time if args.cpu_time else time.perf_counter
     n_test = args.frames or (12 if args.quick else 80)
@@ -652,6 +640,11 @@ def main(argv=None):
           f"calibrations fitted on {len(fit)} others; one thread; "
           f"{'CPU' if args.cpu_time else 'wall-clock'} times in ms per frame\n")
     print(f"{'':<44} {'median':>9} {'p90':>9} {'n':>6}")
+    if args.logs_only:
+        evaluate_logs_rows(frames, plan_cal, clock)
+        _rows.pixel_map_rows(frames, plan_cal, clock)
+        _rows.compiled_rows(frames, cal, plan_cal, clock)
+        return 0
 
     # -- perception.evaluation: blocks of frames, old and new interleaved.
     old_ms, new_ms, floor_ms = [], [], []
@@ -733,6 +726,8 @@ def main(argv=None):
 
     # -- evaluate_logs: one frame per call.
     evaluate_logs_rows(frames, plan_cal, clock)
+    _rows.pixel_map_rows(frames, plan_cal, clock)
+    _rows.compiled_rows(frames, cal, plan_cal, clock)
     return 0
 
 
