@@ -13,8 +13,9 @@ Pipeline per timestep:
    gives the same fit as ``GaussianMixture`` on the duplicated samples, at a fraction of the cost.
    One numerical difference: a responsibility below e^-700 of a sample's best component counts
    as zero (:data:`_LOG_RESP_FLOOR`; it changes no fit by more than rounding). With numba
-   installed the k-means and EM run compiled (:mod:`perception.detect_numba`, switched by
-   :func:`perception.compiled.use_compiled_fit`), with the same results to rounding.
+   installed and switched on (opt-in: :func:`perception.compiled.use_compiled_fit`,
+   ``CALPERUN_NUMBA=1``) the k-means and EM run compiled (:mod:`perception.detect_numba`),
+   with the same results to rounding.
 3. **Mask and presence**: the cells whose centres lie inside a component's ``mask_mass``
    iso-contour (Mahalanobis² <= chi²₂ quantile) form its mask; the presence score is the sum of
    the probabilities in the mask divided by the expected object size in cells.

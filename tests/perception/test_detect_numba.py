@@ -120,6 +120,14 @@ def test_environment_switch(monkeypatch):
         monkeypatch.setenv("CALPERUN_NUMBA", "0")
         assert compiled.compiled_kernel() is None
         assert compiled._STATE["enabled"] is False
+        compiled._STATE.clear()
+        monkeypatch.delenv("CALPERUN_NUMBA")
+        assert compiled.compiled_kernel() is None  # opt-in: off unless asked for
+        assert compiled._STATE["enabled"] is False
+        compiled._STATE.clear()
+        monkeypatch.setenv("CALPERUN_NUMBA", "1")
+        compiled.compiled_kernel()
+        assert compiled._STATE["enabled"] is True
     finally:
         compiled._STATE.clear()
         compiled._STATE.update(state)
