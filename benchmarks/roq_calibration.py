@@ -18,7 +18,10 @@ trajectories and braking, the footprint boxes at pose t (asked at timestep t; po
 the step corridors (the area swept in step t, asked at t) and 10×20 m tiles. roq-cal's ROQ is
 what a planner's query gets: each region through the map its shape is assigned
 (:meth:`perception.calibration.ROQMap.family_of`). Labels: a ground-truth object disc (its own
-radius) meets the region. ECE: 10 equal-width bins (:func:`perception.metrics.ece`). The
+radius) meets the region. "unguarded roq-cal" is the same final map at full weight, without
+the covariate-shift guard (:mod:`perception.calibration.roq_guard`), i.e. roq-cal as it was
+before the guard; "mean guard weight" the guard's mean weight of the map on the test set.
+ECE: 10 equal-width bins (:func:`perception.metrics.ece`). The
 "frames for ~100" column: test frames it takes for about 100 positive regions at the rate
 seen (:func:`perception.roq_reliability.frames_needed`).
 
@@ -95,20 +98,29 @@ def measure(cal, samples, name, families):
         uncal = compose(g["raw_uo"], g["detected_uncal"])
         objcal = compose(g["uo_objcal"], g["detected_objcal"])
         roqcal = mapped_roq(cal, samples, fam, t, regions[fam].at(t))
+        # The same map at full weight (roq-cal before the covariate guard).
+        guard, cal.roq_.guard_ = cal.roq_.guard_, None
+        unguarded = mapped_roq(cal, samples, fam, t, regions[fam].at(t))
+        cal.roq_.guard_ = guard
+        weight = (guard.weight(g["frame_covariates"], t) if guard is not None
+                  else np.ones(y.size))
         region_uo = cal.roq_.calibrated_undetected(samples, fam, t)
         r = {"n": int(y.size), "occupied": float(y.mean()), "positives": int(y.sum()),
              "positive_frames": int(np.unique(g["frame"][y]).size),
              "frames_needed": frames_needed(int(y.sum()), samples.n_frames),
              "ece_uncal": _ece(uncal, y), "ece_objcal": _ece(objcal, y),
-             "ece_roqcal": _ece(roqcal, y), "mean_objcal": float(objcal.mean()),
-             "mean_roqcal": float(roqcal.mean()),
+             "ece_roqcal": _ece(roqcal, y), "ece_unguarded": _ece(unguarded, y),
+             "mean_weight": float(weight.mean()), "mean_objcal": float(objcal.mean()),
+             "mean_roqcal": float(roqcal.mean()), "mean_unguarded": float(unguarded.mean()),
              "uo_positives": int(yu.sum()),
              "uo_ece_uncal": _ece(g["raw_uo"], yu), "uo_ece_objcal": _ece(g["uo_objcal"], yu),
              "uo_ece_region": _ece(region_uo, yu), "uo_mean_region": float(region_uo.mean())}
         out[f"{fam}/t{t}"] = r
         roq_rows.append([name, fam, t, r["n"], r["positives"], r["positive_frames"],
                          r["frames_needed"] or "-", r["occupied"], r["ece_uncal"],
-                         r["ece_objcal"], r["ece_roqcal"], r["mean_objcal"], r["mean_roqcal"]])
+                         r["ece_objcal"], r["ece_unguarded"], r["ece_roqcal"],
+                         r["mean_weight"], r["mean_objcal"], r["mean_unguarded"],
+                         r["mean_roqcal"]])
         uo_rows.append([name, fam, t, r["uo_positives"], r["n"], yu.mean(), r["uo_ece_uncal"],
                         r["uo_ece_objcal"], r["uo_ece_region"], r["uo_mean_region"]])
     return roq_rows, uo_rows, out
@@ -149,7 +161,9 @@ def main(argv=None) -> int:
     print("ROQ calibration (label: a ground-truth object disc meets the region), ECE 10 bins")
     print(format_table(["test set", "family", "t", "regions", "positives", "positive frames",
                         "frames for ~100", "occupied share", "uncal ECE",
-                        "obj-cal ECE", "roq-cal ECE", "mean obj-cal", "mean roq-cal"],
+                        "obj-cal ECE", "unguarded roq-cal ECE", "roq-cal ECE",
+                        "mean guard weight", "mean obj-cal", "mean unguarded",
+                        "mean roq-cal"],
                        roq_rows, markdown=True))
     print("\nUndetected objects (label: a disc of an object no mask touches meets the region)")
     print(format_table(["test set", "family", "t", "positives", "regions", "positive share",

@@ -150,16 +150,9 @@ def collect_roq_reliability(dataset, frames, calibrator, *, methods=("uncal", "p
 def mapped_roq(calibrator, samples, family: str, t: int, regions) -> np.ndarray:
     """The roq-cal ROQ of one (family, t) of ``samples`` as a planner's query gets it: every
     region through the map :meth:`~perception.calibration.ROQMap.family_of` assigns it
-    (``regions``: the family's RegionSet at ``t``, the same in every frame)."""
-    roq = calibrator.roq_
-    composed = np.clip(roq.composed(samples, family, t), 0.0, 1.0)
-    assigned = roq.map_.family_of(regions, t)
-    assigned = np.tile(assigned, composed.size // assigned.size)
-    mapped = np.empty(composed.size)
-    for f in set(assigned):
-        rows = assigned == f
-        mapped[rows] = roq.map_.predict(composed[rows], t, f)
-    return mapped
+    (``regions``: the family's RegionSet at ``t``, the same in every frame), weighed by the
+    covariate guard (:meth:`~perception.calibration.ROQCalibration.mapped`)."""
+    return calibrator.roq_.mapped(samples, family, t, regions)
 
 
 def frames_needed(positives: int, n_frames: int, target: int = TARGET_POSITIVES):

@@ -41,6 +41,8 @@ from perception.validation import check_fitted, finite_array, probability_array
 _EPS = np.finfo(np.float64).eps
 #: Covariates of a region, in the order of :func:`region_covariates`' columns.
 COVARIATES = ("log_area", "distance", "mask_share")
+#: Scene covariates of a frame at one timestep, in the order of :func:`frame_covariates`.
+FRAME_COVARIATES = ("log_detections", "mean_presence", "far_detection", "mask_coverage")
 #: Ridge on the covariate weights, per unit of total sample weight.
 _RIDGE = 1e-6
 
@@ -76,6 +78,41 @@ def region_covariates(grid, detections, regions: RegionSet) -> np.ndarray:
     return np.column_stack([np.log(np.maximum(area, 1e-12)),
                             np.hypot(centroid[:, 0], centroid[:, 1]) / 10.0,
                             np.clip(share, 0.0, 1.0)])
+
+
+def frame_covariates(grid, detections) -> np.ndarray:
+    """Scene covariates (4,) of one frame at one timestep, observable at query time.
+
+    They describe the scene rather than a region, and travel between scene families (a
+    denser crowd, a shorter detection range, more false positives all move them):
+    ln(1 + number of detections), their mean presence probability (0 with none), the
+    distance of the farthest detection's mean from the ego in units of 10 m (0 with none),
+    and the share of the grid's cells inside the union of the detection masks.
+
+    Parameters
+    ----------
+    grid : BEVGrid or None
+        The grid of the masks; None: the masks' own shape (a mask coverage of 0 without any).
+    detections : sequence of Detection
+        The (calibrated) detections of the timestep, with masks of the grid's shape or none.
+
+    Returns
+    -------
+    ndarray (4,)
+    """
+    n = len(detections)
+    if n == 0:
+        return np.array([0.0, 0.0, 0.0, 0.0])
+    presence = np.array([d.presence_probability for d in detections], dtype=float)
+    means = np.array([d.mean for d in detections], dtype=float).reshape(n, 2)
+    masks = [d.mask for d in detections if d.mask is not None]
+    shape = grid.shape if grid is not None else (masks[0].shape if masks else (1,))
+    union = np.zeros(shape, dtype=bool)
+    for m in masks:
+        union |= m
+    return np.array([np.log1p(n), float(presence.mean()),
+                     float(np.hypot(means[:, 0], means[:, 1]).max()) / 10.0,
+                     float(union.mean())])
 
 
 def _design(p, covariates, t, n_timesteps):

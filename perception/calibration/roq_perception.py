@@ -31,7 +31,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from perception.calibration import state as st
-from perception.calibration.roq import RegionUndetectedCalibrator, ROQMap, region_covariates
+from perception.calibration.roq import (
+    RegionUndetectedCalibrator,
+    ROQMap,
+    frame_covariates,
+    region_covariates,
+)
+from perception.calibration.roq_guard import CovariateGuard, frame_rows
 from perception.calibration.roq_samples import RegionSamples, compose
 from perception.detection import PEDESTRIAN_RADIUS
 from perception.interface import GridUndetected, OccupancyQuery, Perception
@@ -161,10 +167,14 @@ class ROQPerception(Perception):
         As in :class:`perception.Perception`.
     roq_map : ROQMap
         Fitted final map.
+    guard : CovariateGuard, optional
+        Weight of the final map by the frame's scene covariates
+        (:mod:`perception.calibration.roq_guard`); None: the map at full weight.
     """
 
     def __init__(self, detections_per_timestep, undetected=None, *, roq_map: ROQMap,
-                 dt: float = 0.5, footprint_radius: float = PEDESTRIAN_RADIUS, grid=None):
+                 dt: float = 0.5, footprint_radius: float = PEDESTRIAN_RADIUS, grid=None,
+                 guard: CovariateGuard | None = None):
         super().__init__(detections_per_timestep, undetected, dt=dt,
                          footprint_radius=footprint_radius, grid=grid)
         check_fitted(roq_map, "maps_")
@@ -172,6 +182,20 @@ class ROQPerception(Perception):
             raise ValueError(f"roq_map covers {roq_map.n_timesteps_} timesteps, the "
                              f"perception has {self.n_timesteps}")
         self.roq_map = roq_map
+        if guard is not None:
+            check_fitted(guard, "centre_")
+            if self.n_timesteps > guard.n_timesteps_:
+                raise ValueError(f"guard covers {guard.n_timesteps_} timesteps, the "
+                                 f"perception has {self.n_timesteps}")
+        self.guard = guard
+
+    def map_weight(self, t: int = 0) -> float:
+        """Weight in [0, 1] of the final map at timestep ``t`` (1 without a guard)."""
+        t = self.check_t(t)
+        if self.guard is None:
+            return 1.0
+        scene = frame_covariates(self.grid, self.objects(t))
+        return float(self.guard.weight(scene[None, :], t)[0])
 
     def occupancy(self, region, t: int = 0, family: str | None = None):
         """Mapped ROQ: probability that ``region`` is not free at timestep ``t``."""
@@ -185,7 +209,10 @@ class ROQPerception(Perception):
         regions, _ = as_region_set(region)
         q = super().query(regions, t)
         t = self.check_t(t)
-        mapped = self.roq_map.predict(np.clip(q.occupancy, 0.0, 1.0), t, family, regions)
+        composed = np.clip(q.occupancy, 0.0, 1.0)
+        mapped = self.roq_map.predict(composed, t, family, regions)
+        if self.guard is not None:
+            mapped = self.guard.blend(composed, mapped, self.map_weight(t))
         return MappedQuery.of(q, mapped)
 
 
@@ -199,6 +226,10 @@ class ROQCalibration:
         the paper's per-timestep beta map of the calibrator.
     min_class_samples : int, default=10
         Fewest samples of each class for a (family, t) ROQ map of its own.
+    guard : bool, default=True
+        Weigh the final map by how familiar the frame's scene covariates are
+        (:class:`~perception.calibration.roq_guard.CovariateGuard`, fitted on the validation
+        frames): the composed ROQ, unmapped, where the scene is unlike every validation scene.
 
     Attributes
     ----------
@@ -209,13 +240,19 @@ class ROQCalibration:
     undetected_source_ : list of str
         "own" or "pooled", per timestep.
     map_ : ROQMap
+    guard_ : CovariateGuard or None
+        None when ``guard=False`` (or loaded from a file written before the guard existed).
     """
 
-    def __init__(self, undetected: str = "region", min_class_samples: int = 10):
+    def __init__(self, undetected: str = "region", min_class_samples: int = 10,
+                 guard: bool = True):
         if undetected not in UNDETECTED_MODES:
             raise ValueError(f"undetected must be one of {UNDETECTED_MODES}, got {undetected!r}")
+        if not isinstance(guard, (bool, np.bool_)):
+            raise TypeError(f"guard must be a bool, got {type(guard).__name__}")
         self.undetected = undetected
         self.min_class_samples = min_class_samples
+        self.guard = bool(guard)
 
     def fit(self, samples: RegionSamples) -> ROQCalibration:
         """Fit both maps on validation samples (see the module docstring)."""
@@ -244,6 +281,15 @@ class ROQCalibration:
                            samples.get(f, t, "group"))
                   for f, t in keys}
         self.map_ = ROQMap().fit(fit_on, samples.n_timesteps, self.min_class_samples)
+        self.guard_ = None
+        if self.guard:
+            # Every family holds the same frames at t: one row per frame from any of them.
+            per_t = []
+            for t in range(samples.n_timesteps):
+                key = next(k for k in keys if k[1] == t)
+                per_t.append(frame_rows(samples.get(*key, "frame_covariates"),
+                                        samples.get(*key, "frame")))
+            self.guard_ = CovariateGuard().fit(per_t)
         return self
 
     def calibrated_undetected(self, samples: RegionSamples, family: str, t: int) -> np.ndarray:
@@ -269,9 +315,32 @@ class ROQCalibration:
                        samples.get(family, t, "detected_objcal"))
 
     def predict(self, samples: RegionSamples, family: str, t: int) -> np.ndarray:
-        """The roq-cal ROQ of one (family, t) of ``samples`` (the family's own map)."""
+        """The roq-cal ROQ of one (family, t) of ``samples`` (the family's own map, guarded)."""
+        return self.mapped(samples, family, t)
+
+    def mapped(self, samples: RegionSamples, family: str, t: int, regions=None) -> np.ndarray:
+        """The roq-cal ROQ of one (family, t) of ``samples`` as a planner's query gets it.
+
+        Each region goes through the map :meth:`ROQMap.family_of` assigns it (``regions``: the
+        family's RegionSet at ``t``, the same in every frame; None: the family's own map),
+        weighed by the guard on its frame's scene covariates.
+        """
         check_fitted(self, "map_")
-        return self.map_.predict(self.composed(samples, family, t), t, family)
+        composed = np.clip(self.composed(samples, family, t), 0.0, 1.0)
+        if regions is None:
+            mapped = self.map_.predict(composed, t, family)
+        else:
+            assigned = self.map_.family_of(regions, t)
+            assigned = np.tile(assigned, composed.size // max(assigned.size, 1))
+            mapped = np.empty(composed.size)
+            for f in set(assigned):
+                rows = assigned == f
+                mapped[rows] = self.map_.predict(composed[rows], t, f)
+        guard = getattr(self, "guard_", None)
+        if guard is None:
+            return mapped
+        w = guard.weight(samples.get(family, t, "frame_covariates"), t)
+        return guard.blend(composed, mapped, w)
 
     def perception(self, objcal: Perception, expected_size: float) -> ROQPerception:
         """The roq-cal Perception of an obj-cal one (same detections, grid and settings)."""
@@ -281,7 +350,8 @@ class ROQCalibration:
         if self.undetected_ is not None:
             undetected = RegionAwareUndetected(objcal.grid, per_t, expected_size, self)
         return ROQPerception(per_t, undetected, roq_map=self.map_, dt=objcal.dt,
-                             footprint_radius=objcal.footprint_radius, grid=objcal.grid)
+                             footprint_radius=objcal.footprint_radius, grid=objcal.grid,
+                             guard=getattr(self, "guard_", None))
 
     def to_dict(self) -> dict:
         """Learned state as plain JSON types."""
@@ -292,7 +362,8 @@ class ROQCalibration:
                                else [m.to_dict() for m in self.undetected_]),
                 "undetected_source": (None if self.undetected_ is None
                                       else list(self.undetected_source_)),
-                "map": self.map_.to_dict()}
+                "map": self.map_.to_dict(),
+                "guard": None if self.guard_ is None else self.guard_.to_dict()}
 
     @classmethod
     def from_dict(cls, state: dict, name: str = "state") -> ROQCalibration:
@@ -319,6 +390,15 @@ class ROQCalibration:
                 if (m.n_timesteps_ == 1) != (s == "own") and out.map_.n_timesteps_ > 1:
                     raise ValueError(f"{upath}[{t}] does not match {spath}[{t}]")
             out.undetected_source_ = list(src)
+        # Files written before the guard existed have no "guard": the map at full weight.
+        gstate = state.get("guard")
+        out.guard = gstate is not None
+        out.guard_ = None
+        if gstate is not None:
+            out.guard_ = CovariateGuard.from_dict(gstate, st.where(name, "guard"))
+            if out.guard_.n_timesteps_ != out.map_.n_timesteps_:
+                raise ValueError(f"{st.where(name, 'guard')} must cover "
+                                 f"{out.map_.n_timesteps_} timesteps")
         return out
 
 

@@ -6,6 +6,8 @@ fitted on and judged by:
 
 * the raw p_uo (clipped to 1) and the region's covariates (:func:`~perception.calibration.roq.
   region_covariates`, masks of the raw detections);
+* the scene covariates of the frame at t (:func:`~perception.calibration.roq.
+  frame_covariates` of the obj-cal detections), one row per region;
 * the probability that some detected object occupies the region under uncal and under obj-cal
   detections (``1 - prod_k (1 - p_k o_k)``), and the obj-cal (paper) p_uo;
 * the drive (``frame.sequence``, numbered in order of appearance) and the frame (its position
@@ -29,7 +31,7 @@ import numpy as np
 
 from perception.calibration.families import check_families, shape_features
 from perception.calibration.labels import discs_meet, touched_objects
-from perception.calibration.roq import region_covariates
+from perception.calibration.roq import frame_covariates, region_covariates
 from perception.interface import perceive
 from perception.io import Dataset
 from perception.parallel import map_frames
@@ -37,8 +39,8 @@ from perception.progress import progress_bar
 from perception.validation import check_fitted, frame_indices, positive
 
 #: Arrays of a RegionSamples entry, one value (row) per region and frame.
-FIELDS = ("raw_uo", "covariates", "detected_uncal", "detected_objcal", "uo_objcal",
-          "occupied", "undetected", "log_area", "log_shape", "group", "frame")
+FIELDS = ("raw_uo", "covariates", "frame_covariates", "detected_uncal", "detected_objcal",
+          "uo_objcal", "occupied", "undetected", "log_area", "log_shape", "group", "frame")
 #: The field ``pwcal=True`` adds.
 PWCAL_FIELD = "roq_pwcal"
 
@@ -139,7 +141,8 @@ def collect_region_samples(calibrator, dataset, frames, families, *,
             acc = store.setdefault(key, {k: [] for k in fields})
             for k in fields:
                 acc[k].append(row[k])
-    entries = {key: {k: (np.vstack(v) if k == "covariates" else np.concatenate(v))
+    stacked = ("covariates", "frame_covariates")
+    entries = {key: {k: (np.vstack(v) if k in stacked else np.concatenate(v))
                      for k, v in acc.items()} for key, acc in store.items()}
     return RegionSamples(entries, len(indices), int(n_t))
 
@@ -175,12 +178,14 @@ def _frame_rows(job: _SampleJob, frame):
         radii = frame.gt_radii[t] if job.label_radius is None else job.label_radius
         touched = touched_objects(grid, dets, frame.gt_occupancy[t], centres)
         r_missed = radii if np.ndim(radii) == 0 else np.asarray(radii)[~touched]
+        scene = frame_covariates(grid, cal.objects(t))
         for fam in job.families:
             rs = fam.at(t)
             q_raw, q_cal = raw.query(rs, t), cal.query(rs, t)
             cov = region_covariates(grid, dets, rs)
             shape = shape_features(rs)
             row = {"raw_uo": q_raw.undetected, "covariates": cov,
+                   "frame_covariates": np.tile(scene, (len(rs), 1)),
                    "detected_uncal": q_raw.detected, "detected_objcal": q_cal.detected,
                    "uo_objcal": q_cal.undetected,
                    "occupied": discs_meet(rs, centres, radii),

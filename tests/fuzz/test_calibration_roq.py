@@ -1,7 +1,8 @@
 """Properties of the region-level maps of "roq-cal": the final ROQ map never reorders the
 regions of one family at one timestep, and the region-aware undetected map is monotone in the
 raw p_uo for any fixed region, whatever the data they were fitted on; the split of the mapped
-ROQ that planners read combines into it and grows with it."""
+ROQ that planners read combines into it and grows with it; the covariate guard keeps the
+final map monotone."""
 
 import numpy as np
 from hypothesis import HealthCheck, given, settings
@@ -10,6 +11,7 @@ from hypothesis.extra.numpy import arrays
 from shapely.geometry import box
 
 from perception.calibration import RegionUndetectedCalibrator, ROQMap
+from perception.calibration.roq_guard import CovariateGuard
 from perception.calibration.roq_perception import split_mapped
 from perception.regions import RegionSet
 
@@ -70,3 +72,27 @@ def test_split_of_the_mapped_roq_combines_into_it_and_grows_with_it(u, d, m1, m2
         assert abs((1 - (1 - a[0]) * (1 - b[0])) - m) <= 1e-12
     # A larger mapped ROQ never lowers either term (the planner's split is monotone too).
     assert u2[0] >= u1[0] - 1e-15 and d2[0] >= d1[0] - 1e-15
+
+
+@FUZZ
+@given(seed=st.integers(0, 2**32 - 1), power=st.floats(0.2, 5.0),
+       q=arrays(np.float64, st.integers(2, 60), elements=unit),
+       shift=st.floats(-5.0, 5.0))
+def test_guarded_roq_map_never_reorders_the_regions_of_a_frame(seed, power, q, shift):
+    # The covariate guard weighs the map by the frame's scene covariates: one weight for
+    # every region of a frame, so the guarded ROQ stays monotone in the composed one.
+    rng = np.random.default_rng(seed)
+    fit_q = rng.uniform(size=300) ** rng.uniform(0.3, 3.0)
+    y = rng.uniform(size=300) < np.clip(fit_q ** power * rng.uniform(-1, 2), 0, 1)
+    y[:3], y[3:6] = True, False
+    m = ROQMap().fit({("corridors", 0): (fit_q, y, np.zeros(300))}, n_timesteps=1,
+                     min_class_samples=1)
+    guard = CovariateGuard(rng.uniform(0.5, 0.99), rng.uniform(1.1, 4.0)).fit(
+        [rng.normal(size=(40, 4)) * rng.uniform(0.1, 3.0, 4)])
+    scene = rng.normal(size=(1, 4)) + shift
+    w = guard.weight(scene, 0)[0]
+    assert 0.0 <= w <= 1.0
+    out = guard.blend(q, m.predict(q, 0, "corridors"), w)
+    assert np.all((out >= 0) & (out <= 1))
+    order = np.argsort(q, kind="stable")
+    assert np.all(np.diff(out[order]) >= 0)
