@@ -80,8 +80,6 @@ def calibrator(frames):
         cal.fit(frames, np.arange(20))
     # A final map far from the identity (odds times e), so that planning on it differs.
     cal.roq_.map_ = one_family_map(beta_map(1.0, 1.0, 1.0), cal.n_timesteps_)
-    # At full weight (no covariate guard), so that the planner's ROQ is exactly beta's.
-    cal.roq_.guard_ = None
     return cal
 
 
