@@ -18,10 +18,10 @@ trajectories and braking, the footprint boxes at pose t (asked at timestep t; po
 the step corridors (the area swept in step t, asked at t) and 10×20 m tiles. roq-cal's ROQ is
 what a planner's query gets: each region through the map its shape is assigned
 (:meth:`perception.calibration.ROQMap.family_of`). Labels: a ground-truth object disc (its own
-radius) meets the region. "unguarded roq-cal" is the same final map at full weight, without
-the covariate-shift guard (:mod:`perception.calibration.roq_guard`), i.e. roq-cal as it was
-before the guard; "mean guard weight" the guard's mean weight of the map on the test set.
-ECE: 10 equal-width bins (:func:`perception.metrics.ece`). The
+radius) meets the region. "roq-cal + guard" is the same final map weighed by the
+covariate-shift guard (:mod:`perception.calibration.roq_guard`, fitted on the same validation
+frames; ``ROQCalibration(guard=True)``), "mean guard weight" its mean weight of the map on the
+test set. ECE: 10 equal-width bins (:func:`perception.metrics.ece`). The
 "frames for ~100" column: test frames it takes for about 100 positive regions at the rate
 seen (:func:`perception.roq_reliability.frames_needed`).
 
@@ -57,6 +57,7 @@ from perception.calibration import (  # noqa: E402
     default_families,
     region_tiles,
 )
+from perception.calibration.roq_perception import ROQCalibration  # noqa: E402
 from perception.calibration.roq_samples import compose  # noqa: E402
 from perception.io import open_dataset, split_by_sequence  # noqa: E402
 from perception.metrics import ece  # noqa: E402
@@ -88,8 +89,8 @@ def _ece(p, y):
     return ece(p, y.astype(float), 10) if p.size else float("nan")
 
 
-def measure(cal, samples, name, families):
-    """ROQ and undetected rows of one test set."""
+def measure(cal, guard, samples, name, families):
+    """ROQ and undetected rows of one test set (``guard``: the covariate guard to compare)."""
     roq_rows, uo_rows, out = [], [], {}
     regions = {f.name: f for f in families}
     for fam, t in sorted(samples.keys()):
@@ -98,29 +99,28 @@ def measure(cal, samples, name, families):
         uncal = compose(g["raw_uo"], g["detected_uncal"])
         objcal = compose(g["uo_objcal"], g["detected_objcal"])
         roqcal = mapped_roq(cal, samples, fam, t, regions[fam].at(t))
-        # The same map at full weight (roq-cal before the covariate guard).
-        guard, cal.roq_.guard_ = cal.roq_.guard_, None
-        unguarded = mapped_roq(cal, samples, fam, t, regions[fam].at(t))
+        # The same map weighed by the covariate guard (an option, off by default).
         cal.roq_.guard_ = guard
-        weight = (guard.weight(g["frame_covariates"], t) if guard is not None
-                  else np.ones(y.size))
+        guarded = mapped_roq(cal, samples, fam, t, regions[fam].at(t))
+        cal.roq_.guard_ = None
+        weight = guard.weight(g["frame_covariates"], t)
         region_uo = cal.roq_.calibrated_undetected(samples, fam, t)
         r = {"n": int(y.size), "occupied": float(y.mean()), "positives": int(y.sum()),
              "positive_frames": int(np.unique(g["frame"][y]).size),
              "frames_needed": frames_needed(int(y.sum()), samples.n_frames),
              "ece_uncal": _ece(uncal, y), "ece_objcal": _ece(objcal, y),
-             "ece_roqcal": _ece(roqcal, y), "ece_unguarded": _ece(unguarded, y),
+             "ece_roqcal": _ece(roqcal, y), "ece_guarded": _ece(guarded, y),
              "mean_weight": float(weight.mean()), "mean_objcal": float(objcal.mean()),
-             "mean_roqcal": float(roqcal.mean()), "mean_unguarded": float(unguarded.mean()),
+             "mean_roqcal": float(roqcal.mean()), "mean_guarded": float(guarded.mean()),
              "uo_positives": int(yu.sum()),
              "uo_ece_uncal": _ece(g["raw_uo"], yu), "uo_ece_objcal": _ece(g["uo_objcal"], yu),
              "uo_ece_region": _ece(region_uo, yu), "uo_mean_region": float(region_uo.mean())}
         out[f"{fam}/t{t}"] = r
         roq_rows.append([name, fam, t, r["n"], r["positives"], r["positive_frames"],
                          r["frames_needed"] or "-", r["occupied"], r["ece_uncal"],
-                         r["ece_objcal"], r["ece_unguarded"], r["ece_roqcal"],
-                         r["mean_weight"], r["mean_objcal"], r["mean_unguarded"],
-                         r["mean_roqcal"]])
+                         r["ece_objcal"], r["ece_roqcal"], r["ece_guarded"],
+                         r["mean_weight"], r["mean_objcal"], r["mean_roqcal"],
+                         r["mean_guarded"]])
         uo_rows.append([name, fam, t, r["uo_positives"], r["n"], yu.mean(), r["uo_ece_uncal"],
                         r["uo_ece_objcal"], r["uo_ece_region"], r["uo_mean_region"]])
     return roq_rows, uo_rows, out
@@ -146,14 +146,18 @@ def main(argv=None) -> int:
               f"+ {len(test)} test frames, second: {len(second_ds)} test frames")
         cal = PerceptionCalibrator(region_tiles(main_ds[0].grid().extent), progress=False)
         cal.fit(main_ds, val)
-        cal.fit_roq(main_ds, val)
-        print(f"fitted in {time.perf_counter() - start:.0f} s")
         families = default_families(main_ds[0].grid().extent, cal.n_timesteps_)
+        # What cal.fit_roq(main_ds, val) does, keeping the samples to fit the guard on too.
+        val_samples = collect_region_samples(cal, main_ds, val, families)
+        cal.roq_ = ROQCalibration(cal.roq_undetected, cal.min_class_samples).fit(val_samples)
+        guard = ROQCalibration(cal.roq_undetected, cal.min_class_samples,
+                               guard=True).fit(val_samples).guard_
+        print(f"fitted in {time.perf_counter() - start:.0f} s")
         results, roq_rows, uo_rows = {}, [], []
         for name, ds, frames in (("main (held-out drives)", main_ds, test),
                                  ("second (unseen scenes)", second_ds, None)):
             samples = collect_region_samples(cal, ds, frames, families)
-            r, u, out = measure(cal, samples, name, families)
+            r, u, out = measure(cal, guard, samples, name, families)
             roq_rows += r
             uo_rows += u
             results[name] = out
@@ -161,9 +165,9 @@ def main(argv=None) -> int:
     print("ROQ calibration (label: a ground-truth object disc meets the region), ECE 10 bins")
     print(format_table(["test set", "family", "t", "regions", "positives", "positive frames",
                         "frames for ~100", "occupied share", "uncal ECE",
-                        "obj-cal ECE", "unguarded roq-cal ECE", "roq-cal ECE",
-                        "mean guard weight", "mean obj-cal", "mean unguarded",
-                        "mean roq-cal"],
+                        "obj-cal ECE", "roq-cal ECE", "roq-cal + guard ECE",
+                        "mean guard weight", "mean obj-cal", "mean roq-cal",
+                        "mean roq-cal + guard"],
                        roq_rows, markdown=True))
     print("\nUndetected objects (label: a disc of an object no mask touches meets the region)")
     print(format_table(["test set", "family", "t", "positives", "regions", "positive share",

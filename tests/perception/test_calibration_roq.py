@@ -32,7 +32,7 @@ from perception.calibration.families import (
     step_corridors,
 )
 from perception.calibration.labels import discs_meet, touched_objects
-from perception.calibration.roq import frame_covariates, identity_map
+from perception.calibration.roq import identity_map
 from perception.regions import RegionSet, cell_masks
 from perception.sampling import sample_detected
 from perception.scenes import SimulatorSettings, simulate_frames
@@ -329,9 +329,9 @@ def test_roq_perception_maps_only_the_occupancy(frames, fitted):
         # Each region goes through the map of the family nearest its area.
         family = fitted.roq_.map_.family_of(regions, t)
         assert (family == "corridors").sum() >= 20
-        # ... weighed by the guard at the frame's scene covariates.
-        w = fitted.roq_.guard_.weight(frame_covariates(roq.grid, roq.objects(t))[None], t)[0]
-        assert roq.map_weight(t) == w
+        # ... at full weight: fit_roq's calibration has no covariate guard (off by default).
+        assert fitted.roq_.guard_ is None and roq.map_weight(t) == 1.0
+        w = 1.0
         expect = [w * fitted.roq_.map_.maps_[f][t].predict(np.array([c]))[0] + (1 - w) * c
                   for f, c in zip(family, composed)]
         np.testing.assert_allclose(roq.occupancy(regions, t), expect)

@@ -170,7 +170,7 @@ def _samples(rng, n_frames=30, per=20):
 def test_roq_calibration_fits_the_guard_on_validation_frames_and_old_files_load():
     rng = np.random.default_rng(5)
     samples = _samples(rng)
-    cal = ROQCalibration(min_class_samples=5).fit(samples)
+    cal = ROQCalibration(min_class_samples=5, guard=True).fit(samples)
     scene = frame_rows(samples.get("a", 0, "frame_covariates"), samples.get("a", 0, "frame"))
     ref = CovariateGuard().fit([scene])
     np.testing.assert_allclose(cal.guard_.centre_[0], ref.centre_[0])
@@ -188,7 +188,7 @@ def test_roq_calibration_fits_the_guard_on_validation_frames_and_old_files_load(
     old = ROQCalibration.from_dict(state)
     assert old.guard_ is None and old.guard is False
     np.testing.assert_array_equal(old.predict(samples, "a", 0), mapped)
-    unguarded = ROQCalibration(min_class_samples=5, guard=False).fit(samples)
+    unguarded = ROQCalibration(min_class_samples=5).fit(samples)
     assert unguarded.guard_ is None
     np.testing.assert_array_equal(unguarded.predict(samples, "a", 0), mapped)
     bad = cal.to_dict()
