@@ -331,13 +331,11 @@ def test_roq_perception_maps_only_the_occupancy(frames, fitted):
         assert (family == "corridors").sum() >= 20
         # ... at full weight: fit_roq's calibration has no covariate guard (off by default).
         assert fitted.roq_.guard_ is None and roq.map_weight(t) == 1.0
-        w = 1.0
-        expect = [w * fitted.roq_.map_.maps_[f][t].predict(np.array([c]))[0] + (1 - w) * c
+        expect = [fitted.roq_.map_.maps_[f][t].predict(np.array([c]))[0]
                   for f, c in zip(family, composed)]
         np.testing.assert_allclose(roq.occupancy(regions, t), expect)
-        own = fitted.roq_.map_.maps_["corridors"][t].predict(composed)
         np.testing.assert_allclose(roq.occupancy(regions, t, family="corridors"),
-                                   w * own + (1 - w) * composed)
+                                   fitted.roq_.map_.maps_["corridors"][t].predict(composed))
         assert roq.occupancy(regions.geometries[3], t) == pytest.approx(expect[3])
         # Region-aware p_uo is the fitted model at the region's covariates.
         raw = np.minimum(obj._undetected.raw(regions, t), 1.0)
