@@ -264,6 +264,9 @@ class Perception:
         self.object_class = None if object_class is None else as_object_class(object_class).name
         self._parts: tuple[Perception, ...] = ()
         self._prepared: dict[int, tuple] = {}
+        # Per timestep: the ROQ of each region queried one by one, and (for an undetected
+        # model that is asked region by region) the overlaps of the batched ones.
+        self._roq: list[dict[PreparedRegion, float]] = [{} for _ in per_t]
         self._overlaps: dict[int, dict] = {}
 
     @classmethod
@@ -426,14 +429,49 @@ class Perception:
             if not single:
                 return self.query(regions, t).occupancy
             prep = regions.prepared[0]
-        t = self.check_t(t)
+        if type(t) is not int or not 0 <= t < len(self._roq):  # the usual int: no call
+            t = self.check_t(t)
+        # A region asked before on this Perception (or computed with its cohort): a lookup.
+        found = self._roq[t].get(prep)
+        if found is None:
+            found = self._single_occupancy(prep, t)
+        _RECENT.record(self, prep)
+        return found
+
+    def _single_occupancy(self, region: PreparedRegion, t: int) -> float:
+        """The ROQ of one prepared region, kept for later calls, batching the planner's loop.
+
+        Regions queried one by one on the previous Perception (a planner's corridors, rebuilt
+        each frame) are computed together in one batched call the first time one of them is
+        asked here, and kept on this Perception: the answers are the numbers of the batched
+        path (equal to those of the region alone to rounding), the cost is that of one batched
+        query. Any other region is computed on its own.
+        """
+        memo = self._roq[t]
         presence, groups = self._groups(t)
-        overlap = self._single_overlap(prep, t, groups, len(presence))
-        p_uo = self._single_undetected(prep, t)
-        # np.prod's reduction without its Python wrapper (about 1 us of a 10 us query).
+        cohort = _RECENT.cohort(self)
+        if cohort is not None and region in cohort[0]:
+            order, regions = cohort
+            overlap = (grouped_overlap(groups, len(presence), regions) if groups
+                       else np.zeros((0, len(regions))))
+            if _batchable(self._undetected):
+                roq = combine_occupancy(self._undetected_many(regions, t), presence, overlap)
+                for r, p in zip(order, roq.tolist()):
+                    memo.setdefault(r, p)
+                return memo[region]
+            # An undetected model asked region by region: batch the overlaps only.
+            kept = self._overlaps.setdefault(t, {})
+            for i, r in enumerate(order):
+                kept.setdefault(r, overlap[:, i])
+        overlap = self._overlaps.get(t, {}).get(region)
+        if overlap is None:
+            overlap = grouped_overlap(groups, len(presence), region)[:, 0] if groups \
+                else np.zeros(0)
+        p_uo = self._single_undetected(region, t)
+        # np.prod's reduction without its Python wrapper.
         p_free_detected = float(np.multiply.reduce(1.0 - presence * overlap)) \
             if len(overlap) else 1.0
-        return 1.0 - (1.0 - p_uo) * p_free_detected
+        return memo.setdefault(region, 1.0 - (1.0 - p_uo) * p_free_detected)
 
     def _single_undetected(self, region: PreparedRegion, t: int) -> float:
         """p_uo of one prepared region: :meth:`_undetected_many` without building a RegionSet
@@ -445,45 +483,23 @@ class Perception:
                 return min(p, 1.0)
         return float(self._undetected_many(RegionSet.from_prepared([region]), t)[0])
 
-    def _single_overlap(self, region: PreparedRegion, t: int, groups, n_det: int) -> np.ndarray:
-        """p_overlap (K,) of one prepared region, batching the planner's loop pattern.
-
-        Regions queried one by one on the previous Perception (a planner's corridors, rebuilt
-        each frame) are computed together in one batched call the first time one of them is
-        asked here, and kept on this Perception: the answers are the same numbers, the cost
-        is that of the batched path. Any other region is computed on its own.
-        """
-        if not groups:
-            return np.zeros(0)
-        memo = self._overlaps.setdefault(t, {})
-        found = memo.get(region)
-        if found is None:
-            cohort = _RECENT.cohort(self)
-            if cohort is not None and region in cohort[0]:
-                regions, order = cohort[1], cohort[0]
-                overlap = grouped_overlap(groups, n_det, regions)
-                for i, r in enumerate(order):
-                    memo.setdefault(r, overlap[:, i])
-                found = memo[region]
-                if isinstance(self._undetected, GridUndetected):
-                    # The cohort's p_uo rows in one fill, not one per newly reached band.
-                    und = self._undetected
-                    und._prefix_sums(t, regions.row_span(und.grid))
-            else:
-                found = memo[region] = grouped_overlap(groups, n_det, region)[:, 0]
-        _RECENT.record(self, region)
-        return found
-
     def query(self, region, t: int = 0) -> OccupancyQuery:
         """The terms of the ROQ for a batch of regions (undetected, presence, overlap)."""
-        regions, _ = as_region_set(region)
-        t = self.check_t(t)
-        presence, groups = self._groups(t)
+        regions, t, presence, groups = self._query_terms(region, t)
         if groups:
             overlap = grouped_overlap(groups, len(presence), regions)
         else:
             overlap = np.zeros((0, len(regions)))
         return OccupancyQuery(self._undetected_many(regions, t), presence, overlap)
+
+    def _query_terms(self, region, t):
+        """The first step of every batched query (:meth:`query`, :func:`query_many`): the
+        region set, the checked timestep, and that timestep's presences and footprint
+        groups."""
+        regions, _ = as_region_set(region)
+        t = self.check_t(t)
+        presence, groups = self._groups(t)
+        return regions, t, presence, groups
 
     def _groups(self, t: int):
         """Presence and whitened footprint groups of timestep ``t``, computed once."""
@@ -549,10 +565,7 @@ def query_many(requests) -> list[OccupancyQuery]:
         if not isinstance(per, Perception) or type(per).query is not Perception.query:
             out[i] = per.query(region, t)
             continue
-        regions, _ = as_region_set(region)
-        t = per.check_t(t)
-        presence, groups = per._groups(t)
-        pending.append((i, per, regions, t, presence, groups))
+        pending.append((i, per, *per._query_terms(region, t)))
     overlaps = iter(grouped_overlaps([(groups, len(presence), regions)
                                       for _, _, regions, _, presence, groups in pending
                                       if groups]))
@@ -560,6 +573,17 @@ def query_many(requests) -> list[OccupancyQuery]:
         overlap = next(overlaps) if groups else np.zeros((0, len(regions)))
         out[i] = OccupancyQuery(per._undetected_many(regions, t), presence, overlap)
     return out
+
+
+def _batchable(undetected) -> bool:
+    """Whether ``undetected`` answers a batch of regions in one call, each value the one it
+    gives the region alone (a grid's mass, calibrated or not, or a merge of such), so that a
+    cohort of regions can be asked together."""
+    if undetected is None or isinstance(undetected, GridUndetected):
+        return True
+    if type(undetected) is _MergedUndetected:
+        return all(_batchable(p._undetected) for p in undetected.perceptions)
+    return False
 
 
 class _MergedUndetected:

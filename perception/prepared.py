@@ -12,6 +12,7 @@ crossings per grid geometry; entries are immutable once built, so sharing them i
 
 from __future__ import annotations
 
+import operator
 import threading
 from collections import OrderedDict
 
@@ -23,6 +24,8 @@ from shapely.geometry.polygon import orient
 
 #: Prepared regions kept by :func:`prepare_region` (least recently used dropped first).
 CACHE_SIZE = 1024
+#: Lists of regions kept by :func:`cached_many` as a whole.
+LIST_CACHE_SIZE = 64
 
 
 def oriented_edges(geom: BaseGeometry) -> np.ndarray:
@@ -124,6 +127,8 @@ class PreparedRegion:
 # bookkeeping works on the int.
 _CACHE: OrderedDict[int, list[tuple[BaseGeometry, PreparedRegion]]] = OrderedDict()
 _CACHE_LOCK = threading.Lock()
+# Whole lists found by :func:`cached_many`: list key -> (geometries, their preparations).
+_LISTS: OrderedDict[int, tuple[tuple, tuple]] = OrderedDict()
 
 
 def _key(geometry: BaseGeometry) -> int:
@@ -132,12 +137,28 @@ def _key(geometry: BaseGeometry) -> int:
 
 def _keys(geometries) -> list[int]:
     """``[_key(g) for g in geometries]`` with one coordinate extraction for all of them."""
+    return _list_keys(geometries)[1]
+
+
+def _list_keys(geometries) -> tuple[int, list[int]]:
+    """(key of the whole list, ``[_key(g) for g in geometries]``), one coordinate extraction
+    for all of them. The list's key hashes every coordinate and each geometry's count of
+    them, in order."""
     xy, owner = shapely.get_coordinates(np.asarray(geometries, dtype=object),
                                         return_index=True)
-    ends = np.cumsum(np.bincount(owner, minlength=len(geometries))) * xy.itemsize * 2
+    counts = np.bincount(owner, minlength=len(geometries))
+    ends = np.cumsum(counts) * xy.itemsize * 2
     raw = xy.tobytes()
     starts = np.concatenate([[0], ends[:-1]])
-    return [hash(raw[a:b]) for a, b in zip(starts.tolist(), ends.tolist())]
+    return (hash((raw, counts.tobytes())),
+            [hash(raw[a:b]) for a, b in zip(starts.tolist(), ends.tolist())])
+
+
+def _list_key(geometries) -> int:
+    """The first item of :func:`_list_keys` alone (no slicing per geometry)."""
+    xy, owner = shapely.get_coordinates(np.asarray(geometries, dtype=object),
+                                        return_index=True)
+    return hash((xy.tobytes(), np.bincount(owner, minlength=len(geometries)).tobytes()))
 
 
 def _lookup(key: int, geometry: BaseGeometry) -> PreparedRegion | None:
@@ -166,10 +187,34 @@ def cached(geometry: BaseGeometry) -> PreparedRegion | None:
 
 
 def cached_many(geometries) -> list[PreparedRegion | None]:
-    """:func:`cached` of each item of a sequence (None for items that are no geometry)."""
+    """:func:`cached` of each item of a sequence (None for items that are no geometry).
+
+    A list of geometries whose items were all found before, in the same order (equal by value,
+    even as new objects), is remembered as a whole: asked again, it costs one coordinate
+    extraction, one hash and one equality test per item.
+    """
     items = list(geometries)
+    if not items:
+        return []
+    if all(isinstance(g, BaseGeometry) for g in items):
+        key = _list_key(items)
+        with _CACHE_LOCK:
+            known = _LISTS.get(key)
+            if known is not None:
+                _LISTS.move_to_end(key)
+        if known is not None and len(known[0]) == len(items) and all(
+                map(operator.eq, items, known[0])):
+            return list(known[1])
+        _, keys = _list_keys(items)
+        with _CACHE_LOCK:  # once for the list
+            out = [_lookup_locked(k, g) for k, g in zip(keys, items)]
+            if None not in out:
+                _LISTS[key] = (tuple(items), tuple(out))
+                while len(_LISTS) > LIST_CACHE_SIZE:
+                    _LISTS.popitem(last=False)
+        return out
     shapes = [i for i, g in enumerate(items) if isinstance(g, BaseGeometry)]
-    out: list[PreparedRegion | None] = [None] * len(items)
+    out = [None] * len(items)
     if shapes:
         keys = _keys([items[i] for i in shapes])
         with _CACHE_LOCK:  # once for the list
@@ -202,3 +247,4 @@ def clear_cache() -> None:
     """Forget every prepared region (e.g. to measure the cost of new geometry)."""
     with _CACHE_LOCK:
         _CACHE.clear()
+        _LISTS.clear()

@@ -226,3 +226,30 @@ def test_a_calibrated_copy_shares_prefix_sums_only_with_the_same_masks():
     np.testing.assert_allclose(c.raw(regions), (cell_masks(grid, regions) * free).sum(
         axis=(1, 2)) / 5.0, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(d.raw(regions), 2 * a.raw(regions), rtol=1e-12)
+
+
+def test_one_by_one_queries_are_kept_and_equal_the_direct_formula(frames):
+    # Asked again, a region's ROQ is the kept number; every kind of undetected model (a grid's
+    # mass, a plain callable asked region by region, a merge of classes) gives, through the
+    # cohort of the previous Perception, the ROQ of region_occupancy on the same terms.
+    polys = [box(0, -2, 20, 2), box(5, -6, 25, 6), Point(15, -3).buffer(3)]
+    dets = [[Detection([10, 0], np.diag([0.3, 0.2]), 0.6)],
+            [Detection([12, 1], np.diag([0.4, 0.3]), 0.7, t=1)]]
+
+    def callable_uo(region, t):
+        return min(region.area / 500.0, 1.0)
+
+    for make in (lambda: perceive(frames),
+                 lambda: Perception.from_detections(dets, callable_uo),
+                 lambda: Perception.merge([perceive(frames[:2]),
+                                           Perception.from_detections(dets, callable_uo)])):
+        first = make()
+        [first.occupancy(g) for g in polys]
+        second = make()
+        for t in range(2):
+            loop = [second.occupancy(shapely.from_wkb(shapely.to_wkb(g)), t) for g in polys]
+            p_uo = second.undetected(polys, t)
+            direct = region_occupancy(polys, second.objects(t), p_uo,
+                                      footprint_radius=second.footprint_radius)
+            np.testing.assert_allclose(loop, direct, rtol=0, atol=1e-12)
+            assert [second.occupancy(g, np.int64(t)) for g in polys] == loop

@@ -379,3 +379,28 @@ def test_as_regions_checks_as_as_region_does():
         assert str(got.value) == str(expected.value)
     with pytest.raises(TypeError, match="corridor 1"):
         as_regions([good[0], "not a polygon"], "corridor")
+
+
+def test_a_list_found_whole_is_the_list_of_its_items_preparations():
+    # A list whose items were all found is remembered whole; a list with the same coordinates
+    # but one item of another structure must not be served from it.
+    from perception import prepared
+    from perception.regions import prepare_region
+
+    holed = Polygon([(0, 0), (6, 0), (6, 6), (0, 6)], [[(2, 2), (4, 2), (4, 4), (2, 4)]])
+    xy = shapely.get_coordinates(holed)
+    flat = MultiPolygon([Polygon(xy[:5]), Polygon(xy[5:])])
+    geoms = [box(10, 0, 11, 1), holed]
+    known = [prepare_region(g) for g in geoms]
+    first = prepared.cached_many([shapely.from_wkb(shapely.to_wkb(g)) for g in geoms])
+    again = prepared.cached_many([shapely.from_wkb(shapely.to_wkb(g)) for g in geoms])
+    assert first == known and again == known
+    key = prepared._list_key(geoms)
+    assert key in prepared._LISTS
+    other = [shapely.from_wkb(shapely.to_wkb(geoms[0])), flat]
+    assert prepared._list_key(other) == key  # same coordinates and counts: same key
+    assert prepared.cached_many(other) == [known[0], None]
+    # The list key is the same as the one the per-item keys come with.
+    assert prepared._list_keys(geoms)[0] == key
+    prepared.clear_cache()
+    assert prepared.cached_many(geoms) == [None, None] and not prepared._LISTS
