@@ -33,6 +33,8 @@ Usage::
     python benchmarks/perception.py --vehicles # the two-class table only
     python benchmarks/perception.py --user-calls  # the second table only
     python benchmarks/perception.py --detection   # detection, previous code against this
+    python benchmarks/perception.py --user-calls --save-roq before.npz    # on the old code,
+    python benchmarks/perception.py --user-calls --compare-roq before.npz # then on the new
 """
 
 from __future__ import annotations
@@ -63,6 +65,10 @@ import perception  # noqa: E402
 from calperun_plan.trajectories import Footprint, paper_trajectories  # noqa: E402
 from perception.detect import find_centres, mahalanobis_threshold, stratified_samples  # noqa: E402
 from perception.scenes.render import render_gaussian_blobs  # noqa: E402
+
+#: The clock every row is timed with: wall time, or with ``--cpu-time`` this thread's CPU time
+#: (on a machine shared with other work, waiting for a core then does not count).
+CLOCK = [time.perf_counter]
 
 
 def make_frame(rng, n_objects, layout):
@@ -138,9 +144,9 @@ def time_stats(fn, frames, repeat=3):
     for f in frames:
         times = []
         for _ in range(repeat):
-            t0 = time.perf_counter()
+            t0 = CLOCK[0]()
             fn(f)
-            times.append(time.perf_counter() - t0)
+            times.append(CLOCK[0]() - t0)
         best.append(min(times))
     return float(np.median(best)), float(np.percentile(best, 90))
 
@@ -156,9 +162,9 @@ def interleaved_stats(rows):
                 continue
             times = []
             for _ in range(repeat):
-                t0 = time.perf_counter()
+                t0 = CLOCK[0]()
                 fn(items[i])
-                times.append(time.perf_counter() - t0)
+                times.append(CLOCK[0]() - t0)
             best[name].append(min(times))
     return {name: (float(np.median(b)), float(np.percentile(b, 90))) for name, b in best.items()}
 
@@ -168,8 +174,12 @@ def fresh_copies(polygons):
     return [shapely.from_wkb(shapely.to_wkb(p)) for p in polygons]
 
 
-def user_paths(frames, corridors, regions, ref):
-    """The two calls users make, against the batched RegionSet path and the reference."""
+def user_paths(frames, corridors, regions, ref, save_roq=None, compare_roq=None):
+    """The two calls users make, against the batched RegionSet path and the reference.
+
+    ``save_roq``: a path to write every ROQ of these frames to (one-by-one, list and batched,
+    ``.npz``); ``compare_roq``: such a file, written by another version of the library on the
+    same frames, to print the largest difference from."""
     from perception import prepared
 
     # New polygon objects per frame, built outside the timed calls (building them is the
@@ -222,6 +232,18 @@ def user_paths(frames, corridors, regions, ref):
     # Same answers: one-by-one fresh polygons against the batched prepared path.
     worst = max(np.abs(np.array(loop(f)) - batched(f)).max() for f in frames)
     print(f"max |ROQ one-by-one - ROQ batched| over these frames: {worst:.2e}")
+    fresh = perception.perceive
+    answers = {"one_by_one": np.array([loop(f) for f in frames]),
+               "list": np.array([fresh(f).occupancy(fresh_copies(corridors)) for f in frames]),
+               "batched": np.array([batched(f) for f in frames])}
+    if save_roq:
+        np.savez(save_roq, **answers)
+        print(f"ROQs of these frames written to {save_roq}")
+    if compare_roq:
+        with np.load(compare_roq) as before:
+            diffs = {k: float(np.abs(v - before[k]).max()) for k, v in answers.items()}
+        print("max |ROQ - ROQ of " + str(compare_roq) + "|: "
+              + ", ".join(f"{k} {v:.2e}" for k, v in diffs.items()))
     print("vs reference: reference median / this median (perception rows only; the list rows "
           "exclude perceive);\nvs batched: this / the batched prepared RegionSet row of the "
           "same kind (one thread, same process).")
@@ -321,9 +343,9 @@ def detection_rows(frames, repeat=3):
         for _ in range(repeat):
             for name, detect in (("previous", baseline.detect_timesteps),
                                  ("this", perception.detect.detect_timesteps)):
-                t0 = time.perf_counter()
+                t0 = CLOCK[0]()
                 (out,) = detect(grid)
-                best[name] = min(best.get(name, np.inf), time.perf_counter() - t0)
+                best[name] = min(best.get(name, np.inf), CLOCK[0]() - t0)
                 best[name + " out"] = out
         for name in times:
             times[name].append(best[name] * 1e3)
@@ -349,9 +371,9 @@ def median_time(fn, frames, repeat=3):
     for f in frames:
         times = []
         for _ in range(repeat):
-            t0 = time.perf_counter()
+            t0 = CLOCK[0]()
             fn(f)
-            times.append(time.perf_counter() - t0)
+            times.append(CLOCK[0]() - t0)
         best.append(min(times))
     return float(np.median(best))
 
@@ -365,7 +387,16 @@ def main(argv=None):
                     help="only the table of the calls users make")
     ap.add_argument("--detection", action="store_true",
                     help="only the detection table (previous code against this)")
+    ap.add_argument("--cpu-time", action="store_true",
+                    help="time with this thread's CPU time instead of wall time")
+    ap.add_argument("--save-roq", metavar="PATH",
+                    help="write the user-call table's ROQs to PATH (.npz)")
+    ap.add_argument("--compare-roq", metavar="PATH",
+                    help="print the largest difference of the user-call table's ROQs from "
+                         "those --save-roq wrote (e.g. by the previous version)")
     args = ap.parse_args(argv)
+    if args.cpu_time:
+        CLOCK[0] = time.thread_time
     n_frames = 4 if args.quick else 30
     rng = np.random.default_rng(args.seed)
 
@@ -383,7 +414,7 @@ def main(argv=None):
     if args.user_calls:
         frames = [make_frame(rng, n_obj, layout) for layout in ("spread", "ahead")
                   for n_obj in (1, 5, 10, 15) for _ in range(max(n_frames // 6, 1))]
-        user_paths(frames, corridors, regions, ref)
+        user_paths(frames, corridors, regions, ref, args.save_roq, args.compare_roq)
         return
 
     def ours(probs):
@@ -429,7 +460,7 @@ def main(argv=None):
 
     frames = [make_frame(rng, n_obj, layout) for layout in ("spread", "ahead")
               for n_obj in (1, 5, 10, 15) for _ in range(max(n_frames // 6, 1))]
-    user_paths(frames, corridors, regions, ref)
+    user_paths(frames, corridors, regions, ref, args.save_roq, args.compare_roq)
     vehicle_rows(rng, max(n_frames // 3, 2), corridors, regions)
     detection_rows(frames)
 

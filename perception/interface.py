@@ -36,7 +36,6 @@ from perception.occupancy import (
     grouped_overlap,
     grouped_overlaps,
     mask_union,
-    undetected_mass,
 )
 from perception.prepared import PreparedRegion
 from perception.prepared import cached as cached_region
@@ -133,7 +132,7 @@ class _RowPrefix:
     work.
     """
 
-    __slots__ = ("grid", "detections", "t", "values", "done", "spans", "union", "_lock")
+    __slots__ = ("grid", "detections", "t", "values", "done", "spans", "_lock")
 
     def __init__(self, grid: BEVGrid, detections, t: int):
         self.grid, self.detections, self.t = grid, detections, t
@@ -141,7 +140,6 @@ class _RowPrefix:
         self.values = np.zeros((h, w + 1))
         self.done = np.zeros(h, dtype=bool)
         self.spans: set = set()  # spans known to be filled: one set lookup per later query
-        self.union = False  # the detections' mask union, built at the first fill
         self._lock = threading.Lock()
 
     def rows(self, span: tuple[int, int]) -> np.ndarray:
@@ -153,10 +151,11 @@ class _RowPrefix:
             todo = first + np.flatnonzero(~self.done[first:end])
             if todo.size:
                 a, b = int(todo[0]), int(todo[-1]) + 1
-                if self.union is False:
-                    self.union = mask_union(self.grid, self.detections, self.t)
-                free = undetected_mass(self.grid, self.detections, self.t, rows=(a, b),
-                                       union=self.union)
+                # undetected_mass of these rows, reading the masks' rows a..b-1 only.
+                union = mask_union(self.grid, self.detections, self.t, rows=(a, b))
+                free = np.array(self.grid.probs[self.t, a:b], dtype=np.float64)
+                if union is not None:
+                    free[union] = 0.0
                 np.cumsum(free, axis=1, out=self.values[a:b, 1:])
                 self.done[a:b] = True
             self.spans.add(span)

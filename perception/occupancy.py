@@ -89,15 +89,16 @@ def footprint_groups(detections: Sequence[Detection], footprint_radius: float):
         idx = np.array([i for i, _ in members])
         weight = np.array([w for _, w in members])
         # Detection.cov already carries the eigenvalue floor: no second regularisation.
-        batch = GaussianBatch(np.stack([detections[i].mean for i in idx]),
-                              np.stack([detections[i].cov for i in idx]))
+        # (np.array of the (2,) and (2, 2) arrays: np.stack's numbers at a quarter of its cost.)
+        batch = GaussianBatch(np.array([detections[i].mean for i, _ in members], dtype=float),
+                              np.array([detections[i].cov for i, _ in members], dtype=float))
         out.append((radius, idx, weight, batch))
     if boxed:
         idx = np.array(boxed)
         out.append((None, idx, np.ones(idx.size),
-                    BoxGroup(np.stack([detections[i].mean for i in idx]),
-                             np.stack([detections[i].cov for i in idx]),
-                             [detections[i].extent for i in idx])))
+                    BoxGroup(np.array([detections[i].mean for i in boxed], dtype=float),
+                             np.array([detections[i].cov for i in boxed], dtype=float),
+                             [detections[i].extent for i in boxed])))
     return out
 
 
@@ -221,8 +222,11 @@ def overlap_probability(detection: Detection, region, footprint_radius: float = 
     return float(overlap_matrix([detection], regions, footprint_radius)[0, 0])
 
 
-def mask_union(grid: BEVGrid, detections: Sequence[Detection], t: int = 0) -> np.ndarray | None:
+def mask_union(grid: BEVGrid, detections: Sequence[Detection], t: int = 0,
+               rows: tuple[int, int] | None = None) -> np.ndarray | None:
     """Bool (H, W): the cells inside some detection mask of timestep ``t`` (None for none).
+
+    ``rows = (first, end)`` gives those rows only (shape (end - first, W)).
 
     Raises
     ------
@@ -230,6 +234,7 @@ def mask_union(grid: BEVGrid, detections: Sequence[Detection], t: int = 0) -> np
         Naming the detection whose mask is missing or not of the grid's shape.
     """
     t = grid.check_t(t)
+    band = slice(None) if rows is None else slice(*rows)
     union = None
     for i, d in enumerate(check_detections(detections)):
         if d.t != t:
@@ -237,7 +242,8 @@ def mask_union(grid: BEVGrid, detections: Sequence[Detection], t: int = 0) -> np
         if d.mask is None or d.mask.shape != grid.shape:
             raise ValueError(f"detections[{i}] needs a mask of shape {grid.shape}")
         # One boolean assignment for the union, not one per mask (each scans the grid).
-        union = d.mask.copy() if union is None else np.logical_or(union, d.mask, out=union)
+        mask = d.mask[band]
+        union = mask.copy() if union is None else np.logical_or(union, mask, out=union)
     return union
 
 

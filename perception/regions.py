@@ -216,7 +216,7 @@ class RegionSet:
 
     def _concatenated(self) -> tuple:
         """(flat_edges, edge_boxes, bounds, flat_region, geometry array, first edge and edge
-        count of each region), built on first use."""
+        count of each region, edge boxes by column), built on first use."""
         if self._arrays is None:
             regions = self.prepared
             if len(regions) == 1:
@@ -230,7 +230,8 @@ class RegionSet:
             flat_region = np.repeat(np.arange(len(regions)), counts)
             self._arrays = (edges, boxes, bounds, flat_region,
                             np.array(self.geometries, dtype=object),
-                            np.cumsum(counts) - counts, counts)
+                            np.cumsum(counts) - counts, counts,
+                            np.ascontiguousarray(boxes.T))
         return self._arrays
 
     @property
@@ -601,7 +602,10 @@ def _near_edges(batch: GaussianBatch, regions, n_reg: int, boxes: np.ndarray):
 
     With a RegionSet of several regions, the edges of the regions whose bounds meet an
     object's box are the only candidates (an edge lies within its region's bounds): corridors
-    around the ego leave about one (object, edge) pair in eight to test.
+    around the ego with objects away from them leave about one (object, edge) pair in eight to
+    test. Where most regions are near most objects (objects in the corridors' fan), expanding
+    the candidates costs more than the dense test of every pair, which is then used instead;
+    both give the same pairs in the same order.
     """
     if n_reg > 1 and isinstance(regions, RegionSet):
         b = regions.bounds
@@ -610,16 +614,26 @@ def _near_edges(batch: GaussianBatch, regions, n_reg: int, boxes: np.ndarray):
         kk, mm = np.nonzero(region_near)
         first, count = regions._concatenated()[5:7]
         c = count[mm]
-        # Each near (object, region) pair expands to that region's edges, in edge order.
-        k = np.repeat(kk, c)
-        j = np.repeat(first[mm] - (np.cumsum(c) - c), c) + np.arange(int(c.sum()))
-        bx = boxes[j]
-        keep = ((bx[:, 0] <= batch.hix[k]) & (bx[:, 1] >= batch.lox[k])
-                & (bx[:, 2] <= batch.hiy[k]) & (bx[:, 3] >= batch.loy[k]))
-        return k[keep], j[keep]
-    # Edges whose bounding box meets each object's 6.5-sigma ellipse box.
-    near = ((boxes[:, 0] <= batch.hix[:, None]) & (boxes[:, 1] >= batch.lox[:, None])
-            & (boxes[:, 2] <= batch.hiy[:, None]) & (boxes[:, 3] >= batch.loy[:, None]))
+        n_candidates = int(c.sum())
+        # Measured costs: about 4 dense (object, edge) tests per expanded candidate, plus a
+        # fixed cost of the expansion worth some 3000 dense tests.
+        if 4 * n_candidates + 3000 < len(batch.mux) * len(boxes):
+            # Each near (object, region) pair expands to that region's edges, in edge order.
+            k = np.repeat(kk, c)
+            j = np.repeat(first[mm] - (np.cumsum(c) - c), c) + np.arange(n_candidates)
+            bx = boxes[j]
+            keep = ((bx[:, 0] <= batch.hix[k]) & (bx[:, 1] >= batch.lox[k])
+                    & (bx[:, 2] <= batch.hiy[k]) & (bx[:, 3] >= batch.loy[k]))
+            return k[keep], j[keep]
+        columns = regions._concatenated()[7]
+    else:
+        columns = boxes.T
+    # Edges whose bounding box meets each object's 6.5-sigma ellipse box (in place: one
+    # (K, E) array for the four tests).
+    near = columns[0] <= batch.hix[:, None]
+    near &= columns[1] >= batch.lox[:, None]
+    near &= columns[2] <= batch.hiy[:, None]
+    near &= columns[3] >= batch.loy[:, None]
     return np.nonzero(near)
 
 
@@ -660,8 +674,15 @@ def _owens_t(h: np.ndarray, a: np.ndarray) -> np.ndarray:
     abs_a = np.abs(a)
     out = np.empty_like(h)
     small = abs_a <= 1.0
-    out[small] = owens_t(h[small], abs_a[small])
-    hb, ab = h[~small], abs_a[~small]
+    big = ~small
+    hb, ab = h[big], abs_a[big]
     ah = ab * hb
-    out[~small] = 0.5 * (ndtr(hb) * ndtr(-ah) + ndtr(ah) * ndtr(-hb)) - owens_t(ah, 1.0 / ab)
+    n_small, n_big = h.size - hb.size, hb.size
+    # One call of each special function for both branches (element by element: the numbers
+    # are those of separate calls).
+    t = owens_t(np.concatenate([h[small], ah]), np.concatenate([abs_a[small], 1.0 / ab]))
+    phi = ndtr(np.concatenate([hb, -ah, ah, -hb]))
+    out[small] = t[:n_small]
+    out[big] = (0.5 * (phi[:n_big] * phi[n_big:2 * n_big]
+                       + phi[2 * n_big:3 * n_big] * phi[3 * n_big:]) - t[n_small:])
     return np.sign(a) * out
