@@ -414,8 +414,10 @@ class Perception:
         region : shapely geometry, (N, 2) vertex array, sequence of them, or RegionSet
             Each polygon's preparation (validation, edges, dilation by the footprint, grid
             crossings) is cached on its coordinates, so fresh polygons equal to earlier ones
-            cost a lookup. Polygons queried one by one on the previous Perception are
-            computed together, in one batched call, when the first of them is asked here.
+            cost a lookup (a list of them seen before is found whole). Polygons queried one by
+            one on the previous Perception are computed together, in one batched call, when
+            the first of them is asked here; a single polygon's answer is kept on this
+            Perception, so asking it again is a lookup.
         t : int, default=0
 
         Returns
