@@ -33,6 +33,7 @@ Usage::
     python benchmarks/perception.py --vehicles # the two-class table only
     python benchmarks/perception.py --user-calls  # the second table only
     python benchmarks/perception.py --detection   # detection, previous code against this
+    python benchmarks/perception.py --user-calls --against OLD_CHECKOUT  # both, one process
     python benchmarks/perception.py --user-calls --save-roq before.npz    # on the old code,
     python benchmarks/perception.py --user-calls --compare-roq before.npz # then on the new
 """
@@ -249,6 +250,97 @@ def user_paths(frames, corridors, regions, ref, save_roq=None, compare_roq=None)
           "same kind (one thread, same process).")
 
 
+def _own_modules(prefix="perception"):
+    return {k: m for k, m in sys.modules.items() if k == prefix or k.startswith(prefix + ".")}
+
+
+def load_version(path):
+    """The ``perception`` package of another checkout (its folder ``path``), imported beside
+    this one: a dict of its modules. This process's own modules are put back afterwards;
+    :func:`using` swaps either set in (functions that import lazily find their own)."""
+    own = _own_modules()
+    for name in own:
+        del sys.modules[name]
+    sys.path.insert(0, str(path))
+    try:
+        import perception as other  # noqa: F401
+
+        theirs = _own_modules()
+    finally:
+        sys.path.remove(str(path))
+        for name in _own_modules():
+            del sys.modules[name]
+        sys.modules.update(own)
+    return theirs
+
+
+def using(modules):
+    """Make ``modules`` (from :func:`load_version` or :func:`_own_modules`) the imported
+    ``perception``, and return its top package."""
+    sys.modules.update(modules)
+    return modules["perception"]
+
+
+def against_rows(frames, corridors, path):
+    """The user-call rows of this library against the version at ``path``, in one process:
+    on each frame the two versions take turns (each row the best of 3 runs per frame), so
+    load from other processes falls on both alike. Also the largest difference of their ROQs.
+    """
+    versions = {"previous": load_version(path), "this": _own_modules()}
+    rows = {}
+    answers = {}
+    for name, modules in versions.items():
+        lib = using(modules)
+        regions = lib.RegionSet(corridors)
+        regions.dilated(0.25)
+        copies = {id(f): fresh_copies(corridors) for f in frames}
+        perceptions = {id(f): lib.perceive(f) for f in frames}
+        lists = {id(f): fresh_copies(corridors) for f in frames}
+
+        def loop(f, lib=lib, copies=copies):
+            per = lib.perceive(f)
+            return [per.occupancy(c) for c in copies[id(f)]]
+
+        def batched(f, lib=lib, regions=regions):
+            return lib.perceive(f).query(regions).occupancy
+
+        def listed(f, perceptions=perceptions, lists=lists):
+            return perceptions[id(f)].occupancy(lists[id(f)])
+
+        def prepared_query(f, perceptions=perceptions, regions=regions):
+            return perceptions[id(f)].query(regions).occupancy
+
+        rows[name] = {"perceive + 25 x occupancy(fresh polygon), cached": loop,
+                      "perceive + query(prepared RegionSet) (batched)": batched,
+                      "occupancy(list of 25 fresh polygons)": listed,
+                      "query(prepared RegionSet).occupancy": prepared_query}
+        loop(frames[0])  # the planner's first frame: preparation caches warm
+        answers[name] = {k: np.array([fn(f) for f in frames]) for k, fn in rows[name].items()}
+    best = {(v, k): [] for v in rows for k in rows[v]}
+    for f in frames:
+        for k in rows["this"]:
+            for v, modules in versions.items():
+                using(modules)
+                times = []
+                for _ in range(3):
+                    t0 = CLOCK[0]()
+                    rows[v][k](f)
+                    times.append(CLOCK[0]() - t0)
+                best[v, k].append(min(times))
+    using(versions["this"])
+    print(f"\n{'call (this against ' + str(path) + ')':<52} {'previous':>17} {'this':>17} "
+          f"{'speed-up':>9}")
+    print(f"{'':<52} {'median':>8} {'p90':>8} {'median':>8} {'p90':>8} {'median':>9}")
+    for k in rows["this"]:
+        (m0, p0), (m1, p1) = ((np.median(best[v, k]) * 1e3, np.percentile(best[v, k], 90) * 1e3)
+                              for v in ("previous", "this"))
+        print(f"{k:<52} {m0:>8.3f} {p0:>8.3f} {m1:>8.3f} {p1:>8.3f} {m0 / m1:>8.2f}x")
+    worst = max(float(np.abs(answers["this"][k] - answers["previous"][k]).max())
+                for k in rows["this"])
+    print(f"times in ms ({'CPU' if CLOCK[0] is time.thread_time else 'wall'} time, one "
+          f"thread); max |ROQ this - ROQ previous| over all rows and frames: {worst:.2e}")
+
+
 def render_cars(cars, shape=(200, 200), resolution=0.5, origin=(99.5, 99.5), blur=0.4, sub=4):
     """Cars (x, y, heading, length, width) as supersampled cell coverage, Gaussian-blurred."""
     offs = ((np.arange(sub) + 0.5) / sub - 0.5) * resolution
@@ -387,6 +479,9 @@ def main(argv=None):
                     help="only the table of the calls users make")
     ap.add_argument("--detection", action="store_true",
                     help="only the detection table (previous code against this)")
+    ap.add_argument("--against", metavar="PATH",
+                    help="with --user-calls: also time its rows against the perception "
+                         "package of another checkout at PATH, in this process")
     ap.add_argument("--cpu-time", action="store_true",
                     help="time with this thread's CPU time instead of wall time")
     ap.add_argument("--save-roq", metavar="PATH",
@@ -415,6 +510,8 @@ def main(argv=None):
         frames = [make_frame(rng, n_obj, layout) for layout in ("spread", "ahead")
                   for n_obj in (1, 5, 10, 15) for _ in range(max(n_frames // 6, 1))]
         user_paths(frames, corridors, regions, ref, args.save_roq, args.compare_roq)
+        if args.against:
+            against_rows(frames, corridors, args.against)
         return
 
     def ours(probs):
