@@ -19,7 +19,9 @@ A second table times the calls users make: ``Perception.occupancy`` on 25 fresh 
 objects one by one (equal coordinates every frame, as a planner builds them: the preparation
 cache hits; and with the cache cleared, truly new geometry), and on a list of them, each as a
 ratio against the reference and the batched prepared path in the same process (the rows on the
-same frames timed in turns, frame by frame).
+same frames timed in turns, frame by frame). With ``--against PATH`` its rows are also timed
+against the ``perception`` package of another checkout (the previous version), both imported in
+this process and taking turns frame by frame, with the largest difference of their ROQs.
 
 A third table times two classes: 5 vehicles (rendered 4.5 x 1.9 m boxes, blurred) on a vehicle
 grid and 5 pedestrians on a pedestrian grid, in the corridors' fan: ``perceive`` of each with
@@ -34,6 +36,7 @@ Usage::
     python benchmarks/perception.py --user-calls  # the second table only
     python benchmarks/perception.py --detection   # detection, previous code against this
     python benchmarks/perception.py --user-calls --against OLD_CHECKOUT  # both, one process
+    python benchmarks/perception.py --user-calls --cpu-time  # thread CPU time (a busy machine)
     python benchmarks/perception.py --user-calls --save-roq before.npz    # on the old code,
     python benchmarks/perception.py --user-calls --compare-roq before.npz # then on the new
 """
