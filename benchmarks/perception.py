@@ -19,7 +19,9 @@ A second table times the calls users make: ``Perception.occupancy`` on 25 fresh 
 objects one by one (equal coordinates every frame, as a planner builds them: the preparation
 cache hits; and with the cache cleared, truly new geometry), and on a list of them, each as a
 ratio against the reference and the batched prepared path in the same process (the rows on the
-same frames timed in turns, frame by frame).
+same frames timed in turns, frame by frame). With ``--against PATH`` its rows are also timed
+against the ``perception`` package of another checkout (the previous version), both imported in
+this process and taking turns frame by frame, with the largest difference of their ROQs.
 
 A third table times two classes: 5 vehicles (rendered 4.5 x 1.9 m boxes, blurred) on a vehicle
 grid and 5 pedestrians on a pedestrian grid, in the corridors' fan: ``perceive`` of each with
@@ -33,6 +35,10 @@ Usage::
     python benchmarks/perception.py --vehicles # the two-class table only
     python benchmarks/perception.py --user-calls  # the second table only
     python benchmarks/perception.py --detection   # detection, previous code against this
+    python benchmarks/perception.py --user-calls --against OLD_CHECKOUT  # both, one process
+    python benchmarks/perception.py --user-calls --cpu-time  # thread CPU time (a busy machine)
+    python benchmarks/perception.py --user-calls --save-roq before.npz    # on the old code,
+    python benchmarks/perception.py --user-calls --compare-roq before.npz # then on the new
 """
 
 from __future__ import annotations
@@ -63,6 +69,10 @@ import perception  # noqa: E402
 from calperun_plan.trajectories import Footprint, paper_trajectories  # noqa: E402
 from perception.detect import find_centres, mahalanobis_threshold, stratified_samples  # noqa: E402
 from perception.scenes.render import render_gaussian_blobs  # noqa: E402
+
+#: The clock every row is timed with: wall time, or with ``--cpu-time`` this thread's CPU time
+#: (on a machine shared with other work, waiting for a core then does not count).
+CLOCK = [time.perf_counter]
 
 
 def make_frame(rng, n_objects, layout):
@@ -138,9 +148,9 @@ def time_stats(fn, frames, repeat=3):
     for f in frames:
         times = []
         for _ in range(repeat):
-            t0 = time.perf_counter()
+            t0 = CLOCK[0]()
             fn(f)
-            times.append(time.perf_counter() - t0)
+            times.append(CLOCK[0]() - t0)
         best.append(min(times))
     return float(np.median(best)), float(np.percentile(best, 90))
 
@@ -156,9 +166,9 @@ def interleaved_stats(rows):
                 continue
             times = []
             for _ in range(repeat):
-                t0 = time.perf_counter()
+                t0 = CLOCK[0]()
                 fn(items[i])
-                times.append(time.perf_counter() - t0)
+                times.append(CLOCK[0]() - t0)
             best[name].append(min(times))
     return {name: (float(np.median(b)), float(np.percentile(b, 90))) for name, b in best.items()}
 
@@ -168,8 +178,12 @@ def fresh_copies(polygons):
     return [shapely.from_wkb(shapely.to_wkb(p)) for p in polygons]
 
 
-def user_paths(frames, corridors, regions, ref):
-    """The two calls users make, against the batched RegionSet path and the reference."""
+def user_paths(frames, corridors, regions, ref, save_roq=None, compare_roq=None):
+    """The two calls users make, against the batched RegionSet path and the reference.
+
+    ``save_roq``: a path to write every ROQ of these frames to (one-by-one, list and batched,
+    ``.npz``); ``compare_roq``: such a file, written by another version of the library on the
+    same frames, to print the largest difference from."""
     from perception import prepared
 
     # New polygon objects per frame, built outside the timed calls (building them is the
@@ -222,9 +236,112 @@ def user_paths(frames, corridors, regions, ref):
     # Same answers: one-by-one fresh polygons against the batched prepared path.
     worst = max(np.abs(np.array(loop(f)) - batched(f)).max() for f in frames)
     print(f"max |ROQ one-by-one - ROQ batched| over these frames: {worst:.2e}")
+    fresh = perception.perceive
+    answers = {"one_by_one": np.array([loop(f) for f in frames]),
+               "list": np.array([fresh(f).occupancy(fresh_copies(corridors)) for f in frames]),
+               "batched": np.array([batched(f) for f in frames])}
+    if save_roq:
+        np.savez(save_roq, **answers)
+        print(f"ROQs of these frames written to {save_roq}")
+    if compare_roq:
+        with np.load(compare_roq) as before:
+            diffs = {k: float(np.abs(v - before[k]).max()) for k, v in answers.items()}
+        print("max |ROQ - ROQ of " + str(compare_roq) + "|: "
+              + ", ".join(f"{k} {v:.2e}" for k, v in diffs.items()))
     print("vs reference: reference median / this median (perception rows only; the list rows "
           "exclude perceive);\nvs batched: this / the batched prepared RegionSet row of the "
           "same kind (one thread, same process).")
+
+
+def _own_modules(prefix="perception"):
+    return {k: m for k, m in sys.modules.items() if k == prefix or k.startswith(prefix + ".")}
+
+
+def load_version(path):
+    """The ``perception`` package of another checkout (its folder ``path``), imported beside
+    this one: a dict of its modules. This process's own modules are put back afterwards;
+    :func:`using` swaps either set in (functions that import lazily find their own)."""
+    own = _own_modules()
+    for name in own:
+        del sys.modules[name]
+    sys.path.insert(0, str(path))
+    try:
+        import perception as other  # noqa: F401
+
+        theirs = _own_modules()
+    finally:
+        sys.path.remove(str(path))
+        for name in _own_modules():
+            del sys.modules[name]
+        sys.modules.update(own)
+    return theirs
+
+
+def using(modules):
+    """Make ``modules`` (from :func:`load_version` or :func:`_own_modules`) the imported
+    ``perception``, and return its top package."""
+    sys.modules.update(modules)
+    return modules["perception"]
+
+
+def against_rows(frames, corridors, path):
+    """The user-call rows of this library against the version at ``path``, in one process:
+    on each frame the two versions take turns (each row the best of 3 runs per frame), so
+    load from other processes falls on both alike. Also the largest difference of their ROQs.
+    """
+    versions = {"previous": load_version(path), "this": _own_modules()}
+    rows = {}
+    answers = {}
+    for name, modules in versions.items():
+        lib = using(modules)
+        regions = lib.RegionSet(corridors)
+        regions.dilated(0.25)
+        copies = {id(f): fresh_copies(corridors) for f in frames}
+        perceptions = {id(f): lib.perceive(f) for f in frames}
+        lists = {id(f): fresh_copies(corridors) for f in frames}
+
+        def loop(f, lib=lib, copies=copies):
+            per = lib.perceive(f)
+            return [per.occupancy(c) for c in copies[id(f)]]
+
+        def batched(f, lib=lib, regions=regions):
+            return lib.perceive(f).query(regions).occupancy
+
+        def listed(f, perceptions=perceptions, lists=lists):
+            return perceptions[id(f)].occupancy(lists[id(f)])
+
+        def prepared_query(f, perceptions=perceptions, regions=regions):
+            return perceptions[id(f)].query(regions).occupancy
+
+        rows[name] = {"perceive + 25 x occupancy(fresh polygon), cached": loop,
+                      "perceive + query(prepared RegionSet) (batched)": batched,
+                      "occupancy(list of 25 fresh polygons)": listed,
+                      "query(prepared RegionSet).occupancy": prepared_query}
+        loop(frames[0])  # the planner's first frame: preparation caches warm
+        answers[name] = {k: np.array([fn(f) for f in frames]) for k, fn in rows[name].items()}
+    best = {(v, k): [] for v in rows for k in rows[v]}
+    for f in frames:
+        for k in rows["this"]:
+            for v, modules in versions.items():
+                using(modules)
+                times = []
+                for _ in range(3):
+                    t0 = CLOCK[0]()
+                    rows[v][k](f)
+                    times.append(CLOCK[0]() - t0)
+                best[v, k].append(min(times))
+    using(versions["this"])
+    print(f"\n{'call (this against ' + str(path) + ')':<52} {'previous':>17} {'this':>17} "
+          f"{'speed-up':>9}")
+    print(f"{'':<52} {'median':>8} {'p90':>8} {'median':>8} {'p90':>8} {'median':>9}")
+    for k in rows["this"]:
+        (m0, p0), (m1, p1) = ((np.median(best[v, k]) * 1e3, np.percentile(best[v, k], 90) * 1e3)
+                              for v in ("previous", "this"))
+        print(f"{k:<52} {m0:>8.3f} {p0:>8.3f} {m1:>8.3f} {p1:>8.3f} {m0 / m1:>8.2f}x")
+    worst = max(float(np.abs(answers["this"][k] - answers["previous"][k]).max())
+                for k in rows["this"])
+    print(f"times in ms ({'CPU' if CLOCK[0] is time.thread_time else 'wall'} time, one "
+          f"thread); max |ROQ this - ROQ previous| over all rows and frames: {worst:.2e}")
 
 
 def render_cars(cars, shape=(200, 200), resolution=0.5, origin=(99.5, 99.5), blur=0.4, sub=4):
@@ -321,9 +438,9 @@ def detection_rows(frames, repeat=3):
         for _ in range(repeat):
             for name, detect in (("previous", baseline.detect_timesteps),
                                  ("this", perception.detect.detect_timesteps)):
-                t0 = time.perf_counter()
+                t0 = CLOCK[0]()
                 (out,) = detect(grid)
-                best[name] = min(best.get(name, np.inf), time.perf_counter() - t0)
+                best[name] = min(best.get(name, np.inf), CLOCK[0]() - t0)
                 best[name + " out"] = out
         for name in times:
             times[name].append(best[name] * 1e3)
@@ -349,9 +466,9 @@ def median_time(fn, frames, repeat=3):
     for f in frames:
         times = []
         for _ in range(repeat):
-            t0 = time.perf_counter()
+            t0 = CLOCK[0]()
             fn(f)
-            times.append(time.perf_counter() - t0)
+            times.append(CLOCK[0]() - t0)
         best.append(min(times))
     return float(np.median(best))
 
@@ -365,7 +482,19 @@ def main(argv=None):
                     help="only the table of the calls users make")
     ap.add_argument("--detection", action="store_true",
                     help="only the detection table (previous code against this)")
+    ap.add_argument("--against", metavar="PATH",
+                    help="with --user-calls: also time its rows against the perception "
+                         "package of another checkout at PATH, in this process")
+    ap.add_argument("--cpu-time", action="store_true",
+                    help="time with this thread's CPU time instead of wall time")
+    ap.add_argument("--save-roq", metavar="PATH",
+                    help="write the user-call table's ROQs to PATH (.npz)")
+    ap.add_argument("--compare-roq", metavar="PATH",
+                    help="print the largest difference of the user-call table's ROQs from "
+                         "those --save-roq wrote (e.g. by the previous version)")
     args = ap.parse_args(argv)
+    if args.cpu_time:
+        CLOCK[0] = time.thread_time
     n_frames = 4 if args.quick else 30
     rng = np.random.default_rng(args.seed)
 
@@ -383,7 +512,9 @@ def main(argv=None):
     if args.user_calls:
         frames = [make_frame(rng, n_obj, layout) for layout in ("spread", "ahead")
                   for n_obj in (1, 5, 10, 15) for _ in range(max(n_frames // 6, 1))]
-        user_paths(frames, corridors, regions, ref)
+        user_paths(frames, corridors, regions, ref, args.save_roq, args.compare_roq)
+        if args.against:
+            against_rows(frames, corridors, args.against)
         return
 
     def ours(probs):
@@ -429,7 +560,7 @@ def main(argv=None):
 
     frames = [make_frame(rng, n_obj, layout) for layout in ("spread", "ahead")
               for n_obj in (1, 5, 10, 15) for _ in range(max(n_frames // 6, 1))]
-    user_paths(frames, corridors, regions, ref)
+    user_paths(frames, corridors, regions, ref, args.save_roq, args.compare_roq)
     vehicle_rows(rng, max(n_frames // 3, 2), corridors, regions)
     detection_rows(frames)
 
