@@ -93,21 +93,22 @@ def regularise_covariances(covs, name: str = "cov") -> np.ndarray:
     if np.any(bad):
         raise ValueError(
             f"{name} must be positive semi-definite, got {flat[np.argmax(bad)].tolist()}")
-    # The floor in the scaled units: COV_FLOOR * max(1 m², lambda_max) / scale.
-    floor = COV_FLOOR * np.maximum(1.0 / unit, big)
-    low = small < floor
+    # The floor COV_FLOOR * max(1 m², lambda_max), in m² (not in the scaled units: for a
+    # subnormal scale, 1 / scale overflows and the floored matrix came out NaN).
+    big_m2 = big * unit
+    floor = COV_FLOOR * np.maximum(1.0, big_m2)
+    low = small * unit < floor
     out = np.empty_like(flat)
     out[:, 0, 0], out[:, 1, 1] = a, c
     out[:, 0, 1] = out[:, 1, 0] = 0.5 * (b + b2)  # exactly b when already symmetric
     if np.any(low):
         i = np.flatnonzero(low)
-        lam1 = np.maximum(big[i], floor[i])
+        lam1 = np.maximum(big_m2[i], floor[i])
         lam2 = floor[i]
         cs, sn = np.cos(theta[i]), np.sin(theta[i])
-        s = unit[i]
-        out[i, 0, 0] = (lam1 * cs * cs + lam2 * sn * sn) * s
-        out[i, 1, 1] = (lam1 * sn * sn + lam2 * cs * cs) * s
-        out[i, 0, 1] = out[i, 1, 0] = (lam1 - lam2) * sn * cs * s
+        out[i, 0, 0] = lam1 * cs * cs + lam2 * sn * sn
+        out[i, 1, 1] = lam1 * sn * sn + lam2 * cs * cs
+        out[i, 0, 1] = out[i, 1, 0] = (lam1 - lam2) * sn * cs
     return out.reshape(arr.shape)
 
 
