@@ -9,9 +9,10 @@ smallest eigenvalue is then raised, where needed, to the floor
 that is, a standard deviation of at least 1e-6 × max(1 m, the largest one). A singular
 covariance (a point mass, or a Gaussian on a line segment) thereby becomes a Gaussian of the
 same principal axes, one micron (relative) thick. Its mass over any polygon differs from the
-exact degenerate mass by at most about ``0.4 × 1e-6`` (the thickness in units of the largest
-standard deviation, times the density along the line), and by far less where the line does not
-pass next to a vertex; float64 cannot resolve a thinner Gaussian next to a unit-scale one (the
+exact degenerate mass by at most about ``0.4 × 1e-6`` divided by the sine of the angle at
+which the line crosses an edge (the thickness in units of the largest standard deviation, times
+the density along the line), and by far less where the line does not pass next to a vertex; a
+line lying along an edge is half inside (the closed polygon holds all of the degenerate mass); float64 cannot resolve a thinner Gaussian next to a unit-scale one (the
 smaller eigenvalue of a matrix with entries ~s is only known to ~1e-16 s).
 
 Applied where a :class:`~perception.detection.Detection` is built (so ``Detection.cov`` always
