@@ -90,7 +90,7 @@ from calperun_plan.chance import (
 from calperun_plan.plan import Risk
 from calperun_plan.swept import departure, step_hulls, swept_steps, swept_union
 from calperun_plan.trajectories import Footprint
-from perception.regions import RegionSet
+from calperun_plan.tube import corridor_set
 from perception.validation import finite_array
 
 UNDETECTED_MODES = ("static", "per_step")
@@ -462,9 +462,10 @@ class ChanceConstraints:
             return 0.0
         return self._undetected_of(lin)[0]
 
-    def _undetected_of(self, poses, hulls=None):
+    def _undetected_of(self, poses, hulls=None, corridor=None):
         """(total, per step) undetected risk of the corridor swept by ``poses`` (``hulls``:
-        their :func:`~calperun_plan.swept.step_hulls`, if built). "static": the total is
+        their :func:`~calperun_plan.swept.step_hulls`, ``corridor``: their
+        :func:`~calperun_plan.swept.swept_union`, if built). "static": the total is
         ``p_uo`` of the whole corridor at timestep 0, split over the steps in proportion to
         ``p_uo`` of each step's area (an attribution; the claim is the total)."""
         fp = self.footprint
@@ -475,9 +476,12 @@ class ChanceConstraints:
             per = np.array([float(perc.undetected(region, min(k, last))) for k, region in
                             enumerate(swept_steps(poses, fp, hulls), start=1)])
             return float(per.sum()), per
-        total = float(perc.undetected(swept_union(poses, fp, hulls), 0))
+        if corridor is None:
+            corridor = swept_union(poses, fp, hulls)
+        total = float(perc.undetected(corridor, 0))
         steps = [row[0] if len(row) == 1 else shapely.union_all(row) for row in hulls]
-        parts = np.asarray(perc.undetected(RegionSet(steps), 0), dtype=float)
+        # Built here, valid by construction: checked in one vectorised pass, not one by one.
+        parts = np.asarray(perc.undetected(corridor_set(steps), 0), dtype=float)
         weight = float(parts.sum())
         shares = (parts * (total / weight) if weight > 0
                   else np.eye(1, len(hulls))[0] * total)
@@ -593,7 +597,6 @@ class ChanceConstraints:
         # them by at most ``gap``): how far the step reaches along any direction.
         hulls = step_hulls(poses, self.footprint)
         gap = departure(poses, self.footprint)
-        verts = [shapely.get_coordinates(row) for row in hulls]
         by_unit: dict = {}
         for i, o in enumerate(objs):
             by_unit.setdefault(o.unit, []).append(i)
@@ -601,9 +604,7 @@ class ChanceConstraints:
         if objs:
             # Every step's vertices in one array (padded with a repeat of the first: the
             # largest projection is unchanged), and the object-steps' data as arrays.
-            most = max(len(v) for v in verts)
-            pad = np.stack([np.vstack([v, np.repeat(v[:1], most - len(v), axis=0)])
-                            for v in verts])
+            pad = _step_vertices(hulls)
             data = {"step": np.array([o.step for o in objs]),
                     "mean": np.stack([o.mean for o in objs]),
                     "chol": np.stack([o.chol for o in objs]),
@@ -611,11 +612,13 @@ class ChanceConstraints:
             data["to"] = data["mean"] - poses[data["step"], :2]
         if objs:
             groups = self._groups(objs, list(by_unit.values()), poses, pad, gap, given, data)
-        und, und_steps = self._undetected_of(poses, hulls)
+        # The corridor the whole plan sweeps, built once for the charge and the region check.
+        per_step = isinstance(self.undetected, str) and self.undetected == "per_step"
+        corridor = None if per_step else swept_union(poses, self.footprint, hulls)
+        und, und_steps = self._undetected_of(poses, hulls, corridor)
         items = [ObjectStepMode(o.unit, o.step, m, o.presence) for o, m in zip(objs, modes)]
         risk = allocation_risk(items, groups, n, und, und_steps, None)
         if not isinstance(self.undetected, str):
-            corridor = swept_union(poses, self.footprint, hulls)
             risk.allocation["undetected_region_covers"] = bool(self.undetected.covers(corridor))
         return risk
 
@@ -724,6 +727,20 @@ class ChanceConstraints:
             slots = max(1, 1 << max(_lanes(self.object_steps(n))[1] - 1, 0).bit_length())
         return CasadiChanceProgram(n, slots, self.footprint, y_max=self.tail_bound.y_max,
                                    smoothing=smoothing, soft=soft)
+
+
+def _step_vertices(hulls) -> np.ndarray:
+    """The vertices of each step's hulls, (N, V, 2): in order, each step's padded to the
+    longest with repeats of its first (which leaves every largest projection unchanged), from
+    one coordinate extraction for all steps."""
+    counts = np.array([len(row) for row in hulls])
+    xy, owner = shapely.get_coordinates(np.concatenate(hulls), return_index=True)
+    step = np.repeat(np.arange(len(hulls)), counts)[owner]  # the step of every vertex
+    per = np.bincount(step, minlength=len(hulls))
+    first = np.cumsum(per) - per
+    pad = np.repeat(xy[first][:, None, :], int(per.max()), axis=1)
+    pad[step, np.arange(len(step)) - first[step]] = xy
+    return pad
 
 
 def _lanes(objs) -> tuple[dict, int]:
