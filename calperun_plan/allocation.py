@@ -143,12 +143,17 @@ def unit_groups(members, c, keys, presence, own, own_column, base):
     else:
         choice, part = options[best - n_cands], parts[best - n_cands]
     inverse, cmin, pmax = part[1]
+    risk = np.minimum(1.0, pmax * tail(cmin)).tolist()
+    threshold = c[rows, choice]
+    # Members by group, each group's from its smallest threshold (the first such member on
+    # ties, as argmin picks): the binding member comes first.
+    by = np.lexsort((threshold, inverse))
+    starts = np.flatnonzero(np.r_[True, inverse[by][1:] != inverse[by][:-1]])
+    members = np.asarray(members)
     out = []
-    for gi in range(len(cmin)):
-        idx = np.flatnonzero(inverse == gi)
-        at = members[int(idx[np.argmin(c[idx, choice[idx]])])]
-        out.append(EventGroup("constrained", tuple(members[a] for a in idx),
-                              min(1.0, float(pmax[gi] * tail(cmin[gi]))), at))
+    for gi, block in enumerate(np.split(by, starts[1:])):
+        out.append(EventGroup("constrained", tuple(members[np.sort(block)].tolist()),
+                              risk[gi], int(members[block[0]])))
     return out
 
 
@@ -159,13 +164,24 @@ def grouped_risk(keys, c, presence):
         inverse = np.zeros(len(keys), dtype=np.int64)
         cmin, pmax = np.array([c.min()]), np.array([presence.max()])
     else:
-        inverse = unique_rows(keys)[1]
-        cmin = np.full(inverse.max() + 1, np.inf)
-        pmax = np.zeros(inverse.max() + 1)
-        np.minimum.at(cmin, inverse, c)
-        np.maximum.at(pmax, inverse, presence)
+        # Sorted by key, each group is a block: its extremes in one reduceat each.
+        order, starts, inverse = _blocks(keys)
+        cmin = np.minimum.reduceat(c[order], starts)
+        pmax = np.maximum.reduceat(presence[order], starts)
     total = float(np.sum(np.minimum(1.0, pmax * tail(cmin))))
     return total, (inverse, cmin, pmax)
+
+
+def _blocks(a):
+    """Rows of a two-column array grouped as :func:`unique_rows` numbers them: (the rows in
+    sorted order, where each distinct row's block starts there, the inverse)."""
+    order = np.lexsort((a[:, 1], a[:, 0]))
+    s = a[order]
+    new = np.ones(len(a), dtype=bool)
+    new[1:] = (s[1:, 0] != s[:-1, 0]) | (s[1:, 1] != s[:-1, 1])
+    inverse = np.empty(len(a), dtype=np.int64)
+    inverse[order] = np.cumsum(new) - 1
+    return order, np.flatnonzero(new), inverse
 
 
 def unique_rows(a):
@@ -173,10 +189,5 @@ def unique_rows(a):
     array (the same order: rows sorted lexicographically, stably; equal values such as -0.0
     and 0.0 count as one), without the structured-array detour that costs most of a small
     call: (index of each distinct row's first occurrence, inverse)."""
-    order = np.lexsort((a[:, 1], a[:, 0]))
-    s = a[order]
-    new = np.ones(len(a), dtype=bool)
-    new[1:] = (s[1:, 0] != s[:-1, 0]) | (s[1:, 1] != s[:-1, 1])
-    inverse = np.empty(len(a), dtype=np.int64)
-    inverse[order] = np.cumsum(new) - 1
-    return order[new], inverse
+    order, starts, inverse = _blocks(a)
+    return order[starts], inverse

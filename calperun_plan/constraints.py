@@ -610,6 +610,11 @@ class ChanceConstraints:
                     "chol": np.stack([o.chol for o in objs]),
                     "presence": np.array([o.presence for o in objs])}
             data["to"] = data["mean"] - poses[data["step"], :2]
+            # The given directions as rows (NaN where none), for whole-object slices.
+            data["has_given"] = np.array([d is not None for d in given], dtype=bool)
+            data["given"] = np.full((len(objs), 2), np.nan)
+            if data["has_given"].any():
+                data["given"][data["has_given"]] = np.stack([d for d in given if d is not None])
         if objs:
             groups = self._groups(objs, list(by_unit.values()), poses, pad, gap, given, data)
         # The corridor the whole plan sweeps, built once for the charge and the region check.
@@ -654,20 +659,22 @@ class ChanceConstraints:
         chosen = ([self._directions.get((n, i)) for i in members] if self._directions
                   else [None] * len(members))
         if all(d is None for d in chosen):  # (the usual case: one array operation)
-            extra = list(to[far] / dist[far][:, None])
+            extra = to[far] / dist[far][:, None]
         else:
-            extra = []
+            rows = []
             for a, d in enumerate(chosen):
                 if far[a]:
-                    extra.append(to[a] / dist[a])
+                    rows.append(to[a] / dist[a])
                 if d is not None:
-                    extra.append(d)
-        own = [j for j, i in enumerate(members) if given[i] is not None]
-        extra += [given[members[j]] for j in own]
+                    rows.append(d)
+            extra = np.asarray(rows, dtype=float).reshape(-1, 2)
+        own_rows = np.flatnonzero(data["has_given"][members])
+        own = own_rows.tolist()
+        if own:
+            extra = np.concatenate([extra, data["given"][members][own_rows]])
         # Repeated directions (a group's members share theirs) are tried once.
         where = np.zeros(0, dtype=int)
-        if extra:
-            extra = np.asarray(extra, dtype=float)
+        if len(extra):
             first, where = unique_rows(np.round(extra, 12))
             cands.append(extra[first])
         cands = np.concatenate(cands)
