@@ -478,10 +478,11 @@ class ChanceConstraints:
             return float(per.sum()), per
         if corridor is None:
             corridor = swept_union(poses, fp, hulls)
-        total = float(perc.undetected(corridor, 0))
         steps = [row[0] if len(row) == 1 else shapely.union_all(row) for row in hulls]
-        # Built here, valid by construction: checked in one vectorised pass, not one by one.
-        parts = np.asarray(perc.undetected(corridor_set(steps), 0), dtype=float)
+        # The corridor and the step areas in one query (each region's answer is its own: the
+        # same numbers as asked apart), checked in one vectorised pass, not one by one.
+        p_uo = np.asarray(perc.undetected(corridor_set([corridor, *steps]), 0), dtype=float)
+        total, parts = float(p_uo[0]), p_uo[1:]
         weight = float(parts.sum())
         shares = (parts * (total / weight) if weight > 0
                   else np.eye(1, len(hulls))[0] * total)
