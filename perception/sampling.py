@@ -152,13 +152,6 @@ def sample_detected(perception, n_worlds: int, rng: np.random.Generator) -> list
     return out
 
 
-#: Areas known to any Poisson field, by (support WKB, radius) and region: the second level of
-#: :meth:`PoissonUndetected.areas` (least recently used dropped first).
-_SHARED_AREAS: OrderedDict = OrderedDict()
-_SHARED_LOCK = threading.Lock()
-_SHARED_SIZE = 4096
-
-
 class PoissonUndetected:
     """Undetected objects as a Poisson process of constant intensity over a support polygon.
 
@@ -187,7 +180,6 @@ class PoissonUndetected:
         self.radius = positive(radius, "radius", allow_zero=True)
         self._areas: OrderedDict = OrderedDict()
         self._areas_of = (self.support, self.radius)
-        self._shared_key = (self.support.wkb, self.radius)
         self._lock = threading.Lock()
 
     def __getstate__(self):  # the cache and its lock stay behind
@@ -205,10 +197,7 @@ class PoissonUndetected:
 
         Buffering and intersecting are most of a query's cost, and planners ask about the same
         corridor polygons again and again (rebuilt with the same coordinates), so the area is
-        kept per geometry (shapely geometries hash and compare by value) in a bounded LRU,
-        and behind it in one shared by every field of the same support and radius (a field
-        built anew each frame over the same support asks about the same corridors; the area
-        does not depend on the intensity).
+        kept per geometry (shapely geometries hash and compare by value) in a bounded LRU.
         """
         geoms = regions.geometries
         out = np.empty(len(geoms))
@@ -216,7 +205,6 @@ class PoissonUndetected:
             if self._areas_of[0] is not self.support or self._areas_of[1] != self.radius:
                 self._areas.clear()  # support or radius reassigned: start afresh
                 self._areas_of = (self.support, self.radius)
-                self._shared_key = (self.support.wkb, self.radius)
             missing = []
             for i, g in enumerate(geoms):
                 area = self._areas.get(g)
@@ -225,9 +213,6 @@ class PoissonUndetected:
                 else:
                     self._areas.move_to_end(g)
                     out[i] = area
-            shared_key = self._shared_key
-        if missing:
-            missing = self._shared_areas(geoms, missing, out, shared_key)
         if missing:
             # A fine inscribed buffer: its area is within 1e-4 (relative) of the exact
             # Minkowski sum, far below what sampling can resolve, and much cheaper than
@@ -242,35 +227,7 @@ class PoissonUndetected:
                     self._areas[geoms[i]] = area
                 while len(self._areas) > self.CACHE_SIZE:
                     self._areas.popitem(last=False)
-            with _SHARED_LOCK:
-                for i, area in zip(missing, found.tolist()):
-                    _SHARED_AREAS[(shared_key, geoms[i])] = area
-                while len(_SHARED_AREAS) > _SHARED_SIZE:
-                    _SHARED_AREAS.popitem(last=False)
         return out
-
-    def _shared_areas(self, geoms, missing, out, shared_key) -> list:
-        """Fill ``out`` at the ``missing`` indices found in the shared cache (also keeping
-        them in this field's own); returns the indices still missing."""
-        found = []
-        with _SHARED_LOCK:
-            still = []
-            for i in missing:
-                key = (shared_key, geoms[i])
-                area = _SHARED_AREAS.get(key)
-                if area is None:
-                    still.append(i)
-                else:
-                    _SHARED_AREAS.move_to_end(key)
-                    found.append((i, area))
-        if found:
-            with self._lock:
-                for i, area in found:
-                    out[i] = area
-                    self._areas[geoms[i]] = area
-                while len(self._areas) > self.CACHE_SIZE:
-                    self._areas.popitem(last=False)
-        return still
 
     def __call__(self, region, t: int = 0) -> float:
         return float(self.many(RegionSet(region), t)[0])
