@@ -47,7 +47,7 @@ from calperun_plan.mpc_frame import _CORRIDORS, MPCFrame  # noqa: E402
 from calperun_plan.mpc_program import compile_sizes  # noqa: E402
 from calperun_plan.mpc_settings import MPCSettings  # noqa: E402
 from calperun_plan.trajectories import Trajectory, constant_turn_poses  # noqa: E402
-from perception import prepared, regions, sampling  # noqa: E402
+from perception import prepared, regions  # noqa: E402
 from perception.regions import RegionSet  # noqa: E402
 from perception.tables import format_table  # noqa: E402
 
@@ -119,7 +119,7 @@ def baseline():
 def fresh_caches(und) -> None:
     """Empty every cache the two arms share, so that each closed-loop run starts alike (the
     second run of a scene would otherwise find the first one's identical plan corridors)."""
-    for cache in (prepared._CACHE, regions._SETS, und._areas, sampling._SHARED_AREAS):
+    for cache in (prepared._CACHE, regions._SETS, und._areas):
         cache.clear()
     for cache in (tube._CORRIDORS, _CORRIDORS):
         cache.clear()
@@ -159,7 +159,6 @@ def tube_times(frames, ref, und):
         for arm in ("current", "baseline"):
             _CORRIDORS.clear()
             und._areas.clear()
-            sampling._SHARED_AREAS.clear()  # (areas shared by fields of one support)
             with baseline() if arm == "baseline" else nullcontext():
                 t0 = time.perf_counter()
                 frame._tube(perc)
