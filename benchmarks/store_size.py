@@ -1,14 +1,17 @@
-"""Store size per frame, float32 against the default logit16 encoding, and what it changes.
+"""Store size per frame, float32 against the logit16 and logit16x encodings, and what they change.
 
 Simulates N frames (``perception.scenes.simulate_frames``: the packaged ETH/UCY tracks,
-200×200 cells, t = 0..4, with their ground truth) once, writes them twice, with
-``encoding="float32"`` (format version 1, the layout of earlier releases) and with the default
-``"logit16"``, and reports:
+200×200 cells, t = 0..4, with their ground truth) once, writes them three times, with
+``encoding="float32"`` (format version 1, the layout of earlier releases), ``"logit16"``
+(float16 logits, version 2) and the default ``"logit16x"`` (float16 logits plus the exact
+float32 values of the cells at or above the threshold, version 4), and reports:
 
 * MB per frame of each store (every file, index arrays and metadata included), per array, and
-  the ratio float32 / logit16;
-* the relative error of the probabilities read back from the logit16 store against the
+  the ratio float32 / each;
+* the relative error of the probabilities read back from the compact stores against the
   originals, per decade of p, next to the documented bound;
+* whether the detections of each compact store (``perception.detect.detect_timesteps`` on the
+  frames read back, every timestep of the first 20 frames) are those of the float32 store;
 * the time to read every frame of each store (medians over repeats, interleaved in one
   process, as a ratio: the machine is shared);
 * ``perception.evaluation.evaluate`` run on both stores, as ``calperun evaluate`` runs it (the
@@ -16,7 +19,10 @@ Simulates N frames (``perception.scenes.simulate_frames``: the packaged ETH/UCY 
   relative and absolute difference of every number of ``metrics.json`` (pixel ECE included),
   and whether all agree within 1 % relative or 1e-4 absolute; with ``--jitter``, next to the
   same metrics on the float32 frames times (1 + 1e-4 N(0, 1)), a perturbation 40× below the
-  encoding's error, to tell numbers the encoding moves from numbers anything moves;
+  logit16 error, to tell numbers the encoding moves from numbers anything moves;
+* with ``--tau 0.001,0.004,...``: the trade-off of the logit16x threshold, a store per value:
+  MB per frame, ratio to float32, and how many numbers of ``evaluate`` (and, with ``--demo``,
+  of the demo's tables) leave the tolerance;
 * with ``--mixed``: the size per frame of stores of two classes (format version 3): each
   simulated pedestrian frame with a vehicle layer (the probabilities of another simulated
   frame, for the simulator's model-like background, and its centre heatmap, with six
@@ -34,6 +40,7 @@ Usage::
     python benchmarks/store_size.py --demo        # plus the demo's tables (slower)
     python benchmarks/store_size.py --jitter      # plus evaluate under 1e-4 relative noise
     python benchmarks/store_size.py --mixed       # stores of two classes (sizes only)
+    python benchmarks/store_size.py --tau 0.0005,0.001,0.002,0.004,0.01   # threshold curve
 """
 
 from __future__ import annotations
@@ -62,7 +69,11 @@ from perception.io import open_dataset, write_dataset  # noqa: E402
 from perception.store.encoding import relative_error_bound  # noqa: E402
 from perception.tables import format_table  # noqa: E402
 
-ENCODINGS = ("float32", "logit16")
+ENCODINGS = ("float32", "logit16", "logit16x")
+#: The format version each encoding writes for frames of one class.
+VERSIONS = {"float32": 1, "logit16": 2, "logit16x": 4}
+#: The compact encodings, each compared with float32.
+COMPACT = ENCODINGS[1:]
 REL, ABS = 0.01, 1e-4
 
 
@@ -93,8 +104,9 @@ def numbers(tree, prefix="") -> dict[str, float]:
     return out
 
 
-def compare(a: dict, b: dict, title: str, jitter: dict | None = None) -> bool:
-    """Print the largest differences between two metric trees; True if all within tolerance.
+def compare(a: dict, b: dict, title: str, jitter: dict | None = None, name: str = "logit16",
+            quiet: bool = False) -> list[str]:
+    """Print the largest differences between two metric trees; the keys outside tolerance.
 
     ``jitter``: the same metrics on the float32 frames with a relative noise of 1e-4 (40×
     below the encoding's error), to show how far a number moves under any perturbation.
@@ -104,7 +116,7 @@ def compare(a: dict, b: dict, title: str, jitter: dict | None = None) -> bool:
     if set(na) != set(nb):
         print(f"{title}: the two runs report different fields: "
               f"{sorted(set(na) ^ set(nb))[:10]}")
-        return False
+        return sorted(set(na) ^ set(nb))
     rows, worst_rel, worst_abs, bad = [], 0.0, 0.0, []
     for key in sorted(na):
         x, y = na[key], nb[key]
@@ -121,12 +133,14 @@ def compare(a: dict, b: dict, title: str, jitter: dict | None = None) -> bool:
         dj = 0.0 if (math.isnan(x) and math.isnan(j)) or x == j else abs(x - j)
         rows.append((key, x, y, d, r, dj))
     rows.sort(key=lambda row: (-min(row[4], 1e9), -row[3]))
-    headers = ["number", "float32", "logit16", "abs diff", "rel diff"]
+    if quiet:
+        return bad
+    headers = ["number", "float32", name, "abs diff", "rel diff"]
     if jitter is not None:
         headers.append("abs diff, 1e-4 noise")
     else:
         rows = [row[:5] for row in rows]
-    print(f"\n{title}: {len(rows)} numbers; largest differences (float32 -> logit16):")
+    print(f"\n{title}: {len(rows)} numbers; largest differences (float32 -> {name}):")
     print(format_table(headers, rows[:15], floatfmt=".6g"))
     pixel = [row for row in rows if "pixel" in row[0].lower() and "ece" in row[0].lower()]
     if pixel:
@@ -139,26 +153,63 @@ def compare(a: dict, b: dict, title: str, jitter: dict | None = None) -> bool:
               "the float32 probabilities get a relative noise of 1e-4 instead")
     print(f"largest absolute difference {worst_abs:.3g}; largest relative difference among "
           f"those above {ABS:g} absolute: {worst_rel:.3g}; outside 1 % relative and 1e-4 "
-          f"absolute: {len(bad)}" + (f" ({bad[:5]})" if bad else ""))
-    return not bad
+          f"absolute: {len(bad)}")
+    if bad:
+        outside = [row for row in rows if row[0] in bad]
+        print(f"the {len(bad)} outside:")
+        print(format_table(headers, outside, floatfmt=".6g"))
+    return bad
 
 
 def precision_table(frames, ds) -> None:
     p = np.concatenate([f.probs.ravel() for f in frames]).astype(np.float64)
     q = np.concatenate([ds[i].probs.ravel() for i in range(len(frames))]).astype(np.float64)
     rows = []
+    tau = ds.exact_threshold
     edges = [0, 1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 0.1, 0.5, 0.9, 0.99, 1.0]
+    if tau is not None:
+        edges = sorted(set(edges) | {float(np.float32(tau))})
     for lo, hi in zip(edges[:-1], edges[1:]):
         m = (p > lo) & (p <= hi) & (p < 1)
         if not m.any():
             continue
         rel = np.abs(q[m] - p[m]) / p[m]
         rel1 = np.abs(q[m] - p[m]) / (1 - p[m])
-        rows.append((f"({lo:g}, {hi:g}]", int(m.sum()), rel.max(), rel1.max(),
-                     relative_error_bound(p[m]).max()))
-    print("\nlogit16 read back against the originals, per range of p:")
-    print(format_table(["p", "cells", "max rel err p", "max rel err 1-p", "bound (max)"],
-                       rows, floatfmt=".3g"))
+        bound = relative_error_bound(p[m].astype(np.float32), ds.encoding, tau)
+        rows.append((f"({lo:g}, {hi:g}]", int(m.sum()), rel.max(), rel1.max(), bound.max(),
+                     float(np.mean(q[m] == p[m]))))
+    print(f"\n{ds.encoding} read back against the originals, per range of p:")
+    print(format_table(["p", "cells", "max rel err p", "max rel err 1-p", "bound (max)",
+                        "fraction exact"], rows, floatfmt=".3g"))
+
+
+def same_detections(a: Path, b: Path, n: int = 20) -> tuple[int, int, int, float]:
+    """How the detections of store ``b`` compare with those of store ``a`` (float32).
+
+    Returns (frame-timesteps whose detections are as many with bit-identical means,
+    covariances and masks, frame-timesteps compared, detections, the largest relative
+    difference of a presence among those): a presence sums its mask's cells, background
+    below the threshold included, so it carries that background's error.
+    """
+    from perception.detect import detect_timesteps
+
+    da, db = open_dataset(a), open_dataset(b)
+    same = total = count = 0
+    worst = 0.0
+    for i in range(min(n, len(da))):
+        fa, fb = da[i], db[i]
+        for xa, xb in zip(detect_timesteps(fa.grid(), fa.centres),
+                          detect_timesteps(fb.grid(), fb.centres)):
+            total += 1
+            ok = len(xa) == len(xb) and all(
+                np.array_equal(u.mean, v.mean) and np.array_equal(u.cov, v.cov)
+                and np.array_equal(u.mask, v.mask) for u, v in zip(xa, xb))
+            same += ok
+            if ok:
+                count += len(xa)
+                for u, v in zip(xa, xb):
+                    worst = max(worst, abs(u.presence - v.presence) / max(u.presence, 1e-300))
+    return same, total, count, worst
 
 
 def read_times(paths, repeats: int) -> dict[str, float]:
@@ -287,13 +338,15 @@ def mixed_sizes(frames, tmp: Path, repeats: int) -> None:
     totals = {c: sum(sizes[c].values()) / n / 1e6 for c in cols}
     rows.append(("total", *(totals[c] for c in cols)))
     print("MB per frame:")
-    print(format_table(["array", "pedestrians float32 (v1)", "pedestrians logit16 (v2)",
-                        "two classes float32 (v3)", "two classes logit16 (v3)"], rows,
+    multi = {"float32": 3, "logit16": 3, "logit16x": 4}
+    print(format_table(["array", *(f"pedestrians {e} (v{VERSIONS[e]})" for e in ENCODINGS),
+                        *(f"two classes {e} (v{multi[e]})" for e in ENCODINGS)], rows,
                        floatfmt=".4f"))
     for enc in ENCODINGS:
         print(f"{enc}: two classes / pedestrians alone {totals[enc] / totals['ped-' + enc]:.2f}x")
-    print(f"two classes, float32 / logit16: {totals['float32'] / totals['logit16']:.2f}x")
-    ds = open_dataset(paths["logit16"])
+    for enc in COMPACT:
+        print(f"two classes, float32 / {enc}: {totals['float32'] / totals[enc]:.2f}x")
+    ds = open_dataset(paths["logit16x"])
     view = ds.for_class("vehicle")
     ds[0], view[0]  # warm up
     both, one = [], []
@@ -303,9 +356,49 @@ def mixed_sizes(frames, tmp: Path, repeats: int) -> None:
             for i in range(len(which)):
                 which[i]
             sink.append((time.perf_counter() - start) / len(which))
-    print(f"read per frame, logit16 (median of {repeats}): both classes "
+    print(f"read per frame, logit16x (median of {repeats}): both classes "
           f"{np.median(both) * 1e3:.1f} ms, one class's view {np.median(one) * 1e3:.1f} ms, "
           f"ratio {np.median(both) / np.median(one):.2f}")
+
+
+def sizes_table(paths: dict, n: int) -> dict[str, float]:
+    """Print MB per frame of each store, per array; return the totals."""
+    sizes = {enc: store_bytes(p) for enc, p in paths.items()}
+    names = sorted(set().union(*sizes.values()))
+    rows = [(name, *(sizes[e].get(name, 0) / n / 1e6 for e in paths)) for name in names]
+    totals = {e: sum(sizes[e].values()) / n / 1e6 for e in paths}
+    rows.append(("total", *totals.values()))
+    print("\nMB per frame:")
+    print(format_table(["array", *(f"{e} (v{VERSIONS[e]})" for e in paths)], rows,
+                       floatfmt=".4f"))
+    for e in paths:
+        if e != "float32":
+            print(f"ratio float32 / {e}: {totals['float32'] / totals[e]:.2f}x")
+    return totals
+
+
+def tau_curve(frames, tmp: Path, taus, base: dict, base_demo: dict | None) -> None:
+    """The trade-off of the logit16x threshold: size and numbers outside, per threshold."""
+    rows = []
+    f32 = sum(store_bytes(tmp / "float32.zarr").values())
+    for tau in taus:
+        path = write_dataset(tmp / f"tau-{tau:g}.zarr", frames, {"seed": 0},
+                             encoding="logit16x", exact_threshold=tau)
+        size = sum(store_bytes(path).values())
+        bad = compare(base, run_evaluate(path, tmp / f"eval-tau-{tau:g}"), "", quiet=True)
+        row = [tau, size / len(frames) / 1e6, f32 / size, len(bad)]
+        if base_demo is not None:
+            demo = run_demo_tables(path, tmp / f"demo-tau-{tau:g}")
+            row.append(sum(len(compare(base_demo[part], demo[part], "", quiet=True))
+                           for part in ("calibration", "table", "sweep")))
+        rows.append(row)
+        print(f"  tau {tau:g}: {row}", flush=True)
+    headers = ["tau", "MB per frame", "float32 / it", "evaluate numbers outside"]
+    if base_demo is not None:
+        headers.append("demo numbers outside")
+    print("\nlogit16x threshold trade-off (numbers outside 1 % relative and 1e-4 absolute "
+          "of float32):")
+    print(format_table(headers, rows, floatfmt=".4g"))
 
 
 def main(argv=None) -> int:
@@ -318,8 +411,11 @@ def main(argv=None) -> int:
                         help="also evaluate the float32 frames with 1e-4 relative noise")
     parser.add_argument("--mixed", action="store_true",
                         help="only the store sizes, of pedestrians and of two classes")
+    parser.add_argument("--tau", default=None,
+                        help="comma-separated logit16x thresholds for the trade-off curve")
     args = parser.parse_args(argv)
     n = args.frames or (60 if args.quick else 200)
+    taus = [float(x) for x in args.tau.split(",")] if args.tau else []
 
     from perception.scenes import SimulatorSettings, simulate_frames
     from perception.scenes.eth_ucy import packaged_data_dir
@@ -333,34 +429,48 @@ def main(argv=None) -> int:
         tmp = Path(tmp)
         paths = {enc: write_dataset(tmp / f"{enc}.zarr", frames, {"seed": 0}, encoding=enc)
                  for enc in ENCODINGS}
-        sizes = {enc: store_bytes(p) for enc, p in paths.items()}
-        names = sorted(set(sizes["float32"]) | set(sizes["logit16"]))
-        rows = [(name, *(sizes[e].get(name, 0) / n / 1e6 for e in ENCODINGS)) for name in names]
-        totals = {e: sum(sizes[e].values()) / n / 1e6 for e in ENCODINGS}
-        rows.append(("total", totals["float32"], totals["logit16"]))
-        print("\nMB per frame:")
-        print(format_table(["array", "float32 (v1)", "logit16 (v2)"], rows, floatfmt=".4f"))
-        print(f"ratio float32 / logit16: {totals['float32'] / totals['logit16']:.2f}x")
-
-        precision_table(frames, open_dataset(paths["logit16"]))
+        sizes_table(paths, n)
+        for enc in COMPACT:
+            precision_table(frames, open_dataset(paths[enc]))
         if args.mixed:
             mixed_sizes(frames, tmp, args.repeats)
             return 0
+        print("\ndetections against the float32 store (every timestep of the first 20 "
+              "frames):")
+        for enc in COMPACT:
+            same, total, count, worst = same_detections(paths["float32"], paths[enc])
+            print(f"{enc}: {same} of {total} frame-timesteps with the same detections "
+                  f"(count, means, covariances, masks bit for bit; {count} detections), "
+                  f"largest relative difference of their presences {worst:.3g}")
         rt = read_times(paths, args.repeats)
-        print(f"\nread per frame (median of {args.repeats}): float32 {rt['float32'] * 1e3:.1f} "
-              f"ms, logit16 {rt['logit16'] * 1e3:.1f} ms, ratio logit16 / float32 "
-              f"{rt['logit16'] / rt['float32']:.2f}")
+        print(f"\nread per frame (median of {args.repeats}): "
+              + ", ".join(f"{e} {rt[e] * 1e3:.1f} ms" for e in ENCODINGS) + "; ratios to "
+              "float32: " + ", ".join(f"{e} {rt[e] / rt['float32']:.2f}" for e in COMPACT))
 
         metrics = {enc: run_evaluate(p, tmp / f"eval-{enc}") for enc, p in paths.items()}
         jitter = (run_evaluate(jittered(paths["float32"]), tmp / "eval-jitter")
                   if args.jitter else None)
-        ok &= compare(metrics["float32"], metrics["logit16"], "evaluate (calperun evaluate)",
-                      jitter)
+        verdict = {}
+        for enc in COMPACT:
+            bad = compare(metrics["float32"], metrics[enc],
+                          f"evaluate (calperun evaluate), {enc}", jitter, enc)
+            verdict[enc] = len(bad)
+        demo = None
         if args.demo:
             demo = {enc: run_demo_tables(p, tmp / f"demo-{enc}") for enc, p in paths.items()}
-            for part in ("calibration", "table", "sweep"):
-                ok &= compare(demo["float32"][part], demo["logit16"][part], f"demo: {part}")
-    print(f"\nall numbers within 1 % relative or 1e-4 absolute: {'yes' if ok else 'NO'}")
+            for enc in COMPACT:
+                for part in ("calibration", "table", "sweep"):
+                    bad = compare(demo["float32"][part], demo[enc][part],
+                                  f"demo: {part}, {enc}", name=enc)
+                    verdict[enc] += len(bad)
+        if taus:
+            tau_curve(frames, tmp, taus, metrics["float32"],
+                      demo["float32"] if demo is not None else None)
+    for enc in COMPACT:
+        print(f"\n{enc}: numbers outside 1 % relative and 1e-4 absolute of float32: "
+              f"{verdict[enc]}")
+    ok = verdict["logit16x"] == 0
+    print(f"logit16x within 1 % relative or 1e-4 absolute everywhere: {'yes' if ok else 'NO'}")
     return 0 if ok else 1
 
 

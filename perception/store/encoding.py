@@ -1,8 +1,8 @@
-"""How a store keeps probabilities on disk: float16 logits (the default) or float32.
+"""How a store keeps probabilities: float16 logits, with or without exact values, or float32.
 
-Two encodings of the probability arrays (``probs`` and ``centres``) exist:
+Three encodings of the probability arrays (``probs`` and ``centres``) exist:
 
-``"logit16"`` (the default, format version 2)
+``"logit16"`` (format version 2; version 3 with a class axis)
     Each probability ``p`` is stored as the float16 nearest to ``logit(p) = log(p / (1 - p))``
     (computed in float64) and read back as ``sigmoid`` of it, rounded to float32. Compressed
     with zstd after a byte shuffle, a store is about 3× smaller than with float32.
@@ -18,34 +18,66 @@ Two encodings of the probability arrays (``probs`` and ``centres``) exist:
     come back exactly.
     See :func:`relative_error_bound`.
 
-``"float32"`` (format version 1, the layout of earlier releases)
+``"logit16x"`` (format version 4, with or without a class axis)
+    ``"logit16"`` for every cell below a threshold ``tau`` (:data:`EXACT_THRESHOLD`,
+    recorded in the store as ``exact_threshold``), **and the exact float32 value of every
+    cell at or above it**, kept in a second array of the same shape (``probs_exact``,
+    ``centres_exact``) that is zero elsewhere: byte shuffle and zstd make the zeros nearly
+    free. The logit of a cell with an exact value is a placeholder, +inf (the same for every
+    such cell, so it costs next to nothing; no cell below ``tau`` has it). Read back: the
+    exact value where one is stored, ``sigmoid`` of the logit elsewhere. So every cell at or
+    above ``tau`` comes back bit for bit, and only the background below it carries the
+    logit16 error above.
+
+    Why that threshold: detection (:func:`perception.detect.detect_objects`) draws its samples
+    from the cells with ``round(100 p) >= 1`` (p above 0.005), finds centres among cells of at
+    least 0.1, and compares a centre with its neighbours only where the centre is at least 0.1;
+    with every such cell exact, peaks, the sampled cells and their counts, hence the fitted
+    mixtures and masks, are those of float32 storage. What still carries the encoding's error
+    is what sums or bins the background: the mass of a mask (its cells below ``tau``), pixel
+    calibration statistics, undetected probability, and a class whose peaks are found on a
+    smoothed segmentation (vehicles: the smoothing mixes background into every cell). The
+    pixel calibration ("pw-cal") is why ``tau`` sits below 0.005: its isotonic map is fitted
+    on every cell, and the calibrated grid it gives the detector moved detections with
+    ``tau = 0.004`` but not with 0.002 (``benchmarks/store_size.py --tau``). On simulated
+    frames 4 % of the cells of ``probs`` and 1.3 % of ``centres`` lie above 0.002; see
+    ``benchmarks/store_size.py`` for sizes and for how the numbers of ``calperun evaluate``
+    and of the demo compare with float32 storage.
+
+``"float32"`` (format version 1, the layout of earlier releases; version 3 with a class axis)
     float32 as given, lz4 after a byte shuffle; read back bit for bit. Earlier releases of the
     library read these stores too.
 
-Ground truth, speeds, poses and the index arrays are lossless in both.
-
-Effect on evaluation (``benchmarks/store_size.py``, 160 simulated frames): pixel ECE and every
-number of the planning table and risk sweep agree with float32 storage within 1 % relative or
-1e-4 absolute. Some object-level numbers do not: location-calibration areas and gaps,
-presence ECE of the object calibration, and undetected-object scores with few positives move
-by up to about 15 % relative (23 of the 396 numbers of ``calperun evaluate``). They hinge on
-discrete steps (peaks, bins, iterative fits) and many move under far smaller perturbations too:
-8 of those 23 leave the 1 % under a relative noise of 1e-4 (40× below this encoding's error)
-of the float32 probabilities. Use ``"float32"`` where such numbers must be reproduced bit for
-bit.
+Ground truth, speeds, poses and the index arrays are lossless in all three.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.special import expit
 
-#: The encodings of the probability arrays and the format version each writes.
-ENCODINGS = {"logit16": 2, "float32": 1}
+from perception.validation import probability
+
+#: The encodings of the probability arrays and the format version each writes for frames of
+#: one class (a store of several classes: 3 for "logit16" and "float32", 4 for "logit16x").
+ENCODINGS = {"logit16": 2, "float32": 1, "logit16x": 4}
 #: The encoding of a store written without choosing one.
 DEFAULT_ENCODING = "logit16"
 #: The dtype on disk of the probability arrays, per encoding.
-DISK_DTYPE = {"logit16": "float16", "float32": "float32"}
+DISK_DTYPE = {"logit16": "float16", "float32": "float32", "logit16x": "float16"}
+#: Encodings that keep exact values beside the logits, in the array named ``name + EXACT``.
+HYBRID = frozenset({"logit16x"})
+#: Suffix of the array of exact values of a probability array (``probs_exact``).
+EXACT = "_exact"
+#: dtype of the arrays of exact values.
+EXACT_DTYPE = "float32"
+#: Probabilities at or above this are kept exactly by ``"logit16x"`` (written when none is
+#: given): below the 0.005 from which a cell gives detection samples (see above).
+EXACT_THRESHOLD = 0.002
+#: The logit stored for a cell whose exact value is stored (no cell below a threshold has it).
+PLACEHOLDER = np.float16(np.inf)
 
 
 def check_encoding(encoding) -> str:
@@ -58,28 +90,83 @@ def check_encoding(encoding) -> str:
     return encoding
 
 
-def encode(probs: np.ndarray, encoding: str) -> np.ndarray:
-    """Probabilities in [0, 1] as they are stored on disk under ``encoding``."""
-    if encoding == "float32":
-        return np.asarray(probs, dtype=np.float32)
+def check_threshold(exact_threshold, encoding: str) -> float | None:
+    """The threshold of exact values for ``encoding``: None unless it keeps them.
+
+    ``exact_threshold`` None gives :data:`EXACT_THRESHOLD` for a hybrid encoding. Otherwise
+    it must be a real number in (0, 1], and only a hybrid encoding takes one.
+    """
+    if exact_threshold is None:
+        return EXACT_THRESHOLD if encoding in HYBRID else None
+    tau = probability(exact_threshold, "exact_threshold")
+    if not tau > 0:
+        raise ValueError(f"exact_threshold must lie in (0, 1], got {tau!r}")
+    if encoding not in HYBRID:
+        raise ValueError(f"exact_threshold is for the encodings {sorted(HYBRID)}; encoding "
+                         f"{encoding!r} keeps no exact values (leave exact_threshold None)")
+    return tau
+
+
+def _logits(probs) -> np.ndarray:
     p = np.asarray(probs, dtype=np.float64)
     with np.errstate(divide="ignore"):  # p = 0 and p = 1 give -inf and +inf, kept exactly
         x = np.log(p) - np.log1p(-p)
     return x.astype(np.float16)
 
 
-def decode(stored: np.ndarray, encoding: str) -> np.ndarray:
-    """Probabilities (float32) from the stored values; NaN (the fill value) stays NaN."""
+def encode(probs: np.ndarray, encoding: str, exact_threshold: float | None = None):
+    """Probabilities in [0, 1] as they are stored on disk under ``encoding``.
+
+    Parameters
+    ----------
+    probs : ndarray
+        Probabilities in [0, 1] (float32 values; float64 are rounded to float32 first).
+    encoding : str
+        One of :data:`ENCODINGS`.
+    exact_threshold : float, optional
+        The threshold of a hybrid encoding (default :data:`EXACT_THRESHOLD`).
+
+    Returns
+    -------
+    ndarray, or tuple of two ndarrays
+        The stored array; for ``"logit16x"`` the pair (float16 logits, :data:`PLACEHOLDER`
+        where ``p >= exact_threshold``; float32 exact values there, zero elsewhere).
+    """
+    if encoding == "float32":
+        return np.asarray(probs, dtype=np.float32)
+    if encoding not in HYBRID:
+        return _logits(probs)
+    tau = check_threshold(exact_threshold, encoding)
+    p = np.asarray(probs, dtype=np.float32)
+    high = p >= tau
+    logits = _logits(p)
+    logits[high] = PLACEHOLDER
+    return logits, np.where(high, p, np.float32(0))
+
+
+def decode(stored, encoding: str) -> np.ndarray:
+    """Probabilities (float32) from the stored values; NaN (the fill value) stays NaN.
+
+    ``stored`` is what :func:`encode` returns: for a hybrid encoding the pair (logits, exact
+    values), the exact value taken wherever it is not zero.
+    """
     if encoding == "float32":
         return np.asarray(stored, dtype=np.float32)
-
+    exact = None
+    if encoding in HYBRID:
+        stored, exact = stored
     # In float64: float32 would flush probabilities below about 1e-38 to zero. expit is one
     # pass and exact at the ends (0 at -inf, 1 at +inf, NaN stays NaN).
-    return expit(np.asarray(stored, dtype=np.float64)).astype(np.float32)
+    p = expit(np.asarray(stored, dtype=np.float64)).astype(np.float32)
+    if exact is not None:
+        exact = np.asarray(exact, dtype=np.float32)
+        np.copyto(p, exact, where=exact != 0)
+    return p
 
 
-def relative_error_bound(probs) -> np.ndarray:
-    """The documented bound on the relative error of ``p`` read back under ``"logit16"``.
+def relative_error_bound(probs, encoding: str = "logit16",
+                         exact_threshold: float | None = None) -> np.ndarray:
+    """The documented bound on the relative error of ``p`` read back under ``encoding``.
 
     The same bound holds for ``1 - p`` once 2**-25 (half the float32 spacing below 1) is
     added to its absolute error.
@@ -87,18 +174,69 @@ def relative_error_bound(probs) -> np.ndarray:
     Parameters
     ----------
     probs : array_like
-        Probabilities in [0, 1].
+        Probabilities in [0, 1] (as float32 values).
+    encoding : {"logit16", "logit16x", "float32"}, default="logit16"
+        The encoding.
+    exact_threshold : float, optional
+        The threshold of ``"logit16x"`` (default :data:`EXACT_THRESHOLD`).
 
     Returns
     -------
     numpy.ndarray
-        ``1.03 |logit p| / 2048 + 2**-23`` elementwise (infinite at p = 0 and p = 1, where
-        the value is stored exactly).
+        ``"logit16"``: ``1.03 |logit p| / 2048 + 2**-23`` elementwise (infinite at p = 0 and
+        p = 1, where the value is stored exactly). ``"logit16x"``: the same below
+        ``exact_threshold`` and 0 from it on. ``"float32"``: 0.
     """
+    encoding = check_encoding(encoding)
+    tau = check_threshold(exact_threshold, encoding)
     p = np.asarray(probs, dtype=np.float64)
+    if encoding == "float32":
+        return np.zeros(p.shape)
     with np.errstate(divide="ignore"):
         x = np.abs(np.log(p) - np.log1p(-p))
     # 2**-11 |x| for the float16 rounding (2**-25 absolute for subnormal logits, |x| < 6e-5),
     # times (e**d - 1) / d for d = 2**-11 |x| (at most 1.03 for the |x| <= 104 of float32
     # probabilities), plus the rounding of the decoded value to float32.
-    return x / 2048 * 1.03 + 2.0 ** -23
+    bound = x / 2048 * 1.03 + 2.0 ** -23
+    if encoding in HYBRID:
+        bound = np.where(np.asarray(probs, dtype=np.float32) >= tau, 0.0, bound)
+    return bound
+
+
+def consistent(logits: np.ndarray, exact: np.ndarray, tau: float,
+               decoded: np.ndarray | None = None) -> str | None:
+    """Why a hybrid pair read from a store cannot be what :func:`encode` wrote, or None.
+
+    The exact values must be 0 or lie in [``tau``, 1]; where one is stored, the logit must be
+    the :data:`PLACEHOLDER`; where none is, the logit must decode below ``tau`` (within the
+    bound: the placeholder, or a chunk of the exact values zeroed, decodes to 1). A chunk of
+    one array swapped, zeroed or taken from another frame passes its checksum but fails here.
+    ``decoded``: :func:`decode` of the pair, if at hand (it saves decoding again).
+    """
+    exact = np.asarray(exact, dtype=np.float32)
+    stored = exact != 0  # NaN too: it is not 0
+    e = exact[stored].astype(np.float64)
+    bad = ~((e >= tau) & (e <= 1))
+    if bad.any():
+        return (f"{int(bad.sum())} exact value(s) outside 0 and [{tau:g}, 1], e.g. "
+                f"{e[bad][0]!r}")
+    if e.size:
+        got = np.asarray(logits)[stored]
+        ok = got == PLACEHOLDER
+        if not ok.all():
+            return (f"{int((~ok).sum())} cell(s) with an exact value whose logit is "
+                    f"{got[~ok][0]!r}, not the placeholder {PLACEHOLDER!r}")
+    # Below tau, the decoded value is below tau times (1 + its bound); a 1 % margin on that.
+    limit = tau * (1 + 1.01 * float(relative_error_bound(tau)))
+    p = decode((logits, exact), "logit16x") if decoded is None else decoded
+    high = (p > limit) & ~stored  # NaN (missing data) is left to the caller
+    if high.any():
+        return (f"{int(high.sum())} cell(s) at or above exact_threshold {tau:g} without an "
+                f"exact value, e.g. {p[high][0]:.6g}")
+    return None
+
+
+def threshold_ok(value) -> bool:
+    """Whether a store's ``exact_threshold`` attribute is valid: a real number in (0, 1]."""
+    return (isinstance(value, int | float) and not isinstance(value, bool)
+            and math.isfinite(value) and 0 < value <= 1)

@@ -18,11 +18,12 @@ import numpy as np
 import zarr
 
 from perception.classes import CLASSES
-from perception.store.encoding import ENCODINGS
+from perception.store.encoding import ENCODINGS, HYBRID, threshold_ok
 from perception.store.errors import StoreError
 from perception.store.layout import (
     FORMAT_NAME,
     FRAME_ARRAYS,
+    HYBRID_VERSION,
     MULTI_CLASS_VERSION,
     READ_VERSIONS,
 )
@@ -52,11 +53,16 @@ class StoreMeta:
     version: int = 2
     classes: tuple[str, ...] = ("pedestrian",)
     box_classes: tuple[str, ...] = ()
+    #: Whether the frame arrays have a class axis: version 3, and version 4 where its
+    #: ``class_axis`` attribute says so.
+    class_axis: bool = False
+    #: The threshold of exact values of a hybrid encoding (version 4), else None.
+    exact_threshold: float | None = None
 
     @property
     def multi_class(self) -> bool:
-        """Whether the store has the class axis of format version 3."""
-        return self.version >= MULTI_CLASS_VERSION
+        """Whether the store has the class axis (format version 3, or 4 with ``class_axis``)."""
+        return self.class_axis
 
 
 def _field(path, attrs: dict, key: str, check, want: str, inside: dict | None = None,
@@ -124,38 +130,50 @@ def read_meta(path, attrs: dict) -> StoreMeta:
     has_p = _field(path, attrs, "has_ego_poses", lambda v: isinstance(v, bool),
                    "true or false")
     version = attrs["format_version"]
-    multi = version >= MULTI_CLASS_VERSION
+    tau = None
+    if version == HYBRID_VERSION:
+        multi = _field(path, attrs, "class_axis", lambda v: isinstance(v, bool),
+                       "true or false")
+    else:
+        multi = version == MULTI_CLASS_VERSION
     if version == 1:
         encoding = "float32"  # before the attribute existed (and was free for user metadata)
     else:
-        # Version 3 keeps either encoding; versions 1 and 2 are each one encoding.
-        allowed = [e for e, v in ENCODINGS.items() if multi or v == version]
+        # Version 3 keeps logit16 or float32; versions 1, 2 and 4 are each one encoding.
+        allowed = [e for e, v in ENCODINGS.items()
+                   if v == version or (version == MULTI_CLASS_VERSION and e not in HYBRID)]
         encoding = _field(path, attrs, "encoding", lambda v: isinstance(v, str)
                           and v in allowed, " or ".join(map(repr, allowed)))
-    classes, boxes = _classes(path, attrs, multi)
+    if encoding in HYBRID:
+        tau = float(_field(path, attrs, "exact_threshold", threshold_ok,
+                           "a number in (0, 1]"))
+    # Versions 3 and 4 name their classes always.
+    classes, boxes = _classes(path, attrs, multi, required=version >= MULTI_CLASS_VERSION)
     return StoreMeta(int(n), int(n_t), (int(shape[0]), int(shape[1])), float(resolution),
                      (float(origin[0]), float(origin[1])), float(dt), list(names), has_c, has_p,
-                     encoding, int(version), classes, boxes)
+                     encoding, int(version), classes, boxes, bool(multi), tau)
 
 
-def _classes(path, attrs: dict, multi: bool) -> tuple[tuple[str, ...], tuple[str, ...]]:
+def _classes(path, attrs: dict, multi: bool, required: bool
+             ) -> tuple[tuple[str, ...], tuple[str, ...]]:
     """The ``object_classes`` and ``box_classes`` of a store, checked.
 
-    Version 3 must have both; versions 1 and 2 have them only where they are not pedestrian
-    discs (one class), as the writer leaves them out otherwise.
+    Versions 3 and 4 (``required``) must have both; versions 1 and 2 have them only where they
+    are not pedestrian discs (one class), as the writer leaves them out otherwise. Without a
+    class axis (not ``multi``) exactly one class is named.
     """
     def known_names(v, at_least):
         return (isinstance(v, list) and len(v) >= at_least and len(set(map(str, v))) == len(v)
                 and all(isinstance(x, str) and x in CLASSES for x in v))
 
-    if multi or "object_classes" in attrs:
+    if required or "object_classes" in attrs:
         want = ("a list of distinct known class names " + ("(at least one)" if multi
                 else "(exactly one)") + f", known: {sorted(CLASSES)}")
         classes = _field(path, attrs, "object_classes", lambda v: known_names(v, 1)
                          and (multi or len(v) == 1), want)
     else:
         classes = ["pedestrian"]
-    if multi or "box_classes" in attrs:
+    if required or "box_classes" in attrs:
         boxes = _field(path, attrs, "box_classes", lambda v: known_names(v, 0)
                        and set(v) <= set(classes), f"a list of distinct names of {classes}")
     else:

@@ -46,6 +46,20 @@ written; ``object_classes`` (at least one distinct known class name) and ``box_c
 subset) are always written. Every layer of a version-3 store carries centres, or none does;
 the same for boxes per class.
 
+A store written with the ``"logit16x"`` encoding (the default) is **format version 4**, with
+or without the class axis, as its attribute ``class_axis`` (true or false, always written)
+says: the arrays of version 2 (``class_axis`` false) or of version 3 (true), plus, beside
+each probability array, the exact float32 values of its cells at or above the attribute
+``exact_threshold`` (zero elsewhere; see :mod:`perception.store.encoding`)::
+
+    probs_exact    (N, T, H, W) float32   (N, C, T, H, W) with the class axis; chunk as probs
+    centres_exact  (N, T, H, W) float32   present with centres
+
+zstd after a byte shuffle like every array of the version. ``encoding``, ``exact_threshold``,
+``class_axis``, ``object_classes`` and ``box_classes`` are always written. A release that
+reads only versions 1 to 3 refuses a version-4 store with a message saying to upgrade; write
+it with ``encoding="logit16"`` or ``"float32"`` for such a release.
+
 Every chunk of every array is written (also one equal to the fill value) and carries a CRC-32C
 checksum, so a missing chunk file and a damaged one are both detectable. The group's attributes
 carry the format name and version (written first, so even a partial store is recognisable), the
@@ -56,28 +70,40 @@ from __future__ import annotations
 
 from zarr.codecs import BloscCodec, Crc32cCodec
 
-from perception.store.encoding import DISK_DTYPE
+from perception.store.encoding import (
+    DEFAULT_ENCODING,
+    DISK_DTYPE,
+    ENCODINGS,
+    EXACT,
+    EXACT_DTYPE,
+    HYBRID,
+)
 
 #: Name written into every store, checked on reading.
 FORMAT_NAME = "calperun-dataset"
 #: Version of the on-disk layout of a single-class store written by default.
-FORMAT_VERSION = 2
+FORMAT_VERSION = ENCODINGS[DEFAULT_ENCODING]
 #: Version of the layout of a store of several classes (written from MultiClassFrame).
 MULTI_CLASS_VERSION = 3
+#: Version of the layout of a store written with exact values (``"logit16x"``), either layout.
+HYBRID_VERSION = 4
 #: The versions this library reads (1: float32 probabilities, as written by earlier releases).
-READ_VERSIONS = (1, 2, 3)
+READ_VERSIONS = (1, 2, 3, 4)
 
 #: Attributes of the library; user metadata must not use these keys.
 RESERVED = frozenset({"format", "format_version", "complete", "n_frames", "n_timesteps", "grid",
                       "dt", "sequences", "has_centres", "has_ego_poses", "encoding",
-                      "object_classes", "box_classes"})
+                      "object_classes", "box_classes", "exact_threshold", "class_axis"})
 
 #: Arrays chunked by frame: shape (N, T, H, W), chunk (1, T, H, W) (version 3: a class axis
 #: after N, chunk (1, 1, T, H, W)). name -> dtype (that of the probability arrays depends on
 #: the encoding: :data:`perception.store.encoding.DISK_DTYPE`).
-FRAME_ARRAYS = {"probs": "float32", "gt_occupancy": "bool", "centres": "float32"}
+FRAME_ARRAYS = {"probs": "float32", "gt_occupancy": "bool", "centres": "float32",
+                "probs_exact": EXACT_DTYPE, "centres_exact": EXACT_DTYPE}
 #: The frame arrays holding probabilities, encoded as the store's ``encoding`` says.
 PROBABILITY_ARRAYS = ("probs", "centres")
+#: The arrays of exact values of a version-4 store, per probability array.
+EXACT_ARRAYS = {name: name + EXACT for name in PROBABILITY_ARRAYS}
 #: Arrays read whole when a store is opened. name -> dtype.
 INDEX_ARRAYS = {"gt_offsets": "int64", "gt_centres": "float64", "gt_radii": "float64",
                 "gt_ids": "int64", "gt_boxes": "float64", "gt_class": "int32",
@@ -91,7 +117,8 @@ ARRAY_CONFIG = {"write_empty_chunks": True}
 
 
 def compressors(encoding: str = "logit16"):
-    """The codecs of every array: zstd (logit16) or lz4 (float32) with byte shuffle, then CRC."""
+    """The codecs of every array: zstd (logit16, logit16x) or lz4 (float32) with byte shuffle,
+    then CRC."""
     # Version 2: zstd level 5 is about 20 % smaller than lz4 on float16 logits (and 3x on the
     # occupancy rasters) and still decodes a 200x200x5 frame in about a millisecond. Version 1
     # keeps its lz4 so that what it writes is what earlier releases wrote. The checksum turns
@@ -115,10 +142,13 @@ def expected_arrays(meta, n_rows: int) -> dict[str, tuple[tuple[int, ...], str]]
     c = len(meta.classes) if meta.multi_class else 1
     frame = (n, c, t, h, w) if meta.multi_class else (n, t, h, w)
     shapes = {"probs": frame, "gt_occupancy": frame, "centres": frame,
+              "probs_exact": frame, "centres_exact": frame,
               "gt_offsets": (n * c * t + 1,), "gt_centres": (n_rows, 2), "gt_radii": (n_rows,),
               "gt_ids": (n_rows,), "gt_boxes": (n_rows, 3), "gt_class": (n_rows,),
               "ego_speed": (n,), "sequence": (n,), "ego_poses": (n, t, 3)}
+    hybrid = meta.encoding in HYBRID
     present = {"centres": meta.has_centres, "ego_poses": meta.has_ego_poses,
+               "probs_exact": hybrid, "centres_exact": hybrid and meta.has_centres,
                "gt_boxes": bool(meta.box_classes), "gt_class": meta.multi_class}
     dtypes = {**FRAME_ARRAYS, **INDEX_ARRAYS}
     for name in PROBABILITY_ARRAYS:

@@ -152,7 +152,7 @@ def write_model_outputs(path, probs, gt_occupancy, gt_objects, sequences, ego_sp
         JSON-serialisable metadata to store (e.g. the model's name and checkpoint).
     overwrite, progress : bool
         As in :func:`write_dataset`.
-    encoding : {"logit16", "float32"}, default="logit16"
+    encoding : {"logit16", "logit16x", "float32"}, default="logit16"
         How probabilities are kept, as in :func:`write_dataset`.
 
     Returns

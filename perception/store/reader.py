@@ -11,10 +11,11 @@ import zarr
 
 from perception.classes import ObjectClass
 from perception.store import integrity as ig
-from perception.store.encoding import decode
+from perception.store.encoding import HYBRID, consistent, decode
 from perception.store.errors import StoreError
 from perception.store.frame import Frame, MultiClassFrame
 from perception.store.layout import (
+    EXACT_ARRAYS,
     FRAME_ARRAYS,
     INDEX_ARRAYS,
     PROBABILITY_ARRAYS,
@@ -30,7 +31,8 @@ class Dataset:
     ``len(ds)`` counts frames, ``ds[i]`` reads frame i, ``ds[a:b]`` and ``ds[[i, j, ...]]``
     return views (nothing is read until a frame is indexed), and iterating yields frames in
     order. A frame is a :class:`Frame` for a single-class store and a
-    :class:`MultiClassFrame` for a store of several classes (format version 3);
+    :class:`MultiClassFrame` for a store of several classes (format version 3, or 4 with a
+    class axis);
     :meth:`for_class` gives the view whose frames are one class's :class:`Frame`. Reading a
     frame whose chunks are missing or fail their checksum raises :class:`StoreError` naming
     the store, the array and the frame.
@@ -67,11 +69,16 @@ class Dataset:
 
     @property
     def encoding(self) -> str:
-        """How the store keeps probabilities: ``"logit16"`` or ``"float32"``.
+        """How the store keeps probabilities: ``"logit16x"``, ``"logit16"`` or ``"float32"``.
 
         See :mod:`perception.store.encoding` for the precision of each.
         """
         return self._meta.encoding
+
+    @property
+    def exact_threshold(self) -> float | None:
+        """From which probability on ``"logit16x"`` keeps values exactly; None for the others."""
+        return self._meta.exact_threshold
 
     @property
     def classes(self) -> tuple[str, ...]:
@@ -87,7 +94,7 @@ class Dataset:
         """The class of this view's frames when each is one :class:`Frame`, else None.
 
         The store's class for a single-class store, the chosen class for a view of
-        :meth:`for_class`; None for a store of several classes (version 3) viewed whole,
+        :meth:`for_class`; None for a store of several classes (a class axis) viewed whole,
         whose frames are :class:`MultiClassFrame`. ``ds.for_class(ds.object_class)`` is
         ``ds`` again wherever it is not None.
         """
@@ -212,7 +219,17 @@ class Dataset:
         for key in PROBABILITY_ARRAYS:
             if key not in arrays:
                 continue
-            arrays[key] = decode(arrays[key], meta.encoding)
+            if meta.encoding in HYBRID:
+                logits, exact = arrays[key], arrays.pop(EXACT_ARRAYS[key])
+                arrays[key] = decode((logits, exact), meta.encoding)
+                why = consistent(logits, exact, meta.exact_threshold, arrays[key])
+                if why is not None:
+                    raise StoreError(f"{ig.where(self._path)}: arrays {key!r} and "
+                                     f"{EXACT_ARRAYS[key]!r}, frame {i}{of}, disagree: {why} "
+                                     "(damaged store)", path=self._path,
+                                     array=EXACT_ARRAYS[key], frame=i)
+            else:
+                arrays[key] = decode(arrays[key], meta.encoding)
             if np.isnan(arrays[key]).any():
                 raise StoreError(f"{ig.where(self._path)}: array {key!r}, frame {i}{of}, "
                                  "holds NaN (missing data)", path=self._path, array=key,
@@ -274,10 +291,12 @@ def _reopen(path: str, layer: str | None, indices) -> Dataset:
 def open_dataset(path) -> Dataset:
     """Open a dataset written by :func:`write_dataset` (lazily: frames are read on indexing).
 
-    Every format version is read: 2 (float16 logits, the default) and 1 (float32, as written
-    by earlier releases and with ``encoding="float32"``) of one class, and 3, several classes
-    (written from :class:`MultiClassFrame` records). To convert a version-1 store to the
-    smaller encoding: ``write_dataset(new_path, open_dataset(old_path))``.
+    Every format version is read: 4 (``"logit16x"``: float16 logits plus the exact values of
+    the cells at or above a threshold, the default, one class or several), 2 (float16
+    logits) and 1 (float32, as written by earlier releases and with ``encoding="float32"``)
+    of one class, and 3, several classes (written from :class:`MultiClassFrame` records)
+    with either of these two. To convert a store to the default encoding:
+    ``write_dataset(new_path, open_dataset(old_path))``.
 
     Opening checks the metadata, the layout and checksum codec of every array, that every
     chunk of every array is present, and reads (with checksums) the small index arrays. A
@@ -305,10 +324,11 @@ def open_dataset(path) -> Dataset:
         missing).
     StoreError
         A ``ValueError``: if ``path`` is not a dataset store, has a format version other than
-        1, 2 and 3 (the message says to upgrade the library), was not completely written, has a
+        1 to 4 (the message says to upgrade the library), was not completely written, has a
         metadata field missing or invalid, or an array missing, of the wrong shape, dtype or
         chunks, with chunks missing or failing their checksum. The message names the store
-        and the array or field.
+        and the array or field. (Reading a frame checks its chunks, and that the exact
+        values of a version-4 store agree with its logits.)
     """
 
     path = store_location(path)

@@ -15,14 +15,19 @@ from perception.store.encoding import (
     DEFAULT_ENCODING,
     DISK_DTYPE,
     ENCODINGS,
+    EXACT_DTYPE,
+    HYBRID,
     check_encoding,
+    check_threshold,
     encode,
 )
 from perception.store.errors import write_error
 from perception.store.frame import Frame, MultiClassFrame
 from perception.store.layout import (
     ARRAY_CONFIG,
+    EXACT_ARRAYS,
     FORMAT_NAME,
+    HYBRID_VERSION,
     MULTI_CLASS_VERSION,
     PROBABILITY_ARRAYS,
     RESERVED,
@@ -75,7 +80,8 @@ def _check_parent(path: Path) -> None:
 
 def write_dataset(path, frames: Iterable[Frame | MultiClassFrame], metadata: dict | None = None, *,
                   overwrite: bool = False, progress: bool = False, total: int | None = None,
-                  encoding: str = DEFAULT_ENCODING) -> Path:
+                  encoding: str = DEFAULT_ENCODING,
+                  exact_threshold: float | None = None) -> Path:
     """Write frames to a Zarr store at ``path``, atomically.
 
     The store is written in a hidden sibling folder and renamed into place once complete, so
@@ -89,12 +95,14 @@ def write_dataset(path, frames: Iterable[Frame | MultiClassFrame], metadata: dic
     frames : iterable of Frame, or iterable of MultiClassFrame
         The frames, consumed once (a generator is fine). All must share timesteps, grid shape,
         geometry, ``dt`` and which optional arrays (``centres``, ``ego_poses``, ``gt_boxes``)
-        they carry. :class:`Frame` records of one class give a single-class store (format
-        version 2, or 1 with ``encoding="float32"``; a class other than pedestrian, and boxes,
-        are recorded in its metadata). :class:`MultiClassFrame` records, all of the same
-        classes in the same order, give a store of several classes (format version 3, a class
-        axis on the probability and occupancy arrays, the class of each ground-truth object;
-        every layer with centres or none). See :mod:`perception.store.layout`.
+        they carry. :class:`Frame` records of one class give a single-class store (a class
+        other than pedestrian, and boxes, are recorded in its metadata).
+        :class:`MultiClassFrame` records, all of the same classes in the same order, give a
+        store of several classes (a class axis on the probability and occupancy arrays, the
+        class of each ground-truth object; every layer with centres or none). The format
+        version: 4 for ``"logit16x"`` (either layout), else 2 (``"logit16"``) or 1
+        (``"float32"``) for one class and 3 for several. See
+        :mod:`perception.store.layout`.
     metadata : dict, optional
         JSON-serialisable extra metadata (e.g. ``{"simulator": settings.to_dict(),
         "seed": 0}``), returned by ``Dataset.metadata``.
@@ -106,13 +114,19 @@ def write_dataset(path, frames: Iterable[Frame | MultiClassFrame], metadata: dic
         Show a progress bar.
     total : int, optional
         Expected number of frames, for the progress bar only.
-    encoding : {"logit16", "float32"}, default="logit16"
+    encoding : {"logit16x", "logit16", "float32"}, default="logit16x"
         How probabilities (``probs``, ``centres``) are kept. ``"logit16"``: float16 logits,
         about 3× smaller, relative error of p and of 1 - p at most ``|logit p| / 2048``
-        (0.2 % for p in [3.4e-4, 1 - 3.4e-4], 0.4 % down to 1.2e-7). ``"float32"``: exact,
-        written as format version 1 (which earlier releases read) for single-class frames.
-        A version-3 store records either encoding. See
-        :mod:`perception.store.encoding`.
+        (0.2 % for p in [3.4e-4, 1 - 3.4e-4], 0.4 % down to 1.2e-7). ``"logit16x"``: the
+        same, plus the exact float32 value of every cell at or above ``exact_threshold``
+        (read back bit for bit, so detections are those of float32 storage), about 2.6×
+        smaller than float32 on simulated frames; read by this release on (format version
+        4). ``"float32"``: exact, written as format version 1 (which earlier releases read)
+        for single-class frames. See :mod:`perception.store.encoding`.
+    exact_threshold : float, optional
+        For ``"logit16x"`` only: probabilities at or above it are kept exactly (default
+        :data:`perception.store.encoding.EXACT_THRESHOLD`, 0.004); a number in (0, 1],
+        recorded in the store.
 
     Returns
     -------
@@ -124,13 +138,15 @@ def write_dataset(path, frames: Iterable[Frame | MultiClassFrame], metadata: dic
     TypeError
         If ``path`` is not a str or path-like, ``frames`` is not an iterable, a frame is
         neither a :class:`Frame` nor a :class:`MultiClassFrame`, ``metadata`` is not a dict
-        or ``encoding`` not a str.
+        ``encoding`` not a str, or ``exact_threshold`` not a real number.
     ValueError
         If ``path`` exists (without ``overwrite``) or is not a store of this library (with
         it), its parent folder is missing, there are no frames, a frame does not match the
         first (``frames[i]`` named: a Frame among MultiClassFrames or the reverse, other
         classes or class order, another class of single-class frames, other optional
-        arrays), ``metadata`` is not JSON-serialisable or ``encoding`` is unknown. Any error
+        arrays), ``metadata`` is not JSON-serialisable, ``encoding`` is unknown, or
+        ``exact_threshold`` is outside (0, 1] or given for an encoding that keeps no exact
+        values. Any error
         while consuming ``frames`` removes the partial store and propagates.
     WriteError
         If the operating system refuses the write (read-only folder, disk full, ...); the
@@ -143,13 +159,14 @@ def write_dataset(path, frames: Iterable[Frame | MultiClassFrame], metadata: dic
                         f"{type(frames).__name__}")
     user_meta = _check_metadata(metadata)
     encoding = check_encoding(encoding)
+    tau = check_threshold(exact_threshold, encoding)
     _check_parent(path)
     partial = Partial(path, bool(overwrite))
     bar = progress_bar(total=total, desc="writing frames", unit="frame", enabled=progress)
     try:
         tmp = partial.begin()
         root = _os_errors(path, zarr.open_group, tmp, mode="w")
-        writer = _Writer(root, encoding)
+        writer = _Writer(root, encoding, tau)
         for i, frame in enumerate(frames):  # errors of the frames' source propagate as they are
             _os_errors(path, writer.add, frame, i)
             bar.update(1)
@@ -164,6 +181,10 @@ def write_dataset(path, frames: Iterable[Frame | MultiClassFrame], metadata: dic
     return path
 
 
+#: The fields of a frame written to the frame arrays of the same names.
+FRAME_FIELDS = ("probs", "gt_occupancy", "centres")
+
+
 def _layers(frame) -> tuple[Frame, ...]:
     return frame.layers if isinstance(frame, MultiClassFrame) else (frame,)
 
@@ -172,13 +193,14 @@ class _Writer:
     """Streams frames into the arrays of an open group in batches of ``WRITE_BATCH``.
 
     The first frame decides the layout: a :class:`Frame` gives a single-class store (format
-    version 1 or 2, as the encoding says), a :class:`MultiClassFrame` one with a class axis
-    (version 3); see :mod:`perception.store.layout`.
+    version 1, 2 or 4, as the encoding says), a :class:`MultiClassFrame` one with a class axis
+    (version 3, or 4 for ``"logit16x"``); see :mod:`perception.store.layout`.
     """
 
-    def __init__(self, root, encoding: str):
+    def __init__(self, root, encoding: str, exact_threshold: float | None = None):
         self.root = root
         self.encoding = encoding
+        self.tau = exact_threshold
         self.first: Frame | MultiClassFrame | None = None
         self.multi = False
         self.classes: tuple[str, ...] = ()
@@ -206,10 +228,14 @@ class _Writer:
             raise ValueError("frames[0] has centres for some classes but not for all; a store "
                              "keeps centres for every class or for none")
         # The format first: even a partial store says whose it is.
-        version = MULTI_CLASS_VERSION if self.multi else ENCODINGS[self.encoding]
+        version = ENCODINGS[self.encoding]
+        if self.multi and version != HYBRID_VERSION:
+            version = MULTI_CLASS_VERSION
         identity = {"format": FORMAT_NAME, "format_version": version}
         if version >= 2:  # version 1 (float32) has no such attribute
             identity["encoding"] = self.encoding
+        if version == HYBRID_VERSION:
+            identity.update(exact_threshold=self.tau, class_axis=self.multi)
         self.root.attrs.update(identity)
         t, h, w = frame.n_timesteps, *frame.shape
         # Version 3: a class axis after the frame axis, one chunk per frame and class.
@@ -226,6 +252,12 @@ class _Writer:
         if layers[0].centres is not None:
             self.arrays["centres"] = self.root.create_array("centres", dtype=disk,
                                                             fill_value=np.nan, **kw)
+        if self.encoding in HYBRID:
+            # Zero (no exact value) is the fill: a missing chunk is still caught by its file.
+            for name in PROBABILITY_ARRAYS:
+                if name in self.arrays:
+                    self.arrays[EXACT_ARRAYS[name]] = self.root.create_array(
+                        EXACT_ARRAYS[name], dtype=EXACT_DTYPE, fill_value=0.0, **kw)
 
     def add(self, frame, i: int) -> None:
         if not isinstance(frame, Frame | MultiClassFrame):
@@ -260,14 +292,24 @@ class _Writer:
         if not self.batch:
             return
         a, b = self.n, self.n + len(self.batch)
-        for name, arr in self.arrays.items():
+        for arr in self.arrays.values():
             arr.resize((b, *arr.shape[1:]))
+        for name in FRAME_FIELDS:
+            if name not in self.arrays:
+                continue
             if self.multi:
                 data = np.stack([np.stack([getattr(layer, name) for layer in f.layers])
                                  for f in self.batch])
             else:
                 data = np.stack([getattr(f, name) for f in self.batch])
-            arr[a:b] = encode(data, self.encoding) if name in PROBABILITY_ARRAYS else data
+            if name not in PROBABILITY_ARRAYS:
+                self.arrays[name][a:b] = data
+            elif self.encoding in HYBRID:
+                logits, exact = encode(data, self.encoding, self.tau)
+                self.arrays[name][a:b] = logits
+                self.arrays[EXACT_ARRAYS[name]][a:b] = exact
+            else:
+                self.arrays[name][a:b] = encode(data, self.encoding)
         self.n = b
         self.batch = []
 
@@ -310,11 +352,13 @@ class _Writer:
             "has_centres": "centres" in self.arrays,
             "has_ego_poses": first.ego_poses is not None,
         }
-        # A single-class store names its class and boxes only where they are not pedestrian
-        # discs, so that such a store is, file for file, what earlier releases wrote.
-        if self.multi or self.classes != ("pedestrian",):
+        # A single-class store of versions 1 and 2 names its class and boxes only where they
+        # are not pedestrian discs, so that such a store is, file for file, what earlier
+        # releases wrote; versions 3 and 4 name them always.
+        always = self.multi or self.encoding in HYBRID
+        if always or self.classes != ("pedestrian",):
             attrs["object_classes"] = list(self.classes)
-        if self.multi or self.box_classes:
+        if always or self.box_classes:
             attrs["box_classes"] = list(self.box_classes)
         self.root.attrs.update({**attrs, **user_meta})
         # Written last: only a store whose every array is in place says it is complete.

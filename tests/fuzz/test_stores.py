@@ -22,7 +22,7 @@ from perception.io import Frame, MultiClassFrame, StoreError, open_dataset, writ
 from perception.store import replace
 from perception.store.encoding import decode, encode
 
-FRAME_ARRAYS = ("probs", "gt_occupancy", "centres")
+FRAME_ARRAYS = ("probs", "gt_occupancy", "centres", "probs_exact", "centres_exact")
 FUZZ = settings(max_examples=20, deadline=None, derandomize=True,
                 suppress_health_check=[HealthCheck.too_slow])
 
@@ -38,7 +38,8 @@ def store_specs(draw):
         "poses": draw(st.booleans()),
         "max_objects": draw(st.integers(0, 3)),
         "seed": draw(st.integers(0, 2**32 - 1)),
-        "encoding": draw(st.sampled_from(["logit16", "float32"])),
+        # logit16x: format version 4, with or without the class axis.
+        "encoding": draw(st.sampled_from(["logit16", "float32", "logit16x"])),
         # None: single-class Frames (format version 1 or 2); a tuple: MultiClassFrames of
         # these classes (version 3), vehicles with boxes.
         "classes": draw(st.sampled_from([None, None, ("pedestrian", "vehicle"),
@@ -143,8 +144,7 @@ def test_damaged_chunks_of_any_array_are_errors_naming_it(spec, data):
         else:
             chunk.write_bytes(raw[:data.draw(st.integers(0, len(raw) - 1), label="length")])
         frame = int(chunk.relative_to(path / name / "c").parts[0])
-        event("store of several classes (version 3)" if spec["classes"] else
-              "single-class store (version 1 or 2)")
+        event(f"{'several classes' if spec['classes'] else 'one class'}, {spec['encoding']}")
         with pytest.raises(StoreError) as info:
             read_all(path)
         err = info.value
@@ -166,19 +166,22 @@ WRONG_VALUES = st.one_of(st.none(), st.booleans(), st.integers(-3, 3), st.floats
                          st.dictionaries(st.text(max_size=2), st.integers(), max_size=2))
 FIELDS = ["n_frames", "n_timesteps", "grid", "grid.shape", "grid.resolution", "grid.origin",
           "dt", "sequences", "has_centres", "has_ego_poses", "format", "format_version",
-          "complete", "encoding", "object_classes", "box_classes"]
+          "complete", "encoding", "object_classes", "box_classes", "exact_threshold",
+          "class_axis"]
 
 
 @FUZZ
 @given(spec=store_specs(), field=st.sampled_from(FIELDS), remove=st.booleans(),
        value=WRONG_VALUES)
 def test_missing_or_changed_metadata_is_right_or_a_clear_error(spec, field, remove, value):
-    # Version 1 has no encoding field; single-class pedestrian stores have no class fields.
-    assume(field != "encoding" or spec["encoding"] == "logit16" or spec["classes"])
-    assume(field not in ("object_classes", "box_classes") or spec["classes"])
+    # Version 1 has no encoding field; single-class pedestrian stores of versions 1 and 2 have
+    # no class fields; only version 4 has the fields of exact values and of the class axis.
+    v4 = spec["encoding"] == "logit16x"
+    assume(field != "encoding" or spec["encoding"] != "float32" or spec["classes"])
+    assume(field not in ("object_classes", "box_classes") or spec["classes"] or v4)
+    assume(field not in ("exact_threshold", "class_axis") or v4)
     frames = make_frames(spec)
-    event("store of several classes (version 3)" if spec["classes"] else
-          "single-class store (version 1 or 2)")
+    event(f"{'several classes' if spec['classes'] else 'one class'}, {spec['encoding']}")
     with tempfile.TemporaryDirectory() as tmp:
         path = write_dataset(Path(tmp) / "d.zarr", frames, encoding=spec["encoding"])
         meta = json.loads((path / "zarr.json").read_text())
@@ -220,6 +223,8 @@ def test_missing_or_changed_metadata_is_right_or_a_clear_error(spec, field, remo
             assert value is False and all(f.ego_poses is None for f in got)
         elif field == "box_classes":  # boxes dropped: every object reads as a disc
             assert value == [] and all(g.gt_boxes is None for f in got for g in layers(f))
+        elif field == "exact_threshold":  # the values read do not depend on it
+            assert 0 < value <= 1
         elif field == "grid.origin":
             assert all(list(f.origin) == [float(v) for v in value] for f in got)
         elif field == "sequences":

@@ -121,8 +121,8 @@ def _set_attr(path, key, value=None, remove=False):
 
 
 @pytest.mark.parametrize("edit, field, message", [
-    (lambda p: _set_attr(p, "format_version", 4), "format_version", "upgrade"),
-    (lambda p: _set_attr(p, "format_version", 0), "format_version", "versions 1, 2 and 3"),
+    (lambda p: _set_attr(p, "format_version", 5), "format_version", "upgrade"),
+    (lambda p: _set_attr(p, "format_version", 0), "format_version", "versions 1, 2, 3 and 4"),
     (lambda p: _set_attr(p, "encoding", remove=True), "encoding", "'encoding' is missing"),
     (lambda p: _set_attr(p, "encoding", "float32"), "encoding", "must be 'logit16'"),
     (lambda p: _set_attr(p, "encoding", 16), "encoding", "must be 'logit16'"),
