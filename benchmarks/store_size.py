@@ -41,6 +41,7 @@ Usage::
     python benchmarks/store_size.py --jitter      # plus evaluate under 1e-4 relative noise
     python benchmarks/store_size.py --mixed       # stores of two classes (sizes only)
     python benchmarks/store_size.py --tau 0.0005,0.001,0.002,0.004,0.01   # threshold curve
+    python benchmarks/store_size.py --quick --demo --curve-only --tau 0.0005,0.001  # curve only
 """
 
 from __future__ import annotations
@@ -413,6 +414,8 @@ def main(argv=None) -> int:
                         help="only the store sizes, of pedestrians and of two classes")
     parser.add_argument("--tau", default=None,
                         help="comma-separated logit16x thresholds for the trade-off curve")
+    parser.add_argument("--curve-only", action="store_true",
+                        help="with --tau: only the float32 baseline and the curve")
     args = parser.parse_args(argv)
     n = args.frames or (60 if args.quick else 200)
     taus = [float(x) for x in args.tau.split(",")] if args.tau else []
@@ -447,6 +450,12 @@ def main(argv=None) -> int:
               + ", ".join(f"{e} {rt[e] * 1e3:.1f} ms" for e in ENCODINGS) + "; ratios to "
               "float32: " + ", ".join(f"{e} {rt[e] / rt['float32']:.2f}" for e in COMPACT))
 
+        if args.curve_only and taus:
+            base = run_evaluate(paths["float32"], tmp / "eval-float32")
+            base_demo = (run_demo_tables(paths["float32"], tmp / "demo-float32")
+                         if args.demo else None)
+            tau_curve(frames, tmp, taus, base, base_demo)
+            return 0
         metrics = {enc: run_evaluate(p, tmp / f"eval-{enc}") for enc, p in paths.items()}
         jitter = (run_evaluate(jittered(paths["float32"]), tmp / "eval-jitter")
                   if args.jitter else None)

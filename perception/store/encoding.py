@@ -2,7 +2,7 @@
 
 Three encodings of the probability arrays (``probs`` and ``centres``) exist:
 
-``"logit16"`` (format version 2; version 3 with a class axis)
+``"logit16"`` (the default; format version 2, version 3 with a class axis)
     Each probability ``p`` is stored as the float16 nearest to ``logit(p) = log(p / (1 - p))``
     (computed in float64) and read back as ``sigmoid`` of it, rounded to float32. Compressed
     with zstd after a byte shuffle, a store is about 3× smaller than with float32.
@@ -17,6 +17,14 @@ Three encodings of the probability arrays (``probs`` and ``centres``) exist:
     relative over the whole range of float32: nothing is flushed to zero, and 0, 1/2 and 1
     come back exactly.
     See :func:`relative_error_bound`.
+
+    Effect on evaluation (``benchmarks/store_size.py``, 200 simulated frames): pixel ECE and
+    every number of the planning table and risk sweep agree with float32 storage within 1 %
+    relative or 1e-4 absolute; 23 of the 396 numbers of ``calperun evaluate`` do not
+    (location-calibration areas and gaps, presence ECE, undetected-object scores with few
+    positives, by up to about 15 % relative). They hinge on discrete steps downstream of a
+    tiny change of a cell (a detection there or not, a blob that splits), and some move under
+    a relative noise of 1e-4 of the float32 probabilities too.
 
 ``"logit16x"`` (format version 4, with or without a class axis)
     ``"logit16"`` for every cell below a threshold ``tau`` (:data:`EXACT_THRESHOLD`,
@@ -33,16 +41,25 @@ Three encodings of the probability arrays (``probs`` and ``centres``) exist:
     from the cells with ``round(100 p) >= 1`` (p above 0.005), finds centres among cells of at
     least 0.1, and compares a centre with its neighbours only where the centre is at least 0.1;
     with every such cell exact, peaks, the sampled cells and their counts, hence the fitted
-    mixtures and masks, are those of float32 storage. What still carries the encoding's error
-    is what sums or bins the background: the mass of a mask (its cells below ``tau``), pixel
-    calibration statistics, undetected probability, and a class whose peaks are found on a
-    smoothed segmentation (vehicles: the smoothing mixes background into every cell). The
-    pixel calibration ("pw-cal") is why ``tau`` sits below 0.005: its isotonic map is fitted
-    on every cell, and the calibrated grid it gives the detector moved detections with
-    ``tau = 0.004`` but not with 0.002 (``benchmarks/store_size.py --tau``). On simulated
-    frames 4 % of the cells of ``probs`` and 1.3 % of ``centres`` lie above 0.002; see
-    ``benchmarks/store_size.py`` for sizes and for how the numbers of ``calperun evaluate``
-    and of the demo compare with float32 storage.
+    mixtures and masks, are those of float32 storage (``benchmarks/store_size.py``: every
+    detection of 100 frame-timesteps bit for bit, against 11 of 100 frame-timesteps under
+    ``"logit16"``). What still carries the encoding's error is what sums or bins the
+    background: the mass of a mask (its cells below ``tau``; presences moved by at most
+    5e-6 relative), pixel calibration statistics, undetected probability, and a class whose
+    peaks are found on a smoothed segmentation (vehicles: the smoothing mixes background into
+    every cell).
+
+    The limit: detections on *calibrated* probabilities. The pixel calibration ("pw-cal")
+    fits its isotonic map on every cell, background included, and the detector then samples
+    the cells whose calibrated value is above 0.005. On the simulator's underconfident model
+    that map sends raw probabilities of about 0.0008 (t = 0) to 0.0016 (t = 4) to 0.005, so
+    detections after pw-cal are those of float32 storage only with ``tau`` below those, and
+    the exact cells then cost more than the 2.5× reduction allows; with the default 0.002
+    the pw-cal numbers of ``calperun evaluate`` still move (10 of 396 outside 1 % relative and
+    1e-4 absolute on 200 frames, 0 for every other method). Choose ``exact_threshold`` below
+    the raw probability your pixel calibration maps to 0.005 where pw-cal numbers must be
+    those of float32 storage, or use ``"float32"``. ``benchmarks/store_size.py --tau``
+    gives the trade-off of size against numbers outside.
 
 ``"float32"`` (format version 1, the layout of earlier releases; version 3 with a class axis)
     float32 as given, lz4 after a byte shuffle; read back bit for bit. Earlier releases of the

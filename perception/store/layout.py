@@ -46,7 +46,7 @@ written; ``object_classes`` (at least one distinct known class name) and ``box_c
 subset) are always written. Every layer of a version-3 store carries centres, or none does;
 the same for boxes per class.
 
-A store written with the ``"logit16x"`` encoding (the default) is **format version 4**, with
+A store written with the ``"logit16x"`` encoding is **format version 4**, with
 or without the class axis, as its attribute ``class_axis`` (true or false, always written)
 says: the arrays of version 2 (``class_axis`` false) or of version 3 (true), plus, beside
 each probability array, the exact float32 values of its cells at or above the attribute

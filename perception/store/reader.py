@@ -292,8 +292,8 @@ def open_dataset(path) -> Dataset:
     """Open a dataset written by :func:`write_dataset` (lazily: frames are read on indexing).
 
     Every format version is read: 4 (``"logit16x"``: float16 logits plus the exact values of
-    the cells at or above a threshold, the default, one class or several), 2 (float16
-    logits) and 1 (float32, as written by earlier releases and with ``encoding="float32"``)
+    the cells at or above a threshold, one class or several), 2 (float16 logits, the
+    default) and 1 (float32, as written by earlier releases and with ``encoding="float32"``)
     of one class, and 3, several classes (written from :class:`MultiClassFrame` records)
     with either of these two. To convert a store to the default encoding:
     ``write_dataset(new_path, open_dataset(old_path))``.

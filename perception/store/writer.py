@@ -114,15 +114,16 @@ def write_dataset(path, frames: Iterable[Frame | MultiClassFrame], metadata: dic
         Show a progress bar.
     total : int, optional
         Expected number of frames, for the progress bar only.
-    encoding : {"logit16x", "logit16", "float32"}, default="logit16x"
+    encoding : {"logit16", "logit16x", "float32"}, default="logit16"
         How probabilities (``probs``, ``centres``) are kept. ``"logit16"``: float16 logits,
         about 3× smaller, relative error of p and of 1 - p at most ``|logit p| / 2048``
         (0.2 % for p in [3.4e-4, 1 - 3.4e-4], 0.4 % down to 1.2e-7). ``"logit16x"``: the
         same, plus the exact float32 value of every cell at or above ``exact_threshold``
-        (read back bit for bit, so detections are those of float32 storage), about 2.6×
-        smaller than float32 on simulated frames; read by this release on (format version
-        4). ``"float32"``: exact, written as format version 1 (which earlier releases read)
-        for single-class frames. See :mod:`perception.store.encoding`.
+        (read back bit for bit, so detections on the raw probabilities are those of float32
+        storage), about 2.6× smaller than float32 on simulated frames; format version 4,
+        which only this release on reads. ``"float32"``: exact, written as format version 1
+        (which earlier releases read) for single-class frames. See
+        :mod:`perception.store.encoding`.
     exact_threshold : float, optional
         For ``"logit16x"`` only: probabilities at or above it are kept exactly (default
         :data:`perception.store.encoding.EXACT_THRESHOLD`, 0.004); a number in (0, 1],
