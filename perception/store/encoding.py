@@ -53,13 +53,23 @@ Three encodings of the probability arrays (``probs`` and ``centres``) exist:
     fits its isotonic map on every cell, background included, and the detector then samples
     the cells whose calibrated value is above 0.005. On the simulator's underconfident model
     that map sends raw probabilities of about 0.0008 (t = 0) to 0.0016 (t = 4) to 0.005, so
-    detections after pw-cal are those of float32 storage only with ``tau`` below those, and
-    the exact cells then cost more than the 2.5× reduction allows; with the default 0.002
-    the pw-cal numbers of ``calperun evaluate`` still move (10 of 396 outside 1 % relative and
-    1e-4 absolute on 200 frames, 0 for every other method). Choose ``exact_threshold`` below
-    the raw probability your pixel calibration maps to 0.005 where pw-cal numbers must be
-    those of float32 storage, or use ``"float32"``. ``benchmarks/store_size.py --tau``
-    gives the trade-off of size against numbers outside.
+    detections after pw-cal are those of float32 storage only with ``tau`` below those, where
+    the exact cells cost more than a 2.5× reduction allows. Measured with
+    ``benchmarks/store_size.py`` (numbers outside 1 % relative and 1e-4 absolute of float32
+    storage; of 390-396 numbers of ``calperun evaluate`` and 1006 of the demo's tables; each
+    one listed was a pw-cal number, the rows of the threshold curve only count them)::
+
+        frames  tau     float32 / size  calperun evaluate  demo tables
+        200     0.002   2.65            10                 6
+        60      0.004   2.68            8                  5
+        60      0.002   2.64            0                  2
+        60      0.001   2.59            0                  2
+        60      0.0007  2.47            0                  0
+        60      0.0005  2.34            0                  0
+        ("logit16": 2.95×, 23 and 34 on 200 frames; 26 and 52 on 60)
+
+    Choose ``exact_threshold`` below the raw probability your pixel calibration maps to
+    0.005 where pw-cal numbers must be those of float32 storage, or use ``"float32"``.
 
 ``"float32"`` (format version 1, the layout of earlier releases; version 3 with a class axis)
     float32 as given, lz4 after a byte shuffle; read back bit for bit. Earlier releases of the
