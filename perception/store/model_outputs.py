@@ -100,7 +100,8 @@ def write_model_outputs(path, probs, gt_occupancy, gt_objects, sequences, ego_sp
                         resolution: float = 0.5, origin=(99.5, 99.5), dt: float = 0.5,
                         n_timesteps: int | None = None, grid_shape=None,
                         metadata: dict | None = None, overwrite: bool = False,
-                        progress: bool = False, encoding: str = DEFAULT_ENCODING) -> Path:
+                        progress: bool = False, encoding: str = DEFAULT_ENCODING,
+                        exact_threshold: float | None = None) -> Path:
     """Write the outputs of your own BEV model, with ground truth, as a logged dataset.
 
     Arrays may be numpy arrays, torch tensors (on any device, any float dtype, with or without
@@ -154,6 +155,9 @@ def write_model_outputs(path, probs, gt_occupancy, gt_objects, sequences, ego_sp
         As in :func:`write_dataset`.
     encoding : {"logit16", "logit16x", "float32"}, default="logit16"
         How probabilities are kept, as in :func:`write_dataset`.
+    exact_threshold : float, optional
+        For ``"logit16x"``: from which probability on values are kept exactly, as in
+        :func:`write_dataset`.
 
     Returns
     -------
@@ -248,4 +252,4 @@ def write_model_outputs(path, probs, gt_occupancy, gt_objects, sequences, ego_sp
                         object_class=object_class)
 
     return write_dataset(path, frames(), metadata, overwrite=overwrite, progress=progress,
-                         total=n, encoding=encoding)
+                         total=n, encoding=encoding, exact_threshold=exact_threshold)

@@ -128,6 +128,14 @@ def test_write_model_outputs_takes_the_encoding(tmp_path):
     assert ds.encoding == "logit16x"
     high = probs[1] >= np.float32(TAU)
     np.testing.assert_array_equal(ds[1].probs[high], probs[1][high])
+    args = (probs, probs > 0.5, [[np.ones((1, 2))]] * 2, ["a", "b"], [1.0, 2.0])
+    ds = open_dataset(write_model_outputs(tmp_path / "t.zarr", *args, origin=(1.5, 1.5),
+                                          encoding="logit16x", exact_threshold=0.25))
+    assert ds.exact_threshold == 0.25
+    with pytest.raises(ValueError, match="exact_threshold"):
+        write_model_outputs(tmp_path / "bad.zarr", *args, origin=(1.5, 1.5),
+                            encoding="logit16x", exact_threshold=2.0)
+    assert not (tmp_path / "bad.zarr").exists()
 
 
 def test_older_versions_read_as_before():
