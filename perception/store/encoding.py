@@ -53,23 +53,30 @@ Three encodings of the probability arrays (``probs`` and ``centres``) exist:
     fits its isotonic map on every cell, background included, and the detector then samples
     the cells whose calibrated value is above 0.005. On the simulator's underconfident model
     that map sends raw probabilities of about 0.0008 (t = 0) to 0.0016 (t = 4) to 0.005, so
-    detections after pw-cal are those of float32 storage only with ``tau`` below those, where
-    the exact cells cost more than a 2.5× reduction allows. Measured with
+    detections after pw-cal are those of float32 storage only with ``tau`` about that low,
+    which the default 0.0009 is. Measured with
     ``benchmarks/store_size.py`` (numbers outside 1 % relative and 1e-4 absolute of float32
     storage; of 390-396 numbers of ``calperun evaluate`` and 1006 of the demo's tables; each
     one listed was a pw-cal number, the rows of the threshold curve only count them)::
 
         frames  tau     float32 / size  calperun evaluate  demo tables
         200     0.002   2.65            10                 6
+        200     0.0009  2.57            0                  0
+        200     0.0007  2.48            1
         60      0.004   2.68            8                  5
         60      0.002   2.64            0                  2
         60      0.001   2.59            0                  2
+        60      0.0009  2.56            0                  0
         60      0.0007  2.47            0                  0
         60      0.0005  2.34            0                  0
         ("logit16": 2.95×, 23 and 34 on 200 frames; 26 and 52 on 60)
 
-    Choose ``exact_threshold`` below the raw probability your pixel calibration maps to
-    0.005 where pw-cal numbers must be those of float32 storage, or use ``"float32"``.
+    The steps are discrete (0.0007 moved one number on 200 frames, 0.0009 none): the default
+    is a measurement on simulated frames, not a guarantee. So is the size: 2.56× and 2.57×
+    smaller than float32 on the benchmark's 60 and 200 frames, 2.42× to 2.48× on the first 8
+    to 20 of them alone (busier scenes keep more cells exact). For another model choose
+    ``exact_threshold`` below the raw probability its pixel calibration maps to 0.005 where
+    pw-cal numbers must be those of float32 storage, or use ``"float32"``.
 
 ``"float32"`` (format version 1, the layout of earlier releases; version 3 with a class axis)
     float32 as given, lz4 after a byte shuffle; read back bit for bit. Earlier releases of the
@@ -101,8 +108,9 @@ EXACT = "_exact"
 #: dtype of the arrays of exact values.
 EXACT_DTYPE = "float32"
 #: Probabilities at or above this are kept exactly by ``"logit16x"`` (written when none is
-#: given): below the 0.005 from which a cell gives detection samples (see above).
-EXACT_THRESHOLD = 0.002
+#: given): below the 0.005 from which a cell gives detection samples, and below the raw
+#: probability the simulator's pixel calibration maps to 0.005 (see above).
+EXACT_THRESHOLD = 0.0009
 #: The logit stored for a cell whose exact value is stored (no cell below a threshold has it).
 PLACEHOLDER = np.float16(np.inf)
 
@@ -165,7 +173,7 @@ def encode(probs: np.ndarray, encoding: str, exact_threshold: float | None = Non
         return _logits(probs)
     tau = check_threshold(exact_threshold, encoding)
     p = np.asarray(probs, dtype=np.float32)
-    high = p >= tau
+    high = p >= np.float32(tau)  # compared in float32, as every check of the threshold is
     logits = _logits(p)
     logits[high] = PLACEHOLDER
     return logits, np.where(high, p, np.float32(0))
@@ -226,7 +234,7 @@ def relative_error_bound(probs, encoding: str = "logit16",
     # probabilities), plus the rounding of the decoded value to float32.
     bound = x / 2048 * 1.03 + 2.0 ** -23
     if encoding in HYBRID:
-        bound = np.where(np.asarray(probs, dtype=np.float32) >= tau, 0.0, bound)
+        bound = np.where(np.asarray(probs, dtype=np.float32) >= np.float32(tau), 0.0, bound)
     return bound
 
 
@@ -242,8 +250,8 @@ def consistent(logits: np.ndarray, exact: np.ndarray, tau: float,
     """
     exact = np.asarray(exact, dtype=np.float32)
     stored = exact != 0  # NaN too: it is not 0
-    e = exact[stored].astype(np.float64)
-    bad = ~((e >= tau) & (e <= 1))
+    e = exact[stored]
+    bad = ~((e >= np.float32(tau)) & (e <= 1))
     if bad.any():
         return (f"{int(bad.sum())} exact value(s) outside 0 and [{tau:g}, 1], e.g. "
                 f"{e[bad][0]!r}")

@@ -120,13 +120,13 @@ def write_dataset(path, frames: Iterable[Frame | MultiClassFrame], metadata: dic
         (0.2 % for p in [3.4e-4, 1 - 3.4e-4], 0.4 % down to 1.2e-7). ``"logit16x"``: the
         same, plus the exact float32 value of every cell at or above ``exact_threshold``
         (read back bit for bit, so detections on the raw probabilities are those of float32
-        storage), about 2.6× smaller than float32 on simulated frames; format version 4,
+        storage), about 2.55× smaller than float32 on simulated frames; format version 4,
         which only this release on reads. ``"float32"``: exact, written as format version 1
         (which earlier releases read) for single-class frames. See
         :mod:`perception.store.encoding`.
     exact_threshold : float, optional
         For ``"logit16x"`` only: probabilities at or above it are kept exactly (default
-        :data:`perception.store.encoding.EXACT_THRESHOLD`, 0.004); a number in (0, 1],
+        :data:`perception.store.encoding.EXACT_THRESHOLD`, 0.0009); a number in (0, 1],
         recorded in the store.
 
     Returns
