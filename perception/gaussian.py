@@ -12,8 +12,9 @@ same principal axes, one micron (relative) thick. Its mass over any polygon diff
 exact degenerate mass by at most about ``0.4 × 1e-6`` divided by the sine of the angle at
 which the line crosses an edge (the thickness in units of the largest standard deviation, times
 the density along the line), and by far less where the line does not pass next to a vertex; a
-line lying along an edge is half inside (the closed polygon holds all of the degenerate mass); float64 cannot resolve a thinner Gaussian next to a unit-scale one (the
-smaller eigenvalue of a matrix with entries ~s is only known to ~1e-16 s).
+line lying along an edge is half inside (the closed polygon holds all of the degenerate mass);
+float64 cannot resolve a thinner Gaussian next to a unit-scale one (the smaller eigenvalue of a
+matrix with entries ~s is only known to ~1e-16 s).
 
 Applied where a :class:`~perception.detection.Detection` is built (so ``Detection.cov`` always
 satisfies the floor and ``numpy.linalg.cholesky`` succeeds on it) and in the public functions

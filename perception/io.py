@@ -13,11 +13,13 @@ The public face of :mod:`perception.store`; every name is importable from here:
 - :class:`StoreError` (a ``ValueError``) for damaged stores, :class:`WriteError` (an ``OSError``
   and a ``ValueError``) for output the operating system refused.
 
-Probabilities are kept as float16 logits by default (``encoding="logit16"``, format version 2:
-about 3× smaller, relative error of p and of 1 - p at most ``|logit p| / 2048``, e.g. 0.2 %
-for p in [3.4e-4, 1 - 3.4e-4] and 0.4 % down to 1.2e-7), or exactly as float32
-(``encoding="float32"``, format version 1, the layout of earlier releases); both versions are
-read. See :mod:`perception.store.encoding`.
+Probabilities are kept by default as float16 logits plus the exact float32 value of every cell
+at or above a threshold (``encoding="logit16x"``, format version 4, 0.0009 by default: about
+2.6× smaller than float32; detections on the raw probabilities are those of float32 storage,
+and the background below the threshold has a relative error of p at most ``|logit p| / 2048``,
+e.g. 0.2 % down to 3.4e-4), as float16 logits only (``encoding="logit16"``, format version 2:
+about 3× smaller), or exactly as float32 (``encoding="float32"``, format version 1, the layout
+of earlier releases); every version is read. See :mod:`perception.store.encoding`.
 
 Several object classes: :class:`MultiClassFrame` records give a store of format version 3
 (either encoding), with a class axis on the probability, centre and occupancy arrays (one chunk

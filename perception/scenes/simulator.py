@@ -121,7 +121,7 @@ def simulate_dataset(path, n_frames: int, source: str = "eth-ucy", seed: int = 0
         Show a progress bar.
     overwrite : bool, default=False
         Replace an existing store.
-    encoding : {"logit16", "float32"}, default="logit16"
+    encoding : {"logit16x", "logit16", "float32"}, default="logit16x"
         How probabilities are stored (see :func:`perception.io.write_dataset`).
 
     Returns

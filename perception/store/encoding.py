@@ -2,7 +2,7 @@
 
 Three encodings of the probability arrays (``probs`` and ``centres``) exist:
 
-``"logit16"`` (the default; format version 2, version 3 with a class axis)
+``"logit16"`` (format version 2, version 3 with a class axis; the default of earlier releases)
     Each probability ``p`` is stored as the float16 nearest to ``logit(p) = log(p / (1 - p))``
     (computed in float64) and read back as ``sigmoid`` of it, rounded to float32. Compressed
     with zstd after a byte shuffle, a store is about 3× smaller than with float32.
@@ -26,7 +26,7 @@ Three encodings of the probability arrays (``probs`` and ``centres``) exist:
     tiny change of a cell (a detection there or not, a blob that splits), and some move under
     a relative noise of 1e-4 of the float32 probabilities too.
 
-``"logit16x"`` (format version 4, with or without a class axis)
+``"logit16x"`` (the default; format version 4, with or without a class axis)
     ``"logit16"`` for every cell below a threshold ``tau`` (:data:`EXACT_THRESHOLD`,
     recorded in the store as ``exact_threshold``), **and the exact float32 value of every
     cell at or above it**, kept in a second array of the same shape (``probs_exact``,
@@ -98,7 +98,7 @@ from perception.validation import probability
 #: one class (a store of several classes: 3 for "logit16" and "float32", 4 for "logit16x").
 ENCODINGS = {"logit16": 2, "float32": 1, "logit16x": 4}
 #: The encoding of a store written without choosing one.
-DEFAULT_ENCODING = "logit16"
+DEFAULT_ENCODING = "logit16x"
 #: The dtype on disk of the probability arrays, per encoding.
 DISK_DTYPE = {"logit16": "float16", "float32": "float32", "logit16x": "float16"}
 #: Encodings that keep exact values beside the logits, in the array named ``name + EXACT``.

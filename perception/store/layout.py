@@ -16,7 +16,8 @@ A dataset is a directory holding a Zarr (v3) group. A store of one object class 
     sequence       (N,) int32             index into the ``sequences`` attribute
     ego_poses      (N, T, 3) float64      optional ego (x, y, yaw) per timestep in the t = 0 frame
 
-This is format version 2, with the group attribute ``encoding = "logit16"``: probabilities are
+This is format version 2 (which the default encoding, ``"logit16x"``, extends to version 4,
+below), with the group attribute ``encoding = "logit16"``: probabilities are
 kept as float16 logits, every array is compressed with zstd after a byte shuffle (see
 :mod:`perception.store.encoding` for the precision kept). Format version 1, written with
 ``encoding="float32"`` and by earlier releases, has the same arrays with ``probs`` and

@@ -153,7 +153,7 @@ def write_model_outputs(path, probs, gt_occupancy, gt_objects, sequences, ego_sp
         JSON-serialisable metadata to store (e.g. the model's name and checkpoint).
     overwrite, progress : bool
         As in :func:`write_dataset`.
-    encoding : {"logit16", "logit16x", "float32"}, default="logit16"
+    encoding : {"logit16x", "logit16", "float32"}, default="logit16x"
         How probabilities are kept, as in :func:`write_dataset`.
     exact_threshold : float, optional
         For ``"logit16x"``: from which probability on values are kept exactly, as in

@@ -114,7 +114,7 @@ def write_dataset(path, frames: Iterable[Frame | MultiClassFrame], metadata: dic
         Show a progress bar.
     total : int, optional
         Expected number of frames, for the progress bar only.
-    encoding : {"logit16", "logit16x", "float32"}, default="logit16"
+    encoding : {"logit16x", "logit16", "float32"}, default="logit16x"
         How probabilities (``probs``, ``centres``) are kept. ``"logit16"``: float16 logits,
         about 3× smaller, relative error of p and of 1 - p at most ``|logit p| / 2048``
         (0.2 % for p in [3.4e-4, 1 - 3.4e-4], 0.4 % down to 1.2e-7). ``"logit16x"``: the

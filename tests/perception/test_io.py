@@ -330,7 +330,9 @@ def test_corrupted_chunk_is_reported_when_read(tmp_path, frames):
 # Every array of a store (with the optional ones), and whether it is chunked by frame.
 ALL_ARRAYS = {"probs": True, "gt_occupancy": True, "centres": True, "gt_offsets": False,
               "gt_centres": False, "gt_radii": False, "gt_ids": False, "ego_speed": False,
-              "sequence": False, "ego_poses": False}
+              "sequence": False, "ego_poses": False,
+              # the default encoding's exact values of the cells above its threshold
+              "probs_exact": True, "centres_exact": True}
 DAMAGED_FRAME = 2
 
 

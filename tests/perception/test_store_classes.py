@@ -30,6 +30,9 @@ from tests.perception.legacy_stores import (
 
 T, H, W = 3, 10, 12
 ENCODINGS = ("logit16", "float32")
+#: The encoding of the version 2 and 3 layouts these tests are about (the default encoding,
+#: "logit16x", writes version 4: tests/perception/test_store_logit16x.py).
+LOGIT16 = "logit16"
 
 
 def stored(probs, encoding):
@@ -128,7 +131,7 @@ def test_single_class_writing_is_byte_for_byte_what_it_was(tmp_path, encoding):
 def test_write_model_outputs_still_writes_a_pedestrian_store(tmp_path):
     probs = np.zeros((2, 1, 4, 4), dtype=np.float32)
     path = write_model_outputs(tmp_path / "m.zarr", probs, probs > 0, [[np.ones((1, 2))]] * 2,
-                               ["a", "b"], [1.0, 2.0], origin=(1.5, 1.5))
+                               ["a", "b"], [1.0, 2.0], origin=(1.5, 1.5), encoding=LOGIT16)
     attrs = json.loads((path / "zarr.json").read_text())["attributes"]
     assert attrs["format_version"] == 2
     assert "object_classes" not in attrs and "box_classes" not in attrs
@@ -145,6 +148,7 @@ def test_write_model_outputs_of_a_vehicle_model_with_boxes(tmp_path):
               for k in c] for c in counts]
     path = write_model_outputs(tmp_path / "v.zarr", probs, probs > 0.5, objects, ["a"] * 3,
                                [1.0, 2.0, 3.0], gt_boxes=boxes, object_class="vehicle",
+                               encoding=LOGIT16,
                                origin=(4.5, 5.5))
     ds = open_dataset(path)
     assert ds.classes == ("vehicle",) and ds.metadata["format_version"] == 2
@@ -210,7 +214,7 @@ def test_a_multi_class_store_without_centres_or_boxes(tmp_path):
     frames = mixed_frames(n=3, classes=("vehicle", "pedestrian"), centres=False)
     frames = [MultiClassFrame([Frame(**{**vars(lay), "gt_boxes": None, "gt_radii": None})
                                for lay in f.layers]) for f in frames]
-    ds = open_dataset(write_dataset(tmp_path / "m.zarr", frames))
+    ds = open_dataset(write_dataset(tmp_path / "m.zarr", frames, encoding=LOGIT16))
     assert ds.classes == ("vehicle", "pedestrian")  # the order written
     assert ds.metadata["box_classes"] == [] and ds.metadata["has_centres"] is False
     assert "gt_boxes" not in zarr.open_group(ds.path, mode="r")
@@ -220,7 +224,7 @@ def test_a_multi_class_store_without_centres_or_boxes(tmp_path):
 
 def test_one_class_as_multi_class_frames_stays_multi_class(tmp_path):
     frames = mixed_frames(n=2, classes=("vehicle",))
-    ds = open_dataset(write_dataset(tmp_path / "m.zarr", frames))
+    ds = open_dataset(write_dataset(tmp_path / "m.zarr", frames, encoding=LOGIT16))
     assert ds.metadata["format_version"] == 3 and ds.classes == ("vehicle",)
     assert isinstance(ds[0], MultiClassFrame) and ds.object_class is None
     assert_same_layer(ds.for_class("vehicle")[1], frames[1].for_class("vehicle"), "logit16")
@@ -229,7 +233,7 @@ def test_one_class_as_multi_class_frames_stays_multi_class(tmp_path):
 # ---- class views -------------------------------------------------------------------------------
 def test_for_class_view_equals_the_layer_everywhere(tmp_path):
     frames = mixed_frames(n=7)
-    ds = open_dataset(write_dataset(tmp_path / "m.zarr", frames))
+    ds = open_dataset(write_dataset(tmp_path / "m.zarr", frames, encoding=LOGIT16))
     for name in ds.classes:
         view = ds.for_class(name)
         assert isinstance(view, Dataset)
@@ -257,7 +261,7 @@ def test_for_class_view_equals_the_layer_everywhere(tmp_path):
                                   lambda ds: ds[[4, 0]].for_class("pedestrian")])
 def test_datasets_and_class_views_pickle_as_a_reopened_store(tmp_path, make):
     frames = mixed_frames(n=5)
-    view = make(open_dataset(write_dataset(tmp_path / "m.zarr", frames)))
+    view = make(open_dataset(write_dataset(tmp_path / "m.zarr", frames, encoding=LOGIT16)))
     back = pickle.loads(pickle.dumps(view))
     assert back.path == view.path and back.classes == view.classes
     assert back.indices.tolist() == view.indices.tolist()
@@ -272,7 +276,7 @@ def _layer_sum(dataset, i):
 
 def test_map_frames_gives_the_task_the_class_view(tmp_path):
     frames = mixed_frames(n=6)
-    ds = open_dataset(write_dataset(tmp_path / "m.zarr", frames))
+    ds = open_dataset(write_dataset(tmp_path / "m.zarr", frames, encoding=LOGIT16))
     for name in ds.classes:
         want = [(name, float(stored(f.for_class(name).probs, "logit16").sum(dtype=np.float64)))
                 for f in frames]
@@ -282,7 +286,7 @@ def test_map_frames_gives_the_task_the_class_view(tmp_path):
 
 
 def test_a_class_view_reads_only_its_own_chunks(tmp_path):
-    path = write_dataset(tmp_path / "m.zarr", mixed_frames(n=4))
+    path = write_dataset(tmp_path / "m.zarr", mixed_frames(n=4), encoding=LOGIT16)
     chunk = path / "probs" / "c" / "1" / "0" / "0" / "0" / "0"  # frame 1, pedestrian
     data = bytearray(chunk.read_bytes())
     data[len(data) // 2] ^= 0xFF
@@ -303,7 +307,7 @@ def test_a_class_view_reads_only_its_own_chunks(tmp_path):
     (1, TypeError, "name"),
 ])
 def test_for_class_refuses_unknown_classes_naming_the_argument(tmp_path, name, exc, match):
-    ds = open_dataset(write_dataset(tmp_path / "m.zarr", mixed_frames(n=2)))
+    ds = open_dataset(write_dataset(tmp_path / "m.zarr", mixed_frames(n=2), encoding=LOGIT16))
     with pytest.raises(exc, match=match):
         ds.for_class(name)
     with pytest.raises(ValueError, match=r"name 'pedestrian'.*\['vehicle'\]"):
@@ -313,7 +317,7 @@ def test_for_class_refuses_unknown_classes_naming_the_argument(tmp_path, name, e
 def test_for_class_takes_an_object_class(tmp_path):
     from perception.classes import VEHICLE
 
-    ds = open_dataset(write_dataset(tmp_path / "m.zarr", mixed_frames(n=2)))
+    ds = open_dataset(write_dataset(tmp_path / "m.zarr", mixed_frames(n=2), encoding=LOGIT16))
     assert ds.for_class(VEHICLE).object_class == "vehicle"
 
 
@@ -383,7 +387,7 @@ def _attrs_edit(path, key, value=None, remove=False):
 def test_damaged_class_metadata_is_a_store_error_naming_the_field(tmp_path, key, value,
                                                                    remove, match):
     frames = mixed_frames(n=3)
-    path = write_dataset(tmp_path / "m.zarr", frames)
+    path = write_dataset(tmp_path / "m.zarr", frames, encoding=LOGIT16)
     _attrs_edit(path, key, value, remove)
     if match is None:
         ds = open_dataset(path)
@@ -414,7 +418,7 @@ def _rewrite(path, name, data):
 
 def test_index_arrays_that_disagree_are_store_errors(tmp_path):
     frames = mixed_frames(n=4)
-    path = write_dataset(tmp_path / "m.zarr", frames)
+    path = write_dataset(tmp_path / "m.zarr", frames, encoding=LOGIT16)
     classes = zarr.open_array(path / "gt_class", mode="r")[:]
     assert classes.size and (classes == 1).any()
     _rewrite(path, "gt_class", 1 - classes)
@@ -436,12 +440,12 @@ def test_index_arrays_that_disagree_are_store_errors(tmp_path):
 
 @pytest.mark.parametrize("name", ["probs", "gt_occupancy", "centres"])
 def test_a_missing_chunk_of_one_class_is_found_on_opening(tmp_path, name):
-    path = write_dataset(tmp_path / "m.zarr", mixed_frames(n=4))
+    path = write_dataset(tmp_path / "m.zarr", mixed_frames(n=4), encoding=LOGIT16)
     (path / name / "c" / "2" / "1" / "0" / "0" / "0").unlink()
     with pytest.raises(StoreError, match=rf"'{name}' is missing the chunks of 1 frame\(s\): 2"):
         open_dataset(path)
     ds_frames = mixed_frames(n=4)
-    path2 = write_dataset(tmp_path / "n.zarr", ds_frames)
+    path2 = write_dataset(tmp_path / "n.zarr", ds_frames, encoding=LOGIT16)
     ds = open_dataset(path2)
     (path2 / name / "c" / "3" / "1" / "0" / "0" / "0").unlink()  # after opening
     assert_same(ds.for_class("pedestrian")[3], ds_frames[3].for_class("pedestrian"), "logit16")
@@ -454,7 +458,7 @@ def test_a_missing_chunk_of_one_class_is_found_on_opening(tmp_path, name):
 def test_a_multi_class_store_converts_to_the_other_encoding_by_rewriting(tmp_path):
     frames = mixed_frames(n=3)
     old = open_dataset(write_dataset(tmp_path / "f32.zarr", frames, encoding="float32"))
-    new = open_dataset(write_dataset(tmp_path / "l16.zarr", old))
+    new = open_dataset(write_dataset(tmp_path / "l16.zarr", old, encoding=LOGIT16))
     assert (old.encoding, new.encoding) == ("float32", "logit16")
     assert new.classes == old.classes and new.metadata["format_version"] == 3
     for a, b in zip(new, frames):
@@ -465,7 +469,8 @@ def test_a_multi_class_store_opens_by_url(tmp_path):
     fsspec = pytest.importorskip("fsspec")
     fs = fsspec.filesystem("memory")
     frames = mixed_frames(n=3)
-    fs.put(str(write_dataset(tmp_path / "m.zarr", frames)), "/mixed-url.zarr", recursive=True)
+    fs.put(str(write_dataset(tmp_path / "m.zarr", frames, encoding=LOGIT16)), "/mixed-url.zarr",
+           recursive=True)
     try:
         ds = open_dataset("memory://mixed-url.zarr")
         assert ds.classes == ("pedestrian", "vehicle") and ds.verify() == 3
@@ -494,7 +499,7 @@ def _damage(chunk, kind):
 
 
 def test_the_damage_fixture_has_every_version_3_array(tmp_path):
-    path = write_dataset(tmp_path / "m.zarr", mixed_frames(n=4))
+    path = write_dataset(tmp_path / "m.zarr", mixed_frames(n=4), encoding=LOGIT16)
     assert sorted(zarr.open_group(path, mode="r").array_keys()) == sorted(V3_ARRAYS)
 
 
@@ -502,7 +507,7 @@ def test_the_damage_fixture_has_every_version_3_array(tmp_path):
 @pytest.mark.parametrize("name", list(V3_ARRAYS))
 def test_damage_to_any_version_3_array_is_a_store_error_naming_it(tmp_path, name, kind):
     frames = mixed_frames(n=4)
-    path = write_dataset(tmp_path / "m.zarr", frames)
+    path = write_dataset(tmp_path / "m.zarr", frames, encoding=LOGIT16)
     if V3_ARRAYS[name]:
         chunk = path / name / "c" / "2" / "1" / "0" / "0" / "0"  # frame 2, vehicle
     else:
@@ -531,7 +536,7 @@ def test_a_class_view_stays_one_class_on_dask_workers(tmp_path):
     from perception.parallel import dask_client
 
     frames = mixed_frames(n=5)
-    ds = open_dataset(write_dataset(tmp_path / "m.zarr", frames))
+    ds = open_dataset(write_dataset(tmp_path / "m.zarr", frames, encoding=LOGIT16))
     with dask_client(workers=1) as client:
         for name in ds.classes:
             serial = map_frames(_layer_sum, ds.for_class(name))

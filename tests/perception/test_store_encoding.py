@@ -73,11 +73,11 @@ def test_float32_store_is_version_1_and_reads_back_exactly(tmp_path):
         assert_same_frame(a, b, exact=True)
 
 
-def test_default_store_is_version_2_logit16_within_the_documented_error(tmp_path):
+def test_a_logit16_store_is_version_2_within_the_documented_error(tmp_path):
     rng = np.random.default_rng(21)
     frames = [make_frame(rng, f"s{i % 2}") for i in range(4)]
     frames[0].probs[0, 0, :4] = [0.0, 1.0, 0.5, 1e-30]  # exact ends and a tiny value
-    path = write_dataset(tmp_path / "v2.zarr", frames)
+    path = write_dataset(tmp_path / "v2.zarr", frames, encoding="logit16")
     ds = open_dataset(path)
     assert ds.encoding == "logit16"
     assert ds.metadata["format_version"] == 2 and ds.metadata["encoding"] == "logit16"
@@ -88,6 +88,24 @@ def test_default_store_is_version_2_logit16_within_the_documented_error(tmp_path
         np.testing.assert_array_equal(a.probs, decode(encode(b.probs, "logit16"), "logit16"))
     np.testing.assert_array_equal(ds[0].probs[0, 0, :3], [0.0, 1.0, 0.5])
     assert ds[0].probs[0, 0, 3] > 0
+
+
+def test_default_store_is_version_4_logit16x_exact_above_its_threshold(tmp_path):
+    from perception.store.encoding import EXACT_THRESHOLD
+
+    rng = np.random.default_rng(26)
+    frames = [make_frame(rng, f"s{i % 2}") for i in range(3)]
+    path = write_dataset(tmp_path / "v4.zarr", frames)
+    ds = open_dataset(path)
+    assert ds.encoding == "logit16x" and ds.metadata["format_version"] == 4
+    assert ds.exact_threshold == EXACT_THRESHOLD
+    for a, b in zip(ds, frames):
+        high = b.probs >= np.float32(EXACT_THRESHOLD)
+        assert high.any() and (~high).any()
+        np.testing.assert_array_equal(a.probs[high], b.probs[high])  # bit for bit
+        low = ~high & (b.probs > 0)
+        err = np.abs(a.probs[low].astype(np.float64) / b.probs[low] - 1)
+        assert np.all(err <= relative_error_bound(b.probs[low]))
 
 
 def test_a_version_1_store_with_an_encoding_key_in_its_metadata_still_reads(tmp_path):
@@ -106,7 +124,7 @@ def test_a_version_1_store_converts_to_the_compact_encoding(tmp_path):
     frames = [make_frame(rng, f"s{i}") for i in range(3)]
     old = open_dataset(write_dataset(tmp_path / "old.zarr", frames, encoding="float32"))
     new = open_dataset(write_dataset(tmp_path / "new.zarr", old))
-    assert (old.encoding, new.encoding) == ("float32", "logit16")
+    assert (old.encoding, new.encoding) == ("float32", "logit16x")  # the default
     for a, b in zip(new, frames):
         assert_same_frame(a, b)
 
@@ -129,7 +147,8 @@ def _set_attr(path, key, value=None, remove=False):
 ])
 def test_unknown_versions_and_encodings_are_clear_errors(tmp_path, edit, field, message):
     rng = np.random.default_rng(24)
-    path = write_dataset(tmp_path / "d.zarr", [make_frame(rng, "a"), make_frame(rng, "b")])
+    path = write_dataset(tmp_path / "d.zarr", [make_frame(rng, "a"), make_frame(rng, "b")],
+                         encoding="logit16")
     edit(path)
     with pytest.raises(StoreError, match=message) as info:
         open_dataset(path)
@@ -138,7 +157,8 @@ def test_unknown_versions_and_encodings_are_clear_errors(tmp_path, edit, field, 
 
 def test_a_version_2_store_relabelled_version_1_is_an_error_naming_the_array(tmp_path):
     rng = np.random.default_rng(25)
-    path = write_dataset(tmp_path / "d.zarr", [make_frame(rng, "a"), make_frame(rng, "b")])
+    path = write_dataset(tmp_path / "d.zarr", [make_frame(rng, "a"), make_frame(rng, "b")],
+                         encoding="logit16")
     _set_attr(path, "format_version", 1)  # would read float16 logits as float32 probabilities
     with pytest.raises(StoreError, match="dtype float16, expected float32") as info:
         open_dataset(path)
