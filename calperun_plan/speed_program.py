@@ -270,12 +270,6 @@ class _ParameterMaps:
     def P_matrix(self, vec):
         return self._csc(self.P, self.P_data(vec))
 
-    def apply(self, values: dict):
-        """P, q, the objective's offset, A and b for parameter ``values``."""
-        vec = self.vector({k: np.asarray(v, dtype=float) for k, v in values.items()})
-        q, offset, b = self.vectors(vec)
-        return self.P_matrix(vec), q, offset, self.A_matrix(vec), b
-
     @staticmethod
     def _csc(m, data):
         return sparse.csc_matrix((data, m["indices"], m["indptr"]), shape=m["shape"])
