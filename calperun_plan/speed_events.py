@@ -345,9 +345,8 @@ def group_cost(members, mode) -> float:
 
 
 def _union_cost(pmax: float, thresholds, mode: str) -> float:
-    if mode == "ignored":
-        return pmax
-    return min(pmax * sum(float(tail(c)) for c in thresholds), 1.0)
+    """The union bound of an event group from its terms' thresholds (in term order)."""
+    return _union_cost_of_tails(pmax, [float(tail(c)) for c in thresholds], mode)
 
 
 def _union_cost_of_tails(pmax: float, tails, mode: str) -> float:
