@@ -107,6 +107,8 @@ def lanes_needed(objects) -> int:
 #: Rows of :attr:`CasadiChanceProgram.data`: direction (2), object mean (2), the object's reach
 #: along the direction, sigma of the direction, risk weight.
 DATA_ROWS = 7
+#: The row of :attr:`CasadiChanceProgram.data` holding each slot's sigma.
+SIGMA_ROW = 5
 
 
 @dataclass
@@ -369,7 +371,7 @@ class CasadiChanceProgram:
             data[0:2, slot] = d.T
             data[2:4, slot] = np.stack([o.mean for o in sub]).T
             data[4, slot] = reaches(sub, d[:, None, :])[:, 0]
-            data[5, slot] = sig
+            data[SIGMA_ROW, slot] = sig
             head, runs = _runs(sub, slot, keys, K)
             run_p = np.zeros(len(runs))
             np.maximum.at(run_p, head, np.array([o.presence for o in sub]))

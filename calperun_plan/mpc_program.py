@@ -11,7 +11,7 @@ import casadi as ca
 import numpy as np
 
 from calperun_plan.cache import BoundedCache
-from calperun_plan.constraints_casadi import DATA_ROWS, CasadiChanceProgram
+from calperun_plan.constraints_casadi import DATA_ROWS, SIGMA_ROW, CasadiChanceProgram
 from calperun_plan.mpc_settings import MPCSettings
 
 
@@ -96,8 +96,10 @@ class MPCProgram:
         cost += 1e-4 * ca.sumsqr(settings.y_max - cc.tightenings)  # free ones go to y_max
 
         self.lbg, self.ubg = np.array(lbg, dtype=float), np.array(ubg, dtype=float)
-        # Where each slot's sigma sits in p (the layer's data, DATA_ROWS per slot).
-        self._sigma = 6 + 7 * n + DATA_ROWS * np.arange(n_pairs) + 5
+        # Where each slot's sigma sits in p: the layer's data (DATA_ROWS per slot, column by
+        # column) follows x0, u_prev and ref.
+        data_start = x0.numel() + u_prev.numel() + ref.numel()
+        self._sigma = data_start + DATA_ROWS * np.arange(n_pairs) + SIGMA_ROW
         opts = {"ipopt.max_iter": settings.solver.max_iter, "ipopt.tol": settings.solver.tol,
                 "ipopt.acceptable_tol": settings.solver.acceptable_tol,
                 "ipopt.acceptable_iter": settings.solver.acceptable_iter,
