@@ -35,7 +35,7 @@ from perception.occupancy import (
     footprint_groups,
     grouped_overlap,
     grouped_overlaps,
-    mask_union,
+    undetected_mass,
 )
 from perception.prepared import PreparedRegion
 from perception.prepared import cached as cached_region
@@ -151,11 +151,7 @@ class _RowPrefix:
             todo = first + np.flatnonzero(~self.done[first:end])
             if todo.size:
                 a, b = int(todo[0]), int(todo[-1]) + 1
-                # undetected_mass of these rows, reading the masks' rows a..b-1 only.
-                union = mask_union(self.grid, self.detections, self.t, rows=(a, b))
-                free = np.array(self.grid.probs[self.t, a:b], dtype=np.float64)
-                if union is not None:
-                    free[union] = 0.0
+                free = undetected_mass(self.grid, self.detections, self.t, rows=(a, b))
                 np.cumsum(free, axis=1, out=self.values[a:b, 1:])
                 self.done[a:b] = True
             self.spans.add(span)

@@ -255,12 +255,14 @@ def undetected_mass(grid: BEVGrid, detections: Sequence[Detection], t: int = 0,
     :func:`mask_union` of these detections when the caller has it.
     """
     t = grid.check_t(t)
-    if union is False:
-        union = mask_union(grid, detections, t)
     band = slice(None) if rows is None else slice(*rows)
+    if union is False:
+        union = mask_union(grid, detections, t, rows=rows)  # the masks' rows of the band only
+    elif union is not None:
+        union = union[band]
     free = np.array(grid.probs[t, band], dtype=np.float64)
     if union is not None:
-        free[union[band]] = 0.0
+        free[union] = 0.0
     return free
 
 
