@@ -135,30 +135,34 @@ def _key(geometry: BaseGeometry) -> int:
     return hash(shapely.get_coordinates(geometry).tobytes())
 
 
-def _keys(geometries) -> list[int]:
-    """``[_key(g) for g in geometries]`` with one coordinate extraction for all of them."""
-    return _list_keys(geometries)[1]
-
-
-def _list_keys(geometries) -> tuple[int, list[int]]:
-    """(key of the whole list, ``[_key(g) for g in geometries]``), one coordinate extraction
-    for all of them. The list's key hashes every coordinate and each geometry's count of
-    them, in order."""
+def _coordinates(geometries) -> tuple[np.ndarray, np.ndarray]:
+    """Every coordinate of ``geometries`` in one array, and each geometry's count of them."""
     xy, owner = shapely.get_coordinates(np.asarray(geometries, dtype=object),
                                         return_index=True)
-    counts = np.bincount(owner, minlength=len(geometries))
+    return xy, np.bincount(owner, minlength=len(geometries))
+
+
+def _keys(geometries, coords=None) -> list[int]:
+    """``[_key(g) for g in geometries]`` with one coordinate extraction for all of them
+    (``coords``: their :func:`_coordinates`, if taken already)."""
+    xy, counts = _coordinates(geometries) if coords is None else coords
     ends = np.cumsum(counts) * xy.itemsize * 2
     raw = xy.tobytes()
     starts = np.concatenate([[0], ends[:-1]])
-    return (hash((raw, counts.tobytes())),
-            [hash(raw[a:b]) for a, b in zip(starts.tolist(), ends.tolist())])
+    return [hash(raw[a:b]) for a, b in zip(starts.tolist(), ends.tolist())]
 
 
-def _list_key(geometries) -> int:
-    """The first item of :func:`_list_keys` alone (no slicing per geometry)."""
-    xy, owner = shapely.get_coordinates(np.asarray(geometries, dtype=object),
-                                        return_index=True)
-    return hash((xy.tobytes(), np.bincount(owner, minlength=len(geometries)).tobytes()))
+def _list_key(geometries, coords=None) -> int:
+    """The key of a whole list: a hash of every coordinate and each geometry's count of them,
+    in order (``coords`` as in :func:`_keys`)."""
+    xy, counts = _coordinates(geometries) if coords is None else coords
+    return hash((xy.tobytes(), counts.tobytes()))
+
+
+def _list_keys(geometries) -> tuple[int, list[int]]:
+    """(:func:`_list_key`, :func:`_keys`) of ``geometries``, one coordinate extraction."""
+    coords = _coordinates(geometries)
+    return _list_key(geometries, coords), _keys(geometries, coords)
 
 
 def _lookup(key: int, geometry: BaseGeometry) -> PreparedRegion | None:
@@ -197,7 +201,8 @@ def cached_many(geometries) -> list[PreparedRegion | None]:
     if not items:
         return []
     if all(isinstance(g, BaseGeometry) for g in items):
-        key = _list_key(items)
+        coords = _coordinates(items)
+        key = _list_key(items, coords)
         with _CACHE_LOCK:
             known = _LISTS.get(key)
             if known is not None:
@@ -205,7 +210,7 @@ def cached_many(geometries) -> list[PreparedRegion | None]:
         if known is not None and len(known[0]) == len(items) and all(
                 map(operator.eq, items, known[0])):
             return list(known[1])
-        _, keys = _list_keys(items)
+        keys = _keys(items, coords)
         with _CACHE_LOCK:  # once for the list
             out = [_lookup_locked(k, g) for k, g in zip(keys, items)]
             if None not in out:
