@@ -19,17 +19,22 @@ FUZZ = settings(max_examples=25, deadline=None, suppress_health_check=[HealthChe
 unit = st.floats(0.0, 1.0, allow_nan=False)
 
 
+def _random_map(rng, power) -> ROQMap:
+    """A corridor map at t = 0 fitted on 300 random regions, any relation between ROQ and
+    label (decreasing ones included), both labels present."""
+    fit_q = rng.uniform(size=300) ** rng.uniform(0.3, 3.0)
+    y = rng.uniform(size=300) < np.clip(fit_q ** power * rng.uniform(-1, 2), 0, 1)
+    y[:3], y[3:6] = True, False
+    return ROQMap().fit({("corridors", 0): (fit_q, y, np.zeros(300))}, n_timesteps=1,
+                        min_class_samples=1)
+
+
 @FUZZ
 @given(seed=st.integers(0, 2**32 - 1), power=st.floats(0.2, 5.0),
        q=arrays(np.float64, st.integers(2, 60), elements=unit))
 def test_roq_map_never_reorders(seed, power, q):
     rng = np.random.default_rng(seed)
-    fit_q = rng.uniform(size=300) ** rng.uniform(0.3, 3.0)
-    # Any relation between ROQ and label, decreasing ones included.
-    y = rng.uniform(size=300) < np.clip(fit_q ** power * rng.uniform(-1, 2), 0, 1)
-    y[:3], y[3:6] = True, False
-    m = ROQMap().fit({("corridors", 0): (fit_q, y, np.zeros(300))}, n_timesteps=1,
-                     min_class_samples=1)
+    m = _random_map(rng, power)
     out = m.predict(q, 0, "corridors")
     assert np.all((out >= 0) & (out <= 1))
     order = np.argsort(q, kind="stable")
@@ -82,11 +87,7 @@ def test_guarded_roq_map_never_reorders_the_regions_of_a_frame(seed, power, q, s
     # The covariate guard weighs the map by the frame's scene covariates: one weight for
     # every region of a frame, so the guarded ROQ stays monotone in the composed one.
     rng = np.random.default_rng(seed)
-    fit_q = rng.uniform(size=300) ** rng.uniform(0.3, 3.0)
-    y = rng.uniform(size=300) < np.clip(fit_q ** power * rng.uniform(-1, 2), 0, 1)
-    y[:3], y[3:6] = True, False
-    m = ROQMap().fit({("corridors", 0): (fit_q, y, np.zeros(300))}, n_timesteps=1,
-                     min_class_samples=1)
+    m = _random_map(rng, power)
     guard = CovariateGuard(rng.uniform(0.5, 0.99), rng.uniform(1.1, 4.0)).fit(
         [rng.normal(size=(40, 4)) * rng.uniform(0.1, 3.0, 4)])
     scene = rng.normal(size=(1, 4)) + shift
